@@ -1,0 +1,36 @@
+# The two commands of the README: `make run` and `make test`.
+# Each creates .venv when it is missing, installs the pinned dependencies and this package
+# (editable) once, and re-installs only when requirements, constraints or packaging change.
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.estimator-installed
+
+# DDS stays on this machine: no multicast onto the network, and a domain id of our own.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= 57
+
+SPEED ?= 1.0
+BAG ?= bags/auv_waves
+PARAMS ?= config/estimator.yaml
+
+.PHONY: run test venv clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt -c constraints.txt
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	@touch $@
+
+run: $(STAMP)
+	$(PY) -m estimator.demo --bag $(BAG) --params-file $(PARAMS) --speed $(SPEED)
+
+test: $(STAMP)
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+clean:
+	rm -rf build install log .pytest_cache

@@ -1,0 +1,203 @@
+"""Settings of the filter and of its front ends, with units, defaults and ranges (numpy only).
+
+Every field name is also the ROS parameter name (node, ``--params-file`` and ``-p`` of the
+replay tool). The metadata of each field (description with unit, range or choices, whether
+it is read-only at run time) is the single source the node declares its parameters from.
+"""
+
+from dataclasses import dataclass, field, fields, replace
+import math
+
+WORLD_FRAMES = ('enu', 'ned', 'nwu')
+A_MATRIX_BLOCKS = ('skew', 'zero')
+INTEGRATORS = ('exact', 'suh3')
+PROCESS_NOISE_MODELS = ('continuous', 'per_step')
+QOS_RELIABILITIES = ('best_effort', 'reliable')
+
+
+def setting(default, description, *, unit='', low=None, high=None, choices=None,
+            read_only=False):
+    """Return a dataclass field carrying a parameter's metadata.
+
+    :param default: the default value; floats must be written as floats (``0.0``) so that ROS
+        applies ``floating_point_range``.
+    :param description: one sentence, shown by ``ros2 param describe``.
+    :param unit: physical unit, appended to the description.
+    :param low: inclusive lower bound for numbers, or None.
+    :param high: inclusive upper bound for numbers, or None.
+    :param choices: allowed values for strings, or None.
+    :param read_only: True when the value can only be set at start-up (frames, topics, QoS).
+    """
+    meta = {'description': description, 'unit': unit, 'low': low, 'high': high,
+            'choices': choices, 'read_only': read_only}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _check_field(f, value):
+    """Return an error message for ``value`` of field ``f``, or None when it is valid."""
+    meta = f.metadata
+    default = f.default
+    name = f.name
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            return f'{name} must be a bool (true/false), got {value!r}'
+        return None
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            return f'{name} must be a string, got {value!r}'
+        if meta['choices'] is not None and value not in meta['choices']:
+            return f'{name} must be one of {", ".join(meta["choices"])}; got {value!r}'
+        return None
+    if isinstance(default, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return f'{name} must be a number, got {value!r}'
+        if isinstance(default, int) and not isinstance(default, bool) and \
+                not isinstance(value, int):
+            return f'{name} must be an integer, got {value!r}'
+        if not math.isfinite(value):
+            return f'{name} must be finite, got {value!r}'
+        lo, hi = meta['low'], meta['high']
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            unit = f' {meta["unit"]}' if meta['unit'] else ''
+            return f'{name} must be in [{lo}, {hi}]{unit}, got {value!r}'
+        return None
+    return None
+
+
+class _Validated:
+    """Mixin: validation on construction and validated copies."""
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(f.default, float) and isinstance(value, int) \
+                    and not isinstance(value, bool):
+                object.__setattr__(self, f.name, float(value))
+                value = float(value)
+            msg = _check_field(f, value)
+            if msg is not None:
+                raise ValueError(msg)
+        self._check_consistency()
+
+    def _check_consistency(self):
+        """Raise ValueError when valid fields contradict each other (none by default)."""
+
+    def replaced(self, **changes):
+        """Return a validated copy with ``changes`` applied.
+
+        :raises ValueError: naming the first unknown or invalid setting.
+        """
+        names = {f.name for f in fields(self)}
+        for key in changes:
+            if key not in names:
+                raise ValueError(f'unknown setting {key!r}')
+        return replace(self, **changes)
+
+    def as_dict(self):
+        """Return ``{name: value}`` of every setting."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class FilterSettings(_Validated):
+    """Settings of the quaternion indirect Kalman filter (``estimator.ekf``).
+
+    Noise values are standard deviations. With ``process_noise: continuous`` (the default)
+    the process-noise values are densities and ``Q`` is discretised with each step's ``dt``;
+    with ``per_step`` they are taken as per-step standard deviations, as the seed note's
+    reference code did (for reproducing the note only).
+    """
+
+    world_frame: str = setting(
+        'enu', 'World (navigation) frame: enu (REP 103), ned or nwu; gravity and the magnetic '
+        'reference follow it', choices=WORLD_FRAMES, read_only=True)
+    gravity: float = setting(
+        9.80665, 'Magnitude of gravity; an accelerometer at rest reads +gravity upwards',
+        unit='m/s^2', low=1.0, high=20.0)
+    sign_flip: bool = setting(
+        False, 'Negate the quaternion estimate whenever its scalar part eta < 0')
+    a_matrix_block: str = setting(
+        'skew', 'Upper-left block of the process matrix A: skew = -[y_g x] (Suh 2010), '
+        'zero = the seed note\'s proposal', choices=A_MATRIX_BLOCKS)
+    integrator: str = setting(
+        'exact', 'Nominal attitude propagation: exact = exponential map of the rate held '
+        'over the step, suh3 = Suh\'s third-order integrator', choices=INTEGRATORS)
+    process_noise: str = setting(
+        'continuous', 'continuous = noise densities discretised with dt; per_step = '
+        'per-step values as in the seed note\'s reference code', choices=PROCESS_NOISE_MODELS)
+    gyro_noise: float = setting(
+        1.0e-3, 'Gyro white noise: density (continuous) or per-step std (per_step)',
+        unit='rad/s/sqrt(Hz) or rad/s', low=0.0, high=10.0)
+    gyro_bias_noise: float = setting(
+        1.0e-5, 'Gyro bias random walk: density (continuous) or per-step std (per_step)',
+        unit='rad/s/sqrt(s) or rad/s', low=0.0, high=1.0)
+    accel_bias_noise: float = setting(
+        1.0e-4, 'Accelerometer bias random walk: density (continuous) or per-step std',
+        unit='m/s^2/sqrt(s) or m/s^2', low=0.0, high=10.0)
+    accel_noise: float = setting(
+        0.05, 'Accelerometer measurement noise std (per sample)', unit='m/s^2',
+        low=1e-9, high=100.0)
+    mag_noise: float = setting(
+        2.0e-6, 'Magnetometer measurement noise std (per sample)', unit='T',
+        low=1e-15, high=1e-2)
+    initial_attitude_sigma: float = setting(
+        0.4, 'Initial attitude error std (rotation angle)', unit='rad', low=1e-9, high=4.0)
+    initial_gyro_bias_sigma: float = setting(
+        1.0e-2, 'Initial gyro bias std', unit='rad/s', low=0.0, high=10.0)
+    initial_accel_bias_sigma: float = setting(
+        0.02, 'Initial accelerometer bias std', unit='m/s^2', low=0.0, high=10.0)
+    use_mag: bool = setting(
+        True, 'Use the magnetometer for heading (false: 6D, heading from the gyro only)')
+    learn_magnetic_reference: bool = setting(
+        True, 'Learn the field strength and dip from the first magnetometer samples; '
+        'false: use magnetic_dip and magnetic_field_strength')
+    magnetic_dip: float = setting(
+        0.0, 'Magnetic dip (inclination), positive when the field points below the horizon',
+        unit='rad', low=-math.pi / 2, high=math.pi / 2)
+    magnetic_field_strength: float = setting(
+        5.0e-5, 'Magnetic field strength', unit='T', low=1e-9, high=1e-2)
+    magnetic_declination: float = setting(
+        0.0, 'Magnetic declination: angle from true north to magnetic north, east positive; '
+        'heading is relative to true north when set', unit='rad', low=-math.pi, high=math.pi)
+
+
+@dataclass(frozen=True)
+class NodeSettings(_Validated):
+    """Settings of the front ends (node and replay) that are not filter settings."""
+
+    world_frame_id: str = setting(
+        'world', 'frame_id of the published pose (the world frame)', read_only=True)
+    diagnostics_period: float = setting(
+        1.0, 'Period of /diagnostics (bag time in replay)', unit='s', low=0.01, high=3600.0)
+    input_timeout: float = setting(
+        1.0, 'No IMU message for this long turns diagnostics to ERROR', unit='s',
+        low=0.001, high=3600.0)
+    qos_reliability: str = setting(
+        'best_effort', 'Reliability of the IMU and magnetometer subscriptions',
+        choices=QOS_RELIABILITIES, read_only=True)
+    trace_warn_threshold: float = setting(
+        0.1, 'Diagnostics WARN when the covariance trace exceeds this', low=0.0, high=1e6)
+
+
+def settings_from_parameters(params):
+    """Split a flat ``{name: value}`` mapping into validated settings.
+
+    :param params: parameter values by ROS name; missing names keep their defaults.
+    :returns: ``(FilterSettings, NodeSettings)``.
+    :raises ValueError: naming the first unknown or invalid parameter.
+    """
+    filter_names = {f.name for f in fields(FilterSettings)}
+    node_names = {f.name for f in fields(NodeSettings)}
+    unknown = sorted(set(params) - filter_names - node_names)
+    if unknown:
+        raise ValueError(f'unknown parameter(s): {", ".join(unknown)}')
+    fs = FilterSettings(**{k: v for k, v in params.items() if k in filter_names})
+    ns = NodeSettings(**{k: v for k, v in params.items() if k in node_names})
+    return fs, ns
+
+
+def parameter_fields():
+    """Return the dataclass fields of every parameter, filter settings first."""
+    return list(fields(FilterSettings)) + list(fields(NodeSettings))
