@@ -36,6 +36,17 @@ def _as_array(x, last, name):
     return a
 
 
+def _as_dt(dt):
+    """Return the time step ``dt`` as a finite float, or raise ValueError."""
+    try:
+        value = float(dt)
+    except (TypeError, ValueError):
+        raise ValueError(f'dt must be a scalar time step in s, got {dt!r}') from None
+    if not np.isfinite(value):
+        raise ValueError(f'dt must be finite, got {dt!r}')
+    return value
+
+
 def _as_unit_quaternion(q, name='q'):
     """Return ``q`` as an array of unit quaternions (shape (..., 4)), or raise ValueError."""
     a = _as_array(q, 4, name)
@@ -48,7 +59,7 @@ def _as_unit_quaternion(q, name='q'):
 
 
 def skew(p):
-    """Return the skew matrix ``[p x]`` of eq. 6.2, so that ``skew(p) @ r == cross(p, r)``.
+    """Return the skew matrix ``[p x]`` of eq. 6.2, so that ``[p x] @ r == cross(p, r)``.
 
     :param p: vector(s), shape (..., 3), any unit and frame.
     :returns: shape (..., 3, 3).
@@ -271,7 +282,7 @@ def small_angle_increment(w, dt):
     :returns: shape (..., 4); normalise the product.
     """
     w = _as_array(w, 3, 'w')
-    half = 0.5 * float(dt) * w
+    half = 0.5 * _as_dt(dt) * w
     return np.concatenate([half, np.ones(w.shape[:-1] + (1,))], axis=-1)
 
 
@@ -286,7 +297,7 @@ def exp_increment(w, dt):
     :returns: unit quaternion(s), shape (..., 4).
     """
     w = _as_array(w, 3, 'w')
-    dt = float(dt)
+    dt = _as_dt(dt)
     rate = np.linalg.norm(w, axis=-1, keepdims=True)
     half = 0.5 * rate * dt
     # sin(half) / rate, with its Taylor series near zero rate.
@@ -299,9 +310,15 @@ def exp_increment(w, dt):
 def suh_third_order_step(q, w, w_prev, dt):
     """Propagate ``q`` over one step with Suh's third-order integrator, then normalise.
 
-    ``q_{k+1} = [I + 3/4 Om_k T - 1/4 Om_{k-1} T - 1/6 |w_k|^2 T^2 I - 1/24 Om_k Om_{k-1} T^2
-    - 1/48 |w_k|^2 Om_k T^3] q_k`` with ``Om = omega(w)``, which assumes the rate changes
-    linearly over the step (Suh 2010, eq. 15).
+    ``q_{k+1} = [I + 3/4 Om_k T - 1/4 Om_{k-1} T - 1/6 |w_k|^2 T^2 I - 1/24 Om_{k-1} Om_k T^2
+    - 1/48 |w_k|^2 Om_k T^3] q_k`` with ``Om = omega(w)``, which assumes the rate keeps
+    changing linearly, as it did from ``w_prev`` to ``w`` (Suh 2010, eq. 15).
+
+    The product is ``Om_{k-1} Om_k``, in this order: for ``dq/dt = 1/2 Omega(w(t)) q`` with a
+    linear ``w(t)``, the Magnus expansion's commutator term ``T^2/48 [Om_k, Om_{k-1}]`` needs
+    it. With ``Om_k Om_{k-1}`` the local error would be O(T^3) instead of O(T^4) (see
+    ``test_suh_third_order_linear_rate``). For a constant rate both agree with
+    ``exp_increment`` to O(T^5).
 
     :param q: unit quaternion ``[e1, e2, e3, eta]``, shape (4,).
     :param w: body rate at this step in rad/s, body frame, shape (3,).
@@ -309,13 +326,17 @@ def suh_third_order_step(q, w, w_prev, dt):
     :param dt: time step ``T`` in s.
     :returns: unit quaternion, shape (4,).
     """
-    q = _as_array(q, 4, 'q')
+    q = _as_unit_quaternion(q)
+    if q.shape != (4,):
+        raise ValueError(f'q must have shape (4,), got {q.shape}')
     om = omega(w)
     om_prev = omega(w_prev)
-    w2 = float(np.dot(w, w))
-    t = float(dt)
+    if om.shape != (4, 4) or om_prev.shape != (4, 4):
+        raise ValueError('w and w_prev must have shape (3,)')
+    w2 = float(om[:3, 3] @ om[:3, 3])  # |w_k|^2
+    t = _as_dt(dt)
     m = (np.eye(4) * (1.0 - w2 * t * t / 6.0) + 0.75 * t * om - 0.25 * t * om_prev
-         - (t * t / 24.0) * om @ om_prev - (w2 * t ** 3 / 48.0) * om)
+         - (t * t / 24.0) * om_prev @ om - (w2 * t ** 3 / 48.0) * om)
     return normalize(m @ q)
 
 
