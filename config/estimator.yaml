@@ -1,0 +1,63 @@
+# Default parameters of the attitude_estimator node and of `estimator replay`.
+# Generated from estimator/settings.py by `python -m estimator.params`; do not edit by
+# hand (test/test_params.py checks that it matches the settings).
+/**:
+  ros__parameters:
+    # World (navigation) frame: enu (REP 103), ned or nwu; gravity and the magnetic reference
+    #   follow it (enu | ned | nwu) (read-only)
+    world_frame: enu
+    # Magnitude of gravity; an accelerometer at rest reads +gravity upwards [m/s^2]
+    gravity: 9.80665
+    # Negate the quaternion estimate whenever its scalar part eta < 0
+    sign_flip: false
+    # Upper-left block of the process matrix A: skew = -[y_g x] (Suh 2010), zero = the seed
+    #   note's proposal (skew | zero)
+    a_matrix_block: skew
+    # Nominal attitude propagation: exact = exponential map of the rate held over the step,
+    #   suh3 = Suh's third-order integrator (exact | suh3)
+    integrator: exact
+    # continuous = noise densities discretised with dt; per_step = per-step values as in the
+    #   seed note's reference code (continuous | per_step)
+    process_noise: continuous
+    # Gyro white noise: density (continuous) or per-step std (per_step) [rad/s/sqrt(Hz) or
+    #   rad/s]
+    gyro_noise: 0.001
+    # Gyro bias random walk: density (continuous) or per-step std (per_step) [rad/s/sqrt(s) or
+    #   rad/s]
+    gyro_bias_noise: 1.0e-05
+    # Accelerometer bias random walk: density (continuous) or per-step std [m/s^2/sqrt(s) or
+    #   m/s^2]
+    accel_bias_noise: 0.0001
+    # Accelerometer measurement noise std (per sample) [m/s^2]
+    accel_noise: 0.05
+    # Magnetometer measurement noise std (per sample) [T]
+    mag_noise: 2.0e-06
+    # Initial attitude error std (rotation angle) [rad]
+    initial_attitude_sigma: 0.4
+    # Initial gyro bias std [rad/s]
+    initial_gyro_bias_sigma: 0.01
+    # Initial accelerometer bias std [m/s^2]
+    initial_accel_bias_sigma: 0.02
+    # Use the magnetometer for heading (false: 6D, heading from the gyro only)
+    use_mag: true
+    # Learn the field strength and dip from the first magnetometer samples; false: use
+    #   magnetic_dip and magnetic_field_strength
+    learn_magnetic_reference: true
+    # Magnetic dip (inclination), positive when the field points below the horizon [rad]
+    magnetic_dip: 0.0
+    # Magnetic field strength [T]
+    magnetic_field_strength: 5.0e-05
+    # Magnetic declination: angle from true north to magnetic north, east positive; heading is
+    #   relative to true north when set [rad]
+    magnetic_declination: 0.0
+    # frame_id of the published pose (the world frame) (read-only)
+    world_frame_id: world
+    # Period of /diagnostics (bag time in replay) [s]
+    diagnostics_period: 1.0
+    # No IMU message for this long turns diagnostics to ERROR [s]
+    input_timeout: 1.0
+    # Reliability of the IMU and magnetometer subscriptions (best_effort | reliable)
+    #   (read-only)
+    qos_reliability: best_effort
+    # Diagnostics WARN when the covariance trace exceeds this
+    trace_warn_threshold: 0.1
