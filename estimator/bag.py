@@ -1,0 +1,440 @@
+"""Reading and writing rosbag2 bags (MCAP or sqlite3) with the ROS 2 Jazzy message types.
+
+Writing: ``BagWriter`` (a context manager) writes to a temporary sibling folder and renames
+the finished bag to its path only when the ``with`` block ends without an exception, so a
+failed write never leaves a half bag under the requested name. MCAP bags get zstd chunk
+compression by default (rosbags' ``storage`` compression mode: the chunks are compressed
+inside the MCAP file, which every MCAP reader understands).
+
+Reading: ``open_reader`` / ``iter_messages`` (any rosbag2 bag, MCAP or sqlite3, through
+``rosbags.highlevel.AnyReader`` with the Jazzy typestore as default) and
+``read_topic_arrays`` (numpy arrays of the common sensor topics). Every failure to read a
+bag (missing path, not a bag, truncated or corrupt file) raises ``BagError`` with a one-line
+message.
+
+Message builders (``imu_msg``, ``mag_msg``, ``pose_msg``) make rosbags message objects, which
+have the same field names as the rclpy ones. Stamps are int nanoseconds.
+"""
+
+from contextlib import contextmanager
+import json
+import os
+from pathlib import Path
+import shutil
+import tempfile
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import Writer
+from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
+from rosbags.typesys import get_typestore, Stores
+
+IMU = 'sensor_msgs/msg/Imu'
+MAG = 'sensor_msgs/msg/MagneticField'
+POSE = 'geometry_msgs/msg/PoseStamped'
+
+STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+COMPRESSIONS = ('auto', 'none', 'zstd')
+METADATA_VERSION = 9
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+_T = TYPESTORE.types
+
+
+class BagError(ValueError):
+    """A bag could not be read or written; the message is one line naming the path."""
+
+
+def _one_line(err):
+    """Return an exception's message on one line."""
+    text = ' '.join(str(a) for a in getattr(err, 'args', ()) if a is not None) or repr(err)
+    return ' '.join(text.split())
+
+
+# --- message builders -----------------------------------------------------------------------
+
+def split_stamp(stamp_ns):
+    """Return ``(sec, nanosec)`` of a stamp in int nanoseconds (sec may be negative).
+
+    :param stamp_ns: time in ns, int.
+    """
+    stamp_ns = int(stamp_ns)
+    return stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000
+
+
+def stamp_to_ns(stamp):
+    """Return a ``builtin_interfaces/Time`` (anything with sec, nanosec) as int nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def header(stamp_ns, frame_id):
+    """Return a ``std_msgs/Header``.
+
+    :param stamp_ns: header stamp in ns, int.
+    :param frame_id: frame name, str.
+    """
+    sec, nanosec = split_stamp(stamp_ns)
+    return _T['std_msgs/msg/Header'](
+        stamp=_T['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec),
+        frame_id=str(frame_id))
+
+
+def _vector3(v, name):
+    v = np.asarray(v, dtype=float).reshape(-1)
+    if v.shape != (3,):
+        raise ValueError(f'{name} must have 3 elements, got shape {v.shape}')
+    return _T['geometry_msgs/msg/Vector3'](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _quaternion(q, name):
+    q = np.asarray(q, dtype=float).reshape(-1)
+    if q.shape != (4,):
+        raise ValueError(f'{name} must have 4 elements (x, y, z, w), got shape {q.shape}')
+    return _T['geometry_msgs/msg/Quaternion'](
+        x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
+
+
+def _cov(c, name, unknown=False):
+    if c is None:
+        out = np.zeros(9)
+        if unknown:
+            out[0] = -1.0
+        return out
+    c = np.asarray(c, dtype=np.float64)
+    if c.size != 9:
+        raise ValueError(f'{name} must have 9 elements (3x3 row-major), got shape {c.shape}')
+    return c.reshape(9).copy()
+
+
+def imu_msg(stamp_ns, frame_id, gyro, accel, orientation=None, orientation_cov=None,
+            gyro_cov=None, accel_cov=None):
+    """Return a ``sensor_msgs/Imu`` message.
+
+    :param stamp_ns: header stamp in ns, int.
+    :param frame_id: sensor frame, e.g. ``imu_link``.
+    :param gyro: angular velocity in rad/s, body (sensor) axes, shape (3,).
+    :param accel: specific force in m/s^2, body axes, shape (3,); +g upwards at rest.
+    :param orientation: x, y, z, w, or None for no orientation (then the field holds the
+        identity and ``orientation_covariance[0] = -1``, the ROS marker for "no estimate").
+    :param orientation_cov: 9 values in rad^2, or None (zeros = unknown when an orientation
+        is given).
+    :param gyro_cov: 9 values in (rad/s)^2, or None (zeros = unknown).
+    :param accel_cov: 9 values in (m/s^2)^2, or None (zeros = unknown).
+    """
+    if orientation is None:
+        q = _quaternion([0.0, 0.0, 0.0, 1.0], 'orientation')
+        ocov = _cov(None, 'orientation_cov', unknown=True)
+        if orientation_cov is not None:
+            raise ValueError('orientation_cov given without orientation')
+    else:
+        q = _quaternion(orientation, 'orientation')
+        ocov = _cov(orientation_cov, 'orientation_cov')
+    return _T[IMU](
+        header=header(stamp_ns, frame_id), orientation=q, orientation_covariance=ocov,
+        angular_velocity=_vector3(gyro, 'gyro'), angular_velocity_covariance=_cov(
+            gyro_cov, 'gyro_cov'),
+        linear_acceleration=_vector3(accel, 'accel'),
+        linear_acceleration_covariance=_cov(accel_cov, 'accel_cov'))
+
+
+def mag_msg(stamp_ns, frame_id, mag, mag_cov=None):
+    """Return a ``sensor_msgs/MagneticField`` message.
+
+    :param stamp_ns: header stamp in ns, int.
+    :param frame_id: sensor frame, e.g. ``imu_link``.
+    :param mag: magnetic field in tesla, body axes, shape (3,).
+    :param mag_cov: 9 values in T^2, or None (zeros = unknown).
+    """
+    return _T[MAG](header=header(stamp_ns, frame_id), magnetic_field=_vector3(mag, 'mag'),
+                   magnetic_field_covariance=_cov(mag_cov, 'mag_cov'))
+
+
+def pose_msg(stamp_ns, frame_id, q_xyzw, position=None):
+    """Return a ``geometry_msgs/PoseStamped`` message.
+
+    :param stamp_ns: header stamp in ns, int.
+    :param frame_id: the frame the pose is expressed in (the world frame, e.g. ``world``).
+    :param q_xyzw: orientation of the body in ``frame_id``, x, y, z, w, shape (4,).
+    :param position: position in m, shape (3,), or None for the origin.
+    """
+    p = _vector3([0.0, 0.0, 0.0] if position is None else position, 'position')
+    pose = _T['geometry_msgs/msg/Pose'](
+        position=_T['geometry_msgs/msg/Point'](x=p.x, y=p.y, z=p.z),
+        orientation=_quaternion(q_xyzw, 'q_xyzw'))
+    return _T[POSE](header=header(stamp_ns, frame_id), pose=pose)
+
+
+def serialize(msg, msgtype=None):
+    """Return the CDR bytes of a rosbags message object.
+
+    :param msg: message object of the Jazzy typestore.
+    :param msgtype: e.g. ``sensor_msgs/msg/Imu``; default: the message's own type.
+    """
+    return bytes(TYPESTORE.serialize_cdr(msg, msgtype or msg.__msgtype__))
+
+
+def deserialize(raw, msgtype):
+    """Return the message object of CDR bytes.
+
+    :param raw: CDR bytes.
+    :param msgtype: e.g. ``sensor_msgs/msg/Imu``.
+    :raises BagError: on bytes that do not decode as ``msgtype``.
+    """
+    try:
+        return TYPESTORE.deserialize_cdr(raw, msgtype)
+    except Exception as err:  # noqa: B902 - any decoder failure is a corrupt message
+        raise BagError(f'cannot decode a {msgtype} message: {_one_line(err)}') from None
+
+
+# --- writing --------------------------------------------------------------------------------
+
+class BagWriter:
+    """Write a rosbag2 bag (metadata version 9); use as a context manager.
+
+    The bag is written under a temporary sibling folder of ``path`` and moved to ``path``
+    only when the ``with`` block ends without an exception; on an exception the temporary
+    folder is removed and nothing is left under ``path``.
+
+    :param path: the bag folder to create; it must not exist unless ``overwrite``.
+    :param storage: ``mcap`` (default) or ``sqlite3``.
+    :param compression: ``auto`` (zstd chunks for mcap, none for sqlite3), ``zstd`` (mcap
+        only) or ``none``.
+    :param custom_data: metadata.yaml ``custom_data``: {str: value}; non-string values are
+        stored as JSON text.
+    :param overwrite: replace an existing bag at ``path`` on successful close.
+    """
+
+    def __init__(self, path, storage='mcap', compression='auto', custom_data=None,
+                 overwrite=False):
+        self.path = Path(path)
+        if storage not in STORAGES:
+            raise ValueError(f'storage must be one of {", ".join(STORAGES)}, got {storage!r}')
+        if compression not in COMPRESSIONS:
+            raise ValueError(
+                f'compression must be one of {", ".join(COMPRESSIONS)}, got {compression!r}')
+        if compression == 'zstd' and storage != 'mcap':
+            raise ValueError('zstd compression is supported for mcap storage only')
+        if self.path.name in ('', '.', '..'):
+            raise ValueError(f'bag path must name a folder, got {str(path)!r}')
+        self.storage = storage
+        self.compression = 'zstd' if (compression == 'auto' and storage == 'mcap') \
+            else compression
+        self.overwrite = bool(overwrite)
+        self._writer = None
+        self._tmpdir = None
+        self._connections = {}
+        self.custom_data = {}
+        for key, value in (custom_data or {}).items():
+            self.set_custom_data(key, value)
+
+    def set_custom_data(self, key, value):
+        """Set one metadata ``custom_data`` entry (non-strings are stored as JSON)."""
+        if not isinstance(key, str):
+            raise ValueError(f'custom_data keys must be strings, got {key!r}')
+        self.custom_data[key] = value if isinstance(value, str) else json.dumps(value)
+        if self._writer is not None:
+            self._writer.set_custom_data(key, self.custom_data[key])
+
+    def __enter__(self):
+        """Open the temporary bag."""
+        if self.path.exists() and not self.overwrite:
+            raise BagError(f'{self.path} exists already; not overwriting')
+        parent = self.path.parent
+        parent.mkdir(parents=True, exist_ok=True)
+        self._tmpdir = Path(tempfile.mkdtemp(prefix=f'.{self.path.name}.partial-', dir=parent))
+        writer = Writer(self._tmpdir / self.path.name, version=METADATA_VERSION,
+                        storage_plugin=STORAGES[self.storage])
+        if self.compression == 'zstd':
+            writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        try:
+            writer.open()
+        except Exception:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            raise
+        for key, value in self.custom_data.items():
+            writer.set_custom_data(key, value)
+        self._writer = writer
+        return self
+
+    def add_topic(self, topic, msgtype):
+        """Register ``topic`` with message type ``msgtype`` (e.g. ``sensor_msgs/msg/Imu``)."""
+        if self._writer is None:
+            raise BagError('BagWriter is not open; use it in a with block')
+        if topic in self._connections:
+            raise ValueError(f'topic {topic} was added already')
+        if msgtype not in _T:
+            raise ValueError(f'unknown message type {msgtype!r} (not in the Jazzy typestore)')
+        self._connections[topic] = self._writer.add_connection(
+            topic, msgtype, typestore=TYPESTORE)
+
+    def write(self, topic, stamp_ns, msg):
+        """Write one message.
+
+        :param topic: a topic added with ``add_topic``.
+        :param stamp_ns: log time in ns, int (the bundled bags use the header stamp).
+        :param msg: a message object of the topic's type, or its CDR bytes.
+        """
+        conn = self._connections.get(topic)
+        if conn is None:
+            raise ValueError(f'topic {topic} was not added; call add_topic first')
+        data = msg if isinstance(msg, (bytes, bytearray, memoryview)) \
+            else TYPESTORE.serialize_cdr(msg, conn.msgtype)
+        self._writer.write(conn, int(stamp_ns), data)
+
+    def __exit__(self, exc_type, exc, tb):
+        """Finish and move the bag into place, or remove everything on an exception."""
+        writer, self._writer = self._writer, None
+        tmpdir, self._tmpdir = self._tmpdir, None
+        try:
+            if exc_type is not None:
+                writer.abort()
+                return False
+            writer.close()
+            if self.path.exists() and self.overwrite:
+                if self.path.is_dir():
+                    shutil.rmtree(self.path)
+                else:
+                    self.path.unlink()
+            os.replace(tmpdir / self.path.name, self.path)
+        except BaseException:
+            if exc_type is None:
+                raise
+        finally:
+            shutil.rmtree(tmpdir, ignore_errors=True)
+        return False
+
+
+# --- reading --------------------------------------------------------------------------------
+
+@contextmanager
+def open_reader(path):
+    """Open a rosbag2 bag (MCAP or sqlite3) and yield the open ``AnyReader``.
+
+    Messages are decoded with the definitions stored in the bag, or the Jazzy typestore when
+    the bag has none. Use ``iter_messages`` to have decoding errors raised as ``BagError``.
+
+    :param path: the bag folder (or its single storage file).
+    :raises BagError: when the path is missing or is not a readable rosbag2 bag.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f'{path}: no such bag (path does not exist)')
+    if path.is_dir() and not (path / 'metadata.yaml').exists():
+        raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml)')
+    try:
+        reader = AnyReader([path], default_typestore=TYPESTORE)
+        reader.open()
+    except Exception as err:  # noqa: B902 - every reader failure becomes one message
+        raise BagError(f'{path}: cannot open bag (corrupt or truncated?): '
+                       f'{_one_line(err)}') from None
+    try:
+        yield reader
+    finally:
+        try:
+            reader.close()
+        except Exception:  # noqa: B902 - closing a broken reader must not mask the cause
+            pass
+
+
+def bag_info(path):
+    """Return a summary of a bag: topics, counts, time range and metadata custom_data.
+
+    :returns: ``{'topics': {topic: (msgtype, count)}, 'custom_data': {str: str},
+        'start_ns': int, 'end_ns': int, 'message_count': int}``.
+    :raises BagError: when the bag cannot be opened.
+    """
+    with open_reader(path) as reader:
+        topics = {}
+        for conn in reader.connections:
+            typ, count = topics.get(conn.topic, (conn.msgtype, 0))
+            topics[conn.topic] = (typ, count + conn.msgcount)
+        custom = {}
+        for r in reader.readers:
+            meta = getattr(getattr(r, 'storage', r), 'metadata', None)
+            custom.update(getattr(meta, 'custom', None) or {})
+        return {'topics': topics, 'custom_data': custom, 'start_ns': reader.start_time,
+                'end_ns': reader.end_time, 'message_count': reader.message_count}
+
+
+def iter_messages(path, topics=None):
+    """Yield ``(topic, log_time_ns, msg)`` in log-time order.
+
+    :param path: the bag folder.
+    :param topics: iterable of topic names to read, or None for all; a named topic that is
+        not in the bag raises.
+    :raises BagError: on a missing, unreadable, truncated or corrupt bag, or a missing topic.
+    """
+    with open_reader(path) as reader:
+        conns = reader.connections
+        if topics is not None:
+            wanted = list(topics)
+            have = {c.topic for c in conns}
+            missing = [t for t in wanted if t not in have]
+            if missing:
+                raise BagError(f'{path}: topic(s) {", ".join(missing)} not in the bag '
+                               f'(it has {", ".join(sorted(have)) or "no topics"})')
+            conns = [c for c in conns if c.topic in set(wanted)]
+        try:
+            for conn, t, raw in reader.messages(connections=conns):
+                yield conn.topic, t, reader.deserialize(raw, conn.msgtype)
+        except BagError:
+            raise
+        except Exception as err:  # noqa: B902 - truncated chunks, bad CRCs, bad CDR
+            raise BagError(f'{path}: corrupt or truncated bag: {_one_line(err)}') from None
+
+
+def _arrays(msgtype, msgs):
+    n = len(msgs)
+    stamps = np.fromiter((stamp_to_ns(m.header.stamp) for m in msgs), dtype=np.int64, count=n)
+    out = {'stamps_ns': stamps}
+    if msgtype == IMU:
+        out['gyro'] = np.array([(m.angular_velocity.x, m.angular_velocity.y,
+                                 m.angular_velocity.z) for m in msgs], dtype=float).reshape(n, 3)
+        out['accel'] = np.array([(m.linear_acceleration.x, m.linear_acceleration.y,
+                                  m.linear_acceleration.z) for m in msgs],
+                                dtype=float).reshape(n, 3)
+    elif msgtype == MAG:
+        out['mag'] = np.array([(m.magnetic_field.x, m.magnetic_field.y, m.magnetic_field.z)
+                               for m in msgs], dtype=float).reshape(n, 3)
+    elif msgtype == POSE:
+        out['q'] = np.array([(m.pose.orientation.x, m.pose.orientation.y,
+                              m.pose.orientation.z, m.pose.orientation.w) for m in msgs],
+                            dtype=float).reshape(n, 4)
+        out['position'] = np.array([(m.pose.position.x, m.pose.position.y, m.pose.position.z)
+                                    for m in msgs], dtype=float).reshape(n, 3)
+    return out
+
+
+def read_topic_arrays(path, topics):
+    """Read sensor topics of a bag into numpy arrays.
+
+    Stamps are header stamps. Per message type the result holds:
+    ``sensor_msgs/msg/Imu``: ``stamps_ns`` (N,) int64, ``gyro`` (N, 3) rad/s, ``accel``
+    (N, 3) m/s^2; ``sensor_msgs/msg/MagneticField``: ``stamps_ns``, ``mag`` (N, 3) T;
+    ``geometry_msgs/msg/PoseStamped``: ``stamps_ns``, ``q`` (N, 4) x, y, z, w, ``position``
+    (N, 3) m. Every topic also has ``log_ns`` (N,) int64 and ``frame_id`` (of its first
+    message, '' when empty).
+
+    :param path: the bag folder.
+    :param topics: topic names (of the three types above).
+    :returns: ``{topic: {name: array}}``.
+    :raises BagError: on a missing or corrupt bag, a missing topic, or another message type.
+    """
+    topics = list(topics)
+    with open_reader(path) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+    for t in topics:
+        if t in types and types[t] not in (IMU, MAG, POSE):
+            raise BagError(f'{path}: topic {t} has type {types[t]}, not Imu, MagneticField '
+                           f'or PoseStamped')
+    msgs = {t: [] for t in topics}
+    logs = {t: [] for t in topics}
+    for topic, log_ns, msg in iter_messages(path, topics):
+        msgs[topic].append(msg)
+        logs[topic].append(log_ns)
+    out = {}
+    for t in topics:
+        out[t] = _arrays(types[t], msgs[t])
+        out[t]['log_ns'] = np.asarray(logs[t], dtype=np.int64)
+        out[t]['frame_id'] = msgs[t][0].header.frame_id if msgs[t] else ''
+    return out
