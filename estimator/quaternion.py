@@ -144,6 +144,9 @@ def from_axis_angle(axis, angle):
     half = 0.5 * np.asarray(angle, dtype=float)
     if not np.all(np.isfinite(half)):
         raise ValueError('angle must be finite')
+    shape = np.broadcast_shapes(a.shape[:-1], half.shape)
+    a = np.broadcast_to(a, shape + (3,))
+    half = np.broadcast_to(half, shape)
     return np.concatenate([a * np.sin(half)[..., None], np.cos(half)[..., None]], axis=-1)
 
 
@@ -382,6 +385,8 @@ def from_euler(roll, pitch, yaw):
     :returns: unit quaternion(s), shape (..., 4).
     """
     hr, hp, hy = (0.5 * np.asarray(v, dtype=float) for v in (roll, pitch, yaw))
+    if not (np.all(np.isfinite(hr)) and np.all(np.isfinite(hp)) and np.all(np.isfinite(hy))):
+        raise ValueError('roll, pitch and yaw must be finite')
     cr, sr, cp, sp, cy, sy = np.cos(hr), np.sin(hr), np.cos(hp), np.sin(hp), np.cos(hy), np.sin(hy)
     q = np.stack([
         sr * cp * cy - cr * sp * sy,
@@ -389,8 +394,6 @@ def from_euler(roll, pitch, yaw):
         cr * cp * sy - sr * sp * cy,
         cr * cp * cy + sr * sp * sy,
     ], axis=-1)
-    if not np.all(np.isfinite(q)):
-        raise ValueError('roll, pitch and yaw must be finite')
     return q
 
 
