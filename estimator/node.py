@@ -1,17 +1,358 @@
-"""The ROS 2 node ``attitude_estimator`` (placeholder until the node issue lands)."""
+"""The ROS 2 node ``attitude_estimator``: a thin rclpy wrapper around ``EstimatorCore``.
 
-import argparse
+All estimation logic lives in :mod:`estimator.core` (the same adapter the offline replay
+uses); this module only declares the parameters from the settings metadata, moves messages
+between DDS and the core, publishes diagnostics and serves ``~/reset``.
+
+Topics (REP 145, relative names, remappable):
+
+- subscribes ``imu/data_raw`` (sensor_msgs/Imu) and, when ``use_mag``, ``imu/mag``
+  (sensor_msgs/MagneticField), best effort (sensor data) or reliable per ``qos_reliability``;
+- publishes ``attitude/pose`` (geometry_msgs/PoseStamped, stamp = the IMU stamp,
+  frame_id = ``world_frame_id``), ``imu/data`` (the input Imu with orientation and its
+  covariance filled in) and ``/diagnostics`` (diagnostic_msgs/DiagnosticArray);
+- serves ``~/reset`` (std_srvs/Trigger): re-initialise from the next samples.
+"""
+
+from dataclasses import fields, MISSING
+import math
 import sys
 
+from estimator.settings import FilterSettings, NodeSettings, parameter_fields
 
-def main(argv=None):
-    """Run the node; ``--help`` prints usage without starting ROS."""
-    argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(
-        prog='attitude_estimator',
-        description='Quaternion indirect Kalman filter attitude estimator (ROS 2 node).')
-    parser.parse_known_args(argv)
-    return 0
+NODE_NAME = 'attitude_estimator'
+IMU_TOPIC = 'imu/data_raw'
+MAG_TOPIC = 'imu/mag'
+POSE_TOPIC = 'attitude/pose'
+IMU_OUT_TOPIC = 'imu/data'
+DIAGNOSTICS_TOPIC = '/diagnostics'
+RESET_SERVICE = '~/reset'
+SUBSCRIPTION_DEPTH = 50
+DIAGNOSTIC_NAME = 'attitude_estimator: attitude'
+
+_FILTER_NAMES = frozenset(f.name for f in fields(FilterSettings))
+_NODE_NAMES = frozenset(f.name for f in fields(NodeSettings))
+_OUR_NAMES = _FILTER_NAMES | _NODE_NAMES
+
+
+def _default(f):
+    """Return the default value of settings field ``f`` (lists via their factory)."""
+    if f.default is MISSING and f.default_factory is not MISSING:
+        return f.default_factory()
+    return f.default
+
+
+def field_description(f):
+    """Return the description of settings field ``f`` with its unit appended.
+
+    :param f: a dataclass field of ``FilterSettings`` or ``NodeSettings``.
+    """
+    meta = f.metadata
+    text = meta['description']
+    if meta['unit']:
+        text += f' [{meta["unit"]}]'
+    return text
+
+
+def parameter_descriptor(f):
+    """Return the ``rcl_interfaces/ParameterDescriptor`` of settings field ``f``.
+
+    Ranges become ``floating_point_range`` / ``integer_range`` (an open side is the type's
+    extreme), string choices go into ``additional_constraints``, ``read_only`` is copied.
+
+    :param f: a dataclass field of ``FilterSettings`` or ``NodeSettings``.
+    """
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+    from rcl_interfaces.msg import ParameterType
+
+    meta = f.metadata
+    default = _default(f)
+    d = ParameterDescriptor(name=f.name, description=field_description(f),
+                            read_only=bool(meta['read_only']))
+    lo, hi = meta['low'], meta['high']
+    if isinstance(default, bool):
+        d.type = ParameterType.PARAMETER_BOOL
+    elif isinstance(default, int):
+        d.type = ParameterType.PARAMETER_INTEGER
+        if lo is not None or hi is not None:
+            d.integer_range = [IntegerRange(
+                from_value=int(lo) if lo is not None else -2 ** 63,
+                to_value=int(hi) if hi is not None else 2 ** 63 - 1, step=0)]
+    elif isinstance(default, float):
+        d.type = ParameterType.PARAMETER_DOUBLE
+        if lo is not None or hi is not None:
+            d.floating_point_range = [FloatingPointRange(
+                from_value=float(lo) if lo is not None else -sys.float_info.max,
+                to_value=float(hi) if hi is not None else sys.float_info.max, step=0.0)]
+    elif isinstance(default, str):
+        d.type = ParameterType.PARAMETER_STRING
+    if meta['choices']:
+        d.additional_constraints = 'one of: ' + ', '.join(meta['choices'])
+    elif meta['unit']:
+        d.additional_constraints = f'unit: {meta["unit"]}'
+    return d
+
+
+def usage():
+    """Return the ``--help`` text: command line, topics, service and every parameter."""
+    lines = [
+        f'usage: {NODE_NAME} [--ros-args [--params-file FILE] [-p NAME:=VALUE ...] '
+        '[-r FROM:=TO ...]]',
+        '',
+        'Quaternion indirect Kalman filter attitude estimator (ROS 2 node '
+        f'"{NODE_NAME}").',
+        '',
+        'Topics (relative, remappable with -r):',
+        f'  sub  {IMU_TOPIC:<16} sensor_msgs/Imu            best effort (or reliable, '
+        'qos_reliability)',
+        f'  sub  {MAG_TOPIC:<16} sensor_msgs/MagneticField  when use_mag',
+        f'  pub  {POSE_TOPIC:<16} geometry_msgs/PoseStamped  stamp = IMU stamp, '
+        'frame_id = world_frame_id',
+        f'  pub  {IMU_OUT_TOPIC:<16} sensor_msgs/Imu            input with orientation '
+        'and orientation_covariance',
+        f'  pub  {DIAGNOSTICS_TOPIC:<16} diagnostic_msgs/DiagnosticArray  every '
+        'diagnostics_period',
+        f'  srv  {RESET_SERVICE:<16} std_srvs/Trigger           re-initialise from the '
+        'next samples',
+        '',
+        'Parameters (name, default, unit/range; * = read-only, start-up only):',
+    ]
+    for f in parameter_fields():
+        meta = f.metadata
+        default = _default(f)
+        extra = []
+        if meta['unit']:
+            extra.append(meta['unit'])
+        if meta['low'] is not None or meta['high'] is not None:
+            extra.append(f'[{meta["low"]}, {meta["high"]}]')
+        if meta['choices']:
+            extra.append('{' + '|'.join(meta['choices']) + '}')
+        ro = '*' if meta['read_only'] else ' '
+        val = str(default).lower() if isinstance(default, bool) else repr(default)
+        lines.append(f'  {ro}{f.name:<26} {val:<12} {"  ".join(extra)}')
+        lines.append(f'      {meta["description"]}')
+    lines += ['', 'Exits 0 on SIGINT/SIGTERM.']
+    return '\n'.join(lines)
+
+
+def _make_node_class():
+    """Build the rclpy node class (rclpy is imported only when the node runs)."""
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import (HistoryPolicy, QoSDurabilityPolicy, QoSProfile,
+                           ReliabilityPolicy)
+    from rcl_interfaces.msg import SetParametersResult
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import Imu, MagneticField
+    from std_srvs.srv import Trigger
+
+    from estimator.core import EstimatorCore
+    from estimator.settings import settings_from_parameters
+
+    class AttitudeEstimatorNode(Node):
+        """The node ``attitude_estimator``; see the module docstring for its interface."""
+
+        def __init__(self, **kwargs):
+            """Declare the parameters, build the core and create the ROS interfaces.
+
+            :param kwargs: passed to ``rclpy.node.Node`` (e.g. ``parameter_overrides``).
+            :raises ValueError: when the start-up parameters are invalid.
+            """
+            super().__init__(NODE_NAME, **kwargs)
+            self._coerce_integer_overrides()
+            for f in parameter_fields():
+                self.declare_parameter(f.name, _default(f), parameter_descriptor(f))
+            values = {name: self.get_parameter(name).value for name in _OUR_NAMES}
+            filter_settings, node_settings = settings_from_parameters(values)
+            self._core = EstimatorCore(filter_settings, node_settings)
+            self._node_settings = node_settings
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            self.add_post_set_parameters_callback(self._after_set_parameters)
+
+            if node_settings.qos_reliability == 'reliable':
+                reliability = ReliabilityPolicy.RELIABLE
+            else:
+                reliability = ReliabilityPolicy.BEST_EFFORT
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SUBSCRIPTION_DEPTH,
+                             reliability=reliability,
+                             durability=QoSDurabilityPolicy.VOLATILE)
+            self._pose_pub = self.create_publisher(PoseStamped, POSE_TOPIC, 10)
+            self._imu_pub = self.create_publisher(Imu, IMU_OUT_TOPIC, 10)
+            self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+            # The magnetometer subscription is created first: when an IMU and a magnetometer
+            # message are ready in the same wait, the executor takes them in creation order,
+            # so a magnetometer sample sent before an IMU sample is used before it.
+            self._mag_sub = None
+            if filter_settings.use_mag:
+                self._mag_sub = self.create_subscription(
+                    MagneticField, MAG_TOPIC, self._on_mag, qos)
+            self._imu_sub = self.create_subscription(Imu, IMU_TOPIC, self._on_imu, qos)
+            self._reset_srv = self.create_service(Trigger, RESET_SERVICE, self._on_reset)
+            self._diag_timer = self.create_timer(node_settings.diagnostics_period,
+                                                 self._publish_diagnostics)
+            self._world_frame_id = node_settings.world_frame_id
+            self._msg_classes = (DiagnosticArray, DiagnosticStatus, KeyValue, PoseStamped)
+            self._mag_msg_class = MagneticField
+            self._qos = qos
+            self.get_logger().info(
+                f'{NODE_NAME}: world_frame={filter_settings.world_frame}, '
+                f'use_mag={filter_settings.use_mag}, qos={node_settings.qos_reliability}, '
+                f'subscribed to {self.resolve_topic_name(IMU_TOPIC)}'
+                + (f' and {self.resolve_topic_name(MAG_TOPIC)}' if self._mag_sub else ''))
+
+        @property
+        def core(self):
+            """The node's ``EstimatorCore``."""
+            return self._core
+
+        def _coerce_integer_overrides(self):
+            """Turn integer overrides of float parameters (``gravity: 10``) into floats."""
+            overrides = getattr(self, '_parameter_overrides', None)
+            if not isinstance(overrides, dict):
+                return
+            for f in parameter_fields():
+                p = overrides.get(f.name)
+                default = _default(f)
+                if p is not None and isinstance(default, float) and \
+                        p.type_ == rclpy.Parameter.Type.INTEGER:
+                    overrides[f.name] = rclpy.Parameter(f.name, value=float(p.value))
+
+        # -- parameters ------------------------------------------------------------------
+
+        def _on_set_parameters(self, params):
+            """Validate the whole change set and apply it to the running filter.
+
+            rclpy calls this after its descriptor checks (type, range, read-only) and stores
+            the values only when it succeeds; it is the last check, so applying here (the
+            core applies all or nothing) keeps the stored values and the filter in step.
+            """
+            changes = {}
+            for p in params:
+                if p.name not in _OUR_NAMES:
+                    continue
+                value = p.value
+                if isinstance(value, float) and not math.isfinite(value):
+                    return SetParametersResult(
+                        successful=False,
+                        reason=f'{p.name} must be finite, got {value!r}')
+                changes[p.name] = value
+            if not changes:
+                return SetParametersResult(successful=True)
+            ok, reason = self._core.set_parameters(changes)
+            if not ok:
+                return SetParametersResult(successful=False, reason=reason)
+            return SetParametersResult(successful=True, reason=reason or '')
+
+        def _after_set_parameters(self, params):
+            """Follow stored changes that the node itself uses (the diagnostics period)."""
+            for p in params:
+                if p.name == 'diagnostics_period':
+                    self._diag_timer.cancel()
+                    self.destroy_timer(self._diag_timer)
+                    self._diag_timer = self.create_timer(float(p.value),
+                                                         self._publish_diagnostics)
+            names = ', '.join(f'{p.name}={p.value!r}' for p in params if p.name in _OUR_NAMES)
+            if names:
+                self.get_logger().info(f'parameters applied: {names}')
+
+        # -- messages --------------------------------------------------------------------
+
+        def _on_mag(self, msg):
+            self._core.on_mag(msg, now_ns=self.get_clock().now().nanoseconds)
+
+        def _on_imu(self, msg):
+            est = self._core.on_imu(msg, now_ns=self.get_clock().now().nanoseconds)
+            if est is None:
+                return
+            q = est.orientation
+            pose = self._msg_classes[3]()
+            pose.header.stamp = msg.header.stamp
+            pose.header.frame_id = self._world_frame_id
+            o = pose.pose.orientation
+            o.x, o.y, o.z, o.w = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+            self._pose_pub.publish(pose)
+            out = msg
+            out.orientation.x, out.orientation.y = float(q[0]), float(q[1])
+            out.orientation.z, out.orientation.w = float(q[2]), float(q[3])
+            out.orientation_covariance = [float(v) for v in est.orientation_covariance]
+            self._imu_pub.publish(out)
+
+        def _on_reset(self, request, response):
+            self._core.reset()
+            response.success = True
+            response.message = 'filter reset; re-initialising from the next samples'
+            self.get_logger().info(response.message)
+            return response
+
+        def _publish_diagnostics(self):
+            diagnostic_array, diagnostic_status, key_value, _ = self._msg_classes
+            now = self.get_clock().now()
+            report = self._core.diagnostic_status(now.nanoseconds)
+            status = diagnostic_status()
+            status.level = bytes([int(report.level)])
+            status.name = DIAGNOSTIC_NAME
+            status.message = str(report.message)
+            status.hardware_id = self.get_fully_qualified_name()
+            status.values = [key_value(key=str(k), value=str(v)) for k, v in report.values]
+            arr = diagnostic_array()
+            arr.header.stamp = now.to_msg()
+            arr.status = [status]
+            self._diag_pub.publish(arr)
+
+    return AttitudeEstimatorNode
+
+
+_NODE_CLASS = None
+
+
+def node_class():
+    """Return the node class ``AttitudeEstimatorNode`` (imports rclpy on first use)."""
+    global _NODE_CLASS
+    if _NODE_CLASS is None:
+        _NODE_CLASS = _make_node_class()
+    return _NODE_CLASS
+
+
+def main(args=None):
+    """Run the node until SIGINT/SIGTERM; ``--help`` prints usage without starting ROS.
+
+    :param args: command line arguments without the program name (default ``sys.argv``'s);
+        ROS arguments follow ``--ros-args``.
+    :returns: the exit code: 0 after a clean shutdown, 1 when the start-up parameters are
+        invalid.
+    """
+    argv = sys.argv[1:] if args is None else list(args)
+    user_args = argv[:argv.index('--ros-args')] if '--ros-args' in argv else argv
+    if '-h' in user_args or '--help' in user_args:
+        print(usage())
+        return 0
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=[sys.argv[0] if sys.argv else NODE_NAME] + argv)
+    node = None
+    code = 0
+    try:
+        try:
+            node = node_class()()
+        except ValueError as exc:
+            print(f'{NODE_NAME}: invalid parameters: {exc}', file=sys.stderr)
+            return 1
+        except Exception as exc:  # rclpy's parameter exceptions (type or range)
+            if type(exc).__module__.startswith('rclpy'):
+                print(f'{NODE_NAME}: invalid parameters: {exc}', file=sys.stderr)
+                return 1
+            raise
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
 
 
 if __name__ == '__main__':
