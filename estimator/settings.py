@@ -120,13 +120,13 @@ class FilterSettings(_Validated):
         False, 'Negate the quaternion estimate whenever its scalar part eta < 0')
     a_matrix_block: str = setting(
         'skew', 'Upper-left block of the process matrix A: skew = -[y_g x] (Suh 2010), '
-        'zero = the seed note\'s proposal', choices=A_MATRIX_BLOCKS)
+        "zero = the seed note's proposal", choices=A_MATRIX_BLOCKS)
     integrator: str = setting(
         'exact', 'Nominal attitude propagation: exact = exponential map of the rate held '
-        'over the step, suh3 = Suh\'s third-order integrator', choices=INTEGRATORS)
+        "over the step, suh3 = Suh's third-order integrator", choices=INTEGRATORS)
     process_noise: str = setting(
         'continuous', 'continuous = noise densities discretised with dt; per_step = '
-        'per-step values as in the seed note\'s reference code', choices=PROCESS_NOISE_MODELS)
+        "per-step values as in the seed note's reference code", choices=PROCESS_NOISE_MODELS)
     gyro_noise: float = setting(
         1.0e-3, 'Gyro white noise: density (continuous) or per-step std (per_step)',
         unit='rad/s/sqrt(Hz) or rad/s', low=0.0, high=10.0)
