@@ -1,0 +1,248 @@
+"""Error metrics of attitude estimates: sign-invariant angles, the seed note's raw metric, BROAD.
+
+Quaternions are ``[x, y, z, w]`` (the note's ``[e1, e2, e3, eta]``), each the body's
+orientation in the world frame. The error of an estimate is
+
+    q_err = q_est (x) q_true^-1
+
+(Hamilton product, ``quaternion.multiply``). Read as a ROS rotation it satisfies
+``R_est = R_err R_true``: a rotation of the world frame, whose axis is in world coordinates.
+This is BROAD's error quaternion too. It is split by a swing-twist decomposition about the
+world vertical (the z axis of ENU, NWU and NED alike):
+
+* heading part: the twist of ``q_err`` about world z, ``psi = 2 atan2(z, w)`` wrapped to
+  ``[-pi, pi]`` (signed: positive = the estimate is turned counter-clockwise about +z);
+* inclination part: what remains, ``q_err = q_swing (x) q_twist`` with a horizontal swing
+  axis; its angle ``2 acos(sqrt(w^2 + z^2))`` is the same for either order of the factors.
+
+For small errors ``total^2 ~ heading^2 + inclination^2``. All angles are invariant under
+``q -> -q`` of either input.
+"""
+
+from dataclasses import dataclass
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from estimator import quaternion as qm
+
+
+@dataclass(frozen=True)
+class AngleErrors:
+    """Per-sample attitude errors in rad, shape (N,) each."""
+
+    total: np.ndarray
+    heading: np.ndarray
+    inclination: np.ndarray
+
+
+@dataclass(frozen=True)
+class BroadScore:
+    """A trial's score under BROAD's rule.
+
+    :param rmse_deg: RMS of the per-sample error angles in degrees (nan when nothing scored).
+    :param n_scored: reference samples inside the movement intervals that had an estimate.
+    :param n_missing: reference samples inside the intervals without an estimate of the same
+        stamp (never silently dropped: reported here).
+    :param heading_offset_deg: the constant heading offset removed (6D mode), else 0.
+    """
+
+    rmse_deg: float
+    n_scored: int
+    n_missing: int
+    heading_offset_deg: float = 0.0
+
+
+def _quats(q, name):
+    q = np.asarray(q, dtype=float)
+    if q.ndim == 1:
+        q = q[None, :]
+    if q.ndim != 2 or q.shape[1] != 4:
+        raise ValueError(f'{name} must have shape (N, 4) (x, y, z, w), got {q.shape}')
+    return qm.normalize(q)
+
+
+def error_quaternion(q_est, q_true):
+    """Return ``q_est (x) q_true^-1`` per sample (a world-frame rotation), shape (N, 4).
+
+    :param q_est: estimates x, y, z, w, shape (N, 4) (normalised here).
+    :param q_true: truth, shape (N, 4).
+    """
+    a = _quats(q_est, 'q_est')
+    b = _quats(q_true, 'q_true')
+    if a.shape != b.shape:
+        raise ValueError(f'q_est and q_true must have the same shape, got {a.shape}, {b.shape}')
+    return qm.multiply(a, qm.inverse(b))
+
+
+def _split(e):
+    """Return (total, heading, inclination) angles of error quaternions ``e`` (N, 4)."""
+    vec = np.linalg.norm(e[:, :3], axis=1)
+    total = 2.0 * np.arctan2(vec, np.abs(e[:, 3]))
+    heading = 2.0 * np.arctan2(e[:, 2], e[:, 3])
+    heading = (heading + math.pi) % (2.0 * math.pi) - math.pi
+    wz = np.hypot(e[:, 3], e[:, 2])
+    horiz = np.hypot(e[:, 0], e[:, 1])
+    inclination = 2.0 * np.arctan2(horiz, wz)
+    return total, heading, inclination
+
+
+def angle_errors(q_est, q_true):
+    """Return the total, heading and inclination errors of estimates, in rad.
+
+    See the module docstring for the definitions. ``total`` is in ``[0, pi]``, ``heading`` in
+    ``[-pi, pi]`` (signed), ``inclination`` in ``[0, pi]``.
+
+    :param q_est: estimates x, y, z, w, shape (N, 4), body orientation in world.
+    :param q_true: truth, shape (N, 4), same frames.
+    :returns: ``AngleErrors``.
+    """
+    total, heading, inclination = _split(error_quaternion(q_est, q_true))
+    return AngleErrors(total=total, heading=heading, inclination=inclination)
+
+
+def raw_component_mse(q_est, q_true, start=1):
+    """Return the seed note's metric: per-component MSE of raw quaternions, and its RMSE.
+
+    No sign alignment (a flipped estimate counts as a large error, as in the note's table);
+    samples from index ``start`` on (the note skips the first).
+
+    :param q_est: estimates x, y, z, w, shape (N, 4).
+    :param q_true: truth, shape (N, 4).
+    :param start: first sample index used.
+    :returns: ``(mse, rmse)``: ``mse`` shape (4,) (order x, y, z, w), ``rmse =
+        sqrt(mean(mse))``.
+    """
+    a = np.asarray(q_est, dtype=float)
+    b = np.asarray(q_true, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 4 or a.shape != b.shape:
+        raise ValueError(f'q_est and q_true must both have shape (N, 4), got {a.shape}, '
+                         f'{b.shape}')
+    if not 0 <= start < a.shape[0]:
+        raise ValueError(f'start must be in [0, {a.shape[0]}), got {start}')
+    mse = np.mean((a[start:] - b[start:]) ** 2, axis=0)
+    return mse, float(np.sqrt(np.mean(mse)))
+
+
+def format_note_line(name, mse, rmse):
+    """Return the note's printout line, e.g. ``state MSE of EKFForQuat: [8.50e-06 ...], RMSE: 0.004317``.
+
+    :param name: the estimator's name, e.g. ``EKFForQuat``.
+    :param mse: per-component MSE, shape (4,).
+    :param rmse: the RMSE.
+    """  # noqa: E501 - the example line is quoted whole
+    values = ' '.join(f'{float(v):.2e}' for v in np.asarray(mse, dtype=float).reshape(-1))
+    return f'state MSE of {name}: [{values}], RMSE: {float(rmse):.6f}'
+
+
+def load_broad_intervals(sidecar_path):
+    """Return a BROAD trial's movement intervals as ``[(start_ns, end_ns), ...]``, half-open.
+
+    ``start_ns`` is the stamp of the first movement sample, ``end_ns`` the (exclusive) stamp
+    the sample after the last one would have.
+
+    :param sidecar_path: the ``<trial>.broad.json`` file, or the trial's bag folder (its
+        sidecar is then ``<folder>.broad.json`` beside it).
+    :raises ValueError: when the file is missing or has no valid intervals.
+    """
+    p = Path(sidecar_path)
+    if p.is_dir():
+        p = p.with_name(p.name + '.broad.json')
+    try:
+        data = json.loads(p.read_text())
+        intervals = [(int(iv['start_stamp_ns']), int(iv['end_stamp_ns']))
+                     for iv in data['movement_intervals']]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f'{p}: not a BROAD sidecar with movement_intervals ({err})') from None
+    if not intervals or any(b <= a for a, b in intervals):
+        raise ValueError(f'{p}: empty or invalid movement_intervals')
+    return intervals
+
+
+def _rotation_z(angle):
+    half = 0.5 * angle
+    return np.array([0.0, 0.0, math.sin(half), math.cos(half)])
+
+
+MODES = ('9d', '6d', 'inclination')
+
+
+def broad_rmse(stamps_est, q_est, stamps_ref, q_ref, intervals_ns, mode='9d'):
+    """Score estimates under BROAD's rule (README of the BROAD bags, "Scoring rule").
+
+    Scored samples: the reference samples whose stamp lies in one of the half-open
+    ``intervals_ns``, matched to the estimate with exactly the same stamp (if an estimate
+    stamp repeats, the last one counts). Error per sample: the angle of
+    ``q_est (x) q_ref^-1``; score: RMS in degrees. ``6d`` first removes one constant heading
+    offset, the circular mean over the scored samples of the errors' rotation about world z
+    (heading drift within the trial still counts); ``inclination`` scores the inclination
+    part of each error only.
+
+    :param stamps_est: estimate stamps in ns, shape (M,) int.
+    :param q_est: estimates x, y, z, w, shape (M, 4), body orientation in world.
+    :param stamps_ref: reference stamps in ns, shape (N,) int.
+    :param q_ref: reference x, y, z, w, shape (N, 4).
+    :param intervals_ns: ``[(start_ns, end_ns), ...]`` half-open, e.g. from
+        ``load_broad_intervals``.
+    :param mode: ``9d``, ``6d`` or ``inclination``.
+    :returns: ``BroadScore``.
+    """
+    if mode not in MODES:
+        raise ValueError(f'mode must be one of {", ".join(MODES)}, got {mode!r}')
+    se = np.asarray(stamps_est, dtype=np.int64).reshape(-1)
+    sr = np.asarray(stamps_ref, dtype=np.int64).reshape(-1)
+    qe = _quats(q_est, 'q_est') if len(se) else np.zeros((0, 4))
+    qr = _quats(q_ref, 'q_ref') if len(sr) else np.zeros((0, 4))
+    if qe.shape[0] != se.shape[0] or qr.shape[0] != sr.shape[0]:
+        raise ValueError('stamps and quaternions must have the same length')
+    in_iv = np.zeros(sr.shape, dtype=bool)
+    for start, end in intervals_ns:
+        in_iv |= (sr >= int(start)) & (sr < int(end))
+    ref_idx = np.nonzero(in_iv)[0]
+    # Match by exact stamp; with repeated estimate stamps the last one wins.
+    order = np.argsort(se, kind='stable')
+    se_sorted = se[order]
+    pos = np.searchsorted(se_sorted, sr[ref_idx], side='right') - 1
+    ok = (pos >= 0) & (se_sorted[np.clip(pos, 0, None)] == sr[ref_idx]) if len(se) else \
+        np.zeros(ref_idx.shape, dtype=bool)
+    n_missing = int(np.count_nonzero(~ok))
+    est_idx = order[pos[ok]]
+    ref_idx = ref_idx[ok]
+    n = len(ref_idx)
+    if n == 0:
+        return BroadScore(math.nan, 0, n_missing)
+    e = qm.multiply(qe[est_idx], qm.inverse(qr[ref_idx]))
+    offset = 0.0
+    if mode == '6d':
+        _, heading, _ = _split(e)
+        offset = math.atan2(float(np.mean(np.sin(heading))), float(np.mean(np.cos(heading))))
+        e = qm.multiply(_rotation_z(-offset), e)
+    total, _, inclination = _split(e)
+    angles = inclination if mode == 'inclination' else total
+    rmse = math.degrees(math.sqrt(float(np.mean(angles ** 2))))
+    return BroadScore(rmse, n, n_missing, math.degrees(offset))
+
+
+def convergence_time(t, err, threshold):
+    """Return the time from ``t[0]`` after which ``err`` stays at or below ``threshold``.
+
+    :param t: sample times, shape (N,), increasing (any unit; the result has the same unit).
+    :param err: errors, shape (N,), e.g. angles in rad.
+    :param threshold: the bound, same unit as ``err``.
+    :returns: ``t[i] - t[0]`` of the first sample ``i`` from which every error is within the
+        bound (0.0 when all are), or nan when the last sample is above it.
+    """
+    t = np.asarray(t, dtype=float).reshape(-1)
+    err = np.asarray(err, dtype=float).reshape(-1)
+    if t.shape != err.shape or t.size == 0:
+        raise ValueError(f't and err must be non-empty and equally long, got {t.shape}, '
+                         f'{err.shape}')
+    above = np.nonzero(~(err <= threshold))[0]
+    if above.size == 0:
+        return 0.0
+    i = int(above[-1]) + 1
+    if i >= t.size:
+        return math.nan
+    return float(t[i] - t[0])
