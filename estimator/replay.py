@@ -1,0 +1,511 @@
+"""Replay a rosbag2 bag through the estimator, offline, and score it against ground truth.
+
+Reads ``/imu/data_raw`` and ``/imu/mag`` (MCAP or sqlite3 storage) in header-stamp order (ties
+keep the order in the bag) and feeds them to the same ``EstimatorCore`` the ROS node uses.
+With ``--output`` it writes an MCAP bag with ``/attitude/pose`` (PoseStamped in the world
+frame), ``/imu/data`` (the input Imu with orientation and its covariance filled in) and
+``/diagnostics`` (every ``diagnostics_period`` s of bag time). The bag is written under a
+temporary name and renamed when complete, so a failed replay leaves nothing under the output
+name.
+
+When the bag has ``/ground_truth/pose`` the replay prints the sign-invariant attitude error
+(RMSE, inclination and heading parts, maximum), the seed note's raw per-component metric, the
+convergence time and the CPU time per filter step. With a BROAD sidecar
+(``<bag>.broad.json`` beside the bag, or ``--broad-sidecar``) it also prints BROAD's score over
+the movement intervals: 9D with the magnetometer, 6D (heading-aligned) without.
+
+Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
+"""
+
+from dataclasses import dataclass, field
+import json
+import math
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+from estimator import bag as bagio
+from estimator import metrics
+from estimator.core import EstimatorCore
+from estimator.params import load_settings
+
+IMU_TOPIC = '/imu/data_raw'
+MAG_TOPIC = '/imu/mag'
+GT_TOPIC = '/ground_truth/pose'
+POSE_TOPIC = '/attitude/pose'
+IMU_OUT_TOPIC = '/imu/data'
+DIAG_TOPIC = '/diagnostics'
+DIAG_NAME = 'attitude_estimator: filter'
+DIAG_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
+
+_IMU, _MAG = 0, 1
+
+# The convergence time is when the attitude error last rises above this.
+CONVERGENCE_THRESHOLD_DEG = 2.0
+
+
+@dataclass
+class ReplayInputs:
+    """The messages of a bag, ready to replay.
+
+    :param path: the bag.
+    :param events: ``[(stamp_ns, kind, msg)]`` in stamp order, kind 0 = IMU, 1 = mag.
+    :param gt_stamps_ns: (M,) int64 header stamps of the ground truth, or None.
+    :param gt_q: (M, 4) x, y, z, w true body orientation in the world, or None.
+    :param imu_frame_id: frame_id of the first IMU message.
+    """
+
+    path: Path
+    events: list
+    gt_stamps_ns: np.ndarray = None
+    gt_q: np.ndarray = None
+    imu_frame_id: str = ''
+    imu_count: int = 0
+    mag_count: int = 0
+    topics: dict = field(default_factory=dict)
+
+
+@dataclass
+class ReplayResult:
+    """What a replay produced: one row per estimate (= per accepted IMU message).
+
+    :param stamps_ns: (N,) int64 IMU header stamps.
+    :param q: (N, 4) x, y, z, w estimated body orientation in the world frame.
+    :param sigma: (N, 3) attitude error std about the body axes, rad.
+    :param trace: (N,) trace of P.
+    :param gyro_bias: (N, 3) rad/s; ``accel_bias``: (N, 3) m/s^2.
+    :param nis_accel: (N,) NIS of the accelerometer update (nan when none).
+    :param cpu_s: time spent in the core's calls (perf_counter), s.
+    :param metrics: scores against the ground truth (empty without it).
+    :param broad: BROAD scores (None without a sidecar).
+    """
+
+    stamps_ns: np.ndarray
+    q: np.ndarray
+    sigma: np.ndarray
+    trace: np.ndarray
+    gyro_bias: np.ndarray
+    accel_bias: np.ndarray
+    nis_accel: np.ndarray
+    counters: dict
+    imu_count: int
+    mag_count: int
+    cpu_s: float
+    filter_settings: object
+    node_settings: object
+    gt_stamps_ns: np.ndarray = None
+    gt_q: np.ndarray = None
+    metrics: dict = field(default_factory=dict)
+    broad: dict = None
+    diagnostics: list = field(default_factory=list)
+
+    @property
+    def cpu_per_step_s(self):
+        """Return the mean time in the core per IMU message, s."""
+        return self.cpu_s / max(len(self.stamps_ns), 1)
+
+
+def load_inputs(path, imu_topic=IMU_TOPIC, mag_topic=MAG_TOPIC, gt_topic=GT_TOPIC):
+    """Read the IMU, magnetometer and ground-truth messages of a bag.
+
+    :param path: the bag folder (MCAP or sqlite3).
+    :raises BagError: when the bag cannot be read or has no IMU topic.
+    """
+    path = Path(path)
+    info = bagio.bag_info(path)
+    topics = info['topics']
+    if imu_topic not in topics:
+        have = ', '.join(sorted(topics)) or 'no topics'
+        raise bagio.BagError(f'{path}: no IMU topic {imu_topic} in the bag (it has {have})')
+    for topic, want in ((imu_topic, bagio.IMU), (mag_topic, bagio.MAG), (gt_topic, bagio.POSE)):
+        if topic in topics and topics[topic][0] != want:
+            raise bagio.BagError(f'{path}: topic {topic} has type {topics[topic][0]}, '
+                                 f'expected {want}')
+    wanted = [t for t in (imu_topic, mag_topic, gt_topic) if t in topics]
+    events, gt_stamps, gt_q = [], [], []
+    seq = 0
+    for topic, _, msg in bagio.iter_messages(path, wanted):
+        st = msg.header.stamp
+        t = int(st.sec) * 1_000_000_000 + int(st.nanosec)
+        if topic == imu_topic:
+            events.append((t, seq, _IMU, msg))
+        elif topic == mag_topic:
+            events.append((t, seq, _MAG, msg))
+        else:
+            o = msg.pose.orientation
+            gt_stamps.append(t)
+            gt_q.append((o.x, o.y, o.z, o.w))
+        seq += 1
+    events.sort(key=lambda e: (e[0], e[1]))
+    imu_events = [e for e in events if e[2] == _IMU]
+    if not imu_events:
+        raise bagio.BagError(f'{path}: the IMU topic {imu_topic} has no messages')
+    inputs = ReplayInputs(
+        path=path, events=[(t, k, m) for t, _, k, m in events],
+        imu_frame_id=imu_events[0][3].header.frame_id, imu_count=len(imu_events),
+        mag_count=len(events) - len(imu_events), topics=topics)
+    if gt_stamps:
+        order = np.argsort(np.asarray(gt_stamps, dtype=np.int64), kind='stable')
+        inputs.gt_stamps_ns = np.asarray(gt_stamps, dtype=np.int64)[order]
+        inputs.gt_q = np.asarray(gt_q, dtype=float).reshape(-1, 4)[order]
+    return inputs
+
+
+def sidecar_path(bag_path):
+    """Return the BROAD sidecar ``<bag>.broad.json`` beside a bag, or None when absent."""
+    p = Path(str(Path(bag_path)).rstrip('/') + '.broad.json')
+    return p if p.is_file() else None
+
+
+def _diag_array(stamp, report, hardware_id, frame_id=''):
+    """Return a ``diagnostic_msgs/DiagnosticArray`` with one status of ``report``."""
+    t = bagio.TYPESTORE.types
+    status = t['diagnostic_msgs/msg/DiagnosticStatus'](
+        level=int(report.level), name=DIAG_NAME, message=report.message,
+        hardware_id=hardware_id,
+        values=[t['diagnostic_msgs/msg/KeyValue'](key=k, value=v) for k, v in report.values])
+    return t[DIAG_ARRAY](header=bagio.header(stamp, frame_id), status=[status])
+
+
+class _OutputBag:
+    """The replay's output topics on an open ``BagWriter``."""
+
+    def __init__(self, writer, world_frame_id):
+        self.w = writer
+        self.world = world_frame_id
+        writer.add_topic(POSE_TOPIC, bagio.POSE)
+        writer.add_topic(IMU_OUT_TOPIC, bagio.IMU)
+        writer.add_topic(DIAG_TOPIC, DIAG_ARRAY)
+
+    def estimate(self, est):
+        t = est.stamp_ns
+        self.w.write(POSE_TOPIC, t, bagio.pose_msg(t, self.world, est.orientation))
+        self.w.write(IMU_OUT_TOPIC, t, bagio.imu_msg(
+            t, est.frame_id, est.angular_velocity, est.linear_acceleration,
+            orientation=est.orientation, orientation_cov=est.orientation_covariance,
+            gyro_cov=est.angular_velocity_covariance,
+            accel_cov=est.linear_acceleration_covariance))
+
+    def diagnostics(self, t, report, hardware_id):
+        self.w.write(DIAG_TOPIC, t, _diag_array(t, report, hardware_id))
+
+
+def _progress(total, enabled):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a pinned dependency
+        return None
+    return tqdm(total=total, unit='msg', file=sys.stderr, leave=False, mininterval=0.5)
+
+
+def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
+               progress=False, overwrite=False, sidecar=None, hardware_id=None):
+    """Replay loaded inputs through a fresh ``EstimatorCore``; return a ``ReplayResult``.
+
+    :param inputs: ``ReplayInputs`` from ``load_inputs``.
+    :param output: path of the MCAP bag to write, or None to write nothing.
+    :param progress: show a tqdm bar on stderr.
+    :param sidecar: BROAD sidecar path, or None (no BROAD score).
+    :param hardware_id: DiagnosticStatus.hardware_id (default: the IMU frame_id).
+    """
+    core = EstimatorCore(filter_settings, node_settings)
+    fs, ns = core.filter.settings, core.node_settings
+    n = inputs.imu_count
+    stamps = np.empty(n, dtype=np.int64)
+    qs = np.empty((n, 4))
+    sig = np.empty((n, 3))
+    trace = np.empty(n)
+    bg = np.empty((n, 3))
+    ba = np.empty((n, 3))
+    nis = np.empty(n)
+    period_ns = int(round(ns.diagnostics_period * 1e9))
+    hw = hardware_id if hardware_id is not None else (inputs.imu_frame_id or 'imu')
+    diags = []
+    cpu_ns = 0
+    k = 0
+    clock = time.perf_counter_ns
+    f = core.filter
+    bar = _progress(len(inputs.events), progress)
+
+    def run(out):
+        nonlocal cpu_ns, k
+        next_diag = inputs.events[0][0]
+        for i, (t, kind, msg) in enumerate(inputs.events):
+            while t >= next_diag:
+                if t - next_diag > 100 * period_ns:
+                    next_diag = t
+                report = core.diagnostic_status(next_diag)
+                diags.append((next_diag, report))
+                if out is not None:
+                    out.diagnostics(next_diag, report, hw)
+                next_diag += period_ns
+            if kind == _IMU:
+                c0 = clock()
+                est = core.on_imu(msg)
+                cpu_ns += clock() - c0
+                if est is None:
+                    continue
+                stamps[k] = t
+                qs[k] = est.orientation
+                sig[k] = f.attitude_sigma
+                trace[k] = f.trace_P
+                bg[k] = f.gyro_bias
+                ba[k] = f.accel_bias
+                nis[k] = core.last_nis_accel
+                k += 1
+                if out is not None:
+                    out.estimate(est)
+            else:
+                c0 = clock()
+                core.on_mag(msg)
+                cpu_ns += clock() - c0
+            if bar is not None and i % 1000 == 0:
+                bar.update(1000 if i else 0)
+
+    try:
+        if output is not None:
+            if Path(output).resolve() == Path(inputs.path).resolve():
+                raise ValueError('the output bag must not be the input bag')
+            with bagio.BagWriter(output, storage='mcap', overwrite=overwrite,
+                                 custom_data={'estimator.replay.input': str(inputs.path),
+                                              'estimator.replay.settings':
+                                                  _settings_dict(fs, ns)}) as w:
+                run(_OutputBag(w, ns.world_frame_id))
+        else:
+            run(None)
+    finally:
+        if bar is not None:
+            bar.close()
+    result = ReplayResult(
+        stamps_ns=stamps[:k], q=qs[:k], sigma=sig[:k], trace=trace[:k], gyro_bias=bg[:k],
+        accel_bias=ba[:k], nis_accel=nis[:k], counters=dict(core.counters),
+        imu_count=inputs.imu_count, mag_count=inputs.mag_count, cpu_s=cpu_ns * 1e-9,
+        filter_settings=fs, node_settings=ns, gt_stamps_ns=inputs.gt_stamps_ns,
+        gt_q=inputs.gt_q, diagnostics=diags)
+    if inputs.gt_q is not None:
+        result.metrics = score(result)
+        if sidecar is not None:
+            result.broad = broad_score(result, sidecar)
+    return result
+
+
+def replay_bag(input_bag, output=None, filter_settings=None, node_settings=None, *,
+               imu_topic=IMU_TOPIC, mag_topic=MAG_TOPIC, gt_topic=GT_TOPIC,
+               sidecar='auto', progress=False, overwrite=False):
+    """Replay a bag; return a ``ReplayResult``.
+
+    :param input_bag: the bag folder (MCAP or sqlite3).
+    :param output: the MCAP bag to write, or None to write nothing.
+    :param filter_settings: ``FilterSettings`` (default: defaults).
+    :param node_settings: ``NodeSettings`` (default: defaults).
+    :param sidecar: BROAD sidecar path, ``'auto'`` (``<bag>.broad.json`` if present) or None.
+    :raises BagError: on an unreadable bag or one without the IMU topic.
+    """
+    inputs = load_inputs(input_bag, imu_topic, mag_topic, gt_topic)
+    if sidecar == 'auto':
+        sidecar = sidecar_path(input_bag)
+    return run_inputs(inputs, filter_settings, node_settings, output=output, progress=progress,
+                      overwrite=overwrite, sidecar=sidecar)
+
+
+# --- scoring --------------------------------------------------------------------------------
+
+def matched_truth(result):
+    """Return ``(index into the estimates, true q)`` for ground-truth samples with an estimate.
+
+    A ground-truth message is matched to the estimate with exactly its stamp.
+    """
+    stamps = result.stamps_ns
+    idx = np.searchsorted(stamps, result.gt_stamps_ns)
+    idx_c = np.minimum(idx, max(len(stamps) - 1, 0))
+    ok = (idx < len(stamps)) & (stamps[idx_c] == result.gt_stamps_ns) if len(stamps) else \
+        np.zeros(len(result.gt_stamps_ns), dtype=bool)
+    return idx_c[ok], result.gt_q[ok], int(np.count_nonzero(~ok))
+
+
+def score(result):
+    """Return the attitude scores of a replay against its ground truth (dict of floats)."""
+    idx, q_true, missing = matched_truth(result)
+    out = {'gt_samples': int(len(result.gt_stamps_ns)), 'matched': int(len(idx)),
+           'missing': missing}
+    if len(idx) < 2:
+        return out
+    q_est = result.q[idx]
+    t_s = (result.stamps_ns[idx] - result.stamps_ns[0]) * 1e-9
+    err = metrics.angle_errors(q_est, q_true)
+    ang = np.degrees(err.total)
+    mse, rmse = metrics.raw_component_mse(q_est, q_true)
+    out.update({
+        'angle_rmse_deg': _rms(ang),
+        'inclination_rmse_deg': _rms(np.degrees(err.inclination)),
+        'heading_rmse_deg': _rms(np.degrees(err.heading)),
+        'max_error_deg': float(np.max(ang)),
+        'note_mse': [float(x) for x in mse],
+        'note_rmse': float(rmse),
+        'convergence_threshold_deg': CONVERGENCE_THRESHOLD_DEG,
+        'convergence_time_s': _finite_or_none(
+            metrics.convergence_time(t_s, ang, CONVERGENCE_THRESHOLD_DEG)),
+    })
+    return out
+
+
+def _rms(x):
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def broad_score(result, sidecar):
+    """Return BROAD's scores of a replay: total (9D with use_mag, else heading-aligned 6D).
+
+    Also gives the inclination-only score.
+    """
+    intervals = metrics.load_broad_intervals(sidecar)
+    mode = '9d' if result.filter_settings.use_mag else '6d'
+    args = (result.stamps_ns, result.q, result.gt_stamps_ns, result.gt_q, intervals)
+    total = metrics.broad_rmse(*args, mode=mode)
+    incl = metrics.broad_rmse(*args, mode='inclination')
+    return {'mode': mode.upper(), 'rmse_deg': total.rmse_deg,
+            'inclination_rmse_deg': incl.rmse_deg, 'scored': total.n_scored,
+            'missing': total.n_missing, 'heading_offset_deg': total.heading_offset_deg,
+            'sidecar': str(sidecar)}
+
+
+def _finite_or_none(x):
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _settings_dict(fs, ns):
+    d = fs.as_dict()
+    d.update(ns.as_dict())
+    return d
+
+
+# --- command line ---------------------------------------------------------------------------
+
+def add_settings_arguments(parser):
+    """Add ``--params-file`` and ``-p NAME:=VALUE`` (shared with compare and tune)."""
+    parser.add_argument('--params-file', action='append', default=[], metavar='YAML',
+                        help='ROS 2 parameter file (/** or attitude_estimator -> '
+                             'ros__parameters); may be given more than once')
+    parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                        dest='params', help='override one parameter, typed like --ros-args -p')
+
+
+def add_topic_arguments(parser):
+    """Add ``--imu-topic``, ``--mag-topic`` and ``--gt-topic``."""
+    parser.add_argument('--imu-topic', default=IMU_TOPIC, help='sensor_msgs/Imu input topic')
+    parser.add_argument('--mag-topic', default=MAG_TOPIC,
+                        help='sensor_msgs/MagneticField input topic (optional in the bag)')
+    parser.add_argument('--gt-topic', default=GT_TOPIC,
+                        help='geometry_msgs/PoseStamped ground truth (optional in the bag)')
+
+
+def add_arguments(parser):
+    """Add the ``estimator replay`` arguments to ``parser``."""
+    parser.add_argument('input_bag', metavar='INPUT_BAG', help='rosbag2 bag (MCAP or sqlite3)')
+    parser.add_argument('--output', '-o', metavar='OUTPUT_BAG',
+                        help='write the estimates to this MCAP bag (must not exist)')
+    parser.add_argument('--overwrite', action='store_true',
+                        help='replace OUTPUT_BAG when it exists')
+    add_settings_arguments(parser)
+    add_topic_arguments(parser)
+    parser.add_argument('--plot', metavar='PNG', help='save a plot of the replay')
+    parser.add_argument('--broad-sidecar', metavar='JSON',
+                        help='BROAD sidecar with the movement intervals (default: '
+                             '<INPUT_BAG>.broad.json when present)')
+    parser.add_argument('--json', action='store_true',
+                        help='print one JSON object with the results as the last line')
+
+
+def error(prog, message):
+    """Print ``<prog>: error: <message>`` on one line to stderr; return exit code 2."""
+    print(f'{prog}: error: {" ".join(str(message).split())}', file=sys.stderr)
+    return 2
+
+
+def summary_dict(result, input_bag=None, output=None):
+    """Return the JSON summary of a replay: counts, scores, timing and the settings used."""
+    return {
+        'input': None if input_bag is None else str(input_bag),
+        'output': None if output is None else str(output),
+        'imu_messages': result.imu_count,
+        'mag_messages': result.mag_count,
+        'estimates': int(len(result.stamps_ns)),
+        'rejected': result.counters,
+        'cpu_per_step_ms': result.cpu_per_step_s * 1e3,
+        'metrics': result.metrics,
+        'broad': result.broad,
+        'settings': _settings_dict(result.filter_settings, result.node_settings),
+    }
+
+
+def format_report(result):
+    """Return the human-readable report of a replay (lines of text)."""
+    lines = [f'estimates: {len(result.stamps_ns)} of {result.imu_count} IMU messages, '
+             f'{result.mag_count} magnetometer messages']
+    if result.counters:
+        lines.append('rejected: ' + ', '.join(f'{k} {v}' for k, v in
+                                              sorted(result.counters.items())))
+    m = result.metrics
+    if m.get('matched'):
+        lines.append(f'ground truth: {m["matched"]} samples matched, {m["missing"]} without '
+                     'an estimate')
+        lines.append(f'attitude error RMSE {m["angle_rmse_deg"]:.3f} deg (inclination '
+                     f'{m["inclination_rmse_deg"]:.3f}, heading {m["heading_rmse_deg"]:.3f}), '
+                     f'max {m["max_error_deg"]:.3f} deg')
+        lines.append(metrics.format_note_line('AttitudeEKF', m['note_mse'], m['note_rmse']))
+        conv = m['convergence_time_s']
+        thr = m['convergence_threshold_deg']
+        lines.append(f'convergence time (error stays below {thr:g} deg): '
+                     + ('not converged' if conv is None else f'{conv:.2f} s'))
+    elif result.gt_q is None:
+        lines.append('no ground truth in the bag: no scores')
+    b = result.broad
+    if b:
+        lines.append(f'BROAD {b["mode"]} RMSE {b["rmse_deg"]:.3f} deg (inclination '
+                     f'{b["inclination_rmse_deg"]:.3f}) over {b["scored"]} scored samples, '
+                     f'{b["missing"]} missing')
+    lines.append(f'cpu per step: {result.cpu_per_step_s * 1e3:.4f} ms')
+    return lines
+
+
+def run(args):
+    """Run ``estimator replay``; return the exit code."""
+    prog = 'estimator replay'
+    try:
+        fs, ns = load_settings(args.params_file, args.params)
+        input_bag = Path(args.input_bag)
+        sidecar = args.broad_sidecar
+        if sidecar is not None and not Path(sidecar).is_file():
+            raise ValueError(f'BROAD sidecar {sidecar} does not exist')
+        if sidecar is None:
+            sidecar = sidecar_path(input_bag)
+        if args.output is not None:
+            out = Path(args.output)
+            if out.exists() and not args.overwrite:
+                raise ValueError(f'output {out} exists already (use --overwrite)')
+        inputs = load_inputs(input_bag, args.imu_topic, args.mag_topic, args.gt_topic)
+        result = run_inputs(inputs, fs, ns, output=args.output, overwrite=args.overwrite,
+                            progress=sys.stderr.isatty(), sidecar=sidecar)
+    except ValueError as err:  # BagError is a ValueError
+        return error(prog, err)
+    for line in format_report(result):
+        print(line)
+    if args.plot:
+        from estimator import plot
+        try:
+            plot.plot_replay(result, args.plot, title=input_bag.name)
+        except (OSError, ValueError) as err:
+            return error(prog, f'cannot write the plot {args.plot}: {err}')
+        print(f'plot: {args.plot}')
+    if args.output:
+        print(f'output: {args.output}')
+    if args.json:
+        print(json.dumps(summary_dict(result, input_bag, args.output)))
+    return 0
