@@ -1,0 +1,643 @@
+"""Quaternion indirect (error-state) Kalman filter for attitude, numpy only.
+
+The filter of the seed note (``/work/shared/docs/seed-notes.md`` section 2), after Suh 2010.
+
+State. The nominal attitude ``q_hat = [e1, e2, e3, eta]`` (``C(q_hat)`` maps world to body
+coordinates), the gyro bias estimate ``b_g`` (rad/s, body) and the accelerometer bias
+estimate ``b_a`` (m/s^2, body). The 9 error state is ``x = [q_e, b_g, b_a]``: ``q_e`` is the
+vector part of the small error quaternion with truth ``q = q_hat (x) [q_e, 1]`` (error on the
+body side, ``dtheta_body = 2 q_e``); ``P`` (9, 9) is the covariance of
+``[q_e, b_g - b_g_hat, b_a - b_a_hat]``.
+
+Bias feedback. In Suh's indirect filter ``q_hat`` is propagated with the raw gyro ``y_g`` and
+the bias estimate stays in the state, where it drives ``q_e`` through
+``A = [[-[y_g x], -0.5 I, 0], 0, 0]`` and so reaches ``q_hat`` at the next reset. Here the
+same feedback is applied directly: ``q_hat`` is propagated with the bias-corrected rate
+``w_hat = y_g - b_g_hat`` and ``q_e`` stays zero between updates. To first order in ``dt``
+both are the same filter; this one also stays right when several predictions come between two
+updates and needs no reset after ``predict``. Consequently the ``skew`` block of ``A`` is
+``-[w_hat x]``, Suh's ``-[y_g x]`` for a nominal that carries the bias correction (the two
+differ by ``|b_g| dt``, i.e. 4e-4 rad per step for the note's bias at 50 Hz);
+``a_matrix_block: zero`` replaces it by 0 (the note's proposal).
+
+Transition matrix. ``F = expm(A dt)`` in closed form for ``A`` held over the step:
+``F11 = exp(-[w x] dt)`` (Rodrigues), ``F12 = -0.5 int_0^dt exp(-[w x] s) ds`` (exact, with
+series for small ``|w| dt``), identity for the biases. With ``zero``: ``F11 = I``,
+``F12 = -0.5 dt I``.
+
+Process noise. ``w = [-0.5 n_g, n_bg, n_ba]``, ``Q_c = diag(0.25 gyro_noise^2,
+gyro_bias_noise^2, accel_bias_noise^2)`` (per axis). ``continuous`` (default):
+``Q_d = int_0^dt F(s) G Q_c G^T F(s)^T ds`` with the rotation of ``F`` neglected in the
+(tiny) bias terms: ``Q11 = (0.25 gyro_noise^2 dt + gyro_bias_noise^2 dt^3 / 12) I`` (the gyro
+term is exact, isotropic noise is rotation invariant), ``Q12 = -gyro_bias_noise^2 dt^2 / 4 I``,
+``Q22 = gyro_bias_noise^2 dt I``, ``Q33 = accel_bias_noise^2 dt I``. ``per_step``: ``Q =
+diag(0.25 gyro_noise^2, gyro_bias_noise^2, accel_bias_noise^2)`` every step whatever ``dt``,
+as the note's reference code did.
+
+Updates. Accelerometer (tilt and accelerometer bias): ``y_a = C(q) g + b_a + n``, ``g`` the
+world gravity-reaction vector (``+gravity`` along the world's up: ``[0, 0, g]`` in ENU and
+NWU, ``[0, 0, -g]`` in NED), ``H_a = [2 [(C(q_hat) g) x], 0, I]``; the innovation is
+``y_a - C(q_hat) g - b_a_hat`` (``z_a - H_a x`` with ``x = [0, b_g_hat, b_a_hat]``).
+Magnetometer (heading only): ``y_m = C(q) m + n``, ``H_m = [2 [(C(q_hat) m) x], 0, 0]``; the
+gain's attitude rows are projected with ``r3 r3^T``, ``r3 = C(q_hat) e_up`` (the world vertical
+in body axes), and its bias rows are zeroed (Suh's second-stage gain), so the magnetometer can
+only turn the estimate about the vertical and never moves the biases. Both updates use Joseph's
+form ``P = (I - K H) P (I - K H)^T + K R K^T``, which holds for any gain (also the projected
+one), then symmetrise ``P``, then reset (``_apply_error``): ``q_hat <- normalise(q_hat (x)
+[q_e, 1])``, ``q_e = 0``, biases ``+=`` their corrections, in the same call (no step of delay).
+The reset's covariance Jacobian (``I - [q_e x]``, second order) is neglected, as in Suh.
+
+Magnetic reference ``m`` (world frame). Its horizontal part points to magnetic north: true north
+(ENU ``+y``, NED ``+x``, NWU ``+x``) turned about the vertical towards east by
+``magnetic_declination`` (east positive, so a positive declination means magnetic north is east
+of true north and the heading estimate is relative to true north). Its dip is positive below
+the horizon. With ``learn_magnetic_reference`` the strength and dip come from the first
+magnetometer sample used (``|y_m|`` and the angle of ``y_m`` to the horizontal plane of the
+current estimate), otherwise from ``magnetic_field_strength`` and ``magnetic_dip``. The first
+magnetometer sample after ``initialize`` (when ``initialize`` got none) sets the heading exactly
+(TRIAD, tilt kept) instead of filtering it.
+"""
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from estimator import quaternion as quat
+from estimator.settings import FilterSettings
+
+# World frames: (up, true north, east) unit vectors in world coordinates.
+_FRAME_AXES = {
+    'enu': ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)),
+    'ned': ((0.0, 0.0, -1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+    'nwu': ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)),
+}
+
+# The horizontal part of a vector used for heading must be at least this fraction of its norm.
+_MIN_HORIZONTAL_FRACTION = 1e-3
+
+# Below this |w| dt the closed-form F uses its Taylor series (relative truncation < 1e-18).
+_SMALL_ANGLE = 1e-2
+
+_NAN3 = np.full(3, np.nan)
+_NAN33 = np.full((3, 3), np.nan)
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """Outcome of one measurement update.
+
+    :param innovation: measurement minus prediction, shape (3,), body axes, unit of the
+        measurement (m/s^2 or T); NaN when nothing was computed.
+    :param S: innovation covariance, shape (3, 3), unit squared; NaN when not computed.
+    :param nis: normalised innovation squared ``innovation^T S^-1 innovation``; NaN when not
+        computed (also for the heading alignment).
+    :param accepted: True when the measurement changed the state.
+    :param reason: ``ok``, ``heading_aligned``, ``not_initialized``, ``mag_disabled``,
+        ``non_finite`` (NaN or inf in the measurement or its covariance), ``degenerate`` (zero
+        vector, or a field without horizontal part) or ``singular_innovation_covariance``.
+    """
+
+    innovation: np.ndarray
+    S: np.ndarray
+    nis: float
+    accepted: bool
+    reason: str
+
+
+def _rejected(reason, innovation=_NAN3, s=_NAN33):
+    return UpdateResult(innovation.copy(), s.copy(), float('nan'), False, reason)
+
+
+def _dcm(q):
+    """Return ``C(q)`` (eq. 6.15) of a unit quaternion, without validation (hot path)."""
+    e1, e2, e3, eta = q
+    e11, e22, e33 = e1 * e1, e2 * e2, e3 * e3
+    e12, e13, e23 = e1 * e2, e1 * e3, e2 * e3
+    n1, n2, n3 = eta * e1, eta * e2, eta * e3
+    return np.array([
+        [1.0 - 2.0 * (e22 + e33), 2.0 * (e12 + n3), 2.0 * (e13 - n2)],
+        [2.0 * (e12 - n3), 1.0 - 2.0 * (e33 + e11), 2.0 * (e23 + n1)],
+        [2.0 * (e13 + n2), 2.0 * (e23 - n1), 1.0 - 2.0 * (e11 + e22)],
+    ])
+
+
+def _skew_into(out, p, scale=1.0):
+    """Write ``scale [p x]`` into the 3x3 view ``out`` (diagonal set to zero)."""
+    x, y, z = scale * p[0], scale * p[1], scale * p[2]
+    out[0, 0] = 0.0
+    out[0, 1] = -z
+    out[0, 2] = y
+    out[1, 0] = z
+    out[1, 1] = 0.0
+    out[1, 2] = -x
+    out[2, 0] = -y
+    out[2, 1] = x
+    out[2, 2] = 0.0
+
+
+def _qmul(a, b):
+    """Return ``a (x) b`` (Hamilton, ``[e, eta]`` order), without validation (hot path)."""
+    a1, a2, a3, a0 = a
+    b1, b2, b3, b0 = b
+    return np.array([
+        a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2,
+        a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3,
+        a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1,
+        a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+    ])
+
+
+def _vector3(value, name):
+    """Return ``value`` as a float array of shape (3,), or raise ValueError on a wrong shape."""
+    a = np.asarray(value, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f'{name} must have shape (3,), got {a.shape}')
+    return a
+
+
+class AttitudeEKF:
+    """Quaternion indirect Kalman filter (seed note section 2); see the module docstring.
+
+    :param settings: filter settings; ``FilterSettings()`` when None.
+    """
+
+    def __init__(self, settings=None):
+        if settings is None:
+            settings = FilterSettings()
+        if not isinstance(settings, FilterSettings):
+            raise ValueError(f'settings must be a FilterSettings, got {type(settings).__name__}')
+        self._settings = settings
+        self._eye3 = np.eye(3)
+        self._eye9 = np.eye(9)
+        self._F = np.eye(9)
+        self._Q = np.zeros((9, 9))
+        self._H = np.zeros((3, 9))
+        self._mag_strength = None
+        self._mag_dip = None
+        self._configure()
+        self.reset()
+
+    # ----------------------------------------------------------------- settings
+
+    @property
+    def settings(self):
+        """Return the current ``FilterSettings``."""
+        return self._settings
+
+    def set_settings(self, settings):
+        """Apply new settings at once, keeping the attitude, covariance and biases.
+
+        :param settings: a ``FilterSettings``, or a mapping ``{name: value}`` of changes to the
+            current settings.
+        :raises ValueError: naming the setting when a value is invalid, or ``world_frame`` when
+            it is changed while the filter is initialised (call ``reset()`` first).
+        """
+        if isinstance(settings, Mapping):
+            settings = self._settings.replaced(**settings)
+        elif not isinstance(settings, FilterSettings):
+            raise ValueError(f'settings must be a FilterSettings, got {type(settings).__name__}')
+        old = self._settings
+        if self._initialized and settings.world_frame != old.world_frame:
+            raise ValueError('world_frame cannot be changed while the filter is initialised; '
+                             'call reset() first')
+        self._settings = settings
+        if settings.use_mag and not old.use_mag:
+            # Heading may have drifted without the magnetometer: align on the next sample.
+            self._heading_aligned = False
+        if settings.learn_magnetic_reference and not old.learn_magnetic_reference:
+            self._mag_strength = None
+            self._mag_dip = None
+        self._configure()
+        if settings.sign_flip:
+            self._flip_sign()
+
+    def _configure(self):
+        """Precompute the constants that depend on the settings."""
+        s = self._settings
+        up, north, east = (np.array(v) for v in _FRAME_AXES[s.world_frame])
+        self._up = up
+        self._g_world = s.gravity * up
+        d = s.magnetic_declination
+        self._mag_north = math.cos(d) * north + math.sin(d) * east
+        self._mag_east = np.cross(self._mag_north, up)
+        self._R_accel = (s.accel_noise ** 2) * self._eye3
+        self._R_mag = (s.mag_noise ** 2) * self._eye3
+        self._skew_block = s.a_matrix_block == 'skew'
+        self._exact = s.integrator == 'exact'
+        self._continuous = s.process_noise == 'continuous'
+        self._qg = 0.25 * s.gyro_noise ** 2
+        self._qbg = s.gyro_bias_noise ** 2
+        self._qba = s.accel_bias_noise ** 2
+        if not self._continuous:
+            self._Q[:] = 0.0
+            self._Q[0:3, 0:3] = self._qg * self._eye3
+            self._Q[3:6, 3:6] = self._qbg * self._eye3
+            self._Q[6:9, 6:9] = self._qba * self._eye3
+        if not s.learn_magnetic_reference:
+            self._mag_strength = s.magnetic_field_strength
+            self._mag_dip = s.magnetic_dip
+        self._update_mag_reference()
+
+    def _update_mag_reference(self):
+        if self._mag_strength is None:
+            self._m_world = None
+            return
+        self._m_world = self._mag_strength * (
+            math.cos(self._mag_dip) * self._mag_north - math.sin(self._mag_dip) * self._up)
+
+    # -------------------------------------------------------------------- state
+
+    @property
+    def initialized(self):
+        """Return True once ``initialize()`` has run (until ``reset()``)."""
+        return self._initialized
+
+    @property
+    def q(self):
+        """Return the attitude ``[x, y, z, w]`` (body orientation in the world), shape (4,)."""
+        return self._q.copy()
+
+    @property
+    def P(self):
+        """Return the error covariance of ``[q_e, b_g, b_a]``, shape (9, 9)."""
+        return self._P.copy()
+
+    @property
+    def gyro_bias(self):
+        """Return the gyro bias estimate in rad/s, body axes, shape (3,)."""
+        return self._bg.copy()
+
+    @property
+    def accel_bias(self):
+        """Return the accelerometer bias estimate in m/s^2, body axes, shape (3,)."""
+        return self._ba.copy()
+
+    @property
+    def trace_P(self):
+        """Return the trace of ``P`` (mixed units: q_e^2, (rad/s)^2, (m/s^2)^2)."""
+        return float(np.trace(self._P))
+
+    @property
+    def attitude_sigma(self):
+        """Return the attitude error std about the body axes in rad, ``2 sqrt(diag P_qe)``."""
+        return 2.0 * np.sqrt(np.diag(self._P)[:3])
+
+    @property
+    def magnetic_reference(self):
+        """Return the magnetic reference ``m`` in T, world frame, shape (3,), or None."""
+        return None if self._m_world is None else self._m_world.copy()
+
+    @property
+    def heading_aligned(self):
+        """Return True once a magnetometer sample has set the heading."""
+        return self._heading_aligned
+
+    @property
+    def last_accel_update(self):
+        """Return the ``UpdateResult`` of the last ``update_accel`` call, or None."""
+        return self._last_accel
+
+    @property
+    def last_mag_update(self):
+        """Return the ``UpdateResult`` of the last ``update_mag`` call, or None."""
+        return self._last_mag
+
+    def orientation_covariance_world(self):
+        """Return the attitude error covariance about the world axes, rad^2, shape (3, 3).
+
+        The body rotation-vector error is ``dtheta_b = 2 q_e``; in world axes it is
+        ``C^T dtheta_b``, so the result is ``C^T (4 P_qe) C`` with ``C = C(q_hat)`` (REP 103's
+        orientation covariance: rotations about the world's fixed x, y, z axes).
+        """
+        c = _dcm(self._q)
+        return c.T @ (4.0 * self._P[0:3, 0:3]) @ c
+
+    def reset(self):
+        """Return to the uninitialised state (identity attitude, zero biases, P = P0)."""
+        self._initialized = False
+        self._q = quat.IDENTITY.copy()
+        self._bg = np.zeros(3)
+        self._ba = np.zeros(3)
+        self._P = self._initial_covariance()
+        self._gyro_prev = None
+        self._heading_aligned = False
+        self._last_accel = None
+        self._last_mag = None
+        if self._settings.learn_magnetic_reference:
+            self._mag_strength = None
+            self._mag_dip = None
+        self._configure()
+
+    def _initial_covariance(self):
+        s = self._settings
+        return np.diag(np.repeat([(0.5 * s.initial_attitude_sigma) ** 2,
+                                  s.initial_gyro_bias_sigma ** 2,
+                                  s.initial_accel_bias_sigma ** 2], 3))
+
+    def _flip_sign(self):
+        if self._q[3] < 0.0:
+            np.negative(self._q, out=self._q)
+
+    # ------------------------------------------------------------ initialisation
+
+    def initialize(self, accel, mag=None):
+        """Set the attitude from one accelerometer (and magnetometer) sample, ``P = P0``.
+
+        Tilt from the accelerometer, valid at any attitude (also upside down). With ``mag``
+        (and ``use_mag``) the heading comes from its horizontal part (TRIAD); without it the
+        heading is zero (``to_euler`` yaw 0) and the first ``update_mag`` sets it. Biases are
+        zero.
+
+        :param accel: accelerometer reading in m/s^2, body axes, shape (3,), non-zero; assumed
+            to be the gravity reaction only (vehicle at rest).
+        :param mag: magnetometer reading in T, body axes, shape (3,), or None.
+        :raises ValueError: on a wrong shape, non-finite or zero ``accel``.
+        """
+        a = _vector3(accel, 'accel')
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f'accel must be finite, got {a!r}')
+        norm = float(np.linalg.norm(a))
+        if norm < 1e-9:
+            raise ValueError('accel must be non-zero to give the tilt')
+        m = None
+        if mag is not None:
+            m = _vector3(mag, 'mag')
+            if not np.all(np.isfinite(m)):
+                raise ValueError(f'mag must be finite, got {m!r}')
+        self.reset()
+        r3 = a / norm  # the world's up in body axes
+        q = None
+        if m is not None and self._settings.use_mag:
+            q = self._triad(r3, m)
+        if q is None:
+            # Zero heading: C e_z of the world (= +-r3) gives roll and pitch of to_euler.
+            z_b = r3 * self._up[2]
+            roll = math.atan2(z_b[1], z_b[2])
+            pitch = math.asin(min(1.0, max(-1.0, -z_b[0])))
+            q = quat.from_euler(roll, pitch, 0.0)
+        else:
+            self._heading_aligned = True
+            if self._mag_strength is None:
+                self._learn_mag_reference(r3, m)
+        self._q = np.asarray(q, dtype=float)
+        if self._settings.sign_flip:
+            self._flip_sign()
+        self._initialized = True
+
+    def _triad(self, r3, m):
+        """Return the TRIAD attitude of the body vertical ``r3`` and the field ``m``, or None.
+
+        The world's up maps to ``r3`` exactly, magnetic north to ``m``'s horizontal part (both
+        in body axes); None when ``m`` has no usable horizontal part.
+        """
+        h = m - (m @ r3) * r3
+        hn = float(np.linalg.norm(h))
+        mn = float(np.linalg.norm(m))
+        if mn == 0.0 or hn < _MIN_HORIZONTAL_FRACTION * mn:
+            return None
+        b2 = h / hn
+        body = np.column_stack([r3, b2, np.cross(r3, b2)])
+        world = np.column_stack([self._up, self._mag_north, np.cross(self._up, self._mag_north)])
+        c = body @ world.T  # C maps each world column to its body column
+        return quat.from_matrix(c)
+
+    def _learn_mag_reference(self, r3, m):
+        mn = float(np.linalg.norm(m))
+        self._mag_strength = mn
+        self._mag_dip = math.asin(min(1.0, max(-1.0, -float(m @ r3) / mn)))
+        self._update_mag_reference()
+
+    # ---------------------------------------------------------------- prediction
+
+    def predict(self, gyro, dt):
+        """Propagate the attitude and the covariance over one step.
+
+        Before ``initialize()`` this only remembers the sample (for ``suh3``).
+
+        :param gyro: raw gyro reading (bias not removed) in rad/s, body axes, shape (3,).
+        :param dt: time step in s, > 0.
+        :raises ValueError: on a wrong shape, non-finite values or ``dt <= 0``.
+        """
+        y = _vector3(gyro, 'gyro')
+        dt = float(dt)
+        if not (dt > 0.0 and math.isfinite(dt)):
+            raise ValueError(f'dt must be a finite time step > 0 s, got {dt!r}')
+        if not np.all(np.isfinite(y)):
+            raise ValueError(f'gyro must be finite, got {y!r}')
+        if not self._initialized:
+            self._gyro_prev = y
+            return
+        w = y - self._bg
+        if self._exact:
+            self._q = self._q_exact_step(self._q, w, dt)
+        else:
+            w_prev = w if self._gyro_prev is None else self._gyro_prev - self._bg
+            self._q = quat.suh_third_order_step(self._q, w, w_prev, dt)
+        if self._settings.sign_flip:
+            self._flip_sign()
+        self._gyro_prev = y
+        f = self._transition(w, dt)
+        q_d = self._process_noise(dt)
+        p = f @ self._P @ f.T
+        p += q_d
+        self._P = p
+
+    @staticmethod
+    def _q_exact_step(q, w, dt):
+        rate = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        half = 0.5 * rate * dt
+        if half < 1e-4:
+            sinc = 0.5 * dt * (1.0 - half * half / 6.0)
+        else:
+            sinc = math.sin(half) / rate
+        inc = (w[0] * sinc, w[1] * sinc, w[2] * sinc, math.cos(half))
+        out = _qmul(q, inc)
+        out /= math.sqrt(out @ out)
+        return out
+
+    def _transition(self, w, dt):
+        """Return ``F = expm(A dt)`` for the current ``a_matrix_block`` (closed form)."""
+        f = self._F
+        if not self._skew_block:
+            f[0:3, 0:3] = self._eye3
+            f[0:3, 3:6] = (-0.5 * dt) * self._eye3
+            return f
+        rate2 = float(w @ w)
+        theta2 = rate2 * dt * dt
+        if theta2 < _SMALL_ANGLE ** 2:
+            s1 = dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0))
+            c1 = dt * dt * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0))
+            s2 = dt ** 3 * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0))
+        else:
+            rate = math.sqrt(rate2)
+            theta = rate * dt
+            sn = math.sin(theta)
+            s1 = sn / rate
+            c1 = (1.0 - math.cos(theta)) / rate2
+            s2 = (dt - sn / rate) / rate2
+        wx = np.empty((3, 3))
+        _skew_into(wx, w)
+        wx2 = wx @ wx
+        f[0:3, 0:3] = self._eye3 - s1 * wx + c1 * wx2
+        f[0:3, 3:6] = -0.5 * (dt * self._eye3 - c1 * wx + s2 * wx2)
+        return f
+
+    def _process_noise(self, dt):
+        q = self._Q
+        if not self._continuous:
+            return q
+        e = self._eye3
+        q[0:3, 0:3] = (self._qg * dt + self._qbg * dt ** 3 / 12.0) * e
+        cross = (-0.25 * self._qbg * dt * dt) * e
+        q[0:3, 3:6] = cross
+        q[3:6, 0:3] = cross
+        q[3:6, 3:6] = (self._qbg * dt) * e
+        q[6:9, 6:9] = (self._qba * dt) * e
+        return q
+
+    # ------------------------------------------------------------------- updates
+
+    def _measurement_covariance(self, cov, default):
+        if cov is None:
+            return default
+        r = np.asarray(cov, dtype=float)
+        if r.shape != (3, 3):
+            raise ValueError(f'cov must have shape (3, 3), got {r.shape}')
+        return r
+
+    def update_accel(self, accel, cov=None):
+        """Correct tilt and accelerometer bias with one accelerometer sample.
+
+        :param accel: accelerometer reading in m/s^2, body axes, shape (3,).
+        :param cov: its covariance in (m/s^2)^2, shape (3, 3), or None for
+            ``accel_noise^2 I``.
+        :returns: ``UpdateResult`` (also kept as ``last_accel_update``).
+        :raises ValueError: on a wrong shape of ``accel`` or ``cov``.
+        """
+        y = _vector3(accel, 'accel')
+        r = self._measurement_covariance(cov, self._R_accel)
+        result = self._update_accel(y, r)
+        self._last_accel = result
+        return result
+
+    def _update_accel(self, y, r):
+        if not self._initialized:
+            return _rejected('not_initialized')
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(r))):
+            return _rejected('non_finite')
+        prediction, h = self._accel_model()
+        return self._correct(y - prediction, h, r, mag=False)
+
+    def _accel_model(self):
+        """Return the predicted accelerometer reading ``C(q_hat) g + b_a`` and ``H_a`` (3, 9).
+
+        ``H_a`` is a view of a work array, valid until the next model evaluation.
+        """
+        c = _dcm(self._q) @ self._g_world
+        h = self._H
+        _skew_into(h[:, 0:3], c, 2.0)
+        h[:, 3:6] = 0.0
+        h[:, 6:9] = self._eye3
+        return c + self._ba, h
+
+    def _mag_model(self):
+        """Return the predicted magnetometer reading ``C(q_hat) m`` and ``H_m`` (3, 9).
+
+        ``H_m`` is a view of a work array, valid until the next model evaluation.
+        """
+        c = _dcm(self._q) @ self._m_world
+        h = self._H
+        _skew_into(h[:, 0:3], c, 2.0)
+        h[:, 3:9] = 0.0
+        return c, h
+
+    def update_mag(self, mag, cov=None):
+        """Correct the heading (only) with one magnetometer sample.
+
+        The first accepted sample after ``initialize()`` without a magnetometer sample sets the
+        heading exactly (reason ``heading_aligned``) and, with ``learn_magnetic_reference``,
+        fixes the reference's strength and dip.
+
+        :param mag: magnetometer reading in T, body axes, shape (3,).
+        :param cov: its covariance in T^2, shape (3, 3), or None for ``mag_noise^2 I``.
+        :returns: ``UpdateResult`` (also kept as ``last_mag_update``).
+        :raises ValueError: on a wrong shape of ``mag`` or ``cov``.
+        """
+        y = _vector3(mag, 'mag')
+        r = self._measurement_covariance(cov, self._R_mag)
+        result = self._update_mag(y, r)
+        self._last_mag = result
+        return result
+
+    def _update_mag(self, y, r):
+        if not self._initialized:
+            return _rejected('not_initialized')
+        if not self._settings.use_mag:
+            return _rejected('mag_disabled')
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(r))):
+            return _rejected('non_finite')
+        c_hat = _dcm(self._q)
+        r3 = c_hat @ self._up
+        if not self._heading_aligned:
+            q = self._triad(r3, y)
+            if q is None:
+                return _rejected('degenerate')
+            if q @ self._q < 0.0:
+                q = -q  # keep the sign continuous
+            self._q = q
+            if self._settings.sign_flip:
+                self._flip_sign()
+            self._heading_aligned = True
+            if self._mag_strength is None:
+                self._learn_mag_reference(r3, y)
+            innovation = y - _dcm(self._q) @ self._m_world
+            return UpdateResult(innovation, _NAN33.copy(), float('nan'), True, 'heading_aligned')
+        if self._m_world is None:
+            # Heading already set (initialize with mag), reference not learned yet: learn now.
+            yn = float(np.linalg.norm(y))
+            if yn == 0.0:
+                return _rejected('degenerate')
+            self._learn_mag_reference(r3, y)
+        prediction, h = self._mag_model()
+        return self._correct(y - prediction, h, r, mag=True, r3=r3)
+
+    def _correct(self, innovation, h, r, mag, r3=None):
+        """Apply the Kalman correction for ``innovation`` with ``H = h``, ``R = r``."""
+        p = self._P
+        ph = p @ h.T  # (9, 3)
+        s = h @ ph + r
+        s = 0.5 * (s + s.T)
+        try:
+            s_inv = np.linalg.inv(s)
+        except np.linalg.LinAlgError:
+            return _rejected('singular_innovation_covariance', innovation, s)
+        if not np.all(np.isfinite(s_inv)):
+            return _rejected('singular_innovation_covariance', innovation, s)
+        nis = float(innovation @ s_inv @ innovation)
+        k = ph @ s_inv
+        if mag:
+            k[0:3] = np.outer(r3, r3) @ k[0:3]
+            k[3:9] = 0.0
+        ikh = self._eye9 - k @ h
+        p = ikh @ p @ ikh.T + k @ r @ k.T
+        self._P = 0.5 * (p + p.T)
+        self._apply_error(k @ innovation)
+        return UpdateResult(innovation, s, nis, True, 'ok')
+
+    def _apply_error(self, dx):
+        """Fold the error estimate ``dx = [q_e, d b_g, d b_a]`` into the nominal state.
+
+        ``q_hat <- normalise(q_hat (x) [q_e, 1])``, biases ``+= d b``; the error state is zero
+        afterwards.
+
+        :param dx: error-state correction, shape (9,).
+        """
+        q = _qmul(self._q, (dx[0], dx[1], dx[2], 1.0))
+        q /= math.sqrt(q @ q)
+        self._q = q
+        if self._settings.sign_flip:
+            self._flip_sign()
+        self._bg += dx[3:6]
+        self._ba += dx[6:9]
