@@ -273,7 +273,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
             with bagio.BagWriter(output, storage='mcap', overwrite=overwrite,
                                  custom_data={'estimator.replay.input': str(inputs.path),
                                               'estimator.replay.settings':
-                                                  _settings_dict(fs, ns)}) as w:
+                                                  settings_dict(fs, ns)}) as w:
                 run(_OutputBag(w, ns.world_frame_id))
         else:
             run(None)
@@ -380,7 +380,8 @@ def _finite_or_none(x):
     return x if math.isfinite(x) else None
 
 
-def _settings_dict(fs, ns):
+def settings_dict(fs, ns):
+    """Return the filter and node settings as one flat ``{name: value}``."""
     d = fs.as_dict()
     d.update(ns.as_dict())
     return d
@@ -441,7 +442,7 @@ def summary_dict(result, input_bag=None, output=None):
         'cpu_per_step_ms': result.cpu_per_step_s * 1e3,
         'metrics': result.metrics,
         'broad': result.broad,
-        'settings': _settings_dict(result.filter_settings, result.node_settings),
+        'settings': settings_dict(result.filter_settings, result.node_settings),
     }
 
 
