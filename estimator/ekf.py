@@ -149,6 +149,52 @@ def _qmul(a, b):
     ])
 
 
+def _finite(a):
+    """Return True when every element of the small array ``a`` is finite (hot path)."""
+    return all(map(math.isfinite, a.flat))
+
+
+def _inv_spd3(s):
+    """Return the inverse of the symmetric 3x3 matrix ``s`` (cofactors), or None if singular."""
+    a, b, c = s[0, 0], s[0, 1], s[0, 2]
+    d, e = s[1, 1], s[1, 2]
+    f = s[2, 2]
+    c00 = d * f - e * e
+    c01 = c * e - b * f
+    c02 = b * e - c * d
+    det = a * c00 + b * c01 + c * c02
+    if not (det > 0.0 and math.isfinite(det)):
+        return None
+    inv = np.array([
+        [c00, c01, c02],
+        [c01, a * f - c * c, b * c - a * e],
+        [c02, b * c - a * e, a * d - b * b],
+    ])
+    inv /= det
+    return inv
+
+
+def _suh3_step(q, w, w_prev, dt):
+    """Return Suh's third-order step (``quaternion.suh_third_order_step``) as one product.
+
+    ``M q = q (x) p`` because ``Omega(w) q = q (x) [w, 0]`` and
+    ``Omega(w_prev) Omega(w) q = q (x) [w, 0] (x) [w_prev, 0]``; so
+    ``p = [(3/4 T - |w|^2 T^3 / 48) w - 1/4 T w_prev - T^2 / 24 (w x w_prev),
+    1 - |w|^2 T^2 / 6 + T^2 / 24 (w . w_prev)]``, then normalise.
+    """
+    w2 = float(w @ w)
+    t2 = dt * dt
+    a = 0.75 * dt - w2 * t2 * dt / 48.0
+    b = 0.25 * dt
+    c = t2 / 24.0
+    x = np.cross(w, w_prev)
+    vec = a * w - b * w_prev - c * x
+    p = (vec[0], vec[1], vec[2], 1.0 - w2 * t2 / 6.0 + c * float(w @ w_prev))
+    out = _qmul(q, p)
+    out /= math.sqrt(out @ out)
+    return out
+
+
 def _vector3(value, name):
     """Return ``value`` as a float array of shape (3,), or raise ValueError on a wrong shape."""
     a = np.asarray(value, dtype=float)
@@ -356,7 +402,7 @@ class AttitudeEKF:
         :raises ValueError: on a wrong shape, non-finite or zero ``accel``.
         """
         a = _vector3(accel, 'accel')
-        if not np.all(np.isfinite(a)):
+        if not _finite(a):
             raise ValueError(f'accel must be finite, got {a!r}')
         norm = float(np.linalg.norm(a))
         if norm < 1e-9:
@@ -364,7 +410,7 @@ class AttitudeEKF:
         m = None
         if mag is not None:
             m = _vector3(mag, 'mag')
-            if not np.all(np.isfinite(m)):
+            if not _finite(m):
                 raise ValueError(f'mag must be finite, got {m!r}')
         self.reset()
         r3 = a / norm  # the world's up in body axes
@@ -424,7 +470,7 @@ class AttitudeEKF:
         dt = float(dt)
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f'dt must be a finite time step > 0 s, got {dt!r}')
-        if not np.all(np.isfinite(y)):
+        if not _finite(y):
             raise ValueError(f'gyro must be finite, got {y!r}')
         if not self._initialized:
             self._gyro_prev = y
@@ -434,7 +480,7 @@ class AttitudeEKF:
             self._q = self._q_exact_step(self._q, w, dt)
         else:
             w_prev = w if self._gyro_prev is None else self._gyro_prev - self._bg
-            self._q = quat.suh_third_order_step(self._q, w, w_prev, dt)
+            self._q = _suh3_step(self._q, w, w_prev, dt)
         if self._settings.sign_flip:
             self._flip_sign()
         self._gyro_prev = y
@@ -525,7 +571,7 @@ class AttitudeEKF:
     def _update_accel(self, y, r):
         if not self._initialized:
             return _rejected('not_initialized')
-        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(r))):
+        if not (_finite(y) and (r is self._R_accel or _finite(r))):
             return _rejected('non_finite')
         prediction, h = self._accel_model()
         return self._correct(y - prediction, h, r, mag=False)
@@ -576,7 +622,7 @@ class AttitudeEKF:
             return _rejected('not_initialized')
         if not self._settings.use_mag:
             return _rejected('mag_disabled')
-        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(r))):
+        if not (_finite(y) and (r is self._R_mag or _finite(r))):
             return _rejected('non_finite')
         c_hat = _dcm(self._q)
         r3 = c_hat @ self._up
@@ -607,22 +653,24 @@ class AttitudeEKF:
         """Apply the Kalman correction for ``innovation`` with ``H = h``, ``R = r``."""
         p = self._P
         ph = p @ h.T  # (9, 3)
-        s = h @ ph + r
-        s = 0.5 * (s + s.T)
-        try:
-            s_inv = np.linalg.inv(s)
-        except np.linalg.LinAlgError:
-            return _rejected('singular_innovation_covariance', innovation, s)
-        if not np.all(np.isfinite(s_inv)):
+        s = h @ ph
+        s += r
+        s += s.T
+        s *= 0.5
+        s_inv = _inv_spd3(s)
+        if s_inv is None:
             return _rejected('singular_innovation_covariance', innovation, s)
         nis = float(innovation @ s_inv @ innovation)
         k = ph @ s_inv
         if mag:
-            k[0:3] = np.outer(r3, r3) @ k[0:3]
+            k[0:3] = np.outer(r3, r3 @ k[0:3])
             k[3:9] = 0.0
         ikh = self._eye9 - k @ h
-        p = ikh @ p @ ikh.T + k @ r @ k.T
-        self._P = 0.5 * (p + p.T)
+        p = ikh @ p @ ikh.T
+        p += k @ r @ k.T
+        p += p.T
+        p *= 0.5
+        self._P = p
         self._apply_error(k @ innovation)
         return UpdateResult(innovation, s, nis, True, 'ok')
 

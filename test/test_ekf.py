@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from estimator import ekf as ekf_module
 from estimator import quaternion as quat
 from estimator.ekf import AttitudeEKF, UpdateResult
 from estimator.settings import FilterSettings, WORLD_FRAMES
@@ -87,6 +88,22 @@ def test_transition_matches_finite_differences(rate, dt):
     if rate > 0:
         assert np.abs(f0 - jac).max() > 1e-4
     assert np.allclose(f0[0:3, 3:6], -0.5 * dt * np.eye(3))
+
+
+def test_inlined_integrators_match_quaternion_module():
+    rng = np.random.default_rng(13)
+    for _ in range(20):
+        q = random_quaternion(rng)
+        w, w_prev = rng.normal(scale=5.0, size=3), rng.normal(scale=5.0, size=3)
+        assert np.allclose(ekf_module._suh3_step(q, w, w_prev, 0.02),
+                           quat.suh_third_order_step(q, w, w_prev, 0.02), atol=1e-15)
+        assert np.allclose(AttitudeEKF._q_exact_step(q, w, 0.02),
+                           quat.multiply(q, quat.exp_increment(w, 0.02)), atol=1e-15)
+        assert np.allclose(ekf_module._dcm(q), quat.rotation_matrix(q), atol=1e-15)
+    s = rng.normal(size=(3, 3))
+    s = s @ s.T + 0.1 * np.eye(3)
+    assert np.allclose(ekf_module._inv_spd3(s), np.linalg.inv(s), rtol=1e-12)
+    assert ekf_module._inv_spd3(np.zeros((3, 3))) is None
 
 
 @pytest.mark.parametrize('frame', WORLD_FRAMES)
