@@ -28,7 +28,7 @@ IMU_OUT_TOPIC = 'imu/data'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 RESET_SERVICE = '~/reset'
 SUBSCRIPTION_DEPTH = 50
-DIAGNOSTIC_NAME = 'attitude_estimator: attitude'
+DIAGNOSTIC_NAME = 'attitude_estimator: filter'  # as the replay's
 
 _FILTER_NAMES = frozenset(f.name for f in fields(FilterSettings))
 _NODE_NAMES = frozenset(f.name for f in fields(NodeSettings))
@@ -203,7 +203,7 @@ def _make_node_class():
 
         @property
         def core(self):
-            """The node's ``EstimatorCore``."""
+            """Return the node's ``EstimatorCore``."""
             return self._core
 
         def _coerce_integer_overrides(self):

@@ -1,0 +1,502 @@
+"""Live tests of the ROS 2 node ``attitude_estimator`` (real rclpy, DDS on loopback).
+
+The package is built once with colcon into a temporary folder and the node is started from
+``<install>/lib/estimator/attitude_estimator`` with ``--ros-args --params-file``, which is
+what ``ros2 run estimator attitude_estimator`` starts. A test-side node feeds it a slice of a
+bundled bag in lock step (each IMU message waits for its estimate, magnetometer messages go
+out before the IMU message that follows them), so the node sees the messages in the replay's
+order and its estimates must equal the offline replay's to 1e-9. Parameters are exercised
+through ``rclpy.parameter_client.AsyncParameterClient`` (what ``ros2 param`` uses).
+
+Everything runs in ROS domain ``DOMAIN_ID`` (this module's own), discovery on localhost only.
+``NODE_TEST_BAG=<bag>`` runs the tests on another bag (IMU, magnetometer, ground truth).
+"""
+
+import math
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+
+import numpy as np
+import pytest
+
+from estimator import bag as bagio
+from estimator.core import EstimatorCore
+from estimator.params import load_settings
+from estimator.replay import load_inputs, replay_bag
+
+pytestmark = pytest.mark.ros
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+BAGS = (REPO_ROOT / 'bags' / 'auv_waves', REPO_ROOT / 'bags' / 'seed_reference')
+DOMAIN_ID = 71
+SLICE_S = 12.0
+IMU, MAG = 0, 1
+EXCLUDED = {'.venv', '.git', 'build', 'install', 'log', 'bags', '__pycache__', '.pytest_cache'}
+
+
+def _env():
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
+    return env
+
+
+def _source_bag():
+    extra = [Path(os.environ['NODE_TEST_BAG'])] if os.environ.get('NODE_TEST_BAG') else []
+    for b in extra + list(BAGS):
+        if (b / 'metadata.yaml').exists():
+            return b
+    pytest.skip(f'no bundled bag ({", ".join(str(b.name) for b in BAGS)}) in bags/')
+
+
+def _world_frame(bag):
+    custom = bagio.bag_info(bag).get('custom_data') or {}
+    for key in ('world_frame', 'estimator.world_frame', 'frame'):
+        if str(custom.get(key, '')).lower() in ('enu', 'ned', 'nwu'):
+            return str(custom[key]).lower()
+    return 'ned' if 'auv' in bag.name else 'enu'
+
+
+# --- fixtures -------------------------------------------------------------------------------
+
+@pytest.fixture(scope='module')
+def install(tmp_path_factory):
+    """Build the package with colcon once; return the install prefix of ``estimator``."""
+    root = tmp_path_factory.mktemp('colcon')
+    src = root / 'src' / 'estimator'
+    src.mkdir(parents=True)
+    archive = root / 'src.tar'
+    with tarfile.open(archive, 'w') as tar:
+        for p in REPO_ROOT.iterdir():
+            if p.name not in EXCLUDED:
+                tar.add(p, arcname=p.name,
+                        filter=lambda ti: None if '__pycache__' in ti.name else ti)
+    with tarfile.open(archive) as tar:
+        tar.extractall(src, filter='data')
+    venv_bin = Path(sys.executable).parent
+    colcon = venv_bin / 'colcon'
+    if not colcon.exists():
+        pytest.skip('colcon is not installed in the venv')
+    env = _env()
+    env['PATH'] = f'{venv_bin}{os.pathsep}{env.get("PATH", "")}'
+    proc = subprocess.run(
+        [str(colcon), 'build', '--base-paths', str(root / 'src'),
+         '--build-base', str(root / 'build'), '--install-base', str(root / 'install')],
+        cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    prefix = root / 'install' / 'estimator'
+    assert (prefix / 'lib' / 'estimator' / 'attitude_estimator').exists()
+    return prefix
+
+
+@pytest.fixture(scope='module')
+def bag_slice(tmp_path_factory):
+    """Write the first ``SLICE_S`` s of the bundled bag as a bag; return (path, world_frame)."""
+    source = _source_bag()
+    out = tmp_path_factory.mktemp('slice') / 'slice'
+    info = bagio.bag_info(source)
+    with bagio.open_reader(source) as reader, \
+            bagio.BagWriter(out, custom_data=info.get('custom_data') or None) as w:
+        conns = [c for c in reader.connections
+                 if c.topic in ('/imu/data_raw', '/imu/mag', '/ground_truth/pose')]
+        for c in conns:
+            w.add_topic(c.topic, c.msgtype)
+        t0 = None
+        for conn, t, raw in reader.messages(connections=conns):
+            t0 = t if t0 is None else t0
+            if t - t0 > SLICE_S * 1e9:
+                break
+            w.write(conn.topic, t, bytes(raw))
+    return out, _world_frame(source)
+
+
+@pytest.fixture(scope='module')
+def events(bag_slice):
+    """Return the slice's replay events ``[(stamp_ns, kind, rclpy message)]`` in stamp order."""
+    from estimator.player import to_rclpy
+
+    inputs = load_inputs(bag_slice[0])
+    return [(t, kind, to_rclpy(bagio.IMU if kind == IMU else bagio.MAG, msg))
+            for t, kind, msg in inputs.events]
+
+
+@pytest.fixture(scope='module')
+def context():
+    """Return an rclpy context of this module's domain (no signal handlers)."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID, signal_handler_options=SignalHandlerOptions.NO)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+class Harness:
+    """The test side: publishers into the node, subscribers of its outputs, clients."""
+
+    def __init__(self, ctx):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.parameter_client import AsyncParameterClient
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseStamped
+        from sensor_msgs.msg import Imu, MagneticField
+        from std_srvs.srv import Trigger
+
+        self.node = rclpy.create_node('node_test_harness', context=ctx)
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(self.node)
+        reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.imu_pub = self.node.create_publisher(Imu, '/imu/data_raw', reliable)
+        self.mag_pub = self.node.create_publisher(MagneticField, '/imu/mag', reliable)
+        self.node.create_subscription(PoseStamped, '/attitude/pose', self._on_pose, reliable)
+        self.node.create_subscription(Imu, '/imu/data', self._on_imu_out, reliable)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 100)
+        self.params = AsyncParameterClient(self.node, 'attitude_estimator')
+        self.reset_client = self.node.create_client(Trigger, '/attitude_estimator/reset')
+        self.trigger = Trigger
+        self.clear()
+
+    def clear(self):
+        self.poses = []
+        self.frames = set()
+        self.imu_out = []
+        self.diags = []
+
+    def _on_pose(self, msg):
+        st = msg.header.stamp
+        o = msg.pose.orientation
+        self.frames.add(msg.header.frame_id)
+        self.poses.append((st.sec * 1_000_000_000 + st.nanosec, (o.x, o.y, o.z, o.w)))
+
+    def _on_imu_out(self, msg):
+        self.imu_out.append(msg)
+
+    def _on_diag(self, msg):
+        for s in msg.status:
+            self.diags.append((time.monotonic(), s))
+
+    def spin_until(self, predicate, timeout_s):
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.01)
+        return True
+
+    def spin_for(self, seconds):
+        self.spin_until(lambda: False, seconds)
+
+    def wait_ready(self, proc, timeout_s=20.0):
+        ok = self.spin_until(
+            lambda: proc.poll() is not None or (
+                self.imu_pub.get_subscription_count() > 0
+                and self.mag_pub.get_subscription_count() > 0
+                and self.node.count_publishers('/attitude/pose') > 0
+                and self.params.services_are_ready()
+                and self.reset_client.service_is_ready()), timeout_s)
+        assert ok and proc.poll() is None, 'the node did not come up'
+        self.spin_for(0.3)
+
+    def feed(self, evs, before_imu=None):
+        """Publish ``evs`` in lock step; ``before_imu(i)`` runs before the i-th IMU message."""
+        n_imu = 0
+        for t, kind, msg in evs:
+            if kind == MAG:
+                self.mag_pub.publish(msg)
+                # Give the magnetometer sample a head start over the next IMU sample.
+                self.spin_for(0.002)
+                continue
+            if before_imu is not None:
+                before_imu(n_imu)
+            n = len(self.poses)
+            self.imu_pub.publish(msg)
+            assert self.spin_until(lambda: len(self.poses) > n, 5.0), \
+                f'no estimate for the IMU message of stamp {t}'
+            assert self.poses[-1][0] == t
+            n_imu += 1
+
+    def call(self, future, timeout_s=5.0):
+        assert self.spin_until(future.done, timeout_s), 'service call timed out'
+        return future.result()
+
+    def set(self, **values):
+        from rclpy.parameter import Parameter
+
+        return self.call(self.params.set_parameters(
+            [Parameter(k, value=v) for k, v in values.items()])).results
+
+    def get(self, *names):
+        from rclpy.parameter import parameter_value_to_python
+
+        res = self.call(self.params.get_parameters(list(names)))
+        return {n: parameter_value_to_python(v) for n, v in zip(names, res.values)}
+
+    def reset(self):
+        fut = self.reset_client.call_async(self.trigger.Request())
+        return self.call(fut)
+
+    def destroy(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+@pytest.fixture(scope='module')
+def harness(context):
+    h = Harness(context)
+    yield h
+    h.destroy()
+
+
+def _params_file(path, world_frame, **extra):
+    values = {'world_frame': world_frame, 'qos_reliability': 'reliable', **extra}
+    lines = ['attitude_estimator:', '  ros__parameters:']
+    for k, v in values.items():
+        if isinstance(v, bool):
+            v = 'true' if v else 'false'
+        lines.append(f'    {k}: {v}')
+    path.write_text('\n'.join(lines) + '\n')
+    return path
+
+
+class NodeProcess:
+    """The node started from the colcon install, as ``ros2 run`` starts it."""
+
+    def __init__(self, install, params_file, tmp_path, extra_args=()):
+        self.log_path = tmp_path / 'node.log'
+        self.err_path = tmp_path / 'node.err'
+        env = _env()
+        site = next((install / 'lib').glob('python3*/site-packages'))
+        env['PYTHONPATH'] = f'{site}{os.pathsep}{env.get("PYTHONPATH", "")}'
+        self.cmd = [str(install / 'lib' / 'estimator' / 'attitude_estimator'), '--ros-args',
+                    '--params-file', str(params_file), *extra_args]
+        self._out = open(self.log_path, 'w')
+        self._err = open(self.err_path, 'w')
+        self.proc = subprocess.Popen(self.cmd, env=env, stdout=self._out, stderr=self._err)
+
+    def stop(self):
+        """Send SIGINT; return (exit code, stderr text)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            rc = self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait()
+        self._out.close()
+        self._err.close()
+        return rc, self.err_path.read_text(errors='replace')
+
+
+@pytest.fixture
+def start_node(install, harness, tmp_path):
+    """Return ``start(params_file) -> NodeProcess``; stop it cleanly at the end of the test."""
+    started = []
+
+    def start(params_file, extra_args=()):
+        node = NodeProcess(install, params_file, tmp_path, extra_args)
+        started.append(node)
+        harness.clear()
+        harness.wait_ready(node.proc)
+        return node
+
+    yield start
+    for node in started:
+        rc, err = node.stop()
+        assert rc == 0, f'node exit code {rc}; stderr:\n{err}'
+        assert 'Traceback' not in err, err
+
+
+def _q_close(a, b, tol=1e-9):
+    return np.max(np.abs(np.asarray(a) - np.asarray(b))) <= tol
+
+
+def _offline(evs, filter_settings, node_settings, changes_at=None, reset_at=None):
+    """Run a fresh EstimatorCore over ``evs``; return {stamp: q}.
+
+    :param changes_at: ``(i, {name: value})``: set_parameters before the i-th IMU message.
+    :param reset_at: reset before the i-th IMU message.
+    """
+    core = EstimatorCore(filter_settings, node_settings)
+    out, n_imu = {}, 0
+    for t, kind, msg in evs:
+        if kind == MAG:
+            core.on_mag(msg)
+            continue
+        if changes_at is not None and n_imu == changes_at[0]:
+            assert core.set_parameters(changes_at[1]) == (True, '')
+        if reset_at is not None and n_imu == reset_at:
+            core.reset()
+        est = core.on_imu(msg)
+        out[t] = est.orientation.copy()
+        n_imu += 1
+    return out
+
+
+# --- tests ----------------------------------------------------------------------------------
+
+def test_help_without_ros(install):
+    env = _env()
+    site = next((install / 'lib').glob('python3*/site-packages'))
+    env['PYTHONPATH'] = str(site)
+    env.pop('ROS_DOMAIN_ID')  # --help must not need ROS at all
+    proc = subprocess.run([str(install / 'lib' / 'estimator' / 'attitude_estimator'), '--help'],
+                          env=env, capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    for word in ('imu/data_raw', 'attitude/pose', '/diagnostics', '~/reset', 'accel_noise',
+                 'm/s^2', 'a_matrix_block', 'qos_reliability'):
+        assert word in proc.stdout
+
+
+def test_invalid_params_file_exits_nonzero(install, tmp_path, bag_slice):
+    params = _params_file(tmp_path / 'bad.yaml', bag_slice[1], a_matrix_block='diagonal')
+    node = NodeProcess(install, params, tmp_path)
+    rc = node.proc.wait(timeout=30)
+    _, err = node.stop()
+    assert rc == 1
+    assert 'a_matrix_block' in err and 'skew' in err and 'Traceback' not in err
+
+
+def test_estimates_equal_replay(start_node, harness, events, bag_slice, tmp_path):
+    slice_path, frame = bag_slice
+    params = _params_file(tmp_path / 'p.yaml', frame, world_frame_id='odom_test')
+    start_node(params)
+    harness.feed(events)
+    n_imu = sum(1 for e in events if e[1] == IMU)
+    fs, ns = load_settings([params])
+    ref = replay_bag(slice_path, filter_settings=fs, node_settings=ns)
+    assert len(ref.stamps_ns) == n_imu == len(harness.poses)
+    got = np.array([q for _, q in harness.poses])
+    assert [t for t, _ in harness.poses] == [int(t) for t in ref.stamps_ns]
+    assert np.max(np.abs(got - ref.q)) <= 1e-9
+    assert harness.frames == {'odom_test'}
+    # imu/data: the input with the estimate's orientation and covariance filled in.
+    assert harness.spin_until(lambda: len(harness.imu_out) == n_imu, 5.0)
+    imu_evs = [m for _, k, m in events if k == IMU]
+    for out, inp, q in zip(harness.imu_out[::97], imu_evs[::97], ref.q[::97]):
+        o = out.orientation
+        assert _q_close((o.x, o.y, o.z, o.w), q)
+        assert out.header.stamp == inp.header.stamp
+        assert out.linear_acceleration == inp.linear_acceleration
+        cov = np.asarray(out.orientation_covariance).reshape(3, 3)
+        assert np.all(np.diag(cov) > 0) and np.allclose(cov, cov.T)
+
+
+def test_runtime_parameters_take_effect(start_node, harness, events, bag_slice, tmp_path):
+    _, frame = bag_slice
+    params = _params_file(tmp_path / 'p.yaml', frame)
+    start_node(params)
+    fs, ns = load_settings([params])
+    half = sum(1 for e in events if e[1] == IMU) // 2
+    changes = {'a_matrix_block': 'zero', 'sign_flip': True, 'accel_noise': 2.0}
+
+    def before_imu(i):
+        if i == half:
+            results = harness.set(**changes)
+            assert all(r.successful for r in results), [r.reason for r in results]
+
+    harness.feed(events, before_imu=before_imu)
+    got = dict(harness.poses)
+    plain = _offline(events, fs, ns)
+    changed = _offline(events, fs, ns, changes_at=(half, changes))
+    stamps = [t for t, _ in harness.poses]
+    # The node follows the offline core with the same change at the same message ...
+    assert all(_q_close(got[t], changed[t]) for t in stamps)
+    # ... the state was kept (no re-initialisation, the first half is the plain run) ...
+    assert all(_q_close(got[t], plain[t]) for t in stamps[:half])
+    # ... and the change shows: every published eta >= 0 after it, estimates differ.
+    after = stamps[half:]
+    assert all(got[t][3] >= 0.0 for t in after)
+    diff = max(min(np.max(np.abs(np.subtract(got[t], plain[t]))),
+                   np.max(np.abs(np.add(got[t], plain[t])))) for t in after)
+    assert diff > 1e-4
+    assert harness.get(*changes) == changes
+
+
+def test_invalid_parameters_rejected(start_node, harness, bag_slice, tmp_path):
+    from rcl_interfaces.msg import ParameterType
+
+    params = _params_file(tmp_path / 'p.yaml', bag_slice[1])
+    start_node(params)
+    before = harness.get('gyro_noise', 'a_matrix_block', 'accel_noise', 'world_frame',
+                         'qos_reliability')
+    cases = [({'gyro_noise': -1.0}, 'gyro_noise'),
+             ({'a_matrix_block': 'diagonal'}, 'a_matrix_block'),
+             ({'accel_noise': math.nan}, 'accel_noise'),
+             ({'accel_noise': 'big'}, ''),
+             ({'world_frame': 'enu' if bag_slice[1] != 'enu' else 'ned'}, 'world_frame'),
+             ({'qos_reliability': 'best_effort'}, 'qos_reliability')]
+    for change, name in cases:
+        (result,) = harness.set(**change)
+        assert not result.successful, change
+        assert name in result.reason, (change, result.reason)
+    (result,) = harness.set(a_matrix_block='diagonal')
+    assert 'skew' in result.reason and 'zero' in result.reason
+    assert harness.get(*before) == before
+
+    names = ['gyro_noise', 'accel_noise', 'world_frame', 'qos_reliability', 'a_matrix_block',
+             'sign_flip']
+    desc = {d.name: d for d in harness.call(harness.params.describe_parameters(names))
+            .descriptors}
+    assert desc['gyro_noise'].type == ParameterType.PARAMETER_DOUBLE
+    (rng,) = desc['gyro_noise'].floating_point_range
+    assert (rng.from_value, rng.to_value) == (0.0, 10.0)
+    assert 'rad/s' in desc['gyro_noise'].description
+    assert desc['accel_noise'].floating_point_range[0].from_value > 0.0
+    assert desc['world_frame'].read_only and desc['qos_reliability'].read_only
+    assert not desc['gyro_noise'].read_only and not desc['sign_flip'].read_only
+    assert 'skew' in desc['a_matrix_block'].additional_constraints
+    assert desc['sign_flip'].type == ParameterType.PARAMETER_BOOL
+
+
+def test_diagnostics_timeout_and_reset(start_node, harness, events, bag_slice, tmp_path):
+    params = _params_file(tmp_path / 'p.yaml', bag_slice[1], input_timeout=0.4,
+                          diagnostics_period=0.1)
+    start_node(params)
+    fs, ns = load_settings([params])
+    first = [i for i, e in enumerate(events) if e[1] == IMU][200]
+    harness.feed(events[:first])
+    t_stop = time.monotonic()
+    assert harness.spin_until(lambda: any(s.level == b'\x02' and t > t_stop + 0.4
+                                          for t, s in harness.diags), 3.0)
+    levels = [s.level for _, s in harness.diags]
+    assert b'\x00' in levels and levels[-1] == b'\x02'
+    ok = [s for t, s in harness.diags if s.level == b'\x00'][-1]
+    values = {kv.key: kv.value for kv in ok.values}
+    assert ok.name.startswith('attitude_estimator')
+    trace = float(values['covariance_trace'])
+    assert math.isfinite(trace) and 0.0 < trace < ns.trace_warn_threshold
+    err = harness.diags[-1][1]
+    assert 'IMU' in err.message
+
+    response = harness.reset()
+    assert response.success and response.message
+    n_before = len(harness.poses)
+    rest = events[first:first + 400]
+    harness.feed(rest)
+    got = harness.poses[n_before:]
+    # After the reset the node initialises again: a fresh core over the rest matches.
+    fresh = _offline(rest, fs, ns)
+    assert len(got) == len(fresh) > 0
+    assert all(_q_close(q, fresh[t]) for t, q in got)
+    # ... and not the uninterrupted run (whose state carried on).
+    carried = _offline(events[:first + 400], fs, ns)
+    assert not _q_close(got[0][1], carried[got[0][0]], tol=1e-6)
+
+
+def test_sigint_exits_cleanly(install, harness, bag_slice, tmp_path):
+    params = _params_file(tmp_path / 'p.yaml', bag_slice[1])
+    node = NodeProcess(install, params, tmp_path)
+    harness.clear()
+    harness.wait_ready(node.proc)
+    t0 = time.monotonic()
+    rc, err = node.stop()
+    assert rc == 0 and 'Traceback' not in err, err
+    assert time.monotonic() - t0 < 5.0
