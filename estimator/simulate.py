@@ -1,0 +1,546 @@
+"""Simulate IMU and magnetometer data with ground truth and write it as a rosbag2 bag.
+
+Two scenarios:
+
+``seed``
+    The seed note's reference scenario (seed-notes section 4): 50 Hz for 200 s in a
+    North-West-Up world, a rate profile with one rotation axis at a time and then all three
+    fast, white sensor noise and a constant gyro bias.
+``auv``
+    An AUV at sea, North-East-Down world: 100 Hz IMU, 25 Hz magnetometer on its own stamps,
+    wave-induced roll and pitch, slow turns, surge accelerations and heave, MEMS-grade noise
+    with biases (gyro bias with a slow random walk).
+
+Bag topics: ``/imu/data_raw`` (sensor_msgs/Imu, frame ``imu_link``, no orientation:
+``orientation_covariance[0] = -1``), ``/imu/mag`` (sensor_msgs/MagneticField, tesla,
+``imu_link``) and ``/ground_truth/pose`` (geometry_msgs/PoseStamped, frame ``world``, the
+true orientation of ``imu_link`` in the world at every IMU stamp). Log time = header stamp.
+metadata.yaml ``custom_data`` records how the data and its truth were made (keys
+``scenario.*``, JSON values).
+
+Usage: ``estimator simulate {seed,auv} --output BAG [--seed N] [--truth substeps|suh3]
+[--substeps N] [--duration S] [--storage mcap|sqlite3] [--overwrite]``.
+"""
+
+from dataclasses import dataclass, field
+import json
+import math
+import sys
+
+import numpy as np
+
+from estimator import bag as bagio
+from estimator import quaternion as qm
+
+# Every simulated bag starts at this stamp (2023-11-14T22:13:20Z): a plausible time base that
+# is the same for every run, so that equal seeds give identical bags.
+T0_NS = 1_700_000_000_000_000_000
+
+IMU_TOPIC = '/imu/data_raw'
+MAG_TOPIC = '/imu/mag'
+GT_TOPIC = '/ground_truth/pose'
+IMU_FRAME = 'imu_link'
+WORLD_FRAME_ID = 'world'
+
+# --- seed scenario constants (seed-notes section 4) ---
+SEED_DT = 0.02
+SEED_STEPS = 10_000
+SEED_GRAVITY = 9.805185
+SEED_G = np.array([0.0, 0.0, SEED_GRAVITY])  # NWU: at rest the accelerometer reads +g up
+SEED_M = np.array([23.482, 0.0, -40.850]) * 1e-6  # T, NWU (points north and down)
+SEED_GYRO_VAR = 3.6e-5  # (rad/s)^2
+SEED_ACCEL_VAR = 2.304e-3  # (m/s^2)^2
+SEED_MAG_VAR = 4.0  # uT^2
+SEED_GYRO_BIAS = np.array([-0.019, 0.013, -0.006])  # rad/s
+TRUTH_MODES = ('substeps', 'suh3')
+
+# The fast segment of the seed scenario: per-axis rate = env(t) * (c + a sin(2 pi f t + p)).
+_FAST_C = np.array([9.2, -8.2, 7.2])
+_FAST_A = np.array([1.7, 1.7, 1.7])
+_FAST_F = np.array([0.08, 0.11, 0.14])
+_FAST_P = np.array([0.0, 1.0, 2.0])
+
+
+@dataclass
+class Scenario:
+    """A simulated run: sensor samples, ground truth and how they were made.
+
+    Frames: the body is ``imu_link``; ``q_true`` is its orientation in the world frame
+    (x, y, z, w; ``C(q_true)`` maps world coordinates to body coordinates).
+
+    :param name: ``seed`` or ``auv``.
+    :param seed: the random seed of the noise.
+    :param truth_mode: how ``q_true`` was made: ``substeps``, ``suh3`` or ``analytic``.
+    :param world_frame: ``nwu`` or ``ned``.
+    :param description: one paragraph for people (also written to the bag).
+    :param dt: IMU sample period in s.
+    :param stamps_ns: (N,) int64 IMU stamps.
+    :param gyro: (N, 3) gyro samples in rad/s, body axes (truth + bias + noise).
+    :param accel: (N, 3) accelerometer samples (specific force) in m/s^2, body axes.
+    :param mag_stamps_ns: (M,) int64 magnetometer stamps.
+    :param mag: (M, 3) magnetometer samples in T, body axes.
+    :param q_true: (N, 4) true orientation at the IMU stamps.
+    :param omega_true: (N, 3) true body rate in rad/s at the IMU stamps.
+    :param gyro_bias: (N, 3) true gyro bias in rad/s.
+    :param accel_bias: (N, 3) true accelerometer bias in m/s^2.
+    :param g: (3,) specific force at rest in world coordinates, m/s^2 (+g on the up axis:
+        ``[0, 0, g]`` in NWU, ``[0, 0, -g]`` in NED).
+    :param m: (3,) magnetic field in world coordinates, T.
+    :param noise: per-axis white-noise standard deviations: ``gyro`` rad/s, ``accel``
+        m/s^2, ``mag`` T, plus scenario-specific entries.
+    :param position: (N, 3) position in the world in m (zeros when the body does not move).
+    :param params: further scenario parameters written to the bag's metadata.
+    """
+
+    name: str
+    seed: int
+    truth_mode: str
+    world_frame: str
+    description: str
+    dt: float
+    stamps_ns: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    mag_stamps_ns: np.ndarray
+    mag: np.ndarray
+    q_true: np.ndarray
+    omega_true: np.ndarray
+    gyro_bias: np.ndarray
+    accel_bias: np.ndarray
+    g: np.ndarray
+    m: np.ndarray
+    noise: dict
+    position: np.ndarray
+    params: dict = field(default_factory=dict)
+
+
+# --- smooth building blocks -------------------------------------------------------------------
+
+def _smoothstep(x):
+    """Return the quintic smoothstep of ``x`` clipped to [0, 1] and its derivative in x."""
+    x = np.clip(x, 0.0, 1.0)
+    return x ** 3 * (10.0 - 15.0 * x + 6.0 * x * x), 30.0 * x * x * (1.0 - x) ** 2
+
+
+def _ramp_then_drop(t, start, end, peak, drop=2.0):
+    """Return a rate rising from 0 at ``start`` to ``peak`` and back to 0 at ``end``.
+
+    It reaches ``peak`` at ``end - drop`` and falls within the last ``drop`` seconds; both
+    parts are quintic smoothsteps (C2 continuous).
+    """
+    up, _ = _smoothstep((t - start) / (end - drop - start))
+    down, _ = _smoothstep((t - (end - drop)) / drop)
+    return peak * up * (1.0 - down)
+
+
+def seed_rate(t):
+    """Return the true body rate of the seed scenario at times ``t`` (rad/s, body axes).
+
+    0-50 s still; 50-70 s ``w_x`` rises smoothly to 2 rad/s at 68 s and falls back to 0 at
+    70 s; still; 80-100 s the same for ``w_y`` up to 1 rad/s; still; 110-130 s ``w_z`` up to
+    1 rad/s; still; 140-170 s all axes: ``env(t) * (c + a sin(2 pi f t + p))`` with
+    ``c = [9.2, -8.2, 7.2]``, ``a = 1.7``, ``f = [0.08, 0.11, 0.14]`` Hz, ``p = [0, 1, 2]``
+    rad, and an envelope rising over 140-142 s and falling over 168-170 s (magnitude
+    11.4-16.9 rad/s on the plateau 142-168 s); still to the end. All pieces are quintic
+    smoothsteps, so the rate is C2.
+
+    :param t: times in s from the first sample, shape (N,).
+    :returns: shape (N, 3).
+    """
+    t = np.asarray(t, dtype=float)
+    w = np.zeros(t.shape + (3,))
+    w[..., 0] = _ramp_then_drop(t, 50.0, 70.0, 2.0)
+    w[..., 1] = _ramp_then_drop(t, 80.0, 100.0, 1.0)
+    w[..., 2] = _ramp_then_drop(t, 110.0, 130.0, 1.0)
+    env_up, _ = _smoothstep((t - 140.0) / 2.0)
+    env_down, _ = _smoothstep((t - 168.0) / 2.0)
+    env = env_up * (1.0 - env_down)
+    fast = _FAST_C + _FAST_A * np.sin(2.0 * math.pi * _FAST_F * t[..., None] + _FAST_P)
+    return w + env[..., None] * fast
+
+
+# --- truth integration ------------------------------------------------------------------------
+
+def integrate_substeps(rate_fn, times, q0=qm.IDENTITY, substeps=20):
+    """Integrate ``dq/dt = 1/2 q (x) [w(t), 0]`` finely between sample times.
+
+    Each interval ``[t_k, t_k+1]`` is cut into ``substeps`` equal parts; over each part the
+    rate is held at its value at the part's midpoint and the exact exponential is applied
+    (``quaternion.exp_increment``): a second-order method with steps of ``dt / substeps``.
+
+    :param rate_fn: ``w = rate_fn(t)``: body rate in rad/s, shape (len(t), 3).
+    :param times: sample times in s, shape (N,), increasing.
+    :param q0: orientation at ``times[0]``, x, y, z, w.
+    :param substeps: parts per interval, >= 1.
+    :returns: (N, 4) orientation at every sample time.
+    """
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f'substeps must be an integer >= 1, got {substeps!r}')
+    substeps = int(substeps)
+    times = np.asarray(times, dtype=float)
+    n = len(times)
+    q = np.empty((n, 4))
+    q[0] = qm.normalize(q0)
+    if n == 1:
+        return q
+    dts = np.diff(times)
+    if np.any(dts <= 0.0):
+        raise ValueError('times must be increasing')
+    h = dts / substeps
+    # Product of the sub-step increments of every interval, vectorised over the intervals.
+    inc = None
+    for j in range(substeps):
+        w = rate_fn(times[:-1] + (j + 0.5) * h)
+        a = _exp_increments(w, h)
+        inc = a if inc is None else qm.multiply(inc, a)
+    cur = [float(v) for v in q[0]]
+    for k in range(n - 1):
+        b = inc[k]
+        x1, y1, z1, w1 = cur
+        x2, y2, z2, w2 = float(b[0]), float(b[1]), float(b[2]), float(b[3])
+        x = w1 * x2 + w2 * x1 + y1 * z2 - z1 * y2
+        y = w1 * y2 + w2 * y1 + z1 * x2 - x1 * z2
+        z = w1 * z2 + w2 * z1 + x1 * y2 - y1 * x2
+        w_ = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+        s = 1.0 / math.sqrt(x * x + y * y + z * z + w_ * w_)
+        cur = [x * s, y * s, z * s, w_ * s]
+        q[k + 1] = cur
+    return q
+
+
+def _exp_increments(w, h):
+    """Return exact increments ``exp(h/2 [w, 0])`` for per-row rates and step lengths."""
+    rate = np.linalg.norm(w, axis=1)
+    half = 0.5 * rate * h
+    small = half < 1e-4
+    sinc = np.where(small, 0.5 * h * (1.0 - half ** 2 / 6.0),
+                    np.sin(half) / np.where(small, 1.0, rate))
+    return np.concatenate([w * sinc[:, None], np.cos(half)[:, None]], axis=1)
+
+
+def integrate_suh3(omega, dt, q0=qm.IDENTITY):
+    """Integrate sampled rates the way the seed note's reference made its truth.
+
+    ``q[k] = suh_third_order_step(q[k-1], omega[k], omega[k-1], dt)`` (the filter's own
+    integrator, as the filter applies it at sample k), with ``q[0] = q0``.
+
+    :param omega: (N, 3) body rates in rad/s at the samples.
+    :param dt: sample period in s.
+    :param q0: orientation at sample 0.
+    :returns: (N, 4).
+    """
+    omega = np.asarray(omega, dtype=float)
+    q = np.empty((len(omega), 4))
+    q[0] = qm.normalize(q0)
+    for k in range(1, len(omega)):
+        q[k] = qm.suh_third_order_step(q[k - 1], omega[k], omega[k - 1], dt)
+    return q
+
+
+# --- scenarios --------------------------------------------------------------------------------
+
+def seed_scenario(seed=0, truth='substeps', substeps=20, duration=None):
+    """Return the seed note's reference scenario (seed-notes section 4).
+
+    50 Hz (dt = 0.02 s), 10 000 samples (200 s), NWU world, ``g = [0, 0, 9.805185]``,
+    ``m = [23.482, 0, -40.850]`` uT; the rate profile of ``seed_rate``; noise variances per
+    axis gyro 3.6e-5 (rad/s)^2, accelerometer 2.304e-3 (m/s^2)^2, magnetometer 4 uT^2; gyro
+    bias ``[-0.019, 0.013, -0.006]`` rad/s, no accelerometer bias; magnetometer on the IMU
+    stamps. Sample 0 is at rest with ``q_true = identity`` (body axes = world axes). Sample k:
+    ``gyro = w(t_k) + b + n_g``, ``accel = C(q_k) g + n_a``, ``mag = C(q_k) m + n_m``.
+
+    :param seed: seed of ``numpy.random.default_rng`` for the noise.
+    :param truth: ``substeps``: fine integration of the continuous rate
+        (``integrate_substeps``); ``suh3``: the reference's way, Suh's third-order step at dt on
+        the sampled true rates (``integrate_suh3``).
+    :param substeps: parts per sample interval for ``substeps`` truth.
+    :param duration: length in s (default 200 s = 10 000 samples); the profile is still after
+        200 s.
+    """
+    if truth not in TRUTH_MODES:
+        raise ValueError(f'truth must be one of {", ".join(TRUTH_MODES)}, got {truth!r}')
+    n = SEED_STEPS if duration is None else int(round(float(duration) / SEED_DT))
+    if n < 2:
+        raise ValueError(f'duration must be at least {2 * SEED_DT} s, got {duration!r}')
+    step_ns = int(round(SEED_DT * 1e9))
+    stamps = T0_NS + np.arange(n, dtype=np.int64) * step_ns
+    t = np.arange(n) * SEED_DT
+    omega = seed_rate(t)
+    if truth == 'suh3':
+        q_true = integrate_suh3(omega, SEED_DT)
+    else:
+        q_true = integrate_substeps(seed_rate, t, substeps=substeps)
+    rng = np.random.default_rng(seed)
+    gyro_std = math.sqrt(SEED_GYRO_VAR)
+    accel_std = math.sqrt(SEED_ACCEL_VAR)
+    mag_std = math.sqrt(SEED_MAG_VAR) * 1e-6
+    c = qm.rotation_matrix(q_true)
+    bias = np.broadcast_to(SEED_GYRO_BIAS, (n, 3)).copy()
+    gyro = omega + bias + rng.normal(0.0, gyro_std, size=(n, 3))
+    accel = c @ SEED_G + rng.normal(0.0, accel_std, size=(n, 3))
+    mag = c @ SEED_M + rng.normal(0.0, mag_std, size=(n, 3))
+    truth_text = (f'fine integration of the continuous rate, {substeps} exact-exponential '
+                  f'sub-steps per sample' if truth == 'substeps' else
+                  'Suh third-order step at dt on the sampled true rates, as the reference did')
+    return Scenario(
+        name='seed', seed=int(seed), truth_mode=truth, world_frame='nwu',
+        description=('Seed note reference scenario (seed-notes section 4): 50 Hz, NWU, '
+                     'still 0-50 s, w_x to 2 rad/s 50-70 s, w_y to 1 rad/s 80-100 s, w_z to '
+                     '1 rad/s 110-130 s, all axes 11-17 rad/s 140-170 s, still to 200 s; '
+                     f'truth: {truth_text}.'),
+        dt=SEED_DT, stamps_ns=stamps, gyro=gyro, accel=accel, mag_stamps_ns=stamps.copy(),
+        mag=mag, q_true=q_true, omega_true=omega, gyro_bias=bias,
+        accel_bias=np.zeros((n, 3)), g=SEED_G.copy(), m=SEED_M.copy(),
+        noise={'gyro': gyro_std, 'accel': accel_std, 'mag': mag_std},
+        position=np.zeros((n, 3)),
+        params={'substeps': int(substeps) if truth == 'substeps' else None,
+                'rate_profile': 'estimator.simulate.seed_rate', 'mag_rate_hz': 50.0})
+
+
+# AUV scenario parameters: waves (roll, pitch: amplitude rad, period s, phase rad).
+AUV_ROLL_WAVES = ((math.radians(4.0), 7.3, 0.3), (math.radians(1.5), 4.9, 1.7),
+                  (math.radians(0.8), 11.0, 4.0))
+AUV_PITCH_WAVES = ((math.radians(2.5), 8.6, 2.1), (math.radians(1.0), 5.6, 0.4))
+AUV_YAW_WAVES = ((math.radians(1.0), 9.7, 0.9),)
+# Turns: (start s, end s, yaw change rad); heading starts at 30 deg (NED: east of north).
+AUV_YAW0 = math.radians(30.0)
+AUV_TURNS = ((20.0, 50.0, math.radians(45.0)), (70.0, 100.0, math.radians(-70.0)))
+# Surge speed changes: (start s, end s, speed change m/s); starts at rest.
+AUV_SURGE = ((2.0, 8.0, 1.5), (55.0, 60.0, -1.0), (90.0, 95.0, 1.2))
+# Heave (world vertical, down positive): (amplitude m, period s, phase rad).
+AUV_HEAVE = ((0.25, 7.3, 1.1), (0.1, 4.9, 0.2))
+AUV_GRAVITY = 9.81
+AUV_DIP = math.radians(60.0)
+AUV_FIELD = 48e-6  # T
+AUV_IMU_RATE = 100.0
+AUV_MAG_RATE = 25.0
+AUV_MAG_OFFSET_NS = 7_000_000  # the magnetometer's clock is 7 ms after the IMU's
+# MEMS-grade sensors (per-sample std at the sample rates above).
+AUV_GYRO_STD = 2.5e-3  # rad/s (~0.014 deg/s/sqrt(Hz) at 100 Hz)
+AUV_ACCEL_STD = 0.02  # m/s^2 (~0.2 mg/sqrt(Hz) at 100 Hz)
+AUV_MAG_STD = 0.4e-6  # T
+AUV_GYRO_BIAS0 = np.array([0.0040, -0.0030, 0.0025])  # rad/s (~0.2 deg/s)
+AUV_GYRO_BIAS_WALK = 2.0e-5  # rad/s/sqrt(s)
+AUV_ACCEL_BIAS = np.array([0.04, -0.03, 0.05])  # m/s^2
+
+
+def _waves(t, waves):
+    """Return sum of ``A sin(2 pi t / T + p)`` and its first and second time derivatives."""
+    x = np.zeros_like(t)
+    dx = np.zeros_like(t)
+    ddx = np.zeros_like(t)
+    for amp, period, phase in waves:
+        om = 2.0 * math.pi / period
+        x += amp * np.sin(om * t + phase)
+        dx += amp * om * np.cos(om * t + phase)
+        ddx -= amp * om * om * np.sin(om * t + phase)
+    return x, dx, ddx
+
+
+def _steps(t, steps, base=0.0):
+    """Return a sum of smooth steps (quintic) and its time derivative."""
+    x = np.full_like(t, base)
+    dx = np.zeros_like(t)
+    for start, end, change in steps:
+        s, ds = _smoothstep((t - start) / (end - start))
+        x += change * s
+        dx += change * ds / (end - start)
+    return x, dx
+
+
+def auv_motion(t):
+    """Return the AUV's true motion at times ``t`` (s from the start).
+
+    :returns: dict with ``roll``, ``pitch``, ``yaw`` (rad, REP 103 fixed-axis x-y-z, i.e. the
+        usual aerospace Z-Y-X Euler angles in NED), ``omega`` (N, 3) body rate in rad/s,
+        ``a_world`` (N, 3) linear acceleration in the NED world in m/s^2, ``v_world`` (N, 3)
+        velocity in m/s, ``heave`` (N,) vertical displacement in m (down positive).
+    """
+    t = np.asarray(t, dtype=float)
+    roll, droll, _ = _waves(t, AUV_ROLL_WAVES)
+    pitch, dpitch, _ = _waves(t, AUV_PITCH_WAVES)
+    yw, dyw, _ = _waves(t, AUV_YAW_WAVES)
+    turn, dturn = _steps(t, AUV_TURNS, base=AUV_YAW0)
+    yaw, dyaw = turn + yw, dturn + dyw
+    # Body rates from Z-Y-X Euler angle rates.
+    sr, cr, sp, cp = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
+    omega = np.stack([droll - dyaw * sp,
+                      dpitch * cr + dyaw * sr * cp,
+                      -dpitch * sr + dyaw * cr * cp], axis=-1)
+    # Surge along body x; its world velocity is R_body_to_world [u, 0, 0].
+    u, du = _steps(t, AUV_SURGE)
+    q = qm.from_euler(roll, pitch, yaw)
+    r_bw = np.swapaxes(qm.rotation_matrix(q), -1, -2)
+    a_body = np.stack([du, u * omega[:, 2], -u * omega[:, 1]], axis=-1)  # u' e_x + w x u e_x
+    a_world = np.einsum('nij,nj->ni', r_bw, a_body)
+    v_world = r_bw[:, :, 0] * u[:, None]
+    heave, dheave, ddheave = _waves(t, AUV_HEAVE)
+    a_world[:, 2] += ddheave
+    v_world[:, 2] += dheave
+    return {'roll': roll, 'pitch': pitch, 'yaw': yaw, 'q': q, 'omega': omega,
+            'a_world': a_world, 'v_world': v_world, 'heave': heave}
+
+
+def auv_scenario(seed=0, duration=120.0):
+    """Return the AUV scenario: waves, slow turns and surge in a NED world.
+
+    Motion (``auv_motion``): roll of a few degrees (sum of sinusoids, periods 4.9-11 s, about
+    4 deg main amplitude), pitch about 2.5 deg (periods 5.6-8.6 s), heading starting at 30 deg
+    with a +45 deg turn over 20-50 s and a -70 deg turn over 70-100 s (plus 1 deg of yaw
+    sway), surge from rest to 1.5 m/s over 2-8 s, down to 0.5 m/s over 55-60 s and up to
+    1.7 m/s over 90-95 s (peak accelerations 0.47, 0.38 and 0.45 m/s^2), heave of 0.25 m and 0.1 m
+    (periods 7.3 and 4.9 s). Sensors: 100 Hz IMU; 25 Hz magnetometer stamped 7 ms after
+    every fourth IMU sample; specific force ``f = C(q) (a_world + g)`` with ``g = [0, 0,
+    -9.81]`` (NED: at rest the accelerometer reads +9.81 on the up axis); field 48 uT with a
+    dip of 60 deg (NED ``m = 48 [cos 60, 0, sin 60]`` uT, no declination); white noise gyro
+    2.5e-3 rad/s, accelerometer 0.02 m/s^2, magnetometer 0.4 uT per axis; gyro bias
+    ``[4.0, -3.0, 2.5] mrad/s`` with a random walk of 2e-5 rad/s/sqrt(s); accelerometer bias
+    ``[0.04, -0.03, 0.05] m/s^2``. Truth is analytic (Euler angles in closed form).
+
+    :param seed: seed of ``numpy.random.default_rng`` for noise and bias walk.
+    :param duration: length in s (the turns and surge steps above are for 120 s).
+    """
+    duration = float(duration)
+    if not duration >= 1.0:
+        raise ValueError(f'duration must be >= 1 s, got {duration!r}')
+    dt = 1.0 / AUV_IMU_RATE
+    n = int(round(duration * AUV_IMU_RATE))
+    step_ns = int(round(1e9 / AUV_IMU_RATE))
+    stamps = T0_NS + np.arange(n, dtype=np.int64) * step_ns
+    t = np.arange(n) * dt
+    mot = auv_motion(t)
+    mag_step_ns = int(round(1e9 / AUV_MAG_RATE))
+    n_mag = int((stamps[-1] - T0_NS - AUV_MAG_OFFSET_NS) // mag_step_ns) + 1
+    mag_stamps = T0_NS + AUV_MAG_OFFSET_NS + np.arange(n_mag, dtype=np.int64) * mag_step_ns
+    t_mag = (mag_stamps - T0_NS) * 1e-9
+    q_mag = auv_motion(t_mag)['q']
+    g = np.array([0.0, 0.0, -AUV_GRAVITY])
+    m = AUV_FIELD * np.array([math.cos(AUV_DIP), 0.0, math.sin(AUV_DIP)])
+    rng = np.random.default_rng(seed)
+    walk = np.cumsum(rng.normal(0.0, AUV_GYRO_BIAS_WALK * math.sqrt(dt), size=(n, 3)), axis=0)
+    walk -= walk[0]
+    gyro_bias = AUV_GYRO_BIAS0 + walk
+    accel_bias = np.broadcast_to(AUV_ACCEL_BIAS, (n, 3)).copy()
+    c = qm.rotation_matrix(mot['q'])
+    gyro = mot['omega'] + gyro_bias + rng.normal(0.0, AUV_GYRO_STD, size=(n, 3))
+    accel = (np.einsum('nij,nj->ni', c, mot['a_world'] + g) + accel_bias
+             + rng.normal(0.0, AUV_ACCEL_STD, size=(n, 3)))
+    mag = qm.rotation_matrix(q_mag) @ m + rng.normal(0.0, AUV_MAG_STD, size=(n_mag, 3))
+    # Position: trapezoidal integral of the horizontal velocity; heave in closed form.
+    pos = np.zeros((n, 3))
+    pos[1:, :2] = np.cumsum(0.5 * (mot['v_world'][1:, :2] + mot['v_world'][:-1, :2]) * dt,
+                            axis=0)
+    pos[:, 2] = 5.0 + mot['heave']  # 5 m deep
+    return Scenario(
+        name='auv', seed=int(seed), truth_mode='analytic', world_frame='ned',
+        description=('AUV at sea, NED world: 100 Hz IMU, 25 Hz magnetometer (own stamps, '
+                     '+7 ms), wave roll ~4 deg and pitch ~2.5 deg (periods 5-11 s), turns of '
+                     '+45 deg (20-50 s) and -70 deg (70-100 s), surge 0-1.5-0.5-1.7 m/s, '
+                     'heave 0.25 m; MEMS noise, gyro bias with random walk, accelerometer '
+                     'bias; field 48 uT, dip 60 deg; analytic truth.'),
+        dt=dt, stamps_ns=stamps, gyro=gyro, accel=accel, mag_stamps_ns=mag_stamps, mag=mag,
+        q_true=mot['q'], omega_true=mot['omega'], gyro_bias=gyro_bias, accel_bias=accel_bias,
+        g=g, m=m,
+        noise={'gyro': AUV_GYRO_STD, 'accel': AUV_ACCEL_STD, 'mag': AUV_MAG_STD,
+               'gyro_bias_walk': AUV_GYRO_BIAS_WALK},
+        position=pos,
+        params={'duration_s': duration, 'imu_rate_hz': AUV_IMU_RATE,
+                'mag_rate_hz': AUV_MAG_RATE, 'mag_offset_ns': AUV_MAG_OFFSET_NS,
+                'dip_deg': 60.0, 'field_t': AUV_FIELD, 'gravity': AUV_GRAVITY,
+                'accel_bias': AUV_ACCEL_BIAS.tolist(), 'gyro_bias0': AUV_GYRO_BIAS0.tolist()})
+
+
+SCENARIOS = {'seed': seed_scenario, 'auv': auv_scenario}
+
+
+# --- bag --------------------------------------------------------------------------------------
+
+def scenario_custom_data(scenario):
+    """Return the metadata ``custom_data`` entries (JSON values) describing ``scenario``."""
+    s = scenario
+    data = {
+        'scenario.name': s.name,
+        'scenario.seed': s.seed,
+        'scenario.truth_mode': s.truth_mode,
+        'scenario.world_frame': s.world_frame,
+        'scenario.description': s.description,
+        'scenario.dt_s': s.dt,
+        'scenario.noise_std': s.noise,
+        'scenario.gyro_bias_initial': s.gyro_bias[0].tolist(),
+        'scenario.accel_bias_initial': s.accel_bias[0].tolist(),
+        'scenario.g_world': s.g.tolist(),
+        'scenario.m_world_t': s.m.tolist(),
+        'scenario.params': s.params,
+        'scenario.generator': 'estimator.simulate',
+        'scenario.conventions': ('ground truth = orientation of imu_link in world, x y z w; '
+                                 'accel = specific force (+g up at rest); gyro rad/s raw '
+                                 '(bias not removed); magnetic field T'),
+    }
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
+
+
+def write_scenario_bag(scenario, path, storage='mcap', overwrite=False):
+    """Write ``scenario`` as a rosbag2 bag (topics in the module docstring).
+
+    :param scenario: a ``Scenario``.
+    :param path: bag folder to create.
+    :param storage: ``mcap`` or ``sqlite3``.
+    :param overwrite: replace an existing bag.
+    """
+    s = scenario
+    events = [(int(ts), 0, k) for k, ts in enumerate(s.stamps_ns)]
+    events += [(int(ts), 1, k) for k, ts in enumerate(s.mag_stamps_ns)]
+    events.sort()
+    with bagio.BagWriter(path, storage=storage, custom_data=scenario_custom_data(s),
+                         overwrite=overwrite) as w:
+        w.add_topic(IMU_TOPIC, bagio.IMU)
+        w.add_topic(MAG_TOPIC, bagio.MAG)
+        w.add_topic(GT_TOPIC, bagio.POSE)
+        for ts, kind, k in events:
+            if kind == 0:
+                w.write(IMU_TOPIC, ts, bagio.imu_msg(ts, IMU_FRAME, s.gyro[k], s.accel[k]))
+                w.write(GT_TOPIC, ts, bagio.pose_msg(ts, WORLD_FRAME_ID, s.q_true[k],
+                                                     s.position[k]))
+            else:
+                w.write(MAG_TOPIC, ts, bagio.mag_msg(ts, IMU_FRAME, s.mag[k]))
+
+
+# --- command line -----------------------------------------------------------------------------
+
+def add_arguments(parser):
+    """Add the ``estimator simulate`` arguments to ``parser``."""
+    parser.add_argument('scenario', choices=sorted(SCENARIOS), help='which scenario')
+    parser.add_argument('--output', '-o', required=True, metavar='BAG',
+                        help='bag folder to write (must not exist unless --overwrite)')
+    parser.add_argument('--seed', type=int, default=0, help='noise seed (default 0)')
+    parser.add_argument('--truth', choices=TRUTH_MODES, default=None,
+                        help='seed scenario only: how truth is integrated (default substeps)')
+    parser.add_argument('--substeps', type=int, default=20,
+                        help='seed scenario, substeps truth: parts per sample (default 20)')
+    parser.add_argument('--duration', type=float, default=None, metavar='S',
+                        help='length in s (default: seed 200, auv 120)')
+    parser.add_argument('--storage', choices=sorted(bagio.STORAGES), default='mcap',
+                        help='rosbag2 storage (default mcap)')
+    parser.add_argument('--overwrite', action='store_true', help='replace an existing bag')
+
+
+def run(args):
+    """Simulate the scenario and write its bag; return the exit code."""
+    try:
+        if args.scenario == 'seed':
+            sc = seed_scenario(seed=args.seed, truth=args.truth or 'substeps',
+                               substeps=args.substeps, duration=args.duration)
+        else:
+            if args.truth is not None:
+                raise ValueError('--truth applies to the seed scenario only (auv truth is '
+                                 'analytic)')
+            sc = auv_scenario(seed=args.seed,
+                              duration=120.0 if args.duration is None else args.duration)
+        write_scenario_bag(sc, args.output, storage=args.storage, overwrite=args.overwrite)
+    except ValueError as err:
+        print(f'estimator simulate: {err}', file=sys.stderr)
+        return 2
+    print(f'wrote {args.output}: {sc.name} scenario, seed {sc.seed}, truth {sc.truth_mode}, '
+          f'{len(sc.stamps_ns)} IMU and {len(sc.mag_stamps_ns)} magnetometer samples, '
+          f'{(sc.stamps_ns[-1] - sc.stamps_ns[0]) * 1e-9:.2f} s')
+    return 0
