@@ -11,6 +11,7 @@ line) is ignored. This package's docstrings put the summary on the first line, a
 examples and flake8-docstrings' pep257 convention do; every other ament check applies.
 """
 
+import logging
 import os
 from pathlib import Path
 
@@ -30,6 +31,7 @@ def _paths():
 
 def _pep257_problems(paths, capsys):
     """Run ament_pep257 on ``paths``; return its exit code and its ``file:line`` problems."""
+    logging.getLogger('pydocstyle').setLevel(logging.WARNING)  # no 'Checking file' per file
     capsys.readouterr()
     rc = pep257_main(argv=[*paths, '--add-ignore', *PEP257_EXTRA_IGNORE])
     err = capsys.readouterr().err
