@@ -103,7 +103,7 @@ def angle_errors(q_est, q_true):
     return AngleErrors(total=total, heading=heading, inclination=inclination)
 
 
-def raw_component_mse(q_est, q_true, start=1):
+def raw_component_mse(q_est, q_true, start=1, truth_sign='as_is'):
     """Return the seed note's metric: per-component MSE of raw quaternions, and its RMSE.
 
     No sign alignment (a flipped estimate counts as a large error, as in the note's table);
@@ -112,6 +112,11 @@ def raw_component_mse(q_est, q_true, start=1):
     :param q_est: estimates x, y, z, w, shape (N, 4).
     :param q_true: truth, shape (N, 4).
     :param start: first sample index used.
+    :param truth_sign: ``as_is`` compares with the truth as given; ``positive`` first negates
+        the truth samples whose scalar part is negative (``positive_scalar``). The note's
+        sign-flip rows compare a flipped estimate with a truth that its reference code had
+        flipped as well (only "a few steps" differ in sign); a continuous truth spends much
+        of a multi-turn run with ``w < 0`` and gives a far larger raw error instead.
     :returns: ``(mse, rmse)``: ``mse`` shape (4,) (order x, y, z, w), ``rmse =
         sqrt(mean(mse))``.
     """
@@ -120,10 +125,24 @@ def raw_component_mse(q_est, q_true, start=1):
     if a.ndim != 2 or a.shape[1] != 4 or a.shape != b.shape:
         raise ValueError(f'q_est and q_true must both have shape (N, 4), got {a.shape}, '
                          f'{b.shape}')
+    if truth_sign not in ('as_is', 'positive'):
+        raise ValueError(f"truth_sign must be 'as_is' or 'positive', got {truth_sign!r}")
+    if truth_sign == 'positive':
+        b = positive_scalar(b)
     if not 0 <= start < a.shape[0]:
         raise ValueError(f'start must be in [0, {a.shape[0]}), got {start}')
     mse = np.mean((a[start:] - b[start:]) ** 2, axis=0)
     return mse, float(np.sqrt(np.mean(mse)))
+
+
+def positive_scalar(q):
+    """Return ``q`` with every row whose scalar part ``w`` is negative negated (same attitude).
+
+    :param q: quaternions x, y, z, w, shape (N, 4).
+    :returns: shape (N, 4), ``w >= 0``.
+    """
+    q = np.asarray(q, dtype=float)
+    return np.where(q[..., 3:] < 0.0, -q, q)
 
 
 def format_note_line(name, mse, rmse):

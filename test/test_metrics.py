@@ -94,6 +94,17 @@ def test_raw_metric_and_flipped_estimate():
     assert metrics.raw_component_mse(q_est2, q_true, start=0)[1] > 0.0
 
 
+def test_raw_metric_with_positive_truth():
+    # A continuous truth through eta < 0 against an estimate flipped to eta >= 0.
+    q_true = qm.from_axis_angle([[1.0, 0.0, 0.0]] * 100, np.linspace(0.0, 4.0 * math.pi, 100))
+    q_flip = metrics.positive_scalar(q_true)
+    assert np.all(q_flip[:, 3] >= 0.0) and np.sum(q_true[:, 3] < 0.0) > 30
+    assert metrics.raw_component_mse(q_flip, q_true)[1] > 0.3
+    assert metrics.raw_component_mse(q_flip, q_true, truth_sign='positive')[1] == 0.0
+    with pytest.raises(ValueError, match='truth_sign'):
+        metrics.raw_component_mse(q_flip, q_true, truth_sign='flip')
+
+
 def test_format_note_line():
     line = metrics.format_note_line('EKFForQuat', [8.5e-6, 1.41e-5, 1.69e-5, 3.5e-5], 0.0043171)
     assert line == ('state MSE of EKFForQuat: [8.50e-06 1.41e-05 1.69e-05 3.50e-05], '
