@@ -232,3 +232,23 @@ def test_bad_arguments():
         sim.integrate_substeps(sim.seed_rate, [0.0, 1.0], substeps=0)
     with pytest.raises(ValueError, match='duration'):
         sim.auv_scenario(duration=0.1)
+
+
+@pytest.mark.parametrize('name, make', [
+    ('seed_reference', lambda: sim.seed_scenario(seed=0, truth='suh3')),
+    ('seed_substeps', lambda: sim.seed_scenario(seed=0)),
+    ('auv_waves', lambda: sim.auv_scenario(seed=0)),
+])
+def test_bundled_bags_are_what_bags_readme_says(name, make):
+    from conftest import BAGS_DIR
+    path = BAGS_DIR / name
+    mcap_file = path / f'{name}.mcap'
+    assert mcap_file.stat().st_size < 3_000_000
+    sc = make()
+    arr = bag.read_topic_arrays(path, [sim.IMU_TOPIC, sim.MAG_TOPIC, sim.GT_TOPIC])
+    np.testing.assert_array_equal(arr[sim.IMU_TOPIC]['gyro'], sc.gyro)
+    np.testing.assert_array_equal(arr[sim.IMU_TOPIC]['accel'], sc.accel)
+    np.testing.assert_array_equal(arr[sim.MAG_TOPIC]['mag'], sc.mag)
+    np.testing.assert_array_equal(arr[sim.GT_TOPIC]['q'], sc.q_true)
+    custom = bag.bag_info(path)['custom_data']
+    assert custom == sim.scenario_custom_data(sc)
