@@ -9,8 +9,13 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.estimator-installed
 
 # DDS stays on this machine: no multicast onto the network, and a domain id of our own.
+# Unless ROS_DOMAIN_ID is set, each make run picks one in 1..100, so that two runs on the
+# same machine (LOCALHOST discovery still connects processes of one domain) do not cross-talk.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
-export ROS_DOMAIN_ID ?= 57
+ifeq ($(origin ROS_DOMAIN_ID), undefined)
+ROS_DOMAIN_ID := $(shell echo $$((RANDOM % 100 + 1)))
+endif
+export ROS_DOMAIN_ID
 
 SPEED ?= 1.0
 BAG ?= bags/auv_waves

@@ -6,6 +6,7 @@ attitude_estimator`` and ``estimator`` start are then run from that install tree
 """
 
 import ast
+import functools
 import importlib.metadata
 import os
 from pathlib import Path
@@ -64,9 +65,14 @@ def _third_party_imports(path):
     return {n for n in names if n not in sys.stdlib_module_names}
 
 
+@functools.lru_cache(maxsize=None)
+def _distributions():
+    """Return ``{top-level module: [distribution names]}`` of the installed packages."""
+    return importlib.metadata.packages_distributions()
+
+
 def _is_ros(module):
-    dists = importlib.metadata.packages_distributions().get(module, [])
-    return any(d.startswith('ros-') for d in dists)
+    return any(d.startswith('ros-') for d in _distributions().get(module, []))
 
 
 def test_every_import_is_declared():
@@ -80,7 +86,7 @@ def test_every_import_is_declared():
                 if module not in exec_depends:
                     problems.append(f'{path.name}: ROS package {module} is no exec_depend')
                 continue
-            dists = importlib.metadata.packages_distributions().get(module)
+            dists = _distributions().get(module)
             assert dists, f'{path.name} imports {module}, which is not installed'
             if not any(re.search(rf'^{re.escape(d.lower())}[=\[<>]', requirements, re.M)
                        for d in dists):
