@@ -191,12 +191,17 @@ def build_parser():
     return p
 
 
-def _bag_world_frame(bag):
+def bag_world_frame(bag):
+    """Return the world frame a bag's metadata names (``enu``, ``ned``, ``nwu``), or None.
+
+    :param bag: the bag folder; ``custom_data`` key ``scenario.world_frame`` (written by
+        ``estimator simulate``) or ``world_frame``.
+    """
     from estimator.bag import bag_info
 
     custom = bag_info(bag).get('custom_data') or {}
-    for key in ('world_frame', 'estimator.world_frame', 'frame'):
-        value = str(custom.get(key, '')).strip().lower()
+    for key in ('scenario.world_frame', 'world_frame'):
+        value = str(custom.get(key, '')).strip().strip('"').lower()
         if value in WORLD_FRAMES:
             return value
     return None
@@ -228,7 +233,7 @@ def run(args):
 
     overrides = list(args.param)
     if args.world_frame == 'auto':
-        frame = _bag_world_frame(args.bag)
+        frame = bag_world_frame(args.bag)
         if frame is not None:
             overrides.insert(0, f'world_frame:={frame}')
     elif args.world_frame != 'params':

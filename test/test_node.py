@@ -8,7 +8,8 @@ out before the IMU message that follows them), so the node sees the messages in 
 order and its estimates must equal the offline replay's to 1e-9. Parameters are exercised
 through ``rclpy.parameter_client.AsyncParameterClient`` (what ``ros2 param`` uses).
 
-Everything runs in ROS domain ``DOMAIN_ID`` (this module's own), discovery on localhost only.
+Everything runs in ROS domain ``DOMAIN_ID`` (this module's own), discovery on localhost only,
+and in a namespace of this pytest process (``-r __ns:=...``: the topics are relative).
 ``NODE_TEST_BAG=<bag>`` runs the tests on another bag (IMU, magnetometer, ground truth).
 """
 
@@ -34,6 +35,10 @@ pytestmark = pytest.mark.ros
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BAGS = (REPO_ROOT / 'bags' / 'auv_waves', REPO_ROOT / 'bags' / 'seed_reference')
 DOMAIN_ID = 71
+# Concurrent pytest sessions (several checkouts, CI) share the domain: each session's node
+# lives in a namespace of its own, so no session sees another's messages.
+NS = f'/node_test_{os.getpid()}'
+NODE_FQN = f'{NS}/attitude_estimator'
 SLICE_S = 12.0
 IMU, MAG = 0, 1
 EXCLUDED = {'.venv', '.git', 'build', 'install', 'log', 'bags', '__pycache__', '.pytest_cache'}
@@ -55,11 +60,9 @@ def _source_bag():
 
 
 def _world_frame(bag):
-    custom = bagio.bag_info(bag).get('custom_data') or {}
-    for key in ('world_frame', 'estimator.world_frame', 'frame'):
-        if str(custom.get(key, '')).lower() in ('enu', 'ned', 'nwu'):
-            return str(custom[key]).lower()
-    return 'ned' if 'auv' in bag.name else 'enu'
+    from estimator.demo import bag_world_frame
+
+    return bag_world_frame(bag) or 'enu'
 
 
 # --- fixtures -------------------------------------------------------------------------------
@@ -154,13 +157,14 @@ class Harness:
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.node)
         reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        self.imu_pub = self.node.create_publisher(Imu, '/imu/data_raw', reliable)
-        self.mag_pub = self.node.create_publisher(MagneticField, '/imu/mag', reliable)
-        self.node.create_subscription(PoseStamped, '/attitude/pose', self._on_pose, reliable)
-        self.node.create_subscription(Imu, '/imu/data', self._on_imu_out, reliable)
+        self.imu_pub = self.node.create_publisher(Imu, f'{NS}/imu/data_raw', reliable)
+        self.mag_pub = self.node.create_publisher(MagneticField, f'{NS}/imu/mag', reliable)
+        self.node.create_subscription(PoseStamped, f'{NS}/attitude/pose', self._on_pose,
+                                      reliable)
+        self.node.create_subscription(Imu, f'{NS}/imu/data', self._on_imu_out, reliable)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 100)
-        self.params = AsyncParameterClient(self.node, 'attitude_estimator')
-        self.reset_client = self.node.create_client(Trigger, '/attitude_estimator/reset')
+        self.params = AsyncParameterClient(self.node, NODE_FQN)
+        self.reset_client = self.node.create_client(Trigger, f'{NODE_FQN}/reset')
         self.trigger = Trigger
         self.clear()
 
@@ -181,7 +185,8 @@ class Harness:
 
     def _on_diag(self, msg):
         for s in msg.status:
-            self.diags.append((time.monotonic(), s))
+            if s.hardware_id == NODE_FQN:
+                self.diags.append((time.monotonic(), s))
 
     def spin_until(self, predicate, timeout_s):
         deadline = time.monotonic() + timeout_s
@@ -199,7 +204,7 @@ class Harness:
             lambda: proc.poll() is not None or (
                 self.imu_pub.get_subscription_count() > 0
                 and self.mag_pub.get_subscription_count() > 0
-                and self.node.count_publishers('/attitude/pose') > 0
+                and self.node.count_publishers(f'{NS}/attitude/pose') > 0
                 and self.params.services_are_ready()
                 and self.reset_client.service_is_ready()), timeout_s)
         assert ok and proc.poll() is None, 'the node did not come up'
@@ -220,7 +225,7 @@ class Harness:
             self.imu_pub.publish(msg)
             assert self.spin_until(lambda: len(self.poses) > n, 5.0), \
                 f'no estimate for the IMU message of stamp {t}'
-            assert self.poses[-1][0] == t
+            assert self.poses[-1][0] == t, (t, [p[0] for p in self.poses[-5:]], n)
             n_imu += 1
 
     def call(self, future, timeout_s=5.0):
@@ -257,7 +262,7 @@ def harness(context):
 
 def _params_file(path, world_frame, **extra):
     values = {'world_frame': world_frame, 'qos_reliability': 'reliable', **extra}
-    lines = ['attitude_estimator:', '  ros__parameters:']
+    lines = ['/**:', '  ros__parameters:']
     for k, v in values.items():
         if isinstance(v, bool):
             v = 'true' if v else 'false'
@@ -276,7 +281,7 @@ class NodeProcess:
         site = next((install / 'lib').glob('python3*/site-packages'))
         env['PYTHONPATH'] = f'{site}{os.pathsep}{env.get("PYTHONPATH", "")}'
         self.cmd = [str(install / 'lib' / 'estimator' / 'attitude_estimator'), '--ros-args',
-                    '--params-file', str(params_file), *extra_args]
+                    '--params-file', str(params_file), '-r', f'__ns:={NS}', *extra_args]
         self._out = open(self.log_path, 'w')
         self._err = open(self.err_path, 'w')
         self.proc = subprocess.Popen(self.cmd, env=env, stdout=self._out, stderr=self._err)
