@@ -11,6 +11,7 @@ import math
 WORLD_FRAMES = ('enu', 'ned', 'nwu')
 A_MATRIX_BLOCKS = ('skew', 'zero')
 INTEGRATORS = ('exact', 'suh3')
+GYRO_STEP_RATES = ('mean', 'latest')
 PROCESS_NOISE_MODELS = ('continuous', 'per_step')
 QOS_RELIABILITIES = ('best_effort', 'reliable')
 
@@ -124,6 +125,10 @@ class FilterSettings(_Validated):
     integrator: str = setting(
         'exact', 'Nominal attitude propagation: exact = exponential map of the rate held '
         "over the step, suh3 = Suh's third-order integrator", choices=INTEGRATORS)
+    gyro_step_rate: str = setting(
+        'mean', 'Rate the exact integrator holds over a step that ends at the current gyro '
+        'sample: mean = mean of the previous and the current sample (second order), latest = '
+        'the current sample alone (first order); suh3 ignores it', choices=GYRO_STEP_RATES)
     process_noise: str = setting(
         'continuous', 'continuous = noise densities discretised with dt; per_step = '
         "per-step values as in the seed note's reference code", choices=PROCESS_NOISE_MODELS)

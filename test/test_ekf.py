@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from estimator import ekf as ekf_module
+from estimator import metrics
 from estimator import quaternion as quat
+from estimator import simulate
 from estimator.ekf import AttitudeEKF, UpdateResult
 from estimator.settings import FilterSettings, WORLD_FRAMES
 
@@ -421,3 +423,77 @@ def test_invalid_settings_raise_naming_the_setting():
     ekf.reset()
     ekf.set_settings({'world_frame': 'ned'})
     assert ekf.settings.world_frame == 'ned'
+
+
+# ------------------------------------------------- the seed note's scenario (simulate)
+
+# The reference tuning of seed-notes section 4: P0 = diag(0.04, 1e-6, 4e-4) per block,
+# Q = diag(9e-6, 1e-6, 1e-6) per step (0.25 * 0.006^2 = 9e-6), R = diag(2.304e-3, 4 uT^2).
+REFERENCE_TUNING = dict(
+    world_frame='nwu', gravity=simulate.SEED_GRAVITY, process_noise='per_step',
+    integrator='suh3', gyro_noise=6e-3, gyro_bias_noise=1e-3, accel_bias_noise=1e-3,
+    accel_noise=0.048, mag_noise=2e-6, initial_attitude_sigma=0.4,
+    initial_gyro_bias_sigma=1e-3, initial_accel_bias_sigma=0.02)
+SEED_FRAME = dict(world_frame='nwu', gravity=simulate.SEED_GRAVITY)
+
+
+def run_scenario(settings, sc):
+    """Run the filter over a scenario the way the core does; return (N, 4) estimates.
+
+    Sample 0 initialises (accelerometer and magnetometer); every later sample k: predict with
+    gyro k over dt, then the accelerometer and magnetometer updates of sample k.
+    """
+    ekf = AttitudeEKF(settings)
+    ekf.initialize(sc.accel[0], sc.mag[0])
+    out = np.empty((len(sc.gyro), 4))
+    out[0] = ekf.q
+    for k in range(1, len(sc.gyro)):
+        ekf.predict(sc.gyro[k], sc.dt)
+        ekf.update_accel(sc.accel[k])
+        ekf.update_mag(sc.mag[k])
+        out[k] = ekf._q
+    return out, ekf
+
+
+@pytest.fixture(scope='module')
+def seed_suh3_truth():
+    return simulate.seed_scenario(seed=0, truth='suh3')
+
+
+@pytest.fixture(scope='module')
+def seed_fine_truth():
+    return simulate.seed_scenario(seed=0)
+
+
+def test_seed_note_table(seed_suh3_truth):
+    """The note's table: reference tuning, truth integrated the reference's way."""
+    sc = seed_suh3_truth
+    note = {'skew': 0.004317, 'zero': 0.004158}
+    angles = {}
+    for block in ('skew', 'zero'):
+        for flip in (False, True):
+            s = FilterSettings(**REFERENCE_TUNING, sign_flip=flip, a_matrix_block=block)
+            q_est, _ = run_scenario(s, sc)
+            _, rmse = metrics.raw_component_mse(q_est, sc.q_true)
+            angles[block, flip] = quat.angle_between(q_est, sc.q_true)
+            if not flip:
+                assert rmse == pytest.approx(note[block], rel=0.10)
+            else:
+                assert np.all(q_est[:, 3] >= 0.0)
+        # the flip changes the sign of the estimate only: bit-identical attitude errors
+        assert np.array_equal(angles[block, False], angles[block, True])
+
+
+def test_seed_defaults(seed_fine_truth, seed_suh3_truth):
+    """Defaults (continuous noise, exact integrator, mean rate) on the seed scenario."""
+    sc = seed_fine_truth
+    q_est, ekf = run_scenario(FilterSettings(**SEED_FRAME), sc)
+    _, rmse = metrics.raw_component_mse(q_est, sc.q_true)
+    assert rmse <= 0.0020
+    angle_rms = math.degrees(math.sqrt(np.mean(quat.angle_between(q_est, sc.q_true)[1:] ** 2)))
+    assert angle_rms < 0.45
+    assert np.abs(ekf.gyro_bias - simulate.SEED_GYRO_BIAS).max() < 1e-3
+    # the note's "Q_d discretised properly": suh3 on the reference's truth reaches it too
+    sc = seed_suh3_truth
+    q_est, _ = run_scenario(FilterSettings(**SEED_FRAME, integrator='suh3'), sc)
+    assert metrics.raw_component_mse(q_est, sc.q_true)[1] <= 0.0020
