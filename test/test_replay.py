@@ -1,0 +1,304 @@
+"""Tests of ``estimator replay`` and ``estimator compare`` (CLI and Python API)."""
+
+import contextlib
+import io
+import json
+from pathlib import Path
+import shutil
+
+from conftest import BAGS_DIR, CONFIG_DIR
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+import numpy as np
+import pytest
+
+from estimator import bag as bagio
+from estimator import metrics
+from estimator import simulate
+from estimator.cli import main
+from estimator.ekf import AttitudeEKF
+from estimator.replay import replay_bag
+from estimator.settings import FilterSettings
+
+SEED_DURATION = 30.0
+AUV_DURATION = 20.0
+
+
+def _cli(argv):
+    """Run ``estimator`` in-process; return (exit code, stdout, stderr)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope='module')
+def bags(tmp_path_factory):
+    """Write short seed (NWU, mag on IMU stamps) and AUV (NED, 25 Hz mag) scenario bags."""
+    d = tmp_path_factory.mktemp('replay_bags')
+    seed = simulate.seed_scenario(seed=1, duration=SEED_DURATION)
+    auv = simulate.auv_scenario(seed=2, duration=AUV_DURATION)
+    simulate.write_scenario_bag(seed, d / 'seed')
+    simulate.write_scenario_bag(auv, d / 'auv_sqlite', storage='sqlite3')
+    return {'dir': d, 'seed': (d / 'seed', seed), 'auv': (d / 'auv_sqlite', auv)}
+
+
+def _settings_for(sc, **extra):
+    """Return the FilterSettings of a scenario's world frame and noise."""
+    accel_noise = 0.3 if sc.name == 'auv' else 0.05  # the AUV surges and heaves
+    return FilterSettings(world_frame=sc.world_frame, accel_noise=accel_noise, mag_noise=2e-6,
+                          **extra)
+
+
+def _direct_filter(sc, fs):
+    """Run AttitudeEKF by hand on a scenario's arrays: the sequence the core documents."""
+    ekf = AttitudeEKF(fs)
+    events = [(int(t), 0, k) for k, t in enumerate(sc.stamps_ns)]
+    events += [(int(t), 1, k) for k, t in enumerate(sc.mag_stamps_ns)]
+    events.sort()
+    qs, last, pending = [], None, None
+    for t, kind, k in events:
+        if kind == 1:
+            if ekf.initialized:
+                ekf.update_mag(sc.mag[k])
+            else:
+                pending = sc.mag[k]
+            continue
+        if not ekf.initialized:
+            ekf.initialize(sc.accel[k], pending)
+        else:
+            ekf.predict(sc.gyro[k], (t - last) * 1e-9)
+            ekf.update_accel(sc.accel[k])
+        last = t
+        qs.append(ekf.q)
+    return np.array(qs)
+
+
+def _params_file(tmp_path, fs):
+    lines = ['/**:', '  ros__parameters:']
+    for k, v in fs.as_dict().items():
+        lines.append(f'    {k}: {json.dumps(v)}')
+    p = tmp_path / 'params.yaml'
+    p.write_text('\n'.join(lines) + '\n')
+    return p
+
+
+def _read_rosbags(path):
+    out = {}
+    for topic, log_ns, msg in bagio.iter_messages(path):
+        out.setdefault(topic, []).append((log_ns, msg))
+    return out
+
+
+@pytest.mark.parametrize('which', ['seed', 'auv'])
+def test_cli_replay_reproduces_the_filter_and_writes_a_readable_bag(bags, tmp_path, which):
+    path, sc = bags[which]
+    fs = _settings_for(sc)
+    before = sorted((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in path.iterdir())
+    out = tmp_path / 'out'
+    code, stdout, stderr = _cli(['replay', path, '--output', out, '--json',
+                                 '--params-file', _params_file(tmp_path, fs),
+                                 '-p', 'diagnostics_period:=0.5'])
+    assert code == 0, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    n = len(sc.stamps_ns)
+    assert summary['estimates'] == n and summary['imu_messages'] == n
+    assert summary['settings']['world_frame'] == sc.world_frame
+    assert summary['settings']['diagnostics_period'] == 0.5
+    assert 'state MSE of AttitudeEKF: [' in stdout
+    # The input bag is untouched.
+    after = sorted((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in path.iterdir())
+    assert before == after
+
+    expected = _direct_filter(sc, fs)
+    msgs = _read_rosbags(out)
+    assert set(msgs) == {'/attitude/pose', '/imu/data', '/diagnostics'}
+    pose = msgs['/attitude/pose']
+    q = np.array([[m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
+                   m.pose.orientation.w] for _, m in pose])
+    np.testing.assert_array_equal(q, expected)  # bit-identical to the hand-run filter
+    assert [bagio.stamp_to_ns(m.header.stamp) for _, m in pose] == list(sc.stamps_ns)
+    assert [t for t, _ in pose] == list(sc.stamps_ns)
+    assert {m.header.frame_id for _, m in pose} == {'world'}
+    imu = msgs['/imu/data']
+    assert len(imu) == n
+    m0 = imu[-1][1]
+    np.testing.assert_array_equal([m0.angular_velocity.x, m0.angular_velocity.y,
+                                   m0.angular_velocity.z], sc.gyro[-1])
+    assert m0.orientation.w == expected[-1][3]
+    cov = np.asarray(m0.orientation_covariance).reshape(3, 3)
+    assert np.all(np.linalg.eigvalsh(cov) > 0) and m0.header.frame_id == 'imu_link'
+    diags = msgs['/diagnostics']
+    duration = (sc.stamps_ns[-1] - sc.stamps_ns[0]) * 1e-9
+    assert len(diags) == int(duration / 0.5) + 1
+    st = diags[-1][1].status[0]
+    assert st.name == 'attitude_estimator: filter' and st.hardware_id == 'imu_link'
+    keys = {kv.key for kv in st.values}
+    assert {'covariance_trace', 'imu_rate_hz', 'attitude_sigma_z_deg'} <= keys
+
+    # Sign-invariant error is small with the magnetometer.
+    assert summary['metrics']['angle_rmse_deg'] < 3.0
+    assert summary['metrics']['matched'] == n and summary['metrics']['missing'] == 0
+
+    # The mcap reader with the ROS 2 decoder reads the same bag.
+    mcap_file = next(out.glob('*.mcap'))
+    with open(mcap_file, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        q2 = [(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
+               m.pose.orientation.w)
+              for _, _, _, m in reader.iter_decoded_messages(topics=['/attitude/pose'])]
+    np.testing.assert_array_equal(np.array(q2), expected)
+
+
+def test_python_api_matches_the_cli_and_writes_nothing_without_output(bags):
+    path, sc = bags['seed']
+    fs = _settings_for(sc)
+    r = replay_bag(path, None, fs)
+    np.testing.assert_array_equal(r.q, _direct_filter(sc, fs))
+    assert r.sigma.shape == (len(sc.stamps_ns), 3) and np.all(r.sigma > 0)
+    assert r.cpu_per_step_s > 0
+    assert r.metrics['note_rmse'] > 0 and r.broad is None
+    assert sorted(p.name for p in bags['dir'].iterdir()) == ['auv_sqlite', 'seed']
+
+
+def test_compare_prints_the_four_settings(bags):
+    path, sc = bags['seed']
+    code, stdout, stderr = _cli(['compare', path, '-p', f'world_frame:={sc.world_frame}',
+                                 '--json'])
+    assert code == 0, stderr
+    rows = json.loads(stdout.strip().splitlines()[-1])['rows']
+    assert [r['setting'] for r in rows] == ['no flip, -[y_g x]', 'no flip, 0',
+                                            'flip, -[y_g x]', 'flip, 0']
+    # The sign flip changes the raw metric only, never the attitude (seed-notes section 4).
+    assert rows[0]['angle_rmse_deg'] == pytest.approx(rows[2]['angle_rmse_deg'], rel=1e-9)
+    assert rows[1]['angle_rmse_deg'] == pytest.approx(rows[3]['angle_rmse_deg'], rel=1e-9)
+    assert '| setting | per-component MSE' in stdout
+
+
+def test_plot_is_written(bags, tmp_path):
+    path, sc = bags['auv']
+    png = tmp_path / 'r.png'
+    code, _, stderr = _cli(['replay', path, '--plot', png, '-p', 'world_frame:=ned',
+                            '-p', 'accel_noise:=0.3'])
+    assert code == 0, stderr
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n' and png.stat().st_size > 20_000
+
+
+def _truncated_copy(src, dst):
+    shutil.copytree(src, dst)
+    f = next(dst.glob('*.mcap'))
+    data = f.read_bytes()
+    f.write_bytes(data[:len(data) // 2])
+    return dst
+
+
+def _corrupt_copy(src, dst):
+    shutil.copytree(src, dst)
+    f = next(dst.glob('*.mcap'))
+    data = bytearray(f.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 4096] = bytes(4096)
+    f.write_bytes(bytes(data))
+    return dst
+
+
+def _no_imu_bag(path):
+    with bagio.BagWriter(path) as w:
+        w.add_topic('/imu/mag', bagio.MAG)
+        w.write('/imu/mag', 1, bagio.mag_msg(1, 'imu_link', [1e-5, 0, 0]))
+    return path
+
+
+@pytest.mark.parametrize('case', ['missing', 'no_imu', 'truncated', 'corrupt', 'unknown_param',
+                                  'bad_value', 'bad_params_file', 'not_a_bag'])
+def test_bad_input_exits_2_with_one_line_and_no_output(bags, tmp_path, case):
+    seed_path = bags['seed'][0]
+    src = seed_path
+    argv_extra = []
+    if case == 'missing':
+        src = tmp_path / 'nope'
+    elif case == 'no_imu':
+        src = _no_imu_bag(tmp_path / 'noimu')
+    elif case == 'truncated':
+        src = _truncated_copy(seed_path, tmp_path / 'trunc')
+    elif case == 'corrupt':
+        src = _corrupt_copy(seed_path, tmp_path / 'corrupt')
+    elif case == 'unknown_param':
+        argv_extra = ['-p', 'gyro_nosie:=1.0']
+    elif case == 'bad_value':
+        argv_extra = ['-p', 'world_frame:=xyz']
+    elif case == 'bad_params_file':
+        argv_extra = ['--params-file', tmp_path / 'absent.yaml']
+    elif case == 'not_a_bag':
+        src = tmp_path / 'empty'
+        src.mkdir()
+    out = tmp_path / 'out'
+    code, stdout, stderr = _cli(['replay', src, '--output', out, *argv_extra])
+    assert code == 2
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('estimator replay: error: '), stderr
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith('.out')] == []
+    expect = {'missing': 'does not exist', 'no_imu': 'no IMU topic',
+              'unknown_param': "'gyro_noise'", 'bad_value': 'enu, ned, nwu',
+              'bad_params_file': 'cannot read parameter file'}
+    if case in expect:
+        assert expect[case] in lines[0]
+    code, _, stderr = _cli(['compare', src, *argv_extra])
+    assert code == 2 and stderr.startswith('estimator compare: error: ')
+
+
+def test_existing_output_is_not_overwritten(bags, tmp_path):
+    out = tmp_path / 'out'
+    out.mkdir()
+    (out / 'keep').write_text('x')
+    code, _, stderr = _cli(['replay', bags['seed'][0], '--output', out])
+    assert code == 2 and 'exists' in stderr
+    assert (out / 'keep').read_text() == 'x'
+
+
+def test_subprocess_cli_json_last_line(bags, tmp_path):
+    import subprocess
+    import sys
+    path, sc = bags['auv']
+    proc = subprocess.run([sys.executable, '-m', 'estimator.cli', 'replay', str(path),
+                           '-p', 'world_frame:=ned', '--json'],
+                          capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ''  # no progress bar when stderr is not a TTY
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary['estimates'] == len(sc.stamps_ns)
+
+
+BUNDLED = {
+    'seed_reference': ('seed_reference.yaml', [], 1.0),
+    'seed_substeps': ('estimator.yaml', ['world_frame:=nwu'], 1.0),
+    'auv_waves': ('estimator.yaml', ['world_frame:=ned', 'accel_noise:=0.3'], 2.0),
+}
+
+
+@pytest.mark.parametrize('name', sorted(BUNDLED))
+def test_bundled_bags_replay_through_the_cli(name, tmp_path):
+    path = BAGS_DIR / name
+    if not (path / 'metadata.yaml').exists():
+        pytest.skip(f'bundled bag {name} is not in bags/ (run estimator simulate)')
+    config, overrides, bound_deg = BUNDLED[name]
+    argv = ['replay', path, '--output', tmp_path / 'out', '--json',
+            '--params-file', CONFIG_DIR / config]
+    for o in overrides:
+        argv += ['-p', o]
+    code, stdout, stderr = _cli(argv)
+    assert code == 0, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    info = bagio.bag_info(path)
+    n = info['topics']['/imu/data_raw'][1]
+    assert summary['estimates'] == n
+    out = bagio.read_topic_arrays(tmp_path / 'out', ['/attitude/pose'])['/attitude/pose']
+    truth = bagio.read_topic_arrays(path, ['/ground_truth/pose'])['/ground_truth/pose']
+    np.testing.assert_array_equal(out['stamps_ns'], truth['stamps_ns'])
+    err = metrics.angle_errors(out['q'], truth['q'])
+    rmse = float(np.degrees(np.sqrt(np.mean(err.total ** 2))))
+    assert rmse == pytest.approx(summary['metrics']['angle_rmse_deg'], rel=1e-9)
+    assert summary['metrics']['missing'] == 0
+    assert rmse < bound_deg
