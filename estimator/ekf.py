@@ -420,7 +420,9 @@ class AttitudeEKF:
             m = _vector3(mag, 'mag')
             if not _finite(m):
                 raise ValueError(f'mag must be finite, got {m!r}')
+        gyro_prev = self._gyro_prev  # a sample given to predict() before, if any
         self.reset()
+        self._gyro_prev = gyro_prev
         r3 = a / norm  # the world's up in body axes
         q = None
         if m is not None and self._settings.use_mag:
