@@ -199,11 +199,11 @@ class Harness:
     def spin_for(self, seconds):
         self.spin_until(lambda: False, seconds)
 
-    def wait_ready(self, proc, timeout_s=20.0):
+    def wait_ready(self, proc, mag=True, timeout_s=20.0):
         ok = self.spin_until(
             lambda: proc.poll() is not None or (
                 self.imu_pub.get_subscription_count() > 0
-                and self.mag_pub.get_subscription_count() > 0
+                and (not mag or self.mag_pub.get_subscription_count() > 0)
                 and self.node.count_publishers(f'{NS}/attitude/pose') > 0
                 and self.params.services_are_ready()
                 and self.reset_client.service_is_ready()), timeout_s)
@@ -305,11 +305,11 @@ def start_node(install, harness, tmp_path):
     """Return ``start(params_file) -> NodeProcess``; stop it cleanly at the end of the test."""
     started = []
 
-    def start(params_file, extra_args=()):
+    def start(params_file, extra_args=(), mag=True):
         node = NodeProcess(install, params_file, tmp_path, extra_args)
         started.append(node)
         harness.clear()
-        harness.wait_ready(node.proc)
+        harness.wait_ready(node.proc, mag=mag)
         return node
 
     yield start
@@ -380,7 +380,8 @@ def test_estimates_equal_replay(start_node, harness, events, bag_slice, tmp_path
     assert len(ref.stamps_ns) == n_imu == len(harness.poses)
     got = np.array([q for _, q in harness.poses])
     assert [t for t, _ in harness.poses] == [int(t) for t in ref.stamps_ns]
-    assert np.max(np.abs(got - ref.q)) <= 1e-9
+    err = float(np.max(np.abs(got - ref.q)))
+    assert err <= 1e-9, f'max |q_node - q_replay| = {err:.3g}'
     assert harness.frames == {'odom_test'}
     # imu/data: the input with the estimate's orientation and covariance filled in.
     assert harness.spin_until(lambda: len(harness.imu_out) == n_imu, 5.0)
@@ -400,7 +401,7 @@ def test_runtime_parameters_take_effect(start_node, harness, events, bag_slice, 
     start_node(params)
     fs, ns = load_settings([params])
     half = sum(1 for e in events if e[1] == IMU) // 2
-    changes = {'a_matrix_block': 'zero', 'sign_flip': True, 'accel_noise': 2.0}
+    changes = {'a_matrix_block': 'zero', 'accel_noise': 2.0, 'gyro_noise': 0.02}
 
     def before_imu(i):
         if i == half:
@@ -416,13 +417,62 @@ def test_runtime_parameters_take_effect(start_node, harness, events, bag_slice, 
     assert all(_q_close(got[t], changed[t]) for t in stamps)
     # ... the state was kept (no re-initialisation, the first half is the plain run) ...
     assert all(_q_close(got[t], plain[t]) for t in stamps[:half])
-    # ... and the change shows: every published eta >= 0 after it, estimates differ.
-    after = stamps[half:]
-    assert all(got[t][3] >= 0.0 for t in after)
-    diff = max(min(np.max(np.abs(np.subtract(got[t], plain[t]))),
-                   np.max(np.abs(np.add(got[t], plain[t])))) for t in after)
-    assert diff > 1e-4
+    # ... and the change shows in the estimates after it.
+    diff = max(np.max(np.abs(np.subtract(got[t], plain[t]))) for t in stamps[half:])
+    assert diff > 1e-3
     assert harness.get(*changes) == changes
+
+
+def _spin_sequence(world_frame, n=300, rate=3.0):
+    """Return IMU events of a level body turning about the vertical at ``rate`` rad/s.
+
+    Over ``n`` samples at 100 Hz the turn passes 180 degrees, where ``eta`` changes sign.
+    """
+    from sensor_msgs.msg import Imu
+
+    up = -1.0 if world_frame == 'ned' else 1.0
+    t0 = 1_800_000_000_000_000_000
+    evs = []
+    for k in range(n):
+        m = Imu()
+        t = t0 + k * 10_000_000
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(t, 1_000_000_000)
+        m.header.frame_id = 'imu_link'
+        m.angular_velocity.z = up * rate if k >= 20 else 0.0
+        m.linear_acceleration.z = up * 9.80665
+        m.orientation_covariance[0] = -1.0
+        evs.append((t, IMU, m))
+    return evs
+
+
+def test_sign_flip_at_runtime(start_node, harness, bag_slice, tmp_path):
+    frame = bag_slice[1]
+    params = _params_file(tmp_path / 'p.yaml', frame, use_mag=False)
+    start_node(params, mag=False)
+    fs, ns = load_settings([params])
+    evs = _spin_sequence(frame)
+    switch = 150
+
+    def before_imu(i):
+        if i == switch:
+            (result,) = harness.set(sign_flip=True)
+            assert result.successful, result.reason
+
+    harness.feed(evs, before_imu=before_imu)
+    plain = _offline(evs, fs, ns)
+    stamps = [t for t, _ in harness.poses]
+    got = dict(harness.poses)
+    assert len(stamps) == len(evs)
+    # Without the flip the estimate's eta goes negative (before and after the switch) ...
+    assert any(plain[t][3] < -0.1 for t in stamps[switch - 20:switch])
+    assert any(plain[t][3] < -0.1 for t in stamps[switch:])
+    # ... the node published those as they were until the switch, flipped after it.
+    assert any(got[t][3] < -0.1 for t in stamps[:switch])
+    assert all(got[t][3] >= 0.0 for t in stamps[switch:])
+    for t in stamps:
+        assert min(np.max(np.abs(np.subtract(got[t], plain[t]))),
+                   np.max(np.abs(np.add(got[t], plain[t])))) <= 1e-9
+    assert harness.get('sign_flip') == {'sign_flip': True}
 
 
 def test_invalid_parameters_rejected(start_node, harness, bag_slice, tmp_path):
