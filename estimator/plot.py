@@ -52,7 +52,11 @@ def plot_replay(result, path, title=''):
             ax.plot(*_break_wraps(tt, truth[:, i]), color='0.55', lw=2.2, label='truth')
         ax.plot(*_break_wraps(t, est[:, i]), color=f'C{i}', lw=0.9, label='estimate')
         ax.set_ylabel(f'{name} [deg]')
-        ax.set_ylim(-185, 185) if name != 'pitch' else ax.set_ylim(-95, 95)
+        lim = 95.0 if name == 'pitch' else 185.0
+        vals = np.concatenate([est[:, i], truth[:, i]]) if has_truth else est[:, i]
+        lo, hi = float(np.min(vals)), float(np.max(vals))
+        pad = max(0.1 * (hi - lo), 1.0)
+        ax.set_ylim(max(lo - pad, -lim), min(hi + pad, lim))
         ax.grid(alpha=0.3)
         ax.legend(loc='upper right', fontsize=8, ncol=2)
 
