@@ -19,7 +19,8 @@ export ROS_DOMAIN_ID
 
 SPEED ?= 1.0
 BAG ?= bags/auv_waves
-PARAMS ?= config/estimator.yaml
+# The bag's own parameter file (config/<bag name>.yaml) when there is one, else the defaults.
+PARAMS ?= $(or $(wildcard config/$(notdir $(BAG:%/=%)).yaml),config/estimator.yaml)
 
 .PHONY: run test venv clean
 

@@ -180,7 +180,8 @@ def build_parser():
     p.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
                    help='parameter override passed to the node (repeatable)')
     p.add_argument('--speed', type=float, default=1.0,
-                   help='playback rate factor; <= 0: as fast as possible (default 1.0)')
+                   help='playback rate factor; <= 0: as fast as possible, in lock step with '
+                   'the node (default 1.0)')
     p.add_argument('--duration', type=float, default=None,
                    help='play only the first DURATION s of the bag')
     p.add_argument('--world-frame', default='auto', choices=('auto', 'params') + WORLD_FRAMES,
@@ -298,7 +299,8 @@ def run(args):
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
         print(f'demo: node up after {time.monotonic() - t0:.1f} s; playing at speed '
-              f'{args.speed:g}' + (' (as fast as possible)' if args.speed <= 0 else ''),
+              f'{args.speed:g}' + (' (as fast as possible, in lock step with the node)'
+                                   if args.speed <= 0 else ''),
               flush=True)
         t_first = messages[0][1]
         sent = {'imu': 0}
@@ -308,7 +310,10 @@ def run(args):
                 sent['imu'] += 1
             status.show((t - t_first) * 1e-9, len(stamps), sent['imu'])
 
-        player.play(executor, speed=args.speed, on_message=on_message)
+        # As fast as possible = in lock step with the node (each IMU message waits for its
+        # estimate), so that nothing is dropped from a subscription queue.
+        player.play(executor, speed=args.speed, on_message=on_message,
+                    wait_for=(lambda: len(stamps) >= sent['imu']) if args.speed <= 0 else None)
         # Drain: wait until every IMU message has an estimate or nothing more arrives.
         last_n, last_change = -1, time.monotonic()
         while time.monotonic() - last_change < 1.0 and len(stamps) < sent['imu']:

@@ -147,7 +147,8 @@ class BagPlayer:
             executor.spin_once(timeout_sec=0.05)
         return False
 
-    def play(self, executor, speed=1.0, on_message=None, should_stop=None):
+    def play(self, executor, speed=1.0, on_message=None, should_stop=None, wait_for=None,
+             wait_timeout_s=2.0):
         """Publish every message, spinning ``executor`` in between; return the count sent.
 
         :param executor: an rclpy executor holding the nodes to keep serving.
@@ -156,6 +157,8 @@ class BagPlayer:
         :param on_message: called as ``on_message(index, topic, log_time_ns)`` after each
             publish, or None.
         :param should_stop: called before each message; playback stops when it returns true.
+        :param wait_for: lock step: after each IMU message, spin until ``wait_for()`` is true
+            (e.g. its estimate arrived) or ``wait_timeout_s`` passed; None: no waiting.
         """
         if not self.messages:
             return 0
@@ -177,6 +180,10 @@ class BagPlayer:
             self.publishers[topic].publish(msg)
             self.sent[topic] += 1
             count += 1
+            if wait_for is not None and topic == IMU_TOPIC:
+                deadline = time.monotonic() + wait_timeout_s
+                while not wait_for() and time.monotonic() < deadline:
+                    executor.spin_once(timeout_sec=0.01)
             if on_message is not None:
                 on_message(i, topic, t)
         return count
