@@ -131,8 +131,36 @@ def usage():
         val = str(default).lower() if isinstance(default, bool) else repr(default)
         lines.append(f'  {ro}{f.name:<26} {val:<12} {"  ".join(extra)}')
         lines.append(f'      {meta["description"]}')
-    lines += ['', 'Exits 0 on SIGINT/SIGTERM.']
+    lines += ['', '--parameter-table prints the parameters as a Markdown table (README).',
+              'Exits 0 on SIGINT/SIGTERM.']
     return '\n'.join(lines)
+
+
+def parameter_table():
+    """Return the Markdown table of every parameter (the README's, generated from settings)."""
+    rows = ['| parameter | default | unit | range or choices | set at run time | description |',
+            '|---|---|---|---|---|---|']
+    for f in parameter_fields():
+        meta = f.metadata
+        default = _default(f)
+        if isinstance(default, bool):
+            val = str(default).lower()
+        elif isinstance(default, float):
+            val = f'{default:g}'
+        else:
+            val = str(default)
+        if meta['choices']:
+            rng = ', '.join(meta['choices'])
+        elif meta['low'] is not None or meta['high'] is not None:
+            lo = '-inf' if meta['low'] is None else f'{meta["low"]:g}'
+            hi = 'inf' if meta['high'] is None else f'{meta["high"]:g}'
+            rng = f'[{lo}, {hi}]'
+        else:
+            rng = ''
+        runtime = 'no (start-up)' if meta['read_only'] else 'yes'
+        rows.append(f'| `{f.name}` | `{val}` | {meta["unit"]} | {rng} | {runtime} | '
+                    f'{meta["description"]} |')
+    return '\n'.join(rows)
 
 
 def _make_node_class():
@@ -163,6 +191,11 @@ def _make_node_class():
             self._coerce_integer_overrides()
             for f in parameter_fields():
                 self.declare_parameter(f.name, _default(f), parameter_descriptor(f))
+            unknown = sorted(set(getattr(self, '_parameter_overrides', None) or {})
+                             - _OUR_NAMES - {'use_sim_time', 'start_type_description_service'})
+            if unknown:
+                self.get_logger().warning(
+                    f'ignoring unknown parameter(s): {", ".join(unknown)} (see --help)')
             values = {name: self.get_parameter(name).value for name in _OUR_NAMES}
             filter_settings, node_settings = settings_from_parameters(values)
             self._core = EstimatorCore(filter_settings, node_settings)
@@ -245,8 +278,11 @@ def _make_node_class():
             return SetParametersResult(successful=True, reason=reason or '')
 
         def _after_set_parameters(self, params):
-            """Follow stored changes that the node itself uses (the diagnostics period)."""
+            """Follow stored changes the node itself uses: diagnostics period, use_mag."""
             for p in params:
+                if p.name == 'use_mag' and p.value and self._mag_sub is None:
+                    self._mag_sub = self.create_subscription(
+                        self._mag_msg_class, MAG_TOPIC, self._on_mag, self._qos)
                 if p.name == 'diagnostics_period':
                     self._diag_timer.cancel()
                     self.destroy_timer(self._diag_timer)
@@ -326,6 +362,9 @@ def main(args=None):
     user_args = argv[:argv.index('--ros-args')] if '--ros-args' in argv else argv
     if '-h' in user_args or '--help' in user_args:
         print(usage())
+        return 0
+    if '--parameter-table' in user_args:
+        print(parameter_table())
         return 0
 
     import rclpy

@@ -473,6 +473,23 @@ def test_sign_flip_at_runtime(start_node, harness, bag_slice, tmp_path):
         assert min(np.max(np.abs(np.subtract(got[t], plain[t]))),
                    np.max(np.abs(np.add(got[t], plain[t])))) <= 1e-9
     assert harness.get('sign_flip') == {'sign_flip': True}
+    # use_mag switched on at run time: the node subscribes to the magnetometer then.
+    assert harness.mag_pub.get_subscription_count() == 0
+    (result,) = harness.set(use_mag=True)
+    assert result.successful, result.reason
+    assert harness.spin_until(lambda: harness.mag_pub.get_subscription_count() > 0, 5.0)
+
+
+def test_readme_parameter_table_is_current():
+    from estimator.node import parameter_table
+
+    readme = (REPO_ROOT / 'README.md').read_text()
+    begin, end = '<!-- parameter-table:begin -->', '<!-- parameter-table:end -->'
+    assert begin in readme and end in readme
+    table = readme.split(begin, 1)[1].split(end, 1)[0].strip()
+    assert table == parameter_table(), (
+        'README.md parameter table is stale: replace it with the output of '
+        '`.venv/bin/python -m estimator.node --parameter-table`')
 
 
 def test_invalid_parameters_rejected(start_node, harness, bag_slice, tmp_path):
