@@ -16,6 +16,10 @@
     # Nominal attitude propagation: exact = exponential map of the rate held over the step,
     #   suh3 = Suh's third-order integrator (exact | suh3)
     integrator: exact
+    # Rate the exact integrator holds over a step that ends at the current gyro sample: mean =
+    #   mean of the previous and the current sample (second order), latest = the current sample
+    #   alone (first order); suh3 ignores it (mean | latest)
+    gyro_step_rate: mean
     # continuous = noise densities discretised with dt; per_step = per-step values as in the
     #   seed note's reference code (continuous | per_step)
     process_noise: continuous
@@ -50,6 +54,45 @@
     # Magnetic declination: angle from true north to magnetic north, east positive; heading is
     #   relative to true north when set [rad]
     magnetic_declination: 0.0
+    # Initial std of the attitude error about the world vertical (heading); the tilt part keeps
+    #   initial_attitude_sigma. Without a magnetometer the heading reference is arbitrary, so a
+    #   small value keeps accelerometer updates from turning it [rad]
+    initial_heading_sigma: 0.4
+    # Detect rest from low-passed gyro and accelerometer windows and apply a zero-rate update
+    #   of the gyro bias while at rest
+    rest_detection: false
+    # Rest: the low-passed raw gyro and its deviation from the low-pass must both stay below
+    #   this (must exceed the gyro bias) [rad/s]
+    rest_gyro_threshold: 0.05
+    # Rest: deviation of the accelerometer from its low-pass must stay below this [m/s^2]
+    rest_accel_threshold: 0.5
+    # Rest: both conditions must hold this long before the zero-rate update starts [s]
+    rest_min_duration: 1.0
+    # Time constant of the first-order low-passes of the rest detector [s]
+    rest_filter_time_constant: 0.5
+    # Std of the zero-rate measurement (low-passed gyro = gyro bias) at rest [rad/s]
+    zero_rate_noise: 0.01
+    # Time constant of a first-order low-pass of the specific force in the world frame (rotated
+    #   with the estimate) used as the accelerometer measurement; 0 = off [s]
+    accel_lowpass_time_constant: 0.0
+    # Suh's adaptive external-acceleration covariance from the last three accelerometer
+    #   innovations, added to the accelerometer R
+    adaptive_external_accel: false
+    # Adaptive estimate: no external acceleration while the largest eigenvalue excess lambda_i
+    #   - mu_i stays below this [(m/s^2)^2]
+    external_accel_gamma: 0.1
+    # Skip an accelerometer update whose normalised innovation squared exceeds this
+    #   (chi-square, 3 dof: 16.3 = 0.1 %); 0 = off
+    accel_nis_gate: 0.0
+    # Magnetic disturbance: skip a magnetometer sample whose norm differs from the reference
+    #   strength by more than this fraction of it; 0 = off
+    mag_norm_tolerance: 0.0
+    # Magnetic disturbance: skip a magnetometer sample whose dip (from the current tilt)
+    #   differs from the reference dip by more than this; 0 = off [rad]
+    mag_dip_tolerance: 0.0
+    # After this long of continuously disturbed samples take the current field as the new
+    #   reference (strength and dip) and use it again; 0 = never [s]
+    mag_disturbance_timeout: 0.0
     # frame_id of the published pose (the world frame) (read-only)
     world_frame_id: world
     # Period of /diagnostics (bag time in replay) [s]

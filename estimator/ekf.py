@@ -87,6 +87,9 @@ _MIN_HORIZONTAL_FRACTION = 1e-3
 # Below this |w| dt the closed-form F uses its Taylor series (relative truncation < 1e-18).
 _SMALL_ANGLE = 1e-2
 
+# Number of accelerometer innovations in Suh's adaptive external-acceleration estimate.
+_EXTERNAL_ACCEL_WINDOW = 3
+
 _NAN3 = np.full(3, np.nan)
 _NAN33 = np.full((3, 3), np.nan)
 
@@ -227,6 +230,10 @@ class AttitudeEKF:
         self._F = np.eye(9)
         self._Q = np.zeros((9, 9))
         self._H = np.zeros((3, 9))
+        self._H_zero_rate = np.zeros((3, 9))
+        self._H_zero_rate[:, 3:6] = self._eye3
+        self._innovations = np.zeros((_EXTERNAL_ACCEL_WINDOW, 3))
+        self._n_innovations = 0
         self._mag_strength = None
         self._mag_dip = None
         self._configure()
@@ -293,6 +300,7 @@ class AttitudeEKF:
             self._mag_strength = s.magnetic_field_strength
             self._mag_dip = s.magnetic_dip
         self._update_mag_reference()
+        self._R_zero_rate = (s.zero_rate_noise ** 2) * self._eye3
 
     def _update_mag_reference(self):
         if self._mag_strength is None:
@@ -358,6 +366,55 @@ class AttitudeEKF:
         """Return the ``UpdateResult`` of the last ``update_mag`` call, or None."""
         return self._last_mag
 
+    @property
+    def at_rest(self):
+        """Return True while the rest detector holds (zero-rate updates are applied)."""
+        return self._at_rest
+
+    @property
+    def rest_duration(self):
+        """Return how long both rest conditions have held, in s (0 when not at rest)."""
+        return self._rest_time
+
+    @property
+    def mag_disturbed(self):
+        """Return True when the last magnetometer sample was skipped as disturbed."""
+        return self._mag_disturbed
+
+    @property
+    def external_accel_detected(self):
+        """Return True when the last accelerometer update had its R inflated (Suh)."""
+        return self._external_accel
+
+    @property
+    def external_accel_covariance(self):
+        """Return the last adaptive external-acceleration covariance, (m/s^2)^2, (3, 3)."""
+        return self._R_external.copy()
+
+    @property
+    def skipped_updates(self):
+        """Return ``{reason: count}`` of updates skipped since ``initialize()``.
+
+        Reasons: ``accel_nis_gate`` (NIS above ``accel_nis_gate``), ``mag_disturbed`` (norm or
+        dip outside the tolerances).
+        """
+        return dict(self._skipped)
+
+    @property
+    def zero_rate_updates(self):
+        """Return the number of zero-rate updates since ``initialize()``."""
+        return self._zero_rate_updates
+
+    @property
+    def external_accel_updates(self):
+        """Return the number of accelerometer updates with inflated R since initialize()."""
+        return self._external_accel_updates
+
+    @property
+    def mag_reference_renewals(self):
+        """Return how often a long disturbance made the current field the new reference."""
+        return self._mag_reference_renewals
+
     def orientation_covariance_world(self):
         """Return the attitude error covariance about the world axes, rad^2, shape (3, 3).
 
@@ -379,10 +436,32 @@ class AttitudeEKF:
         self._heading_aligned = False
         self._last_accel = None
         self._last_mag = None
+        self._reset_robust_state()
         if self._settings.learn_magnetic_reference:
             self._mag_strength = None
             self._mag_dip = None
         self._configure()
+
+    def _reset_robust_state(self):
+        """Clear the rest detector, the adaptive and disturbance state, and their counters."""
+        self._time = 0.0
+        self._last_accel_time = None
+        self._lp_gyro = None
+        self._lp_accel = None
+        self._rest_gyro_ok = False
+        self._rest_time = 0.0
+        self._at_rest = False
+        self._accel_world_lp = None
+        self._innovations[:] = 0.0
+        self._n_innovations = 0
+        self._external_accel = False
+        self._R_external = np.zeros((3, 3))
+        self._mag_disturbed = False
+        self._mag_disturbed_since = None
+        self._skipped = {'accel_nis_gate': 0, 'mag_disturbed': 0}
+        self._zero_rate_updates = 0
+        self._external_accel_updates = 0
+        self._mag_reference_renewals = 0
 
     def _initial_covariance(self):
         s = self._settings
@@ -440,6 +519,15 @@ class AttitudeEKF:
         self._q = np.asarray(q, dtype=float)
         if self._settings.sign_flip:
             self._flip_sign()
+        s = self._settings
+        c = _dcm(self._q)
+        if s.initial_heading_sigma != s.initial_attitude_sigma:
+            v = c @ self._up  # the world vertical in body axes
+            self._P[0:3, 0:3] = 0.25 * (s.initial_attitude_sigma ** 2 * self._eye3 + (
+                s.initial_heading_sigma ** 2 - s.initial_attitude_sigma ** 2) * np.outer(v, v))
+        self._lp_accel = a.copy()
+        self._accel_world_lp = c.T @ a
+        self._last_accel_time = 0.0
         self._initialized = True
 
     def _triad(self, r3, m):
@@ -503,11 +591,27 @@ class AttitudeEKF:
         if self._settings.sign_flip:
             self._flip_sign()
         self._gyro_prev = y
+        self._time += dt
+        if self._settings.rest_detection:
+            self._rest_gyro_window(y, dt)
         f = self._transition(w, dt)
         q_d = self._process_noise(dt)
         p = f @ self._P @ f.T
         p += q_d
         self._P = p
+
+    def _rest_gyro_window(self, y, dt):
+        """Low-pass the raw gyro and decide the gyro half of the rest condition."""
+        lp = self._lp_gyro
+        if lp is None:
+            lp = self._lp_gyro = y.copy()
+        else:
+            a = math.exp(-dt / self._settings.rest_filter_time_constant)
+            lp *= a
+            lp += (1.0 - a) * y
+        thr2 = self._settings.rest_gyro_threshold ** 2
+        d = y - lp
+        self._rest_gyro_ok = float(lp @ lp) < thr2 and float(d @ d) < thr2
 
     @staticmethod
     def _q_exact_step(q, w, dt):
@@ -592,8 +696,82 @@ class AttitudeEKF:
             return _rejected('not_initialized')
         if not (_finite(y) and (r is self._R_accel or _finite(r))):
             return _rejected('non_finite')
+        s = self._settings
+        dt = self._time - self._last_accel_time
+        self._last_accel_time = self._time
+        if s.rest_detection:
+            self._rest_accel_window(y, dt)
+        if s.accel_lowpass_time_constant > 0.0:
+            c = _dcm(self._q)
+            a = math.exp(-dt / s.accel_lowpass_time_constant)
+            lp = self._accel_world_lp
+            lp *= a
+            lp += (1.0 - a) * (c.T @ y)
+            y = c @ lp
         prediction, h = self._accel_model()
-        return self._correct(y - prediction, h, r, mag=False)
+        innovation = y - prediction
+        if s.adaptive_external_accel:
+            r = self._adapt_external_accel(innovation, h, r)
+        result = self._correct(innovation, h, r, mag=False, gate=s.accel_nis_gate)
+        if result.reason == 'nis_gate':
+            self._skipped['accel_nis_gate'] += 1
+        return result
+
+    def _rest_accel_window(self, y, dt):
+        """Low-pass the accelerometer, update the rest state, apply the zero-rate update.
+
+        At rest (gyro and accelerometer conditions held for ``rest_min_duration``) the
+        low-passed raw gyro measures the gyro bias: ``z = lp(y_g) - b_g_hat``,
+        ``H = [0, I, 0]``, ``R = zero_rate_noise^2 I``.
+        """
+        s = self._settings
+        lp = self._lp_accel
+        a = math.exp(-dt / s.rest_filter_time_constant)
+        lp *= a
+        lp += (1.0 - a) * y
+        d = y - lp
+        if self._rest_gyro_ok and float(d @ d) < s.rest_accel_threshold ** 2:
+            self._rest_time += dt
+        else:
+            self._rest_time = 0.0
+        self._at_rest = self._rest_time > 0.0 and self._rest_time >= s.rest_min_duration
+        if self._at_rest and self._lp_gyro is not None:
+            res = self._correct(self._lp_gyro - self._bg, self._H_zero_rate, self._R_zero_rate,
+                                mag=False)
+            if res.accepted:
+                self._zero_rate_updates += 1
+
+    def _adapt_external_accel(self, innovation, h, r):
+        """Return ``R`` plus Suh's adaptive external-acceleration covariance (Suh 2010).
+
+        ``U`` = mean of ``r r^T`` over the last three innovations (Suh's M = 3); with
+        ``U = sum lambda_i u_i u_i^T`` and ``mu_i = u_i^T (H P H^T + R) u_i``: no external
+        acceleration while ``max(lambda_i - mu_i) < external_accel_gamma``, else
+        ``R_ext = sum over lambda_i > mu_i of (lambda_i - mu_i) u_i u_i^T``.
+        """
+        hist = self._innovations
+        m = hist.shape[0]
+        hist[self._n_innovations % m] = innovation
+        self._n_innovations += 1
+        self._external_accel = False
+        self._R_external[:] = 0.0
+        if self._n_innovations < m or not _finite(innovation):
+            return r
+        u = hist.T @ hist
+        u /= m
+        s0 = h @ self._P @ h.T
+        s0 += r
+        lam, vec = np.linalg.eigh(u)
+        mu = np.einsum('ij,ik,kj->j', vec, s0, vec)
+        excess = lam - mu
+        if not excess.max() >= self._settings.external_accel_gamma:
+            return r
+        pos = excess > 0.0
+        v = vec[:, pos]
+        self._R_external = (v * excess[pos]) @ v.T
+        self._external_accel = True
+        self._external_accel_updates += 1
+        return r + self._R_external
 
     def _accel_model(self):
         """Return the predicted accelerometer reading ``C(q_hat) g + b_a`` and ``H_a`` (3, 9).
@@ -665,11 +843,52 @@ class AttitudeEKF:
             if yn == 0.0:
                 return _rejected('degenerate')
             self._learn_mag_reference(r3, y)
+        s = self._settings
+        if (s.mag_norm_tolerance > 0.0 or s.mag_dip_tolerance > 0.0) and \
+                self._mag_disturbance(y, r3):
+            innovation = y - _dcm(self._q) @ self._m_world
+            return UpdateResult(innovation, _NAN33.copy(), float('nan'), False, 'mag_disturbed')
         prediction, h = self._mag_model()
         return self._correct(y - prediction, h, r, mag=True, r3=r3)
 
-    def _correct(self, innovation, h, r, mag, r3=None):
-        """Apply the Kalman correction for ``innovation`` with ``H = h``, ``R = r``."""
+    def _mag_disturbance(self, y, r3):
+        """Return True when ``y`` disagrees with the reference's strength or dip (skip it).
+
+        After ``mag_disturbance_timeout`` of continuous disagreement the sample becomes the
+        new reference (strength and dip) and is used.
+        """
+        s = self._settings
+        yn = math.sqrt(float(y @ y))
+        if yn == 0.0:
+            return False  # the model update rejects nothing here; a zero field moves nothing
+        dip = math.asin(min(1.0, max(-1.0, -float(y @ r3) / yn)))
+        disturbed = (s.mag_norm_tolerance > 0.0 and
+                     abs(yn - self._mag_strength) > s.mag_norm_tolerance * self._mag_strength) \
+            or (s.mag_dip_tolerance > 0.0 and abs(dip - self._mag_dip) > s.mag_dip_tolerance)
+        if not disturbed:
+            self._mag_disturbed = False
+            self._mag_disturbed_since = None
+            return False
+        if self._mag_disturbed_since is None:
+            self._mag_disturbed_since = self._time
+        timeout = s.mag_disturbance_timeout
+        if timeout > 0.0 and self._time - self._mag_disturbed_since >= timeout:
+            self._mag_strength = yn
+            self._mag_dip = dip
+            self._update_mag_reference()
+            self._mag_reference_renewals += 1
+            self._mag_disturbed = False
+            self._mag_disturbed_since = None
+            return False
+        self._mag_disturbed = True
+        self._skipped['mag_disturbed'] += 1
+        return True
+
+    def _correct(self, innovation, h, r, mag, r3=None, gate=0.0):
+        """Apply the Kalman correction for ``innovation`` with ``H = h``, ``R = r``.
+
+        With ``gate > 0`` an innovation whose NIS exceeds it is not applied (``nis_gate``).
+        """
         p = self._P
         ph = p @ h.T  # (9, 3)
         s = h @ ph
@@ -680,6 +899,8 @@ class AttitudeEKF:
         if s_inv is None:
             return _rejected('singular_innovation_covariance', innovation, s)
         nis = float(innovation @ s_inv @ innovation)
+        if gate > 0.0 and nis > gate:
+            return UpdateResult(innovation, s, nis, False, 'nis_gate')
         k = ph @ s_inv
         if mag:
             k[0:3] = np.outer(r3, r3 @ k[0:3])

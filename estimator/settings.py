@@ -166,6 +166,53 @@ class FilterSettings(_Validated):
     magnetic_declination: float = setting(
         0.0, 'Magnetic declination: angle from true north to magnetic north, east positive; '
         'heading is relative to true north when set', unit='rad', low=-math.pi, high=math.pi)
+    initial_heading_sigma: float = setting(
+        0.4, 'Initial std of the attitude error about the world vertical (heading); the tilt '
+        'part keeps initial_attitude_sigma. Without a magnetometer the heading reference is '
+        'arbitrary, so a small value keeps accelerometer updates from turning it',
+        unit='rad', low=0.0, high=4.0)
+    rest_detection: bool = setting(
+        False, 'Detect rest from low-passed gyro and accelerometer windows and apply a '
+        'zero-rate update of the gyro bias while at rest')
+    rest_gyro_threshold: float = setting(
+        0.05, 'Rest: the low-passed raw gyro and its deviation from the low-pass must both stay '
+        'below this (must exceed the gyro bias)', unit='rad/s', low=0.0, high=10.0)
+    rest_accel_threshold: float = setting(
+        0.5, 'Rest: deviation of the accelerometer from its low-pass must stay below this',
+        unit='m/s^2', low=0.0, high=100.0)
+    rest_min_duration: float = setting(
+        1.0, 'Rest: both conditions must hold this long before the zero-rate update starts',
+        unit='s', low=0.0, high=3600.0)
+    rest_filter_time_constant: float = setting(
+        0.5, 'Time constant of the first-order low-passes of the rest detector', unit='s',
+        low=1e-3, high=100.0)
+    zero_rate_noise: float = setting(
+        0.01, 'Std of the zero-rate measurement (low-passed gyro = gyro bias) at rest',
+        unit='rad/s', low=1e-9, high=10.0)
+    accel_lowpass_time_constant: float = setting(
+        0.0, 'Time constant of a first-order low-pass of the specific force in the world frame '
+        '(rotated with the estimate) used as the accelerometer measurement; 0 = off',
+        unit='s', low=0.0, high=100.0)
+    adaptive_external_accel: bool = setting(
+        False, "Suh's adaptive external-acceleration covariance from the last three "
+        'accelerometer innovations, added to the accelerometer R')
+    external_accel_gamma: float = setting(
+        0.1, 'Adaptive estimate: no external acceleration while the largest eigenvalue excess '
+        'lambda_i - mu_i stays below this', unit='(m/s^2)^2', low=0.0, high=1e4)
+    accel_nis_gate: float = setting(
+        0.0, 'Skip an accelerometer update whose normalised innovation squared exceeds this '
+        '(chi-square, 3 dof: 16.3 = 0.1 %); 0 = off', low=0.0, high=1e6)
+    mag_norm_tolerance: float = setting(
+        0.0, 'Magnetic disturbance: skip a magnetometer sample whose norm differs from the '
+        'reference strength by more than this fraction of it; 0 = off', low=0.0, high=10.0)
+    mag_dip_tolerance: float = setting(
+        0.0, 'Magnetic disturbance: skip a magnetometer sample whose dip (from the current '
+        'tilt) differs from the reference dip by more than this; 0 = off', unit='rad',
+        low=0.0, high=math.pi)
+    mag_disturbance_timeout: float = setting(
+        0.0, 'After this long of continuously disturbed samples take the current field as the '
+        'new reference (strength and dip) and use it again; 0 = never', unit='s',
+        low=0.0, high=3600.0)
 
 
 @dataclass(frozen=True)
