@@ -327,6 +327,10 @@ def run(args):
                   f'"{status.message}"')
         print(f'demo: {len(stamps)} estimates for {sent["imu"]} IMU messages sent '
               f'({n_imu} in the played part of the bag)')
+        if len(stamps) < sent['imu']:
+            print(f'demo: {sent["imu"] - len(stamps)} IMU messages got no estimate: the node '
+                  'did not keep up and its best-effort queue dropped them (lower SPEED, or '
+                  'SPEED=0 for lock step)')
         if truth is not None and stamps:
             for line in rmse_report(np.array(stamps, dtype=np.int64), np.array(quats),
                                     truth['stamps_ns'], truth['q']):
