@@ -1,0 +1,78 @@
+"""BROAD trials replayed with config/broad.yaml, scored by BROAD's rule (9D and 6D).
+
+The bounds are the measured RMSEs (README "Accuracy") plus a small margin; one settings file
+for all trials, 6D = the same file with ``use_mag: false`` (heading-aligned score).
+"""
+
+import json
+from multiprocessing import get_context
+
+from conftest import BROAD_DIR, CONFIG_DIR
+import pytest
+
+from estimator.params import load_settings
+from estimator.replay import load_inputs, run_inputs, sidecar_path
+
+pytestmark = pytest.mark.slow
+
+# Measured with config/broad.yaml (deg); the bound is this plus max(MARGIN_DEG, 3 %). The 6D
+# numbers are large: without the magnetometer the gyro bias about the vertical is not
+# observable at rest and the heading drifts (the filter has no rest detection).
+MEASURED_DEG = {
+    '02_undisturbed_slow_rotation_B': {'9D': 1.741, '6D': 3.171},
+    '07_undisturbed_fast_rotation_B': {'9D': 2.684, '6D': 13.449},
+    '15_undisturbed_fast_translation_A': {'9D': 2.839, '6D': 94.739},
+    '24_disturbed_tapping_A': {'9D': 2.144, '6D': 8.065},
+    '30_disturbed_stationary_magnet_C': {'9D': 3.185, '6D': 77.820},
+}
+MARGIN_DEG = 0.1
+
+
+def _trials():
+    index = BROAD_DIR / 'index.json'
+    if not index.exists():
+        return []
+    return [t['trial'] for t in json.loads(index.read_text())['trials']]
+
+
+def _score_trial(trial):
+    """Replay one trial in 9D and 6D; return {mode: (rmse, scored, missing, estimates)}."""
+    bag = BROAD_DIR / trial
+    inputs = load_inputs(bag)
+    out = {}
+    for mode, overrides in (('9D', []), ('6D', ['use_mag:=false'])):
+        fs, ns = load_settings(CONFIG_DIR / 'broad.yaml', overrides)
+        r = run_inputs(inputs, fs, ns, sidecar=sidecar_path(bag))
+        out[mode] = (r.broad['rmse_deg'], r.broad['scored'], r.broad['missing'],
+                     len(r.stamps_ns), inputs.imu_count, r.broad['mode'])
+    return trial, out
+
+
+@pytest.fixture(scope='module')
+def broad_results():
+    if not (BROAD_DIR / 'index.json').exists():
+        pytest.skip(f'BROAD data not found at {BROAD_DIR} (shared/data/broad beside the '
+                    'repository); skipping the BROAD accuracy test')
+    with get_context('fork').Pool(2) as pool:
+        return dict(pool.map(_score_trial, _trials()))
+
+
+@pytest.mark.parametrize('mode', ['9D', '6D'])
+@pytest.mark.parametrize('trial', sorted(MEASURED_DEG))
+def test_broad_trial_rmse_within_measured_bound(broad_results, trial, mode):
+    rmse, scored, missing, estimates, imu_count, scored_mode = broad_results[trial][mode]
+    sidecar = json.loads(sidecar_path(BROAD_DIR / trial).read_text())
+    assert scored_mode == mode
+    assert estimates == imu_count == sidecar['samples']  # one estimate per IMU message
+    assert missing == 0 and scored == sidecar['scored_samples']
+    measured = MEASURED_DEG[trial][mode]
+    bound = measured + max(MARGIN_DEG, 0.03 * measured)
+    assert rmse <= bound, f'{trial} {mode}: RMSE {rmse:.3f} deg > bound {bound:.3f}'
+
+
+def test_broad_mean_within_measured_bound(broad_results):
+    for mode in ('9D', '6D'):
+        mean = sum(broad_results[t][mode][0] for t in broad_results) / len(broad_results)
+        measured = sum(MEASURED_DEG[t][mode] for t in MEASURED_DEG) / len(MEASURED_DEG)
+        bound = measured + max(0.05, 0.02 * measured)
+        assert mean <= bound, f'{mode} mean {mean:.3f} deg > {bound:.3f}'
