@@ -438,3 +438,242 @@ def read_topic_arrays(path, topics):
         out[t]['log_ns'] = np.asarray(logs[t], dtype=np.int64)
         out[t]['frame_id'] = msgs[t][0].header.frame_id if msgs[t] else ''
     return out
+
+
+# --- fast CDR paths -------------------------------------------------------------------------
+#
+# Imu, MagneticField and PoseStamped are a std_msgs/Header (int32 sec, uint32 nanosec,
+# string frame_id) followed only by float64s. In little-endian CDR (encapsulation header
+# 00 01 00 00) the doubles start at the first multiple of 8 (counted from the end of the
+# 4-byte encapsulation header) after the frame_id's NUL, so once the frame_id's length is known
+# the whole message is a fixed layout that numpy reads and writes in bulk. Anything else
+# (big-endian, a length that does not add up, a missing NUL, bad UTF-8) goes through rosbags.
+
+CDR_LE = b'\x00\x01\x00\x00'
+
+# Float64 fields after the header: (field path, count), in CDR order.
+FLAT_FIELDS = {
+    IMU: (('orientation', 4), ('orientation_covariance', 9), ('angular_velocity', 3),
+          ('angular_velocity_covariance', 9), ('linear_acceleration', 3),
+          ('linear_acceleration_covariance', 9)),
+    MAG: (('magnetic_field', 3), ('magnetic_field_covariance', 9)),
+    POSE: (('pose.position', 3), ('pose.orientation', 4)),
+}
+_XYZW = {3: ('x', 'y', 'z'), 4: ('x', 'y', 'z', 'w')}
+
+
+def _flat_values(msg, msgtype):
+    """Return the float64 fields of a message object after its header, in CDR order."""
+    out = []
+    for path, count in FLAT_FIELDS[msgtype]:
+        obj = msg
+        for part in path.split('.'):
+            obj = getattr(obj, part)
+        if count == 9:
+            out.extend(float(x) for x in np.asarray(obj, dtype=float).reshape(9))
+        else:
+            out.extend(float(getattr(obj, a)) for a in _XYZW[count])
+    return out
+
+
+def _n_values(msgtype):
+    try:
+        return sum(c for _, c in FLAT_FIELDS[msgtype])
+    except KeyError:
+        raise ValueError(f'no fast CDR path for {msgtype!r}; one of '
+                         f'{", ".join(FLAT_FIELDS)}') from None
+
+
+def _header_block(frame_id):
+    """Return ``(bytes of strlen + frame_id + NUL + padding, d0)``; d0 = offset of the doubles.
+
+    d0 is counted from the end of the 4-byte encapsulation header.
+    """
+    s = frame_id.encode() + b'\x00'
+    d0 = (12 + len(s) + 7) & ~7
+    return len(s).to_bytes(4, 'little') + s + b'\x00' * (d0 - 12 - len(s)), d0
+
+
+def _decode_group(rows, k):
+    """Decode ``rows`` (m, L) uint8, messages of one length L; return (ok, stamps, ids, vals).
+
+    ``ok`` (m,) bool marks the rows that are well-formed little-endian CDR of the layout.
+    """
+    m, length = rows.shape
+    d0 = length - 4 - 8 * k
+    ok = np.zeros(m, dtype=bool)
+    if d0 < 13 or d0 % 8:
+        return ok, None, None, None
+    ok = np.all(rows[:, :4] == np.frombuffer(CDR_LE, dtype=np.uint8), axis=1)
+    slen = np.ascontiguousarray(rows[:, 12:16]).view('<u4').reshape(m).astype(np.int64)
+    ok &= (slen >= 1) & ((12 + slen + 7) & ~7 == d0)
+    nul = np.minimum(15 + slen, d0 + 3)
+    ok &= rows[np.arange(m), nul] == 0
+    sec = np.ascontiguousarray(rows[:, 4:8]).view('<i4').reshape(m).astype(np.int64)
+    nsec = np.ascontiguousarray(rows[:, 8:12]).view('<u4').reshape(m).astype(np.int64)
+    stamps = sec * 1_000_000_000 + nsec
+    vals = np.ascontiguousarray(rows[:, 4 + d0:]).view('<f8').astype(float)
+    good = np.flatnonzero(ok)
+    if len(good) and np.all(rows[good, 12:4 + d0] == rows[good[0], 12:4 + d0]):
+        # One frame_id for the whole group: decode it once.
+        try:
+            return ok, stamps, [rows[good[0], 16:15 + slen[good[0]]].tobytes().decode()] * m, \
+                vals
+        except UnicodeDecodeError:
+            return np.zeros(m, dtype=bool), stamps, [None] * m, vals
+    ids = [None] * m
+    cache = {}
+    for i in good:
+        key = rows[i, 16:15 + slen[i]].tobytes()
+        name = cache.get(key)
+        if name is None:
+            try:
+                name = cache[key] = key.decode()
+            except UnicodeDecodeError:
+                ok[i] = False
+                continue
+        ids[i] = name
+    return ok, stamps, ids, vals
+
+
+def decode_stamped(raws, msgtype, deserialize=None, fast=True):
+    """Decode the CDR bytes of Imu, MagneticField or PoseStamped messages in bulk.
+
+    Little-endian messages of the standard layout are read with numpy; every other one
+    (big-endian, or anything that does not add up) is decoded with rosbags, so the result
+    equals rosbags' own decoding on every message.
+
+    :param raws: sequence of n CDR byte strings, all of type ``msgtype``.
+    :param msgtype: ``sensor_msgs/msg/Imu``, ``sensor_msgs/msg/MagneticField`` or
+        ``geometry_msgs/msg/PoseStamped``.
+    :param deserialize: ``f(raw, msgtype) -> message`` for the fallback (default: the Jazzy
+        typestore, raising ``BagError`` on bytes that do not decode).
+    :param fast: False decodes every message with ``deserialize`` (the reference path).
+    :returns: ``(stamps_ns (n,) int64 header stamps, frame_ids list of n str, values (n, K)
+        float64 of the fields after the header in CDR order (see ``FLAT_FIELDS``),
+        n_fallback int)``.
+    """
+    k = _n_values(msgtype)
+    deserialize = deserialize or globals()['deserialize']
+    n = len(raws)
+    stamps = np.zeros(n, dtype=np.int64)
+    vals = np.zeros((n, k))
+    ids = [''] * n
+    if n == 0:
+        return stamps, ids, vals, 0
+    lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
+    ok_all = np.zeros(n, dtype=bool)
+    first = int(lens[0])
+    groups = [(None, first)] if np.all(lens == first) else \
+        [(np.flatnonzero(lens == length), int(length)) for length in np.unique(lens)]
+    if not fast:
+        groups = []
+    for idx, length in groups:
+        part = raws if idx is None else [raws[i] for i in idx]
+        rows = np.frombuffer(b''.join(part), dtype=np.uint8).reshape(len(part), length)
+        if length < 4 + 8 * k + 13:
+            continue
+        ok, st, gid, gv = _decode_group(rows, k)
+        if idx is None and ok.all():
+            stamps, ids, vals = st, gid, gv
+            ok_all[:] = True
+            break
+        where = np.arange(n) if idx is None else idx
+        stamps[where[ok]] = st[ok]
+        vals[where[ok]] = gv[ok]
+        for i, j in zip(np.flatnonzero(ok), where[ok]):
+            ids[j] = gid[i]
+        ok_all[where[ok]] = True
+    bad = np.flatnonzero(~ok_all)
+    for i in bad:
+        msg = deserialize(raws[i], msgtype)
+        stamps[i] = stamp_to_ns(msg.header.stamp)
+        ids[i] = msg.header.frame_id
+        vals[i] = _flat_values(msg, msgtype)
+    return stamps, ids, vals, int(len(bad))
+
+
+def split_values(values, msgtype):
+    """Return ``{field path: (n, count) view}`` of ``decode_stamped``'s values."""
+    out, c = {}, 0
+    for path, count in FLAT_FIELDS[msgtype]:
+        out[path] = values[:, c:c + count]
+        c += count
+    return out
+
+
+def encode_stamped(stamps_ns, frame_id, values, msgtype):
+    """Serialise Imu, MagneticField or PoseStamped messages in bulk; return a list of bytes.
+
+    The bytes equal rosbags' ``serialize_cdr`` of the same message (little-endian CDR).
+
+    :param stamps_ns: (n,) header stamps in ns, int.
+    :param frame_id: one frame_id for all n messages, str.
+    :param values: (n, K) float64 fields after the header in CDR order (see ``FLAT_FIELDS``).
+    :param msgtype: one of the three types.
+    """
+    k = _n_values(msgtype)
+    stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    values = np.asarray(values, dtype='<f8')
+    n = len(stamps)
+    if values.shape != (n, k):
+        raise ValueError(f'values must have shape ({n}, {k}) for {msgtype}, '
+                         f'got {values.shape}')
+    block, d0 = _header_block(str(frame_id))
+    sec, nsec = np.divmod(stamps, 1_000_000_000)
+    if n and (sec.min() < -2**31 or sec.max() >= 2**31):
+        raise ValueError('stamps do not fit a builtin_interfaces/Time (int32 seconds)')
+    length = 4 + d0 + 8 * k
+    out = np.empty((n, length), dtype=np.uint8)
+    out[:, :4] = np.frombuffer(CDR_LE, dtype=np.uint8)
+    out[:, 4:8] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
+    out[:, 8:12] = nsec.astype('<u4').view(np.uint8).reshape(n, 4)
+    out[:, 12:4 + d0] = np.frombuffer(block, dtype=np.uint8)
+    out[:, 4 + d0:] = np.ascontiguousarray(values).view(np.uint8).reshape(n, 8 * k)
+    blob = out.tobytes()
+    return [blob[i:i + length] for i in range(0, n * length, length)]
+
+
+def same_definition(typestore, msgtype):
+    """Return True when ``typestore`` defines ``msgtype`` as the Jazzy typestore does.
+
+    A bag that stores another definition under the same name is decoded by rosbags only.
+    """
+    try:
+        return typestore.generate_msgdef(msgtype)[1] == TYPESTORE.generate_msgdef(msgtype)[1]
+    except Exception:  # noqa: B902 - an unknown or broken definition: no fast path
+        return False
+
+
+def iter_raw_chunks(path, topics, chunk_size=1024):
+    """Yield the raw messages of a bag in log-time order, ``chunk_size`` at a time.
+
+    :param path: the bag folder.
+    :param topics: topic names to read (each must be in the bag).
+    :param chunk_size: messages per chunk.
+    :returns: generator of ``(reader, [(connection, log_ns, raw bytes)])``; the reader is the
+        open ``AnyReader`` (for its ``typestore`` and ``deserialize``).
+    :raises BagError: on a missing, unreadable, truncated or corrupt bag, or a missing topic.
+    """
+    if int(chunk_size) < 1:
+        raise ValueError(f'chunk_size must be >= 1, got {chunk_size}')
+    with open_reader(path) as reader:
+        have = {c.topic for c in reader.connections}
+        missing = [t for t in topics if t not in have]
+        if missing:
+            raise BagError(f'{path}: topic(s) {", ".join(missing)} not in the bag '
+                           f'(it has {", ".join(sorted(have)) or "no topics"})')
+        conns = [c for c in reader.connections if c.topic in set(topics)]
+        chunk = []
+        try:
+            for item in reader.messages(connections=conns):
+                chunk.append(item)
+                if len(chunk) >= chunk_size:
+                    yield reader, chunk
+                    chunk = []
+        except BagError:
+            raise
+        except Exception as err:  # noqa: B902 - truncated chunks, bad CRCs
+            raise BagError(f'{path}: corrupt or truncated bag: {_one_line(err)}') from None
+        if chunk:
+            yield reader, chunk
