@@ -21,6 +21,7 @@ import json
 import os
 from pathlib import Path
 import shutil
+import struct
 import tempfile
 
 import numpy as np
@@ -188,6 +189,22 @@ def deserialize(raw, msgtype):
 
 # --- writing --------------------------------------------------------------------------------
 
+# An MCAP message record: opcode, record length, channel id, sequence, log and publish time.
+_MCAP_MSG = struct.Struct('<BQHIQQ')
+
+
+def _fast_mcap_ok(writer, storage):
+    """Return True when ``write_raw_many`` may append to rosbags' MCAP chunk directly."""
+    return (type(storage).__name__ == 'McapWriter'
+            and writer.compression_mode != CompressionMode.MESSAGE
+            and all(hasattr(storage, a) for a in (
+                'chunk', 'channel_stats', 'close_chunk', 'message_start_time',
+                'message_end_time'))
+            and all(hasattr(writer, a) for a in ('counts', 'min_timestamp', 'max_timestamp'))
+            and all(hasattr(storage.chunk, a) for a in (
+                'bio', 'msgs', 'message_start_time', 'message_end_time')))
+
+
 class BagWriter:
     """Write a rosbag2 bag (metadata version 9); use as a context manager.
 
@@ -280,6 +297,57 @@ class BagWriter:
         data = msg if isinstance(msg, (bytes, bytearray, memoryview)) \
             else TYPESTORE.serialize_cdr(msg, conn.msgtype)
         self._writer.write(conn, int(stamp_ns), data)
+
+    def write_raw_many(self, items):
+        """Write many messages of CDR bytes, in the given order.
+
+        Same bag as ``write`` called per item. For MCAP storage the records are appended to
+        rosbags' open chunk directly (the same record bytes and index entries rosbags' own
+        ``McapWriter.write`` makes, without its per-message overhead); anything else goes
+        through ``write``.
+
+        :param items: iterable of ``(topic, log_time_ns int, CDR bytes)``.
+        """
+        writer = self._writer
+        if writer is None:
+            raise BagError('BagWriter is not open; use it in a with block')
+        storage = getattr(writer, 'storage', None)
+        if not (_fast_mcap_ok(writer, storage)):
+            for topic, t, data in items:
+                self.write(topic, t, data)
+            return
+        conns = {}
+        pack = _MCAP_MSG.pack
+        limit = 2**20
+        for topic, t, data in items:
+            conn = conns.get(topic)
+            if conn is None:
+                conn = self._connections.get(topic)
+                if conn is None:
+                    raise ValueError(f'topic {topic} was not added; call add_topic first')
+                conns[topic] = conn
+            chunk = storage.chunk
+            bio = chunk.bio
+            cid = conn.id
+            if t < chunk.message_start_time:
+                chunk.message_start_time = t
+            if t > chunk.message_end_time:
+                chunk.message_end_time = t
+            chunk.msgs[cid].append((t, bio.tell()))
+            bio.write(pack(0x05, 22 + len(data), cid, 0, t, t))
+            bio.write(data)
+            storage.channel_stats[cid] += 1
+            writer.counts[cid] += 1
+            if t < writer.min_timestamp:
+                writer.min_timestamp = t
+            if t > writer.max_timestamp:
+                writer.max_timestamp = t
+            if t < storage.message_start_time:
+                storage.message_start_time = t
+            if t > storage.message_end_time:
+                storage.message_end_time = t
+            if bio.tell() > limit:
+                storage.close_chunk()
 
     def __exit__(self, exc_type, exc, tb):
         """Finish and move the bag into place, or remove everything on an exception."""

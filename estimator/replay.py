@@ -295,21 +295,347 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
 
 def replay_bag(input_bag, output=None, filter_settings=None, node_settings=None, *,
                imu_topic=IMU_TOPIC, mag_topic=MAG_TOPIC, gt_topic=GT_TOPIC,
-               sidecar='auto', progress=False, overwrite=False):
+               sidecar='auto', progress=False, overwrite=False, stream=True):
     """Replay a bag; return a ``ReplayResult``.
+
+    With ``stream`` (default) the bag is read in chunks (``run_stream``: memory does not grow
+    with the number of messages, only with the result arrays); a bag whose header stamps lag
+    their log times by more than ``REORDER_WINDOW_NS`` is replayed again from a full sort.
+    Both give the same result and the same output bag.
 
     :param input_bag: the bag folder (MCAP or sqlite3).
     :param output: the MCAP bag to write, or None to write nothing.
     :param filter_settings: ``FilterSettings`` (default: defaults).
     :param node_settings: ``NodeSettings`` (default: defaults).
     :param sidecar: BROAD sidecar path, ``'auto'`` (``<bag>.broad.json`` if present) or None.
+    :param stream: read in chunks (``run_stream``) instead of loading every message first.
     :raises BagError: on an unreadable bag or one without the IMU topic.
     """
-    inputs = load_inputs(input_bag, imu_topic, mag_topic, gt_topic)
     if sidecar == 'auto':
         sidecar = sidecar_path(input_bag)
+    if stream:
+        try:
+            return run_stream(input_bag, filter_settings, node_settings, output=output,
+                              progress=progress, overwrite=overwrite, sidecar=sidecar,
+                              imu_topic=imu_topic, mag_topic=mag_topic, gt_topic=gt_topic)
+        except _OutOfOrder:
+            pass  # header stamps too far out of log-time order: sort the whole bag instead
+    inputs = load_inputs(input_bag, imu_topic, mag_topic, gt_topic)
     return run_inputs(inputs, filter_settings, node_settings, output=output, progress=progress,
                       overwrite=overwrite, sidecar=sidecar)
+
+
+# --- streaming replay ----------------------------------------------------------------------
+
+# Messages read per chunk, and how far (ns) a header stamp may lag its log time in a streamed
+# replay; a bag that breaks this is replayed from a full sort (same result, more memory).
+CHUNK_SIZE = 1024
+REORDER_WINDOW_NS = 2_000_000_000
+
+
+class _OutOfOrder(Exception):
+    """A header stamp arrived after later stamps were already replayed."""
+
+
+class _Stamp:
+    __slots__ = ('sec', 'nanosec')
+
+
+class _Header:
+    __slots__ = ('stamp', 'frame_id')
+
+    def __init__(self):
+        self.stamp = _Stamp()
+
+
+class _Vec:
+    __slots__ = ('x', 'y', 'z')
+
+
+class _MsgView:
+    """One reusable duck-typed Imu / MagneticField for ``EstimatorCore`` (it copies fields)."""
+
+    __slots__ = ('header', 'angular_velocity', 'linear_acceleration', 'magnetic_field',
+                 'angular_velocity_covariance', 'linear_acceleration_covariance',
+                 'magnetic_field_covariance')
+
+    def __init__(self):
+        self.header = _Header()
+        self.angular_velocity = _Vec()
+        self.linear_acceleration = _Vec()
+        self.magnetic_field = _Vec()
+
+
+def _decoder(reader, conn):
+    """Return ``raws -> (stamps, frame_ids, values)`` for one connection of an open reader."""
+    fast = bagio.same_definition(reader.typestore, conn.msgtype)
+
+    def deser(raw, msgtype):
+        try:
+            return reader.deserialize(raw, msgtype)
+        except Exception as err:  # noqa: B902 - any decoder failure is a corrupt message
+            raise bagio.BagError(f'cannot decode a {msgtype} message: '
+                                 f'{bagio._one_line(err)}') from None
+
+    def decode(raws):
+        st, ids, vals, _ = bagio.decode_stamped(raws, conn.msgtype, deser, fast=fast)
+        return st, ids, vals
+    return decode
+
+
+def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink):
+    """Yield batches of IMU and magnetometer events in header-stamp order (ties: bag order).
+
+    A batch is ``(stamps (m,) int64, kinds (m,) int8, frame_ids [m], values (m, 37))`` (a
+    magnetometer event uses the first 12 columns). Ground-truth poses go to ``gt_sink(stamps,
+    q)``. Raises ``_OutOfOrder`` when a stamp arrives that is older than one already yielded.
+    """
+    wanted = [t for t in (imu_topic, mag_topic, gt_topic) if t in topics]
+    kind_of = {imu_topic: _IMU, mag_topic: _MAG}
+    pend_t = np.empty(0, dtype=np.int64)
+    pend_seq = np.empty(0, dtype=np.int64)
+    pend_k = np.empty(0, dtype=np.int8)
+    pend_v = np.empty((0, 37))
+    pend_ids = []
+    last_out = None
+    seq0 = 0
+    decoders = {}
+    for reader, chunk in bagio.iter_raw_chunks(path, wanted, CHUNK_SIZE):
+        by_conn = {}
+        for i, (conn, _, raw) in enumerate(chunk):
+            entry = by_conn.get(conn.id)
+            if entry is None:
+                entry = by_conn[conn.id] = (conn, [], [])
+            entry[1].append(i)
+            entry[2].append(raw)
+        parts_t, parts_seq, parts_k, parts_v, parts_ids = [pend_t], [pend_seq], [pend_k], \
+            [pend_v], [pend_ids]
+        for conn, idx, raws in by_conn.values():
+            dec = decoders.get(conn.id)
+            if dec is None:
+                dec = decoders[conn.id] = _decoder(reader, conn)
+            st, ids, vals = dec(raws)
+            if conn.topic == gt_topic:
+                gt_sink(st, vals[:, 3:7])
+                continue
+            if last_out is not None and len(st) and st.min() < last_out:
+                raise _OutOfOrder()
+            kind = kind_of[conn.topic]
+            v = vals if kind == _IMU else np.pad(vals, ((0, 0), (0, 37 - vals.shape[1])))
+            parts_t.append(st)
+            parts_seq.append(seq0 + np.asarray(idx, dtype=np.int64))
+            parts_k.append(np.full(len(st), kind, dtype=np.int8))
+            parts_v.append(v)
+            parts_ids.append(ids)
+        seq0 += len(chunk)
+        t_all = np.concatenate(parts_t)
+        seq_all = np.concatenate(parts_seq)
+        order = np.lexsort((seq_all, t_all))
+        horizon = chunk[-1][1] - REORDER_WINDOW_NS
+        n_out = int(np.searchsorted(t_all[order], horizon, side='right'))
+        ids_all = [x for p in parts_ids for x in p]
+        k_all = np.concatenate(parts_k)
+        v_all = np.concatenate(parts_v)
+        out, keep = order[:n_out], order[n_out:]
+        if n_out:
+            last_out = int(t_all[out[-1]])
+            yield t_all[out], k_all[out], [ids_all[i] for i in out], v_all[out]
+        pend_t, pend_seq, pend_k, pend_v = t_all[keep], seq_all[keep], k_all[keep], v_all[keep]
+        pend_ids = [ids_all[i] for i in keep]
+    if len(pend_t):
+        yield pend_t, pend_k, pend_ids, pend_v
+
+
+class _FastOutput:
+    """The replay's output topics, serialised in bulk per batch (bytes equal rosbags')."""
+
+    def __init__(self, writer, world_frame_id):
+        self.w = writer
+        self.world = world_frame_id
+        writer.add_topic(POSE_TOPIC, bagio.POSE)
+        writer.add_topic(IMU_OUT_TOPIC, bagio.IMU)
+        writer.add_topic(DIAG_TOPIC, DIAG_ARRAY)
+
+    def write_batch(self, stamps, ids, imu_vals, diags_before):
+        """Write one batch: estimates (stamps, frame ids, (m, 37) output Imu fields).
+
+        :param diags_before: ``[(j, t, report, hw)]``: diagnostics written before estimate j.
+        """
+        m = len(stamps)
+        pose_vals = np.zeros((m, 7))
+        pose_vals[:, 3:7] = imu_vals[:, 0:4]
+        poses = bagio.encode_stamped(stamps, self.world, pose_vals, bagio.POSE)
+        if m and all(x == ids[0] for x in ids):
+            imus = bagio.encode_stamped(stamps, ids[0], imu_vals, bagio.IMU)
+        else:
+            imus = [None] * m
+            for fid in set(ids):
+                sel = [j for j in range(m) if ids[j] == fid]
+                for j, raw in zip(sel, bagio.encode_stamped(stamps[sel], fid, imu_vals[sel],
+                                                            bagio.IMU)):
+                    imus[j] = raw
+        items = []
+        add = items.append
+        d = 0
+        tl = stamps.tolist()
+        for j in range(m):
+            while d < len(diags_before) and diags_before[d][0] <= j:
+                add(self._diag(*diags_before[d][1:]))
+                d += 1
+            add((POSE_TOPIC, tl[j], poses[j]))
+            add((IMU_OUT_TOPIC, tl[j], imus[j]))
+        for item in diags_before[d:]:
+            add(self._diag(*item[1:]))
+        self.w.write_raw_many(items)
+
+    def _diag(self, t, report, hardware_id):
+        return DIAG_TOPIC, t, bagio.serialize(_diag_array(t, report, hardware_id), DIAG_ARRAY)
+
+
+def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
+               progress=False, overwrite=False, sidecar=None, hardware_id=None, *,
+               imu_topic=IMU_TOPIC, mag_topic=MAG_TOPIC, gt_topic=GT_TOPIC):
+    """Replay a bag read in chunks (bulk CDR decoding and encoding); return a ``ReplayResult``.
+
+    Same result and output as ``run_inputs(load_inputs(...))`` for a bag whose header stamps
+    lag their log times by at most ``REORDER_WINDOW_NS``; raises ``_OutOfOrder`` otherwise
+    (``replay_bag`` then falls back). Memory holds one chunk of messages plus the result.
+    """
+    path = Path(input_bag)
+    info = bagio.bag_info(path)
+    topics = info['topics']
+    if imu_topic not in topics:
+        have = ', '.join(sorted(topics)) or 'no topics'
+        raise bagio.BagError(f'{path}: no IMU topic {imu_topic} in the bag (it has {have})')
+    for topic, want in ((imu_topic, bagio.IMU), (mag_topic, bagio.MAG), (gt_topic, bagio.POSE)):
+        if topic in topics and topics[topic][0] != want:
+            raise bagio.BagError(f'{path}: topic {topic} has type {topics[topic][0]}, '
+                                 f'expected {want}')
+    n = topics[imu_topic][1]
+    if n == 0:
+        raise bagio.BagError(f'{path}: the IMU topic {imu_topic} has no messages')
+    core = EstimatorCore(filter_settings, node_settings)
+    fs, ns = core.filter.settings, core.node_settings
+    stamps = np.empty(n, dtype=np.int64)
+    qs = np.empty((n, 4))
+    sig = np.empty((n, 3))
+    trace = np.empty(n)
+    bg = np.empty((n, 3))
+    ba = np.empty((n, 3))
+    nis = np.empty(n)
+    gt_st, gt_q = [], []
+    period_ns = int(round(ns.diagnostics_period * 1e9))
+    diags = []
+    state = {'cpu_ns': 0, 'k': 0, 'imu': 0, 'mag': 0, 'next_diag': None, 'hw': hardware_id}
+    clock = time.perf_counter_ns
+    f = core.filter
+    total = sum(topics[t][1] for t in (imu_topic, mag_topic) if t in topics)
+    bar = _progress(total, progress)
+
+    def gt_sink(st, q):
+        gt_st.append(st)
+        gt_q.append(np.array(q))
+
+    def run(out):
+        view = _MsgView()
+        hdr, stp = view.header, view.header.stamp
+        gyr, acc, mag = view.angular_velocity, view.linear_acceleration, view.magnetic_field
+        cpu_ns, k = 0, 0
+        for bt, bk, bids, bv in _stream_events(path, imu_topic, mag_topic, gt_topic, topics,
+                                               gt_sink):
+            if state['next_diag'] is None:
+                state['next_diag'] = int(bt[0])
+                if state['hw'] is None:
+                    first_imu = np.flatnonzero(bk == _IMU)
+                    state['hw'] = (bids[first_imu[0]] if len(first_imu) else '') or 'imu'
+            hw = state['hw']
+            next_diag = state['next_diag']
+            secs, nsecs = np.divmod(bt, 1_000_000_000)
+            tl, sl, nl, kl = bt.tolist(), secs.tolist(), nsecs.tolist(), bk.tolist()
+            vl = bv[:, :37].tolist()
+            rows, ocov, dbefore = [], [], []
+            k0 = k
+            for i in range(len(tl)):
+                t = tl[i]
+                while t >= next_diag:
+                    if t - next_diag > 100 * period_ns:
+                        next_diag = t
+                    report = core.diagnostic_status(next_diag)
+                    diags.append((next_diag, report))
+                    dbefore.append((k - k0, next_diag, report, hw))
+                    next_diag += period_ns
+                stp.sec = sl[i]
+                stp.nanosec = nl[i]
+                v = vl[i]
+                if kl[i] == _IMU:
+                    hdr.frame_id = bids[i]
+                    gyr.x, gyr.y, gyr.z = v[13], v[14], v[15]
+                    acc.x, acc.y, acc.z = v[25], v[26], v[27]
+                    view.angular_velocity_covariance = bv[i, 16:25]
+                    view.linear_acceleration_covariance = bv[i, 28:37]
+                    c0 = clock()
+                    est = core.on_imu(view)
+                    if est is not None:
+                        sig[k] = f.attitude_sigma
+                        trace[k] = f.trace_P
+                        bg[k] = f.gyro_bias
+                        ba[k] = f.accel_bias
+                    cpu_ns += clock() - c0
+                    state['imu'] += 1
+                    if est is None:
+                        continue
+                    stamps[k] = t
+                    qs[k] = est.orientation
+                    nis[k] = core.last_nis_accel
+                    rows.append(i)
+                    ocov.append(est.orientation_covariance)
+                    k += 1
+                else:
+                    mag.x, mag.y, mag.z = v[0], v[1], v[2]
+                    c0 = clock()
+                    core.on_mag(view)
+                    cpu_ns += clock() - c0
+                    state['mag'] += 1
+            state['next_diag'] = next_diag
+            if out is not None:
+                vals = bv[rows] if rows else np.empty((0, 37))
+                if rows:
+                    vals[:, 0:4] = qs[k0:k]
+                    vals[:, 4:13] = ocov
+                out.write_batch(stamps[k0:k], [bids[i] for i in rows], vals, dbefore)
+            if bar is not None:
+                bar.update(len(tl))
+        state['cpu_ns'], state['k'] = cpu_ns, k
+
+    try:
+        if output is not None:
+            if Path(output).resolve() == path.resolve():
+                raise ValueError('the output bag must not be the input bag')
+            with bagio.BagWriter(output, storage='mcap', overwrite=overwrite,
+                                 custom_data={'estimator.replay.input': str(path),
+                                              'estimator.replay.settings':
+                                                  settings_dict(fs, ns)}) as w:
+                run(_FastOutput(w, ns.world_frame_id))
+        else:
+            run(None)
+    finally:
+        if bar is not None:
+            bar.close()
+    k = state['k']
+    result = ReplayResult(
+        stamps_ns=stamps[:k], q=qs[:k], sigma=sig[:k], trace=trace[:k], gyro_bias=bg[:k],
+        accel_bias=ba[:k], nis_accel=nis[:k], counters=dict(core.counters),
+        imu_count=state['imu'], mag_count=state['mag'], cpu_s=state['cpu_ns'] * 1e-9,
+        filter_settings=fs, node_settings=ns, diagnostics=diags)
+    if gt_st:
+        st = np.concatenate(gt_st)
+        order = np.argsort(st, kind='stable')
+        result.gt_stamps_ns = st[order]
+        result.gt_q = np.concatenate(gt_q).reshape(-1, 4)[order]
+        result.metrics = score(result)
+        if sidecar is not None:
+            result.broad = broad_score(result, sidecar)
+    return result
 
 
 # --- scoring --------------------------------------------------------------------------------
@@ -491,9 +817,10 @@ def run(args):
             out = Path(args.output)
             if out.exists() and not args.overwrite:
                 raise ValueError(f'output {out} exists already (use --overwrite)')
-        inputs = load_inputs(input_bag, args.imu_topic, args.mag_topic, args.gt_topic)
-        result = run_inputs(inputs, fs, ns, output=args.output, overwrite=args.overwrite,
-                            progress=sys.stderr.isatty(), sidecar=sidecar)
+        result = replay_bag(input_bag, args.output, fs, ns, imu_topic=args.imu_topic,
+                            mag_topic=args.mag_topic, gt_topic=args.gt_topic,
+                            sidecar=sidecar, progress=sys.stderr.isatty(),
+                            overwrite=args.overwrite)
     except ValueError as err:  # BagError is a ValueError
         return error(prog, err)
     for line in format_report(result):
