@@ -646,6 +646,8 @@ def decode_stamped(raws, msgtype, deserialize=None, fast=True):
             stamps, ids, vals = st, gid, gv
             ok_all[:] = True
             break
+        if not ok.any():
+            continue
         where = np.arange(n) if idx is None else idx
         stamps[where[ok]] = st[ok]
         vals[where[ok]] = gv[ok]
