@@ -54,9 +54,9 @@
     # Magnetic declination: angle from true north to magnetic north, east positive; heading is
     #   relative to true north when set [rad]
     magnetic_declination: 0.0
-    # Initial std of the attitude error about the world vertical (heading); the tilt part keeps
-    #   initial_attitude_sigma. Without a magnetometer the heading reference is arbitrary, so a
-    #   small value keeps accelerometer updates from turning it [rad]
+    # Initial std of the heading error (about the world vertical) when the heading is not set
+    #   by the magnetometer (6D: it is arbitrary, so a small value keeps accelerometer updates
+    #   from turning it); a magnetometer-set heading gets initial_attitude_sigma [rad]
     initial_heading_sigma: 0.4
     # Detect rest from low-passed gyro and accelerometer windows and apply a zero-rate update
     #   of the gyro bias while at rest
@@ -90,6 +90,10 @@
     # Magnetic disturbance: skip a magnetometer sample whose dip (from the current tilt)
     #   differs from the reference dip by more than this; 0 = off [rad]
     mag_dip_tolerance: 0.0
+    # With learn_magnetic_reference: keep learning the strength and dip from the undisturbed
+    #   samples, as their running mean (first samples) and then a low-pass with this time
+    #   constant; 0 = from the first sample only [s]
+    mag_reference_time_constant: 0.0
     # After this long of continuously disturbed samples take the current field as the new
     #   reference (strength and dip) and use it again; 0 = never [s]
     mag_disturbance_timeout: 0.0

@@ -458,6 +458,8 @@ class AttitudeEKF:
         self._R_external = np.zeros((3, 3))
         self._mag_disturbed = False
         self._mag_disturbed_since = None
+        self._mag_reference_samples = 1
+        self._last_mag_time = None
         self._skipped = {'accel_nis_gate': 0, 'mag_disturbed': 0}
         self._zero_rate_updates = 0
         self._external_accel_updates = 0
@@ -521,14 +523,28 @@ class AttitudeEKF:
             self._flip_sign()
         s = self._settings
         c = _dcm(self._q)
-        if s.initial_heading_sigma != s.initial_attitude_sigma:
-            v = c @ self._up  # the world vertical in body axes
-            self._P[0:3, 0:3] = 0.25 * (s.initial_attitude_sigma ** 2 * self._eye3 + (
-                s.initial_heading_sigma ** 2 - s.initial_attitude_sigma ** 2) * np.outer(v, v))
+        if not self._heading_aligned:
+            self._set_heading_sigma(s.initial_heading_sigma)
         self._lp_accel = a.copy()
         self._accel_world_lp = c.T @ a
         self._last_accel_time = 0.0
         self._initialized = True
+
+    def _set_heading_sigma(self, sigma):
+        """Give the attitude error about the world vertical the std ``sigma`` (rad).
+
+        The heading component is replaced (its correlations with everything else removed);
+        nothing happens when both initial sigmas are equal (the default P0 is kept).
+        """
+        s = self._settings
+        if s.initial_heading_sigma == s.initial_attitude_sigma:
+            return
+        v = _dcm(self._q) @ self._up  # the world vertical in body axes
+        proj = self._eye3 - np.outer(v, v)
+        p = self._P
+        p[0:3, 3:9] = proj @ p[0:3, 3:9]
+        p[3:9, 0:3] = p[0:3, 3:9].T
+        p[0:3, 0:3] = proj @ p[0:3, 0:3] @ proj + (0.25 * sigma * sigma) * np.outer(v, v)
 
     def _triad(self, r3, m):
         """Return the TRIAD attitude of the body vertical ``r3`` and the field ``m``, or None.
@@ -833,8 +849,10 @@ class AttitudeEKF:
             if self._settings.sign_flip:
                 self._flip_sign()
             self._heading_aligned = True
+            self._set_heading_sigma(self._settings.initial_attitude_sigma)
             if self._mag_strength is None:
                 self._learn_mag_reference(r3, y)
+            self._mag_reference_samples = 1
             innovation = y - _dcm(self._q) @ self._m_world
             return UpdateResult(innovation, _NAN33.copy(), float('nan'), True, 'heading_aligned')
         if self._m_world is None:
@@ -844,7 +862,8 @@ class AttitudeEKF:
                 return _rejected('degenerate')
             self._learn_mag_reference(r3, y)
         s = self._settings
-        if (s.mag_norm_tolerance > 0.0 or s.mag_dip_tolerance > 0.0) and \
+        if (s.mag_norm_tolerance > 0.0 or s.mag_dip_tolerance > 0.0 or (
+                s.mag_reference_time_constant > 0.0 and s.learn_magnetic_reference)) and \
                 self._mag_disturbance(y, r3):
             innovation = y - _dcm(self._q) @ self._m_world
             return UpdateResult(innovation, _NAN33.copy(), float('nan'), False, 'mag_disturbed')
@@ -855,7 +874,8 @@ class AttitudeEKF:
         """Return True when ``y`` disagrees with the reference's strength or dip (skip it).
 
         After ``mag_disturbance_timeout`` of continuous disagreement the sample becomes the
-        new reference (strength and dip) and is used.
+        new reference (strength and dip) and is used. An undisturbed sample is learned into
+        the reference when ``mag_reference_time_constant > 0`` (learned references only).
         """
         s = self._settings
         yn = math.sqrt(float(y @ y))
@@ -868,6 +888,15 @@ class AttitudeEKF:
         if not disturbed:
             self._mag_disturbed = False
             self._mag_disturbed_since = None
+            tau = s.mag_reference_time_constant
+            if tau > 0.0 and s.learn_magnetic_reference:
+                n = self._mag_reference_samples = self._mag_reference_samples + 1
+                dt = self._time - self._last_mag_time if self._last_mag_time is not None else 0.0
+                a = max(1.0 / n, 1.0 - math.exp(-dt / tau))
+                self._mag_strength += a * (yn - self._mag_strength)
+                self._mag_dip += a * (dip - self._mag_dip)
+                self._update_mag_reference()
+            self._last_mag_time = self._time
             return False
         if self._mag_disturbed_since is None:
             self._mag_disturbed_since = self._time
@@ -877,11 +906,13 @@ class AttitudeEKF:
             self._mag_dip = dip
             self._update_mag_reference()
             self._mag_reference_renewals += 1
+            self._mag_reference_samples = 1
             self._mag_disturbed = False
             self._mag_disturbed_since = None
             return False
         self._mag_disturbed = True
         self._skipped['mag_disturbed'] += 1
+        self._last_mag_time = self._time
         return True
 
     def _correct(self, innovation, h, r, mag, r3=None, gate=0.0):

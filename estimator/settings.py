@@ -167,9 +167,9 @@ class FilterSettings(_Validated):
         0.0, 'Magnetic declination: angle from true north to magnetic north, east positive; '
         'heading is relative to true north when set', unit='rad', low=-math.pi, high=math.pi)
     initial_heading_sigma: float = setting(
-        0.4, 'Initial std of the attitude error about the world vertical (heading); the tilt '
-        'part keeps initial_attitude_sigma. Without a magnetometer the heading reference is '
-        'arbitrary, so a small value keeps accelerometer updates from turning it',
+        0.4, 'Initial std of the heading error (about the world vertical) when the heading is '
+        'not set by the magnetometer (6D: it is arbitrary, so a small value keeps accelerometer '
+        'updates from turning it); a magnetometer-set heading gets initial_attitude_sigma',
         unit='rad', low=0.0, high=4.0)
     rest_detection: bool = setting(
         False, 'Detect rest from low-passed gyro and accelerometer windows and apply a '
@@ -209,6 +209,10 @@ class FilterSettings(_Validated):
         0.0, 'Magnetic disturbance: skip a magnetometer sample whose dip (from the current '
         'tilt) differs from the reference dip by more than this; 0 = off', unit='rad',
         low=0.0, high=math.pi)
+    mag_reference_time_constant: float = setting(
+        0.0, 'With learn_magnetic_reference: keep learning the strength and dip from the '
+        'undisturbed samples, as their running mean (first samples) and then a low-pass with '
+        'this time constant; 0 = from the first sample only', unit='s', low=0.0, high=1e5)
     mag_disturbance_timeout: float = setting(
         0.0, 'After this long of continuously disturbed samples take the current field as the '
         'new reference (strength and dip) and use it again; 0 = never', unit='s',

@@ -1,0 +1,211 @@
+"""Score AttitudeEKF on the BROAD trials (9D and 6D) next to VQF's anchors (development tool).
+
+Runs the filter the way ``EstimatorCore`` drives it on these bags (IMU message before the
+magnetometer message of the same stamp): sample 0 initialises from its accelerometer (no
+magnetometer yet) and yields the first estimate, its magnetometer sample then aligns the
+heading; every later sample: ``predict`` (dt from the stamps), ``update_accel``, estimate,
+then ``update_mag`` (9D only). Scored with ``estimator.metrics.broad_rmse`` (BROAD's rule).
+
+Usage::
+
+    .venv/bin/python benchmarks/broad_eval.py --params-file config/broad_candidate.yaml
+    .venv/bin/python benchmarks/broad_eval.py -p rest_detection:=false --mode 9d
+
+``--variant NAME -p ...`` may be given several times: each ``--variant`` starts a new list of
+overrides (on top of the parameter files), and one table row per variant and mode is printed.
+The bag arrays are cached as ``.npz`` in ``--cache`` (default: the system temp folder).
+"""
+
+import argparse
+from concurrent.futures import ProcessPoolExecutor
+import json
+import math
+from pathlib import Path
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from estimator import bag, metrics, params  # noqa: E402
+from estimator.ekf import AttitudeEKF  # noqa: E402
+
+BROAD_DIR = REPO.parent / 'shared' / 'data' / 'broad'
+TRIALS = ('02_undisturbed_slow_rotation_B', '07_undisturbed_fast_rotation_B',
+          '15_undisturbed_fast_translation_A', '24_disturbed_tapping_A',
+          '30_disturbed_stationary_magnet_C')
+SHORT = tuple(t[:2] for t in TRIALS)
+# BROAD README anchors (VQF 2.1.2 defaults), degrees.
+VQF = {'9d': (1.38, 1.75, 2.31, 1.55, 2.57), '6d': (0.63, 1.55, 1.51, 0.84, 5.21)}
+
+
+def load_trial(name, broad_dir=BROAD_DIR, cache=None):
+    """Return the arrays of one trial: stamps, gyro, accel, mag, reference and intervals.
+
+    :param name: trial folder name.
+    :param broad_dir: folder of the BROAD bags.
+    :param cache: folder for the ``.npz`` cache, or None for the system temp folder.
+    """
+    cache = Path(cache) if cache else Path(tempfile.gettempdir()) / 'estimator_broad_cache'
+    path = cache / f'{name}.npz'
+    if path.exists():
+        d = dict(np.load(path))
+    else:
+        folder = Path(broad_dir) / name
+        t = bag.read_topic_arrays(folder, ['/imu/data_raw', '/imu/mag', '/ground_truth/pose'])
+        imu, mag, gt = t['/imu/data_raw'], t['/imu/mag'], t['/ground_truth/pose']
+        if not np.array_equal(imu['stamps_ns'], mag['stamps_ns']):
+            raise ValueError(f'{name}: IMU and magnetometer stamps differ')
+        d = dict(stamps=imu['stamps_ns'], gyro=imu['gyro'], accel=imu['accel'],
+                 mag=mag['mag'], ref_stamps=gt['stamps_ns'], ref_q=gt['q'],
+                 intervals=np.array(metrics.load_broad_intervals(folder), dtype=np.int64))
+        cache.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **d)
+    return d
+
+
+def run_filter(settings, d):
+    """Run ``AttitudeEKF(settings)`` over a trial's arrays; return (N, 4) estimates and it."""
+    ekf = AttitudeEKF(settings)
+    stamps, gyro, accel, mag = d['stamps'], d['gyro'], d['accel'], d['mag']
+    use_mag = settings.use_mag
+    n = len(stamps)
+    out = np.empty((n, 4))
+    ekf.initialize(accel[0])
+    out[0] = ekf.q
+    if use_mag:
+        ekf.update_mag(mag[0])
+    dts = np.diff(stamps) * 1e-9
+    for k in range(1, n):
+        ekf.predict(gyro[k], dts[k - 1])
+        ekf.update_accel(accel[k])
+        out[k] = ekf._q
+        if use_mag:
+            ekf.update_mag(mag[k])
+    return out, ekf
+
+
+def score_trial(job):
+    """Return ``(trial, mode, rmse_deg, info)`` for ``job = (trial, param dict, mode, ...)``."""
+    name, param_dict, mode, broad_dir, cache = job
+    fs, _ = params.settings_from_parameters(dict(param_dict, use_mag=(mode == '9d')))
+    d = load_trial(name, broad_dir, cache)
+    t0 = time.perf_counter()
+    q, ekf = run_filter(fs, d)
+    elapsed = time.perf_counter() - t0
+    intervals = [tuple(int(x) for x in iv) for iv in d['intervals']]
+    sc = metrics.broad_rmse(d['stamps'], q, d['ref_stamps'], d['ref_q'], intervals, mode)
+    info = dict(seconds=elapsed, us_per_step=1e6 * elapsed / len(q), missing=sc.n_missing,
+                skipped=ekf.skipped_updates, zero_rate=ekf.zero_rate_updates,
+                external=ekf.external_accel_updates, renewals=ekf.mag_reference_renewals,
+                gyro_bias=ekf.gyro_bias.tolist())
+    return name, mode, sc.rmse_deg, info
+
+
+def evaluate(variants, modes=('9d', '6d'), trials=TRIALS, jobs=2, broad_dir=BROAD_DIR,
+             cache=None):
+    """Return ``{(variant, mode): [rmse per trial]}`` and infos for ``{variant: param dict}``.
+
+    :param variants: ``{name: {parameter: value}}``.
+    :param modes: ``9d`` and/or ``6d`` (``use_mag`` follows the mode).
+    :param jobs: worker processes.
+    """
+    work = [(t, p, m, str(broad_dir), cache) for p in variants.values() for m in modes
+            for t in trials]
+    keys = [(v, m) for v in variants for m in modes for _ in trials]
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        results = list(pool.map(score_trial, work))
+    table, infos = {}, {}
+    for key, (name, mode, rmse, info) in zip(keys, results):
+        table.setdefault(key, []).append(rmse)
+        infos.setdefault(key, []).append(info)
+    return table, infos
+
+
+def format_table(table, trials=TRIALS):
+    """Return the table as Markdown rows, with VQF's anchors per mode."""
+    short = [t[:2] for t in trials]
+    idx = [TRIALS.index(t) for t in trials]
+    lines = ['| variant | mode | ' + ' | '.join(short) + ' | mean |',
+             '|---|---|' + '---|' * (len(short) + 1)]
+    modes = []
+    for (variant, mode), r in table.items():
+        if mode not in modes:
+            modes.append(mode)
+        lines.append(f'| {variant} | {mode} | ' + ' | '.join(f'{x:.2f}' for x in r)
+                     + f' | **{np.mean(r):.2f}** |')
+    for mode in modes:
+        v = [VQF[mode][i] for i in idx]
+        lines.append(f'| VQF 2.1.2 (README) | {mode} | ' + ' | '.join(f'{x:.2f}' for x in v)
+                     + f' | {np.mean(v):.2f} |')
+    return '\n'.join(lines)
+
+
+def main(argv=None):
+    """Parse the command line, run the variants, print the table."""
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--params-file', action='append', default=[],
+                    help='ROS 2 parameter file(s), applied in order')
+    ap.add_argument('-p', dest='overrides', action='append', default=[],
+                    help='name:=value override (applies to the current --variant)')
+    ap.add_argument('--variant', action='append', default=[], dest='variant_marks',
+                    help='start a new variant NAME; the -p that follow belong to it')
+    ap.add_argument('--mode', choices=('9d', '6d', 'both'), default='both')
+    ap.add_argument('--trials', nargs='*', default=None, help='trial name prefixes, e.g. 02 30')
+    ap.add_argument('--jobs', type=int, default=2)
+    ap.add_argument('--broad-dir', default=str(BROAD_DIR))
+    ap.add_argument('--cache', default=None)
+    ap.add_argument('--json', default=None, help='also write the results to this JSON file')
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # Split the command line into variants: '--variant NAME' starts a new group of -p.
+    groups, current, name = [], [], 'given'
+    rest = []
+    i = 0
+    while i < len(argv):
+        if argv[i] == '--variant':
+            if current or groups or name != 'given':
+                groups.append((name, current))
+            name, current = argv[i + 1], []
+            i += 2
+        elif argv[i] == '-p':
+            current.append(argv[i + 1])
+            i += 2
+        else:
+            rest.append(argv[i])
+            i += 1
+    groups.append((name, current))
+    args = ap.parse_args(rest)
+    base = params.merge_parameters(args.params_file, ())
+    variants = {}
+    for vname, ov in groups:
+        p = params.merge_parameters((), ov)
+        variants[vname] = dict(base, **p)
+        params.settings_from_parameters(variants[vname])  # fail early on a bad value
+    trials = TRIALS if not args.trials else tuple(
+        t for t in TRIALS if any(t.startswith(x) for x in args.trials))
+    modes = ('9d', '6d') if args.mode == 'both' else (args.mode,)
+    t0 = time.time()
+    table, infos = evaluate(variants, modes, trials, args.jobs, args.broad_dir, args.cache)
+    print(format_table(table, trials))
+    us = [i['us_per_step'] for v in infos.values() for i in v]
+    print(f'\n{len(us)} runs in {time.time() - t0:.0f} s, {np.mean(us):.0f} us per step')
+    for key, inf in infos.items():
+        sk = [i['skipped'] for i in inf]
+        print(f'{key[0]} {key[1]}: zero-rate updates {[i["zero_rate"] for i in inf]}, '
+              f'external accel {[i["external"] for i in inf]}, '
+              f'skipped {[(s["accel_nis_gate"], s["mag_disturbed"]) for s in sk]}, '
+              f'renewals {[i["renewals"] for i in inf]}')
+    if args.json:
+        Path(args.json).write_text(json.dumps(
+            {f'{v}|{m}': dict(rmse=r, params=variants[v], mean=float(np.mean(r)))
+             for (v, m), r in table.items()}, indent=1, default=str))
+    bad = [k for k, r in table.items() if not all(math.isfinite(x) for x in r)]
+    return 1 if bad else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,29 @@
+# Candidate parameters for BROAD (myon aktos-t IMU, 285.714 Hz, ENU aligned to magnetic north).
+# One file for 9D and 6D (6D: -p use_mag:=false). Scored by benchmarks/broad_eval.py.
+/**:
+  ros__parameters:
+    world_frame: enu
+    gravity: 9.81
+    gyro_noise: 5.0e-3
+    gyro_bias_noise: 1.0e-5
+    accel_bias_noise: 0.0
+    accel_noise: 10.0
+    mag_noise: 2.0e-5
+    initial_attitude_sigma: 0.02
+    initial_heading_sigma: 0.02
+    initial_gyro_bias_sigma: 0.01
+    initial_accel_bias_sigma: 1.0e-6
+    use_mag: true
+    learn_magnetic_reference: true
+    rest_detection: true
+    rest_gyro_threshold: 0.05
+    rest_accel_threshold: 0.5
+    rest_min_duration: 1.0
+    rest_filter_time_constant: 0.5
+    zero_rate_noise: 0.01
+    accel_lowpass_time_constant: 1.0
+    adaptive_external_accel: false
+    accel_nis_gate: 0.0
+    mag_norm_tolerance: 0.05
+    mag_dip_tolerance: 0.03
+    mag_disturbance_timeout: 0.0
