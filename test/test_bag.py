@@ -207,3 +207,55 @@ def test_corrupted_mcap_chunk(tmp_path):
     data[mid:mid + 64] = bytes(64)
     mcap_file.write_bytes(bytes(data))
     _one_line_bag_error(src)
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_write_raw_many_equals_write_per_message(tmp_path, storage):
+    d = _make_data(n=3000, seed=5)
+    items = []
+    for k, s in enumerate(d['stamps_ns']):
+        items.append(('/imu/data_raw', int(s), bag.serialize(
+            bag.imu_msg(s, 'imu_link', d['gyro'][k], d['accel'][k]))))
+        items.append(('/ground_truth/pose', int(s), bag.serialize(
+            bag.pose_msg(s, 'world', d['q'][k], d['position'][k]))))
+    for name, many in (('wone', False), ('many', True)):
+        with bag.BagWriter(tmp_path / name, storage=storage, compression='none') as w:
+            w.add_topic('/imu/data_raw', bag.IMU)
+            w.add_topic('/ground_truth/pose', bag.POSE)
+            if many:
+                w.write_raw_many(items[:10])
+                w.write_raw_many(iter(items[10:]))
+            else:
+                for topic, t, raw in items:
+                    w.write(topic, t, raw)
+    got = {}
+    for name in ('wone', 'many'):
+        with bag.open_reader(tmp_path / name) as reader:
+            got[name] = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+        assert bag.bag_info(tmp_path / name)['topics']['/imu/data_raw'] == (bag.IMU, 3000)
+    assert len(got['wone']) == 6000 and got['many'] == got['wone']
+    if storage == 'mcap':  # more than one 1 MiB chunk, and the very same file
+        assert (tmp_path / 'wone' / 'wone.mcap').stat().st_size > 1.2 * 2**20
+        a = (tmp_path / 'wone' / 'wone.mcap').read_bytes()
+        b = (tmp_path / 'many' / 'many.mcap').read_bytes()
+        assert a.replace(b'wone', b'xxxx') == b.replace(b'many', b'xxxx')
+    with bag.BagWriter(tmp_path / 'bad') as w:
+        w.add_topic('/imu/data_raw', bag.IMU)
+        with pytest.raises(ValueError, match='was not added'):
+            w.write_raw_many([('/nope', 1, b'')])
+
+
+def test_iter_raw_chunks(tmp_path):
+    d = _make_data(n=25)
+    path = tmp_path / 'chunks'
+    _write(path, d)
+    chunks = [list(c) for _, c in bag.iter_raw_chunks(
+        path, ['/imu/mag', '/imu/data_raw'], chunk_size=7)]
+    assert [len(c) for c in chunks] == [7] * 7 + [1]
+    flat = [(c.topic, t) for chunk in chunks for c, t, _ in chunk]
+    assert [t for _, t in flat] == sorted(t for _, t in flat)
+    assert {t for t, _ in flat} == {'/imu/mag', '/imu/data_raw'}
+    with pytest.raises(bag.BagError, match='not in the bag'):
+        next(bag.iter_raw_chunks(path, ['/nope']))
+    with pytest.raises(ValueError, match='chunk_size'):
+        next(bag.iter_raw_chunks(path, ['/imu/mag'], chunk_size=0))

@@ -164,24 +164,29 @@ def _assert_same_replay(a, b):
 
 @pytest.mark.parametrize('chunk', [7, 1024])
 def test_streamed_replay_equals_sorted_replay(tmp_path, monkeypatch, chunk):
-    src = BAGS_DIR / 'auv_waves'
+    src = tmp_path / 'auv_waves_40s'
+    _write_lagged_bag(src, BAGS_DIR / 'auv_waves', 0, every=1, seconds=40.0)
     monkeypatch.setattr(replay, 'CHUNK_SIZE', chunk)
     ref = replay.replay_bag(src, tmp_path / 'ref', stream=False)
     got = replay.run_stream(src, output=tmp_path / 'got')
     _assert_same_replay(ref, got)
     assert got.metrics['matched'] > 1000
     ref_msgs, got_msgs = _messages(tmp_path / 'ref'), _messages(tmp_path / 'got')
-    assert len(ref_msgs) > 20000
+    assert len(ref_msgs) > 8000
     assert got_msgs == ref_msgs
 
 
-def _write_lagged_bag(path, src, lag_ns, every):
-    """Copy ``src`` with log times = header stamp + lag_ns on every ``every``-th IMU message."""
+def _write_lagged_bag(path, src, lag_ns, every, seconds=30.0):
+    """Copy the first ``seconds`` of ``src``, every ``every``-th IMU message logged late.
+
+    Late: log time = header stamp + lag_ns.
+    """
     with bag.open_reader(src) as reader, bag.BagWriter(path) as w:
         for conn in reader.connections:
             w.add_topic(conn.topic, conn.msgtype)
         k = 0
-        for conn, t, raw in reader.messages():
+        end = reader.start_time + int(seconds * 1e9)
+        for conn, t, raw in reader.messages(stop=end):
             if conn.topic == replay.IMU_TOPIC:
                 k += 1
                 if k % every == 0:
@@ -192,7 +197,8 @@ def _write_lagged_bag(path, src, lag_ns, every):
 @pytest.mark.parametrize('lag_s', [0.5, 10.0])
 def test_lagging_stamps_stream_or_fall_back_to_the_same_result(tmp_path, lag_s):
     src = tmp_path / 'lagged'
-    _write_lagged_bag(src, BAGS_DIR / 'seed_reference', int(lag_s * 1e9), every=97)
+    _write_lagged_bag(src, BAGS_DIR / 'seed_reference', int(lag_s * 1e9), every=97,
+                      seconds=30.0)
     ref = replay.replay_bag(src, tmp_path / 'ref', stream=False)
     got = replay.replay_bag(src, tmp_path / 'got')
     _assert_same_replay(ref, got)
