@@ -4,12 +4,13 @@
   ros__parameters:
     world_frame: enu
     gravity: 9.81
+    gyro_step_rate: latest
     gyro_noise: 5.0e-3
     gyro_bias_noise: 1.0e-5
     accel_bias_noise: 0.0
     accel_noise: 10.0
     mag_noise: 2.0e-5
-    initial_attitude_sigma: 0.02
+    initial_attitude_sigma: 0.1
     initial_heading_sigma: 0.02
     initial_gyro_bias_sigma: 0.01
     initial_accel_bias_sigma: 1.0e-6
@@ -25,5 +26,6 @@
     adaptive_external_accel: false
     accel_nis_gate: 0.0
     mag_norm_tolerance: 0.05
-    mag_dip_tolerance: 0.03
+    mag_dip_tolerance: 0.1
+    mag_reference_time_constant: 30.0
     mag_disturbance_timeout: 0.0
