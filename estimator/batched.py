@@ -734,7 +734,7 @@ def estimate_events(arrays):
     return idx[idx >= start[0]]
 
 
-def run_arrays(arrays, settings_list, record=None, progress=None):
+def run_arrays(arrays, settings_list, record=None, progress=None, dtype=float):
     """Run ``M`` settings over a bag's inputs as ``EstimatorCore`` would; return estimates.
 
     :param arrays: ``BagArrays``.
@@ -742,7 +742,8 @@ def run_arrays(arrays, settings_list, record=None, progress=None):
     :param record: indices into ``estimate_events(arrays)`` whose estimates to keep (sorted,
         unique), or None for all.
     :param progress: a callable ``f(n_events_done)`` called now and then, or None.
-    :returns: (R, 4, M) float: the attitudes x, y, z, w of the recorded estimates per set.
+    :param dtype: of the result (``np.float32`` halves its memory).
+    :returns: (R, 4, M) ``dtype``: the attitudes x, y, z, w of the recorded estimates per set.
     """
     ekf = BatchedEKF(settings_list)
     est = estimate_events(arrays)
@@ -751,7 +752,7 @@ def run_arrays(arrays, settings_list, record=None, progress=None):
         keep[est] = True
     else:
         keep[est[np.asarray(record, dtype=np.int64)]] = True
-    out = np.empty((int(keep.sum()), 4, ekf.M))
+    out = np.empty((int(keep.sum()), 4, ekf.M), dtype=dtype)
     kinds = arrays.kinds.tolist()
     stamps = arrays.stamps_ns.tolist()
     vals = arrays.values
