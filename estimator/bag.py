@@ -21,7 +21,6 @@ import json
 import os
 from pathlib import Path
 import shutil
-import struct
 import tempfile
 
 import numpy as np
@@ -190,7 +189,8 @@ def deserialize(raw, msgtype):
 # --- writing --------------------------------------------------------------------------------
 
 # An MCAP message record: opcode, record length, channel id, sequence, log and publish time.
-_MCAP_MSG = struct.Struct('<BQHIQQ')
+_MCAP_MSG_DTYPE = np.dtype([('op', 'u1'), ('len', '<u8'), ('channel', '<u2'), ('seq', '<u4'),
+                            ('log', '<u8'), ('pub', '<u8')])
 
 
 def _fast_mcap_ok(writer, storage):
@@ -316,38 +316,59 @@ class BagWriter:
             for topic, t, data in items:
                 self.write(topic, t, data)
             return
-        conns = {}
-        pack = _MCAP_MSG.pack
-        limit = 2**20
-        for topic, t, data in items:
-            conn = conns.get(topic)
+        items = items if isinstance(items, list) else list(items)
+        if not items:
+            return
+        cid_of = {}
+        for topic in {topic for topic, _, _ in items}:
+            conn = self._connections.get(topic)
             if conn is None:
-                conn = self._connections.get(topic)
-                if conn is None:
-                    raise ValueError(f'topic {topic} was not added; call add_topic first')
-                conns[topic] = conn
+                raise ValueError(f'topic {topic} was not added; call add_topic first')
+            cid_of[topic] = conn.id
+        cids = [cid_of[topic] for topic, _, _ in items]
+        ts = [int(t) for _, t, _ in items]
+        datas = [d for _, _, d in items]
+        sizes = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas)) + 31
+        heads = np.zeros(len(items), dtype=_MCAP_MSG_DTYPE)
+        heads['op'] = 0x05
+        heads['len'] = sizes - 9
+        heads['channel'] = cids
+        heads['log'] = ts
+        heads['pub'] = ts
+        head_bytes = heads.tobytes()
+        start, n = 0, len(items)
+        while start < n:
             chunk = storage.chunk
             bio = chunk.bio
-            cid = conn.id
-            if t < chunk.message_start_time:
-                chunk.message_start_time = t
-            if t > chunk.message_end_time:
-                chunk.message_end_time = t
-            chunk.msgs[cid].append((t, bio.tell()))
-            bio.write(pack(0x05, 22 + len(data), cid, 0, t, t))
-            bio.write(data)
-            storage.channel_stats[cid] += 1
-            writer.counts[cid] += 1
-            if t < writer.min_timestamp:
-                writer.min_timestamp = t
-            if t > writer.max_timestamp:
-                writer.max_timestamp = t
-            if t < storage.message_start_time:
-                storage.message_start_time = t
-            if t > storage.message_end_time:
-                storage.message_end_time = t
-            if bio.tell() > limit:
+            pos0 = bio.tell()
+            ends = pos0 + np.cumsum(sizes[start:])
+            # rosbags closes the chunk after the first message that takes it past 1 MiB.
+            over = np.flatnonzero(ends > 2**20)
+            stop = start + (int(over[0]) + 1 if len(over) else n - start)
+            offsets = (ends[:stop - start] - sizes[start:stop]).tolist()
+            pieces = []
+            for i in range(start, stop):
+                pieces.append(head_bytes[31 * i:31 * i + 31])
+                pieces.append(datas[i])
+            bio.write(b''.join(pieces))
+            seg_t = ts[start:stop]
+            msgs = chunk.msgs
+            for cid, t, off in zip(cids[start:stop], seg_t, offsets):
+                msgs[cid].append((t, off))
+            for cid in set(cids[start:stop]):
+                count = cids[start:stop].count(cid)
+                storage.channel_stats[cid] += count
+                writer.counts[cid] += count
+            lo, hi = min(seg_t), max(seg_t)
+            chunk.message_start_time = min(chunk.message_start_time, lo)
+            chunk.message_end_time = max(chunk.message_end_time, hi)
+            storage.message_start_time = min(storage.message_start_time, lo)
+            storage.message_end_time = max(storage.message_end_time, hi)
+            writer.min_timestamp = min(writer.min_timestamp, lo)
+            writer.max_timestamp = max(writer.max_timestamp, hi)
+            if bio.tell() > 2**20:
                 storage.close_chunk()
+            start = stop
 
     def __exit__(self, exc_type, exc, tb):
         """Finish and move the bag into place, or remove everything on an exception."""

@@ -383,23 +383,40 @@ def _decoder(reader, conn):
     return decode
 
 
-def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink):
+def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_ids):
     """Yield batches of IMU and magnetometer events in header-stamp order (ties: bag order).
 
-    A batch is ``(stamps (m,) int64, kinds (m,) int8, frame_ids [m], values (m, 37))`` (a
-    magnetometer event uses the first 12 columns). Ground-truth poses go to ``gt_sink(stamps,
-    q)``. Raises ``_OutOfOrder`` when a stamp arrives that is older than one already yielded.
+    A batch is ``(stamps (m,) int64, kinds (m,) int8, frame codes (m,) int32, values (m, 37))``
+    (a magnetometer event uses the first 12 columns); ``frame_ids`` (a list, filled here) maps
+    a code to its frame_id. Ground-truth poses go to ``gt_sink(stamps, q)``. Raises
+    ``_OutOfOrder`` when a stamp arrives that is older than one already yielded.
     """
     wanted = [t for t in (imu_topic, mag_topic, gt_topic) if t in topics]
     kind_of = {imu_topic: _IMU, mag_topic: _MAG}
-    pend_t = np.empty(0, dtype=np.int64)
-    pend_seq = np.empty(0, dtype=np.int64)
-    pend_k = np.empty(0, dtype=np.int8)
-    pend_v = np.empty((0, 37))
-    pend_ids = []
+    codes = {}
+    pend = (np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64),
+            np.empty(0, dtype=np.int8), np.empty(0, dtype=np.int32), np.empty((0, 37)))
     last_out = None
     seq0 = 0
     decoders = {}
+
+    def code_of(ids):
+        first = ids[0]
+        if ids.count(first) == len(ids):
+            c = codes.get(first)
+            if c is None:
+                c = codes[first] = len(frame_ids)
+                frame_ids.append(first)
+            return np.full(len(ids), c, dtype=np.int32)
+        out = np.empty(len(ids), dtype=np.int32)
+        for i, x in enumerate(ids):
+            c = codes.get(x)
+            if c is None:
+                c = codes[x] = len(frame_ids)
+                frame_ids.append(x)
+            out[i] = c
+        return out
+
     for reader, chunk in bagio.iter_raw_chunks(path, wanted, CHUNK_SIZE):
         by_conn = {}
         for i, (conn, _, raw) in enumerate(chunk):
@@ -408,8 +425,7 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink):
                 entry = by_conn[conn.id] = (conn, [], [])
             entry[1].append(i)
             entry[2].append(raw)
-        parts_t, parts_seq, parts_k, parts_v, parts_ids = [pend_t], [pend_seq], [pend_k], \
-            [pend_v], [pend_ids]
+        parts = [[x] for x in pend]
         for conn, idx, raws in by_conn.values():
             dec = decoders.get(conn.id)
             if dec is None:
@@ -418,32 +434,27 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink):
             if conn.topic == gt_topic:
                 gt_sink(st, vals[:, 3:7])
                 continue
-            if last_out is not None and len(st) and st.min() < last_out:
+            if last_out is not None and st.min() < last_out:
                 raise _OutOfOrder()
             kind = kind_of[conn.topic]
-            v = vals if kind == _IMU else np.pad(vals, ((0, 0), (0, 37 - vals.shape[1])))
-            parts_t.append(st)
-            parts_seq.append(seq0 + np.asarray(idx, dtype=np.int64))
-            parts_k.append(np.full(len(st), kind, dtype=np.int8))
-            parts_v.append(v)
-            parts_ids.append(ids)
+            parts[0].append(st)
+            parts[1].append(seq0 + np.asarray(idx, dtype=np.int64))
+            parts[2].append(np.full(len(st), kind, dtype=np.int8))
+            parts[3].append(code_of(ids))
+            parts[4].append(vals if kind == _IMU else
+                            np.pad(vals, ((0, 0), (0, 37 - vals.shape[1]))))
         seq0 += len(chunk)
-        t_all = np.concatenate(parts_t)
-        seq_all = np.concatenate(parts_seq)
+        t_all, seq_all, k_all, c_all, v_all = (np.concatenate(x) for x in parts)
         order = np.lexsort((seq_all, t_all))
         horizon = chunk[-1][1] - REORDER_WINDOW_NS
         n_out = int(np.searchsorted(t_all[order], horizon, side='right'))
-        ids_all = [x for p in parts_ids for x in p]
-        k_all = np.concatenate(parts_k)
-        v_all = np.concatenate(parts_v)
         out, keep = order[:n_out], order[n_out:]
         if n_out:
             last_out = int(t_all[out[-1]])
-            yield t_all[out], k_all[out], [ids_all[i] for i in out], v_all[out]
-        pend_t, pend_seq, pend_k, pend_v = t_all[keep], seq_all[keep], k_all[keep], v_all[keep]
-        pend_ids = [ids_all[i] for i in keep]
-    if len(pend_t):
-        yield pend_t, pend_k, pend_ids, pend_v
+            yield t_all[out], k_all[out], c_all[out], v_all[out]
+        pend = (t_all[keep], seq_all[keep], k_all[keep], c_all[keep], v_all[keep])
+    if len(pend[0]):
+        yield pend[0], pend[2], pend[3], pend[4]
 
 
 class _FastOutput:
@@ -526,7 +537,7 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
     gt_st, gt_q = [], []
     period_ns = int(round(ns.diagnostics_period * 1e9))
     diags = []
-    state = {'cpu_ns': 0, 'k': 0, 'imu': 0, 'mag': 0, 'next_diag': None, 'hw': hardware_id}
+    state = {'cpu_ns': 0, 'k': 0, 'imu': 0, 'mag': 0}
     clock = time.perf_counter_ns
     f = core.filter
     total = sum(topics[t][1] for t in (imu_topic, mag_topic) if t in topics)
@@ -540,23 +551,24 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
         view = _MsgView()
         hdr, stp = view.header, view.header.stamp
         gyr, acc, mag = view.angular_velocity, view.linear_acceleration, view.magnetic_field
-        cpu_ns, k = 0, 0
-        for bt, bk, bids, bv in _stream_events(path, imu_topic, mag_topic, gt_topic, topics,
-                                               gt_sink):
-            if state['next_diag'] is None:
-                state['next_diag'] = int(bt[0])
-                if state['hw'] is None:
+        cpu_ns, k, n_imu, n_mag = 0, 0, 0, 0
+        next_diag, hw = None, hardware_id
+        frame_ids = []
+        for bt, bk, bc, bv in _stream_events(path, imu_topic, mag_topic, gt_topic, topics,
+                                             gt_sink, frame_ids):
+            if next_diag is None:
+                next_diag = int(bt[0])
+                if hw is None:
                     first_imu = np.flatnonzero(bk == _IMU)
-                    state['hw'] = (bids[first_imu[0]] if len(first_imu) else '') or 'imu'
-            hw = state['hw']
-            next_diag = state['next_diag']
+                    hw = (frame_ids[bc[first_imu[0]]] if len(first_imu) else '') or 'imu'
             secs, nsecs = np.divmod(bt, 1_000_000_000)
-            tl, sl, nl, kl = bt.tolist(), secs.tolist(), nsecs.tolist(), bk.tolist()
-            vl = bv[:, :37].tolist()
-            rows, ocov, dbefore = [], [], []
+            gcov, acov = list(bv[:, 16:25]), list(bv[:, 28:37])
+            rows, ocov, q_rows, nis_rows, dbefore = [], [], [], [], []
             k0 = k
-            for i in range(len(tl)):
-                t = tl[i]
+            # Columns: magnetic field (mag events), gyro and accel (IMU events).
+            for i, (t, sec, nsec, kind, code, x, y, z, gx, gy, gz, ax, ay, az) in enumerate(zip(
+                    bt.tolist(), secs.tolist(), nsecs.tolist(), bk.tolist(), bc.tolist(),
+                    *bv[:, [0, 1, 2, 13, 14, 15, 25, 26, 27]].T.tolist())):
                 while t >= next_diag:
                     if t - next_diag > 100 * period_ns:
                         next_diag = t
@@ -564,15 +576,14 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
                     diags.append((next_diag, report))
                     dbefore.append((k - k0, next_diag, report, hw))
                     next_diag += period_ns
-                stp.sec = sl[i]
-                stp.nanosec = nl[i]
-                v = vl[i]
-                if kl[i] == _IMU:
-                    hdr.frame_id = bids[i]
-                    gyr.x, gyr.y, gyr.z = v[13], v[14], v[15]
-                    acc.x, acc.y, acc.z = v[25], v[26], v[27]
-                    view.angular_velocity_covariance = bv[i, 16:25]
-                    view.linear_acceleration_covariance = bv[i, 28:37]
+                stp.sec = sec
+                stp.nanosec = nsec
+                if kind == _IMU:
+                    hdr.frame_id = frame_ids[code]
+                    gyr.x, gyr.y, gyr.z = gx, gy, gz
+                    acc.x, acc.y, acc.z = ax, ay, az
+                    view.angular_velocity_covariance = gcov[i]
+                    view.linear_acceleration_covariance = acov[i]
                     c0 = clock()
                     est = core.on_imu(view)
                     if est is not None:
@@ -581,31 +592,34 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
                         bg[k] = f.gyro_bias
                         ba[k] = f.accel_bias
                     cpu_ns += clock() - c0
-                    state['imu'] += 1
+                    n_imu += 1
                     if est is None:
                         continue
-                    stamps[k] = t
-                    qs[k] = est.orientation
-                    nis[k] = core.last_nis_accel
                     rows.append(i)
+                    q_rows.append(est.orientation)
                     ocov.append(est.orientation_covariance)
+                    nis_rows.append(core.last_nis_accel)
                     k += 1
                 else:
-                    mag.x, mag.y, mag.z = v[0], v[1], v[2]
+                    mag.x, mag.y, mag.z = x, y, z
                     c0 = clock()
                     core.on_mag(view)
                     cpu_ns += clock() - c0
-                    state['mag'] += 1
-            state['next_diag'] = next_diag
+                    n_mag += 1
+            if rows:
+                stamps[k0:k] = bt[rows]
+                qs[k0:k] = q_rows
+                nis[k0:k] = nis_rows
             if out is not None:
                 vals = bv[rows] if rows else np.empty((0, 37))
                 if rows:
                     vals[:, 0:4] = qs[k0:k]
                     vals[:, 4:13] = ocov
-                out.write_batch(stamps[k0:k], [bids[i] for i in rows], vals, dbefore)
+                out.write_batch(stamps[k0:k], [frame_ids[c] for c in bc[rows].tolist()],
+                                vals, dbefore)
             if bar is not None:
-                bar.update(len(tl))
-        state['cpu_ns'], state['k'] = cpu_ns, k
+                bar.update(len(bt))
+        state.update(cpu_ns=cpu_ns, k=k, imu=n_imu, mag=n_mag)
 
     try:
         if output is not None:
