@@ -353,7 +353,11 @@ class _Vec:
 
 
 class _MsgView:
-    """One reusable duck-typed Imu / MagneticField for ``EstimatorCore`` (it copies fields)."""
+    """One reusable duck-typed Imu / MagneticField for ``EstimatorCore``.
+
+    It carries every field the core reads (header, vectors, their covariances; not the
+    input orientation) and is refilled for each message: the core copies what it keeps.
+    """
 
     __slots__ = ('header', 'angular_velocity', 'linear_acceleration', 'magnetic_field',
                  'angular_velocity_covariance', 'linear_acceleration_covariance',
@@ -562,7 +566,7 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
                     first_imu = np.flatnonzero(bk == _IMU)
                     hw = (frame_ids[bc[first_imu[0]]] if len(first_imu) else '') or 'imu'
             secs, nsecs = np.divmod(bt, 1_000_000_000)
-            gcov, acov = list(bv[:, 16:25]), list(bv[:, 28:37])
+            gcov, acov, mcov = list(bv[:, 16:25]), list(bv[:, 28:37]), list(bv[:, 3:12])
             rows, ocov, q_rows, nis_rows, dbefore = [], [], [], [], []
             k0 = k
             # Columns: magnetic field (mag events), gyro and accel (IMU events).
@@ -602,6 +606,7 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
                     k += 1
                 else:
                     mag.x, mag.y, mag.z = x, y, z
+                    view.magnetic_field_covariance = mcov[i]
                     c0 = clock()
                     core.on_mag(view)
                     cpu_ns += clock() - c0

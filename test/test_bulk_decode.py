@@ -217,3 +217,29 @@ def test_streamed_replay_cli_output_and_errors(tmp_path):
         replay.run_stream(src, output=src)
     with pytest.raises(bag.BagError, match='no IMU topic'):
         replay.run_stream(src, imu_topic='/nope')
+
+
+def test_streamed_replay_passes_message_covariances(tmp_path):
+    """With covariances in the messages, both paths hand the core the same fields."""
+    from estimator.settings import NodeSettings
+    src = tmp_path / 'with_cov'
+    rng = np.random.default_rng(21)
+    with bag.open_reader(BAGS_DIR / 'auv_waves') as reader, bag.BagWriter(src) as w:
+        for conn in reader.connections:
+            w.add_topic(conn.topic, conn.msgtype)
+        for conn, t, raw in reader.messages(stop=reader.start_time + 20 * 10**9):
+            msg = bag.deserialize(raw, conn.msgtype)
+            scale = float(rng.uniform(0.5, 2.0))
+            if conn.msgtype == bag.MAG:
+                msg.magnetic_field_covariance = np.diag([1e-14, 2e-14, 3e-14]).ravel() * scale
+            elif conn.msgtype == bag.IMU:
+                msg.linear_acceleration_covariance = np.eye(3).ravel() * 0.01 * scale
+                msg.angular_velocity_covariance = np.eye(3).ravel() * 1e-4 * scale
+            w.write(conn.topic, t, msg)
+    names = {f for f in NodeSettings.__dataclass_fields__}
+    ns = NodeSettings(use_message_covariance=True) if 'use_message_covariance' in names \
+        else NodeSettings()
+    ref = replay.replay_bag(src, tmp_path / 'ref', node_settings=ns, stream=False)
+    got = replay.replay_bag(src, tmp_path / 'got', node_settings=ns)
+    _assert_same_replay(ref, got)
+    assert _messages(tmp_path / 'got') == _messages(tmp_path / 'ref')
