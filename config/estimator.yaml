@@ -108,3 +108,32 @@
     qos_reliability: best_effort
     # Diagnostics WARN when the covariance trace exceeds this
     trace_warn_threshold: 0.1
+    # Gyro saturation: a message with a gyro component at or above this magnitude is predicted
+    #   with as it is but its accelerometer update is skipped; set it to the sensor's
+    #   full-scale range; 0 = off [rad/s]
+    max_gyro_rate: 0.0
+    # Accelerometer saturation: skip the accelerometer update of a message with a component at
+    #   or above this magnitude; set it to the sensor's full-scale range; 0 = off [m/s^2]
+    max_accel: 0.0
+    # Free fall: skip the accelerometer update when the accelerometer norm is below this (it
+    #   holds no tilt); 0 = off [m/s^2]
+    free_fall_threshold: 0.5
+    # Skip the accelerometer update when the accelerometer norm differs from gravity by more
+    #   than this (strong external acceleration); 0 = off [m/s^2]
+    accel_rejection_threshold: 0.0
+    # An IMU stamp older than the previous one by at most this is dropped as out of order; by
+    #   more, the time jumped back (bag loop, clock reset) and the filter is re-initialised
+    #   from it [s]
+    time_jump_threshold: 1.0
+    # Longest IMU step that is integrated; after a longer gap the filter is re-initialised from
+    #   the message that ends it [s]
+    max_dt: 1.0
+    # A magnetometer sample stamped more than this before the last IMU stamp (the filter time)
+    #   is dropped as stale [s]
+    mag_max_lag: 0.05
+    # Use a message's non-zero linear_acceleration_covariance and magnetic_field_covariance as
+    #   the measurement noise (all zero = unknown: the configured accel_noise / mag_noise)
+    use_message_covariance: false
+    # At most one log line per kind of rejected or skipped input in this period; the line
+    #   counts the ones it stands for [s]
+    log_throttle_period: 5.0

@@ -49,6 +49,10 @@ def main(argv=None):
     except KeyboardInterrupt:
         print('estimator: interrupted', file=sys.stderr)
         return 130
+    except OSError as err:  # e.g. a full disk while writing the output: one line, exit 2
+        print(f'estimator {args.command}: error: {" ".join(str(err).split())}',
+              file=sys.stderr)
+        return 2
 
 
 if __name__ == '__main__':

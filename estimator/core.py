@@ -5,17 +5,38 @@ messages (rclpy or rosbags classes: same field names) and drives ``AttitudeEKF``
 
 1. The first valid IMU message initialises the filter from its accelerometer (and from the
    latest magnetometer message when one has arrived and ``use_mag`` is on) and already yields
-   an estimate: one estimate per IMU message from the first one on.
+   an estimate: one estimate per accepted IMU message from the first one on.
 2. Every later IMU message: ``dt`` from the previous IMU header stamp, ``predict`` with its
    gyro, then ``update_accel`` with its accelerometer.
 3. Every magnetometer message: ``update_mag`` when it arrives (no pairing by stamp), when
    ``use_mag`` is on and the filter is initialised; before that the latest one is kept for the
    initialisation.
 
-Input hygiene: a message with a non-finite value is rejected (counted as
-``imu_nonfinite`` / ``mag_nonfinite``); an IMU ``dt <= 0`` skips the prediction (counted as
-``imu_dt_nonpositive``; the update still runs and the stamp does not move backwards). The
-filter's own rejections are counted as ``accel_<reason>`` / ``mag_<reason>``.
+Input hygiene (README "Robustness: bad input and time hygiene"; every case has a counter in
+``counters``, shown as ``rejected_<reason>`` in the diagnostics, a diagnostics level in
+``REASON_LEVELS`` and a rate-limited log line in ``pop_log()``):
+
+- a message with a non-finite or implausible gyro, accelerometer or field value is rejected
+  whole (``imu_nonfinite``, ``imu_implausible``, ``mag_nonfinite``, ``mag_implausible``); an
+  Imu whose ``angular_velocity_covariance[0] == -1`` (no gyro) is rejected (``imu_no_gyro``);
+- stamps: zero stamp rejected (``imu_zero_stamp``, ``mag_zero_stamp``); the same stamp as the
+  last IMU message is a duplicate, rejected (``imu_duplicate_stamp``); an older one is dropped
+  (``imu_out_of_order``) unless it is more than ``time_jump_threshold`` older: then the time
+  jumped back (a looping bag, a clock reset) and the filter is re-initialised from this
+  message (``time_jump_back``); a step longer than ``max_dt`` is not integrated: the filter is
+  re-initialised from this message (``imu_gap``); a magnetometer sample more than
+  ``mag_max_lag`` older than the last IMU stamp is dropped (``mag_stale``);
+- the accelerometer update is skipped (prediction continues) when the accelerometer is not
+  provided (``linear_acceleration_covariance[0] == -1``: ``accel_not_provided``), saturated
+  (``max_accel``: ``accel_saturated``), when the gyro is saturated (``max_gyro_rate``:
+  ``gyro_saturated``), in free fall (``|a| < free_fall_threshold``: ``accel_free_fall``) or
+  far from gravity (``accel_rejection_threshold``: ``accel_off_gravity``);
+- with ``use_message_covariance`` a message's non-zero measurement covariance is its R
+  (all zero = unknown: the configured noise); an invalid one (not finite, not symmetric
+  positive definite) is counted (``accel_cov_invalid``, ``mag_cov_invalid``) and replaced by
+  the configured noise; the input's orientation and ``orientation_covariance`` are not read;
+- the filter's own rejections are counted as ``accel_<reason>`` / ``mag_<reason>``; a filter
+  state that is no longer finite (it should not happen) is reset (``filter_nonfinite``).
 
 No ROS import here: stamps are read as ``msg.header.stamp.sec`` / ``.nanosec`` and handled as
 int nanoseconds.
@@ -36,6 +57,53 @@ OK, WARN, ERROR = 0, 1, 2
 LATE_FRACTION = 0.5
 # Number of recent message times the input rates are measured over.
 RATE_WINDOW = 200
+# Values no sensor of an AUV reports: such a message is rejected as corrupt, whatever the
+# settings (they keep the filter's arithmetic far from overflow).
+PLAUSIBLE_GYRO = 1.0e3  # rad/s, per component
+PLAUSIBLE_ACCEL = 1.0e4  # m/s^2, per component
+PLAUSIBLE_MAG = 1.0  # T, per component
+# A message covariance must be symmetric to this fraction of its largest element.
+COV_SYMMETRY_TOLERANCE = 1e-9
+
+# The diagnostics level of each counter reason while it occurs (see diagnostic_status); a
+# reason not listed (the filter's own, e.g. accel_nis_gate) is OK.
+REASON_LEVELS = {
+    'imu_nonfinite': WARN, 'imu_implausible': WARN, 'imu_no_gyro': WARN,
+    'imu_zero_stamp': WARN, 'imu_duplicate_stamp': WARN, 'imu_out_of_order': WARN,
+    'time_jump_back': WARN, 'imu_gap': WARN, 'imu_no_tilt': WARN,
+    'mag_nonfinite': WARN, 'mag_implausible': WARN, 'mag_zero_stamp': WARN, 'mag_stale': WARN,
+    'accel_not_provided': WARN, 'accel_saturated': WARN, 'gyro_saturated': WARN,
+    'accel_free_fall': OK, 'accel_off_gravity': OK,
+    'accel_cov_invalid': WARN, 'mag_cov_invalid': WARN,
+    'mag_disturbed': WARN, 'filter_nonfinite': ERROR,
+}
+
+# One log line per reason: what happened (the node logs it, rate-limited per reason).
+REASON_TEXT = {
+    'imu_nonfinite': 'IMU message with a NaN/Inf gyro or accelerometer value rejected',
+    'imu_implausible': 'IMU message with an implausibly large value rejected',
+    'imu_no_gyro': 'IMU message without gyro (angular_velocity_covariance[0] = -1) rejected',
+    'imu_zero_stamp': 'IMU message with a zero stamp rejected',
+    'imu_duplicate_stamp': 'IMU message with the same stamp as the previous one rejected',
+    'imu_out_of_order': 'IMU message older than the previous one dropped',
+    'time_jump_back': 'time jumped back (bag loop or clock reset): filter re-initialised',
+    'imu_gap': 'gap between IMU messages longer than max_dt: filter re-initialised',
+    'imu_no_tilt': 'zero accelerometer reading: cannot initialise',
+    'mag_nonfinite': 'magnetometer message with a NaN/Inf value rejected',
+    'mag_implausible': 'magnetometer message with an implausibly large value rejected',
+    'mag_zero_stamp': 'magnetometer message with a zero stamp rejected',
+    'mag_stale': 'magnetometer message older than the filter time dropped',
+    'accel_not_provided': 'accelerometer not provided (covariance[0] = -1): update skipped',
+    'accel_saturated': 'accelerometer saturated (max_accel): update skipped',
+    'gyro_saturated': 'gyro saturated (max_gyro_rate): accelerometer update skipped',
+    'accel_free_fall': 'accelerometer norm near zero (free fall): update skipped',
+    'accel_off_gravity': 'accelerometer norm far from gravity: update skipped',
+    'accel_cov_invalid': 'invalid accelerometer covariance in the message: configured noise '
+                         'used',
+    'mag_cov_invalid': 'invalid magnetometer covariance in the message: configured noise used',
+    'mag_disturbed': 'magnetic disturbance (norm or dip off the reference): update skipped',
+    'filter_nonfinite': 'filter state not finite: filter reset',
+}
 
 
 @dataclass
@@ -86,15 +154,55 @@ def _finite(t):
     return math.isfinite(t[0]) and math.isfinite(t[1]) and math.isfinite(t[2])
 
 
+def _max_abs(t):
+    return max(abs(t[0]), abs(t[1]), abs(t[2]))
+
+
 def _fmt(x):
     return f'{x:.6g}'
+
+
+def _first(cov):
+    """Return element 0 of a covariance field (None when the message has none)."""
+    if cov is None:
+        return None
+    try:
+        return float(cov[0])
+    except (TypeError, IndexError, ValueError):
+        return None
+
+
+def message_covariance(cov):
+    """Return a message's 3x3 covariance as R, None when unknown, or False when invalid.
+
+    :param cov: the 9 row-major values of a ``*_covariance`` field, or None.
+    :returns: the (3, 3) array; None when absent, all zero (unknown) or ``cov[0] == -1``;
+        False when it is not finite, not symmetric or not positive definite.
+    """
+    if cov is None:
+        return None
+    try:
+        r = np.array(cov, dtype=float).reshape(3, 3)
+    except (TypeError, ValueError):
+        return False
+    if not np.all(np.isfinite(r)):
+        return False
+    if r[0, 0] == -1.0 or not np.any(r):
+        return None
+    scale = float(np.max(np.abs(r)))
+    if float(np.max(np.abs(r - r.T))) > COV_SYMMETRY_TOLERANCE * scale:
+        return False
+    r = 0.5 * (r + r.T)
+    if float(np.linalg.eigvalsh(r)[0]) <= 0.0:
+        return False
+    return r
 
 
 class EstimatorCore:
     """Turn IMU and magnetometer messages into filter calls and estimates.
 
     :param filter_settings: ``FilterSettings`` of the filter (default: defaults).
-    :param node_settings: ``NodeSettings`` of the front end (diagnostics, frames).
+    :param node_settings: ``NodeSettings`` of the front end (diagnostics, frames, hygiene).
     """
 
     def __init__(self, filter_settings=None, node_settings=None):
@@ -102,6 +210,9 @@ class EstimatorCore:
                                   else FilterSettings())
         self.node_settings = node_settings if node_settings is not None else NodeSettings()
         self.counters = {}
+        self._since_report = {}
+        self._log = []
+        self._log_state = {}
         self._clear_state()
 
     # --- state --------------------------------------------------------------------------
@@ -113,14 +224,40 @@ class EstimatorCore:
         self._imu_rx = deque(maxlen=RATE_WINDOW)
         self._mag_rx = deque(maxlen=RATE_WINDOW)
         self._first_status_ns = None
+        self._filter_mag_skips = 0
         self.last_dt = float('nan')
         self.last_nis_accel = float('nan')
         self.last_nis_mag = float('nan')
         self.imu_count = 0
         self.mag_count = 0
 
-    def _count(self, reason):
+    def _count(self, reason, now_ns=None, detail=''):
+        """Count ``reason``; queue its log line unless one was queued < the throttle ago."""
         self.counters[reason] = self.counters.get(reason, 0) + 1
+        self._since_report[reason] = self._since_report.get(reason, 0) + 1
+        text = REASON_TEXT.get(reason)
+        if text is None or now_ns is None:
+            return
+        period_ns = int(self.node_settings.log_throttle_period * 1e9)
+        last, suppressed = self._log_state.get(reason, (None, 0))
+        if last is not None and 0 <= now_ns - last < period_ns:
+            self._log_state[reason] = (last, suppressed + 1)
+            return
+        line = text + (f' ({detail})' if detail else '')
+        if suppressed:
+            line += f'; {suppressed} more since the last such line'
+        level = ERROR if REASON_LEVELS.get(reason, OK) == ERROR else WARN
+        self._log.append((level, reason, line))
+        self._log_state[reason] = (now_ns, 0)
+
+    def pop_log(self):
+        """Return and clear the queued log lines ``[(level, reason, text)]``.
+
+        At most one line per reason is queued per ``log_throttle_period`` (in the clock of
+        ``now_ns``); a line says how many events of its reason it stands for.
+        """
+        out, self._log = self._log, []
+        return out
 
     @property
     def filter_settings(self):
@@ -136,6 +273,13 @@ class EstimatorCore:
         self._clear_state()
         self._count('reset')
 
+    def _restart(self):
+        """Reset the filter for a re-initialisation from the current message (jump, gap)."""
+        self.filter.reset()
+        self._pending_mag = None
+        self._filter_mag_skips = 0
+        self.last_dt = float('nan')
+
     # --- messages -----------------------------------------------------------------------
 
     def on_imu(self, msg, now_ns=None):
@@ -146,48 +290,112 @@ class EstimatorCore:
             default: the header stamp (right for a replay in bag time).
         """
         t = stamp_ns(msg.header.stamp)
+        rx = t if now_ns is None else int(now_ns)
         gyro = _vec(msg.angular_velocity)
         accel = _vec(msg.linear_acceleration)
         if not (_finite(gyro) and _finite(accel)):
-            self._count('imu_nonfinite')
+            self._count('imu_nonfinite', rx)
             return None
+        if _max_abs(gyro) > PLAUSIBLE_GYRO or _max_abs(accel) > PLAUSIBLE_ACCEL:
+            self._count('imu_implausible', rx)
+            return None
+        if _first(getattr(msg, 'angular_velocity_covariance', None)) == -1.0:
+            self._count('imu_no_gyro', rx)
+            return None
+        if t == 0:
+            self._count('imu_zero_stamp', rx)
+            return None
+        ns = self.node_settings
         f = self.filter
-        if not f.initialized:
-            try:
-                f.initialize(np.array(accel), self._pending_mag
-                             if f.settings.use_mag else None)
-            except ValueError:  # a zero accelerometer reading gives no tilt
-                self._count('imu_no_tilt')
+        last = self._last_imu_ns
+        if last is not None and f.initialized:
+            dt_ns = t - last
+            if dt_ns == 0:
+                self._count('imu_duplicate_stamp', rx)
                 return None
-            self._last_imu_ns = t
-        else:
-            dt_ns = t - self._last_imu_ns
-            if dt_ns <= 0:
-                self._count('imu_dt_nonpositive')
+            if dt_ns < 0:
+                if -dt_ns <= ns.time_jump_threshold * 1e9:
+                    self._count('imu_out_of_order', rx, f'{-dt_ns * 1e-9:.6g} s older')
+                    return None
+                self._count('time_jump_back', rx, f'by {-dt_ns * 1e-9:.6g} s')
+                self._restart()
+            elif dt_ns > ns.max_dt * 1e9:
+                self._count('imu_gap', rx, f'{dt_ns * 1e-9:.6g} s > max_dt {ns.max_dt:g} s')
+                self._restart()
+        accel_cov = getattr(msg, 'linear_acceleration_covariance', None)
+        accel_given = _first(accel_cov) != -1.0
+        try:
+            if not f.initialized:
+                if not accel_given:
+                    self._count('imu_no_tilt', rx, 'no accelerometer')
+                    return None
+                try:
+                    f.initialize(np.array(accel), self._pending_mag
+                                 if f.settings.use_mag else None)
+                except ValueError:  # a zero accelerometer reading gives no tilt
+                    self._count('imu_no_tilt', rx)
+                    return None
+                self._last_imu_ns = t
             else:
-                dt = dt_ns * 1e-9
+                dt = (t - self._last_imu_ns) * 1e-9
                 self.last_dt = dt
                 f.predict(np.array(gyro), dt)
                 self._last_imu_ns = t
-            res = f.update_accel(np.array(accel))
-            self.last_nis_accel = res.nis
-            if not res.accepted:
-                self._count(f'accel_{res.reason}' if res.reason else 'accel_rejected')
+                skip = self._accel_skip_reason(gyro, accel, accel_given)
+                if skip is not None:
+                    self._count(skip, rx)
+                    self.last_nis_accel = float('nan')
+                else:
+                    r = None
+                    if ns.use_message_covariance:
+                        r = message_covariance(accel_cov)
+                        if r is False:
+                            self._count('accel_cov_invalid', rx)
+                            r = None
+                    res = f.update_accel(np.array(accel), r)
+                    self.last_nis_accel = res.nis
+                    if not res.accepted:
+                        self._count(_reason('accel', res.reason), rx)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
+            self._count('filter_nonfinite', rx, str(err))
+            self._restart()
+            return None
+        q = f.q
+        trace = f.trace_P
+        if not (math.isfinite(trace) and math.isfinite(q[0] + q[1] + q[2] + q[3])):
+            self._count('filter_nonfinite', rx)
+            self._restart()
+            return None
         self.imu_count += 1
-        rx = t if now_ns is None else int(now_ns)
         self._last_imu_rx_ns = rx
         self._imu_rx.append(rx)
         return ImuEstimate(
             stamp_ns=t, frame_id=msg.header.frame_id,
-            orientation=f.q.copy(),
+            orientation=q,
             orientation_covariance=np.asarray(f.orientation_covariance_world(),
                                               dtype=float).reshape(9).copy(),
             angular_velocity=np.array(gyro),
-            angular_velocity_covariance=np.asarray(msg.angular_velocity_covariance,
-                                                   dtype=float).reshape(9).copy(),
+            angular_velocity_covariance=_cov9(getattr(msg, 'angular_velocity_covariance',
+                                                      None)),
             linear_acceleration=np.array(accel),
-            linear_acceleration_covariance=np.asarray(msg.linear_acceleration_covariance,
-                                                      dtype=float).reshape(9).copy())
+            linear_acceleration_covariance=_cov9(accel_cov))
+
+    def _accel_skip_reason(self, gyro, accel, accel_given):
+        """Return why the accelerometer update of a message is skipped, or None."""
+        ns = self.node_settings
+        if not accel_given:
+            return 'accel_not_provided'
+        if ns.max_accel > 0.0 and _max_abs(accel) >= ns.max_accel:
+            return 'accel_saturated'
+        if ns.max_gyro_rate > 0.0 and _max_abs(gyro) >= ns.max_gyro_rate:
+            return 'gyro_saturated'
+        norm = math.sqrt(accel[0] * accel[0] + accel[1] * accel[1] + accel[2] * accel[2])
+        if norm < ns.free_fall_threshold:
+            return 'accel_free_fall'
+        thr = ns.accel_rejection_threshold
+        if thr > 0.0 and abs(norm - self.filter.settings.gravity) > thr:
+            return 'accel_off_gravity'
+        return None
 
     def on_mag(self, msg, now_ns=None):
         """Process one ``sensor_msgs/MagneticField`` (tesla, body axes).
@@ -195,23 +403,51 @@ class EstimatorCore:
         :param msg: the message (rclpy or rosbags class).
         :param now_ns: arrival time, int ns (see ``on_imu``).
         """
+        t = stamp_ns(msg.header.stamp)
+        rx = t if now_ns is None else int(now_ns)
         m = _vec(msg.magnetic_field)
         if not _finite(m):
-            self._count('mag_nonfinite')
+            self._count('mag_nonfinite', rx)
+            return None
+        if _max_abs(m) > PLAUSIBLE_MAG:
+            self._count('mag_implausible', rx)
+            return None
+        if t == 0:
+            self._count('mag_zero_stamp', rx)
+            return None
+        f = self.filter
+        ns = self.node_settings
+        if f.initialized and self._last_imu_ns is not None and \
+                self._last_imu_ns - t > ns.mag_max_lag * 1e9:
+            self._count('mag_stale', rx, f'{(self._last_imu_ns - t) * 1e-9:.6g} s old')
             return None
         self.mag_count += 1
-        self._mag_rx.append(stamp_ns(msg.header.stamp) if now_ns is None else int(now_ns))
+        self._mag_rx.append(rx)
         mag = np.array(m)
-        f = self.filter
         if not f.initialized:
             self._pending_mag = mag
             return None
         if not f.settings.use_mag:
             return None
-        res = f.update_mag(mag)
+        r = None
+        if ns.use_message_covariance:
+            r = message_covariance(getattr(msg, 'magnetic_field_covariance', None))
+            if r is False:
+                self._count('mag_cov_invalid', rx)
+                r = None
+        try:
+            res = f.update_mag(mag, r)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
+            self._count('filter_nonfinite', rx, str(err))
+            self._restart()
+            return None
         self.last_nis_mag = res.nis
         if not res.accepted:
-            self._count(f'mag_{res.reason}' if res.reason else 'mag_rejected')
+            self._count(_reason('mag', res.reason), rx)
+        q = f.q
+        if not (math.isfinite(f.trace_P) and math.isfinite(q[0] + q[1] + q[2] + q[3])):
+            self._count('filter_nonfinite', rx)
+            self._restart()
         return None
 
     # --- parameters ---------------------------------------------------------------------
@@ -260,9 +496,12 @@ class EstimatorCore:
         """Return a ``DiagnosticReport`` of the filter and its inputs at time ``now_ns``.
 
         Levels: ERROR when no IMU message arrived for ``input_timeout`` s (or none at all for
-        that long since the first call); WARN when the IMU is late (no message for
-        ``LATE_FRACTION * input_timeout``), the filter is not initialised or the covariance
-        trace exceeds ``trace_warn_threshold``; OK otherwise.
+        that long since the first call), or a reason of level ERROR (``REASON_LEVELS``)
+        occurred since the previous report; WARN when the IMU is late (no message for
+        ``LATE_FRACTION * input_timeout``), the filter is not initialised, the covariance
+        trace exceeds ``trace_warn_threshold``, the magnetometer is disturbed or a reason of
+        level WARN occurred since the previous report (the message names the reasons and
+        their counts since then); OK otherwise.
 
         :param now_ns: the current time in the clock of ``on_imu``'s ``now_ns`` (node: ROS
             time; replay: bag time), int ns.
@@ -289,6 +528,7 @@ class EstimatorCore:
             level = WARN
             problems.append(f'IMU late ({silent:.3g} s)')
         values = [('initialized', str(bool(f.initialized)))]
+        mag_disturbed = bool(getattr(f, 'mag_disturbed', False)) and f.initialized
         if f.initialized:
             trace = float(f.trace_P)
             if trace > ns.trace_warn_threshold:
@@ -303,6 +543,16 @@ class EstimatorCore:
             values += [(f'gyro_bias_{a}_rad_s', _fmt(b)) for a, b in zip('xyz', bg)]
             values += [(f'accel_bias_{a}_m_s2', _fmt(b)) for a, b in zip('xyz', ba)]
             values += [('orientation_xyzw', ' '.join(_fmt(c) for c in q))]
+        if mag_disturbed and self.filter.settings.use_mag:
+            level = max(level, WARN)
+            problems.append('magnetic disturbance: magnetometer updates skipped')
+        recent = sorted(self._since_report.items())
+        self._since_report = {}
+        events = [(k, v) for k, v in recent if REASON_LEVELS.get(k, OK) > OK]
+        if events:
+            level = max([level] + [REASON_LEVELS[k] for k, _ in events])
+            problems.append('since the last report: '
+                            + ', '.join(f'{k} {v}' for k, v in events))
         values += [
             ('imu_rate_hz', _fmt(self._rate(self._imu_rx))),
             ('mag_rate_hz', _fmt(self._rate(self._mag_rx))),
@@ -313,6 +563,7 @@ class EstimatorCore:
             ('imu_messages', str(self.imu_count)),
             ('mag_messages', str(self.mag_count)),
             ('use_mag', str(bool(f.settings.use_mag))),
+            ('mag_disturbed', str(mag_disturbed)),
         ]
         values += [(f'rejected_{k}' if k != 'reset' else 'resets', str(v))
                    for k, v in sorted(self.counters.items())]
@@ -321,3 +572,17 @@ class EstimatorCore:
         else:
             message = '; '.join(problems)
         return DiagnosticReport(level=level, message=message, values=values)
+
+
+def _reason(prefix, reason):
+    """Return the counter name of a filter rejection: ``<prefix>_<reason>`` (no doubling)."""
+    if not reason:
+        return f'{prefix}_rejected'
+    return reason if reason.startswith(prefix + '_') else f'{prefix}_{reason}'
+
+
+def _cov9(cov):
+    """Return a message's covariance field as a (9,) float array (zeros when absent)."""
+    if cov is None:
+        return np.zeros(9)
+    return np.asarray(cov, dtype=float).reshape(9).copy()

@@ -294,11 +294,26 @@ def _make_node_class():
 
         # -- messages --------------------------------------------------------------------
 
+        def _log_core(self):
+            """Log the core's queued lines about bad input (already rate-limited per reason).
+
+            The core keeps one throttle per reason (``log_throttle_period``) and counts what a
+            line stands for; rclpy's ``throttle_duration_sec`` keys on the call site, so it
+            would let one reason hide every other.
+            """
+            for level, reason, text in self._core.pop_log():
+                if level >= 2:
+                    self.get_logger().error(f'{reason}: {text}')
+                else:
+                    self.get_logger().warning(f'{reason}: {text}')
+
         def _on_mag(self, msg):
             self._core.on_mag(msg, now_ns=self.get_clock().now().nanoseconds)
+            self._log_core()
 
         def _on_imu(self, msg):
             est = self._core.on_imu(msg, now_ns=self.get_clock().now().nanoseconds)
+            self._log_core()
             if est is None:
                 return
             q = est.orientation

@@ -235,6 +235,38 @@ class NodeSettings(_Validated):
         choices=QOS_RELIABILITIES, read_only=True)
     trace_warn_threshold: float = setting(
         0.1, 'Diagnostics WARN when the covariance trace exceeds this', low=0.0, high=1e6)
+    max_gyro_rate: float = setting(
+        0.0, 'Gyro saturation: a message with a gyro component at or above this magnitude is '
+        'predicted with as it is but its accelerometer update is skipped; set it to the '
+        "sensor's full-scale range; 0 = off", unit='rad/s', low=0.0, high=1000.0)
+    max_accel: float = setting(
+        0.0, 'Accelerometer saturation: skip the accelerometer update of a message with a '
+        "component at or above this magnitude; set it to the sensor's full-scale range; "
+        '0 = off', unit='m/s^2', low=0.0, high=10000.0)
+    free_fall_threshold: float = setting(
+        0.5, 'Free fall: skip the accelerometer update when the accelerometer norm is below '
+        'this (it holds no tilt); 0 = off', unit='m/s^2', low=0.0, high=100.0)
+    accel_rejection_threshold: float = setting(
+        0.0, 'Skip the accelerometer update when the accelerometer norm differs from gravity '
+        'by more than this (strong external acceleration); 0 = off', unit='m/s^2',
+        low=0.0, high=1000.0)
+    time_jump_threshold: float = setting(
+        1.0, 'An IMU stamp older than the previous one by at most this is dropped as out of '
+        'order; by more, the time jumped back (bag loop, clock reset) and the filter is '
+        're-initialised from it', unit='s', low=0.0, high=1e6)
+    max_dt: float = setting(
+        1.0, 'Longest IMU step that is integrated; after a longer gap the filter is '
+        're-initialised from the message that ends it', unit='s', low=1e-6, high=1e6)
+    mag_max_lag: float = setting(
+        0.05, 'A magnetometer sample stamped more than this before the last IMU stamp (the '
+        'filter time) is dropped as stale', unit='s', low=0.0, high=1e6)
+    use_message_covariance: bool = setting(
+        False, "Use a message's non-zero linear_acceleration_covariance and "
+        'magnetic_field_covariance as the measurement noise (all zero = unknown: the '
+        'configured accel_noise / mag_noise)')
+    log_throttle_period: float = setting(
+        5.0, 'At most one log line per kind of rejected or skipped input in this period; the '
+        'line counts the ones it stands for', unit='s', low=0.0, high=3600.0)
 
 
 def settings_from_parameters(params):

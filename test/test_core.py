@@ -13,6 +13,7 @@ from estimator.settings import FilterSettings, NodeSettings
 
 G = 9.80665
 DT_NS = 10_000_000  # 100 Hz
+T0 = 1_000_000_000  # first stamp (a zero stamp is rejected)
 MAG_WORLD = np.array([0.0, 2.0e-5, -4.0e-5])  # ENU, T
 
 
@@ -24,7 +25,7 @@ def _scenario(n=300, seed=3):
     out = []
     for i in range(n):
         c = quat.rotation_matrix(q)
-        out.append((i * DT_NS, w + rng.normal(0, 1e-3, 3) + [0.01, 0.0, -0.005],
+        out.append((T0 + i * DT_NS, w + rng.normal(0, 1e-3, 3) + [0.01, 0.0, -0.005],
                     c @ [0.0, 0.0, G] + rng.normal(0, 0.02, 3),
                     c @ MAG_WORLD + rng.normal(0, 2e-7, 3), q))
         half = 0.5 * np.linalg.norm(w) * DT_NS * 1e-9
@@ -74,35 +75,34 @@ def test_orientation_covariance_is_symmetric_and_in_world_axes():
 
 def test_non_finite_messages_are_rejected_and_counted():
     core = EstimatorCore(FilterSettings(), NodeSettings())
-    assert core.on_imu(bag.imu_msg(0, 'imu', [math.nan, 0, 0], [0, 0, G])) is None
+    assert core.on_imu(bag.imu_msg(T0, 'imu', [math.nan, 0, 0], [0, 0, G])) is None
     assert not core.filter.initialized
-    assert core.on_imu(bag.imu_msg(0, 'imu', [0, 0, 0], [0, 0, math.inf])) is None
-    core.on_mag(bag.mag_msg(0, 'imu', [math.nan, 0, 0]))
+    assert core.on_imu(bag.imu_msg(T0, 'imu', [0, 0, 0], [0, 0, math.inf])) is None
+    core.on_mag(bag.mag_msg(T0, 'imu', [math.nan, 0, 0]))
     assert core.counters == {'imu_nonfinite': 2, 'mag_nonfinite': 1}
-    assert core.on_imu(bag.imu_msg(0, 'imu', [0, 0, 0], [0, 0, 0])) is None
+    assert core.on_imu(bag.imu_msg(T0, 'imu', [0, 0, 0], [0, 0, 0])) is None
     assert core.counters['imu_no_tilt'] == 1
-    assert core.on_imu(bag.imu_msg(0, 'imu', [0, 0, 0], [0, 0, G])) is not None
+    assert core.on_imu(bag.imu_msg(T0, 'imu', [0, 0, 0], [0, 0, G])) is not None
 
 
-def test_nonpositive_dt_skips_the_prediction_and_keeps_the_latest_stamp():
+def test_duplicate_and_older_stamps_are_dropped_and_the_stamp_never_moves_back():
     core = EstimatorCore(FilterSettings(use_mag=False), NodeSettings())
-    core.on_imu(bag.imu_msg(DT_NS, 'imu', [0, 0, 1.0], [0, 0, G]))
+    core.on_imu(bag.imu_msg(T0 + DT_NS, 'imu', [0, 0, 1.0], [0, 0, G]))
     q0 = core.filter.q
-    est = core.on_imu(bag.imu_msg(DT_NS, 'imu', [0, 0, 1.0], [0, 0, G]))  # dt = 0
-    assert est is not None
-    assert quat.angle_between(est.orientation, q0) < 1e-6
-    core.on_imu(bag.imu_msg(0, 'imu', [0, 0, 1.0], [0, 0, G]))  # dt < 0
-    assert core.counters == {'imu_dt_nonpositive': 2}
-    core.on_imu(bag.imu_msg(2 * DT_NS, 'imu', [0, 0, 1.0], [0, 0, G]))
+    assert core.on_imu(bag.imu_msg(T0 + DT_NS, 'imu', [0, 0, 1.0], [0, 0, G])) is None  # dt 0
+    assert core.on_imu(bag.imu_msg(T0, 'imu', [0, 0, 1.0], [0, 0, G])) is None  # dt < 0
+    assert core.counters == {'imu_duplicate_stamp': 1, 'imu_out_of_order': 1}
+    np.testing.assert_array_equal(core.filter.q, q0)
+    core.on_imu(bag.imu_msg(T0 + 2 * DT_NS, 'imu', [0, 0, 1.0], [0, 0, G]))
     assert core.last_dt == pytest.approx(0.01)
     assert quat.angle_between(core.filter.q, q0) == pytest.approx(0.01, rel=1e-3)
 
 
 def test_mag_ignored_when_use_mag_is_false():
     core = EstimatorCore(FilterSettings(use_mag=False), NodeSettings())
-    core.on_imu(bag.imu_msg(0, 'imu', [0, 0, 0], [0, 0, G]))
+    core.on_imu(bag.imu_msg(T0, 'imu', [0, 0, 0], [0, 0, G]))
     q0 = core.filter.q
-    core.on_mag(bag.mag_msg(0, 'imu', [1e-5, 1e-5, -4e-5]))
+    core.on_mag(bag.mag_msg(T0, 'imu', [1e-5, 1e-5, -4e-5]))
     np.testing.assert_array_equal(core.filter.q, q0)
     assert not core.filter.heading_aligned
 
@@ -132,10 +132,10 @@ def test_set_parameters_all_or_nothing_and_read_only():
 
 def test_reset_reinitialises_from_the_next_message():
     core = EstimatorCore(FilterSettings(use_mag=False), NodeSettings())
-    core.on_imu(bag.imu_msg(0, 'imu', [0, 0, 0], [0, 0, G]))
+    core.on_imu(bag.imu_msg(T0, 'imu', [0, 0, 0], [0, 0, G]))
     core.reset()
     assert not core.filter.initialized and core.counters == {'reset': 1}
-    est = core.on_imu(bag.imu_msg(5, 'imu', [0, 0, 0], [0, G, 0]))
+    est = core.on_imu(bag.imu_msg(T0 + 5, 'imu', [0, 0, 0], [0, G, 0]))
     assert est is not None and core.filter.initialized
     assert math.isnan(core.last_dt)
 
@@ -180,6 +180,6 @@ def test_diagnostics_levels_and_values():
 def test_now_ns_is_the_clock_of_the_diagnostics():
     ns = NodeSettings(input_timeout=1.0, trace_warn_threshold=1.0)
     core = EstimatorCore(FilterSettings(use_mag=False), ns)
-    core.on_imu(bag.imu_msg(0, 'imu', [0, 0, 0], [0, 0, G]), now_ns=10**12)
+    core.on_imu(bag.imu_msg(T0, 'imu', [0, 0, 0], [0, 0, G]), now_ns=10**12)
     assert core.diagnostic_status(10**12 + 100_000_000).level == OK
     assert core.diagnostic_status(10**12 + 2_000_000_000).level == ERROR
