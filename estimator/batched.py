@@ -470,21 +470,43 @@ class BatchedEKF:
         self._bg = np.where(mask, self._bg + dx[3:6], self._bg)
         self._ba = np.where(mask, self._ba + dx[6:9], self._ba)
 
-    def _optimal_update(self, innovation, pht, s, mask):
-        """Apply an optimal-gain update (``K = P H^T S^-1``) in the sets of ``mask``.
+    @staticmethod
+    def _inverse_s(s):
+        """Return (S^-1 (3, 3, M), ok (M,)) of the symmetrised innovation covariances."""
+        return _inv_spd3(_sym(s))
 
-        :returns: (nis (M,), applied (M,)).
+    def _joseph_update(self, innovation, pht, s_inv, blocks, r, mask):
+        """Apply ``K = P H^T S^-1`` with Joseph's form in the sets of ``mask``.
+
+        ``(I - K H) P (I - K H)^T + K R K^T`` is formed as the single filter forms it (first
+        ``I - K H``), but only over the column blocks of ``H`` that are not zero.
+
+        :param blocks: ``{block: H block (3, 3, M) or None for the identity}``, block 0, 1 or
+            2 = attitude, gyro bias, accelerometer bias columns.
+        :param r: measurement covariance (3, 3, M).
         """
-        s = _sym(s)
-        s_inv, ok = _inv_spd3(s)
-        nis = np.einsum('im,ijm,jm->m', innovation, s_inv, innovation)
-        return s_inv, ok, nis
-
-    def _gain_update(self, innovation, pht, s_inv, mask):
+        p = self._P
         k = _mm(pht, s_inv)  # (9, 3, M)
-        p_new = self._P - _mmt(k, pht)
-        self._P = np.where(mask, _sym(p_new), self._P)
-        self._apply(_mv(k, innovation) * mask, mask)
+        cols = {}
+        for b, hb in blocks.items():
+            c = -k if hb is None else -_mm(k, hb)
+            for i in range(3):
+                c[3 * b + i, i] += 1.0
+            cols[b] = c
+        t = np.zeros_like(p)
+        for b in range(3):
+            if b in cols:
+                t += _mm(cols[b], p[3 * b:3 * b + 3])
+            else:
+                t[3 * b:3 * b + 3] += p[3 * b:3 * b + 3]
+        p_new = _mmt(_mm(k, r), k)
+        for b in range(3):
+            if b in cols:
+                p_new += _mmt(t[:, 3 * b:3 * b + 3], cols[b])
+            else:
+                p_new[:, 3 * b:3 * b + 3] += t[:, 3 * b:3 * b + 3]
+        self._P = np.where(mask, _sym(p_new), p)
+        self._apply(_mv(k, innovation), mask)
 
     def update_accel(self, accel):
         """Correct tilt and accelerometer bias with one sample in every set.
@@ -520,11 +542,11 @@ class BatchedEKF:
             r[i, i] = self._R_accel
         if s.adaptive_external_accel:
             r = self._adapt_external_accel(innovation, s_mat, r)
-        s_mat = s_mat + r
-        s_inv, ok, nis = self._optimal_update(innovation, pht, s_mat, None)
+        s_inv, ok = self._inverse_s(s_mat + r)
+        nis = np.einsum('im,ijm,jm->m', innovation, s_inv, innovation)
         gate = v['accel_nis_gate']
         accepted = ok & ~((gate > 0.0) & (nis > gate))
-        self._gain_update(innovation, pht, s_inv, accepted)
+        self._joseph_update(innovation, pht, s_inv, {0: hq, 2: None}, r, accepted)
         return np.where(ok, nis, np.nan), accepted
 
     def _rest_accel_window(self, yc, dt):
@@ -539,11 +561,12 @@ class BatchedEKF:
         if self._lp_gyro is not None and self._at_rest.any():
             p = self._P
             pht = p[:, 3:6]
-            s_mat = p[3:6, 3:6].copy()
+            r = np.zeros((3, 3, self.M))
             for i in range(3):
-                s_mat[i, i] += self._R_zero
-            s_inv, ok, _ = self._optimal_update(self._lp_gyro - self._bg, pht, s_mat, None)
-            self._gain_update(self._lp_gyro - self._bg, pht.copy(), s_inv, self._at_rest & ok)
+                r[i, i] = self._R_zero
+            s_inv, ok = self._inverse_s(p[3:6, 3:6] + r)
+            self._joseph_update(self._lp_gyro - self._bg, pht.copy(), s_inv, {1: None}, r,
+                                self._at_rest & ok)
 
     def _adapt_external_accel(self, innovation, hph, r):
         hist = self._hist
