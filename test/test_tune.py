@@ -1,0 +1,76 @@
+"""estimator tune: its score equals BROAD's rule, and it improves a deliberately bad start."""
+
+import re
+
+import numpy as np
+import pytest
+
+from conftest import BAGS_DIR, CONFIG_DIR
+from estimator import batched, cli, metrics, replay, tune
+from estimator.params import load_settings
+
+
+@pytest.fixture(scope='module')
+def auv():
+    return tune.prepare_bag(BAGS_DIR / 'auv_waves')
+
+
+@pytest.mark.parametrize('mode', ['9d', '6d'])
+def test_score_equals_broad_rmse(auv, mode):
+    fs, _ = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
+    sets = [fs, fs.replaced(accel_noise=0.05)]
+    sets = [tune._mode_settings(s, mode) for s in sets]
+    q_all = batched.run_arrays(auv.arrays, sets)
+    got = tune.score_estimates(q_all[auv.record], auv, mode)
+    stamps = auv.arrays.stamps_ns[batched.estimate_events(auv.arrays)]
+    a = auv.arrays
+    start = int(stamps[0]) + tune.SKIP_NO_SIDECAR_NS
+    for k in range(len(sets)):
+        ref = metrics.broad_rmse(stamps, q_all[:, :, k], a.gt_stamps_ns, a.gt_q,
+                                 [(start, int(a.gt_stamps_ns.max()) + 1)], mode=mode)
+        assert got[k] == pytest.approx(ref.rmse_deg, rel=1e-9, abs=1e-9)
+    assert got[0] < got[1]  # the bag's own accel_noise is the better one
+
+
+def test_tune_improves_a_bad_start(tmp_path, capsys):
+    out = tmp_path / 'tuned.yaml'
+    bad = ['-p', 'accel_noise:=0.01', '-p', 'gyro_noise:=0.05', '-p', 'mag_noise:=1e-4']
+    code = cli.main(['tune', str(BAGS_DIR / 'auv_waves'), '--out', str(out), '--budget', '30',
+                     '--workers', '1', '--params-file', str(CONFIG_DIR / 'auv_waves.yaml')]
+                    + bad)
+    assert code == 0
+    text = capsys.readouterr().out
+    row = re.search(r'^mean\s+([0-9.]+)\s+([0-9.]+)$', text, re.M)
+    before, after = float(row.group(1)), float(row.group(2))
+    assert after < 0.5 * before
+    # The written file is a valid params file; replaying it with the single filter (the
+    # node's code path) gives the printed score.
+    fs, _ = load_settings([out])
+    assert fs.world_frame == 'ned'
+    assert fs.accel_noise != 0.01
+    res = replay.replay_bag(BAGS_DIR / 'auv_waves', filter_settings=fs, sidecar=None)
+    start = int(res.stamps_ns[0]) + tune.SKIP_NO_SIDECAR_NS
+    ref = metrics.broad_rmse(res.stamps_ns, res.q, res.gt_stamps_ns, res.gt_q,
+                             [(start, int(res.gt_stamps_ns.max()) + 1)])
+    assert ref.rmse_deg == pytest.approx(after, abs=1e-3)
+
+
+def test_bad_arguments_exit_2(tmp_path, capsys):
+    out = tmp_path / 'x.yaml'
+    assert cli.main(['tune', str(BAGS_DIR / 'auv_waves'), '--out', str(out),
+                     '--budget', '2']) == 2
+    assert cli.main(['tune', str(tmp_path / 'missing'), '--out', str(out)]) == 2
+    assert cli.main(['tune', str(BAGS_DIR / 'auv_waves'), '--out', str(out), '--loo']) == 2
+    err = capsys.readouterr().err
+    assert err.count('estimator tune: error:') == 3
+    assert not out.exists()
+
+
+def test_candidates_stay_in_bounds_and_spread():
+    fs, _ = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
+    rng = np.random.default_rng(0)
+    c = tune.candidates(fs, ['accel_noise', 'gyro_noise'], 20, 1.0, rng, include_center=True)
+    assert c[0] == fs and len(c) == 20
+    x = np.log10([s.accel_noise for s in c[1:]]) - np.log10(fs.accel_noise)
+    assert x.min() >= -1.0 and x.max() <= 1.0 and x.max() - x.min() > 1.5
+    assert tune.round_sizes(10) == [5, 3, 2]
