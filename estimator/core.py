@@ -62,8 +62,10 @@ RATE_WINDOW = 200
 PLAUSIBLE_GYRO = 1.0e3  # rad/s, per component
 PLAUSIBLE_ACCEL = 1.0e4  # m/s^2, per component
 PLAUSIBLE_MAG = 1.0  # T, per component
-# A message covariance must be symmetric to this fraction of its largest element.
+# A message covariance must be symmetric to this fraction of its largest element, and no
+# element may exceed MAX_COVARIANCE (in the unit squared of its field: far beyond any sensor).
 COV_SYMMETRY_TOLERANCE = 1e-9
+MAX_COVARIANCE = 1e12
 
 # The diagnostics level of each counter reason while it occurs (see diagnostic_status); a
 # reason not listed (the filter's own, e.g. accel_nis_gate) is OK.
@@ -88,7 +90,7 @@ REASON_TEXT = {
     'imu_out_of_order': 'IMU message older than the previous one dropped',
     'time_jump_back': 'time jumped back (bag loop or clock reset): filter re-initialised',
     'imu_gap': 'gap between IMU messages longer than max_dt: filter re-initialised',
-    'imu_no_tilt': 'zero accelerometer reading: cannot initialise',
+    'imu_no_tilt': 'no usable accelerometer reading to initialise from',
     'mag_nonfinite': 'magnetometer message with a NaN/Inf value rejected',
     'mag_implausible': 'magnetometer message with an implausibly large value rejected',
     'mag_zero_stamp': 'magnetometer message with a zero stamp rejected',
@@ -190,10 +192,14 @@ def message_covariance(cov):
     if r[0, 0] == -1.0 or not np.any(r):
         return None
     scale = float(np.max(np.abs(r)))
-    if float(np.max(np.abs(r - r.T))) > COV_SYMMETRY_TOLERANCE * scale:
+    if scale > MAX_COVARIANCE or float(np.max(np.abs(r - r.T))) > \
+            COV_SYMMETRY_TOLERANCE * scale:
         return False
     r = 0.5 * (r + r.T)
-    if float(np.linalg.eigvalsh(r)[0]) <= 0.0:
+    try:
+        if float(np.linalg.eigvalsh(r)[0]) <= 0.0:
+            return False
+    except np.linalg.LinAlgError:
         return False
     return r
 
@@ -326,8 +332,9 @@ class EstimatorCore:
         accel_given = _first(accel_cov) != -1.0
         try:
             if not f.initialized:
-                if not accel_given:
-                    self._count('imu_no_tilt', rx, 'no accelerometer')
+                unusable = self._accel_skip_reason(gyro, accel, accel_given)
+                if unusable is not None:  # no tilt from it: wait for a usable sample
+                    self._count('imu_no_tilt', rx, unusable)
                     return None
                 try:
                     f.initialize(np.array(accel), self._pending_mag

@@ -1,0 +1,121 @@
+"""Long-run numerical health of AttitudeEKF: 10^6 steps of mixed motion.
+
+``P`` stays symmetric positive definite (eigenvalues checked), ``||q|| = 1`` to 1e-12 and
+``trace(P)`` stays bounded. The loop calls the filter directly on precomputed arrays (no
+message objects): one ``predict`` per step, an accelerometer update every second step and a
+magnetometer update every tenth.
+"""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from estimator import quaternion as quat
+from estimator.ekf import AttitudeEKF
+from estimator.settings import FilterSettings
+
+pytestmark = pytest.mark.slow
+
+STEPS = 1_000_000
+DT = 0.01
+CHECK_EVERY = 10_000
+BLOCK = 10_000  # motion is precomputed per block of steps
+G = 9.80665
+MAG_WORLD = np.array([0.0, 2.0e-5, -4.0e-5])  # ENU, T
+
+
+def _qmul(a, b):
+    """Return ``a (x) b`` for (4,) ``a`` and (N, 4) ``b`` (the note's product, x y z w)."""
+    ea, ha = a[:3], a[3]
+    eb, hb = b[:, :3], b[:, 3:4]
+    return np.concatenate([ha * eb + hb * ea + np.cross(ea, eb), ha * hb - eb @ ea[:, None]],
+                          axis=1)
+
+
+def _dcm(q):
+    """Return C(q) (world to body) for (N, 4) quaternions, shape (N, 3, 3)."""
+    e, h = q[:, :3], q[:, 3]
+    c = (h * h - np.einsum('ij,ij->i', e, e))[:, None, None] * np.eye(3)
+    c = c + 2.0 * np.einsum('ij,ik->ijk', e, e)
+    sk = np.zeros_like(c)
+    sk[:, 0, 1], sk[:, 0, 2], sk[:, 1, 2] = -e[:, 2], e[:, 1], -e[:, 0]
+    sk[:, 1, 0], sk[:, 2, 0], sk[:, 2, 1] = e[:, 2], -e[:, 1], e[:, 0]
+    return c - 2.0 * h[:, None, None] * sk
+
+
+def _block(rng, k0, q):
+    """Return (gyro, accel, mag, q_end) for BLOCK steps from step k0 and attitude q.
+
+    Mixed motion, one random body axis per block: slow swaying, fast spins (up to 6 rad/s),
+    still periods, reversals; bursts of external acceleration, sensor noise, a gyro bias.
+    """
+    t = np.arange(1, BLOCK + 1) * DT
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    amp = (0.3, 6.0, 0.0, 1.5)[(k0 // BLOCK) % 4]
+    rate = amp * np.sin(2 * math.pi * t / rng.uniform(2.0, 20.0)) + 0.1 * amp
+    theta = np.cumsum(rate) * DT
+    rel = np.concatenate([np.sin(0.5 * theta)[:, None] * axis, np.cos(0.5 * theta)[:, None]],
+                         axis=1)
+    qs = _qmul(q, rel)
+    qs /= np.linalg.norm(qs, axis=1)[:, None]
+    c = _dcm(qs)
+    ext = np.where((np.arange(BLOCK) % 500 < 50)[:, None],
+                   rng.normal(0.0, 3.0, (BLOCK, 3)), 0.0)
+    accel = c @ np.array([0.0, 0.0, G]) + ext + rng.normal(0.0, 0.05, (BLOCK, 3))
+    mag = c @ MAG_WORLD + rng.normal(0.0, 2e-7, (BLOCK, 3))
+    gyro = rate[:, None] * axis + rng.normal(0.0, 1e-3, (BLOCK, 3)) + [0.01, -0.02, 0.005]
+    return gyro, accel, mag, qs[-1]
+
+
+def _check(f, where, trace_max):
+    q = f.q
+    assert abs(math.sqrt(float(q @ q)) - 1.0) <= 1e-12, where
+    p = f.P
+    assert np.all(np.isfinite(p)), where
+    asym = float(np.max(np.abs(p - p.T)))
+    assert asym <= 1e-12 * float(np.max(np.abs(p))), (where, asym)
+    eig = np.linalg.eigvalsh(0.5 * (p + p.T))
+    assert eig[0] > 0.0, (where, eig)
+    trace = float(np.trace(p))
+    assert trace <= trace_max, (where, trace)
+    return eig[0], trace
+
+
+def test_a_million_steps_keep_p_spd_q_unit_and_trace_bounded():
+    rng = np.random.default_rng(2024)
+    fs = FilterSettings()
+    f = AttitudeEKF(fs)
+    q0 = quat.from_euler(0.2, -0.1, 0.7)
+    gyro, accel, mag, q_true = _block(rng, 0, q0)
+    f.initialize(accel[0], mag[0])
+    trace_max = float(np.trace(f.P)) * 1.5  # never above the initial uncertainty (+ margin)
+    min_eig, traces = math.inf, []
+    start = time.perf_counter()
+    predict, upd_a, upd_m = f.predict, f.update_accel, f.update_mag
+    k = 1
+    while k < STEPS:
+        i0 = k % BLOCK
+        if i0 == 0:
+            gyro, accel, mag, q_true = _block(rng, k, q_true)
+        for i in range(i0, BLOCK):
+            predict(gyro[i], DT)
+            if i % 2 == 0:
+                upd_a(accel[i])
+            if i % 10 == 0:
+                upd_m(mag[i])
+            k += 1
+            if k % CHECK_EVERY == 0 or k == STEPS:
+                e, tr = _check(f, k, trace_max)
+                min_eig, traces = min(min_eig, e), traces + [tr]
+            if k == STEPS:
+                break
+    elapsed = time.perf_counter() - start
+    assert k == STEPS
+    # Bounded and settled: the trace of the last 10 % stays within a factor of 3 of itself.
+    tail = traces[-len(traces) // 10:]
+    assert max(tail) <= 3.0 * min(tail), (min(tail), max(tail))
+    print(f'{STEPS} steps in {elapsed:.1f} s ({elapsed / STEPS * 1e6:.1f} us/step), '
+          f'min eig(P) {min_eig:.3g}, trace(P) last {traces[-1]:.3g} max {max(traces):.3g}')
