@@ -30,6 +30,8 @@ from estimator.core import ERROR, EstimatorCore, message_covariance, OK, REASON_
 from estimator.ekf import AttitudeEKF
 from estimator.replay import replay_bag
 from estimator.settings import FilterSettings, NodeSettings
+# The node fixtures (colcon install, loopback domain, own namespace, lock-step harness).
+from test_node import context, harness, install, start_node  # noqa: F401
 
 G = 9.80665
 DT_NS = 10_000_000  # 100 Hz
@@ -573,3 +575,70 @@ def test_broad_stationary_magnet_trial_is_gated_and_reported():
     assert result.diagnostics[-1][1].level in (OK, WARN)
     assert np.all(np.isfinite(result.q))
     np.testing.assert_allclose(np.linalg.norm(result.q, axis=1), 1.0, atol=1e-12)
+
+
+# --- the node -------------------------------------------------------------------------------
+
+@pytest.mark.ros
+def test_node_counts_reports_and_logs_bad_input(start_node, harness, tmp_path):  # noqa: F811
+    from estimator.player import to_rclpy
+    from test_node import _params_file  # noqa: I100
+
+    good = scenario(400)
+    t_k = _last_imu_stamp(good[:K])
+    bad = [make(t_k)[1] for make, _ in (REJECTIONS[c] for c in sorted(REJECTIONS))]
+    kinds = [make(t_k)[0] for make, _ in (REJECTIONS[c] for c in sorted(REJECTIONS))]
+    nan_burst = [(IMU, imu(t_k + 5 + i, gyro=(math.nan, 0, 0))) for i in range(100)]
+    free_fall = [(IMU, imu(stamp(good[-1][1]) + DT_NS, accel=(0, 0, 0.1)))]
+    loop = scenario(100)  # the bag loops: time back by 4 s
+    events = good[:K] + list(zip(kinds, bad)) + good[K:K + 40] + nan_burst + good[K + 40:] \
+        + free_fall + loop
+    core = EstimatorCore(FilterSettings(), NodeSettings())
+    gave = set()
+    for i, (kind, msg) in enumerate(events):
+        if kind == IMU:
+            if core.on_imu(msg) is not None:
+                gave.add(i)
+        else:
+            core.on_mag(msg)
+    node = start_node(_params_file(tmp_path / 'p.yaml', 'enu', diagnostics_period=0.2,
+                                   log_throttle_period=60.0))
+    # The node's queues hold 50 messages: wait for the estimates (or, in a run of rejected
+    # messages, a while) every 25 IMU messages.
+    want, since = 0, 0
+    for i, (kind, msg) in enumerate(events):
+        m = to_rclpy(bagio.IMU if kind == IMU else bagio.MAG, msg)
+        if kind == MAG:
+            harness.mag_pub.publish(m)
+            harness.spin_for(0.002)  # the magnetometer sample before the next IMU sample
+            continue
+        harness.imu_pub.publish(m)
+        want += i in gave
+        since += 1
+        if since >= 25 or i == len(events) - 1:
+            assert harness.spin_until(lambda: len(harness.poses) >= want, 10.0), (i, want)
+            harness.spin_for(0.05)
+            since = 0
+    n_diag = len(harness.diags)
+    assert harness.spin_until(lambda: len(harness.diags) > n_diag + 1, 5.0)
+    assert len(harness.poses) == len(gave)
+    for _, q in harness.poses:
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+    statuses = [s for _, s in harness.diags]
+    values = {kv.key: kv.value for kv in statuses[-1].values}
+    expected = dict(core.counters)
+    for reason in ('imu_nonfinite', 'imu_implausible', 'imu_no_gyro', 'imu_zero_stamp',
+                   'imu_duplicate_stamp', 'imu_out_of_order', 'mag_nonfinite',
+                   'mag_implausible', 'mag_zero_stamp', 'mag_stale', 'accel_free_fall',
+                   'time_jump_back'):
+        assert int(values.get(f'rejected_{reason}', 0)) == expected[reason] > 0, reason
+    assert any(s.level == bytes([WARN]) and 'since the last report' in s.message and
+               'imu_nonfinite' in s.message for s in statuses)
+    rc, err = node.stop()
+    assert rc == 0, err
+    log = err + node.log_path.read_text()
+    # One line per reason (the throttle is 60 s): the 102 NaN messages give one line.
+    assert log.count('imu_nonfinite:') == 1, log
+    for reason in ('time_jump_back', 'imu_out_of_order', 'mag_stale', 'imu_zero_stamp'):
+        assert log.count(f'{reason}:') == 1, (reason, log)
+    assert 'WARN' in log
