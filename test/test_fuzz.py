@@ -232,6 +232,18 @@ def test_core_fuzz_with_default_settings_too():
     assert_sound(*run_core(events, fs, NodeSettings(time_jump_threshold=0.0, max_dt=0.015)))
 
 
+def wait_matched(h, timeout_s=10.0):
+    """Wait until the harness's output subscriptions are matched with the node's publishers.
+
+    ``wait_ready`` sees the node's publishers in the graph; under load the first estimates
+    can still be lost to a subscription not yet matched (reliable, volatile).
+    """
+    subs = [s for s in h.node.subscriptions if not s.topic_name.endswith('diagnostics')]
+    assert h.spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), timeout_s), \
+        'the outputs of the node did not match'
+    h.spin_for(0.2)
+
+
 # --- the node -------------------------------------------------------------------------------
 
 @pytest.mark.ros
@@ -257,6 +269,7 @@ def test_node_survives_ten_thousand_random_messages(start_node, harness,  # noqa
                            'accel_rejection_threshold', 'trace_warn_threshold')})
     extra['diagnostics_period'] = 0.5
     node = start_node(_params_file(tmp_path / 'p.yaml', 'enu', **extra))
+    wait_matched(harness)
     msgs = [(k, to_rclpy(bagio.IMU if k == IMU else bagio.MAG, m)) for k, m in events]
     # Batches of BATCH IMU messages (fewer than the node's queue depth of 50), each waited
     # for until the node has published the estimates the offline core gave for them.

@@ -577,6 +577,18 @@ def test_broad_stationary_magnet_trial_is_gated_and_reported():
     np.testing.assert_allclose(np.linalg.norm(result.q, axis=1), 1.0, atol=1e-12)
 
 
+def wait_matched(h, timeout_s=10.0):
+    """Wait until the harness's output subscriptions are matched with the node's publishers.
+
+    ``wait_ready`` sees the node's publishers in the graph; under load the first estimates
+    can still be lost to a subscription not yet matched (reliable, volatile).
+    """
+    subs = [s for s in h.node.subscriptions if not s.topic_name.endswith('diagnostics')]
+    assert h.spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), timeout_s), \
+        'the outputs of the node did not match'
+    h.spin_for(0.2)
+
+
 # --- the node -------------------------------------------------------------------------------
 
 @pytest.mark.ros
@@ -603,6 +615,7 @@ def test_node_counts_reports_and_logs_bad_input(start_node, harness, tmp_path): 
             core.on_mag(msg)
     node = start_node(_params_file(tmp_path / 'p.yaml', 'enu', diagnostics_period=0.2,
                                    log_throttle_period=60.0))
+    wait_matched(harness)
     # The node's queues hold 50 messages: wait for the estimates (or, in a run of rejected
     # messages, a while) every 25 IMU messages.
     want, since = 0, 0
@@ -629,9 +642,11 @@ def test_node_counts_reports_and_logs_bad_input(start_node, harness, tmp_path): 
     expected = dict(core.counters)
     for reason in ('imu_nonfinite', 'imu_implausible', 'imu_no_gyro', 'imu_zero_stamp',
                    'imu_duplicate_stamp', 'imu_out_of_order', 'mag_nonfinite',
-                   'mag_implausible', 'mag_zero_stamp', 'mag_stale', 'accel_free_fall',
-                   'time_jump_back'):
+                   'mag_implausible', 'mag_zero_stamp', 'accel_free_fall', 'time_jump_back'):
         assert int(values.get(f'rejected_{reason}', 0)) == expected[reason] > 0, reason
+    # A magnetometer sample may reach the node after later IMU samples (two topics): it can
+    # only be staler there than offline.
+    assert int(values['rejected_mag_stale']) >= expected['mag_stale'] > 0
     assert any(s.level == bytes([WARN]) and 'since the last report' in s.message and
                'imu_nonfinite' in s.message for s in statuses)
     rc, err = node.stop()
