@@ -1,5 +1,10 @@
 # Candidate parameters for BROAD (myon aktos-t IMU, 285.714 Hz, ENU aligned to magnetic north).
-# One file for 9D and 6D (6D: -p use_mag:=false). Scored by benchmarks/broad_eval.py.
+# One file for 9D and 6D (6D: -p use_mag:=false). Scored by benchmarks/broad_eval.py:
+#   9D 1.43 1.92 0.90 1.19 2.12, mean 1.51 deg (VQF 1.91); 6D 0.89 1.63 1.52 0.97 5.42,
+#   mean 2.09 deg (VQF 1.95), trials 02 07 15 24 30 (benchmarks/broad_results.md).
+# Noise values are those of a 285.714 Hz sample stream; accel_noise is large on purpose (the
+# world-frame low-pass of the specific force carries the tilt), the accelerometer bias is
+# frozen (it absorbs external acceleration on fast translation otherwise).
 /**:
   ros__parameters:
     world_frame: enu
