@@ -15,15 +15,14 @@ from estimator.replay import load_inputs, run_inputs, sidecar_path
 
 pytestmark = pytest.mark.slow
 
-# Measured with config/broad.yaml (deg); the bound is this plus max(MARGIN_DEG, 3 %). The 6D
-# numbers are large: without the magnetometer the gyro bias about the vertical is not
-# observable at rest and the heading drifts (the filter has no rest detection).
+# Measured with config/broad.yaml through the replay path (deg); the bound is this plus
+# max(MARGIN_DEG, 3 %). Means: 9D 1.511 (VQF 1.91), 6D 2.087 (VQF 1.95).
 MEASURED_DEG = {
-    '02_undisturbed_slow_rotation_B': {'9D': 1.741, '6D': 3.171},
-    '07_undisturbed_fast_rotation_B': {'9D': 2.684, '6D': 13.449},
-    '15_undisturbed_fast_translation_A': {'9D': 2.839, '6D': 94.739},
-    '24_disturbed_tapping_A': {'9D': 2.144, '6D': 8.065},
-    '30_disturbed_stationary_magnet_C': {'9D': 3.185, '6D': 77.820},
+    '02_undisturbed_slow_rotation_B': {'9D': 1.430, '6D': 0.889},
+    '07_undisturbed_fast_rotation_B': {'9D': 1.921, '6D': 1.632},
+    '15_undisturbed_fast_translation_A': {'9D': 0.901, '6D': 1.520},
+    '24_disturbed_tapping_A': {'9D': 1.189, '6D': 0.973},
+    '30_disturbed_stationary_magnet_C': {'9D': 2.116, '6D': 5.423},
 }
 MARGIN_DEG = 0.1
 
