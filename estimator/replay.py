@@ -107,15 +107,12 @@ class ReplayResult:
         return self.cpu_s / max(len(self.stamps_ns), 1)
 
 
-def load_inputs(path, imu_topic=IMU_TOPIC, mag_topic=MAG_TOPIC, gt_topic=GT_TOPIC):
-    """Read the IMU, magnetometer and ground-truth messages of a bag.
+def _checked_topics(path, imu_topic, mag_topic, gt_topic):
+    """Return the bag's ``{topic: (msgtype, count)}`` after checking its input topics.
 
-    :param path: the bag folder (MCAP or sqlite3).
-    :raises BagError: when the bag cannot be read or has no IMU topic.
+    :raises BagError: when the bag has no IMU topic or a topic has an unexpected type.
     """
-    path = Path(path)
-    info = bagio.bag_info(path)
-    topics = info['topics']
+    topics = bagio.bag_info(path)['topics']
     if imu_topic not in topics:
         have = ', '.join(sorted(topics)) or 'no topics'
         raise bagio.BagError(f'{path}: no IMU topic {imu_topic} in the bag (it has {have})')
@@ -123,6 +120,17 @@ def load_inputs(path, imu_topic=IMU_TOPIC, mag_topic=MAG_TOPIC, gt_topic=GT_TOPI
         if topic in topics and topics[topic][0] != want:
             raise bagio.BagError(f'{path}: topic {topic} has type {topics[topic][0]}, '
                                  f'expected {want}')
+    return topics
+
+
+def load_inputs(path, imu_topic=IMU_TOPIC, mag_topic=MAG_TOPIC, gt_topic=GT_TOPIC):
+    """Read the IMU, magnetometer and ground-truth messages of a bag.
+
+    :param path: the bag folder (MCAP or sqlite3).
+    :raises BagError: when the bag cannot be read or has no IMU topic.
+    """
+    path = Path(path)
+    topics = _checked_topics(path, imu_topic, mag_topic, gt_topic)
     wanted = [t for t in (imu_topic, mag_topic, gt_topic) if t in topics]
     events, gt_stamps, gt_q = [], [], []
     seq = 0
@@ -517,15 +525,7 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
     (``replay_bag`` then falls back). Memory holds one chunk of messages plus the result.
     """
     path = Path(input_bag)
-    info = bagio.bag_info(path)
-    topics = info['topics']
-    if imu_topic not in topics:
-        have = ', '.join(sorted(topics)) or 'no topics'
-        raise bagio.BagError(f'{path}: no IMU topic {imu_topic} in the bag (it has {have})')
-    for topic, want in ((imu_topic, bagio.IMU), (mag_topic, bagio.MAG), (gt_topic, bagio.POSE)):
-        if topic in topics and topics[topic][0] != want:
-            raise bagio.BagError(f'{path}: topic {topic} has type {topics[topic][0]}, '
-                                 f'expected {want}')
+    topics = _checked_topics(path, imu_topic, mag_topic, gt_topic)
     n = topics[imu_topic][1]
     if n == 0:
         raise bagio.BagError(f'{path}: the IMU topic {imu_topic} has no messages')

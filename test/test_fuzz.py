@@ -16,7 +16,7 @@ from estimator import quaternion as quat
 from estimator.core import EstimatorCore
 from estimator.settings import FilterSettings, NodeSettings
 # The node fixtures (colcon install, loopback domain, own namespace, lock-step harness).
-from test_node import context, harness, install, start_node  # noqa: F401
+from test_node import context, harness, install, start_node, wait_matched  # noqa: F401
 
 N_MESSAGES = 10_000
 SEED = 20240611
@@ -230,18 +230,6 @@ def test_core_fuzz_with_default_settings_too():
     assert_sound(*run_core(events, FilterSettings(), NodeSettings()))
     fs = FilterSettings(use_mag=False, integrator='suh3', sign_flip=True)
     assert_sound(*run_core(events, fs, NodeSettings(time_jump_threshold=0.0, max_dt=0.015)))
-
-
-def wait_matched(h, timeout_s=10.0):
-    """Wait until the harness's output subscriptions are matched with the node's publishers.
-
-    ``wait_ready`` sees the node's publishers in the graph; under load the first estimates
-    can still be lost to a subscription not yet matched (reliable, volatile).
-    """
-    subs = [s for s in h.node.subscriptions if not s.topic_name.endswith('diagnostics')]
-    assert h.spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), timeout_s), \
-        'the outputs of the node did not match'
-    h.spin_for(0.2)
 
 
 # --- the node -------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ from estimator.ekf import AttitudeEKF
 from estimator.replay import replay_bag
 from estimator.settings import FilterSettings, NodeSettings
 # The node fixtures (colcon install, loopback domain, own namespace, lock-step harness).
-from test_node import context, harness, install, start_node  # noqa: F401
+from test_node import context, harness, install, start_node, wait_matched  # noqa: F401
 
 G = 9.80665
 DT_NS = 10_000_000  # 100 Hz
@@ -575,18 +575,6 @@ def test_broad_stationary_magnet_trial_is_gated_and_reported():
     assert result.diagnostics[-1][1].level in (OK, WARN)
     assert np.all(np.isfinite(result.q))
     np.testing.assert_allclose(np.linalg.norm(result.q, axis=1), 1.0, atol=1e-12)
-
-
-def wait_matched(h, timeout_s=10.0):
-    """Wait until the harness's output subscriptions are matched with the node's publishers.
-
-    ``wait_ready`` sees the node's publishers in the graph; under load the first estimates
-    can still be lost to a subscription not yet matched (reliable, volatile).
-    """
-    subs = [s for s in h.node.subscriptions if not s.topic_name.endswith('diagnostics')]
-    assert h.spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), timeout_s), \
-        'the outputs of the node did not match'
-    h.spin_for(0.2)
 
 
 # --- the node -------------------------------------------------------------------------------

@@ -572,3 +572,15 @@ def test_sigint_exits_cleanly(install, harness, bag_slice, tmp_path):
     rc, err = node.stop()
     assert rc == 0 and 'Traceback' not in err, err
     assert time.monotonic() - t0 < 5.0
+
+
+def wait_matched(h, timeout_s=10.0):
+    """Wait until the harness's output subscriptions are matched with the node's publishers.
+
+    ``wait_ready`` sees the node's publishers in the graph; under load the first estimates
+    can still be lost to a subscription not yet matched (reliable, volatile).
+    """
+    subs = [s for s in h.node.subscriptions if not s.topic_name.endswith('diagnostics')]
+    assert h.spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), timeout_s), \
+        'the outputs of the node did not match'
+    h.spin_for(0.2)
