@@ -4,8 +4,9 @@
 # 6D = this file with -p use_mag:=false (heading-aligned score).
 # What carries the accuracy (before/after table in benchmarks/broad_results.md):
 # - rest detection + zero-rate update on the gyro bias (the trials start with 26-45 s of rest);
-# - a 1 s low-pass of the specific force in the world frame with a large accel_noise, so that
-#   external accelerations average out instead of tilting the estimate;
+# - a 1 s low-pass of the specific force in the world frame with a large accel_noise (5 m/s^2:
+#   a tilt time constant of about 6 s), so that external accelerations average out instead
+#   of tilting the estimate;
 # - the accelerometer bias frozen (it absorbs external acceleration on fast translation);
 # - the magnetic reference learned as a running mean of undisturbed samples, and updates that
 #   disagree with it in norm (5 %) or dip (0.1 rad) skipped (a magnet near the sensor).
@@ -17,7 +18,7 @@
     gyro_noise: 5.0e-3
     gyro_bias_noise: 1.0e-5
     accel_bias_noise: 0.0
-    accel_noise: 10.0
+    accel_noise: 5.0
     mag_noise: 2.0e-5
     initial_attitude_sigma: 0.1
     initial_heading_sigma: 0.02

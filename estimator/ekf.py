@@ -147,6 +147,19 @@ def _skew_into(out, p, scale=1.0):
     out[2, 2] = 0.0
 
 
+def _skew_items(h, x, y, z):
+    """Write ``[p x]`` of ``p = (x, y, z)`` into the first three columns of ``h`` (3, 9).
+
+    Only the six off-diagonal items are written (the diagonal stays zero).
+    """
+    h[0, 1] = -z
+    h[0, 2] = y
+    h[1, 0] = z
+    h[1, 2] = -x
+    h[2, 0] = -y
+    h[2, 1] = x
+
+
 def _qmul(a, b):
     """Return ``a (x) b`` (Hamilton, ``[e, eta]`` order), without validation (hot path)."""
     a1, a2, a3, a0 = a
@@ -157,6 +170,23 @@ def _qmul(a, b):
         a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1,
         a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
     ])
+
+
+def _exact_step(e1, e2, e3, eta, w0, w1, w2, dt):
+    """Return ``normalise(q (x) exp_increment(w, dt))`` as a tuple, from floats (hot path)."""
+    rate = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    half = 0.5 * rate * dt
+    if half < 1e-4:
+        sinc = 0.5 * dt * (1.0 - half * half / 6.0)
+    else:
+        sinc = math.sin(half) / rate
+    b1, b2, b3, b0 = w0 * sinc, w1 * sinc, w2 * sinc, math.cos(half)
+    x = eta * b1 + b0 * e1 + e2 * b3 - e3 * b2
+    y = eta * b2 + b0 * e2 + e3 * b1 - e1 * b3
+    z = eta * b3 + b0 * e3 + e1 * b2 - e2 * b1
+    w = eta * b0 - e1 * b1 - e2 * b2 - e3 * b3
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return (x / n, y / n, z / n, w / n)
 
 
 def _finite(a):
@@ -230,6 +260,10 @@ class AttitudeEKF:
         self._F = np.eye(9)
         self._Q = np.zeros((9, 9))
         self._H = np.zeros((3, 9))
+        self._H_accel = np.zeros((3, 9))
+        self._H_accel[:, 6:9] = self._eye3
+        self._H_mag = np.zeros((3, 9))
+        self._proj9 = np.zeros((9, 9))  # r3 r3^T in the attitude block: the magnetometer's gain
         self._H_zero_rate = np.zeros((3, 9))
         self._H_zero_rate[:, 3:6] = self._eye3
         self._innovations = np.zeros((_EXTERNAL_ACCEL_WINDOW, 3))
@@ -278,7 +312,9 @@ class AttitudeEKF:
         s = self._settings
         up, north, east = (np.array(v) for v in _FRAME_AXES[s.world_frame])
         self._up = up
+        self._up_z = float(up[2])  # the world's up is +-e_z in every frame
         self._g_world = s.gravity * up
+        self._g_z = float(self._g_world[2])
         d = s.magnetic_declination
         self._mag_north = math.cos(d) * north + math.sin(d) * east
         self._mag_east = np.cross(self._mag_north, up)
@@ -301,6 +337,8 @@ class AttitudeEKF:
             self._mag_dip = s.magnetic_dip
         self._update_mag_reference()
         self._R_zero_rate = (s.zero_rate_noise ** 2) * self._eye3
+        self._Q_dt = None  # the dt of the continuous Q in self._Q
+        self._F_zero_dt = None  # the dt of the zero-block F in self._F
 
     def _update_mag_reference(self):
         if self._mag_strength is None:
@@ -429,8 +467,9 @@ class AttitudeEKF:
         """Return to the uninitialised state (identity attitude, zero biases, P = P0)."""
         self._initialized = False
         self._q = quat.IDENTITY.copy()
-        self._bg = np.zeros(3)
-        self._ba = np.zeros(3)
+        self._b = np.zeros(6)  # [b_g, b_a]: one array, so that a reset adds both at once
+        self._bg = self._b[0:3]
+        self._ba = self._b[3:6]
         self._P = self._initial_covariance()
         self._gyro_prev = None
         self._heading_aligned = False
@@ -589,31 +628,36 @@ class AttitudeEKF:
         dt = float(dt)
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f'dt must be a finite time step > 0 s, got {dt!r}')
-        if not _finite(y):
+        y0, y1, y2 = yl = y.tolist()
+        if not (math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2)):
             raise ValueError(f'gyro must be finite, got {y!r}')
+        prev = self._gyro_prev
+        self._gyro_prev = yl
         if not self._initialized:
-            self._gyro_prev = y
             return
+        b0, b1, b2 = self._bg.tolist()
         if self._exact:
-            if self._mean_rate and self._gyro_prev is not None:
-                w = 0.5 * (y + self._gyro_prev) - self._bg
+            if self._mean_rate and prev is not None:
+                w0 = 0.5 * (y0 + prev[0]) - b0
+                w1 = 0.5 * (y1 + prev[1]) - b1
+                w2 = 0.5 * (y2 + prev[2]) - b2
             else:
-                w = y - self._bg
-            self._q = self._q_exact_step(self._q, w, dt)
+                w0, w1, w2 = y0 - b0, y1 - b1, y2 - b2
+            q = _exact_step(*self._q.tolist(), w0, w1, w2, dt)
         else:
-            w = y - self._bg
-            w_prev = w if self._gyro_prev is None else self._gyro_prev - self._bg
-            self._q = _suh3_step(self._q, w, w_prev, dt)
-        if self._settings.sign_flip:
-            self._flip_sign()
-        self._gyro_prev = y
+            w0, w1, w2 = y0 - b0, y1 - b1, y2 - b2
+            w = np.array((w0, w1, w2))
+            w_prev = w if prev is None else np.array(prev) - self._bg
+            q = _suh3_step(self._q, w, w_prev, dt).tolist()
+        if self._settings.sign_flip and q[3] < 0.0:
+            q = (-q[0], -q[1], -q[2], -q[3])
+        self._q = np.array(q)
         self._time += dt
         if self._settings.rest_detection:
             self._rest_gyro_window(y, dt)
-        f = self._transition(w, dt)
-        q_d = self._process_noise(dt)
-        p = f @ self._P @ f.T
-        p += q_d
+        f = self._transition_f(w0, w1, w2, dt)
+        p = f.dot(self._P).dot(f.T)
+        p += self._process_noise(dt)
         self._P = p
 
     def _rest_gyro_window(self, y, dt):
@@ -631,25 +675,32 @@ class AttitudeEKF:
 
     @staticmethod
     def _q_exact_step(q, w, dt):
-        rate = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-        half = 0.5 * rate * dt
-        if half < 1e-4:
-            sinc = 0.5 * dt * (1.0 - half * half / 6.0)
-        else:
-            sinc = math.sin(half) / rate
-        inc = (w[0] * sinc, w[1] * sinc, w[2] * sinc, math.cos(half))
-        out = _qmul(q, inc)
-        out /= math.sqrt(out @ out)
-        return out
+        """Return ``normalise(q (x) exp_increment(w, dt))`` (array form of the hot path)."""
+        return np.array(_exact_step(*np.asarray(q, dtype=float).tolist(),
+                                    *np.asarray(w, dtype=float).tolist(), dt))
 
     def _transition(self, w, dt):
-        """Return ``F = expm(A dt)`` for the current ``a_matrix_block`` (closed form)."""
+        """Return ``F = expm(A dt)`` (9, 9) for the rate ``w`` (3,) and the current block."""
+        return self._transition_f(*np.asarray(w, dtype=float).tolist(), float(dt))
+
+    def _transition_f(self, w0, w1, w2, dt):
+        """Return ``F = expm(A dt)`` for the current ``a_matrix_block`` (closed form).
+
+        ``F`` is a work array whose bias rows stay the identity; only its upper 3x6 block
+        ``[F11, F12]`` is written, from Python floats:
+        ``F11 = I - s1 [w x] + c1 [w x]^2``, ``F12 = -0.5 (dt I - c1 [w x] + s2 [w x]^2)``.
+        """
         f = self._F
         if not self._skew_block:
-            f[0:3, 0:3] = self._eye3
-            f[0:3, 3:6] = (-0.5 * dt) * self._eye3
+            if self._F_zero_dt != dt:
+                h = -0.5 * dt
+                f[0:3, 0:6] = ((1.0, 0.0, 0.0, h, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0, h, 0.0),
+                               (0.0, 0.0, 1.0, 0.0, 0.0, h))
+                self._F_zero_dt = dt
             return f
-        rate2 = float(w @ w)
+        self._F_zero_dt = None
+        a, b, c = w0 * w0, w1 * w1, w2 * w2
+        rate2 = a + b + c
         theta2 = rate2 * dt * dt
         if theta2 < _SMALL_ANGLE ** 2:
             s1 = dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0))
@@ -657,29 +708,39 @@ class AttitudeEKF:
             s2 = dt ** 3 * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0))
         else:
             rate = math.sqrt(rate2)
-            theta = rate * dt
-            sn = math.sin(theta)
+            sn = math.sin(rate * dt)
             s1 = sn / rate
-            c1 = (1.0 - math.cos(theta)) / rate2
+            c1 = (1.0 - math.cos(rate * dt)) / rate2
             s2 = (dt - sn / rate) / rate2
-        wx = np.empty((3, 3))
-        _skew_into(wx, w)
-        wx2 = wx @ wx
-        f[0:3, 0:3] = self._eye3 - s1 * wx + c1 * wx2
-        f[0:3, 3:6] = -0.5 * (dt * self._eye3 - c1 * wx + s2 * wx2)
+        # [w x]^2 = w w^T - |w|^2 I (diagonal without cancellation)
+        d0, d1, d2 = -(b + c), -(a + c), -(a + b)
+        xy, xz, yz = w0 * w1, w0 * w2, w1 * w2
+        sx, sy, sz = s1 * w0, s1 * w1, s1 * w2
+        cx, cy, cz = c1 * w0, c1 * w1, c1 * w2
+        cxy, cxz, cyz = c1 * xy, c1 * xz, c1 * yz
+        txy, txz, tyz = s2 * xy, s2 * xz, s2 * yz
+        f[0:3, 0:6] = (
+            (1.0 + c1 * d0, sz + cxy, cxz - sy,
+             -0.5 * (dt + s2 * d0), -0.5 * (cz + txy), -0.5 * (txz - cy)),
+            (cxy - sz, 1.0 + c1 * d1, sx + cyz,
+             -0.5 * (txy - cz), -0.5 * (dt + s2 * d1), -0.5 * (cx + tyz)),
+            (sy + cxz, cyz - sx, 1.0 + c1 * d2,
+             -0.5 * (cy + txz), -0.5 * (tyz - cx), -0.5 * (dt + s2 * d2)))
         return f
 
     def _process_noise(self, dt):
+        """Return ``Q_d`` (9, 9) for the step ``dt`` (a work array, rebuilt when dt changes)."""
         q = self._Q
-        if not self._continuous:
+        if not self._continuous or dt == self._Q_dt:
             return q
-        e = self._eye3
-        q[0:3, 0:3] = (self._qg * dt + self._qbg * dt ** 3 / 12.0) * e
-        cross = (-0.25 * self._qbg * dt * dt) * e
-        q[0:3, 3:6] = cross
-        q[3:6, 0:3] = cross
-        q[3:6, 3:6] = (self._qbg * dt) * e
-        q[6:9, 6:9] = (self._qba * dt) * e
+        qf = q.reshape(81)  # a view: write the five non-zero diagonals
+        qf[0:30:10] = self._qg * dt + self._qbg * dt ** 3 / 12.0
+        cross = -0.25 * self._qbg * dt * dt
+        qf[3:30:10] = cross
+        qf[27:54:10] = cross
+        qf[30:60:10] = self._qbg * dt
+        qf[60:90:10] = self._qba * dt
+        self._Q_dt = dt
         return q
 
     # ------------------------------------------------------------------- updates
@@ -710,7 +771,9 @@ class AttitudeEKF:
     def _update_accel(self, y, r):
         if not self._initialized:
             return _rejected('not_initialized')
-        if not (_finite(y) and (r is self._R_accel or _finite(r))):
+        y0, y1, y2 = y.tolist()
+        if not (math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2) and
+                (r is self._R_accel or _finite(r))):
             return _rejected('non_finite')
         s = self._settings
         dt = self._time - self._last_accel_time
@@ -723,9 +786,17 @@ class AttitudeEKF:
             lp = self._accel_world_lp
             lp *= a
             lp += (1.0 - a) * (c.T @ y)
-            y = c @ lp
-        prediction, h = self._accel_model()
-        innovation = y - prediction
+            y0, y1, y2 = (c @ lp).tolist()
+        # C(q) g with g = g_z e_z in every world frame: g_z times C's third column.
+        e1, e2, e3, eta = self._q.tolist()
+        gz = self._g_z
+        c0 = 2.0 * (e1 * e3 - eta * e2) * gz
+        c1 = 2.0 * (e2 * e3 + eta * e1) * gz
+        c2 = (1.0 - 2.0 * (e1 * e1 + e2 * e2)) * gz
+        a0, a1, a2 = self._ba.tolist()
+        innovation = np.array((y0 - (c0 + a0), y1 - (c1 + a1), y2 - (c2 + a2)))
+        h = self._H_accel
+        _skew_items(h, 2.0 * c0, 2.0 * c1, 2.0 * c2)
         if s.adaptive_external_accel:
             r = self._adapt_external_accel(innovation, h, r)
         result = self._correct(innovation, h, r, mag=False, gate=s.accel_nis_gate)
@@ -795,10 +866,8 @@ class AttitudeEKF:
         ``H_a`` is a view of a work array, valid until the next model evaluation.
         """
         c = _dcm(self._q) @ self._g_world
-        h = self._H
-        _skew_into(h[:, 0:3], c, 2.0)
-        h[:, 3:6] = 0.0
-        h[:, 6:9] = self._eye3
+        h = self._H_accel
+        _skew_items(h, 2.0 * c[0], 2.0 * c[1], 2.0 * c[2])
         return c + self._ba, h
 
     def _mag_model(self):
@@ -807,9 +876,8 @@ class AttitudeEKF:
         ``H_m`` is a view of a work array, valid until the next model evaluation.
         """
         c = _dcm(self._q) @ self._m_world
-        h = self._H
-        _skew_into(h[:, 0:3], c, 2.0)
-        h[:, 3:9] = 0.0
+        h = self._H_mag
+        _skew_items(h, 2.0 * c[0], 2.0 * c[1], 2.0 * c[2])
         return c, h
 
     def update_mag(self, mag, cov=None):
@@ -835,10 +903,19 @@ class AttitudeEKF:
             return _rejected('not_initialized')
         if not self._settings.use_mag:
             return _rejected('mag_disabled')
-        if not (_finite(y) and (r is self._R_mag or _finite(r))):
+        y0, y1, y2 = y.tolist()
+        if not (math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2) and
+                (r is self._R_mag or _finite(r))):
             return _rejected('non_finite')
-        c_hat = _dcm(self._q)
-        r3 = c_hat @ self._up
+        e1, e2, e3, eta = self._q.tolist()
+        e11, e22, e33 = e1 * e1, e2 * e2, e3 * e3
+        e12, e13, e23 = e1 * e2, e1 * e3, e2 * e3
+        n1, n2, n3 = eta * e1, eta * e2, eta * e3
+        uz = self._up_z  # the world's up is +-e_z: r3 = C(q) up = uz times C's third column
+        r30 = 2.0 * (e13 - n2) * uz
+        r31 = 2.0 * (e23 + n1) * uz
+        r32 = (1.0 - 2.0 * (e11 + e22)) * uz
+        r3 = np.array((r30, r31, r32))
         if not self._heading_aligned:
             q = self._triad(r3, y)
             if q is None:
@@ -867,8 +944,14 @@ class AttitudeEKF:
                 self._mag_disturbance(y, r3):
             innovation = y - _dcm(self._q) @ self._m_world
             return UpdateResult(innovation, _NAN33.copy(), float('nan'), False, 'mag_disturbed')
-        prediction, h = self._mag_model()
-        return self._correct(y - prediction, h, r, mag=True, r3=r3)
+        m0, m1, m2 = self._m_world.tolist()
+        c0 = (1.0 - 2.0 * (e22 + e33)) * m0 + 2.0 * (e12 + n3) * m1 + 2.0 * (e13 - n2) * m2
+        c1 = 2.0 * (e12 - n3) * m0 + (1.0 - 2.0 * (e33 + e11)) * m1 + 2.0 * (e23 + n1) * m2
+        c2 = 2.0 * (e13 + n2) * m0 + 2.0 * (e23 - n1) * m1 + (1.0 - 2.0 * (e11 + e22)) * m2
+        h = self._H_mag
+        _skew_items(h, 2.0 * c0, 2.0 * c1, 2.0 * c2)
+        innovation = np.array((y0 - c0, y1 - c1, y2 - c2))
+        return self._correct(innovation, h, r, mag=True, r3=(r30, r31, r32))
 
     def _mag_disturbance(self, y, r3):
         """Return True when ``y`` disagrees with the reference's strength or dip (skip it).
@@ -919,44 +1002,84 @@ class AttitudeEKF:
         """Apply the Kalman correction for ``innovation`` with ``H = h``, ``R = r``.
 
         With ``gate > 0`` an innovation whose NIS exceeds it is not applied (``nis_gate``).
+        ``S`` is inverted by cofactors in Python floats; Joseph's form
+        ``(I - K H) P (I - K H)^T + K R K^T`` is applied expanded, as
+        ``P - K (P H^T)^T - (P H^T) K^T + K S K^T`` (the same for any gain, also the projected
+        one), written ``sym(P + (K S - 2 P H^T) K^T)`` so that ``P`` stays exactly symmetric.
+
+        :param innovation: measurement minus prediction, shape (3,).
+        :param h: measurement Jacobian ``H``, shape (3, 9).
+        :param r: measurement covariance ``R``, shape (3, 3).
+        :param mag: True for the magnetometer: the gain's attitude rows are projected with
+            ``r3 r3^T`` and its bias rows are zero.
+        :param r3: the world vertical in body axes (3 floats), with ``mag``.
         """
         p = self._P
-        ph = p @ h.T  # (9, 3)
-        s = h @ ph
+        pht = p.dot(h.T)  # (9, 3)
+        s = h.dot(pht)
         s += r
         s += s.T
         s *= 0.5
-        s_inv = _inv_spd3(s)
-        if s_inv is None:
+        (a, b, c), (_, d, e), (_, _, f) = s.tolist()
+        c00 = d * f - e * e
+        c01 = c * e - b * f
+        c02 = b * e - c * d
+        det = a * c00 + b * c01 + c * c02
+        if not (det > 0.0 and math.isfinite(det)):
             return _rejected('singular_innovation_covariance', innovation, s)
-        nis = float(innovation @ s_inv @ innovation)
+        c00 /= det
+        c01 /= det
+        c02 /= det
+        c11 = (a * f - c * c) / det
+        c12 = (b * c - a * e) / det
+        c22 = (a * d - b * b) / det
+        z0, z1, z2 = innovation.tolist()
+        v0 = c00 * z0 + c01 * z1 + c02 * z2
+        v1 = c01 * z0 + c11 * z1 + c12 * z2
+        v2 = c02 * z0 + c12 * z1 + c22 * z2
+        nis = z0 * v0 + z1 * v1 + z2 * v2
         if gate > 0.0 and nis > gate:
             return UpdateResult(innovation, s, nis, False, 'nis_gate')
-        k = ph @ s_inv
+        k = pht.dot(np.array(((c00, c01, c02), (c01, c11, c12), (c02, c12, c22))))
         if mag:
-            k[0:3] = np.outer(r3, r3 @ k[0:3])
-            k[3:9] = 0.0
-        ikh = self._eye9 - k @ h
-        p = ikh @ p @ ikh.T
-        p += k @ r @ k.T
-        p += p.T
+            r0, r1, r2 = r3
+            proj = self._proj9
+            proj[0:3, 0:3] = ((r0 * r0, r0 * r1, r0 * r2), (r1 * r0, r1 * r1, r1 * r2),
+                              (r2 * r0, r2 * r1, r2 * r2))
+            k = proj.dot(k)
+        t = k.dot(s)
+        t -= pht
+        t -= pht
+        t = t.dot(k.T)
+        t += p
+        p = t + t.T
         p *= 0.5
         self._P = p
-        self._apply_error(k @ innovation)
+        self._apply_error(k.dot(innovation), biases=not mag)
         return UpdateResult(innovation, s, nis, True, 'ok')
 
-    def _apply_error(self, dx):
+    def _apply_error(self, dx, biases=True):
         """Fold the error estimate ``dx = [q_e, d b_g, d b_a]`` into the nominal state.
 
         ``q_hat <- normalise(q_hat (x) [q_e, 1])``, biases ``+= d b``; the error state is zero
         afterwards.
 
         :param dx: error-state correction, shape (9,).
+        :param biases: False when the bias rows of ``dx`` are zero (nothing to add).
         """
-        q = _qmul(self._q, (dx[0], dx[1], dx[2], 1.0))
-        q /= math.sqrt(q @ q)
-        self._q = q
-        if self._settings.sign_flip:
-            self._flip_sign()
-        self._bg += dx[3:6]
-        self._ba += dx[6:9]
+        d1, d2, d3 = dx[0:3].tolist()
+        e1, e2, e3, eta = self._q.tolist()
+        x = eta * d1 + e1 + e2 * d3 - e3 * d2
+        y = eta * d2 + e2 + e3 * d1 - e1 * d3
+        z = eta * d3 + e3 + e1 * d2 - e2 * d1
+        w = eta - e1 * d1 - e2 * d2 - e3 * d3
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        if self._settings.sign_flip and w < 0.0:
+            n = -n
+        self._q = np.array((x / n, y / n, z / n, w / n))
+        if biases:
+            if self._bg.base is self._b and self._ba.base is self._b:
+                self._b += dx[3:9]
+            else:  # the bias arrays were replaced from outside
+                self._bg += dx[3:6]
+                self._ba += dx[6:9]

@@ -16,13 +16,13 @@ from estimator.replay import load_inputs, run_inputs, sidecar_path
 pytestmark = pytest.mark.slow
 
 # Measured with config/broad.yaml through the replay path (deg); the bound is this plus
-# max(MARGIN_DEG, 3 %). Means: 9D 1.511 (VQF 1.91), 6D 2.087 (VQF 1.95).
+# max(MARGIN_DEG, 3 %). Means: 9D 1.406 (VQF 1.91), 6D 1.933 (VQF 1.95).
 MEASURED_DEG = {
-    '02_undisturbed_slow_rotation_B': {'9D': 1.430, '6D': 0.889},
-    '07_undisturbed_fast_rotation_B': {'9D': 1.921, '6D': 1.632},
-    '15_undisturbed_fast_translation_A': {'9D': 0.901, '6D': 1.520},
-    '24_disturbed_tapping_A': {'9D': 1.189, '6D': 0.973},
-    '30_disturbed_stationary_magnet_C': {'9D': 2.116, '6D': 5.423},
+    '02_undisturbed_slow_rotation_B': {'9D': 1.293, '6D': 0.688},
+    '07_undisturbed_fast_rotation_B': {'9D': 1.747, '6D': 1.562},
+    '15_undisturbed_fast_translation_A': {'9D': 0.853, '6D': 1.141},
+    '24_disturbed_tapping_A': {'9D': 1.137, '6D': 0.897},
+    '30_disturbed_stationary_magnet_C': {'9D': 2.002, '6D': 5.376},
 }
 MARGIN_DEG = 0.1
 
