@@ -250,8 +250,9 @@ def main(argv=None):
     for r in range(args.rounds):
         t_fast, t_ref, dq, dp = compare(settings, gyro, accel, mag, dt)
         mf, mr = np.median(t_fast) * 1e6, np.median(t_ref) * 1e6
-        print(f'round {r + 1}: AttitudeEKF {mf:6.1f} us (p90 {np.percentile(t_fast, 90) * 1e6:6.1f})'
-              f'  reference numpy {mr:6.1f} us (p90 {np.percentile(t_ref, 90) * 1e6:6.1f})'
+        pf, pr = np.percentile(t_fast, 90) * 1e6, np.percentile(t_ref, 90) * 1e6
+        print(f'round {r + 1}: AttitudeEKF {mf:6.1f} us (p90 {pf:6.1f})'
+              f'  reference numpy {mr:6.1f} us (p90 {pr:6.1f})'
               f'  ratio {mr / mf:5.2f}x  max |dq| {dq:.1e}  max |dP| {dp:.1e}')
         worst = max(worst, dq, dp)
     if worst > 1e-12:

@@ -66,7 +66,6 @@ magnetometer sample after ``initialize`` (when ``initialize`` got none) sets the
 """
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 import math
 
 import numpy as np
@@ -94,9 +93,8 @@ _NAN3 = np.full(3, np.nan)
 _NAN33 = np.full((3, 3), np.nan)
 
 
-@dataclass(frozen=True)
 class UpdateResult:
-    """Outcome of one measurement update.
+    """Outcome of one measurement update (read-only attributes).
 
     :param innovation: measurement minus prediction, shape (3,), body axes, unit of the
         measurement (m/s^2 or T); NaN when nothing was computed.
@@ -109,11 +107,24 @@ class UpdateResult:
         vector, or a field without horizontal part) or ``singular_innovation_covariance``.
     """
 
-    innovation: np.ndarray
-    S: np.ndarray
-    nis: float
-    accepted: bool
-    reason: str
+    __slots__ = ('_innovation', '_S', '_nis', '_accepted', '_reason')
+
+    def __init__(self, innovation, S, nis, accepted, reason):  # noqa: N803 (the field name)
+        self._innovation = innovation
+        self._S = S
+        self._nis = nis
+        self._accepted = accepted
+        self._reason = reason
+
+    innovation = property(lambda self: self._innovation, doc='Measurement minus prediction.')
+    S = property(lambda self: self._S, doc='Innovation covariance (3, 3).')
+    nis = property(lambda self: self._nis, doc='Normalised innovation squared.')
+    accepted = property(lambda self: self._accepted, doc='True when the state changed.')
+    reason = property(lambda self: self._reason, doc='Why (``ok`` when accepted).')
+
+    def __repr__(self):
+        return (f'UpdateResult(innovation={self._innovation!r}, S={self._S!r}, '
+                f'nis={self._nis!r}, accepted={self._accepted!r}, reason={self._reason!r})')
 
 
 def _rejected(reason, innovation=_NAN3, s=_NAN33):
@@ -258,12 +269,14 @@ class AttitudeEKF:
         self._eye3 = np.eye(3)
         self._eye9 = np.eye(9)
         self._F = np.eye(9)
+        self._F_top = self._F[0:3, 0:6]
         self._Q = np.zeros((9, 9))
         self._H = np.zeros((3, 9))
         self._H_accel = np.zeros((3, 9))
         self._H_accel[:, 6:9] = self._eye3
         self._H_mag = np.zeros((3, 9))
         self._proj9 = np.zeros((9, 9))  # r3 r3^T in the attitude block: the magnetometer's gain
+        self._proj3 = self._proj9[0:3, 0:3]
         self._H_zero_rate = np.zeros((3, 9))
         self._H_zero_rate[:, 3:6] = self._eye3
         self._innovations = np.zeros((_EXTERNAL_ACCEL_WINDOW, 3))
@@ -338,6 +351,8 @@ class AttitudeEKF:
         self._update_mag_reference()
         self._R_zero_rate = (s.zero_rate_noise ** 2) * self._eye3
         self._Q_dt = None  # the dt of the continuous Q in self._Q
+        self._mag_gating = (s.mag_norm_tolerance > 0.0 or s.mag_dip_tolerance > 0.0 or (
+            s.mag_reference_time_constant > 0.0 and s.learn_magnetic_reference))
         self._F_zero_dt = None  # the dt of the zero-block F in self._F
 
     def _update_mag_reference(self):
@@ -357,7 +372,16 @@ class AttitudeEKF:
     @property
     def q(self):
         """Return the attitude ``[x, y, z, w]`` (body orientation in the world), shape (4,)."""
-        return self._q.copy()
+        return np.array(self._qt)
+
+    @property
+    def _q(self):
+        """Return the attitude as an array (the state is the tuple of floats ``_qt``)."""
+        return np.array(self._qt)
+
+    @_q.setter
+    def _q(self, value):
+        self._qt = tuple(np.asarray(value, dtype=float).tolist())
 
     @property
     def P(self):
@@ -511,8 +535,9 @@ class AttitudeEKF:
                                   s.initial_accel_bias_sigma ** 2], 3))
 
     def _flip_sign(self):
-        if self._q[3] < 0.0:
-            np.negative(self._q, out=self._q)
+        q = self._qt
+        if q[3] < 0.0:
+            self._qt = (-q[0], -q[1], -q[2], -q[3])
 
     # ------------------------------------------------------------ initialisation
 
@@ -643,7 +668,7 @@ class AttitudeEKF:
                 w2 = 0.5 * (y2 + prev[2]) - b2
             else:
                 w0, w1, w2 = y0 - b0, y1 - b1, y2 - b2
-            q = _exact_step(*self._q.tolist(), w0, w1, w2, dt)
+            q = _exact_step(*self._qt, w0, w1, w2, dt)
         else:
             w0, w1, w2 = y0 - b0, y1 - b1, y2 - b2
             w = np.array((w0, w1, w2))
@@ -651,7 +676,7 @@ class AttitudeEKF:
             q = _suh3_step(self._q, w, w_prev, dt).tolist()
         if self._settings.sign_flip and q[3] < 0.0:
             q = (-q[0], -q[1], -q[2], -q[3])
-        self._q = np.array(q)
+        self._qt = q
         self._time += dt
         if self._settings.rest_detection:
             self._rest_gyro_window(y, dt)
@@ -694,8 +719,8 @@ class AttitudeEKF:
         if not self._skew_block:
             if self._F_zero_dt != dt:
                 h = -0.5 * dt
-                f[0:3, 0:6] = ((1.0, 0.0, 0.0, h, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0, h, 0.0),
-                               (0.0, 0.0, 1.0, 0.0, 0.0, h))
+                self._F_top[...] = ((1.0, 0.0, 0.0, h, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0, h, 0.0),
+                                    (0.0, 0.0, 1.0, 0.0, 0.0, h))
                 self._F_zero_dt = dt
             return f
         self._F_zero_dt = None
@@ -719,7 +744,7 @@ class AttitudeEKF:
         cx, cy, cz = c1 * w0, c1 * w1, c1 * w2
         cxy, cxz, cyz = c1 * xy, c1 * xz, c1 * yz
         txy, txz, tyz = s2 * xy, s2 * xz, s2 * yz
-        f[0:3, 0:6] = (
+        self._F_top[...] = (
             (1.0 + c1 * d0, sz + cxy, cxz - sy,
              -0.5 * (dt + s2 * d0), -0.5 * (cz + txy), -0.5 * (txz - cy)),
             (cxy - sz, 1.0 + c1 * d1, sx + cyz,
@@ -788,7 +813,7 @@ class AttitudeEKF:
             lp += (1.0 - a) * (c.T @ y)
             y0, y1, y2 = (c @ lp).tolist()
         # C(q) g with g = g_z e_z in every world frame: g_z times C's third column.
-        e1, e2, e3, eta = self._q.tolist()
+        e1, e2, e3, eta = self._qt
         gz = self._g_z
         c0 = 2.0 * (e1 * e3 - eta * e2) * gz
         c1 = 2.0 * (e2 * e3 + eta * e1) * gz
@@ -907,7 +932,7 @@ class AttitudeEKF:
         if not (math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2) and
                 (r is self._R_mag or _finite(r))):
             return _rejected('non_finite')
-        e1, e2, e3, eta = self._q.tolist()
+        e1, e2, e3, eta = self._qt
         e11, e22, e33 = e1 * e1, e2 * e2, e3 * e3
         e12, e13, e23 = e1 * e2, e1 * e3, e2 * e3
         n1, n2, n3 = eta * e1, eta * e2, eta * e3
@@ -915,8 +940,8 @@ class AttitudeEKF:
         r30 = 2.0 * (e13 - n2) * uz
         r31 = 2.0 * (e23 + n1) * uz
         r32 = (1.0 - 2.0 * (e11 + e22)) * uz
-        r3 = np.array((r30, r31, r32))
         if not self._heading_aligned:
+            r3 = np.array((r30, r31, r32))
             q = self._triad(r3, y)
             if q is None:
                 return _rejected('degenerate')
@@ -937,11 +962,8 @@ class AttitudeEKF:
             yn = float(np.linalg.norm(y))
             if yn == 0.0:
                 return _rejected('degenerate')
-            self._learn_mag_reference(r3, y)
-        s = self._settings
-        if (s.mag_norm_tolerance > 0.0 or s.mag_dip_tolerance > 0.0 or (
-                s.mag_reference_time_constant > 0.0 and s.learn_magnetic_reference)) and \
-                self._mag_disturbance(y, r3):
+            self._learn_mag_reference(np.array((r30, r31, r32)), y)
+        if self._mag_gating and self._mag_disturbance(y, np.array((r30, r31, r32))):
             innovation = y - _dcm(self._q) @ self._m_world
             return UpdateResult(innovation, _NAN33.copy(), float('nan'), False, 'mag_disturbed')
         m0, m1, m2 = self._m_world.tolist()
@@ -1018,9 +1040,11 @@ class AttitudeEKF:
         pht = p.dot(h.T)  # (9, 3)
         s = h.dot(pht)
         s += r
-        s += s.T
-        s *= 0.5
-        (a, b, c), (_, d, e), (_, _, f) = s.tolist()
+        (a, b, c), (b1, d, e), (c1, e1, f) = s.tolist()
+        b = (b + b1) * 0.5  # symmetric S (as 0.5 (S + S^T))
+        c = (c + c1) * 0.5
+        e = (e + e1) * 0.5
+        s = np.array(((a, b, c), (b, d, e), (c, e, f)))
         c00 = d * f - e * e
         c01 = c * e - b * f
         c02 = b * e - c * d
@@ -1043,10 +1067,9 @@ class AttitudeEKF:
         k = pht.dot(np.array(((c00, c01, c02), (c01, c11, c12), (c02, c12, c22))))
         if mag:
             r0, r1, r2 = r3
-            proj = self._proj9
-            proj[0:3, 0:3] = ((r0 * r0, r0 * r1, r0 * r2), (r1 * r0, r1 * r1, r1 * r2),
-                              (r2 * r0, r2 * r1, r2 * r2))
-            k = proj.dot(k)
+            self._proj3[...] = ((r0 * r0, r0 * r1, r0 * r2), (r1 * r0, r1 * r1, r1 * r2),
+                                (r2 * r0, r2 * r1, r2 * r2))
+            k = self._proj9.dot(k)
         t = k.dot(s)
         t -= pht
         t -= pht
@@ -1055,20 +1078,24 @@ class AttitudeEKF:
         p = t + t.T
         p *= 0.5
         self._P = p
-        self._apply_error(k.dot(innovation), biases=not mag)
+        dx = k.dot(innovation)
+        self._apply_error(dx.tolist(), dx, biases=not mag)
         return UpdateResult(innovation, s, nis, True, 'ok')
 
-    def _apply_error(self, dx, biases=True):
+    def _apply_error(self, dx, dx_array=None, biases=True):
         """Fold the error estimate ``dx = [q_e, d b_g, d b_a]`` into the nominal state.
 
         ``q_hat <- normalise(q_hat (x) [q_e, 1])``, biases ``+= d b``; the error state is zero
         afterwards.
 
-        :param dx: error-state correction, shape (9,).
+        :param dx: error-state correction, shape (9,) (a sequence of floats or an array).
+        :param dx_array: the same as an array, or None.
         :param biases: False when the bias rows of ``dx`` are zero (nothing to add).
         """
-        d1, d2, d3 = dx[0:3].tolist()
-        e1, e2, e3, eta = self._q.tolist()
+        if dx_array is None:
+            dx_array = np.asarray(dx, dtype=float)
+        d1, d2, d3 = dx[0], dx[1], dx[2]
+        e1, e2, e3, eta = self._qt
         x = eta * d1 + e1 + e2 * d3 - e3 * d2
         y = eta * d2 + e2 + e3 * d1 - e1 * d3
         z = eta * d3 + e3 + e1 * d2 - e2 * d1
@@ -1076,10 +1103,10 @@ class AttitudeEKF:
         n = math.sqrt(x * x + y * y + z * z + w * w)
         if self._settings.sign_flip and w < 0.0:
             n = -n
-        self._q = np.array((x / n, y / n, z / n, w / n))
+        self._qt = (x / n, y / n, z / n, w / n)
         if biases:
             if self._bg.base is self._b and self._ba.base is self._b:
-                self._b += dx[3:9]
+                self._b += dx_array[3:9]
             else:  # the bias arrays were replaced from outside
-                self._bg += dx[3:6]
-                self._ba += dx[6:9]
+                self._bg += dx_array[3:6]
+                self._ba += dx_array[6:9]
