@@ -31,7 +31,7 @@ import math
 import numpy as np
 
 from estimator import quaternion as quat
-from estimator.ekf import _EXTERNAL_ACCEL_WINDOW, _FRAME_AXES, _MIN_HORIZONTAL_FRACTION, \
+from estimator.ekf import _dcm, _EXTERNAL_ACCEL_WINDOW, _FRAME_AXES, _MIN_HORIZONTAL_FRACTION, \
     _SMALL_ANGLE
 from estimator.settings import FilterSettings
 
@@ -66,19 +66,6 @@ def _mm(a, b):
 def _mmt(a, b):
     """Return ``a b^T`` per set: a (i, k, M), b (j, k, M) -> (i, j, M)."""
     return np.einsum('ikm,jkm->ijm', a, b)
-
-
-def _dcm(q):
-    """Return ``C(q)`` per set, (3, 3, M), of quaternions (4, M)."""
-    e1, e2, e3, eta = q
-    e11, e22, e33 = e1 * e1, e2 * e2, e3 * e3
-    e12, e13, e23 = e1 * e2, e1 * e3, e2 * e3
-    n1, n2, n3 = eta * e1, eta * e2, eta * e3
-    return np.array([
-        [1.0 - 2.0 * (e22 + e33), 2.0 * (e12 + n3), 2.0 * (e13 - n2)],
-        [2.0 * (e12 - n3), 1.0 - 2.0 * (e33 + e11), 2.0 * (e23 + n1)],
-        [2.0 * (e13 + n2), 2.0 * (e23 - n1), 1.0 - 2.0 * (e11 + e22)],
-    ])
 
 
 def _skew(p, scale=1.0):

@@ -469,15 +469,8 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
         yield pend[0], pend[2], pend[3], pend[4]
 
 
-class _FastOutput:
+class _FastOutput(_OutputBag):
     """The replay's output topics, serialised in bulk per batch (bytes equal rosbags')."""
-
-    def __init__(self, writer, world_frame_id):
-        self.w = writer
-        self.world = world_frame_id
-        writer.add_topic(POSE_TOPIC, bagio.POSE)
-        writer.add_topic(IMU_OUT_TOPIC, bagio.IMU)
-        writer.add_topic(DIAG_TOPIC, DIAG_ARRAY)
 
     def write_batch(self, stamps, ids, imu_vals, diags_before):
         """Write one batch: estimates (stamps, frame ids, (m, 37) output Imu fields).
