@@ -32,7 +32,7 @@ import numpy as np
 
 from estimator import quaternion as quat
 from estimator.ekf import _dcm, _EXTERNAL_ACCEL_WINDOW, _FRAME_AXES, _MIN_HORIZONTAL_FRACTION, \
-    _SMALL_ANGLE
+    _qmul, _SMALL_ANGLE
 from estimator.settings import FilterSettings
 
 IMU, MAG = 0, 1
@@ -73,18 +73,6 @@ def _skew(p, scale=1.0):
     x, y, z = scale * p[0], scale * p[1], scale * p[2]
     o = np.zeros_like(x)
     return np.array([[o, -z, y], [z, o, -x], [-y, x, o]])
-
-
-def _qmul(a, b):
-    """Return ``a (x) b`` per set (Hamilton, ``[e, eta]``), quaternions (4, M)."""
-    a1, a2, a3, a0 = a
-    b1, b2, b3, b0 = b
-    return np.array([
-        a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2,
-        a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3,
-        a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1,
-        a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
-    ])
 
 
 def _normalized(q):

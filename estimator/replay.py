@@ -177,6 +177,18 @@ def _diag_array(stamp, report, hardware_id, frame_id=''):
     return t[DIAG_ARRAY](header=bagio.header(stamp, frame_id), status=[status])
 
 
+def _output_writer(output, input_path, fs, ns, overwrite):
+    """Return the ``BagWriter`` of a replay's output bag (MCAP, settings in its metadata).
+
+    :raises ValueError: when the output would be the input bag.
+    """
+    if Path(output).resolve() == Path(input_path).resolve():
+        raise ValueError('the output bag must not be the input bag')
+    return bagio.BagWriter(output, storage='mcap', overwrite=overwrite,
+                           custom_data={'estimator.replay.input': str(input_path),
+                                        'estimator.replay.settings': settings_dict(fs, ns)})
+
+
 class _OutputBag:
     """The replay's output topics on an open ``BagWriter``."""
 
@@ -276,12 +288,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
 
     try:
         if output is not None:
-            if Path(output).resolve() == Path(inputs.path).resolve():
-                raise ValueError('the output bag must not be the input bag')
-            with bagio.BagWriter(output, storage='mcap', overwrite=overwrite,
-                                 custom_data={'estimator.replay.input': str(inputs.path),
-                                              'estimator.replay.settings':
-                                                  settings_dict(fs, ns)}) as w:
+            with _output_writer(output, inputs.path, fs, ns, overwrite) as w:
                 run(_OutputBag(w, ns.world_frame_id))
         else:
             run(None)
@@ -621,12 +628,7 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
 
     try:
         if output is not None:
-            if Path(output).resolve() == path.resolve():
-                raise ValueError('the output bag must not be the input bag')
-            with bagio.BagWriter(output, storage='mcap', overwrite=overwrite,
-                                 custom_data={'estimator.replay.input': str(path),
-                                              'estimator.replay.settings':
-                                                  settings_dict(fs, ns)}) as w:
+            with _output_writer(output, path, fs, ns, overwrite) as w:
                 run(_FastOutput(w, ns.world_frame_id))
         else:
             run(None)
