@@ -106,8 +106,9 @@
     # Reliability of the IMU and magnetometer subscriptions (best_effort | reliable)
     #   (read-only)
     qos_reliability: best_effort
-    # Diagnostics WARN when the covariance trace exceeds this
-    trace_warn_threshold: 0.1
+    # Diagnostics WARN when the covariance trace exceeds this (the default initial covariance
+    #   has a trace of about 0.12)
+    trace_warn_threshold: 0.2
     # Gyro saturation: a message with a gyro component at or above this magnitude is predicted
     #   with as it is but its accelerometer update is skipped; set it to the sensor's
     #   full-scale range; 0 = off [rad/s]

@@ -234,7 +234,8 @@ class NodeSettings(_Validated):
         'best_effort', 'Reliability of the IMU and magnetometer subscriptions',
         choices=QOS_RELIABILITIES, read_only=True)
     trace_warn_threshold: float = setting(
-        0.1, 'Diagnostics WARN when the covariance trace exceeds this', low=0.0, high=1e6)
+        0.2, 'Diagnostics WARN when the covariance trace exceeds this (the default initial '
+        'covariance has a trace of about 0.12)', low=0.0, high=1e6)
     max_gyro_rate: float = setting(
         0.0, 'Gyro saturation: a message with a gyro component at or above this magnitude is '
         'predicted with as it is but its accelerometer update is skipped; set it to the '
