@@ -222,6 +222,22 @@ def _progress(total, enabled):
     return tqdm(total=total, unit='msg', file=sys.stderr, leave=False, mininterval=0.5)
 
 
+def _estimate_buffers(n):
+    """Return the per-estimate arrays of a replay of ``n`` IMU messages (filled in order).
+
+    ``(stamps (n,) int64 ns, q (n, 4), sigma (n, 3) rad, trace (n,), gyro bias (n, 3) rad/s,
+    accel bias (n, 3) m/s^2, accelerometer NIS (n,))``.
+    """
+    return (np.empty(n, dtype=np.int64), np.empty((n, 4)), np.empty((n, 3)), np.empty(n),
+            np.empty((n, 3)), np.empty((n, 3)), np.empty(n))
+
+
+def _estimate_fields(bufs, k):
+    """Return the ``ReplayResult`` fields of the first ``k`` estimates in ``bufs``."""
+    names = ('stamps_ns', 'q', 'sigma', 'trace', 'gyro_bias', 'accel_bias', 'nis_accel')
+    return {name: a[:k] for name, a in zip(names, bufs)}
+
+
 def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
                progress=False, overwrite=False, sidecar=None, hardware_id=None):
     """Replay loaded inputs through a fresh ``EstimatorCore``; return a ``ReplayResult``.
@@ -235,13 +251,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
     core = EstimatorCore(filter_settings, node_settings)
     fs, ns = core.filter.settings, core.node_settings
     n = inputs.imu_count
-    stamps = np.empty(n, dtype=np.int64)
-    qs = np.empty((n, 4))
-    sig = np.empty((n, 3))
-    trace = np.empty(n)
-    bg = np.empty((n, 3))
-    ba = np.empty((n, 3))
-    nis = np.empty(n)
+    stamps, qs, sig, trace, bg, ba, nis = bufs = _estimate_buffers(n)
     period_ns = int(round(ns.diagnostics_period * 1e9))
     hw = hardware_id if hardware_id is not None else (inputs.imu_frame_id or 'imu')
     diags = []
@@ -296,8 +306,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
         if bar is not None:
             bar.close()
     result = ReplayResult(
-        stamps_ns=stamps[:k], q=qs[:k], sigma=sig[:k], trace=trace[:k], gyro_bias=bg[:k],
-        accel_bias=ba[:k], nis_accel=nis[:k], counters=dict(core.counters),
+        **_estimate_fields(bufs, k), counters=dict(core.counters),
         imu_count=inputs.imu_count, mag_count=inputs.mag_count, cpu_s=cpu_ns * 1e-9,
         filter_settings=fs, node_settings=ns, gt_stamps_ns=inputs.gt_stamps_ns,
         gt_q=inputs.gt_q, diagnostics=diags)
@@ -531,13 +540,7 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
         raise bagio.BagError(f'{path}: the IMU topic {imu_topic} has no messages')
     core = EstimatorCore(filter_settings, node_settings)
     fs, ns = core.filter.settings, core.node_settings
-    stamps = np.empty(n, dtype=np.int64)
-    qs = np.empty((n, 4))
-    sig = np.empty((n, 3))
-    trace = np.empty(n)
-    bg = np.empty((n, 3))
-    ba = np.empty((n, 3))
-    nis = np.empty(n)
+    stamps, qs, sig, trace, bg, ba, nis = bufs = _estimate_buffers(n)
     gt_st, gt_q = [], []
     period_ns = int(round(ns.diagnostics_period * 1e9))
     diags = []
@@ -637,8 +640,7 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
             bar.close()
     k = state['k']
     result = ReplayResult(
-        stamps_ns=stamps[:k], q=qs[:k], sigma=sig[:k], trace=trace[:k], gyro_bias=bg[:k],
-        accel_bias=ba[:k], nis_accel=nis[:k], counters=dict(core.counters),
+        **_estimate_fields(bufs, k), counters=dict(core.counters),
         imu_count=state['imu'], mag_count=state['mag'], cpu_s=state['cpu_ns'] * 1e-9,
         filter_settings=fs, node_settings=ns, diagnostics=diags)
     if gt_st:
