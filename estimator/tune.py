@@ -7,7 +7,10 @@ attitude angle with the magnetometer, ``6d`` without it (``use_mag`` false) afte
 constant heading offset per bag. The search runs many parameter sets at once through
 ``estimator.batched.BatchedEKF``: a Latin-hypercube round over +-1.5 decades around the start
 settings (the start itself included), then two refinement rounds (+-0.4 and +-0.1 decades)
-around the best so far. ``--out`` receives the start parameters with the tuned values, as a
+around the best so far. A set's objective is its mean RMSE plus a regularising penalty,
+``--prior-weight`` degrees per squared decade it lies from the start (a log-space prior
+around the start settings), so that a search on few bags keeps what the start was chosen for
+unless the data asks clearly for something else. ``--out`` receives the start parameters with the tuned values, as a
 ROS 2 parameter file the node and ``estimator replay`` accept; the before/after table (per bag
 and mean) is printed. ``--loo`` also runs the cross-check: for each bag, the same search on the
 other bags only (the first round is shared), then the left-out bag scored with the result.
@@ -36,6 +39,11 @@ TUNABLE = ('gyro_noise', 'gyro_bias_noise', 'accel_bias_noise', 'accel_noise', '
 # Half-widths of the search rounds, decades, and each round's share of the budget.
 ROUND_SPREADS = (1.5, 0.4, 0.1)
 ROUND_SHARES = (0.5, 0.3, 0.2)
+# Default regularisation: degrees of mean RMSE per squared decade away from the start. Without
+# it, a search on four BROAD trials from config/broad.yaml lowered the noise settings for a
+# small gain on them and scored 10.1 degrees on the left-out fast-translation trial (0.85 with
+# the start settings); see the README, "Tuning".
+PRIOR_WEIGHT = 0.05
 # Without a sidecar a bag is scored after this long from its first estimate.
 SKIP_NO_SIDECAR_NS = 10_000_000_000
 # At most this many parameter sets per batched run (memory of the recorded estimates).
@@ -245,39 +253,64 @@ def round_sizes(budget):
     return sizes
 
 
-def search(evaluate, start, names, budget, objectives, seed=0):
+def prior_penalty(sets, start, names, weight):
+    """Return the regularising penalty of each set: ``weight`` times its squared log distance.
+
+    :param sets: list of ``FilterSettings``.
+    :param start: the start ``FilterSettings`` (the prior's centre).
+    :param names: the tuned settings.
+    :param weight: degrees of RMSE per squared decade away from the start (>= 0).
+    :returns: (M,) penalty in degrees.
+    """
+    if weight == 0.0 or not names:
+        return np.zeros(len(sets))
+    c = np.log10([getattr(start, n) for n in names])
+    x = np.log10([[getattr(s, n) for n in names] for s in sets])
+    return weight * np.sum((x - c) ** 2, axis=1)
+
+
+def search(evaluate, start, names, budget, objectives, seed=0, prior_weight=0.0):
     """Minimise the mean RMSE over each objective's bags; return the best per objective.
+
+    The objective of a set is its mean RMSE over the objective's bags plus
+    ``prior_penalty`` (a Gaussian prior in log space around the start): a set far from the
+    start must earn its distance, which keeps a search on few bags from trading the unseen
+    cases the start was chosen for against small gains on the seen ones.
 
     :param evaluate: callable ``settings_list -> (M, B)`` RMSE.
     :param objectives: list of bag-index lists; the first round is shared by all of them,
         the refinements of all objectives run in one batch.
+    :param prior_weight: degrees per squared decade (0: plain mean RMSE).
     :returns: list per objective of ``(best FilterSettings, its (B,) RMSE, start (B,) RMSE)``.
     """
     rng = np.random.default_rng(seed)
     sizes = round_sizes(budget)
     sets = candidates(start, names, sizes[0], ROUND_SPREADS[0], rng, include_center=True)
     scores = evaluate(sets)
+    pen = prior_penalty(sets, start, names, prior_weight)
     start_scores = scores[0]
     best = []
     for obj in objectives:
-        i = int(np.argmin(scores[:, obj].mean(axis=1)))
-        best.append((sets[i], scores[i]))
+        i = int(np.argmin(scores[:, obj].mean(axis=1) + pen))
+        best.append((sets[i], scores[i], scores[i, obj].mean() + pen[i]))
     for size, spread in zip(sizes[1:], ROUND_SPREADS[1:]):
         batch, owner = [], []
-        for k, (s, _) in enumerate(best):
+        for k, (s, _, _) in enumerate(best):
             c = candidates(s, names, size, spread, rng)
             batch += c
             owner += [k] * len(c)
         if not batch:
             break
         sc = evaluate(batch)
+        pen = prior_penalty(batch, start, names, prior_weight)
         owner = np.asarray(owner)
         for k, obj in enumerate(objectives):
             rows = np.flatnonzero(owner == k)
-            i = rows[int(np.argmin(sc[rows][:, obj].mean(axis=1)))]
-            if sc[i, obj].mean() < best[k][1][obj].mean():
-                best[k] = (batch[i], sc[i])
-    return [(s, sc, start_scores) for s, sc in best]
+            objective = sc[rows][:, obj].mean(axis=1) + pen[rows]
+            j = int(np.argmin(objective))
+            if objective[j] < best[k][2]:
+                best[k] = (batch[rows[j]], sc[rows[j]], objective[j])
+    return [(s, sc, start_scores) for s, sc, _ in best]
 
 
 def write_params(path, params, tuned, header_lines):
@@ -312,6 +345,10 @@ def add_arguments(parser):
     parser.add_argument('--loo', action='store_true',
                         help='also tune on all bags but one and score the left-out one, '
                              'for each bag')
+    parser.add_argument('--prior-weight', type=float, default=PRIOR_WEIGHT, metavar='DEG',
+                        help='regularisation: degrees of RMSE a set must gain per squared '
+                             'decade it moves from the start (0: plain mean RMSE; default '
+                             f'{PRIOR_WEIGHT})')
     parser.add_argument('--workers', type=int, default=2, help='processes (bags in parallel)')
     parser.add_argument('--seed', type=int, default=0, help='seed of the search')
     add_settings_arguments(parser)
@@ -327,6 +364,8 @@ def run(args):
     try:
         if args.budget < 3:
             raise ValueError(f'--budget must be >= 3, got {args.budget}')
+        if not (args.prior_weight >= 0.0 and math.isfinite(args.prior_weight)):
+            raise ValueError(f'--prior-weight must be >= 0, got {args.prior_weight}')
         if args.loo and len(args.bags) < 2:
             raise ValueError('--loo needs at least two bags')
         out = Path(args.out)
@@ -358,7 +397,8 @@ def run(args):
     t0 = time.perf_counter()
     ev = Evaluator(bags, args.metric, workers=min(args.workers, nb), bar=bar)
     try:
-        results = search(ev, start, names, args.budget, objectives, seed=args.seed)
+        results = search(ev, start, names, args.budget, objectives, seed=args.seed,
+                         prior_weight=args.prior_weight)
     finally:
         ev.close()
         if bar is not None:
@@ -369,7 +409,8 @@ def run(args):
     if args.metric == '6d':
         tuned['use_mag'] = False
     label = [b.name for b in bags]
-    header = [f'Tuned by `estimator tune --metric {args.metric} --budget {args.budget}` on: '
+    header = [f'Tuned by `estimator tune --metric {args.metric} --budget {args.budget} '
+              f'--prior-weight {args.prior_weight:g}` on: '
               f'{", ".join(label)}',
               f'mean {args.metric.upper()} RMSE {np.mean(before):.3f} deg (start) -> '
               f'{np.mean(after):.3f} deg (tuned)']

@@ -61,8 +61,10 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
                      '--budget', '2']) == 2
     assert cli.main(['tune', str(tmp_path / 'missing'), '--out', str(out)]) == 2
     assert cli.main(['tune', str(BAGS_DIR / 'auv_waves'), '--out', str(out), '--loo']) == 2
+    assert cli.main(['tune', str(BAGS_DIR / 'auv_waves'), '--out', str(out),
+                     '--prior-weight', '-1']) == 2
     err = capsys.readouterr().err
-    assert err.count('estimator tune: error:') == 3
+    assert err.count('estimator tune: error:') == 4
     assert not out.exists()
 
 
@@ -74,3 +76,28 @@ def test_candidates_stay_in_bounds_and_spread():
     x = np.log10([s.accel_noise for s in c[1:]]) - np.log10(fs.accel_noise)
     assert x.min() >= -1.0 and x.max() <= 1.0 and x.max() - x.min() > 1.5
     assert tune.round_sizes(10) == [5, 3, 2]
+
+
+def _fake_evaluate(sets):
+    """Score (M, 2): bag 0 likes accel_noise 1e-3 a little, bag 1 does not care."""
+    x = np.log10([s.accel_noise for s in sets])
+    gain = 0.02 * np.minimum(np.abs(x + 3.0), 2.0)  # at most 0.04 deg better far from 0.1
+    return np.stack([1.0 + gain, np.full(len(sets), 2.0)], axis=1)
+
+
+@pytest.mark.parametrize('weight, moves', [(0.0, True), (0.05, False)])
+def test_prior_keeps_the_start_against_a_small_gain(weight, moves):
+    fs, _ = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
+    start = fs.replaced(accel_noise=0.1)
+    (best, after, before), = tune.search(_fake_evaluate, start, ['accel_noise'], 60, [[0, 1]],
+                                         prior_weight=weight)
+    moved = abs(np.log10(best.accel_noise) + 1.0)
+    if moves:
+        assert moved > 1.0 and after[0] < before[0] - 0.01
+    else:
+        # A move of d decades costs 0.05 d^2 and gains at most 0.02 d: staying within
+        # 0.4 decades of the start is the only way to win.
+        assert moved < 0.4
+    pen = tune.prior_penalty([start, start.replaced(accel_noise=10.0)], start,
+                             ['accel_noise'], weight)
+    assert pen[0] == 0.0 and pen[1] == pytest.approx(weight * 4.0)
