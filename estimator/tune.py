@@ -10,9 +10,9 @@ settings (the start itself included), then two refinement rounds (+-0.4 and +-0.
 around the best so far. A set's objective is its mean RMSE plus a regularising penalty,
 ``--prior-weight`` degrees per squared decade it lies from the start (a log-space prior
 around the start settings), so that a search on few bags keeps what the start was chosen for
-unless the data asks clearly for something else. ``--out`` receives the start parameters with the tuned values, as a
-ROS 2 parameter file the node and ``estimator replay`` accept; the before/after table (per bag
-and mean) is printed. ``--loo`` also runs the cross-check: for each bag, the same search on the
+unless the data asks clearly for something else. ``--out`` receives the start parameters
+with the tuned values, as a ROS 2 parameter file the node and ``estimator replay`` accept; the
+before/after table (per bag and mean) is printed. ``--loo`` also runs the cross-check: for each bag, the same search on the
 other bags only (the first round is shared), then the left-out bag scored with the result.
 
 Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).

@@ -246,9 +246,12 @@ def test_bundled_bags_are_what_bags_readme_says(name, make):
     assert mcap_file.stat().st_size < 3_000_000
     sc = make()
     arr = bag.read_topic_arrays(path, [sim.IMU_TOPIC, sim.MAG_TOPIC, sim.GT_TOPIC])
-    np.testing.assert_array_equal(arr[sim.IMU_TOPIC]['gyro'], sc.gyro)
-    np.testing.assert_array_equal(arr[sim.IMU_TOPIC]['accel'], sc.accel)
-    np.testing.assert_array_equal(arr[sim.MAG_TOPIC]['mag'], sc.mag)
-    np.testing.assert_array_equal(arr[sim.GT_TOPIC]['q'], sc.q_true)
+    # Equal to round-off, not bit for bit: numpy's sin/cos/exp take CPU-specific SIMD paths,
+    # so the same seed regenerates the bags with last-bit differences on another CPU.
+    for got, want in ((arr[sim.IMU_TOPIC]['gyro'], sc.gyro),
+                      (arr[sim.IMU_TOPIC]['accel'], sc.accel),
+                      (arr[sim.MAG_TOPIC]['mag'], sc.mag), (arr[sim.GT_TOPIC]['q'], sc.q_true)):
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
     custom = bag.bag_info(path)['custom_data']
     assert custom == sim.scenario_custom_data(sc)
