@@ -39,6 +39,8 @@ TUNABLE = ('gyro_noise', 'gyro_bias_noise', 'accel_bias_noise', 'accel_noise', '
 # Half-widths of the search rounds, decades, and each round's share of the budget.
 ROUND_SPREADS = (1.5, 0.4, 0.1)
 ROUND_SHARES = (0.5, 0.3, 0.2)
+# --metric choices: 9D, 6D, or both (each bag scored in both modes, one settings file).
+METRICS = ('9d', '6d', 'both')
 # Default regularisation: degrees of mean RMSE per squared decade away from the start. Without
 # it, a search on four BROAD trials from config/broad.yaml lowered the noise settings for a
 # small gain on them and scored 10.1 degrees on the left-out fast-translation trial (0.85 with
@@ -163,33 +165,46 @@ def _task(b, settings_list, mode):
     return b, score_sets(_WORKER_BAGS[b], settings_list, mode)
 
 
+def metric_modes(metric):
+    """Return the scoring modes of a ``--metric``: ``9d``, ``6d`` or ``both`` (9D and 6D)."""
+    if metric not in METRICS:
+        raise ValueError(f'metric must be one of {", ".join(METRICS)}, got {metric!r}')
+    return ('9d', '6d') if metric == 'both' else (metric,)
+
+
 class Evaluator:
-    """Score parameter sets on every bag, in a pool of ``workers`` processes (0: in process)."""
+    """Score parameter sets on every bag, in a pool of ``workers`` processes (0: in process).
+
+    Columns of the result: bag ``b`` in the ``k``-th mode of ``metric_modes(metric)`` is
+    column ``k * B + b`` (``both``: the 9D scores of all bags, then their 6D scores).
+    """
 
     def __init__(self, bags, mode, workers=2, bar=None):
         self.bags = bags
-        self.mode = mode
+        self.modes = metric_modes(mode)
         self.bar = bar
         self.pool = ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(bags,)) \
             if workers > 1 else None
 
     def __call__(self, settings_list):
-        """Return (M, B) RMSE in degrees."""
-        out = np.empty((len(settings_list), len(self.bags)))
-        tasks = [(b, settings_list[i:i + MAX_SETS_PER_RUN], i)
+        """Return (M, B * number of modes) RMSE in degrees."""
+        nb = len(self.bags)
+        out = np.empty((len(settings_list), nb * len(self.modes)))
+        tasks = [(b, settings_list[i:i + MAX_SETS_PER_RUN], i, k)
                  for i in range(0, len(settings_list), MAX_SETS_PER_RUN)
-                 for b in range(len(self.bags))]
+                 for k in range(len(self.modes)) for b in range(nb)]
         if self.pool is None:
-            for b, chunk, i in tasks:
-                out[i:i + len(chunk), b] = score_sets(self.bags[b], chunk, self.mode)
+            for b, chunk, i, k in tasks:
+                out[i:i + len(chunk), k * nb + b] = score_sets(self.bags[b], chunk,
+                                                               self.modes[k])
                 self._advance(len(chunk))
         else:
-            futures = {self.pool.submit(_task, b, chunk, self.mode): (i, len(chunk))
-                       for b, chunk, i in tasks}
+            futures = {self.pool.submit(_task, b, chunk, self.modes[k]): (i, len(chunk), k)
+                       for b, chunk, i, k in tasks}
             for fut in futures:
-                i, n = futures[fut]
+                i, n, k = futures[fut]
                 b, res = fut.result()
-                out[i:i + n, b] = res
+                out[i:i + n, k * nb + b] = res
                 self._advance(n)
         return out
 
@@ -338,8 +353,9 @@ def add_arguments(parser):
     parser.add_argument('bags', nargs='+', metavar='BAG', help='rosbag2 bags with ground truth')
     parser.add_argument('--out', required=True, metavar='YAML',
                         help='parameter file to write (start parameters + tuned values)')
-    parser.add_argument('--metric', choices=('9d', '6d'), default='9d',
-                        help='9d: with the magnetometer; 6d: use_mag false, heading-aligned')
+    parser.add_argument('--metric', choices=METRICS, default='9d',
+                        help='9d: with the magnetometer; 6d: use_mag false, heading-aligned; '
+                             'both: the mean over both (one file for 9D and 6D)')
     parser.add_argument('--budget', type=int, default=192,
                         help='parameter sets evaluated by the search (>= 3)')
     parser.add_argument('--loo', action='store_true',
@@ -381,11 +397,13 @@ def run(args):
     if not names:
         return _error('no noise setting with a value > 0 to tune')
     nb = len(bags)
-    objectives = [list(range(nb))]
+    modes = metric_modes(args.metric)
+    ncol = nb * len(modes)
+    objectives = [list(range(ncol))]
     if args.loo:
-        objectives += [[j for j in range(nb) if j != i] for i in range(nb)]
+        objectives += [[c for c in range(ncol) if c % nb != i] for i in range(nb)]
     sizes = round_sizes(args.budget)
-    total = (sizes[0] + len(objectives) * sum(sizes[1:])) * nb
+    total = (sizes[0] + len(objectives) * sum(sizes[1:])) * ncol
     print(f'tuning {", ".join(names)} on {nb} bag(s), metric {args.metric}, budget '
           f'{args.budget} (rounds {"/".join(map(str, sizes))}'
           + (f', {len(objectives) - 1} leave-one-out searches' if args.loo else '') + ')')
@@ -408,14 +426,16 @@ def run(args):
     tuned = {n: getattr(best, n) for n in names}
     if args.metric == '6d':
         tuned['use_mag'] = False
-    label = [b.name for b in bags]
+    names_of_bags = [b.name for b in bags]
+    label = names_of_bags if len(modes) == 1 else [
+        f'{n} {m}' for m in modes for n in names_of_bags]
     header = [f'Tuned by `estimator tune --metric {args.metric} --budget {args.budget} '
               f'--prior-weight {args.prior_weight:g}` on: '
-              f'{", ".join(label)}',
+              f'{", ".join(names_of_bags)}',
               f'mean {args.metric.upper()} RMSE {np.mean(before):.3f} deg (start) -> '
               f'{np.mean(after):.3f} deg (tuned)']
     write_params(out, params, tuned, header)
-    print(f'searched {sum(sizes) if not args.loo else total // nb} parameter sets in '
+    print(f'searched {sum(sizes) if not args.loo else total // ncol} parameter sets in '
           f'{elapsed:.1f} s')
     print('tuned: ' + ', '.join(f'{n} {getattr(start, n):.4g} -> {tuned[n]:.4g}'
                                 for n in names))
@@ -424,11 +444,12 @@ def run(args):
         print(line)
     if args.loo:
         print('leave-one-out (tuned on the other bags, scored on this one), deg:')
-        loo = [results[1 + i][1][i] for i in range(nb)]
+        loo = [results[1 + c % nb][1][c] for c in range(ncol)]
         for line in format_table(label, before, loo, 'loo'):
             print(line)
         for i in range(nb):
             s = results[1 + i][0]
-            print(f'  {label[i]}: ' + ', '.join(f'{n} {getattr(s, n):.4g}' for n in names))
+            print(f'  {names_of_bags[i]}: '
+                  + ', '.join(f'{n} {getattr(s, n):.4g}' for n in names))
     print(f'output: {out}')
     return 0

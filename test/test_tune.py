@@ -101,3 +101,24 @@ def test_prior_keeps_the_start_against_a_small_gain(weight, moves):
     pen = tune.prior_penalty([start, start.replaced(accel_noise=10.0)], start,
                              ['accel_noise'], weight)
     assert pen[0] == 0.0 and pen[1] == pytest.approx(weight * 4.0)
+
+
+def test_metric_both_scores_9d_then_6d_columns(auv, tmp_path, capsys):
+    fs, _ = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
+    sets = [fs, fs.replaced(accel_noise=0.2)]
+    both = tune.Evaluator([auv], 'both', workers=1)(sets)
+    assert both.shape == (2, 2)
+    np.testing.assert_array_equal(both[:, 0], tune.score_sets(auv, sets, '9d'))
+    np.testing.assert_array_equal(both[:, 1], tune.score_sets(auv, sets, '6d'))
+    assert both[0, 0] != both[0, 1]
+    with pytest.raises(ValueError, match='metric'):
+        tune.metric_modes('7d')
+    out = tmp_path / 'both.yaml'
+    assert cli.main(['tune', str(BAGS_DIR / 'auv_waves'), '--out', str(out), '--budget', '3',
+                     '--workers', '1', '--metric', 'both',
+                     '--params-file', str(CONFIG_DIR / 'auv_waves.yaml')]) == 0
+    text = capsys.readouterr().out
+    assert re.search(r'^auv_waves 9d\s+[0-9.]+\s+[0-9.]+$', text, re.M)
+    assert re.search(r'^auv_waves 6d\s+[0-9.]+\s+[0-9.]+$', text, re.M)
+    fs_out, _ = load_settings([out])
+    assert fs_out.use_mag  # one file for both modes: 6D is -p use_mag:=false
