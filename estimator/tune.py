@@ -4,7 +4,8 @@ Searches the noise settings (in log space) that minimise the mean BROAD-style RM
 given bags: the movement intervals of the sidecar ``<bag>.broad.json`` beside a bag, or the
 whole bag after its first 10 s when there is none; ``--metric 9d`` scores the sign-invariant
 attitude angle with the magnetometer, ``6d`` without it (``use_mag`` false) after removing one
-constant heading offset per bag. The search runs many parameter sets at once through
+constant heading offset per bag, ``both`` averages both over every bag (one settings file for
+9D and 6D). The search runs many parameter sets at once through
 ``estimator.batched.BatchedEKF``: a Latin-hypercube round over +-1.5 decades around the start
 settings (the start itself included), then two refinement rounds (+-0.4 and +-0.1 decades)
 around the best so far. A set's objective is its mean RMSE plus a regularising penalty,
@@ -12,8 +13,9 @@ around the best so far. A set's objective is its mean RMSE plus a regularising p
 around the start settings), so that a search on few bags keeps what the start was chosen for
 unless the data asks clearly for something else. ``--out`` receives the start parameters
 with the tuned values, as a ROS 2 parameter file the node and ``estimator replay`` accept; the
-before/after table (per bag and mean) is printed. ``--loo`` also runs the cross-check: for each bag, the same search on the
-other bags only (the first round is shared), then the left-out bag scored with the result.
+before/after table (per bag and mean) is printed. ``--loo`` also runs the cross-check: for each
+bag, the same search on the other bags only (the first round is shared), then the left-out bag
+scored with the result.
 
 Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
 """
