@@ -9,7 +9,9 @@
 #   of tilting the estimate;
 # - the accelerometer bias frozen (it absorbs external acceleration on fast translation);
 # - the magnetic reference learned as a running mean of undisturbed samples, and updates that
-#   disagree with it in norm (5 %) or dip (0.1 rad) skipped (a magnet near the sensor).
+#   disagree with it in norm (5 %) or dip (0.1 rad) skipped (a magnet near the sensor);
+#   after 20 s of continuous disturbance the current field becomes the reference (never
+#   needed on these five trials: same scores with and without it).
 /**:
   ros__parameters:
     world_frame: enu
@@ -38,4 +40,4 @@
     mag_norm_tolerance: 0.05
     mag_dip_tolerance: 0.1
     mag_reference_time_constant: 30.0
-    mag_disturbance_timeout: 0.0
+    mag_disturbance_timeout: 20.0

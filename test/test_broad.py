@@ -75,3 +75,16 @@ def test_broad_mean_within_measured_bound(broad_results):
         measured = sum(MEASURED_DEG[t][mode] for t in MEASURED_DEG) / len(MEASURED_DEG)
         bound = measured + max(0.05, 0.02 * measured)
         assert mean <= bound, f'{mode} mean {mean:.3f} deg > {bound:.3f}'
+
+
+# VQF 2.1.2 with its defaults on the same five trials under the same rule (README of the
+# BROAD bags): the goal is a mean below these, in 9D and in 6D, with one file.
+VQF_DEG = {'9D': (1.38, 1.75, 2.31, 1.55, 2.57), '6D': (0.63, 1.55, 1.51, 0.84, 5.21)}
+
+
+@pytest.mark.parametrize('mode', ['9D', '6D'])
+def test_broad_mean_below_vqf(broad_results, mode):
+    assert len(broad_results) == len(VQF_DEG[mode])
+    mean = sum(broad_results[t][mode][0] for t in broad_results) / len(broad_results)
+    vqf = sum(VQF_DEG[mode]) / len(VQF_DEG[mode])
+    assert mean < vqf, f'{mode} mean {mean:.3f} deg is not below VQF ({vqf:.3f} deg)'
