@@ -216,10 +216,7 @@ def broad_rmse(stamps_est, q_est, stamps_ref, q_ref, intervals_ns, mode='9d'):
     qr = _quats(q_ref, 'q_ref') if len(sr) else np.zeros((0, 4))
     if qe.shape[0] != se.shape[0] or qr.shape[0] != sr.shape[0]:
         raise ValueError('stamps and quaternions must have the same length')
-    in_iv = np.zeros(sr.shape, dtype=bool)
-    for start, end in intervals_ns:
-        in_iv |= (sr >= int(start)) & (sr < int(end))
-    ref_idx = np.nonzero(in_iv)[0]
+    ref_idx = np.nonzero(in_intervals(sr, intervals_ns))[0]
     # Match by exact stamp; with repeated estimate stamps the last one wins.
     order = np.argsort(se, kind='stable')
     se_sorted = se[order]
@@ -242,6 +239,67 @@ def broad_rmse(stamps_est, q_est, stamps_ref, q_ref, intervals_ns, mode='9d'):
     angles = inclination if mode == 'inclination' else total
     rmse = math.degrees(math.sqrt(float(np.mean(angles ** 2))))
     return BroadScore(rmse, n, n_missing, math.degrees(offset))
+
+
+def in_intervals(stamps_ns, intervals_ns):
+    """Return which stamps lie in one of the half-open intervals, shape (N,) bool.
+
+    :param stamps_ns: stamps in ns, shape (N,) int.
+    :param intervals_ns: ``[(start_ns, end_ns), ...]`` half-open.
+    """
+    sr = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    in_iv = np.zeros(sr.shape, dtype=bool)
+    for start, end in intervals_ns:
+        in_iv |= (sr >= int(start)) & (sr < int(end))
+    return in_iv
+
+
+def broad_rmse_batches(batches, modes=('9d',), n_missing=0):
+    """Score matched samples under BROAD's rule a batch at a time; return a score per mode.
+
+    The scores of ``broad_rmse`` (see there) for the same scored samples, computed from sums
+    over the batches instead of from all samples at once, so the memory is one batch. In
+    ``6d`` mode the heading offset (the circular mean over every scored sample) comes before
+    the errors, so ``batches`` is then gone over twice; otherwise once. The floats depend on
+    where the batches are cut (cut them the same way to get the same floats).
+
+    :param batches: a function returning a new iterable of ``(q_est (j, 4), q_ref (j, 4))``
+        batches at each call: the estimates and references (x, y, z, w) of the scored samples
+        (reference samples inside the movement intervals that have an estimate of their
+        stamp), in any order.
+    :param modes: the modes to score, each one of ``MODES``.
+    :param n_missing: reference samples inside the intervals without an estimate (copied to
+        the scores).
+    :returns: ``[BroadScore]``, one per mode.
+    """
+    modes = tuple(modes)
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise ValueError(f'modes must be in {", ".join(MODES)}, got {bad[0]!r}')
+    sq = dict.fromkeys(MODES, 0.0)
+    sin_sum = cos_sum = 0.0
+    n = 0
+    for qe, qr in batches():
+        if not len(qe):
+            continue
+        total, heading, inclination = _split(error_quaternion(qe, qr))
+        sq['9d'] += float(np.sum(total ** 2))
+        sq['inclination'] += float(np.sum(inclination ** 2))
+        sin_sum += float(np.sum(np.sin(heading)))
+        cos_sum += float(np.sum(np.cos(heading)))
+        n += len(qe)
+    if n == 0:
+        return [BroadScore(math.nan, 0, n_missing) for _ in modes]
+    offset = 0.0
+    if '6d' in modes:
+        offset = math.atan2(sin_sum / n, cos_sum / n)
+        rot = _rotation_z(-offset)
+        for qe, qr in batches():
+            if len(qe):
+                total, _, _ = _split(qm.multiply(rot, error_quaternion(qe, qr)))
+                sq['6d'] += float(np.sum(total ** 2))
+    return [BroadScore(math.degrees(math.sqrt(sq[m] / n)), n, n_missing,
+                       math.degrees(offset) if m == '6d' else 0.0) for m in modes]
 
 
 def convergence_time(t, err, threshold):

@@ -184,6 +184,52 @@ def test_broad_6d_keeps_heading_drift():
                                         rel=1e-4)
 
 
+@pytest.mark.parametrize('mode', metrics.MODES)
+def test_broad_batches_equal_broad_rmse_on_the_same_samples(mode):
+    """Batch sums (two passes for 6D) give broad_rmse's scores, however the batches are cut."""
+    stamps, q_ref = _trial(n=3000, seed=11)
+    rng = np.random.default_rng(12)
+    yaw = 0.7 + np.cumsum(rng.normal(0.0, 0.01, size=len(stamps)))  # offset and drift
+    q_est = _world_rot([0.0, 0.0, 1.0], yaw, q_ref)
+    q_est = qm.multiply(qm.from_axis_angle(rng.normal(size=(len(stamps), 3)),
+                                           rng.uniform(0.0, 0.05, len(stamps))), q_est)
+    q_est[::2] *= -1.0  # sign flips change nothing
+    intervals = [(stamps[10], stamps[1200]), (stamps[1500], stamps[2990])]
+    keep = np.ones(len(stamps), dtype=bool)
+    keep[[20, 21, 1600]] = False
+    want = metrics.broad_rmse(stamps[keep], q_est[keep], stamps, q_ref, intervals, mode)
+    inside = metrics.in_intervals(stamps, intervals)
+    sel = inside & keep
+    assert want.n_missing == int(np.count_nonzero(inside & ~keep)) == 3
+    for size in (len(stamps), 1, 97, 1000):
+        edges = list(range(0, len(stamps), size)) + [len(stamps)]
+
+        def batches():
+            return ((q_est[a:b][sel[a:b]], q_ref[a:b][sel[a:b]])
+                    for a, b in zip(edges[:-1], edges[1:]))
+        got, incl = metrics.broad_rmse_batches(batches, (mode, 'inclination'), n_missing=3)
+        assert got.n_scored == want.n_scored and got.n_missing == 3
+        assert got.rmse_deg == pytest.approx(want.rmse_deg, rel=1e-9)
+        assert got.heading_offset_deg == pytest.approx(want.heading_offset_deg, rel=1e-9,
+                                                       abs=1e-12)
+        incl_want = metrics.broad_rmse(stamps[keep], q_est[keep], stamps, q_ref, intervals,
+                                       'inclination')
+        assert incl.rmse_deg == pytest.approx(incl_want.rmse_deg, rel=1e-9)
+    if mode == '6d':  # an offset far from small angles was removed
+        assert abs(want.heading_offset_deg) > 20.0
+
+
+def test_broad_batches_without_samples_and_bad_modes():
+    (score,) = metrics.broad_rmse_batches(lambda: iter([(np.zeros((0, 4)), np.zeros((0, 4)))]),
+                                          ('6d',), n_missing=4)
+    assert math.isnan(score.rmse_deg) and score.n_scored == 0 and score.n_missing == 4
+    with pytest.raises(ValueError, match='modes'):
+        metrics.broad_rmse_batches(lambda: iter([]), ('7d',))
+    stamps = np.array([5, 10, 15, 20, 25])
+    np.testing.assert_array_equal(metrics.in_intervals(stamps, [(10, 15), (20, 26)]),
+                                  [False, True, False, True, True])
+
+
 def test_load_broad_intervals(tmp_path):
     side = tmp_path / 'trial.broad.json'
     side.write_text(json.dumps({'movement_intervals': [
