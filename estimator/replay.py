@@ -30,6 +30,7 @@ from estimator import bag as bagio
 from estimator import metrics
 from estimator.core import EstimatorCore
 from estimator.params import load_settings
+from estimator.spill import ObjectLog, reblock, Spill, Table
 
 IMU_TOPIC = '/imu/data_raw'
 MAG_TOPIC = '/imu/mag'
@@ -44,6 +45,20 @@ _IMU, _MAG = 0, 1
 
 # The convergence time is when the attitude error last rises above this.
 CONVERGENCE_THRESHOLD_DEG = 2.0
+
+# A streamed replay keeps its per-estimate and ground-truth rows in chunks of RECORD_ROWS
+# rows (128 and 40 bytes a row) in an anonymous temporary file, and its diagnostics (a few KB
+# each) in blocks of DIAGNOSTICS_ITEMS; the scores are computed over blocks of SCORE_ROWS
+# matched samples (their temporaries take a few hundred bytes a sample).
+RECORD_ROWS = 8192
+DIAGNOSTICS_ITEMS = 64
+SCORE_ROWS = 4096
+
+# The columns of ReplayResult.estimates and ReplayResult.truth.
+ESTIMATE_COLUMNS = (('stamps_ns', np.int64, ()), ('q', float, (4,)), ('sigma', float, (3,)),
+                    ('trace', float, ()), ('gyro_bias', float, (3,)),
+                    ('accel_bias', float, (3,)), ('nis_accel', float, ()))
+TRUTH_COLUMNS = (('gt_stamps_ns', np.int64, ()), ('gt_q', float, (4,)))
 
 
 @dataclass
@@ -71,40 +86,67 @@ class ReplayInputs:
 class ReplayResult:
     """What a replay produced: one row per estimate (= per accepted IMU message).
 
-    :param stamps_ns: (N,) int64 IMU header stamps.
-    :param q: (N, 4) x, y, z, w estimated body orientation in the world frame.
-    :param sigma: (N, 3) attitude error std about the body axes, rad.
-    :param trace: (N,) trace of P.
-    :param gyro_bias: (N, 3) rad/s; ``accel_bias``: (N, 3) m/s^2.
-    :param nis_accel: (N,) NIS of the accelerometer update (nan when none).
+    The rows are in ``estimates`` (a ``Table`` of ``ESTIMATE_COLUMNS``), the ground truth in
+    ``truth`` (``TRUTH_COLUMNS`` in stamp order, None without any) and the diagnostics in
+    ``diagnostic_log``. A streamed replay keeps them in chunks in an anonymous temporary file
+    (its memory does not grow with the bag) and scores them chunk by chunk; reading one of the
+    array attributes below loads that table whole into memory (and keeps it there).
+    ``close()`` frees the file early (it goes when the result is collected anyway).
+
+    Array attributes: ``stamps_ns`` (N,) int64 IMU header stamps; ``q`` (N, 4) x, y, z, w
+    estimated body orientation in the world frame; ``sigma`` (N, 3) attitude error std about
+    the body axes, rad; ``trace`` (N,) trace of P; ``gyro_bias`` (N, 3) rad/s;
+    ``accel_bias`` (N, 3) m/s^2; ``nis_accel`` (N,) NIS of the accelerometer update (nan when
+    none); ``gt_stamps_ns`` (M,) int64 and ``gt_q`` (M, 4) the ground truth (None without);
+    ``diagnostics`` ``[(stamp_ns, DiagnosticReport)]``.
+
+    :param n_estimates: N.
     :param cpu_s: time spent in the core's calls (perf_counter), s.
     :param metrics: scores against the ground truth (empty without it).
     :param broad: BROAD scores (None without a sidecar).
     """
 
-    stamps_ns: np.ndarray
-    q: np.ndarray
-    sigma: np.ndarray
-    trace: np.ndarray
-    gyro_bias: np.ndarray
-    accel_bias: np.ndarray
-    nis_accel: np.ndarray
+    estimates: Table
     counters: dict
     imu_count: int
     mag_count: int
     cpu_s: float
     filter_settings: object
     node_settings: object
-    gt_stamps_ns: np.ndarray = None
-    gt_q: np.ndarray = None
+    truth: Table = None
+    diagnostic_log: ObjectLog = field(default_factory=ObjectLog)
     metrics: dict = field(default_factory=dict)
     broad: dict = None
-    diagnostics: list = field(default_factory=list)
+    spill: Spill = None
+
+    @property
+    def n_estimates(self):
+        """Return the number of estimates N."""
+        return self.estimates.n
 
     @property
     def cpu_per_step_s(self):
         """Return the mean time in the core per IMU message, s."""
-        return self.cpu_s / max(len(self.stamps_ns), 1)
+        return self.cpu_s / max(self.n_estimates, 1)
+
+    def _truth(self, name):
+        return None if self.truth is None else self.truth.arrays()[name]
+
+    stamps_ns = property(lambda self: self.estimates.arrays()['stamps_ns'])
+    q = property(lambda self: self.estimates.arrays()['q'])
+    sigma = property(lambda self: self.estimates.arrays()['sigma'])
+    trace = property(lambda self: self.estimates.arrays()['trace'])
+    gyro_bias = property(lambda self: self.estimates.arrays()['gyro_bias'])
+    accel_bias = property(lambda self: self.estimates.arrays()['accel_bias'])
+    nis_accel = property(lambda self: self.estimates.arrays()['nis_accel'])
+    gt_stamps_ns = property(lambda self: self._truth('gt_stamps_ns'))
+    gt_q = property(lambda self: self._truth('gt_q'))
+    diagnostics = property(lambda self: self.diagnostic_log.items())
+
+    def close(self):
+        """Delete the temporary file of a streamed replay; rows not loaded are then gone."""
+        if self.spill is not None:
+            self.spill.close()
 
 
 def _checked_topics(path, imu_topic, mag_topic, gt_topic):
@@ -222,25 +264,12 @@ def _progress(total, enabled):
     return tqdm(total=total, unit='msg', file=sys.stderr, leave=False, mininterval=0.5)
 
 
-def _estimate_buffers(n):
-    """Return the per-estimate arrays of a replay of ``n`` IMU messages (filled in order).
-
-    ``(stamps (n,) int64 ns, q (n, 4), sigma (n, 3) rad, trace (n,), gyro bias (n, 3) rad/s,
-    accel bias (n, 3) m/s^2, accelerometer NIS (n,))``.
-    """
-    return (np.empty(n, dtype=np.int64), np.empty((n, 4)), np.empty((n, 3)), np.empty(n),
-            np.empty((n, 3)), np.empty((n, 3)), np.empty(n))
-
-
-def _estimate_fields(bufs, k):
-    """Return the ``ReplayResult`` fields of the first ``k`` estimates in ``bufs``."""
-    names = ('stamps_ns', 'q', 'sigma', 'trace', 'gyro_bias', 'accel_bias', 'nis_accel')
-    return {name: a[:k] for name, a in zip(names, bufs)}
-
-
 def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
                progress=False, overwrite=False, sidecar=None, hardware_id=None):
     """Replay loaded inputs through a fresh ``EstimatorCore``; return a ``ReplayResult``.
+
+    The full-sort path: the inputs are all in memory already, and so are the result's rows
+    (its tables are in memory; the scores are computed as for a streamed replay).
 
     :param inputs: ``ReplayInputs`` from ``load_inputs``.
     :param output: path of the MCAP bag to write, or None to write nothing.
@@ -250,8 +279,8 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
     """
     core = EstimatorCore(filter_settings, node_settings)
     fs, ns = core.filter.settings, core.node_settings
-    n = inputs.imu_count
-    stamps, qs, sig, trace, bg, ba, nis = bufs = _estimate_buffers(n)
+    estimates = Table(ESTIMATE_COLUMNS, None, RECORD_ROWS)
+    (stamps, qs, sig, trace, bg, ba, nis), _ = estimates.reserve(inputs.imu_count)
     period_ns = int(round(ns.diagnostics_period * 1e9))
     hw = hardware_id if hardware_id is not None else (inputs.imu_frame_id or 'imu')
     diags = []
@@ -305,12 +334,14 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
     finally:
         if bar is not None:
             bar.close()
+    estimates.commit(k)
+    truth = None if inputs.gt_q is None else \
+        Table.from_arrays(TRUTH_COLUMNS, (inputs.gt_stamps_ns, inputs.gt_q), RECORD_ROWS)
     result = ReplayResult(
-        **_estimate_fields(bufs, k), counters=dict(core.counters),
-        imu_count=inputs.imu_count, mag_count=inputs.mag_count, cpu_s=cpu_ns * 1e-9,
-        filter_settings=fs, node_settings=ns, gt_stamps_ns=inputs.gt_stamps_ns,
-        gt_q=inputs.gt_q, diagnostics=diags)
-    if inputs.gt_q is not None:
+        estimates=estimates, counters=dict(core.counters), imu_count=inputs.imu_count,
+        mag_count=inputs.mag_count, cpu_s=cpu_ns * 1e-9, filter_settings=fs,
+        node_settings=ns, truth=truth, diagnostic_log=ObjectLog(items=diags))
+    if truth is not None:
         result.metrics = score(result)
         if sidecar is not None:
             result.broad = broad_score(result, sidecar)
@@ -323,9 +354,11 @@ def replay_bag(input_bag, output=None, filter_settings=None, node_settings=None,
     """Replay a bag; return a ``ReplayResult``.
 
     With ``stream`` (default) the bag is read in chunks (``run_stream``: memory does not grow
-    with the number of messages, only with the result arrays); a bag whose header stamps lag
-    their log times by more than ``REORDER_WINDOW_NS`` is replayed again from a full sort.
-    Both give the same result and the same output bag.
+    with the bag; the result's rows are kept in a temporary file and loaded when one of its
+    array attributes is read); a bag whose header stamps lag their log times by more than
+    ``REORDER_WINDOW_NS`` is replayed again from a full sort (``run_inputs``, which holds
+    every message and every result row in memory). Both give the same result and the same
+    output bag.
 
     :param input_bag: the bag folder (MCAP or sqlite3).
     :param output: the MCAP bag to write, or None to write nothing.
@@ -416,8 +449,9 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
 
     A batch is ``(stamps (m,) int64, kinds (m,) int8, frame codes (m,) int32, values (m, 37))``
     (a magnetometer event uses the first 12 columns); ``frame_ids`` (a list, filled here) maps
-    a code to its frame_id. Ground-truth poses go to ``gt_sink(stamps, q)``. Raises
-    ``_OutOfOrder`` when a stamp arrives that is older than one already yielded.
+    a code to its frame_id. Ground-truth poses go to ``gt_sink(stamps, q, log_ns)``, with the
+    log time of the chunk's last message. Raises ``_OutOfOrder`` when a stamp arrives that is
+    older than one already yielded.
     """
     wanted = [t for t in (imu_topic, mag_topic, gt_topic) if t in topics]
     kind_of = {imu_topic: _IMU, mag_topic: _MAG}
@@ -460,7 +494,7 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
                 dec = decoders[conn.id] = _decoder(reader, conn)
             st, ids, vals = dec(raws)
             if conn.topic == gt_topic:
-                gt_sink(st, vals[:, 3:7])
+                gt_sink(st, vals[:, 3:7], chunk[-1][1])
                 continue
             if last_out is not None and st.min() < last_out:
                 raise _OutOfOrder()
@@ -531,38 +565,98 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
 
     Same result and output as ``run_inputs(load_inputs(...))`` for a bag whose header stamps
     lag their log times by at most ``REORDER_WINDOW_NS``; raises ``_OutOfOrder`` otherwise
-    (``replay_bag`` then falls back). Memory holds one chunk of messages plus the result.
+    (``replay_bag`` then falls back). Memory does not grow with the bag: it holds one chunk
+    of messages, and the result's rows (estimates, ground truth, diagnostics) go in chunks to
+    an anonymous temporary file (``ReplayResult``), from which the scores are computed chunk
+    by chunk. The file is closed on any exception; the arrays of the result are loaded from it
+    only when read. Ground truth whose stamps lag their log times by more than
+    ``REORDER_WINDOW_NS`` is sorted in memory instead (same result).
     """
-    path = Path(input_bag)
+    spill = Spill()
+    try:
+        return _run_stream(spill, Path(input_bag), filter_settings, node_settings, output,
+                           progress, overwrite, sidecar, hardware_id, imu_topic, mag_topic,
+                           gt_topic)
+    except BaseException:
+        spill.close()
+        raise
+
+
+class _TruthSink:
+    """The ground truth of a streamed replay, put in stamp order (ties: bag order) as it comes.
+
+    A pose goes to a spilled ``Table`` once the log time is ``REORDER_WINDOW_NS`` past its
+    stamp. A pose older than one already there (its stamp lags its log time by more) makes
+    the sink keep the rest in memory and sort all of it at the end: the same order as one
+    stable sort of every pose, with memory growing with the ground truth.
+    """
+
+    def __init__(self, spill):
+        self.table = Table(TRUTH_COLUMNS, spill, RECORD_ROWS)
+        self._pend = (np.empty(0, dtype=np.int64), np.empty((0, 4)))
+        self._last = None
+        self._late = None
+
+    def add(self, stamps, q, log_ns):
+        """Take poses (``stamps`` (m,) int64 ns, ``q`` (m, 4)) of a chunk logged up to log_ns."""
+        if self._late is not None:
+            self._late.append((stamps, np.array(q)))
+            return
+        st = np.concatenate((self._pend[0], stamps))
+        qq = np.concatenate((self._pend[1], q))
+        order = np.argsort(st, kind='stable')
+        st, qq = st[order], qq[order]
+        if self._last is not None and len(st) and st[0] < self._last:
+            self._late = [(st, qq)]
+            return
+        n_out = int(np.searchsorted(st, log_ns - REORDER_WINDOW_NS, side='right'))
+        if n_out:
+            self.table.append((st[:n_out], qq[:n_out]))
+            self._last = int(st[n_out - 1])
+        self._pend = (st[n_out:], qq[n_out:])
+
+    def finish(self):
+        """Return the ground truth as a ``Table`` in stamp order, or None without any."""
+        if self._late is None:
+            self.table.append(self._pend)
+            self.table.seal()
+            table = self.table
+        else:
+            done = self.table.arrays()
+            st = np.concatenate([done['gt_stamps_ns']] + [x for x, _ in self._late])
+            qq = np.concatenate([done['gt_q']] + [x for _, x in self._late])
+            order = np.argsort(st, kind='stable')
+            table = Table.from_arrays(TRUTH_COLUMNS, (st[order], qq[order]), RECORD_ROWS)
+        return table if table.n else None
+
+
+def _run_stream(spill, path, filter_settings, node_settings, output, progress, overwrite,
+                sidecar, hardware_id, imu_topic, mag_topic, gt_topic):
+    """Do ``run_stream`` with the result's rows in ``spill``."""
     topics = _checked_topics(path, imu_topic, mag_topic, gt_topic)
-    n = topics[imu_topic][1]
-    if n == 0:
+    if topics[imu_topic][1] == 0:
         raise bagio.BagError(f'{path}: the IMU topic {imu_topic} has no messages')
     core = EstimatorCore(filter_settings, node_settings)
     fs, ns = core.filter.settings, core.node_settings
-    stamps, qs, sig, trace, bg, ba, nis = bufs = _estimate_buffers(n)
-    gt_st, gt_q = [], []
+    estimates = Table(ESTIMATE_COLUMNS, spill, RECORD_ROWS)
+    truth = _TruthSink(spill)
     period_ns = int(round(ns.diagnostics_period * 1e9))
-    diags = []
-    state = {'cpu_ns': 0, 'k': 0, 'imu': 0, 'mag': 0}
+    diags = ObjectLog(spill, DIAGNOSTICS_ITEMS)
+    state = {'cpu_ns': 0, 'imu': 0, 'mag': 0}
     clock = time.perf_counter_ns
     f = core.filter
     total = sum(topics[t][1] for t in (imu_topic, mag_topic) if t in topics)
     bar = _progress(total, progress)
 
-    def gt_sink(st, q):
-        gt_st.append(st)
-        gt_q.append(np.array(q))
-
     def run(out):
         view = _MsgView()
         hdr, stp = view.header, view.header.stamp
         gyr, acc, mag = view.angular_velocity, view.linear_acceleration, view.magnetic_field
-        cpu_ns, k, n_imu, n_mag = 0, 0, 0, 0
+        cpu_ns, n_imu, n_mag = 0, 0, 0
         next_diag, hw = None, hardware_id
         frame_ids = []
         for bt, bk, bc, bv in _stream_events(path, imu_topic, mag_topic, gt_topic, topics,
-                                             gt_sink, frame_ids):
+                                             truth.add, frame_ids):
             if next_diag is None:
                 next_diag = int(bt[0])
                 if hw is None:
@@ -571,7 +665,8 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
             secs, nsecs = np.divmod(bt, 1_000_000_000)
             gcov, acov, mcov = list(bv[:, 16:25]), list(bv[:, 28:37]), list(bv[:, 3:12])
             rows, ocov, q_rows, nis_rows, dbefore = [], [], [], [], []
-            k0 = k
+            (stamps, qs, sig, trace, bg, ba, nis), k0 = estimates.reserve(len(bt))
+            k = k0
             # Columns: magnetic field (mag events), gyro and accel (IMU events).
             for i, (t, sec, nsec, kind, code, x, y, z, gx, gy, gz, ax, ay, az) in enumerate(zip(
                     bt.tolist(), secs.tolist(), nsecs.tolist(), bk.tolist(), bc.tolist(),
@@ -625,9 +720,10 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
                     vals[:, 4:13] = ocov
                 out.write_batch(stamps[k0:k], [frame_ids[c] for c in bc[rows].tolist()],
                                 vals, dbefore)
+            estimates.commit(k - k0)
             if bar is not None:
                 bar.update(len(bt))
-        state.update(cpu_ns=cpu_ns, k=k, imu=n_imu, mag=n_mag)
+        state.update(cpu_ns=cpu_ns, imu=n_imu, mag=n_mag)
 
     try:
         if output is not None:
@@ -638,16 +734,12 @@ def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
     finally:
         if bar is not None:
             bar.close()
-    k = state['k']
+    estimates.seal()
     result = ReplayResult(
-        **_estimate_fields(bufs, k), counters=dict(core.counters),
-        imu_count=state['imu'], mag_count=state['mag'], cpu_s=state['cpu_ns'] * 1e-9,
-        filter_settings=fs, node_settings=ns, diagnostics=diags)
-    if gt_st:
-        st = np.concatenate(gt_st)
-        order = np.argsort(st, kind='stable')
-        result.gt_stamps_ns = st[order]
-        result.gt_q = np.concatenate(gt_q).reshape(-1, 4)[order]
+        estimates=estimates, counters=dict(core.counters), imu_count=state['imu'],
+        mag_count=state['mag'], cpu_s=state['cpu_ns'] * 1e-9, filter_settings=fs,
+        node_settings=ns, truth=truth.finish(), diagnostic_log=diags, spill=spill)
+    if result.truth is not None:
         result.metrics = score(result)
         if sidecar is not None:
             result.broad = broad_score(result, sidecar)
@@ -669,49 +761,140 @@ def matched_truth(result):
     return idx_c[ok], result.gt_q[ok], int(np.count_nonzero(~ok))
 
 
+def _match(stamps, q, e_st, e_q, last):
+    """Return one batch of ``_truth_matches`` from truth rows and the estimates at hand."""
+    if not len(e_st):
+        return stamps, q, np.zeros(len(stamps), dtype=bool), e_st, e_q
+    if last:
+        pos = np.maximum(np.searchsorted(e_st, stamps, side='right') - 1, 0)
+    else:
+        pos = np.minimum(np.searchsorted(e_st, stamps), len(e_st) - 1)
+    ok = e_st[pos] == stamps
+    sel = pos[ok]
+    return stamps, q, ok, e_st[sel], e_q[sel]
+
+
+def _truth_matches(result, last=False):
+    """Yield the ground truth in stamp order, batch by batch, with the estimate of each stamp.
+
+    A batch is ``(stamps (m,) int64, true q (m, 4), matched (m,) bool, estimate stamps (j,),
+    estimate q (j, 4))``, the last two for the j matched rows, in order. Of several estimates
+    with one stamp the first is taken (``last``: the last one), as ``matched_truth`` (and
+    ``metrics.broad_rmse``) do. A merge over the chunks of both tables, one chunk of each in
+    memory: a replay's estimates are in stamp order (it feeds the core in stamp order).
+
+    :raises ValueError: when the estimate stamps decrease.
+    """
+    chunks = result.estimates.chunks(('stamps_ns', 'q'))
+    e_st, e_q = np.empty(0, dtype=np.int64), np.empty((0, 4))
+    more = True
+    for g_st, g_q in result.truth.chunks():
+        s = 0
+        while s < len(g_st):
+            # Truth rows below the last estimate stamp at hand have all their estimates here.
+            end = len(g_st) if not more else \
+                int(np.searchsorted(g_st, e_st[-1])) if len(e_st) else 0
+            if end > s:
+                yield _match(g_st[s:end], g_q[s:end], e_st, e_q, last)
+                s = end
+            if s < len(g_st) and more:
+                nxt = next(chunks, None)
+                if nxt is None:
+                    more = False
+                    continue
+                n_st, n_q = nxt
+                if np.any(n_st[1:] < n_st[:-1]) or (len(e_st) and n_st[0] < e_st[-1]):
+                    raise ValueError('cannot score estimates whose stamps decrease')
+                keep = int(np.searchsorted(e_st, e_st[-1])) if len(e_st) else 0
+                e_st = np.concatenate((e_st[keep:], n_st))  # the last stamp's run goes on
+                e_q = np.concatenate((e_q[keep:], n_q))
+
+
 def score(result):
-    """Return the attitude scores of a replay against its ground truth (dict of floats)."""
-    idx, q_true, missing = matched_truth(result)
-    out = {'gt_samples': int(len(result.gt_stamps_ns)), 'matched': int(len(idx)),
-           'missing': missing}
-    if len(idx) < 2:
+    """Return the attitude scores of a replay against its ground truth (dict of floats).
+
+    Ground-truth samples are matched to the estimate of exactly their stamp. The sums are
+    taken over blocks of ``SCORE_ROWS`` matched samples (memory does not grow with the bag;
+    the same floats for a streamed and a loaded result).
+    """
+    out = {'gt_samples': result.truth.n, 'matched': 0, 'missing': 0}
+    first = next(result.estimates.chunks(('stamps_ns',)), [np.zeros(1, dtype=np.int64)])[0]
+    t_origin = int(first[0])
+    thr = CONVERGENCE_THRESHOLD_DEG
+
+    def pairs():
+        for _, q_true, ok, e_st, e_q in _truth_matches(result):
+            out['missing'] += int(np.count_nonzero(~ok))
+            yield e_st, e_q, q_true[ok]
+
+    n = 0
+    sq = np.zeros(3)  # squared errors in deg^2: total, inclination, heading
+    note = np.zeros(4)  # the note's squared component errors, from the second sample on
+    worst = -math.inf
+    t_first = t_after = None
+    above_seen = False
+    for e_st, q_est, q_true in reblock(pairs(), SCORE_ROWS):
+        t_s = (e_st - t_origin) * 1e-9
+        err = metrics.angle_errors(q_est, q_true)
+        ang = np.degrees(err.total)
+        sq += [np.sum(np.square(ang)), np.sum(np.square(np.degrees(err.inclination))),
+               np.sum(np.square(np.degrees(err.heading)))]
+        worst = np.max([worst, np.max(ang)])  # nan stays nan
+        d = (q_est - q_true) ** 2
+        note += np.sum(d[1:] if n == 0 else d, axis=0)
+        # Convergence: the time of the first sample after the last one above the threshold.
+        above = np.flatnonzero(~(ang <= thr))
+        if len(above):
+            above_seen = True
+            i = int(above[-1]) + 1
+            t_after = t_s[i] if i < len(t_s) else None
+        elif above_seen and t_after is None:
+            t_after = t_s[0]
+        if n == 0:
+            t_first = t_s[0]
+        n += len(ang)
+    out['matched'] = n
+    if n < 2:
         return out
-    q_est = result.q[idx]
-    t_s = (result.stamps_ns[idx] - result.stamps_ns[0]) * 1e-9
-    err = metrics.angle_errors(q_est, q_true)
-    ang = np.degrees(err.total)
-    mse, rmse = metrics.raw_component_mse(q_est, q_true)
+    note /= n - 1
+    conv = 0.0 if not above_seen else math.nan if t_after is None else float(t_after - t_first)
     out.update({
-        'angle_rmse_deg': _rms(ang),
-        'inclination_rmse_deg': _rms(np.degrees(err.inclination)),
-        'heading_rmse_deg': _rms(np.degrees(err.heading)),
-        'max_error_deg': float(np.max(ang)),
-        'note_mse': [float(x) for x in mse],
-        'note_rmse': float(rmse),
-        'convergence_threshold_deg': CONVERGENCE_THRESHOLD_DEG,
-        'convergence_time_s': _finite_or_none(
-            metrics.convergence_time(t_s, ang, CONVERGENCE_THRESHOLD_DEG)),
+        'angle_rmse_deg': math.sqrt(sq[0] / n),
+        'inclination_rmse_deg': math.sqrt(sq[1] / n),
+        'heading_rmse_deg': math.sqrt(sq[2] / n),
+        'max_error_deg': float(worst),
+        'note_mse': [float(x) for x in note],
+        'note_rmse': float(np.sqrt(np.mean(note))),
+        'convergence_threshold_deg': thr,
+        'convergence_time_s': _finite_or_none(conv),
     })
     return out
-
-
-def _rms(x):
-    return float(np.sqrt(np.mean(np.square(x))))
 
 
 def broad_score(result, sidecar):
     """Return BROAD's scores of a replay: total (9D with use_mag, else heading-aligned 6D).
 
-    Also gives the inclination-only score.
+    Also gives the inclination-only score. Computed over blocks of ``SCORE_ROWS`` scored
+    samples (``metrics.broad_rmse_batches``): one pass over the result, two for 6D.
     """
     intervals = metrics.load_broad_intervals(sidecar)
     mode = '9d' if result.filter_settings.use_mag else '6d'
-    args = (result.stamps_ns, result.q, result.gt_stamps_ns, result.gt_q, intervals)
-    total = metrics.broad_rmse(*args, mode=mode)
-    incl = metrics.broad_rmse(*args, mode='inclination')
+    missing = []
+
+    def scored():
+        n_missing = 0
+        for stamps, q_true, ok, _, e_q in _truth_matches(result, last=True):
+            inside = metrics.in_intervals(stamps, intervals)
+            n_missing += int(np.count_nonzero(inside & ~ok))
+            sel = inside[ok]
+            yield e_q[sel], q_true[ok][sel]
+        missing.append(n_missing)
+
+    total, incl = metrics.broad_rmse_batches(lambda: reblock(scored(), SCORE_ROWS),
+                                             (mode, 'inclination'))
     return {'mode': mode.upper(), 'rmse_deg': total.rmse_deg,
             'inclination_rmse_deg': incl.rmse_deg, 'scored': total.n_scored,
-            'missing': total.n_missing, 'heading_offset_deg': total.heading_offset_deg,
+            'missing': missing[0], 'heading_offset_deg': total.heading_offset_deg,
             'sidecar': str(sidecar)}
 
 
@@ -779,7 +962,7 @@ def summary_dict(result, input_bag=None, output=None):
         'output': None if output is None else str(output),
         'imu_messages': result.imu_count,
         'mag_messages': result.mag_count,
-        'estimates': int(len(result.stamps_ns)),
+        'estimates': result.n_estimates,
         'rejected': result.counters,
         'cpu_per_step_ms': result.cpu_per_step_s * 1e3,
         'metrics': result.metrics,
@@ -790,7 +973,7 @@ def summary_dict(result, input_bag=None, output=None):
 
 def format_report(result):
     """Return the human-readable report of a replay (lines of text)."""
-    lines = [f'estimates: {len(result.stamps_ns)} of {result.imu_count} IMU messages, '
+    lines = [f'estimates: {result.n_estimates} of {result.imu_count} IMU messages, '
              f'{result.mag_count} magnetometer messages']
     if result.counters:
         lines.append('rejected: ' + ', '.join(f'{k} {v}' for k, v in
@@ -807,7 +990,7 @@ def format_report(result):
         thr = m['convergence_threshold_deg']
         lines.append(f'convergence time (error stays below {thr:g} deg): '
                      + ('not converged' if conv is None else f'{conv:.2f} s'))
-    elif result.gt_q is None:
+    elif result.truth is None:
         lines.append('no ground truth in the bag: no scores')
     b = result.broad
     if b:
@@ -839,17 +1022,20 @@ def run(args):
                             overwrite=args.overwrite)
     except ValueError as err:  # BagError is a ValueError
         return error(prog, err)
-    for line in format_report(result):
-        print(line)
-    if args.plot:
-        from estimator import plot
-        try:
-            plot.plot_replay(result, args.plot, title=input_bag.name)
-        except (OSError, ValueError) as err:
-            return error(prog, f'cannot write the plot {args.plot}: {err}')
-        print(f'plot: {args.plot}')
-    if args.output:
-        print(f'output: {args.output}')
-    if args.json:
-        print(json.dumps(summary_dict(result, input_bag, args.output)))
+    try:
+        for line in format_report(result):
+            print(line)
+        if args.plot:  # the only part that loads the result's arrays
+            from estimator import plot
+            try:
+                plot.plot_replay(result, args.plot, title=input_bag.name)
+            except (OSError, ValueError) as err:
+                return error(prog, f'cannot write the plot {args.plot}: {err}')
+            print(f'plot: {args.plot}')
+        if args.output:
+            print(f'output: {args.output}')
+        if args.json:
+            print(json.dumps(summary_dict(result, input_bag, args.output)))
+    finally:
+        result.close()
     return 0

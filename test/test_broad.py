@@ -1,7 +1,9 @@
 """BROAD trials replayed with config/broad.yaml, scored by BROAD's rule (9D and 6D).
 
 The bounds are the measured RMSEs (README "Accuracy") plus a small margin; one settings file
-for all trials, 6D = the same file with ``use_mag: false`` (heading-aligned score).
+for all trials, 6D = the same file with ``use_mag: false`` (heading-aligned score). The trials
+go through the default (streamed) replay, whose scores are computed over chunks; they must
+equal the whole-array computation of ``scoring_reference``.
 """
 
 import json
@@ -9,9 +11,10 @@ from multiprocessing import get_context
 
 from conftest import BROAD_DIR, CONFIG_DIR
 import pytest
+from scoring_reference import assert_scores_close, reference_scores
 
 from estimator.params import load_settings
-from estimator.replay import load_inputs, run_inputs, sidecar_path
+from estimator.replay import replay_bag, sidecar_path
 
 pytestmark = pytest.mark.slow
 
@@ -35,15 +38,19 @@ def _trials():
 
 
 def _score_trial(trial):
-    """Replay one trial in 9D and 6D; return {mode: (rmse, scored, missing, estimates)}."""
+    """Replay one trial in 9D and 6D; return {mode: (rmse, scored, missing, estimates, ...)}.
+
+    The tuple ends with the replay's ``(metrics, broad)`` and their whole-array reference.
+    """
     bag = BROAD_DIR / trial
-    inputs = load_inputs(bag)
+    sidecar = sidecar_path(bag)
     out = {}
     for mode, overrides in (('9D', []), ('6D', ['use_mag:=false'])):
         fs, ns = load_settings(CONFIG_DIR / 'broad.yaml', overrides)
-        r = run_inputs(inputs, fs, ns, sidecar=sidecar_path(bag))
+        r = replay_bag(bag, None, fs, ns, sidecar=sidecar)
         out[mode] = (r.broad['rmse_deg'], r.broad['scored'], r.broad['missing'],
-                     len(r.stamps_ns), inputs.imu_count, r.broad['mode'])
+                     r.n_estimates, r.imu_count, r.broad['mode'], (r.metrics, r.broad),
+                     reference_scores(r, sidecar))
     return trial, out
 
 
@@ -59,7 +66,7 @@ def broad_results():
 @pytest.mark.parametrize('mode', ['9D', '6D'])
 @pytest.mark.parametrize('trial', sorted(MEASURED_DEG))
 def test_broad_trial_rmse_within_measured_bound(broad_results, trial, mode):
-    rmse, scored, missing, estimates, imu_count, scored_mode = broad_results[trial][mode]
+    rmse, scored, missing, estimates, imu_count, scored_mode = broad_results[trial][mode][:6]
     sidecar = json.loads(sidecar_path(BROAD_DIR / trial).read_text())
     assert scored_mode == mode
     assert estimates == imu_count == sidecar['samples']  # one estimate per IMU message
@@ -67,6 +74,15 @@ def test_broad_trial_rmse_within_measured_bound(broad_results, trial, mode):
     measured = MEASURED_DEG[trial][mode]
     bound = measured + max(MARGIN_DEG, 0.03 * measured)
     assert rmse <= bound, f'{trial} {mode}: RMSE {rmse:.3f} deg > bound {bound:.3f}'
+
+
+@pytest.mark.parametrize('mode', ['9D', '6D'])
+@pytest.mark.parametrize('trial', sorted(MEASURED_DEG))
+def test_broad_trial_scores_equal_the_whole_array_computation(broad_results, trial, mode):
+    (got_metrics, got_broad), (want_metrics, want_broad) = broad_results[trial][mode][6:]
+    assert_scores_close(got_broad, want_broad)
+    assert_scores_close(got_metrics, want_metrics)
+    assert (got_broad['heading_offset_deg'] != 0.0) == (mode == '6D')
 
 
 def test_broad_mean_within_measured_bound(broad_results):

@@ -1,6 +1,7 @@
 """Tests of ``estimator replay`` and ``estimator compare`` (CLI and Python API)."""
 
 import contextlib
+import gc
 import io
 import json
 from pathlib import Path
@@ -11,12 +12,17 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 import numpy as np
 import pytest
+from scoring_reference import assert_scores_close, reference_broad, reference_score, \
+    reference_scores
 
 from estimator import bag as bagio
 from estimator import metrics
+from estimator import replay
 from estimator import simulate
+from estimator import spill
 from estimator.cli import main
 from estimator.ekf import AttitudeEKF
+from estimator.params import load_settings
 from estimator.replay import replay_bag
 from estimator.settings import FilterSettings
 
@@ -302,3 +308,197 @@ def test_bundled_bags_replay_through_the_cli(name, tmp_path):
     assert rmse == pytest.approx(summary['metrics']['angle_rmse_deg'], rel=1e-9)
     assert summary['metrics']['missing'] == 0
     assert rmse < bound_deg
+
+
+# --- streamed results and scores: bounded memory, the same numbers -------------------------
+
+def _copy_bag(src, dst, seconds, drop_imu_every=0, late_truth_every=0, late_ns=0):
+    """Copy the first ``seconds`` of ``src``; drop every n-th IMU message, log truth late."""
+    with bagio.open_reader(src) as reader, bagio.BagWriter(dst) as w:
+        for conn in reader.connections:
+            w.add_topic(conn.topic, conn.msgtype)
+        n_imu = n_gt = 0
+        for conn, t, raw in reader.messages(stop=reader.start_time + int(seconds * 1e9)):
+            if conn.topic == replay.IMU_TOPIC:
+                n_imu += 1
+                if drop_imu_every and n_imu % drop_imu_every == 0:
+                    continue
+            elif conn.topic == replay.GT_TOPIC:
+                n_gt += 1
+                if late_truth_every and n_gt % late_truth_every == 0:
+                    t += late_ns
+            w.write(conn.topic, t, raw)
+    return dst
+
+
+def _sidecar(path, bag):
+    """Write a BROAD sidecar for ``bag``: two movement intervals with edges on truth stamps."""
+    gt = bagio.read_topic_arrays(bag, [replay.GT_TOPIC])[replay.GT_TOPIC]['stamps_ns']
+    gt = np.sort(gt)
+    n = len(gt)
+    edges = [(gt[n // 20], gt[n // 2]), (gt[n // 2 + 37] + 1, gt[n - 30])]
+    path.write_text(json.dumps({'movement_intervals': [
+        {'start_stamp_ns': int(a), 'end_stamp_ns': int(b)} for a, b in edges]}))
+    return path
+
+
+def _refuse_loading(self):
+    raise AssertionError('a result table was loaded whole')
+
+
+def _settings(name, use_mag):
+    config, overrides, _ = BUNDLED[name]
+    return load_settings([CONFIG_DIR / config],
+                         overrides + [f'use_mag:={"true" if use_mag else "false"}'])
+
+
+@pytest.mark.parametrize('use_mag', [True, False], ids=['9D', '6D'])
+@pytest.mark.parametrize('name', sorted(BUNDLED))
+def test_streamed_scores_equal_the_whole_array_computation(name, use_mag, tmp_path,
+                                                           monkeypatch):
+    """Scores over spilled chunks (BROAD 9D and 6D too) = metrics over whole arrays, to 1e-9."""
+    path = BAGS_DIR / name
+    if not (path / 'metadata.yaml').exists():
+        pytest.skip(f'bundled bag {name} is not in bags/ (run estimator simulate)')
+    fs, ns = _settings(name, use_mag)
+    sidecar = _sidecar(tmp_path / 'trial.broad.json', path)
+    monkeypatch.setattr(replay, 'RECORD_ROWS', 1000)
+    monkeypatch.setattr(replay, 'SCORE_ROWS', 777)
+    with monkeypatch.context() as m:
+        m.setattr(spill.Table, 'arrays', _refuse_loading)
+        r = replay.run_stream(path, fs, ns, sidecar=sidecar)
+    assert not r.estimates.in_memory and not r.truth.in_memory  # chunks in the spill file
+    want_metrics, want_broad = reference_scores(r, sidecar)
+    assert r.estimates.in_memory and r.truth.in_memory  # loaded by reading the arrays
+    assert len(r.stamps_ns) == r.n_estimates == r.metrics['matched'] > 9000
+    assert_scores_close(r.metrics, want_metrics)
+    assert_scores_close(r.broad, want_broad)
+    assert r.broad['mode'] == ('9D' if use_mag else '6D') and r.broad['scored'] > 8000
+    assert (r.broad['heading_offset_deg'] != 0.0) == (not use_mag)
+    r.close()
+
+
+@pytest.mark.parametrize('case', ['imu_gaps', 'late_truth'])
+def test_streamed_scores_of_gaps_and_late_truth_equal_the_sorted_replay(case, tmp_path,
+                                                                        monkeypatch):
+    """Missing estimates, truth logged past the reorder window: same as the full sort."""
+    src = _copy_bag(BAGS_DIR / 'auv_waves', tmp_path / case, 40.0,
+                    drop_imu_every=37 if case == 'imu_gaps' else 0,
+                    late_truth_every=53 if case == 'late_truth' else 0,
+                    late_ns=3 * replay.REORDER_WINDOW_NS)
+    fs, ns = _settings('auv_waves', False)
+    sidecar = _sidecar(tmp_path / 'trial.broad.json', src)
+    monkeypatch.setattr(replay, 'RECORD_ROWS', 512)
+    ref = replay_bag(src, None, fs, ns, sidecar=sidecar, stream=False)
+    got = replay.run_stream(src, fs, ns, sidecar=sidecar)
+    assert got.truth.in_memory == (case == 'late_truth')  # sorted in memory, or streamed
+    assert got.metrics == ref.metrics and got.broad == ref.broad  # the same blocks, floats
+    np.testing.assert_array_equal(got.gt_stamps_ns, ref.gt_stamps_ns)
+    np.testing.assert_array_equal(got.gt_q, ref.gt_q)
+    want_metrics, want_broad = reference_scores(got, sidecar)
+    assert_scores_close(got.metrics, want_metrics)
+    assert_scores_close(got.broad, want_broad)
+    if case == 'imu_gaps':
+        assert got.metrics['missing'] > 50 and got.broad['missing'] > 50
+
+
+def test_cli_replay_reports_the_scores_without_loading_the_arrays(tmp_path, monkeypatch):
+    """The default command line keeps no result array; --plot loads them."""
+    path = BAGS_DIR / 'auv_waves'
+    if not (path / 'metadata.yaml').exists():
+        pytest.skip('bundled bag auv_waves is not in bags/')
+    sidecar = _sidecar(tmp_path / 'trial.broad.json', path)
+    monkeypatch.setattr(replay, 'RECORD_ROWS', 2000)
+    spills = []
+
+    class Recorded(spill.Spill):
+        def __init__(self):
+            super().__init__()
+            spills.append(self)
+    monkeypatch.setattr(replay, 'Spill', Recorded)
+    argv = ['replay', path, '--json', '--broad-sidecar', sidecar, '-p', 'world_frame:=ned',
+            '-p', 'accel_noise:=0.3', '--output', tmp_path / 'out']
+    with monkeypatch.context() as m:
+        m.setattr(spill.Table, 'arrays', _refuse_loading)
+        code, stdout, stderr = _cli(argv)
+    assert code == 0, stderr
+    assert len(spills) == 1 and spills[0].closed
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert f'BROAD 9D RMSE {summary["broad"]["rmse_deg"]:.3f} deg' in stdout
+    r = replay_bag(path, None, *load_settings([], ['world_frame:=ned', 'accel_noise:=0.3']),
+                   sidecar=sidecar)
+    want_metrics, want_broad = reference_scores(r, sidecar)
+    assert_scores_close(summary['metrics'], want_metrics)
+    assert_scores_close(summary['broad'], want_broad)
+    assert summary['estimates'] == len(r.stamps_ns) == 12000
+
+
+def test_streamed_replay_closes_its_temporary_file_on_every_exit(tmp_path, monkeypatch):
+    files = []
+
+    class Recorded(spill.Spill):
+        def __init__(self):
+            super().__init__()
+            files.append(self._f)
+    monkeypatch.setattr(replay, 'Spill', Recorded)
+    src = _copy_bag(BAGS_DIR / 'seed_reference', tmp_path / 'short', 6.0)
+    r = replay.run_stream(src)
+    assert len(files) == 1 and not files[0].closed
+    del r
+    gc.collect()
+    assert files[0].closed  # gone with its result
+    r = replay.run_stream(src)
+    r.close()
+    assert files[1].closed
+    with pytest.raises(ValueError, match='spill file is closed'):
+        r.q
+    bad = tmp_path / 'bad.broad.json'
+    bad.write_text('{"movement_intervals": []}')
+    with pytest.raises(ValueError, match='movement_intervals'):
+        replay.run_stream(src, sidecar=bad)  # fails when scoring, after the replay
+    with pytest.raises(ValueError, match='must not be the input'):
+        replay.run_stream(src, output=src)
+    lagged = tmp_path / 'lagged'
+    with bagio.open_reader(BAGS_DIR / 'seed_reference') as reader, bagio.BagWriter(lagged) as w:
+        for conn in reader.connections:
+            w.add_topic(conn.topic, conn.msgtype)
+        for k, (conn, t, raw) in enumerate(reader.messages(stop=reader.start_time + 30 * 10**9)):
+            late = conn.topic == replay.IMU_TOPIC and k % 101 == 0
+            w.write(conn.topic, t + (3 * replay.REORDER_WINDOW_NS if late else 0), raw)
+    with pytest.raises(replay._OutOfOrder):  # the stamps lag more than the reorder window
+        replay.run_stream(lagged)
+    assert len(files) == 5 and all(f.closed for f in files)
+
+
+def _hand_result(stamps, gt_stamps, chunk, seed=3):
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(len(stamps), 4))
+    gt_q = rng.normal(size=(len(gt_stamps), 4))
+    zeros = [np.zeros((len(stamps),) + shape) for _, _, shape in replay.ESTIMATE_COLUMNS[2:]]
+    est = spill.Table.from_arrays(replay.ESTIMATE_COLUMNS, [stamps, q] + zeros, chunk)
+    truth = spill.Table.from_arrays(replay.TRUTH_COLUMNS, [gt_stamps, gt_q], chunk)
+    return replay.ReplayResult(estimates=est, counters={}, imu_count=len(stamps), mag_count=0,
+                               cpu_s=0.0, filter_settings=FilterSettings(use_mag=False),
+                               node_settings=None, truth=truth)
+
+
+@pytest.mark.parametrize('chunk', [1, 3, 4, 1000])
+def test_repeated_estimate_stamps_match_first_for_score_and_last_for_broad(
+        chunk, tmp_path, monkeypatch):
+    """Runs of one stamp across chunk edges: the whole-array rules (first / last estimate)."""
+    monkeypatch.setattr(replay, 'SCORE_ROWS', 5)
+    stamps = np.array([2, 3, 3, 3, 4, 6, 6, 7, 9, 9, 9, 9, 10, 12, 13, 13], dtype=np.int64)
+    gt_stamps = np.array([1, 2, 3, 3, 5, 6, 7, 8, 9, 9, 11, 12, 13, 14, 15], dtype=np.int64)
+    r = _hand_result(stamps, gt_stamps, chunk)
+    sidecar = tmp_path / 's.broad.json'
+    sidecar.write_text(json.dumps({'movement_intervals': [
+        {'start_stamp_ns': 2, 'end_stamp_ns': 10}, {'start_stamp_ns': 12,
+                                                    'end_stamp_ns': 20}]}))
+    assert_scores_close(replay.score(r), reference_score(stamps, r.q, gt_stamps, r.gt_q))
+    got = replay.broad_score(r, sidecar)
+    assert_scores_close(got, reference_broad(stamps, r.q, gt_stamps, r.gt_q,
+                                             metrics.load_broad_intervals(sidecar), False,
+                                             sidecar))
+    assert got['missing'] == 4  # 5, 8, 14, 15 have no estimate
+    with pytest.raises(ValueError, match='decrease'):
+        replay.score(_hand_result(np.array([1, 2, 5, 4, 6], dtype=np.int64), gt_stamps, 2))
