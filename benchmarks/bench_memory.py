@@ -10,9 +10,13 @@ peak RSS (``resource.getrusage(RUSAGE_CHILDREN).ru_maxrss`` of a wrapper process
 only that one replay). ``--sorted`` also measures the full-sort path
 (``replay_bag(..., stream=False)``: every message loaded first).
 
-The script prints, beside the measured difference, what the per-estimate records and the
-ground truth of the longer bag would add if they were held in memory (128 + 40 bytes per IMU
-message). Usage::
+A streamed replay keeps one chunk of messages in memory, and its result's rows (estimates,
+128 bytes each; ground truth, 40 bytes; diagnostics) in chunks of ``replay.RECORD_ROWS`` rows
+in an anonymous temporary file; the scores (and BROAD's, 6D in two passes) are computed over
+blocks of ``replay.SCORE_ROWS`` samples read back from it. So its peak should be the same for
+both bags (once the short one fills a chunk); the full-sort path holds every message and row.
+The script prints, beside the measured difference, what the estimates and the ground truth of
+the longer bag's extra IMU messages would take if they were held in memory. Usage::
 
     .venv/bin/python benchmarks/bench_memory.py [--short 180] [--long 1800] [--sorted]
         [--param NAME:=VALUE ...]
