@@ -50,7 +50,8 @@ gain's attitude rows are projected with ``r3 r3^T``, ``r3 = C(q_hat) e_up`` (the
 in body axes), and its bias rows are zeroed (Suh's second-stage gain), so the magnetometer can
 only turn the estimate about the vertical and never moves the biases. Both updates use Joseph's
 form ``P = (I - K H) P (I - K H)^T + K R K^T``, which holds for any gain (also the projected
-one), then symmetrise ``P``, then reset (``_apply_error``): ``q_hat <- normalise(q_hat (x)
+one), evaluated expanded so that ``P`` stays exactly symmetric (``_correct``,
+``_correct_heading``), then reset (``_apply_error``): ``q_hat <- normalise(q_hat (x)
 [q_e, 1])``, ``q_e = 0``, biases ``+=`` their corrections, in the same call (no step of delay).
 The reset's covariance Jacobian (``I - [q_e x]``, second order) is neglected, as in Suh.
 
@@ -92,13 +93,24 @@ _EXTERNAL_ACCEL_WINDOW = 3
 _NAN3 = np.full(3, np.nan)
 _NAN33 = np.full((3, 3), np.nan)
 
+# Flat indices (C order) into P (9, 9): rows 0..2, then columns 0..2 of rows 3..8 (in the
+# order P[3, 0], P[3, 1], P[3, 2], P[4, 0], ...).
+_ATTITUDE_ROWS_COLUMNS = np.array(
+    list(range(27)) + [9 * j + i for j in range(3, 9) for i in range(3)])
+# Flat indices of the entries above the diagonal in P's rows 0..2, and of their mirror images.
+_ATTITUDE_UPPER = np.array([9 * i + j for i in range(3) for j in range(i + 1, 9)])
+_ATTITUDE_LOWER = np.array([9 * j + i for i in range(3) for j in range(i + 1, 9)])
+
 
 class UpdateResult:
     """Outcome of one measurement update (read-only attributes).
 
     :param innovation: measurement minus prediction, shape (3,), body axes, unit of the
-        measurement (m/s^2 or T); NaN when nothing was computed.
-    :param S: innovation covariance, shape (3, 3), unit squared; NaN when not computed.
+        measurement (m/s^2 or T); NaN when nothing was computed. May be given as a tuple of 3
+        floats: the array is made on first access (the filter's hot path does not need it).
+    :param S: innovation covariance, shape (3, 3), unit squared; NaN when not computed. May
+        be given as its upper triangle ``(s00, s01, s02, s11, s12, s22)`` (floats), made into
+        the symmetric array on first access.
     :param nis: normalised innovation squared ``innovation^T S^-1 innovation``; NaN when not
         computed (also for the heading alignment).
     :param accepted: True when the measurement changed the state.
@@ -116,19 +128,41 @@ class UpdateResult:
         self._accepted = accepted
         self._reason = reason
 
-    innovation = property(lambda self: self._innovation, doc='Measurement minus prediction.')
-    S = property(lambda self: self._S, doc='Innovation covariance (3, 3).')
+    @property
+    def innovation(self):
+        """Return the measurement minus the prediction, shape (3,)."""
+        v = self._innovation
+        if type(v) is tuple:
+            v = self._innovation = np.array(v)
+        return v
+
+    @property
+    def S(self):  # noqa: N802 (the field name)
+        """Return the innovation covariance, shape (3, 3)."""
+        s = self._S
+        if type(s) is tuple:
+            s = self._S = _sym33(s)
+        return s
+
     nis = property(lambda self: self._nis, doc='Normalised innovation squared.')
     accepted = property(lambda self: self._accepted, doc='True when the state changed.')
     reason = property(lambda self: self._reason, doc='Why (``ok`` when accepted).')
 
     def __repr__(self):
-        return (f'UpdateResult(innovation={self._innovation!r}, S={self._S!r}, '
+        return (f'UpdateResult(innovation={self.innovation!r}, S={self.S!r}, '
                 f'nis={self._nis!r}, accepted={self._accepted!r}, reason={self._reason!r})')
 
 
-def _rejected(reason, innovation=_NAN3, s=_NAN33):
-    return UpdateResult(innovation.copy(), s.copy(), float('nan'), False, reason)
+def _rejected(reason, innovation=None, s=None):
+    """Return a rejected ``UpdateResult``; innovation and S NaN unless given (as floats)."""
+    return UpdateResult(_NAN3.copy() if innovation is None else innovation,
+                        _NAN33.copy() if s is None else s, float('nan'), False, reason)
+
+
+def _sym33(s):
+    """Return the symmetric 3x3 array of the upper triangle ``(a, b, c, d, e, f)``."""
+    a, b, c, d, e, f = s
+    return np.array(((a, b, c), (b, d, e), (c, e, f)))
 
 
 def _dcm(q):
@@ -142,20 +176,6 @@ def _dcm(q):
         [2.0 * (e12 - n3), 1.0 - 2.0 * (e33 + e11), 2.0 * (e23 + n1)],
         [2.0 * (e13 + n2), 2.0 * (e23 - n1), 1.0 - 2.0 * (e11 + e22)],
     ])
-
-
-def _skew_into(out, p, scale=1.0):
-    """Write ``scale [p x]`` into the 3x3 view ``out`` (diagonal set to zero)."""
-    x, y, z = scale * p[0], scale * p[1], scale * p[2]
-    out[0, 0] = 0.0
-    out[0, 1] = -z
-    out[0, 2] = y
-    out[1, 0] = z
-    out[1, 1] = 0.0
-    out[1, 2] = -x
-    out[2, 0] = -y
-    out[2, 1] = x
-    out[2, 2] = 0.0
 
 
 def _skew_items(h, x, y, z):
@@ -205,24 +225,61 @@ def _finite(a):
     return all(map(math.isfinite, a.flat))
 
 
-def _inv_spd3(s):
-    """Return the inverse of the symmetric 3x3 matrix ``s`` (cofactors), or None if singular."""
-    a, b, c = s[0, 0], s[0, 1], s[0, 2]
-    d, e = s[1, 1], s[1, 2]
-    f = s[2, 2]
+def _dcm_floats(e1, e2, e3, eta):
+    """Return the rows of ``C(q)`` (eq. 6.15) as three 3-tuples of floats (hot path)."""
+    e11, e22, e33 = e1 * e1, e2 * e2, e3 * e3
+    e12, e13, e23 = e1 * e2, e1 * e3, e2 * e3
+    n1, n2, n3 = eta * e1, eta * e2, eta * e3
+    return ((1.0 - 2.0 * (e22 + e33), 2.0 * (e12 + n3), 2.0 * (e13 - n2)),
+            (2.0 * (e12 - n3), 1.0 - 2.0 * (e33 + e11), 2.0 * (e23 + n1)),
+            (2.0 * (e13 + n2), 2.0 * (e23 - n1), 1.0 - 2.0 * (e11 + e22)))
+
+
+def _inv_sym3(a, b, c, d, e, f):
+    """Return the inverse of ``[[a, b, c], [b, d, e], [c, e, f]]`` by cofactors, or None.
+
+    :returns: the inverse's upper triangle ``(m00, m01, m02, m11, m12, m22)`` (floats), or
+        None when the determinant is not positive and finite.
+    """
     c00 = d * f - e * e
     c01 = c * e - b * f
     c02 = b * e - c * d
     det = a * c00 + b * c01 + c * c02
     if not (det > 0.0 and math.isfinite(det)):
         return None
-    inv = np.array([
-        [c00, c01, c02],
-        [c01, a * f - c * c, b * c - a * e],
-        [c02, b * c - a * e, a * d - b * b],
-    ])
-    inv /= det
-    return inv
+    return (c00 / det, c01 / det, c02 / det,
+            (a * f - c * c) / det, (b * c - a * e) / det, (a * d - b * b) / det)
+
+
+def _inv_spd3(s):
+    """Return the inverse of the symmetric 3x3 matrix ``s`` (cofactors), or None if singular."""
+    m = _inv_sym3(s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2])
+    if m is None:
+        return None
+    m00, m01, m02, m11, m12, m22 = m
+    return np.array(((m00, m01, m02), (m01, m11, m12), (m02, m12, m22)))
+
+
+def _cholesky3(a, b, c, d, e, f):
+    """Return the Cholesky factor ``L`` of ``[[a, b, c], [b, d, e], [c, e, f]]``, or None.
+
+    :returns: the lower triangle ``(l00, l10, l11, l20, l21, l22)`` of ``L`` with
+        ``L L^T = S`` (floats), or None when ``S`` is not numerically positive definite.
+    """
+    if not (a > 0.0 and math.isfinite(a)):
+        return None
+    l00 = math.sqrt(a)
+    l10 = b / l00
+    l20 = c / l00
+    r = d - l10 * l10
+    if not r > 0.0:
+        return None
+    l11 = math.sqrt(r)
+    l21 = (e - l20 * l10) / l11
+    r = f - l20 * l20 - l21 * l21
+    if not (r > 0.0 and math.isfinite(r)):
+        return None
+    return (l00, l10, l11, l20, l21, math.sqrt(r))
 
 
 def _suh3_step(q, w, w_prev, dt):
@@ -267,16 +324,12 @@ class AttitudeEKF:
             raise ValueError(f'settings must be a FilterSettings, got {type(settings).__name__}')
         self._settings = settings
         self._eye3 = np.eye(3)
-        self._eye9 = np.eye(9)
         self._F = np.eye(9)
         self._F_top = self._F[0:3, 0:6]
         self._Q = np.zeros((9, 9))
-        self._H = np.zeros((3, 9))
         self._H_accel = np.zeros((3, 9))
         self._H_accel[:, 6:9] = self._eye3
         self._H_mag = np.zeros((3, 9))
-        self._proj9 = np.zeros((9, 9))  # r3 r3^T in the attitude block: the magnetometer's gain
-        self._proj3 = self._proj9[0:3, 0:3]
         self._H_zero_rate = np.zeros((3, 9))
         self._H_zero_rate[:, 3:6] = self._eye3
         self._innovations = np.zeros((_EXTERNAL_ACCEL_WINDOW, 3))
@@ -325,11 +378,13 @@ class AttitudeEKF:
         s = self._settings
         up, north, east = (np.array(v) for v in _FRAME_AXES[s.world_frame])
         self._up = up
+        self._up_t = tuple(up.tolist())
         self._up_z = float(up[2])  # the world's up is +-e_z in every frame
         self._g_world = s.gravity * up
         self._g_z = float(self._g_world[2])
         d = s.magnetic_declination
         self._mag_north = math.cos(d) * north + math.sin(d) * east
+        self._mag_north_t = tuple(self._mag_north.tolist())
         self._mag_east = np.cross(self._mag_north, up)
         self._R_accel = (s.accel_noise ** 2) * self._eye3
         self._R_mag = (s.mag_noise ** 2) * self._eye3
@@ -340,27 +395,30 @@ class AttitudeEKF:
         self._qg = 0.25 * s.gyro_noise ** 2
         self._qbg = s.gyro_bias_noise ** 2
         self._qba = s.accel_bias_noise ** 2
-        if not self._continuous:
-            self._Q[:] = 0.0
-            self._Q[0:3, 0:3] = self._qg * self._eye3
-            self._Q[3:6, 3:6] = self._qbg * self._eye3
-            self._Q[6:9, 6:9] = self._qba * self._eye3
         if not s.learn_magnetic_reference:
             self._mag_strength = s.magnetic_field_strength
             self._mag_dip = s.magnetic_dip
         self._update_mag_reference()
         self._R_zero_rate = (s.zero_rate_noise ** 2) * self._eye3
-        self._Q_dt = None  # the dt of the continuous Q in self._Q
+        self._Q_dt = None  # the dt of the process noise in self._Q
         self._mag_gating = (s.mag_norm_tolerance > 0.0 or s.mag_dip_tolerance > 0.0 or (
             s.mag_reference_time_constant > 0.0 and s.learn_magnetic_reference))
-        self._F_zero_dt = None  # the dt of the zero-block F in self._F
 
     def _update_mag_reference(self):
-        if self._mag_strength is None:
-            self._m_world = None
+        """Set the magnetic reference ``m`` (floats ``_mw``, T, world) from strength and dip."""
+        strength = self._mag_strength
+        if strength is None:
+            self._mw = None
             return
-        self._m_world = self._mag_strength * (
-            math.cos(self._mag_dip) * self._mag_north - math.sin(self._mag_dip) * self._up)
+        cd, sd = math.cos(self._mag_dip), math.sin(self._mag_dip)
+        (n0, n1, n2), (u0, u1, u2) = self._mag_north_t, self._up_t
+        self._mw = (strength * (cd * n0 - sd * u0), strength * (cd * n1 - sd * u1),
+                    strength * (cd * n2 - sd * u2))
+
+    @property
+    def _m_world(self):
+        """Return the magnetic reference as an array (3,), T, world frame, or None."""
+        return None if self._mw is None else np.array(self._mw)
 
     # -------------------------------------------------------------------- state
 
@@ -384,6 +442,24 @@ class AttitudeEKF:
         self._qt = tuple(np.asarray(value, dtype=float).tolist())
 
     @property
+    def _bg(self):
+        """Return the gyro bias estimate as an array (3,) (the state is the tuple ``_bt``)."""
+        return np.array(self._bt[0:3])
+
+    @_bg.setter
+    def _bg(self, value):
+        self._bt = tuple(_vector3(value, 'gyro bias').tolist()) + self._bt[3:6]
+
+    @property
+    def _ba(self):
+        """Return the accelerometer bias estimate as an array (3,)."""
+        return np.array(self._bt[3:6])
+
+    @_ba.setter
+    def _ba(self, value):
+        self._bt = self._bt[0:3] + tuple(_vector3(value, 'accel bias').tolist())
+
+    @property
     def P(self):
         """Return the error covariance of ``[q_e, b_g, b_a]``, shape (9, 9)."""
         return self._P.copy()
@@ -391,12 +467,12 @@ class AttitudeEKF:
     @property
     def gyro_bias(self):
         """Return the gyro bias estimate in rad/s, body axes, shape (3,)."""
-        return self._bg.copy()
+        return np.array(self._bt[0:3])
 
     @property
     def accel_bias(self):
         """Return the accelerometer bias estimate in m/s^2, body axes, shape (3,)."""
-        return self._ba.copy()
+        return np.array(self._bt[3:6])
 
     @property
     def trace_P(self):
@@ -411,7 +487,7 @@ class AttitudeEKF:
     @property
     def magnetic_reference(self):
         """Return the magnetic reference ``m`` in T, world frame, shape (3,), or None."""
-        return None if self._m_world is None else self._m_world.copy()
+        return self._m_world
 
     @property
     def heading_aligned(self):
@@ -491,9 +567,7 @@ class AttitudeEKF:
         """Return to the uninitialised state (identity attitude, zero biases, P = P0)."""
         self._initialized = False
         self._q = quat.IDENTITY.copy()
-        self._b = np.zeros(6)  # [b_g, b_a]: one array, so that a reset adds both at once
-        self._bg = self._b[0:3]
-        self._ba = self._b[3:6]
+        self._bt = (0.0,) * 6  # [b_g, b_a] as floats
         self._P = self._initial_covariance()
         self._gyro_prev = None
         self._heading_aligned = False
@@ -589,8 +663,8 @@ class AttitudeEKF:
         c = _dcm(self._q)
         if not self._heading_aligned:
             self._set_heading_sigma(s.initial_heading_sigma)
-        self._lp_accel = a.copy()
-        self._accel_world_lp = c.T @ a
+        self._lp_accel = tuple(a.tolist())
+        self._accel_world_lp = tuple((c.T @ a).tolist())
         self._last_accel_time = 0.0
         self._initialized = True
 
@@ -608,7 +682,10 @@ class AttitudeEKF:
         p = self._P
         p[0:3, 3:9] = proj @ p[0:3, 3:9]
         p[3:9, 0:3] = p[0:3, 3:9].T
-        p[0:3, 0:3] = proj @ p[0:3, 0:3] @ proj + (0.25 * sigma * sigma) * np.outer(v, v)
+        block = proj @ p[0:3, 0:3] @ proj
+        block += block.T
+        block *= 0.5  # exactly symmetric
+        p[0:3, 0:3] = block + (0.25 * sigma * sigma) * np.outer(v, v)
 
     def _triad(self, r3, m):
         """Return the TRIAD attitude of the body vertical ``r3`` and the field ``m``, or None.
@@ -660,7 +737,7 @@ class AttitudeEKF:
         self._gyro_prev = yl
         if not self._initialized:
             return
-        b0, b1, b2 = self._bg.tolist()
+        b0, b1, b2 = self._bt[0:3]
         if self._exact:
             if self._mean_rate and prev is not None:
                 w0 = 0.5 * (y0 + prev[0]) - b0
@@ -679,24 +756,27 @@ class AttitudeEKF:
         self._qt = q
         self._time += dt
         if self._settings.rest_detection:
-            self._rest_gyro_window(y, dt)
-        f = self._transition_f(w0, w1, w2, dt)
-        p = f.dot(self._P).dot(f.T)
-        p += self._process_noise(dt)
-        self._P = p
+            self._rest_gyro_window(y0, y1, y2, dt)
+        self._propagate_covariance(w0, w1, w2, dt)
 
-    def _rest_gyro_window(self, y, dt):
-        """Low-pass the raw gyro and decide the gyro half of the rest condition."""
+    def _rest_gyro_window(self, y0, y1, y2, dt):
+        """Low-pass the raw gyro and decide the gyro half of the rest condition.
+
+        :param y0: raw gyro x, y, z in rad/s, body axes (also ``y1``, ``y2``).
+        :param dt: time step in s.
+        """
         lp = self._lp_gyro
         if lp is None:
-            lp = self._lp_gyro = y.copy()
+            l0, l1, l2 = y0, y1, y2
         else:
             a = math.exp(-dt / self._settings.rest_filter_time_constant)
-            lp *= a
-            lp += (1.0 - a) * y
+            b = 1.0 - a
+            l0, l1, l2 = a * lp[0] + b * y0, a * lp[1] + b * y1, a * lp[2] + b * y2
+        self._lp_gyro = (l0, l1, l2)
         thr2 = self._settings.rest_gyro_threshold ** 2
-        d = y - lp
-        self._rest_gyro_ok = float(lp @ lp) < thr2 and float(d @ d) < thr2
+        d0, d1, d2 = y0 - l0, y1 - l1, y2 - l2
+        self._rest_gyro_ok = (l0 * l0 + l1 * l1 + l2 * l2 < thr2 and
+                              d0 * d0 + d1 * d1 + d2 * d2 < thr2)
 
     @staticmethod
     def _q_exact_step(q, w, dt):
@@ -709,21 +789,27 @@ class AttitudeEKF:
         return self._transition_f(*np.asarray(w, dtype=float).tolist(), float(dt))
 
     def _transition_f(self, w0, w1, w2, dt):
-        """Return ``F = expm(A dt)`` for the current ``a_matrix_block`` (closed form).
+        """Return ``F = expm(A dt)`` (9, 9) for the current ``a_matrix_block`` (closed form).
 
-        ``F`` is a work array whose bias rows stay the identity; only its upper 3x6 block
-        ``[F11, F12]`` is written, from Python floats:
-        ``F11 = I - s1 [w x] + c1 [w x]^2``, ``F12 = -0.5 (dt I - c1 [w x] + s2 [w x]^2)``.
+        ``F`` is a work array whose bias rows stay the identity; its upper 3x6 block
+        ``[F11, F12]`` is ``_transition_top``.
         """
-        f = self._F
+        self._F_top.flat = self._transition_top(w0, w1, w2, dt)
+        return self._F
+
+    def _transition_top(self, w0, w1, w2, dt):
+        """Return the upper 3x6 block ``[F11, F12]`` of ``F`` as 18 floats (row-major).
+
+        ``skew``: ``F11 = I - s1 [w x] + c1 [w x]^2``,
+        ``F12 = -0.5 (dt I - c1 [w x] + s2 [w x]^2)``; ``zero``: ``[I, -0.5 dt I]``.
+
+        :param w0: rate held over the step, x, y, z in rad/s (also ``w1``, ``w2``).
+        :param dt: step in s.
+        """
         if not self._skew_block:
-            if self._F_zero_dt != dt:
-                h = -0.5 * dt
-                self._F_top[...] = ((1.0, 0.0, 0.0, h, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0, h, 0.0),
-                                    (0.0, 0.0, 1.0, 0.0, 0.0, h))
-                self._F_zero_dt = dt
-            return f
-        self._F_zero_dt = None
+            h = -0.5 * dt
+            return (1.0, 0.0, 0.0, h, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, h, 0.0,
+                    0.0, 0.0, 1.0, 0.0, 0.0, h)
         a, b, c = w0 * w0, w1 * w1, w2 * w2
         rate2 = a + b + c
         theta2 = rate2 * dt * dt
@@ -744,35 +830,51 @@ class AttitudeEKF:
         cx, cy, cz = c1 * w0, c1 * w1, c1 * w2
         cxy, cxz, cyz = c1 * xy, c1 * xz, c1 * yz
         txy, txz, tyz = s2 * xy, s2 * xz, s2 * yz
-        self._F_top[...] = (
-            (1.0 + c1 * d0, sz + cxy, cxz - sy,
-             -0.5 * (dt + s2 * d0), -0.5 * (cz + txy), -0.5 * (txz - cy)),
-            (cxy - sz, 1.0 + c1 * d1, sx + cyz,
-             -0.5 * (txy - cz), -0.5 * (dt + s2 * d1), -0.5 * (cx + tyz)),
-            (sy + cxz, cyz - sx, 1.0 + c1 * d2,
-             -0.5 * (cy + txz), -0.5 * (tyz - cx), -0.5 * (dt + s2 * d2)))
-        return f
+        return (1.0 + c1 * d0, sz + cxy, cxz - sy,
+                -0.5 * (dt + s2 * d0), -0.5 * (cz + txy), -0.5 * (txz - cy),
+                cxy - sz, 1.0 + c1 * d1, sx + cyz,
+                -0.5 * (txy - cz), -0.5 * (dt + s2 * d1), -0.5 * (cx + tyz),
+                sy + cxz, cyz - sx, 1.0 + c1 * d2,
+                -0.5 * (cy + txz), -0.5 * (tyz - cx), -0.5 * (dt + s2 * d2))
 
     def _process_noise(self, dt):
         """Return ``Q_d`` (9, 9) for the step ``dt`` (a work array, rebuilt when dt changes)."""
         q = self._Q
-        if not self._continuous or dt == self._Q_dt:
+        if dt == self._Q_dt:
             return q
+        if self._continuous:
+            q11 = self._qg * dt + self._qbg * dt ** 3 / 12.0
+            q12, q22, q33 = -0.25 * self._qbg * dt * dt, self._qbg * dt, self._qba * dt
+        else:
+            q11, q12, q22, q33 = self._qg, 0.0, self._qbg, self._qba
         qf = q.reshape(81)  # a view: write the five non-zero diagonals
-        qf[0:30:10] = self._qg * dt + self._qbg * dt ** 3 / 12.0
-        cross = -0.25 * self._qbg * dt * dt
-        qf[3:30:10] = cross
-        qf[27:54:10] = cross
-        qf[30:60:10] = self._qbg * dt
-        qf[60:90:10] = self._qba * dt
+        qf[0:30:10] = q11
+        qf[3:30:10] = q12
+        qf[27:54:10] = q12
+        qf[30:60:10] = q22
+        qf[60:90:10] = q33
         self._Q_dt = dt
         return q
 
+    def _propagate_covariance(self, w0, w1, w2, dt):
+        """Set ``P <- F P F^T + Q_d`` for the rate ``w`` (rad/s) held over ``dt`` (s).
+
+        ``F`` is the identity outside its attitude rows, so ``F P F^T`` equals ``P`` in the
+        bias block exactly and round-off can make it asymmetric only in the attitude rows and
+        columns: their upper triangle is copied onto the lower one, so that ``P`` stays exactly
+        symmetric (the updates keep it so).
+        """
+        self._F_top.flat = self._transition_top(w0, w1, w2, dt)
+        f = self._F
+        p = f.dot(self._P).dot(f.T)
+        p += self._Q if dt == self._Q_dt else self._process_noise(dt)
+        p.put(_ATTITUDE_LOWER, p.take(_ATTITUDE_UPPER))
+        self._P = p
+
     # ------------------------------------------------------------------- updates
 
-    def _measurement_covariance(self, cov, default):
-        if cov is None:
-            return default
+    def _measurement_covariance(self, cov):
+        """Return a message covariance ``cov`` as an array (3, 3), or raise ValueError."""
         r = np.asarray(cov, dtype=float)
         if r.shape != (3, 3):
             raise ValueError(f'cov must have shape (3, 3), got {r.shape}')
@@ -788,7 +890,7 @@ class AttitudeEKF:
         :raises ValueError: on a wrong shape of ``accel`` or ``cov``.
         """
         y = _vector3(accel, 'accel')
-        r = self._measurement_covariance(cov, self._R_accel)
+        r = self._R_accel if cov is None else self._measurement_covariance(cov)
         result = self._update_accel(y, r)
         self._last_accel = result
         return result
@@ -804,52 +906,73 @@ class AttitudeEKF:
         dt = self._time - self._last_accel_time
         self._last_accel_time = self._time
         if s.rest_detection:
-            self._rest_accel_window(y, dt)
+            self._rest_accel_window(y0, y1, y2, dt)
         if s.accel_lowpass_time_constant > 0.0:
-            c = _dcm(self._q)
-            a = math.exp(-dt / s.accel_lowpass_time_constant)
-            lp = self._accel_world_lp
-            lp *= a
-            lp += (1.0 - a) * (c.T @ y)
-            y0, y1, y2 = (c @ lp).tolist()
+            y0, y1, y2 = self._lowpass_world(y0, y1, y2, dt)
         # C(q) g with g = g_z e_z in every world frame: g_z times C's third column.
         e1, e2, e3, eta = self._qt
         gz = self._g_z
         c0 = 2.0 * (e1 * e3 - eta * e2) * gz
         c1 = 2.0 * (e2 * e3 + eta * e1) * gz
         c2 = (1.0 - 2.0 * (e1 * e1 + e2 * e2)) * gz
-        a0, a1, a2 = self._ba.tolist()
-        innovation = np.array((y0 - (c0 + a0), y1 - (c1 + a1), y2 - (c2 + a2)))
+        _, _, _, a0, a1, a2 = self._bt
+        z = (y0 - (c0 + a0), y1 - (c1 + a1), y2 - (c2 + a2))
         h = self._H_accel
         _skew_items(h, 2.0 * c0, 2.0 * c1, 2.0 * c2)
         if s.adaptive_external_accel:
-            r = self._adapt_external_accel(innovation, h, r)
-        result = self._correct(innovation, h, r, mag=False, gate=s.accel_nis_gate)
+            r = self._adapt_external_accel(np.array(z), h, r)
+        result = self._correct(z, h, r, gate=s.accel_nis_gate)
         if result.reason == 'nis_gate':
             self._skipped['accel_nis_gate'] += 1
         return result
 
-    def _rest_accel_window(self, y, dt):
+    def _lowpass_world(self, y0, y1, y2, dt):
+        """Low-pass the specific force in the world frame; return it in body axes (3 floats).
+
+        ``lp <- a lp + (1 - a) C^T y`` with ``a = exp(-dt / accel_lowpass_time_constant)``,
+        then ``C lp`` with ``C = C(q_hat)``; m/s^2.
+
+        :param y0: accelerometer x, y, z in m/s^2, body axes (also ``y1``, ``y2``).
+        :param dt: time since the last accelerometer update in s.
+        """
+        (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = _dcm_floats(*self._qt)
+        a = math.exp(-dt / self._settings.accel_lowpass_time_constant)
+        b = 1.0 - a
+        l0, l1, l2 = self._accel_world_lp
+        l0 = a * l0 + b * (c00 * y0 + c10 * y1 + c20 * y2)
+        l1 = a * l1 + b * (c01 * y0 + c11 * y1 + c21 * y2)
+        l2 = a * l2 + b * (c02 * y0 + c12 * y1 + c22 * y2)
+        self._accel_world_lp = (l0, l1, l2)
+        return (c00 * l0 + c01 * l1 + c02 * l2, c10 * l0 + c11 * l1 + c12 * l2,
+                c20 * l0 + c21 * l1 + c22 * l2)
+
+    def _rest_accel_window(self, y0, y1, y2, dt):
         """Low-pass the accelerometer, update the rest state, apply the zero-rate update.
 
         At rest (gyro and accelerometer conditions held for ``rest_min_duration``) the
         low-passed raw gyro measures the gyro bias: ``z = lp(y_g) - b_g_hat``,
         ``H = [0, I, 0]``, ``R = zero_rate_noise^2 I``.
+
+        :param y0: accelerometer x, y, z in m/s^2, body axes (also ``y1``, ``y2``).
+        :param dt: time since the last accelerometer update in s.
         """
         s = self._settings
-        lp = self._lp_accel
+        l0, l1, l2 = self._lp_accel
         a = math.exp(-dt / s.rest_filter_time_constant)
-        lp *= a
-        lp += (1.0 - a) * y
-        d = y - lp
-        if self._rest_gyro_ok and float(d @ d) < s.rest_accel_threshold ** 2:
+        b = 1.0 - a
+        l0, l1, l2 = a * l0 + b * y0, a * l1 + b * y1, a * l2 + b * y2
+        self._lp_accel = (l0, l1, l2)
+        d0, d1, d2 = y0 - l0, y1 - l1, y2 - l2
+        if self._rest_gyro_ok and d0 * d0 + d1 * d1 + d2 * d2 < s.rest_accel_threshold ** 2:
             self._rest_time += dt
         else:
             self._rest_time = 0.0
         self._at_rest = self._rest_time > 0.0 and self._rest_time >= s.rest_min_duration
         if self._at_rest and self._lp_gyro is not None:
-            res = self._correct(self._lp_gyro - self._bg, self._H_zero_rate, self._R_zero_rate,
-                                mag=False)
+            g0, g1, g2 = self._lp_gyro
+            b0, b1, b2 = self._bt[0:3]
+            res = self._correct((g0 - b0, g1 - b1, g2 - b2), self._H_zero_rate,
+                                self._R_zero_rate)
             if res.accepted:
                 self._zero_rate_updates += 1
 
@@ -918,7 +1041,7 @@ class AttitudeEKF:
         :raises ValueError: on a wrong shape of ``mag`` or ``cov``.
         """
         y = _vector3(mag, 'mag')
-        r = self._measurement_covariance(cov, self._R_mag)
+        r = self._R_mag if cov is None else self._measurement_covariance(cov)
         result = self._update_mag(y, r)
         self._last_mag = result
         return result
@@ -957,36 +1080,40 @@ class AttitudeEKF:
             self._mag_reference_samples = 1
             innovation = y - _dcm(self._q) @ self._m_world
             return UpdateResult(innovation, _NAN33.copy(), float('nan'), True, 'heading_aligned')
-        if self._m_world is None:
+        r3 = (r30, r31, r32)
+        if self._mw is None:
             # Heading already set (initialize with mag), reference not learned yet: learn now.
             yn = float(np.linalg.norm(y))
             if yn == 0.0:
                 return _rejected('degenerate')
-            self._learn_mag_reference(np.array((r30, r31, r32)), y)
-        if self._mag_gating and self._mag_disturbance(y, np.array((r30, r31, r32))):
-            innovation = y - _dcm(self._q) @ self._m_world
-            return UpdateResult(innovation, _NAN33.copy(), float('nan'), False, 'mag_disturbed')
-        m0, m1, m2 = self._m_world.tolist()
+            self._learn_mag_reference(np.array(r3), y)
+        disturbed = self._mag_gating and self._mag_disturbance(y0, y1, y2, r3)
+        m0, m1, m2 = self._mw  # after the gate: it may have learned the sample
         c0 = (1.0 - 2.0 * (e22 + e33)) * m0 + 2.0 * (e12 + n3) * m1 + 2.0 * (e13 - n2) * m2
         c1 = 2.0 * (e12 - n3) * m0 + (1.0 - 2.0 * (e33 + e11)) * m1 + 2.0 * (e23 + n1) * m2
         c2 = 2.0 * (e13 + n2) * m0 + 2.0 * (e23 - n1) * m1 + (1.0 - 2.0 * (e11 + e22)) * m2
-        h = self._H_mag
-        _skew_items(h, 2.0 * c0, 2.0 * c1, 2.0 * c2)
-        innovation = np.array((y0 - c0, y1 - c1, y2 - c2))
-        return self._correct(innovation, h, r, mag=True, r3=(r30, r31, r32))
+        z = (y0 - c0, y1 - c1, y2 - c2)
+        if disturbed:
+            return UpdateResult(z, _NAN33.copy(), float('nan'), False, 'mag_disturbed')
+        return self._correct_heading(z, (c0, c1, c2), r, r3)
 
-    def _mag_disturbance(self, y, r3):
-        """Return True when ``y`` disagrees with the reference's strength or dip (skip it).
+    def _mag_disturbance(self, y0, y1, y2, r3):
+        """Return True when the sample disagrees with the reference's strength or dip (skip it).
 
         After ``mag_disturbance_timeout`` of continuous disagreement the sample becomes the
         new reference (strength and dip) and is used. An undisturbed sample is learned into
         the reference when ``mag_reference_time_constant > 0`` (learned references only).
+
+        :param y0: magnetometer x, y, z in T, body axes (also ``y1``, ``y2``).
+        :param r3: the world vertical in body axes (3 floats, unit).
         """
         s = self._settings
-        yn = math.sqrt(float(y @ y))
+        yn = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
         if yn == 0.0:
             return False  # the model update rejects nothing here; a zero field moves nothing
-        dip = math.asin(min(1.0, max(-1.0, -float(y @ r3) / yn)))
+        dot = y0 * r3[0] + y1 * r3[1] + y2 * r3[2]
+        dip = math.asin(min(1.0, max(-1.0, -dot / yn)))
+
         disturbed = (s.mag_norm_tolerance > 0.0 and
                      abs(yn - self._mag_strength) > s.mag_norm_tolerance * self._mag_strength) \
             or (s.mag_dip_tolerance > 0.0 and abs(dip - self._mag_dip) > s.mag_dip_tolerance)
@@ -1020,80 +1147,166 @@ class AttitudeEKF:
         self._last_mag_time = self._time
         return True
 
-    def _correct(self, innovation, h, r, mag, r3=None, gate=0.0):
-        """Apply the Kalman correction for ``innovation`` with ``H = h``, ``R = r``.
+    def _correct(self, z, h, r, gate=0.0):
+        """Apply the Kalman correction for the innovation ``z`` with ``H = h``, ``R = r``.
 
         With ``gate > 0`` an innovation whose NIS exceeds it is not applied (``nis_gate``).
-        ``S`` is inverted by cofactors in Python floats; Joseph's form
-        ``(I - K H) P (I - K H)^T + K R K^T`` is applied expanded, as
-        ``P - K (P H^T)^T - (P H^T) K^T + K S K^T`` (the same for any gain, also the projected
-        one), written ``sym(P + (K S - 2 P H^T) K^T)`` so that ``P`` stays exactly symmetric.
+        ``S = H P H^T + R`` is symmetrised and factored, ``S = L L^T``, in Python floats;
+        ``M = L^-T L^-1`` is its inverse and the gain is ``K = P H^T M``. Joseph's form
+        ``(I - K H) P (I - K H)^T + K R K^T = P - K (P H^T)^T - (P H^T) K^T + K S K^T`` is
+        applied as ``P - B B^T + U U^T`` with ``B = P H^T L^-T`` and
+        ``U = K L - B = P H^T (M L - L^-T)``: the same for any gain (``K S K^T = (K L)
+        (K L)^T``, ``K (P H^T)^T = (K L) B^T``); ``U U^T`` is the second-order term of the
+        gain's error (``U = 0`` for the exact ``S^-1``). One product gives ``B``, ``U`` and
+        the correction ``K z = P H^T (M z)``; ``B B^T`` and ``U U^T`` are exactly symmetric
+        (numpy computes a product with its own transpose with ``syrk`` and mirrors it), so
+        ``P`` stays exactly symmetric.
 
-        :param innovation: measurement minus prediction, shape (3,).
+        :param z: measurement minus prediction, 3 floats, unit of the measurement.
         :param h: measurement Jacobian ``H``, shape (3, 9).
-        :param r: measurement covariance ``R``, shape (3, 3).
-        :param mag: True for the magnetometer: the gain's attitude rows are projected with
-            ``r3 r3^T`` and its bias rows are zero.
-        :param r3: the world vertical in body axes (3 floats), with ``mag``.
+        :param r: measurement covariance ``R``, shape (3, 3), unit squared.
+        :param gate: NIS gate, or 0 for none.
+        :returns: ``UpdateResult``; rejected (``singular_innovation_covariance``) when ``S``
+            is not numerically positive definite.
         """
         p = self._P
         pht = p.dot(h.T)  # (9, 3)
-        s = h.dot(pht)
-        s += r
-        (a, b, c), (b1, d, e), (c1, e1, f) = s.tolist()
-        b = (b + b1) * 0.5  # symmetric S (as 0.5 (S + S^T))
-        c = (c + c1) * 0.5
-        e = (e + e1) * 0.5
-        s = np.array(((a, b, c), (b, d, e), (c, e, f)))
-        c00 = d * f - e * e
-        c01 = c * e - b * f
-        c02 = b * e - c * d
-        det = a * c00 + b * c01 + c * c02
-        if not (det > 0.0 and math.isfinite(det)):
-            return _rejected('singular_innovation_covariance', innovation, s)
-        c00 /= det
-        c01 /= det
-        c02 /= det
-        c11 = (a * f - c * c) / det
-        c12 = (b * c - a * e) / det
-        c22 = (a * d - b * b) / det
-        z0, z1, z2 = innovation.tolist()
-        v0 = c00 * z0 + c01 * z1 + c02 * z2
-        v1 = c01 * z0 + c11 * z1 + c12 * z2
-        v2 = c02 * z0 + c12 * z1 + c22 * z2
-        nis = z0 * v0 + z1 * v1 + z2 * v2
+        (a, b, c), (b1, d, e), (c1, e1, f) = h.dot(pht).tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
+        b = ((b + r01) + (b1 + r10)) * 0.5  # symmetric S (as 0.5 (S + S^T))
+        c = ((c + r02) + (c1 + r20)) * 0.5
+        e = ((e + r12) + (e1 + r21)) * 0.5
+        s = (a + r00, b, c, d + r11, e, f + r22)
+        ll = _cholesky3(*s)
+        if ll is None:
+            return _rejected('singular_innovation_covariance', z, s)
+        l00, l10, l11, l20, l21, l22 = ll
+        i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / l22  # L^-1 (lower triangular)
+        i10 = -l10 * i00 * i11
+        i21 = -l21 * i11 * i22
+        i20 = (l10 * l21 - l11 * l20) * i00 * i11 * i22
+        z0, z1, z2 = z
+        w0 = i00 * z0  # L^-1 z
+        w1 = i10 * z0 + i11 * z1
+        w2 = i20 * z0 + i21 * z1 + i22 * z2
+        nis = w0 * w0 + w1 * w1 + w2 * w2
         if gate > 0.0 and nis > gate:
-            return UpdateResult(innovation, s, nis, False, 'nis_gate')
-        k = pht.dot(np.array(((c00, c01, c02), (c01, c11, c12), (c02, c12, c22))))
-        if mag:
-            r0, r1, r2 = r3
-            self._proj3[...] = ((r0 * r0, r0 * r1, r0 * r2), (r1 * r0, r1 * r1, r1 * r2),
-                                (r2 * r0, r2 * r1, r2 * r2))
-            k = self._proj9.dot(k)
-        t = k.dot(s)
-        t -= pht
-        t -= pht
-        t = t.dot(k.T)
-        t += p
-        p = t + t.T
-        p *= 0.5
-        self._P = p
-        dx = k.dot(innovation)
-        self._apply_error(dx.tolist(), dx, biases=not mag)
-        return UpdateResult(innovation, s, nis, True, 'ok')
+            return UpdateResult(z, s, nis, False, 'nis_gate')
+        m00 = i00 * i00 + i10 * i10 + i20 * i20  # M = L^-T L^-1
+        m01 = i10 * i11 + i20 * i21
+        m02 = i20 * i22
+        m11 = i11 * i11 + i21 * i21
+        m12 = i21 * i22
+        m22 = i22 * i22
+        # Rows of [B, U, K z]^T = W (P H^T)^T: W = [L^-1; L^T M - L^-1; (M z)^T], (7, 3).
+        w = np.array((
+            i00, 0.0, 0.0, i10, i11, 0.0, i20, i21, i22,
+            l00 * m00 + l10 * m01 + l20 * m02 - i00, l00 * m01 + l10 * m11 + l20 * m12,
+            l00 * m02 + l10 * m12 + l20 * m22,
+            l11 * m01 + l21 * m02 - i10, l11 * m11 + l21 * m12 - i11, l11 * m12 + l21 * m22,
+            l22 * m02 - i20, l22 * m12 - i21, l22 * m22 - i22,
+            i00 * w0 + i10 * w1 + i20 * w2, i11 * w1 + i21 * w2, i22 * w2)).reshape(7, 3)
+        y = w.dot(pht.T)  # (7, 9)
+        bt, ut = y[0:3], y[3:6]
+        p -= bt.T.dot(bt)
+        p += ut.T.dot(ut)
+        self._apply_error(y[6].tolist())
+        return UpdateResult(z, s, nis, True, 'ok')
 
-    def _apply_error(self, dx, dx_array=None, biases=True):
+    def _correct_heading(self, z, c, r, u):
+        """Apply the magnetometer correction: heading only, biases untouched.
+
+        ``H = [2 [c x], 0, 0]`` with ``c = C(q_hat) m``; the gain ``P H^T S^-1`` gets its
+        attitude rows projected with ``u u^T`` (``u`` the world vertical in body axes) and
+        its bias rows zeroed, i.e. ``K = e k^T`` with ``e = [u, 0, 0]`` (9) and
+        ``k = S^-1 (P H^T)^T e``: rank one. Joseph's form for this gain,
+        ``P - K (P H^T)^T - (P H^T) K^T + K S K^T = P - e g^T - g e^T`` with
+        ``g = P H^T k - (k^T S k / 2) e``, changes only the attitude rows and columns of
+        ``P``. ``H`` is zero outside the attitude columns, so only ``P[0:3, :]`` enters: all of
+        it is done in Python floats and the new rows and columns are written back at once,
+        symmetric by construction. The attitude correction is ``K z = (k . z) u``.
+
+        :param z: innovation ``y - c``, 3 floats, T.
+        :param c: predicted reading ``C(q_hat) m``, 3 floats, T.
+        :param r: measurement covariance ``R``, shape (3, 3), T^2.
+        :param u: the world vertical in body axes, 3 floats (unit).
+        :returns: ``UpdateResult``.
+        """
+        p = self._P
+        ((p00, p01, p02, p03, p04, p05, p06, p07, p08),
+         (_, p11, p12, p13, p14, p15, p16, p17, p18),
+         (_, _, p22, p23, p24, p25, p26, p27, p28)) = p[0:3].tolist()
+        h0, h1, h2 = 2.0 * c[0], 2.0 * c[1], 2.0 * c[2]
+        # T = P_qq H_s^T with H_s = [h x]: row i is h x P[i, 0:3].
+        t00, t01, t02 = h1 * p02 - h2 * p01, h2 * p00 - h0 * p02, h0 * p01 - h1 * p00
+        t10, t11, t12 = h1 * p12 - h2 * p11, h2 * p01 - h0 * p12, h0 * p11 - h1 * p01
+        t20, t21, t22 = h1 * p22 - h2 * p12, h2 * p02 - h0 * p22, h0 * p12 - h1 * p02
+        # S = H_s T + R, upper triangle (column l of H_s T is h x T[:, l]).
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
+        s = (h1 * t20 - h2 * t10 + r00, h1 * t21 - h2 * t11 + 0.5 * (r01 + r10),
+             h1 * t22 - h2 * t12 + 0.5 * (r02 + r20), h2 * t01 - h0 * t21 + r11,
+             h2 * t02 - h0 * t22 + 0.5 * (r12 + r21), h0 * t12 - h1 * t02 + r22)
+        m = _inv_sym3(*s)
+        if m is None:
+            return _rejected('singular_innovation_covariance', z, s)
+        m00, m01, m02, m11, m12, m22 = m
+        s00, s01, s02, s11, s12, s22 = s
+        z0, z1, z2 = z
+        v0 = m00 * z0 + m01 * z1 + m02 * z2  # M z
+        v1 = m01 * z0 + m11 * z1 + m12 * z2
+        v2 = m02 * z0 + m12 * z1 + m22 * z2
+        nis = z0 * v0 + z1 * v1 + z2 * v2
+        u0, u1, u2 = u
+        a0 = u0 * t00 + u1 * t10 + u2 * t20  # a = (P H^T)^T e = T^T u
+        a1 = u0 * t01 + u1 * t11 + u2 * t21
+        a2 = u0 * t02 + u1 * t12 + u2 * t22
+        k0 = m00 * a0 + m01 * a1 + m02 * a2  # k = M a
+        k1 = m01 * a0 + m11 * a1 + m12 * a2
+        k2 = m02 * a0 + m12 * a1 + m22 * a2
+        hs = 0.5 * (k0 * (s00 * k0 + s01 * k1 + s02 * k2) +  # k^T S k / 2
+                    k1 * (s01 * k0 + s11 * k1 + s12 * k2) +
+                    k2 * (s02 * k0 + s12 * k1 + s22 * k2))
+        # g = P H^T k - hs e, P H^T k = P[:, 0:3] w with w = H_s^T k = k x h.
+        w0, w1, w2 = k1 * h2 - k2 * h1, k2 * h0 - k0 * h2, k0 * h1 - k1 * h0
+        g0 = w0 * p00 + w1 * p01 + w2 * p02 - hs * u0
+        g1 = w0 * p01 + w1 * p11 + w2 * p12 - hs * u1
+        g2 = w0 * p02 + w1 * p12 + w2 * p22 - hs * u2
+        g3 = w0 * p03 + w1 * p13 + w2 * p23
+        g4 = w0 * p04 + w1 * p14 + w2 * p24
+        g5 = w0 * p05 + w1 * p15 + w2 * p25
+        g6 = w0 * p06 + w1 * p16 + w2 * p26
+        g7 = w0 * p07 + w1 * p17 + w2 * p27
+        g8 = w0 * p08 + w1 * p18 + w2 * p28
+        # P - e g^T - g e^T: rows 0..2 (the attitude block symmetric: each entry is
+        # p_ij - (u_i g_j + g_i u_j)), then the same values as columns 0..2 of rows 3..8.
+        q01 = p01 - (u0 * g1 + g0 * u1)
+        q02 = p02 - (u0 * g2 + g0 * u2)
+        q12 = p12 - (u1 * g2 + g1 * u2)
+        x3, x4, x5, x6, x7, x8 = (p03 - u0 * g3, p04 - u0 * g4, p05 - u0 * g5,
+                                  p06 - u0 * g6, p07 - u0 * g7, p08 - u0 * g8)
+        y3, y4, y5, y6, y7, y8 = (p13 - u1 * g3, p14 - u1 * g4, p15 - u1 * g5,
+                                  p16 - u1 * g6, p17 - u1 * g7, p18 - u1 * g8)
+        z3, z4, z5, z6, z7, z8 = (p23 - u2 * g3, p24 - u2 * g4, p25 - u2 * g5,
+                                  p26 - u2 * g6, p27 - u2 * g7, p28 - u2 * g8)
+        p.put(_ATTITUDE_ROWS_COLUMNS, (
+            p00 - 2.0 * u0 * g0, q01, q02, x3, x4, x5, x6, x7, x8,
+            q01, p11 - 2.0 * u1 * g1, q12, y3, y4, y5, y6, y7, y8,
+            q02, q12, p22 - 2.0 * u2 * g2, z3, z4, z5, z6, z7, z8,
+            x3, y3, z3, x4, y4, z4, x5, y5, z5, x6, y6, z6, x7, y7, z7, x8, y8, z8))
+        kz = k0 * z0 + k1 * z1 + k2 * z2
+        self._apply_error((kz * u0, kz * u1, kz * u2), biases=False)
+        return UpdateResult(z, s, nis, True, 'ok')
+
+    def _apply_error(self, dx, biases=True):
         """Fold the error estimate ``dx = [q_e, d b_g, d b_a]`` into the nominal state.
 
         ``q_hat <- normalise(q_hat (x) [q_e, 1])``, biases ``+= d b``; the error state is zero
         afterwards.
 
-        :param dx: error-state correction, shape (9,) (a sequence of floats or an array).
-        :param dx_array: the same as an array, or None.
+        :param dx: error-state correction, 9 floats (a sequence or an array of shape (9,));
+            only ``q_e`` (3) is read when ``biases`` is False.
         :param biases: False when the bias rows of ``dx`` are zero (nothing to add).
         """
-        if dx_array is None:
-            dx_array = np.asarray(dx, dtype=float)
         d1, d2, d3 = dx[0], dx[1], dx[2]
         e1, e2, e3, eta = self._qt
         x = eta * d1 + e1 + e2 * d3 - e3 * d2
@@ -1105,8 +1318,6 @@ class AttitudeEKF:
             n = -n
         self._qt = (x / n, y / n, z / n, w / n)
         if biases:
-            if self._bg.base is self._b and self._ba.base is self._b:
-                self._b += dx_array[3:9]
-            else:  # the bias arrays were replaced from outside
-                self._bg += dx_array[3:6]
-                self._ba += dx_array[6:9]
+            b = self._bt
+            self._bt = (b[0] + dx[3], b[1] + dx[4], b[2] + dx[5],
+                        b[3] + dx[6], b[4] + dx[7], b[5] + dx[8])

@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import CONFIG_DIR
 from estimator import quaternion as quat
 from estimator.ekf import AttitudeEKF, UpdateResult
+from estimator.params import load_settings
 from estimator.settings import FilterSettings
 
 BENCH = Path(__file__).resolve().parents[1] / 'benchmarks' / 'bench_filter.py'
@@ -69,42 +71,68 @@ def steps(seed, frame, n=3000):
 
 
 class DenseEKF(AttitudeEKF):
-    """AttitudeEKF with the transition matrix and the update written the dense, plain way."""
+    """AttitudeEKF with the transition matrix and the updates written the dense, plain way."""
 
-    def _transition_f(self, w0, w1, w2, dt):
-        return bench.transition(np.array([w0, w1, w2]), dt, self._skew_block)
+    def _transition_top(self, w0, w1, w2, dt):
+        f = bench.transition(np.array([w0, w1, w2]), dt, self._skew_block)
+        assert np.array_equal(f[3:9], np.eye(9)[3:9])
+        return tuple(f[0:3, 0:6].ravel().tolist())
 
-    def _correct(self, innovation, h, r, mag, r3=None, gate=0.0):
+    def _dense_update(self, z, h, r, vertical=None, gate=0.0):
+        z = np.array(z)
         p = self._P
         s = h @ p @ h.T + r
         s = 0.5 * (s + s.T)
         s_inv = np.linalg.inv(s)
-        nis = float(innovation @ s_inv @ innovation)
+        nis = float(z @ s_inv @ z)
         if gate > 0.0 and nis > gate:
-            return UpdateResult(innovation, s, nis, False, 'nis_gate')
+            return UpdateResult(z, s, nis, False, 'nis_gate')
         k = p @ h.T @ s_inv
-        if mag:
-            r3 = np.array(r3)
-            k[0:3] = np.outer(r3, r3) @ k[0:3]
+        if vertical is not None:
+            k[0:3] = np.outer(vertical, vertical) @ k[0:3]
             k[3:9] = 0.0
         self._P = bench.joseph(p, k, h, r)
-        self._apply_error(k @ innovation)
-        return UpdateResult(innovation, s, nis, True, 'ok')
+        self._apply_error((k @ z).tolist())
+        return UpdateResult(z, s, nis, True, 'ok')
+
+    def _correct(self, z, h, r, gate=0.0):
+        return self._dense_update(z, h, r, gate=gate)
+
+    def _correct_heading(self, z, c, r, u):
+        h = np.zeros((3, 9))
+        h[:, 0:3] = 2.0 * bench.skew(np.array(c))
+        return self._dense_update(z, h, r, vertical=np.array(u))
+
+
+def _relative(x, y):
+    return float(np.abs(x - y).max() / np.abs(y).max())
 
 
 def _run_pair(a, b, dt, gyro, accel, mag, cov=False):
-    """Step both filters; return the largest differences of q, P and the biases."""
+    """Step both filters; return the largest differences of q, P and the biases.
+
+    The updates' results must agree too: the same reason, and innovation, S and NIS to a
+    relative 1e-9 when accepted (S is ill-conditioned after start-up).
+    """
     a.initialize(accel[0], mag[0])
     b.initialize(accel[0], mag[0])
     ra = np.diag([0.003, 0.002, 0.004]) if cov else None
     rm = np.diag([3e-13, 2e-13, 4e-13]) if cov else None
     worst = np.zeros(3)
     for k in range(1, len(dt)):
+        results = []
         for f in (a, b):
             f.predict(gyro[k], dt[k])
-            f.update_accel(accel[k], ra)
+            res = [f.update_accel(accel[k], ra)]
             if k % 3 == 0:
-                f.update_mag(mag[k], rm)
+                res.append(f.update_mag(mag[k], rm))
+            results.append(res)
+        for res_a, res_b in zip(*results):
+            assert res_a.reason == res_b.reason, (k, res_a, res_b)
+            if res_a.reason == 'ok':
+                assert _relative(res_a.innovation, res_b.innovation) < 1e-9, (k, res_a, res_b)
+                assert _relative(res_a.S, res_b.S) < 1e-9, (k, res_a, res_b)
+                assert abs(res_a.nis - res_b.nis) < 1e-9 * max(1.0, res_b.nis), (k, res_a, res_b)
         worst = np.maximum(worst, [np.abs(a.q - b.q).max(), np.abs(a.P - b.P).max(),
                                    np.abs(np.r_[a.gyro_bias - b.gyro_bias,
                                                 a.accel_bias - b.accel_bias]).max()])
@@ -127,10 +155,10 @@ class _RefAdapter:
         self.ref.predict(gyro, dt)
 
     def update_accel(self, accel, cov=None):
-        self.ref.update_accel(accel)
+        return UpdateResult(*self.ref.update_accel(accel), True, 'ok')
 
     def update_mag(self, mag, cov=None):
-        self.ref.update_mag(mag)
+        return UpdateResult(*self.ref.update_mag(mag), True, 'ok')
 
     q = property(lambda self: self.ref.q)
     P = property(lambda self: self.ref.P)
@@ -160,6 +188,20 @@ def test_fast_math_equals_dense_math_with_features(frame):
     assert fast.skipped_updates['mag_disturbed'] > 0
     assert fast.skipped_updates == dense.skipped_updates
     assert fast.zero_rate_updates == dense.zero_rate_updates
+
+
+def test_fast_math_equals_dense_math_broad_settings():
+    # config/broad.yaml: rest detection and zero-rate updates, the world-frame accelerometer
+    # low-pass, the learned and gated magnetic reference, the frozen accelerometer bias.
+    settings, _ = load_settings([CONFIG_DIR / 'broad.yaml'])
+    dt, gyro, accel, mag = steps(4, 'enu', n=2500)
+    fast, dense = AttitudeEKF(settings), DenseEKF(settings)
+    worst = _run_pair(fast, dense, dt, gyro, accel, mag)
+    assert worst.max() < 1e-12, worst
+    assert fast.zero_rate_updates > 0 and fast.zero_rate_updates == dense.zero_rate_updates
+    assert fast.skipped_updates['mag_disturbed'] > 0
+    assert fast.skipped_updates == dense.skipped_updates
+    np.testing.assert_allclose(fast.magnetic_reference, dense.magnetic_reference, rtol=1e-12)
 
 
 @pytest.mark.parametrize('variant', [
