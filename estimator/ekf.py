@@ -477,7 +477,7 @@ class AttitudeEKF:
     @property
     def trace_P(self):
         """Return the trace of ``P`` (mixed units: q_e^2, (rad/s)^2, (m/s^2)^2)."""
-        return float(np.trace(self._P))
+        return float(self._P.trace())
 
     @property
     def attitude_sigma(self):
@@ -558,10 +558,24 @@ class AttitudeEKF:
 
         The body rotation-vector error is ``dtheta_b = 2 q_e``; in world axes it is
         ``C^T dtheta_b``, so the result is ``C^T (4 P_qe) C`` with ``C = C(q_hat)`` (REP 103's
-        orientation covariance: rotations about the world's fixed x, y, z axes).
+        orientation covariance: rotations about the world's fixed x, y, z axes). Computed in
+        floats (the core calls it for every IMU message), exactly symmetric.
         """
-        c = _dcm(self._q)
-        return c.T @ (4.0 * self._P[0:3, 0:3]) @ c
+        (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = _dcm_floats(*self._qt)
+        (p00, p01, p02), (_, p11, p12), (_, _, p22) = self._P[0:3, 0:3].tolist()
+        # A = 4 P_qe C, then the upper triangle of C^T A.
+        a00 = 4.0 * (p00 * c00 + p01 * c10 + p02 * c20)
+        a01 = 4.0 * (p00 * c01 + p01 * c11 + p02 * c21)
+        a02 = 4.0 * (p00 * c02 + p01 * c12 + p02 * c22)
+        a10 = 4.0 * (p01 * c00 + p11 * c10 + p12 * c20)
+        a11 = 4.0 * (p01 * c01 + p11 * c11 + p12 * c21)
+        a12 = 4.0 * (p01 * c02 + p11 * c12 + p12 * c22)
+        a20 = 4.0 * (p02 * c00 + p12 * c10 + p22 * c20)
+        a21 = 4.0 * (p02 * c01 + p12 * c11 + p22 * c21)
+        a22 = 4.0 * (p02 * c02 + p12 * c12 + p22 * c22)
+        return _sym33((c00 * a00 + c10 * a10 + c20 * a20, c00 * a01 + c10 * a11 + c20 * a21,
+                       c00 * a02 + c10 * a12 + c20 * a22, c01 * a01 + c11 * a11 + c21 * a21,
+                       c01 * a02 + c11 * a12 + c21 * a22, c02 * a02 + c12 * a12 + c22 * a22))
 
     def reset(self):
         """Return to the uninitialised state (identity attitude, zero biases, P = P0)."""
