@@ -70,8 +70,9 @@ def transition(w, dt, skew_block=True):
         c1 = (1.0 - np.cos(rate * dt)) / rate2
         s2 = (dt - np.sin(rate * dt) / rate) / rate2
     wx = skew(w)
-    f[0:3, 0:3] = np.eye(3) - s1 * wx + c1 * wx @ wx
-    f[0:3, 3:6] = -0.5 * (dt * np.eye(3) - c1 * wx + s2 * wx @ wx)
+    wx2 = wx @ wx
+    f[0:3, 0:3] = np.eye(3) - s1 * wx + c1 * wx2
+    f[0:3, 3:6] = -0.5 * (dt * np.eye(3) - c1 * wx + s2 * wx2)
     return f
 
 
