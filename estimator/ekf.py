@@ -326,6 +326,7 @@ class AttitudeEKF:
         self._eye3 = np.eye(3)
         self._F = np.eye(9)
         self._F_top = self._F[0:3, 0:6]
+        self._F_T = self._F.T
         self._Q = np.zeros((9, 9))
         self._H_accel = np.zeros((3, 9))
         self._H_accel[:, 6:9] = self._eye3
@@ -879,8 +880,7 @@ class AttitudeEKF:
         symmetric (the updates keep it so).
         """
         self._F_top.flat = self._transition_top(w0, w1, w2, dt)
-        f = self._F
-        p = f.dot(self._P).dot(f.T)
+        p = self._F.dot(self._P).dot(self._F_T)
         p += self._Q if dt == self._Q_dt else self._process_noise(dt)
         p.put(_ATTITUDE_LOWER, p.take(_ATTITUDE_UPPER))
         self._P = p
@@ -1184,8 +1184,8 @@ class AttitudeEKF:
             is not numerically positive definite.
         """
         p = self._P
-        pht = p.dot(h.T)  # (9, 3)
-        (a, b, c), (b1, d, e), (c1, e1, f) = h.dot(pht).tolist()
+        hp = h.dot(p)  # H P = (P H^T)^T, (3, 9)
+        (a, b, c), (b1, d, e), (c1, e1, f) = hp.dot(h.T).tolist()
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
         b = ((b + r01) + (b1 + r10)) * 0.5  # symmetric S (as 0.5 (S + S^T))
         c = ((c + r02) + (c1 + r20)) * 0.5
@@ -1212,7 +1212,7 @@ class AttitudeEKF:
         m11 = i11 * i11 + i21 * i21
         m12 = i21 * i22
         m22 = i22 * i22
-        # Rows of [B, U, K z]^T = W (P H^T)^T: W = [L^-1; L^T M - L^-1; (M z)^T], (7, 3).
+        # Rows of [B, U, K z]^T = W H P: W = [L^-1; L^T M - L^-1; (M z)^T], (7, 3).
         w = np.array((
             i00, 0.0, 0.0, i10, i11, 0.0, i20, i21, i22,
             l00 * m00 + l10 * m01 + l20 * m02 - i00, l00 * m01 + l10 * m11 + l20 * m12,
@@ -1220,7 +1220,7 @@ class AttitudeEKF:
             l11 * m01 + l21 * m02 - i10, l11 * m11 + l21 * m12 - i11, l11 * m12 + l21 * m22,
             l22 * m02 - i20, l22 * m12 - i21, l22 * m22 - i22,
             i00 * w0 + i10 * w1 + i20 * w2, i11 * w1 + i21 * w2, i22 * w2)).reshape(7, 3)
-        y = w.dot(pht.T)  # (7, 9)
+        y = w.dot(hp)  # (7, 9)
         bt, ut = y[0:3], y[3:6]
         p -= bt.T.dot(bt)
         p += ut.T.dot(ut)
