@@ -10,9 +10,15 @@ benchmark prints the median time per step of each (``perf_counter`` around every
 ratio, and the largest difference of ``q`` and ``P`` between the two (they must agree to
 1e-12). Target (performance issue): at least 7x.
 
+The reference multiplies quaternions with the textbook formula and ``np.cross``, as
+``quaternion.multiply`` does; ``np.cross`` on 3-vectors is slow (three calls are about a third
+of the reference step). ``--explicit-product`` writes the product out component by component
+instead, for a ratio that does not rest on that.
+
 Usage::
 
     .venv/bin/python benchmarks/bench_filter.py [--steps 100000] [--rounds 3]
+        [--explicit-product]
 """
 
 import argparse
@@ -46,6 +52,14 @@ def qmul(a, b):
     """Return Hamilton's product ``a (x) b`` in ``[e, eta]`` order."""
     return np.concatenate([a[3] * b[:3] + b[3] * a[:3] + np.cross(a[:3], b[:3]),
                            [a[3] * b[3] - a[:3] @ b[:3]]])
+
+
+def qmul_explicit(a, b):
+    """Return Hamilton's product ``a (x) b`` in ``[e, eta]`` order, written out."""
+    a1, a2, a3, a0 = a
+    b1, b2, b3, b0 = b
+    return np.array([a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2, a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3,
+                     a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1, a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3])
 
 
 def transition(w, dt, skew_block=True):
@@ -101,15 +115,17 @@ class ReferenceEKF:
     feature); ``gyro_step_rate`` and ``a_matrix_block`` are followed.
 
     :param ekf: an initialised, heading-aligned ``AttitudeEKF``; its state is copied.
+    :param product: the quaternion product, ``qmul`` or ``qmul_explicit``.
     """
 
-    def __init__(self, ekf):
+    def __init__(self, ekf, product=qmul):
         s = ekf.settings
         if s.integrator != 'exact' or s.process_noise != 'continuous':
             raise ValueError('ReferenceEKF implements the exact integrator, continuous noise')
         if not (ekf.initialized and ekf.heading_aligned):
             raise ValueError('ekf must be initialised with its heading aligned')
         self.settings = s
+        self.qmul = product
         self.q = ekf.q
         self.P = ekf.P
         self.bg = ekf.gyro_bias
@@ -133,7 +149,7 @@ class ReferenceEKF:
         rate = np.linalg.norm(w)
         half = 0.5 * rate * dt
         sinc = 0.5 * dt * (1.0 - half * half / 6.0) if half < 1e-4 else np.sin(half) / rate
-        q = qmul(self.q, np.append(w * sinc, np.cos(half)))
+        q = self.qmul(self.q, np.append(w * sinc, np.cos(half)))
         self.q = q / np.linalg.norm(q)
         f = transition(w, dt, self.settings.a_matrix_block == 'skew')
         self.P = f @ self.P @ f.T + process_noise(self.settings, dt)
@@ -148,7 +164,7 @@ class ReferenceEKF:
             k[3:9] = 0.0
         self.P = joseph(self.P, k, h, r)
         dx = k @ z
-        q = qmul(self.q, np.append(dx[0:3], 1.0))
+        q = self.qmul(self.q, np.append(dx[0:3], 1.0))
         self.q = q / np.linalg.norm(q)
         self.bg = self.bg + dx[3:6]
         self.ba = self.ba + dx[6:9]
@@ -206,14 +222,15 @@ def _time_steps(f, gyro, accel, mag, dt):
     return times
 
 
-def compare(settings, gyro, accel, mag, dt):
+def compare(settings, gyro, accel, mag, dt, product=qmul):
     """Run AttitudeEKF and ReferenceEKF on the same steps; return (times_fast, times_ref, dq, dP).
 
-    ``dq`` and ``dP`` are the largest absolute differences of ``q`` and ``P`` over all steps.
+    ``dq`` and ``dP`` are the largest absolute differences of ``q`` and ``P`` over all steps;
+    ``product`` is the reference's quaternion product.
     """
     fast = AttitudeEKF(settings)
     fast.initialize(accel[0], mag[0])
-    ref = ReferenceEKF(fast)
+    ref = ReferenceEKF(fast, product)
     clock = time.perf_counter
     n = len(gyro)
     t_fast, t_ref = np.empty(n - 1), np.empty(n - 1)
@@ -241,15 +258,20 @@ def main(argv=None):
     ap.add_argument('--steps', type=int, default=100_000, help='filter steps per round')
     ap.add_argument('--rounds', type=int, default=1, help='repeat and report each round')
     ap.add_argument('--frame', default='enu', choices=['enu', 'ned', 'nwu'])
+    ap.add_argument('--explicit-product', action='store_true',
+                    help='the reference writes the quaternion product out (no np.cross)')
     args = ap.parse_args(argv)
     dt = 0.01
     gyro, accel, mag = inputs(args.steps + 1, frame=args.frame, dt=dt)
     settings = FilterSettings(world_frame=args.frame)
+    product = 'written out' if args.explicit_product else 'with np.cross'
     print(f'{args.steps} steps (predict + accel + mag update), world frame {args.frame}, '
-          'default settings; median of perf_counter around each step')
+          f'default settings, reference quaternion product {product}; median of '
+          'perf_counter around each step')
     worst = 0.0
     for r in range(args.rounds):
-        t_fast, t_ref, dq, dp = compare(settings, gyro, accel, mag, dt)
+        t_fast, t_ref, dq, dp = compare(settings, gyro, accel, mag, dt,
+                                        qmul_explicit if args.explicit_product else qmul)
         mf, mr = np.median(t_fast) * 1e6, np.median(t_ref) * 1e6
         pf, pr = np.percentile(t_fast, 90) * 1e6, np.percentile(t_ref, 90) * 1e6
         print(f'round {r + 1}: AttitudeEKF {mf:6.1f} us (p90 {pf:6.1f})'
