@@ -4,21 +4,26 @@
 in their numeric settings (noises, initial sigmas, the robustness features' thresholds and time
 constants, gravity, magnetic reference). It reproduces ``AttitudeEKF`` set by set (same
 equations, same branches; the test checks the estimates to 1e-12): every per-set branch (NIS
-gate, rest detected, magnetic disturbance, singular innovation covariance, heading alignment) is
-a mask over the sets, never a loop over them. Switches and frames (the bool and string settings
-and ``magnetic_declination``) must be equal across the sets.
+gate, rest detected, magnetic disturbance, singular innovation covariance, heading alignment,
+small-angle series) is a mask over the sets, never a loop over them. When every set takes the
+same branch (the common case) the step runs unmasked, in place; otherwise the sets are merged
+with the mask. Switches and frames (the bool and string settings and ``magnetic_declination``)
+must be equal across the sets; a numeric setting with one value in all sets is held as a
+Python float (so that, e.g., the rest detector's low-passes are computed once for all sets).
 
-Layout: the set axis is last and contiguous: ``q`` (4, M), biases (3, M), ``P`` (9, 9, M).
-Exact rewrites of the single filter's algebra that save work:
+Layout: the set axis is last and contiguous: ``q`` (4, M), biases (6, M), ``P`` (9, 9, M).
+Exact rewrites of the single filter's algebra that save work (equal up to rounding):
 
-* predict: only the attitude rows of ``F`` differ from the identity, so ``F P F^T`` is
-  ``T = F11 P_q + F12 P_g`` for the attitude rows and ``T_q F11^T + T_g F12^T`` for the attitude
-  block; ``Q`` is added on the diagonals;
-* Joseph's form ``(I - K H) P (I - K H)^T + K R K^T`` is written as
-  ``P - K (P H^T)^T - (P H^T) K^T + K S K^T`` (equal for any gain); with the optimal gain of the
-  accelerometer and zero-rate updates it is ``P - K (P H^T)^T``; the magnetometer's projected
-  gain ``K_q = r3 k^T`` (bias rows zero) makes each term rank one;
-* 3x3 inverses by cofactors.
+* predict: only the attitude rows of ``F`` differ from the identity, so the attitude rows of
+  ``F P`` are ``T = [F11 F12] P[0:6]`` and the attitude block of ``F P F^T`` is
+  ``T[:, 0:6] [F11 F12]^T``; the bias rows are mirrored, ``Q`` is added on its diagonals;
+* updates: with ``G = (P H^T)^T`` (3, 9) and the optimal gain ``K = G^T S^-1`` (accelerometer
+  and zero-rate updates), Joseph's form ``(I - K H) P (I - K H)^T + K R K^T`` equals
+  ``P - G^T S^-1 G``; only its upper block triangle is formed, the rest is mirrored. The
+  magnetometer's projected gain ``K_q = r3 k^T`` (bias rows zero) makes it
+  ``P - r3 v^T - v r3^T + (k^T S k) r3 r3^T`` with ``v = G^T k``: attitude rows and columns
+  only;
+* 3x3 inverses by cofactors (cross products of the rows).
 
 ``run_arrays(arrays, settings_list)`` drives the filters the way ``EstimatorCore`` does (first
 valid IMU message initialises, then per IMU message ``predict`` + ``update_accel``, per
@@ -31,7 +36,7 @@ import math
 import numpy as np
 
 from estimator import quaternion as quat
-from estimator.ekf import _dcm, _EXTERNAL_ACCEL_WINDOW, _FRAME_AXES, _MIN_HORIZONTAL_FRACTION, \
+from estimator.ekf import _EXTERNAL_ACCEL_WINDOW, _FRAME_AXES, _MIN_HORIZONTAL_FRACTION, \
     _qmul, _SMALL_ANGLE
 from estimator.settings import FilterSettings
 
@@ -52,62 +57,123 @@ def _shared_names():
 SHARED_SETTINGS = _shared_names()
 VARYING_SETTINGS = tuple(f.name for f in fields(FilterSettings) if f.name not in SHARED_SETTINGS)
 
-
-def _mv(a, x):
-    """Return ``a x`` per set: a (i, j, M), x (j, M) -> (i, M)."""
-    return np.einsum('ijm,jm->im', a, x)
-
-
-def _mm(a, b):
-    """Return ``a b`` per set: a (i, k, M), b (k, j, M) -> (i, j, M)."""
-    return np.einsum('ikm,kjm->ijm', a, b)
-
-
-def _mmt(a, b):
-    """Return ``a b^T`` per set: a (i, k, M), b (j, k, M) -> (i, j, M)."""
-    return np.einsum('ikm,jkm->ijm', a, b)
+# Rows i, i + 1, i + 2 (mod 3) of a 3-vector are the slices [0:3], [1:4], [2:5] of x[_R5].
+_R5 = np.array([0, 1, 2, 0, 1])
+# [p x] as items of the flattened 3x3 matrix: destination, source component, sign.
+_SKEW_DST = np.array([1, 2, 3, 5, 6, 7])
+_SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])
+_SKEW_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])[:, None]
+# Small-angle series of F's coefficients s1, c1, s2 (the single filter's):
+# coef = dt^(1, 2, 3) (b - theta2 / c (1 - theta2 / d)).
+_SER_B = np.array([[1.0], [0.5], [1.0 / 6.0]])
+_SER_C = np.array([[6.0], [24.0], [120.0]])
+_SER_D = np.array([[20.0], [30.0], [42.0]])
 
 
-def _skew(p, scale=1.0):
-    """Return ``scale [p x]`` per set, (3, 3, M), of vectors (3, M)."""
-    x, y, z = scale * p[0], scale * p[1], scale * p[2]
-    o = np.zeros_like(x)
-    return np.array([[o, -z, y], [z, o, -x], [-y, x, o]])
+def _block_mirror_indices():
+    """Return (upper, lower) flat indices of the off-diagonal items inside P's 3x3 blocks."""
+    up, low = [], []
+    for b in range(3):
+        for i in range(3):
+            for j in range(i + 1, 3):
+                up.append(9 * (3 * b + i) + 3 * b + j)
+                low.append(9 * (3 * b + j) + 3 * b + i)
+    return np.array(up), np.array(low)
 
 
-def _normalized(q):
-    return q / np.sqrt(np.einsum('im,im->m', q, q))
+_BLOCK_UP, _BLOCK_LOW = _block_mirror_indices()
+_QQ_UP, _QQ_LOW = _BLOCK_UP[0:3], _BLOCK_LOW[0:3]
 
 
-def _inv_spd3(s):
-    """Return (inverse (3, 3, M), ok (M,)) of symmetric 3x3 matrices by cofactors.
+def _uniform(a):
+    """Return ``a`` (M,) as a float when all its items are equal, else ``a``."""
+    return float(a[0]) if np.all(a == a[0]) else a
 
-    ``ok`` is False where the determinant is not positive and finite (the single filter's
-    ``singular_innovation_covariance``); the inverse there is garbage (finite).
+
+def _exp(x):
+    """Return ``exp(x)`` of a float (math) or an array (numpy)."""
+    return math.exp(x) if isinstance(x, float) else np.exp(x)
+
+
+def _cross(a, b):
+    """Return ``a x b`` along the first axis (length 3) of broadcastable arrays."""
+    a5 = a[_R5]
+    b5 = b[_R5]
+    out = a5[1:4] * b5[2:5]
+    out -= a5[2:5] * b5[1:4]
+    return out
+
+
+def _dot3(a, b):
+    """Return ``a . b`` along the first axis (length 3): ``a0 b0 + a1 b1 + a2 b2``."""
+    p = a * b
+    out = p[0] + p[1]
+    out += p[2]
+    return out
+
+
+def _skew(p):
+    """Return ``[p x]`` per set, (3, 3, M), of vectors (3, M)."""
+    out = np.zeros((9,) + p.shape[1:])
+    out[_SKEW_DST] = p[_SKEW_SRC] * _SKEW_SIGN
+    return out.reshape((3, 3) + p.shape[1:])
+
+
+def _dcm(q):
+    """Return ``C(q)`` (3, 3, M) of unit quaternions (4, M) (the single filter's formulas)."""
+    e = q[0:3]
+    d = e + e
+    c = d[:, None] * e[None]  # 2 e_i e_j
+    ne = d * q[3]  # 2 eta e
+    c9 = c.reshape(9, -1)
+    dg = c9[[0, 4, 8, 0, 4]]  # 2 e_i^2
+    s = dg[1:4] + dg[2:5]
+    np.subtract(1.0, s, out=c9[0::4])  # 1 - 2 (e_j^2 + e_k^2)
+    c9[1] += ne[2]
+    c9[2] -= ne[1]
+    c9[3] -= ne[2]
+    c9[5] += ne[0]
+    c9[6] += ne[1]
+    c9[7] -= ne[0]
+    return c
+
+
+def _dcm_col2(q):
+    """Return the third column of ``C(q)`` (3, M): ``C e_z``."""
+    e = q[0:3]
+    d = e + e
+    t = d * e[2]  # 2 e_i e_3
+    ne = d[0:2] * q[3]
+    out = np.empty_like(e)
+    np.subtract(t[0], ne[1], out=out[0])
+    np.add(t[1], ne[0], out=out[1])
+    dd = d[0:2] * e[0:2]
+    np.add(dd[0], dd[1], out=out[2])
+    np.subtract(1.0, out[2], out=out[2])
+    return out
+
+
+def _inv_sym3(s):
+    """Return (inverse, ok, count of ok, 0.5 (s + s^T)) of 3x3 matrices ``s`` (3, 3, M).
+
+    The inverse of the symmetrised matrix is its cofactor matrix (row ``i`` is the cross product
+    of rows ``i + 1`` and ``i + 2``) over the determinant. ``ok`` is False where the determinant
+    is not positive and finite (the single filter's ``singular_innovation_covariance``); the
+    inverse there is garbage.
     """
-    a, b, c = s[0, 0], s[0, 1], s[0, 2]
-    d, e = s[1, 1], s[1, 2]
-    f = s[2, 2]
-    c00 = d * f - e * e
-    c01 = c * e - b * f
-    c02 = b * e - c * d
-    det = a * c00 + b * c01 + c * c02
-    ok = (det > 0.0) & np.isfinite(det)
-    safe = np.where(ok, det, 1.0)
-    c12 = b * c - a * e
-    inv = np.array([
-        [c00, c01, c02],
-        [c01, a * f - c * c, c12],
-        [c02, c12, a * d - b * b],
-    ])
-    inv /= safe
-    return inv, ok
-
-
-def _sym(p):
-    p += p.transpose(1, 0, 2)
-    p *= 0.5
-    return p
+    s = s + s.transpose(1, 0, 2)
+    s *= 0.5
+    r = s[_R5]
+    a = r[1:4][:, _R5]
+    b = r[2:5][:, _R5]
+    inv = a[:, 1:4] * b[:, 2:5]
+    inv -= a[:, 2:5] * b[:, 1:4]
+    det = _dot3(s[0], inv[0])
+    ok = det > 0.0
+    ok &= np.isfinite(det)
+    n = np.count_nonzero(ok)
+    inv /= det if n == len(ok) else np.where(ok, det, 1.0)
+    return inv, ok, n, s
 
 
 class BatchedEKF:
@@ -134,29 +200,56 @@ class BatchedEKF:
                     raise ValueError(f'{name} must be equal in all parameter sets '
                                      f'({v0!r} != {getattr(s, name)!r})')
         self.settings_list = settings_list
-        self.M = len(settings_list)
+        self.M = m = len(settings_list)
         self._s = s0
         v = {name: np.array([float(getattr(s, name)) for s in settings_list])
              for name in VARYING_SETTINGS}
-        self._v = v
+        self._v = v  # (M,) arrays
+        c = {name: _uniform(a) for name, a in v.items()}
+        self._c = c  # floats where all sets agree, else (M,) arrays
         up, north, east = (np.array(x) for x in _FRAME_AXES[s0.world_frame])
         self._up = up
         self._up_z = float(up[2])  # up is +-e_z in every frame
-        self._g_z = v['gravity'] * self._up_z  # (M,) world gravity reaction along z
+        self._g_z = c['gravity'] * self._up_z  # world gravity reaction along z
         d = s0.magnetic_declination
         self._mag_north = math.cos(d) * north + math.sin(d) * east
-        self._R_accel = v['accel_noise'] ** 2
-        self._R_mag = v['mag_noise'] ** 2
-        self._R_zero = v['zero_rate_noise'] ** 2
-        self._qg = 0.25 * v['gyro_noise'] ** 2
-        self._qbg = v['gyro_bias_noise'] ** 2
-        self._qba = v['accel_bias_noise'] ** 2
+        # The world axes the magnetic reference can have a component along.
+        self._m_axes = [k for k in range(3) if self._mag_north[k] != 0.0 or up[k] != 0.0]
+        self._R_accel = c['accel_noise'] ** 2
+        self._R_mag = c['mag_noise'] ** 2
+        self._R_zero = c['zero_rate_noise'] ** 2
+        self._qg = 0.25 * c['gyro_noise'] ** 2
+        self._qbg = c['gyro_bias_noise'] ** 2
+        self._qba = c['accel_bias_noise'] ** 2
+        self._exact = s0.integrator == 'exact'
+        self._mean_rate = s0.gyro_step_rate == 'mean'
+        self._skew_block = s0.a_matrix_block == 'skew'
+        self._continuous = s0.process_noise == 'continuous'
         self._lp_on = v['accel_lowpass_time_constant'] > 0.0
-        self._lp_tau = np.where(self._lp_on, v['accel_lowpass_time_constant'], 1.0)
+        self._lp_n = int(np.count_nonzero(self._lp_on))
+        self._lp_tau = _uniform(np.where(self._lp_on, v['accel_lowpass_time_constant'], 1.0))
+        self._gate_on = v['accel_nis_gate'] > 0.0
+        self._gate_n = int(np.count_nonzero(self._gate_on))
         self._mag_gating = (v['mag_norm_tolerance'] > 0.0) | (v['mag_dip_tolerance'] > 0.0) | (
             (v['mag_reference_time_constant'] > 0.0) & s0.learn_magnetic_reference)
+        self._mag_gating_n = int(np.count_nonzero(self._mag_gating))
+        self._ntol_on = v['mag_norm_tolerance'] > 0.0
+        self._ntol_n = int(np.count_nonzero(self._ntol_on))
+        self._dtol_on = v['mag_dip_tolerance'] > 0.0
+        self._dtol_n = int(np.count_nonzero(self._dtol_on))
+        tau = v['mag_reference_time_constant']
+        self._ref_learn = (tau > 0.0) & s0.learn_magnetic_reference
+        self._ref_tau = _uniform(np.where(tau > 0.0, tau, 1.0))
+        self._timeout_on = v['mag_disturbance_timeout'] > 0.0
         self._heading_sigma_differs = v['initial_heading_sigma'] != v['initial_attitude_sigma']
+        # The rest detector's low-passes are the same in every set when its time constant is.
+        self._rest_cols = 1 if isinstance(c['rest_filter_time_constant'], float) else m
         self._eye3 = np.eye(3)[:, :, None]
+        self._F = np.zeros((3, 6, m))  # [F11 F12] work array
+        self._T = np.empty((3, 9, m))  # attitude rows of F P
+        self._q_dt = None  # the dt of the cached process noise
+        self._q_diag = None
+        self._q12 = None
         self.reset()
 
     # ---------------------------------------------------------------- state
@@ -167,9 +260,11 @@ class BatchedEKF:
         self.initialized = False
         self._q = np.zeros((4, m))
         self._q[3] = 1.0
-        self._bg = np.zeros((3, m))
-        self._ba = np.zeros((3, m))
+        self._b = np.zeros((6, m))  # [b_g, b_a], one array (one addition per update)
+        self._bg = self._b[0:3]
+        self._ba = self._b[3:6]
         self._P = self._initial_covariance()
+        self._p81 = self._P.reshape(81, m)  # a view: P is only changed in place
         self._gyro_prev = None
         self._aligned = np.zeros(m, dtype=bool)
         self._time = 0.0
@@ -277,11 +372,11 @@ class BatchedEKF:
             pitch = math.asin(min(1.0, max(-1.0, -z_b[0])))
             q = np.repeat(np.asarray(quat.from_euler(roll, pitch, 0.0), dtype=float)[:, None],
                           m, axis=1)
-        self._q = self._flip_sign(np.array(q, dtype=float))
+        self._q = np.ascontiguousarray(self._flip_sign(np.array(q, dtype=float)))
         c = _dcm(self._q)
         if not self._aligned[0]:
             self._set_heading_sigma(self._v['initial_heading_sigma'], self._heading_sigma_differs)
-        self._lp_accel = np.repeat(a[:, None], m, axis=1)
+        self._lp_accel = np.repeat(a[:, None], self._rest_cols, axis=1)
         self._accel_world_lp = np.einsum('jim,j->im', c, a)
         self._last_accel_time = 0.0
         self.initialized = True
@@ -290,14 +385,15 @@ class BatchedEKF:
         """Give the heading error the std ``sigma`` (M,) in the sets of ``mask`` (M,)."""
         if not mask.any():
             return
-        vv = _dcm(self._q)[:, 2] * self._up_z  # C up: (3, M)
+        vv = _dcm_col2(self._q) * self._up_z  # C up: (3, M)
         outer = vv[:, None] * vv[None]
         proj = self._eye3 - outer
         p = self._P.copy()
-        p[0:3, 3:9] = _mm(proj, p[0:3, 3:9])
+        p[0:3, 3:9] = np.einsum('ikm,kjm->ijm', proj, p[0:3, 3:9])
         p[3:9, 0:3] = p[0:3, 3:9].transpose(1, 0, 2)
-        p[0:3, 0:3] = _mm(_mm(proj, p[0:3, 0:3]), proj) + (0.25 * sigma * sigma) * outer
-        self._P = np.where(mask, p, self._P)
+        p[0:3, 0:3] = np.einsum('ikm,klm,jlm->ijm', proj, p[0:3, 0:3], proj) + (
+            0.25 * sigma * sigma) * outer
+        np.copyto(self._P, p, where=mask)
 
     def _triad(self, r3, m):
         """Return (TRIAD quaternions (4, M), ok (M,)) of body verticals and fields (3, M)."""
@@ -339,47 +435,95 @@ class BatchedEKF:
         if not self.initialized:
             self._gyro_prev = y
             return
-        s = self._s
-        yc = y[:, None]
-        if s.integrator == 'exact':
-            if s.gyro_step_rate == 'mean' and self._gyro_prev is not None:
-                w = (0.5 * (y + self._gyro_prev))[:, None] - self._bg
-            else:
-                w = yc - self._bg
-            q = self._q_exact_step(self._q, w, dt)
+        prev = self._gyro_prev
+        bg = self._bg
+        if self._exact:
+            yb = 0.5 * (y + prev) if self._mean_rate and prev is not None else y
+            w = yb[:, None] - bg
+            ww = w * w
+            rate2 = ww[0] + ww[1]
+            rate2 += ww[2]
+            rate = np.sqrt(rate2)
+            self._q = self._exact_step(w, rate, dt)
         else:
-            w = yc - self._bg
-            w_prev = w if self._gyro_prev is None else self._gyro_prev[:, None] - self._bg
-            q = self._suh3_step(self._q, w, w_prev, dt)
-        self._q = self._flip_sign(q)
+            w = y[:, None] - bg
+            w_prev = w if prev is None else prev[:, None] - bg
+            self._q = self._flip_sign(self._suh3_step(self._q, w, w_prev, dt))
+            ww = w * w
+            rate2 = ww[0] + ww[1]
+            rate2 += ww[2]
+            rate = None
         self._gyro_prev = y
         self._time += dt
-        if s.rest_detection:
+        if self._s.rest_detection:
             self._rest_gyro_window(y, dt)
-        self._propagate_covariance(w, dt)
+        self._propagate_covariance(w, ww, rate2, rate, dt)
 
     def _rest_gyro_window(self, y, dt):
+        c = self._c
         yc = y[:, None]
         if self._lp_gyro is None:
-            self._lp_gyro = np.repeat(yc, self.M, axis=1)
+            self._lp_gyro = np.repeat(yc, self._rest_cols, axis=1)
         else:
-            a = np.exp(-dt / self._v['rest_filter_time_constant'])
-            self._lp_gyro = self._lp_gyro * a + (1.0 - a) * yc
+            a = _exp(-dt / c['rest_filter_time_constant'])
+            lp = self._lp_gyro
+            lp *= a
+            lp += (1.0 - a) * yc
         lp = self._lp_gyro
-        thr2 = self._v['rest_gyro_threshold'] ** 2
+        thr2 = c['rest_gyro_threshold'] ** 2
         d = yc - lp
-        self._rest_gyro_ok = (np.einsum('im,im->m', lp, lp) < thr2) & \
-            (np.einsum('im,im->m', d, d) < thr2)
+        self._rest_gyro_ok = (_dot3(lp, lp) < thr2) & (_dot3(d, d) < thr2)
 
-    @staticmethod
-    def _q_exact_step(q, w, dt):
-        rate = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-        half = 0.5 * rate * dt
+    def _rotate(self, pv, p0=None):
+        """Return ``normalise(q (x) [pv, p0])`` (4, M), sign-flipped, of the nominal ``q``.
+
+        :param pv: vector parts (3, M); ``p0``: scalar parts (M,), None for 1.
+        """
+        q = self._q
+        e = q[0:3]
+        eta = q[3]
+        out = np.empty((4, self.M))
+        oe = out[0:3]
+        np.multiply(pv, eta, out=oe)
+        if p0 is None:
+            oe += e
+            np.subtract(eta, _dot3(e, pv), out=out[3])
+        else:
+            oe += e * p0
+            np.multiply(eta, p0, out=out[3])
+            out[3] -= _dot3(e, pv)
+        oe += _cross(e, pv)
+        sq = out * out
+        n = sq[0] + sq[1]
+        n += sq[2]
+        n += sq[3]
+        np.sqrt(n, out=n)
+        out /= n
+        if self._s.sign_flip:
+            neg = out[3] < 0.0
+            if np.count_nonzero(neg):
+                np.negative(out, out=out, where=neg)
+        return out
+
+    def _exact_step(self, w, rate, dt):
+        """Return ``normalise(q (x) exp_increment(w, dt))`` (4, M) for the rates ``w`` (3, M)."""
+        m = self.M
+        half = rate * (0.5 * dt)
         small = half < 1e-4
-        sinc = np.where(small, 0.5 * dt * (1.0 - half * half / 6.0),
-                        np.sin(half) / np.where(small, 1.0, rate))
-        inc = np.concatenate([w * sinc, np.cos(half)[None]])
-        return _normalized(_qmul(q, inc))
+        n = np.count_nonzero(small)
+        if n == 0:
+            sinc = np.sin(half)
+            sinc /= rate
+        else:
+            ser = half * half
+            ser /= 6.0
+            np.subtract(1.0, ser, out=ser)
+            ser *= 0.5 * dt
+            if n == m:
+                sinc = ser
+            else:
+                sinc = np.where(small, ser, np.sin(half) / np.where(small, 1.0, rate))
+        return self._rotate(w * sinc, np.cos(half))
 
     @staticmethod
     def _suh3_step(q, w, w_prev, dt):
@@ -392,96 +536,127 @@ class BatchedEKF:
         vec = a * w - b * w_prev - c * x
         p = np.concatenate([vec, (1.0 - w2 * t2 / 6.0 + c * np.einsum('im,im->m', w, w_prev))
                             [None]])
-        return _normalized(_qmul(q, p))
+        q = _qmul(q, p)
+        return q / np.sqrt(np.einsum('im,im->m', q, q))
 
-    def _propagate_covariance(self, w, dt):
-        s = self._s
+    def _f_coefficients(self, rate2, rate, dt):
+        """Return ``[s1, c1, s2]`` (3, M) of ``F`` (series below ``_SMALL_ANGLE``)."""
+        m = self.M
+        theta2 = rate2 * dt
+        theta2 *= dt
+        small = theta2 < _SMALL_ANGLE ** 2
+        n = np.count_nonzero(small)
+        coef = None
+        if n:
+            coef = theta2 / _SER_D
+            np.subtract(1.0, coef, out=coef)
+            coef *= theta2 / _SER_C
+            np.subtract(_SER_B, coef, out=coef)
+            coef *= np.array([[dt], [dt * dt], [dt ** 3]])
+            if n == m:
+                return coef
+        r2 = rate2 if n == 0 else np.where(small, 1.0, rate2)
+        r = np.sqrt(r2) if rate is None or n else rate
+        closed = np.empty((3, m))
+        rt = r * dt
+        s1 = np.sin(rt, out=closed[0])
+        s1 /= r
+        c1 = np.cos(rt, out=closed[1])
+        np.subtract(1.0, c1, out=c1)
+        c1 /= r2
+        np.subtract(dt, s1, out=closed[2])
+        closed[2] /= r2
+        if coef is None:
+            return closed
+        return np.where(small, coef, closed)
+
+    def _propagate_covariance(self, w, ww, rate2, rate, dt):
         p = self._P
-        if s.a_matrix_block == 'skew':
-            rate2 = np.einsum('im,im->m', w, w)
-            theta2 = rate2 * dt * dt
-            small = theta2 < _SMALL_ANGLE ** 2
-            r2 = np.where(small, 1.0, rate2)
-            rate = np.sqrt(r2)
-            sn = np.sin(rate * dt)
-            s1 = np.where(small, dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0)), sn / rate)
-            c1 = np.where(small, dt * dt * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0)),
-                          (1.0 - np.cos(rate * dt)) / r2)
-            s2 = np.where(small, dt ** 3 * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0)),
-                          (dt - sn / rate) / r2)
+        m = self.M
+        if self._skew_block:
+            coef = self._f_coefficients(rate2, rate, dt)
             wx = _skew(w)
-            wx2 = _mm(wx, wx)
-            f11 = self._eye3 - s1 * wx + c1 * wx2
-            f12 = -0.5 * (dt * self._eye3 - c1 * wx + s2 * wx2)
-            t = _mm(f11, p[0:3]) + _mm(f12, p[3:6])  # (3, 9, M): attitude rows of F P
-            pqq = _mmt(t[:, 0:3], f11) + _mmt(t[:, 3:6], f12)
+            wx2 = w[:, None] * w[None]  # [w x]^2 = w w^T - |w|^2 I
+            ww5 = ww[_R5]
+            np.negative(ww5[1:4] + ww5[2:5], out=wx2.reshape(9, m)[0::4])
+            f = self._F
+            f4 = f.reshape(3, 2, 3, m)
+            # F11 = I - s1 [w x] + c1 [w x]^2, F12 = -0.5 (dt I - c1 [w x] + s2 [w x]^2)
+            np.multiply(wx2[:, None], coef[None, 1:3, None], out=f4)
+            f4 -= wx[:, None] * coef[None, 0:2, None]
+            f18 = f.reshape(18, m)
+            f18[0:15:7] += 1.0
+            f18[3:18:7] += dt
+            f[:, 3:6] *= -0.5
+            t = np.einsum('ikm,kjm->ijm', f, p[0:6], out=self._T)
+            pqq = np.einsum('ikm,jkm->ijm', t[:, 0:6], f)
         else:
-            t = p[0:3] - (0.5 * dt) * p[3:6]
-            pqq = t[:, 0:3] - (0.5 * dt) * t[:, 3:6]
+            h = -0.5 * dt
+            t = p[0:3] + h * p[3:6]
+            pqq = t[:, 0:3] + h * t[:, 3:6]
         p[0:3, 3:9] = t[:, 3:9]
         p[3:9, 0:3] = t[:, 3:9].transpose(1, 0, 2)
         p[0:3, 0:3] = pqq
-        if s.process_noise == 'continuous':
-            q11 = self._qg * dt + self._qbg * dt ** 3 / 12.0
-            q12 = -0.25 * self._qbg * dt * dt
-            q22 = self._qbg * dt
-            q33 = self._qba * dt
-        else:
-            q11, q12, q22, q33 = self._qg, 0.0, self._qbg, self._qba
-        for i in range(3):
-            p[i, i] += q11
-            p[3 + i, 3 + i] += q22
-            p[6 + i, 6 + i] += q33
-            if s.process_noise == 'continuous':
-                p[i, 3 + i] += q12
-                p[3 + i, i] += q12
+        p81 = self._p81
+        if dt != self._q_dt:
+            if self._continuous:
+                q11 = self._qg * dt + self._qbg * dt ** 3 / 12.0
+                q22 = self._qbg * dt
+                q33 = self._qba * dt
+                self._q12 = -0.25 * self._qbg * dt * dt
+            else:
+                q11, q22, q33 = self._qg, self._qbg, self._qba
+            diag = np.broadcast_arrays(q11, q22, q33)
+            self._q_diag = np.repeat(np.array(diag, dtype=float).reshape(3, -1), 3, axis=0)
+            self._q_dt = dt
+        p81[0:81:10] += self._q_diag
+        if self._continuous:
+            p81[3:30:10] += self._q12
+            p81[27:54:10] += self._q12
 
     # ------------------------------------------------------------------- updates
 
-    def _apply(self, dx, mask):
-        """Fold ``dx`` (9, M) into the nominal states of the sets in ``mask``."""
-        q = _normalized(_qmul(self._q, np.concatenate([dx[0:3], np.ones((1, self.M))])))
-        self._q = np.where(mask, self._flip_sign(q), self._q)
-        self._bg = np.where(mask, self._bg + dx[3:6], self._bg)
-        self._ba = np.where(mask, self._ba + dx[6:9], self._ba)
+    def _correct(self, g, s, z, mask=None, gate=False):
+        """Apply the optimal-gain update with ``G = (P H^T)^T`` (3, 9, M) and ``S`` (3, 3, M).
 
-    @staticmethod
-    def _inverse_s(s):
-        """Return (S^-1 (3, 3, M), ok (M,)) of the symmetrised innovation covariances."""
-        return _inv_spd3(_sym(s))
+        ``P <- P - G^T S^-1 G`` (Joseph's form for the optimal gain), ``dx = G^T S^-1 z``, in the
+        sets of ``mask`` (None: all) whose ``S`` is invertible (and, with ``gate``, whose NIS
+        passes the accelerometer's gate).
 
-    def _joseph_update(self, innovation, pht, s_inv, blocks, r, mask):
-        """Apply ``K = P H^T S^-1`` with Joseph's form in the sets of ``mask``.
-
-        ``(I - K H) P (I - K H)^T + K R K^T`` is formed as the single filter forms it (first
-        ``I - K H``), but only over the column blocks of ``H`` that are not zero.
-
-        :param blocks: ``{block: H block (3, 3, M) or None for the identity}``, block 0, 1 or
-            2 = attitude, gyro bias, accelerometer bias columns.
-        :param r: measurement covariance (3, 3, M).
+        :param z: innovations (3, M).
+        :returns: (nis (M,), ok (M,), accepted (M,)).
         """
-        p = self._P
-        k = _mm(pht, s_inv)  # (9, 3, M)
-        cols = {}
-        for b, hb in blocks.items():
-            c = -k if hb is None else -_mm(k, hb)
-            for i in range(3):
-                c[3 * b + i, i] += 1.0
-            cols[b] = c
-        t = np.zeros_like(p)
-        for b in range(3):
-            if b in cols:
-                t += _mm(cols[b], p[3 * b:3 * b + 3])
+        m = self.M
+        s_inv, ok, n, s_sym = _inv_sym3(s)
+        v = (s_inv * z[None]).sum(axis=1)  # S^-1 z
+        nis = _dot3(z, v)
+        accepted = ok
+        if mask is not None:
+            accepted = accepted & mask
+            n = np.count_nonzero(accepted)
+        if gate and self._gate_n:
+            accepted = accepted & ~(self._gate_on & (nis > self._c['accel_nis_gate']))
+            n = np.count_nonzero(accepted)
+        if n:
+            kt = np.einsum('jlm,lim->jim', s_inv, g)  # K^T (3, 9)
+            dx = (g * v[:, None]).sum(axis=0)  # K z (9, M)
+            tt = np.einsum('jlm,lim->jim', s_sym, kt)  # (K S - 2 P H^T)^T
+            tt -= g
+            tt -= g
+            x = np.einsum('lim,ljm->ijm', tt, kt)  # as the single filter: sym(P + t K^T)
+            x += self._P
+            p = self._P if n == m else np.empty_like(self._P)
+            np.add(x, x.transpose(1, 0, 2), out=p)
+            p *= 0.5
+            q = self._rotate(dx[0:3])
+            if n == m:
+                self._q = q
+                self._b += dx[3:9]
             else:
-                t[3 * b:3 * b + 3] += p[3 * b:3 * b + 3]
-        p_new = _mmt(_mm(k, r), k)
-        for b in range(3):
-            if b in cols:
-                p_new += _mmt(t[:, 3 * b:3 * b + 3], cols[b])
-            else:
-                p_new[:, 3 * b:3 * b + 3] += t[:, 3 * b:3 * b + 3]
-        self._P = np.where(mask, _sym(p_new), p)
-        self._apply(_mv(k, innovation), mask)
+                np.copyto(self._P, p, where=accepted)
+                np.copyto(self._q, q, where=accepted)
+                np.add(self._b, dx[3:9], out=self._b, where=accepted)
+        return nis, ok, accepted
 
     def update_accel(self, accel):
         """Correct tilt and accelerometer bias with one sample in every set.
@@ -493,55 +668,66 @@ class BatchedEKF:
         if not self.initialized:
             return np.full(m, np.nan), np.zeros(m, dtype=bool)
         y = np.asarray(accel, dtype=float).reshape(3)
-        s = self._s
-        v = self._v
         dt = self._time - self._last_accel_time
         self._last_accel_time = self._time
-        yc = np.repeat(y[:, None], m, axis=1)
-        if s.rest_detection:
-            self._rest_accel_window(yc, dt)
-        if self._lp_on.any():
+        if self._s.rest_detection:
+            self._rest_accel_window(y, dt)
+        yc = y[:, None]
+        if self._lp_n:
             c = _dcm(self._q)
-            a = np.exp(-dt / self._lp_tau)
-            lp = self._accel_world_lp * a + (1.0 - a) * np.einsum('jim,jm->im', c, yc)
-            self._accel_world_lp = np.where(self._lp_on, lp, self._accel_world_lp)
-            yc = np.where(self._lp_on, _mv(c, lp), yc)
-        c_g = _dcm(self._q)[:, 2] * self._g_z  # C(q) g, (3, M)
+            a = _exp(-dt / self._lp_tau)
+            cty = np.dot(y, c.reshape(3, 3 * m)).reshape(3, m)  # C^T y
+            lp = self._accel_world_lp
+            if self._lp_n < m:
+                lp = lp.copy()
+            lp *= a
+            lp += (1.0 - a) * cty
+            yl = c[:, 0] * lp[0]
+            yl += c[:, 1] * lp[1]
+            yl += c[:, 2] * lp[2]
+            if self._lp_n == m:
+                yc = yl
+            else:
+                np.copyto(self._accel_world_lp, lp, where=self._lp_on)
+                yc = np.where(self._lp_on, yl, yc)
+            c_g = c[:, 2] * self._g_z
+        else:
+            c_g = _dcm_col2(self._q)
+            c_g *= self._g_z
         innovation = yc - (c_g + self._ba)
-        hq = _skew(c_g, 2.0)
+        hq = _skew(c_g + c_g)
         p = self._P
-        pht = _mmt(p[:, 0:3], hq) + p[:, 6:9]  # (9, 3, M)
-        s_mat = _mm(hq, pht[0:3]) + pht[6:9]
-        r = np.zeros((3, 3, m))
-        for i in range(3):
-            r[i, i] = self._R_accel
-        if s.adaptive_external_accel:
-            r = self._adapt_external_accel(innovation, s_mat, r)
-        s_inv, ok = self._inverse_s(s_mat + r)
-        nis = np.einsum('im,ijm,jm->m', innovation, s_inv, innovation)
-        gate = v['accel_nis_gate']
-        accepted = ok & ~((gate > 0.0) & (nis > gate))
-        self._joseph_update(innovation, pht, s_inv, {0: hq, 2: None}, r, accepted)
+        g = np.einsum('jkm,kim->jim', hq, p[0:3])  # (P H^T)^T, H = [hq, 0, I]
+        g += p[6:9]
+        s_mat = np.einsum('jkm,lkm->jlm', hq, g[:, 0:3])
+        s_mat += g[:, 6:9].transpose(1, 0, 2)  # H P H^T
+        if self._s.adaptive_external_accel:
+            r = np.zeros((3, 3, m))
+            for i in range(3):
+                r[i, i] = self._R_accel
+            s_mat += self._adapt_external_accel(innovation, s_mat, r)
+        else:
+            s_mat.reshape(9, m)[0::4] += self._R_accel
+        nis, ok, accepted = self._correct(g, s_mat, innovation, gate=True)
         return np.where(ok, nis, np.nan), accepted
 
-    def _rest_accel_window(self, yc, dt):
-        v = self._v
-        a = np.exp(-dt / v['rest_filter_time_constant'])
-        self._lp_accel = self._lp_accel * a + (1.0 - a) * yc
-        d = yc - self._lp_accel
-        still = self._rest_gyro_ok & (np.einsum('im,im->m', d, d) <
-                                      v['rest_accel_threshold'] ** 2)
+    def _rest_accel_window(self, y, dt):
+        c = self._c
+        a = _exp(-dt / c['rest_filter_time_constant'])
+        lp = self._lp_accel
+        lp *= a
+        lp += (1.0 - a) * y[:, None]
+        d = y[:, None] - lp
+        still = self._rest_gyro_ok & (_dot3(d, d) < c['rest_accel_threshold'] ** 2)
         self._rest_time = np.where(still, self._rest_time + dt, 0.0)
-        self._at_rest = (self._rest_time > 0.0) & (self._rest_time >= v['rest_min_duration'])
-        if self._lp_gyro is not None and self._at_rest.any():
-            p = self._P
-            pht = p[:, 3:6]
-            r = np.zeros((3, 3, self.M))
-            for i in range(3):
-                r[i, i] = self._R_zero
-            s_inv, ok = self._inverse_s(p[3:6, 3:6] + r)
-            self._joseph_update(self._lp_gyro - self._bg, pht.copy(), s_inv, {1: None}, r,
-                                self._at_rest & ok)
+        self._at_rest = (self._rest_time > 0.0) & (self._rest_time >= c['rest_min_duration'])
+        if self._lp_gyro is not None and np.count_nonzero(self._at_rest):
+            m = self.M
+            g = self._P[3:6].copy()  # (P H^T)^T, H = [0, I, 0]
+            s_mat = g[:, 3:6].copy()
+            s_mat.reshape(9, m)[0::4] += self._R_zero
+            mask = None if np.count_nonzero(self._at_rest) == m else self._at_rest
+            self._correct(g, s_mat, self._lp_gyro - self._bg, mask=mask)
 
     def _adapt_external_accel(self, innovation, hph, r):
         hist = self._hist
@@ -571,16 +757,17 @@ class BatchedEKF:
         if not self.initialized or not self._s.use_mag:
             return none, none
         y = np.asarray(mag, dtype=float).reshape(3)
-        yc = np.repeat(y[:, None], m, axis=1)
-        r3 = _dcm(self._q)[:, 2] * self._up_z
-        accepted = np.zeros(m, dtype=bool)
+        c = _dcm(self._q)
+        r3 = c[:, 2] * self._up_z
+        accepted = none.copy()
         todo = self._aligned.copy()
-        if not self._aligned.all():
+        if np.count_nonzero(self._aligned) < m:
+            yc = np.repeat(y[:, None], m, axis=1)
             na = ~self._aligned
             q_t, ok = self._triad(r3, yc)
             ok &= na
             q_t = np.where(np.einsum('im,im->m', q_t, self._q) < 0.0, -q_t, q_t)
-            self._q = np.where(ok, self._flip_sign(q_t), self._q)
+            self._q = np.ascontiguousarray(np.where(ok, self._flip_sign(q_t), self._q))
             self._aligned |= ok
             self._set_heading_sigma(self._v['initial_attitude_sigma'],
                                     ok & self._heading_sigma_differs)
@@ -590,47 +777,81 @@ class BatchedEKF:
             self._ref_samples = np.where(ok, 1.0, self._ref_samples)
             accepted |= ok
         yn = math.sqrt(float(y @ y))
-        unknown = todo & ~self._ref_known
-        if unknown.any():
-            if yn == 0.0:
-                todo &= ~unknown
-            else:
-                self._learn_mag_reference(r3, yc, unknown)
-        skip = np.zeros(m, dtype=bool)
-        gating = todo & self._mag_gating
-        if gating.any() and yn != 0.0:
-            skip = self._mag_disturbance(y, yn, r3, gating)
-        todo &= ~skip
-        if todo.any():
-            accepted |= self._mag_correct(yc, r3, todo)
+        if np.count_nonzero(self._ref_known) < m:
+            unknown = todo & ~self._ref_known
+            if unknown.any():
+                if yn == 0.0:
+                    todo &= ~unknown
+                else:
+                    self._learn_mag_reference(r3, np.repeat(y[:, None], m, axis=1), unknown)
+        skip = none
+        if self._mag_gating_n and yn != 0.0:
+            gating = todo & self._mag_gating
+            if np.count_nonzero(gating):
+                skip = self._mag_disturbance(y, yn, r3, gating)
+                todo &= ~skip
+        n = np.count_nonzero(todo)
+        if n:
+            accepted |= self._mag_correct(y, c, r3, todo, n)
         return accepted, skip
 
     def _mag_disturbance(self, y, yn, r3, gating):
         """Return the sets (M,) whose sample is skipped as disturbed (as ``AttitudeEKF``)."""
-        v = self._v
+        c = self._c
+        m = self.M
         t = self._time
-        dip = np.arcsin(np.clip(-(y @ r3) / yn, -1.0, 1.0))
-        ntol, dtol = v['mag_norm_tolerance'], v['mag_dip_tolerance']
-        disturbed = ((ntol > 0.0) & (np.abs(yn - self._strength) > ntol * self._strength)) | (
-            (dtol > 0.0) & (np.abs(dip - self._dip) > dtol))
+        dip = np.dot(y, r3)
+        np.negative(dip, out=dip)
+        dip /= yn
+        np.clip(dip, -1.0, 1.0, out=dip)
+        np.arcsin(dip, out=dip)
+        strength = self._strength
+        disturbed = np.zeros(m, dtype=bool)
+        if self._ntol_n:
+            x = np.abs(yn - strength) > c['mag_norm_tolerance'] * strength
+            disturbed |= x if self._ntol_n == m else x & self._ntol_on
+        if self._dtol_n:
+            x = np.abs(dip - self._dip) > c['mag_dip_tolerance']
+            disturbed |= x if self._dtol_n == m else x & self._dtol_on
         quiet = gating & ~disturbed
-        tau = v['mag_reference_time_constant']
-        learn = quiet & (tau > 0.0) & self._s.learn_magnetic_reference
-        n = np.where(learn, self._ref_samples + 1.0, self._ref_samples)
-        self._ref_samples = n
-        lmt = self._last_mag_time
-        dt = np.where(np.isnan(lmt), 0.0, t - np.where(np.isnan(lmt), t, lmt))
-        a = np.maximum(1.0 / n, 1.0 - np.exp(-dt / np.where(tau > 0.0, tau, 1.0)))
-        self._strength = np.where(learn, self._strength + a * (yn - self._strength),
-                                  self._strength)
-        self._dip = np.where(learn, self._dip + a * (dip - self._dip), self._dip)
+        learn = quiet & self._ref_learn
+        n_learn = np.count_nonzero(learn)
+        if n_learn:
+            n = self._ref_samples
+            n += learn
+            dt = np.fmax(t - self._last_mag_time, 0.0)  # 0 before the first sample (NaN)
+            dt /= self._ref_tau
+            a = np.exp(-dt)
+            np.subtract(1.0, a, out=a)
+            np.maximum(1.0 / n, a, out=a)
+            ds = yn - strength
+            ds *= a
+            dd = dip - self._dip
+            dd *= a
+            if n_learn == m:
+                strength += ds
+                self._dip += dd
+            else:
+                np.add(strength, ds, out=strength, where=learn)
+                np.add(self._dip, dd, out=self._dip, where=learn)
         bad = gating & disturbed
+        n_bad = np.count_nonzero(bad)
+        if n_bad == 0:
+            # Fast path: nothing disturbed, every gated set is quiet.
+            if n_learn:
+                self._update_mag_reference()
+            if np.count_nonzero(gating) == m:
+                self._disturbed_since.fill(np.nan)
+                self._last_mag_time.fill(t)
+            else:
+                self._disturbed_since[gating] = np.nan
+                self._last_mag_time[gating] = t
+            return np.zeros(m, dtype=bool)
         since = np.where(bad & np.isnan(self._disturbed_since), t, self._disturbed_since)
-        timeout = v['mag_disturbance_timeout']
-        renew = bad & (timeout > 0.0) & (t - since >= timeout)
+        renew = bad & self._timeout_on & (t - since >= c['mag_disturbance_timeout'])
         self._strength = np.where(renew, yn, self._strength)
         self._dip = np.where(renew, dip, self._dip)
-        if learn.any() or renew.any():
+        if n_learn or renew.any():
             self._update_mag_reference()
         self._ref_samples = np.where(renew, 1.0, self._ref_samples)
         self._disturbed_since = np.where(quiet | renew, np.nan, since)
@@ -638,31 +859,49 @@ class BatchedEKF:
         self._last_mag_time = np.where(quiet | skip, t, self._last_mag_time)
         return skip
 
-    def _mag_correct(self, yc, r3, mask):
-        """Apply the heading-only update in the sets of ``mask``; return the applied sets."""
+    def _mag_correct(self, y, c, r3, mask, n):
+        """Apply the heading-only update in the ``n`` sets of ``mask``; return the applied sets.
+
+        :param c: ``C(q)`` (3, 3, M); ``r3``: the world vertical in body axes (3, M).
+        """
+        m = self.M
+        mw = self._m_world
+        k0 = self._m_axes[0]
+        c_m = c[:, k0] * mw[k0]
+        for k in self._m_axes[1:]:
+            c_m += c[:, k] * mw[k]
+        hq = _skew(c_m + c_m)
         p = self._P
-        c_m = _mv(_dcm(self._q), self._m_world)
-        hq = _skew(c_m, 2.0)
-        pht = _mmt(p[:, 0:3], hq)  # (9, 3, M)
-        s_mat = _mm(hq, pht[0:3])
-        for i in range(3):
-            s_mat[i, i] += self._R_mag
-        s_mat = _sym(s_mat)
-        s_inv, ok = _inv_spd3(s_mat)
-        mask = mask & ok
-        innovation = yc - c_m
-        kq = _mm(pht[0:3], s_inv)  # attitude rows of the optimal gain (3, 3, M)
-        k = np.einsum('im,ijm->jm', r3, kq)  # K_q = r3 k^T
-        vv = np.einsum('jlm,lm->jm', pht, k)  # (9, M): K H P = r3 vv^T
-        sk = np.einsum('im,ijm,jm->m', k, s_mat, k)  # k^T S k
-        p_new = p.copy()
-        p_new[0:3] -= r3[:, None] * vv[None]
-        p_new[:, 0:3] -= vv[:, None] * r3[None]
-        p_new[0:3, 0:3] += sk * (r3[:, None] * r3[None])
-        self._P = np.where(mask, _sym(p_new), p)
-        dx = np.zeros((9, self.M))
-        dx[0:3] = r3 * (np.einsum('im,im->m', k, innovation) * mask)
-        self._apply(dx, mask)
+        g = np.einsum('jkm,kim->jim', hq, p[0:3])  # (P H^T)^T, H = [hq, 0, 0]
+        s_mat = np.einsum('jkm,lkm->jlm', hq, g[:, 0:3])
+        s_mat.reshape(9, m)[0::4] += self._R_mag
+        s_inv, ok, n_ok, s_mat = _inv_sym3(s_mat)
+        if n_ok < m:
+            mask = mask & ok
+            n = np.count_nonzero(mask)
+            if not n:
+                return mask
+        innovation = y[:, None] - c_m
+        # K_q = r3 k^T with k = S^-1 (P H^T)[0:3]^T r3; the bias rows of K are zero.
+        k = (s_inv * (g[:, 0:3] * r3[None]).sum(axis=1)[None]).sum(axis=1)
+        vv = (g * k[:, None]).sum(axis=0)  # (P H^T) k (9, M)
+        sk = _dot3(k, (s_mat * k[None]).sum(axis=1))  # k^T S k
+        pn = p if n == m else p.copy()
+        o = r3[:, None] * vv[None]  # r3 vv^T (3, 9)
+        pn[0:3] -= o
+        pn[0:3, 0:3] -= o[:, 0:3].transpose(1, 0, 2)
+        rr = r3[:, None] * r3[None]
+        rr *= sk
+        pn[0:3, 0:3] += rr
+        pn[3:9, 0:3] = pn[0:3, 3:9].transpose(1, 0, 2)
+        p81 = pn.reshape(81, m)
+        p81[_QQ_LOW] = p81[_QQ_UP]
+        q = self._rotate(r3 * _dot3(k, innovation))
+        if n == m:
+            self._q = q
+        else:
+            np.copyto(p, pn, where=mask)
+            np.copyto(self._q, q, where=mask)
         return mask
 
 
