@@ -6,24 +6,29 @@ constants, gravity, magnetic reference). It reproduces ``AttitudeEKF`` set by se
 equations, same branches; the test checks the estimates to 1e-12): every per-set branch (NIS
 gate, rest detected, magnetic disturbance, singular innovation covariance, heading alignment,
 small-angle series) is a mask over the sets, never a loop over them. When every set takes the
-same branch (the common case) the step runs unmasked, in place; otherwise the sets are merged
-with the mask. Switches and frames (the bool and string settings and ``magnetic_declination``)
-must be equal across the sets; a numeric setting with one value in all sets is held as a
-Python float (so that, e.g., the rest detector's low-passes are computed once for all sets).
+same branch (the common case) the step runs unmasked and in place; otherwise the sets are
+merged with the mask. Switches and frames (the bool and string settings and
+``magnetic_declination``) must be equal across the sets. A numeric setting with one value in
+all sets is held as a Python float: e.g. the rest detector, whose low-passes and state then are
+one for all sets (computed as the single filter computes them), or a fixed magnetic reference,
+which is folded into the constant maps below.
 
 Layout: the set axis is last and contiguous: ``q`` (4, M), biases (6, M), ``P`` (9, 9, M).
-Exact rewrites of the single filter's algebra that save work (equal up to rounding):
+The cost of a step is mostly the number of numpy calls (about 1 us each) plus, for many sets,
+the products with ``P``, so the step is written with few calls:
 
-* predict: only the attitude rows of ``F`` differ from the identity, so the attitude rows of
-  ``F P`` are ``T = [F11 F12] P[0:6]`` and the attitude block of ``F P F^T`` is
-  ``T[:, 0:6] [F11 F12]^T``; the bias rows are mirrored, ``Q`` is added on its diagonals;
-* updates: with ``G = (P H^T)^T`` (3, 9) and the optimal gain ``K = G^T S^-1`` (accelerometer
-  and zero-rate updates), Joseph's form ``(I - K H) P (I - K H)^T + K R K^T`` equals
-  ``P - G^T S^-1 G``; only its upper block triangle is formed, the rest is mirrored. The
-  magnetometer's projected gain ``K_q = r3 k^T`` (bias rows zero) makes it
-  ``P - r3 v^T - v r3^T + (k^T S k) r3 r3^T`` with ``v = G^T k``: attitude rows and columns
-  only;
-* 3x3 inverses by cofactors (cross products of the rows).
+* quaternion algebra as constant maps (one BLAS call) of the outer product of the operands:
+  ``q (x) p = Q vec(q p^T)``, ``vec(C(q)) = D [vec(q q^T); 1]`` (with ``C(q) g``, the magnetic
+  model and the skew matrices folded in where the factors are equal in all sets);
+* products with ``P`` as ``einsum`` over the set axis; predict: only the attitude rows of ``F``
+  differ from the identity, so the attitude rows of ``F P`` are ``T = [F11 F12] P[0:6]`` and the
+  attitude block of ``F P F^T`` is ``T[:, 0:6] [F11 F12]^T``; ``Q`` is added on its diagonals;
+* the accelerometer and zero-rate updates form ``sym(P + (K S - 2 P H^T) K^T)`` as the single
+  filter does (algebraically Joseph's form; ``P - P H^T S^-1 H P``, equal in exact arithmetic,
+  differs in rounding by enough to be amplified along the poorly observed accelerometer-bias
+  direction); the magnetometer's projected gain ``K_q = r3 k^T`` (bias rows zero) makes it
+  ``P - r3 v^T - v r3^T + (k^T S k) r3 r3^T`` with ``v = P H^T k``: attitude rows and columns;
+* 3x3 inverses by cofactors (the 12 products of the six entries gathered at once).
 
 ``run_arrays(arrays, settings_list)`` drives the filters the way ``EstimatorCore`` does (first
 valid IMU message initialises, then per IMU message ``predict`` + ``update_accel``, per
@@ -36,8 +41,8 @@ import math
 import numpy as np
 
 from estimator import quaternion as quat
-from estimator.ekf import _EXTERNAL_ACCEL_WINDOW, _FRAME_AXES, _MIN_HORIZONTAL_FRACTION, \
-    _qmul, _SMALL_ANGLE
+from estimator.ekf import _dcm as _dcm_single, _EXTERNAL_ACCEL_WINDOW, _FRAME_AXES, \
+    _MIN_HORIZONTAL_FRACTION, _qmul, _SMALL_ANGLE
 from estimator.settings import FilterSettings
 
 IMU, MAG = 0, 1
@@ -56,33 +61,78 @@ def _shared_names():
 
 SHARED_SETTINGS = _shared_names()
 VARYING_SETTINGS = tuple(f.name for f in fields(FilterSettings) if f.name not in SHARED_SETTINGS)
+# The rest detector's settings: when all are equal in all sets, so is the detector's state.
+REST_SETTINGS = ('rest_filter_time_constant', 'rest_gyro_threshold', 'rest_accel_threshold',
+                 'rest_min_duration')
 
+
+def _bilinear_map(f, n_a, n_b):
+    """Return ``K`` with ``f(a, b) = K @ vec(a b^T)`` for a bilinear ``f`` of vectors."""
+    ea, eb = np.eye(n_a), np.eye(n_b)
+    return np.column_stack([np.asarray(f(ea[i], eb[j]), dtype=float).reshape(-1)
+                            for i in range(n_a) for j in range(n_b)])
+
+
+def _dcm_map():
+    """Return ``D`` (9, 17) with ``vec(C(q)) = D @ [vec(q q^T); 1]`` (``ekf._dcm``'s terms)."""
+    e = np.eye(4)
+    c0 = _dcm_single(np.zeros(4)).reshape(9)
+    k = np.zeros((9, 16))
+    for a in range(4):
+        k[:, 5 * a] = _dcm_single(e[a]).reshape(9) - c0
+    for a in range(4):
+        for b in range(a + 1, 4):
+            x = _dcm_single(e[a] + e[b]).reshape(9) - c0 - k[:, 5 * a] - k[:, 5 * b]
+            k[:, 4 * a + b] = k[:, 4 * b + a] = 0.5 * x
+    return np.column_stack([k, c0])
+
+
+def _skew_map(scale):
+    """Return ``K`` (9, 3) with ``vec(scale [p x]) = K @ p``."""
+    k = np.zeros((9, 3))
+    for i, j, c, sign in ((0, 1, 2, -1), (0, 2, 1, 1), (1, 0, 2, 1), (1, 2, 0, -1),
+                          (2, 0, 1, -1), (2, 1, 0, 1)):
+        k[3 * i + j, c] = sign * scale
+    return k
+
+
+_QMUL = _bilinear_map(_qmul, 4, 4)  # q (x) p = _QMUL @ vec(q p^T)
+_DCM = _dcm_map()
+_DCM_COL2 = _DCM[[2, 5, 8]]  # C(q) e_z
+_SKEW1 = _skew_map(1.0)
+_SKEW2 = _skew_map(2.0)
+# [w x]^2 = w w^T - |w|^2 I as a map of vec(w w^T); the diagonal -(w_j^2 + w_k^2) as the single
+# filter forms it (without cancellation).
+_W2 = np.eye(9)
+for _i in range(3):
+    _W2[4 * _i, 4 * _i] = 0.0
+    for _j in range(3):
+        if _j != _i:
+            _W2[4 * _i, 4 * _j] = -1.0
+# [vec([w x]^2); vec([w x])] = _WMAP @ [vec(w w^T); w]
+_WMAP = np.zeros((18, 12))
+_WMAP[0:9, 0:9] = _W2
+_WMAP[9:18, 9:12] = _SKEW1
+_ONES3 = np.ones((1, 3))
+_ONES4 = np.ones((1, 4))
+# 0.5 (S + S^T) as its six entries a b c d e f and as vec(0.5 (S + S^T)), of vec(S).
+_SYM15 = np.zeros((15, 9))
+for _k, (_u, _l) in enumerate(zip((0, 1, 2, 4, 5, 8, 0, 1, 2, 3, 4, 5, 6, 7, 8),
+                                  (0, 3, 6, 4, 7, 8, 0, 3, 6, 1, 4, 7, 2, 5, 8))):
+    _SYM15[_k, _u] += 0.5
+    _SYM15[_k, _l] += 0.5
+# The process noise's items in the flattened P: the diagonal, then the gyro cross terms.
+_Q_ITEMS = np.array([0, 10, 20, 30, 40, 50, 60, 70, 80, 3, 13, 23, 27, 37, 47])
 # Rows i, i + 1, i + 2 (mod 3) of a 3-vector are the slices [0:3], [1:4], [2:5] of x[_R5].
 _R5 = np.array([0, 1, 2, 0, 1])
-# [p x] as items of the flattened 3x3 matrix: destination, source component, sign.
-_SKEW_DST = np.array([1, 2, 3, 5, 6, 7])
-_SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])
-_SKEW_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])[:, None]
-# Small-angle series of F's coefficients s1, c1, s2 (the single filter's):
-# coef = dt^(1, 2, 3) (b - theta2 / c (1 - theta2 / d)).
-_SER_B = np.array([[1.0], [0.5], [1.0 / 6.0]])
-_SER_C = np.array([[6.0], [24.0], [120.0]])
-_SER_D = np.array([[20.0], [30.0], [42.0]])
-
-
-def _block_mirror_indices():
-    """Return (upper, lower) flat indices of the off-diagonal items inside P's 3x3 blocks."""
-    up, low = [], []
-    for b in range(3):
-        for i in range(3):
-            for j in range(i + 1, 3):
-                up.append(9 * (3 * b + i) + 3 * b + j)
-                low.append(9 * (3 * b + j) + 3 * b + i)
-    return np.array(up), np.array(low)
-
-
-_BLOCK_UP, _BLOCK_LOW = _block_mirror_indices()
-_QQ_UP, _QQ_LOW = _BLOCK_UP[0:3], _BLOCK_LOW[0:3]
+# 3x3 symmetric inverse by cofactors: the products of each cofactor's two terms of the six
+# entries, the full inverse of the six cofactors.
+_COF_I = np.array([3, 2, 1, 0, 1, 0, 4, 1, 2, 2, 0, 1])
+_COF_J = np.array([5, 4, 4, 5, 2, 3, 4, 5, 3, 2, 4, 1])
+_S9 = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
+# The magnetometer update mirrors the attitude block's lower triangle from its upper one.
+_QQ_UP = np.array([1, 2, 11])
+_QQ_LOW = np.array([9, 18, 19])
 
 
 def _uniform(a):
@@ -95,15 +145,6 @@ def _exp(x):
     return math.exp(x) if isinstance(x, float) else np.exp(x)
 
 
-def _cross(a, b):
-    """Return ``a x b`` along the first axis (length 3) of broadcastable arrays."""
-    a5 = a[_R5]
-    b5 = b[_R5]
-    out = a5[1:4] * b5[2:5]
-    out -= a5[2:5] * b5[1:4]
-    return out
-
-
 def _dot3(a, b):
     """Return ``a . b`` along the first axis (length 3): ``a0 b0 + a1 b1 + a2 b2``."""
     p = a * b
@@ -112,68 +153,25 @@ def _dot3(a, b):
     return out
 
 
-def _skew(p):
-    """Return ``[p x]`` per set, (3, 3, M), of vectors (3, M)."""
-    out = np.zeros((9,) + p.shape[1:])
-    out[_SKEW_DST] = p[_SKEW_SRC] * _SKEW_SIGN
-    return out.reshape((3, 3) + p.shape[1:])
-
-
-def _dcm(q):
-    """Return ``C(q)`` (3, 3, M) of unit quaternions (4, M) (the single filter's formulas)."""
-    e = q[0:3]
-    d = e + e
-    c = d[:, None] * e[None]  # 2 e_i e_j
-    ne = d * q[3]  # 2 eta e
-    c9 = c.reshape(9, -1)
-    dg = c9[[0, 4, 8, 0, 4]]  # 2 e_i^2
-    s = dg[1:4] + dg[2:5]
-    np.subtract(1.0, s, out=c9[0::4])  # 1 - 2 (e_j^2 + e_k^2)
-    c9[1] += ne[2]
-    c9[2] -= ne[1]
-    c9[3] -= ne[2]
-    c9[5] += ne[0]
-    c9[6] += ne[1]
-    c9[7] -= ne[0]
-    return c
-
-
-def _dcm_col2(q):
-    """Return the third column of ``C(q)`` (3, M): ``C e_z``."""
-    e = q[0:3]
-    d = e + e
-    t = d * e[2]  # 2 e_i e_3
-    ne = d[0:2] * q[3]
-    out = np.empty_like(e)
-    np.subtract(t[0], ne[1], out=out[0])
-    np.add(t[1], ne[0], out=out[1])
-    dd = d[0:2] * e[0:2]
-    np.add(dd[0], dd[1], out=out[2])
-    np.subtract(1.0, out[2], out=out[2])
-    return out
-
-
 def _inv_sym3(s):
-    """Return (inverse, ok, count of ok, 0.5 (s + s^T)) of 3x3 matrices ``s`` (3, 3, M).
+    """Return (inverse, ok (M,), count of ok, symmetrised) of ``0.5 (s + s^T)``.
 
-    The inverse of the symmetrised matrix is its cofactor matrix (row ``i`` is the cross product
-    of rows ``i + 1`` and ``i + 2``) over the determinant. ``ok`` is False where the determinant
-    is not positive and finite (the single filter's ``singular_innovation_covariance``); the
-    inverse there is garbage.
+    ``s``, the inverse and the symmetrised matrix are (3, 3, M); the inverse is by cofactors
+    (the single filter's formulas); ``ok`` is False where the determinant is not positive and
+    finite (the single filter's ``singular_innovation_covariance``), the inverse there is
+    garbage.
     """
-    s = s + s.transpose(1, 0, 2)
-    s *= 0.5
-    r = s[_R5]
-    a = r[1:4][:, _R5]
-    b = r[2:5][:, _R5]
-    inv = a[:, 1:4] * b[:, 2:5]
-    inv -= a[:, 2:5] * b[:, 1:4]
-    det = _dot3(s[0], inv[0])
+    xs = np.dot(_SYM15, s.reshape(9, -1))
+    x = xs[0:6]  # a b c d e f of [[a, b, c], [b, d, e], [c, e, f]]
+    pr = x[_COF_I] * x[_COF_J]
+    cof = pr[0:6] - pr[6:12]  # c00 c01 c02 c11 c12 c22
+    det = np.dot(_ONES3, x[0:3] * cof[0:3])[0]
     ok = det > 0.0
     ok &= np.isfinite(det)
     n = np.count_nonzero(ok)
-    inv /= det if n == len(ok) else np.where(ok, det, 1.0)
-    return inv, ok, n, s
+    inv = cof[_S9]
+    inv /= det if n == len(det) else np.where(ok, det, 1.0)
+    return inv.reshape(3, 3, -1), ok, n, xs[6:15].reshape(3, 3, -1)
 
 
 class BatchedEKF:
@@ -213,8 +211,6 @@ class BatchedEKF:
         self._g_z = c['gravity'] * self._up_z  # world gravity reaction along z
         d = s0.magnetic_declination
         self._mag_north = math.cos(d) * north + math.sin(d) * east
-        # The world axes the magnetic reference can have a component along.
-        self._m_axes = [k for k in range(3) if self._mag_north[k] != 0.0 or up[k] != 0.0]
         self._R_accel = c['accel_noise'] ** 2
         self._R_mag = c['mag_noise'] ** 2
         self._R_zero = c['zero_rate_noise'] ** 2
@@ -242,14 +238,47 @@ class BatchedEKF:
         self._ref_tau = _uniform(np.where(tau > 0.0, tau, 1.0))
         self._timeout_on = v['mag_disturbance_timeout'] > 0.0
         self._heading_sigma_differs = v['initial_heading_sigma'] != v['initial_attitude_sigma']
-        # The rest detector's low-passes are the same in every set when its time constant is.
-        self._rest_cols = 1 if isinstance(c['rest_filter_time_constant'], float) else m
+        self._rest_shared = all(isinstance(c[n], float) for n in REST_SETTINGS)
         self._eye3 = np.eye(3)[:, :, None]
-        self._F = np.zeros((3, 6, m))  # [F11 F12] work array
+        # Constant maps of [vec(q q^T); 1] (17, M): the accelerometer's model C(q) g (after
+        # C(q) itself with the low-pass); the magnetometer's C(q) m and the world vertical
+        # C(q) up when the reference is fixed and equal in all sets, else C(q) and C(q) up.
+        gz = self._g_z if isinstance(self._g_z, float) else 1.0
+        acc = gz * _DCM_COL2
+        self._A_acc = np.vstack([_DCM, acc]) if self._lp_n else acc
+        r3 = self._up_z * _DCM_COL2
+        mag_fixed = not s0.learn_magnetic_reference and all(
+            isinstance(c[n], float) for n in ('magnetic_field_strength', 'magnetic_dip'))
+        self._A_mag_general = np.vstack([_DCM, r3])
+        self._A_mag_fixed = None
+        if mag_fixed:
+            mw = c['magnetic_field_strength'] * (math.cos(c['magnetic_dip']) * self._mag_north
+                                                 - math.sin(c['magnetic_dip']) * up)
+            cm = np.einsum('ikc,k->ic', _DCM.reshape(3, 3, 17), mw)
+            self._A_mag_fixed = np.vstack([cm, r3])
+        self._qq = np.ones((17, m))  # [vec(q q^T); 1]
+        self._qq44 = self._qq[0:16].reshape(4, 4, m)
+        self._qp = np.empty((16, m))  # vec(q p^T)
+        self._qp44 = self._qp.reshape(4, 4, m)
+        self._p4 = np.ones((4, m))  # a quaternion factor [p; p0] (p0 = 1 for the resets)
+        self._p4_row = self._p4[None]
+        self._wv = np.empty((12, m))  # [vec(w w^T); w]
+        self._wv33 = self._wv[0:9].reshape(3, 3, m)
+        self._F = np.empty((3, 6, m))  # [F11 F12]
+        self._F4 = self._F.reshape(3, 2, 3, m)
+        self._F18 = self._F.reshape(18, m)
         self._T = np.empty((3, 9, m))  # attitude rows of F P
-        self._q_dt = None  # the dt of the cached process noise
-        self._q_diag = None
+        self._T_r = self._T[:, 3:9]
+        self._T_rT = self._T_r.transpose(1, 0, 2)
+        eye = np.eye(3)[:, :, None]
+        self._R_accel_mat = eye * self._R_accel
+        self._R_mag_mat = eye * self._R_mag
+        self._R_zero_mat = eye * self._R_zero
+        self._dt = None  # the step the cached constants below are for
+        self._q_items = None
         self._q12 = None
+        self._f0 = None
+        self._ser = None
         self.reset()
 
     # ---------------------------------------------------------------- state
@@ -258,22 +287,39 @@ class BatchedEKF:
         """Return every set to the uninitialised state."""
         m = self.M
         self.initialized = False
-        self._q = np.zeros((4, m))
+        self._q = np.zeros((4, m))  # changed in place only
         self._q[3] = 1.0
+        self._q_col = self._q[:, None]
+        self._q_row = self._q[None]
         self._b = np.zeros((6, m))  # [b_g, b_a], one array (one addition per update)
         self._bg = self._b[0:3]
         self._ba = self._b[3:6]
-        self._P = self._initial_covariance()
-        self._p81 = self._P.reshape(81, m)  # a view: P is only changed in place
+        self._P = p = self._initial_covariance()
+        self._p81 = p.reshape(81, m)  # views: P is only changed in place
+        self._P_rows_q = p[0:3]
+        self._P_rows_qg = p[0:6]
+        self._P_cols_q = p[:, 0:3]
+        self._P_cols_g = p[:, 3:6]
+        self._P_cols_a = p[:, 6:9]
+        self._P_qq = p[0:3, 0:3]
+        self._P_qr = p[0:3, 3:9]
+        self._P_rq = p[3:9, 0:3]
+        self._P_T = p.transpose(1, 0, 2)
         self._gyro_prev = None
         self._aligned = np.zeros(m, dtype=bool)
+        self._all_aligned = False
         self._time = 0.0
         self._last_accel_time = None
         self._lp_gyro = None
         self._lp_accel = None
-        self._rest_gyro_ok = np.zeros(m, dtype=bool)
-        self._rest_time = np.zeros(m)
-        self._at_rest = np.zeros(m, dtype=bool)
+        if self._rest_shared:
+            self._rest_gyro_ok = False
+            self._rest_time = 0.0
+            self._rest = False
+        else:
+            self._rest_gyro_ok = np.zeros(m, dtype=bool)
+            self._rest_time = np.zeros(m)
+            self._rest = np.zeros(m, dtype=bool)
         self._accel_world_lp = None
         self._hist = np.zeros((_EXTERNAL_ACCEL_WINDOW, 3, m))
         self._n_innovations = 0
@@ -288,7 +334,11 @@ class BatchedEKF:
             self._ref_known = np.ones(m, dtype=bool)
             self._strength = self._v['magnetic_field_strength'].copy()
             self._dip = self._v['magnetic_dip'].copy()
+        self._all_known = not self._s.learn_magnetic_reference
         self._update_mag_reference()
+        # A fixed reference is folded into the magnetometer's map until a renewal changes it.
+        self._mag_fixed = self._A_mag_fixed is not None
+        self._A_mag = self._A_mag_fixed if self._mag_fixed else self._A_mag_general
 
     def _initial_covariance(self):
         v = self._v
@@ -307,6 +357,11 @@ class BatchedEKF:
         if self._s.sign_flip:
             q = np.where(q[3] < 0.0, -q, q)
         return q
+
+    def _dcm_col2(self):
+        """Return ``C(q) e_z`` (3, M) of the nominal attitudes."""
+        np.multiply(self._q_col, self._q_row, out=self._qq44)
+        return np.dot(_DCM_COL2, self._qq)
 
     @property
     def q(self):
@@ -331,7 +386,7 @@ class BatchedEKF:
     @property
     def at_rest(self):
         """Return the rest state per set, shape (M,) bool."""
-        return self._at_rest.copy()
+        return np.broadcast_to(self._rest, (self.M,)).copy()
 
     # ------------------------------------------------------------ initialisation
 
@@ -364,6 +419,7 @@ class BatchedEKF:
             if ok[0]:
                 q = qt
                 self._aligned[:] = True
+                self._all_aligned = True
                 if self._s.learn_magnetic_reference:
                     self._learn_mag_reference(r3m, mm, np.ones(m, dtype=bool))
         if q is None:
@@ -372,20 +428,24 @@ class BatchedEKF:
             pitch = math.asin(min(1.0, max(-1.0, -z_b[0])))
             q = np.repeat(np.asarray(quat.from_euler(roll, pitch, 0.0), dtype=float)[:, None],
                           m, axis=1)
-        self._q = np.ascontiguousarray(self._flip_sign(np.array(q, dtype=float)))
-        c = _dcm(self._q)
+        self._q[...] = self._flip_sign(np.array(q, dtype=float))
         if not self._aligned[0]:
             self._set_heading_sigma(self._v['initial_heading_sigma'], self._heading_sigma_differs)
-        self._lp_accel = np.repeat(a[:, None], self._rest_cols, axis=1)
-        self._accel_world_lp = np.einsum('jim,j->im', c, a)
+        self._lp_accel = a.copy() if self._rest_shared else np.repeat(a[:, None], m, axis=1)
+        self._accel_world_lp = np.einsum('jim,j->im', self._dcm(), a)
         self._last_accel_time = 0.0
         self.initialized = True
+
+    def _dcm(self):
+        """Return ``C(q)`` (3, 3, M) of the nominal attitudes."""
+        np.multiply(self._q_col, self._q_row, out=self._qq44)
+        return np.dot(_DCM, self._qq).reshape(3, 3, self.M)
 
     def _set_heading_sigma(self, sigma, mask):
         """Give the heading error the std ``sigma`` (M,) in the sets of ``mask`` (M,)."""
         if not mask.any():
             return
-        vv = _dcm_col2(self._q) * self._up_z  # C up: (3, M)
+        vv = self._dcm_col2() * self._up_z  # C up: (3, M)
         outer = vv[:, None] * vv[None]
         proj = self._eye3 - outer
         p = self._P.copy()
@@ -418,6 +478,7 @@ class BatchedEKF:
         self._strength = np.where(mask, mn, self._strength)
         self._dip = np.where(mask, dip, self._dip)
         self._ref_known = self._ref_known | mask
+        self._all_known = bool(self._ref_known.all())
         self._update_mag_reference()
 
     # ---------------------------------------------------------------- prediction
@@ -435,37 +496,80 @@ class BatchedEKF:
         if not self.initialized:
             self._gyro_prev = y
             return
+        if dt != self._dt:
+            self._step_constants(dt)
         prev = self._gyro_prev
-        bg = self._bg
         if self._exact:
             yb = 0.5 * (y + prev) if self._mean_rate and prev is not None else y
-            w = yb[:, None] - bg
-            ww = w * w
-            rate2 = ww[0] + ww[1]
-            rate2 += ww[2]
+            w = yb[:, None] - self._bg
+            rate2 = np.dot(_ONES3, w * w)[0]
             rate = np.sqrt(rate2)
-            self._q = self._exact_step(w, rate, dt)
+            self._exact_step(w, rate, dt)
         else:
-            w = y[:, None] - bg
-            w_prev = w if prev is None else prev[:, None] - bg
-            self._q = self._flip_sign(self._suh3_step(self._q, w, w_prev, dt))
-            ww = w * w
-            rate2 = ww[0] + ww[1]
-            rate2 += ww[2]
+            w = y[:, None] - self._bg
+            w_prev = w if prev is None else prev[:, None] - self._bg
+            self._q[...] = self._flip_sign(self._suh3_step(self._q, w, w_prev, dt))
+            rate2 = np.dot(_ONES3, w * w)[0]
             rate = None
         self._gyro_prev = y
         self._time += dt
         if self._s.rest_detection:
-            self._rest_gyro_window(y, dt)
-        self._propagate_covariance(w, ww, rate2, rate, dt)
+            if self._rest_shared:
+                self._rest_gyro_window_shared(y, dt)
+            else:
+                self._rest_gyro_window(y, dt)
+        self._propagate_covariance(w, rate2, rate, dt)
+
+    def _step_constants(self, dt):
+        """Cache the constants of a step ``dt``: process noise, ``F``'s series and offsets."""
+        if self._continuous:
+            q11 = self._qg * dt + self._qbg * dt ** 3 / 12.0
+            q22 = self._qbg * dt
+            q33 = self._qba * dt
+            self._q12 = -0.25 * self._qbg * dt * dt
+        else:
+            q11, q22, q33 = self._qg, self._qbg, self._qba
+        q12 = self._q12 if self._continuous else 0.0
+        items = np.broadcast_arrays(*([q11] * 3 + [q22] * 3 + [q33] * 3 + [q12] * 6))
+        self._q_items = np.array(items, dtype=float).reshape(15, -1)
+        # F's coefficients [c1, -s2 / 2, -s1, c1 / 2] below the small angle: the single
+        # filter's series s1 = dt (1 - t / 6 (1 - t / 20)),
+        # c1 = dt^2 (1 / 2 - t / 24 (1 - t / 30)), s2 = dt^3 (1 / 6 - t / 120 (1 - t / 42)) of
+        # t = |w|^2 dt^2, as k0 + t (k1 + t k2).
+        d1, d2, d3 = dt, dt * dt, dt ** 3
+        s1 = (d1, -d1 / 6.0, d1 / 120.0)
+        c1 = (0.5 * d2, -d2 / 24.0, d2 / 720.0)
+        s2 = (d3 / 6.0, -d3 / 120.0, d3 / 5040.0)
+        rows = np.array([c1, [-0.5 * x for x in s2], [-x for x in s1], [0.5 * x for x in c1]])
+        self._ser = [rows[:, k:k + 1].copy() for k in range(3)]
+        f0 = np.zeros((3, 6))
+        f0[:, 0:3] = np.eye(3)
+        f0[:, 3:6] = -0.5 * dt * np.eye(3)
+        self._f0 = f0.reshape(18, 1)
+        self._dt2 = dt * dt
+        self._dt = dt
+
+    def _rest_gyro_window_shared(self, y, dt):
+        """Update the rest detector's gyro half, one for all sets (as ``AttitudeEKF``)."""
+        c = self._c
+        lp = self._lp_gyro
+        if lp is None:
+            lp = self._lp_gyro = y.copy()
+        else:
+            a = math.exp(-dt / c['rest_filter_time_constant'])
+            lp *= a
+            lp += (1.0 - a) * y
+        thr2 = c['rest_gyro_threshold'] ** 2
+        d = y - lp
+        self._rest_gyro_ok = float(lp @ lp) < thr2 and float(d @ d) < thr2
 
     def _rest_gyro_window(self, y, dt):
         c = self._c
         yc = y[:, None]
         if self._lp_gyro is None:
-            self._lp_gyro = np.repeat(yc, self._rest_cols, axis=1)
+            self._lp_gyro = np.repeat(yc, self.M, axis=1)
         else:
-            a = _exp(-dt / c['rest_filter_time_constant'])
+            a = np.exp(-dt / c['rest_filter_time_constant'])
             lp = self._lp_gyro
             lp *= a
             lp += (1.0 - a) * yc
@@ -474,39 +578,21 @@ class BatchedEKF:
         d = yc - lp
         self._rest_gyro_ok = (_dot3(lp, lp) < thr2) & (_dot3(d, d) < thr2)
 
-    def _rotate(self, pv, p0=None):
-        """Return ``normalise(q (x) [pv, p0])`` (4, M), sign-flipped, of the nominal ``q``.
-
-        :param pv: vector parts (3, M); ``p0``: scalar parts (M,), None for 1.
-        """
-        q = self._q
-        e = q[0:3]
-        eta = q[3]
-        out = np.empty((4, self.M))
-        oe = out[0:3]
-        np.multiply(pv, eta, out=oe)
-        if p0 is None:
-            oe += e
-            np.subtract(eta, _dot3(e, pv), out=out[3])
-        else:
-            oe += e * p0
-            np.multiply(eta, p0, out=out[3])
-            out[3] -= _dot3(e, pv)
-        oe += _cross(e, pv)
-        sq = out * out
-        n = sq[0] + sq[1]
-        n += sq[2]
-        n += sq[3]
+    def _rotate(self, out):
+        """Write ``normalise(q (x) p)`` (sign-flipped) of ``p = self._p4`` (4, M) to ``out``."""
+        np.multiply(self._q_col, self._p4_row, out=self._qp44)
+        q = np.dot(_QMUL, self._qp, out=out)
+        n = np.dot(_ONES4, q * q)
         np.sqrt(n, out=n)
-        out /= n
+        q /= n
         if self._s.sign_flip:
-            neg = out[3] < 0.0
+            neg = q[3] < 0.0
             if np.count_nonzero(neg):
-                np.negative(out, out=out, where=neg)
-        return out
+                np.negative(q, out=q, where=neg)
+        return q
 
     def _exact_step(self, w, rate, dt):
-        """Return ``normalise(q (x) exp_increment(w, dt))`` (4, M) for the rates ``w`` (3, M)."""
+        """Set ``q <- normalise(q (x) exp_increment(w, dt))`` for the rates ``w`` (3, M)."""
         m = self.M
         half = rate * (0.5 * dt)
         small = half < 1e-4
@@ -523,7 +609,11 @@ class BatchedEKF:
                 sinc = ser
             else:
                 sinc = np.where(small, ser, np.sin(half) / np.where(small, 1.0, rate))
-        return self._rotate(w * sinc, np.cos(half))
+        p = self._p4
+        np.multiply(w, sinc, out=p[0:3])
+        np.cos(half, out=p[3])
+        self._rotate(self._q)
+        p[3] = 1.0
 
     @staticmethod
     def _suh3_step(q, w, w_prev, dt):
@@ -540,96 +630,76 @@ class BatchedEKF:
         return q / np.sqrt(np.einsum('im,im->m', q, q))
 
     def _f_coefficients(self, rate2, rate, dt):
-        """Return ``[s1, c1, s2]`` (3, M) of ``F`` (series below ``_SMALL_ANGLE``)."""
-        m = self.M
-        theta2 = rate2 * dt
-        theta2 *= dt
+        """Return ``[c1, -s2 / 2, -s1, c1 / 2]`` (4, M) of ``F`` (series below the small angle)."""
+        theta2 = rate2 * self._dt2
         small = theta2 < _SMALL_ANGLE ** 2
         n = np.count_nonzero(small)
         coef = None
         if n:
-            coef = theta2 / _SER_D
-            np.subtract(1.0, coef, out=coef)
-            coef *= theta2 / _SER_C
-            np.subtract(_SER_B, coef, out=coef)
-            coef *= np.array([[dt], [dt * dt], [dt ** 3]])
-            if n == m:
+            k0, k1, k2 = self._ser
+            coef = theta2 * k2
+            coef += k1
+            coef *= theta2
+            coef += k0
+            if n == self.M:
                 return coef
         r2 = rate2 if n == 0 else np.where(small, 1.0, rate2)
         r = np.sqrt(r2) if rate is None or n else rate
-        closed = np.empty((3, m))
         rt = r * dt
-        s1 = np.sin(rt, out=closed[0])
+        s1 = np.sin(rt)
         s1 /= r
-        c1 = np.cos(rt, out=closed[1])
+        c1 = np.cos(rt)
         np.subtract(1.0, c1, out=c1)
         c1 /= r2
-        np.subtract(dt, s1, out=closed[2])
-        closed[2] /= r2
+        s2 = dt - s1
+        s2 /= r2
+        closed = np.array([c1, s2, s1, c1])
+        closed *= np.array([[1.0], [-0.5], [-1.0], [0.5]])
         if coef is None:
             return closed
         return np.where(small, coef, closed)
 
-    def _propagate_covariance(self, w, ww, rate2, rate, dt):
-        p = self._P
+    def _propagate_covariance(self, w, rate2, rate, dt):
         m = self.M
+        p = self._P
         if self._skew_block:
             coef = self._f_coefficients(rate2, rate, dt)
-            wx = _skew(w)
-            wx2 = w[:, None] * w[None]  # [w x]^2 = w w^T - |w|^2 I
-            ww5 = ww[_R5]
-            np.negative(ww5[1:4] + ww5[2:5], out=wx2.reshape(9, m)[0::4])
+            np.multiply(w[:, None], w[None], out=self._wv33)
+            self._wv[9:12] = w
+            wx = np.dot(_WMAP, self._wv).reshape(2, 3, 3, m)  # [w x]^2, [w x]
+            # F11 = I + c1 [w x]^2 - s1 [w x], F12 = -dt / 2 I - s2 / 2 [w x]^2 + c1 / 2 [w x]
             f = self._F
-            f4 = f.reshape(3, 2, 3, m)
-            # F11 = I - s1 [w x] + c1 [w x]^2, F12 = -0.5 (dt I - c1 [w x] + s2 [w x]^2)
-            np.multiply(wx2[:, None], coef[None, 1:3, None], out=f4)
-            f4 -= wx[:, None] * coef[None, 0:2, None]
-            f18 = f.reshape(18, m)
-            f18[0:15:7] += 1.0
-            f18[3:18:7] += dt
-            f[:, 3:6] *= -0.5
-            t = np.einsum('ikm,kjm->ijm', f, p[0:6], out=self._T)
+            np.einsum('bijm,bkm->ikjm', wx, coef.reshape(2, 2, m), out=self._F4)
+            self._F18 += self._f0
+            t = np.einsum('ikm,kjm->ijm', f, self._P_rows_qg, out=self._T)
             pqq = np.einsum('ikm,jkm->ijm', t[:, 0:6], f)
+            self._P_qr[...] = self._T_r
+            self._P_rq[...] = self._T_rT
         else:
             h = -0.5 * dt
             t = p[0:3] + h * p[3:6]
             pqq = t[:, 0:3] + h * t[:, 3:6]
-        p[0:3, 3:9] = t[:, 3:9]
-        p[3:9, 0:3] = t[:, 3:9].transpose(1, 0, 2)
-        p[0:3, 0:3] = pqq
-        p81 = self._p81
-        if dt != self._q_dt:
-            if self._continuous:
-                q11 = self._qg * dt + self._qbg * dt ** 3 / 12.0
-                q22 = self._qbg * dt
-                q33 = self._qba * dt
-                self._q12 = -0.25 * self._qbg * dt * dt
-            else:
-                q11, q22, q33 = self._qg, self._qbg, self._qba
-            diag = np.broadcast_arrays(q11, q22, q33)
-            self._q_diag = np.repeat(np.array(diag, dtype=float).reshape(3, -1), 3, axis=0)
-            self._q_dt = dt
-        p81[0:81:10] += self._q_diag
-        if self._continuous:
-            p81[3:30:10] += self._q12
-            p81[27:54:10] += self._q12
+            self._P_qr[...] = t[:, 3:9]
+            self._P_rq[...] = t[:, 3:9].transpose(1, 0, 2)
+        self._P_qq[...] = pqq
+        self._p81[_Q_ITEMS] += self._q_items
 
     # ------------------------------------------------------------------- updates
 
-    def _correct(self, g, s, z, mask=None, gate=False):
-        """Apply the optimal-gain update with ``G = (P H^T)^T`` (3, 9, M) and ``S`` (3, 3, M).
+    def _correct(self, pht, s, z, mask=None, gate=False):
+        """Apply the optimal-gain update with ``P H^T`` (9, 3, M) and ``S`` (3, 3, M).
 
-        ``P <- P - G^T S^-1 G`` (Joseph's form for the optimal gain), ``dx = G^T S^-1 z``, in the
-        sets of ``mask`` (None: all) whose ``S`` is invertible (and, with ``gate``, whose NIS
-        passes the accelerometer's gate).
+        As ``AttitudeEKF._correct``: ``K = P H^T S^-1``, ``P <- sym(P + (K S - 2 P H^T) K^T)``,
+        ``dx = K z``, in the sets of ``mask`` (None: all) whose ``S`` is invertible (and, with
+        ``gate``, whose NIS passes the accelerometer's gate).
 
         :param z: innovations (3, M).
         :returns: (nis (M,), ok (M,), accepted (M,)).
         """
         m = self.M
         s_inv, ok, n, s_sym = _inv_sym3(s)
-        v = (s_inv * z[None]).sum(axis=1)  # S^-1 z
-        nis = _dot3(z, v)
+        v = np.einsum('jlm,lm->jm', s_inv, z)  # S^-1 z
+        nis = np.einsum('jm,jm->m', z, v)
         accepted = ok
         if mask is not None:
             accepted = accepted & mask
@@ -638,23 +708,24 @@ class BatchedEKF:
             accepted = accepted & ~(self._gate_on & (nis > self._c['accel_nis_gate']))
             n = np.count_nonzero(accepted)
         if n:
-            kt = np.einsum('jlm,lim->jim', s_inv, g)  # K^T (3, 9)
-            dx = (g * v[:, None]).sum(axis=0)  # K z (9, M)
-            tt = np.einsum('jlm,lim->jim', s_sym, kt)  # (K S - 2 P H^T)^T
-            tt -= g
-            tt -= g
-            x = np.einsum('lim,ljm->ijm', tt, kt)  # as the single filter: sym(P + t K^T)
+            k = np.einsum('ilm,ljm->ijm', pht, s_inv)  # K (9, 3)
+            p = self._p4
+            dx = np.einsum('ijm,jm->im', k, z)  # K z (9, M)
+            t = np.einsum('ilm,ljm->ijm', k, s_sym)  # K S
+            t -= pht
+            t -= pht
+            x = np.einsum('ilm,jlm->ijm', t, k)  # t K^T
             x += self._P
-            p = self._P if n == m else np.empty_like(self._P)
-            np.add(x, x.transpose(1, 0, 2), out=p)
-            p *= 0.5
-            q = self._rotate(dx[0:3])
+            pn = self._P if n == m else np.empty_like(x)
+            np.add(x, x.transpose(1, 0, 2), out=pn)
+            pn *= 0.5
+            p[0:3] = dx[0:3]
             if n == m:
-                self._q = q
+                self._rotate(self._q)
                 self._b += dx[3:9]
             else:
-                np.copyto(self._P, p, where=accepted)
-                np.copyto(self._q, q, where=accepted)
+                np.copyto(self._P, pn, where=accepted)
+                np.copyto(self._q, self._rotate(np.empty((4, m))), where=accepted)
                 np.add(self._b, dx[3:9], out=self._b, where=accepted)
         return nis, ok, accepted
 
@@ -671,63 +742,86 @@ class BatchedEKF:
         dt = self._time - self._last_accel_time
         self._last_accel_time = self._time
         if self._s.rest_detection:
-            self._rest_accel_window(y, dt)
+            if self._rest_shared:
+                self._rest_accel_window_shared(y, dt)
+            else:
+                self._rest_accel_window(y, dt)
+        np.multiply(self._q_col, self._q_row, out=self._qq44)
+        cc = np.dot(self._A_acc, self._qq)
         yc = y[:, None]
         if self._lp_n:
-            c = _dcm(self._q)
+            c = cc[0:9].reshape(3, 3, m)
+            c_g = cc[9:12]
             a = _exp(-dt / self._lp_tau)
-            cty = np.dot(y, c.reshape(3, 3 * m)).reshape(3, m)  # C^T y
+            cty = np.dot(y, cc[0:9].reshape(3, 3 * m)).reshape(3, m)  # C^T y
             lp = self._accel_world_lp
             if self._lp_n < m:
                 lp = lp.copy()
             lp *= a
             lp += (1.0 - a) * cty
-            yl = c[:, 0] * lp[0]
-            yl += c[:, 1] * lp[1]
-            yl += c[:, 2] * lp[2]
+            yl = np.einsum('ijm,jm->im', c, lp)
             if self._lp_n == m:
                 yc = yl
             else:
                 np.copyto(self._accel_world_lp, lp, where=self._lp_on)
                 yc = np.where(self._lp_on, yl, yc)
-            c_g = c[:, 2] * self._g_z
         else:
-            c_g = _dcm_col2(self._q)
-            c_g *= self._g_z
+            c_g = cc
+        if not isinstance(self._g_z, float):
+            c_g = c_g * self._g_z
         innovation = yc - (c_g + self._ba)
-        hq = _skew(c_g + c_g)
-        p = self._P
-        g = np.einsum('jkm,kim->jim', hq, p[0:3])  # (P H^T)^T, H = [hq, 0, I]
-        g += p[6:9]
-        s_mat = np.einsum('jkm,lkm->jlm', hq, g[:, 0:3])
-        s_mat += g[:, 6:9].transpose(1, 0, 2)  # H P H^T
+        hq = np.dot(_SKEW2, c_g).reshape(3, 3, m)
+        pht = np.einsum('ikm,jkm->ijm', self._P_cols_q, hq)  # P H^T, H = [hq, 0, I]
+        pht += self._P_cols_a
+        s_mat = np.einsum('jkm,klm->jlm', hq, pht[0:3])
+        s_mat += pht[6:9]  # H P H^T
         if self._s.adaptive_external_accel:
             r = np.zeros((3, 3, m))
             for i in range(3):
                 r[i, i] = self._R_accel
             s_mat += self._adapt_external_accel(innovation, s_mat, r)
         else:
-            s_mat.reshape(9, m)[0::4] += self._R_accel
-        nis, ok, accepted = self._correct(g, s_mat, innovation, gate=True)
-        return np.where(ok, nis, np.nan), accepted
+            s_mat += self._R_accel_mat
+        nis, ok, accepted = self._correct(pht, s_mat, innovation, gate=True)
+        if np.count_nonzero(ok) < m:
+            nis = np.where(ok, nis, np.nan)
+        return nis, accepted
+
+    def _rest_accel_window_shared(self, y, dt):
+        """Update the rest detector's accelerometer half (one for all sets), zero-rate update."""
+        c = self._c
+        lp = self._lp_accel
+        a = math.exp(-dt / c['rest_filter_time_constant'])
+        lp *= a
+        lp += (1.0 - a) * y
+        d = y - lp
+        if self._rest_gyro_ok and float(d @ d) < c['rest_accel_threshold'] ** 2:
+            self._rest_time += dt
+        else:
+            self._rest_time = 0.0
+        self._rest = self._rest_time > 0.0 and self._rest_time >= c['rest_min_duration']
+        if self._rest and self._lp_gyro is not None:
+            self._zero_rate_update(self._lp_gyro[:, None] - self._bg, None)
 
     def _rest_accel_window(self, y, dt):
         c = self._c
-        a = _exp(-dt / c['rest_filter_time_constant'])
+        a = np.exp(-dt / c['rest_filter_time_constant'])
         lp = self._lp_accel
         lp *= a
         lp += (1.0 - a) * y[:, None]
         d = y[:, None] - lp
         still = self._rest_gyro_ok & (_dot3(d, d) < c['rest_accel_threshold'] ** 2)
         self._rest_time = np.where(still, self._rest_time + dt, 0.0)
-        self._at_rest = (self._rest_time > 0.0) & (self._rest_time >= c['rest_min_duration'])
-        if self._lp_gyro is not None and np.count_nonzero(self._at_rest):
-            m = self.M
-            g = self._P[3:6].copy()  # (P H^T)^T, H = [0, I, 0]
-            s_mat = g[:, 3:6].copy()
-            s_mat.reshape(9, m)[0::4] += self._R_zero
-            mask = None if np.count_nonzero(self._at_rest) == m else self._at_rest
-            self._correct(g, s_mat, self._lp_gyro - self._bg, mask=mask)
+        self._rest = (self._rest_time > 0.0) & (self._rest_time >= c['rest_min_duration'])
+        n = np.count_nonzero(self._rest)
+        if self._lp_gyro is not None and n:
+            self._zero_rate_update(self._lp_gyro - self._bg, None if n == self.M else self._rest)
+
+    def _zero_rate_update(self, z, mask):
+        """Apply the zero-rate update ``z = lp(y_g) - b_g``, ``H = [0, I, 0]``."""
+        pht = self._P_cols_g.copy()  # P H^T
+        s_mat = pht[3:6] + self._R_zero_mat
+        self._correct(pht, s_mat, z, mask=mask)
 
     def _adapt_external_accel(self, innovation, hph, r):
         hist = self._hist
@@ -757,18 +851,22 @@ class BatchedEKF:
         if not self.initialized or not self._s.use_mag:
             return none, none
         y = np.asarray(mag, dtype=float).reshape(3)
-        c = _dcm(self._q)
-        r3 = c[:, 2] * self._up_z
+        np.multiply(self._q_col, self._q_row, out=self._qq44)
+        cc = np.dot(self._A_mag, self._qq)
+        r3 = cc[-3:]
         accepted = none.copy()
-        todo = self._aligned.copy()
-        if np.count_nonzero(self._aligned) < m:
+        if self._all_aligned:
+            todo = np.ones(m, dtype=bool)
+        else:
+            todo = self._aligned.copy()
             yc = np.repeat(y[:, None], m, axis=1)
             na = ~self._aligned
             q_t, ok = self._triad(r3, yc)
             ok &= na
             q_t = np.where(np.einsum('im,im->m', q_t, self._q) < 0.0, -q_t, q_t)
-            self._q = np.ascontiguousarray(np.where(ok, self._flip_sign(q_t), self._q))
+            self._q[...] = np.where(ok, self._flip_sign(q_t), self._q)
             self._aligned |= ok
+            self._all_aligned = bool(self._aligned.all())
             self._set_heading_sigma(self._v['initial_attitude_sigma'],
                                     ok & self._heading_sigma_differs)
             learn = ok & ~self._ref_known
@@ -777,7 +875,7 @@ class BatchedEKF:
             self._ref_samples = np.where(ok, 1.0, self._ref_samples)
             accepted |= ok
         yn = math.sqrt(float(y @ y))
-        if np.count_nonzero(self._ref_known) < m:
+        if not self._all_known:
             unknown = todo & ~self._ref_known
             if unknown.any():
                 if yn == 0.0:
@@ -792,7 +890,13 @@ class BatchedEKF:
                 todo &= ~skip
         n = np.count_nonzero(todo)
         if n:
-            accepted |= self._mag_correct(y, c, r3, todo, n)
+            if self._mag_fixed:
+                c_m = cc[0:3]
+            else:
+                if len(cc) < 12:  # a renewal of the fixed reference just now
+                    cc = np.dot(self._A_mag, self._qq)
+                c_m = np.einsum('ikm,km->im', cc[0:9].reshape(3, 3, m), self._m_world)
+            accepted |= self._mag_correct(y, c_m, r3, todo, n)
         return accepted, skip
 
     def _mag_disturbance(self, y, yn, r3, gating):
@@ -801,27 +905,33 @@ class BatchedEKF:
         m = self.M
         t = self._time
         dip = np.dot(y, r3)
-        np.negative(dip, out=dip)
-        dip /= yn
+        dip /= -yn
         np.clip(dip, -1.0, 1.0, out=dip)
         np.arcsin(dip, out=dip)
         strength = self._strength
-        disturbed = np.zeros(m, dtype=bool)
+        disturbed = None
         if self._ntol_n:
-            x = np.abs(yn - strength) > c['mag_norm_tolerance'] * strength
-            disturbed |= x if self._ntol_n == m else x & self._ntol_on
+            x = np.abs(yn - strength)
+            disturbed = x > c['mag_norm_tolerance'] * strength
+            if self._ntol_n < m:
+                disturbed &= self._ntol_on
         if self._dtol_n:
             x = np.abs(dip - self._dip) > c['mag_dip_tolerance']
-            disturbed |= x if self._dtol_n == m else x & self._dtol_on
+            if self._dtol_n < m:
+                x &= self._dtol_on
+            disturbed = x if disturbed is None else disturbed | x
+        if disturbed is None:
+            disturbed = np.zeros(m, dtype=bool)
         quiet = gating & ~disturbed
         learn = quiet & self._ref_learn
         n_learn = np.count_nonzero(learn)
         if n_learn:
             n = self._ref_samples
             n += learn
-            dt = np.fmax(t - self._last_mag_time, 0.0)  # 0 before the first sample (NaN)
-            dt /= self._ref_tau
-            a = np.exp(-dt)
+            a = t - self._last_mag_time
+            a /= -self._ref_tau
+            np.fmin(a, 0.0, out=a)  # -dt / tau, 0 before the first sample (NaN)
+            np.exp(a, out=a)
             np.subtract(1.0, a, out=a)
             np.maximum(1.0 / n, a, out=a)
             ds = yn - strength
@@ -835,9 +945,8 @@ class BatchedEKF:
                 np.add(strength, ds, out=strength, where=learn)
                 np.add(self._dip, dd, out=self._dip, where=learn)
         bad = gating & disturbed
-        n_bad = np.count_nonzero(bad)
-        if n_bad == 0:
-            # Fast path: nothing disturbed, every gated set is quiet.
+        if np.count_nonzero(bad) == 0:
+            # Nothing disturbed: every gated set is quiet.
             if n_learn:
                 self._update_mag_reference()
             if np.count_nonzero(gating) == m:
@@ -849,9 +958,13 @@ class BatchedEKF:
             return np.zeros(m, dtype=bool)
         since = np.where(bad & np.isnan(self._disturbed_since), t, self._disturbed_since)
         renew = bad & self._timeout_on & (t - since >= c['mag_disturbance_timeout'])
-        self._strength = np.where(renew, yn, self._strength)
-        self._dip = np.where(renew, dip, self._dip)
-        if n_learn or renew.any():
+        n_renew = np.count_nonzero(renew)
+        if n_renew:
+            self._strength = np.where(renew, yn, self._strength)
+            self._dip = np.where(renew, dip, self._dip)
+            self._mag_fixed = False
+            self._A_mag = self._A_mag_general
+        if n_learn or n_renew:
             self._update_mag_reference()
         self._ref_samples = np.where(renew, 1.0, self._ref_samples)
         self._disturbed_since = np.where(quiet | renew, np.nan, since)
@@ -859,23 +972,17 @@ class BatchedEKF:
         self._last_mag_time = np.where(quiet | skip, t, self._last_mag_time)
         return skip
 
-    def _mag_correct(self, y, c, r3, mask, n):
+    def _mag_correct(self, y, c_m, r3, mask, n):
         """Apply the heading-only update in the ``n`` sets of ``mask``; return the applied sets.
 
-        :param c: ``C(q)`` (3, 3, M); ``r3``: the world vertical in body axes (3, M).
+        :param c_m: the model ``C(q) m`` (3, M); ``r3``: the world vertical in body axes (3, M).
         """
         m = self.M
-        mw = self._m_world
-        k0 = self._m_axes[0]
-        c_m = c[:, k0] * mw[k0]
-        for k in self._m_axes[1:]:
-            c_m += c[:, k] * mw[k]
-        hq = _skew(c_m + c_m)
-        p = self._P
-        g = np.einsum('jkm,kim->jim', hq, p[0:3])  # (P H^T)^T, H = [hq, 0, 0]
-        s_mat = np.einsum('jkm,lkm->jlm', hq, g[:, 0:3])
-        s_mat.reshape(9, m)[0::4] += self._R_mag
-        s_inv, ok, n_ok, s_mat = _inv_sym3(s_mat)
+        hq = np.dot(_SKEW2, c_m).reshape(3, 3, m)
+        pht = np.einsum('ikm,jkm->ijm', self._P_cols_q, hq)  # P H^T, H = [hq, 0, 0]
+        s_mat = np.einsum('jkm,klm->jlm', hq, pht[0:3])
+        s_mat += self._R_mag_mat
+        s_inv, ok, n_ok, _ = _inv_sym3(s_mat)
         if n_ok < m:
             mask = mask & ok
             n = np.count_nonzero(mask)
@@ -883,25 +990,31 @@ class BatchedEKF:
                 return mask
         innovation = y[:, None] - c_m
         # K_q = r3 k^T with k = S^-1 (P H^T)[0:3]^T r3; the bias rows of K are zero.
-        k = (s_inv * (g[:, 0:3] * r3[None]).sum(axis=1)[None]).sum(axis=1)
-        vv = (g * k[:, None]).sum(axis=0)  # (P H^T) k (9, M)
-        sk = _dot3(k, (s_mat * k[None]).sum(axis=1))  # k^T S k
-        pn = p if n == m else p.copy()
-        o = r3[:, None] * vv[None]  # r3 vv^T (3, 9)
-        pn[0:3] -= o
-        pn[0:3, 0:3] -= o[:, 0:3].transpose(1, 0, 2)
-        rr = r3[:, None] * r3[None]
-        rr *= sk
-        pn[0:3, 0:3] += rr
-        pn[3:9, 0:3] = pn[0:3, 3:9].transpose(1, 0, 2)
-        p81 = pn.reshape(81, m)
-        p81[_QQ_LOW] = p81[_QQ_UP]
-        q = self._rotate(r3 * _dot3(k, innovation))
+        a = np.einsum('ilm,im->lm', pht[0:3], r3)  # (P H^T)[0:3]^T r3
+        k = np.einsum('jlm,lm->jm', s_inv, a)
+        vv = np.einsum('ilm,lm->im', pht, k)  # P H^T k (9, M)
+        sk = np.einsum('jm,jm->m', k, a)  # k^T S k
+        r3_col = r3[:, None]
         if n == m:
-            self._q = q
+            p, pq, pqq, pqr, prq = self._P, self._P_rows_q, self._P_qq, self._P_qr, self._P_rq
         else:
-            np.copyto(p, pn, where=mask)
-            np.copyto(self._q, q, where=mask)
+            p = self._P.copy()
+            pq, pqq, pqr, prq = p[0:3], p[0:3, 0:3], p[0:3, 3:9], p[3:9, 0:3]
+        o = r3_col * vv[None]  # r3 vv^T (3, 9)
+        pq -= o
+        pqq -= o[:, 0:3].transpose(1, 0, 2)
+        o = r3_col * r3[None]
+        o *= sk
+        pqq += o
+        prq[...] = pqr.transpose(1, 0, 2)
+        p81 = p.reshape(81, m)
+        p81[_QQ_LOW] = p81[_QQ_UP]
+        np.multiply(r3, np.einsum('jm,jm->m', k, innovation), out=self._p4[0:3])
+        if n == m:
+            self._rotate(self._q)
+        else:
+            np.copyto(self._P, p, where=mask)
+            np.copyto(self._q, self._rotate(np.empty((4, m))), where=mask)
         return mask
 
 
