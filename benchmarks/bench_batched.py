@@ -5,12 +5,20 @@ Prints the time per step and per set-step at 1, 64, 256 and 1024 parameter sets,
 single ``AttitudeEKF`` step measured in the same run. Target (performance issue): 0.3 us per
 set-step at 1024 sets.
 
+The default settings are the plain filter's; ``--params-file config/broad.yaml`` times the
+configuration ``estimator tune`` runs on BROAD (rest detector, low-pass, learned and gated
+magnetic reference) on calmer inputs, which its rest detector takes for rest from about step
+450 on (``--steps 900`` times about half the steps with the zero-rate update). ``--cpu``
+measures the thread's CPU time instead of the wall clock, which other processes on a shared
+machine inflate less. Each figure is the best of ``--repeat`` runs.
+
 Usage::
 
-    .venv/bin/python benchmarks/bench_batched.py [--steps 300]
+    .venv/bin/python benchmarks/bench_batched.py [--steps 300] [--params-file YAML] [--cpu]
 """
 
 import argparse
+import math
 from pathlib import Path
 import sys
 import time
@@ -23,6 +31,7 @@ if str(REPO) not in sys.path:
 
 from estimator.batched import BatchedEKF  # noqa: E402
 from estimator.ekf import AttitudeEKF  # noqa: E402
+from estimator.params import load_settings  # noqa: E402
 from estimator.settings import FilterSettings  # noqa: E402
 
 
@@ -34,14 +43,18 @@ def _inputs(n, seed=0):
     return gyro, accel, mag
 
 
-def _run(f, gyro, accel, mag, dt):
-    f.initialize(accel[0], mag[0])
-    t0 = time.perf_counter()
-    for k in range(1, len(gyro)):
-        f.predict(gyro[k], dt)
-        f.update_accel(accel[k])
-        f.update_mag(mag[k])
-    return (time.perf_counter() - t0) / (len(gyro) - 1)
+def _run(make, gyro, accel, mag, dt, clock, repeat):
+    best = math.inf
+    for _ in range(repeat):
+        f = make()
+        f.initialize(accel[0], mag[0])
+        t0 = clock()
+        for k in range(1, len(gyro)):
+            f.predict(gyro[k], dt)
+            f.update_accel(accel[k])
+            f.update_mag(mag[k])
+        best = min(best, (clock() - t0) / (len(gyro) - 1))
+    return best
 
 
 def main(argv=None):
@@ -49,19 +62,30 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--steps', type=int, default=300)
     ap.add_argument('--sets', type=int, nargs='+', default=[1, 64, 256, 1024])
+    ap.add_argument('--params-file', metavar='YAML',
+                    help='start from these settings (e.g. config/broad.yaml)')
+    ap.add_argument('--cpu', action='store_true', help='thread CPU time, not wall clock')
+    ap.add_argument('--repeat', type=int, default=1, help='best of this many runs')
     args = ap.parse_args(argv)
     gyro, accel, mag = _inputs(args.steps)
     dt = 1.0 / 285.714
-    base = FilterSettings(gravity=9.81, accel_noise=1.0, learn_magnetic_reference=False,
-                          magnetic_field_strength=4.4e-5, magnetic_dip=1.21)
-    single = _run(AttitudeEKF(base), gyro, accel, mag, dt)
+    if args.params_file:
+        base, _ = load_settings([args.params_file])
+        # Calm inputs: broad.yaml's rest detector sees rest from about step 450 on.
+        gyro *= 0.05
+        accel = np.array([0.0, 0.0, 9.81]) + 0.1 * (accel - np.array([0.0, 0.0, 9.81]))
+    else:
+        base = FilterSettings(gravity=9.81, accel_noise=1.0, learn_magnetic_reference=False,
+                              magnetic_field_strength=4.4e-5, magnetic_dip=1.21)
+    clock = time.thread_time if args.cpu else time.perf_counter
+    single = _run(lambda: AttitudeEKF(base), gyro, accel, mag, dt, clock, args.repeat)
     print(f'single AttitudeEKF: {single * 1e6:8.1f} us per step')
     rng = np.random.default_rng(1)
     for m in args.sets:
         sets = [base.replaced(gyro_noise=float(10 ** rng.uniform(-4, -2)),
                               accel_noise=float(10 ** rng.uniform(-1, 1)))
                 for _ in range(m)]
-        t = _run(BatchedEKF(sets), gyro, accel, mag, dt)
+        t = _run(lambda: BatchedEKF(sets), gyro, accel, mag, dt, clock, args.repeat)
         print(f'batched M={m:5d}: {t * 1e6:8.1f} us per step, {t / m * 1e6:8.3f} us per '
               f'set-step ({single / (t / m):6.1f}x the single filter per set)')
 

@@ -267,6 +267,9 @@ class BatchedEKF:
         self._F = np.empty((3, 6, m))  # [F11 F12]
         self._F4 = self._F.reshape(3, 2, 3, m)
         self._F18 = self._F.reshape(18, m)
+        self._hz = np.empty((10, 3, m))  # [P H^T; z^T] of the accelerometer / zero-rate update
+        self._hm = np.empty((11, 3, m))  # [P H^T; a^T; z^T] of the magnetometer update
+        self._ones = np.ones(m, dtype=bool)
         self._T = np.empty((3, 9, m))  # attitude rows of F P
         self._T_r = self._T[:, 3:9]
         self._T_rT = self._T_r.transpose(1, 0, 2)
@@ -686,20 +689,23 @@ class BatchedEKF:
 
     # ------------------------------------------------------------------- updates
 
-    def _correct(self, pht, s, z, mask=None, gate=False):
-        """Apply the optimal-gain update with ``P H^T`` (9, 3, M) and ``S`` (3, 3, M).
+    def _correct(self, s, mask=None, gate=False):
+        """Apply the optimal-gain update with ``[P H^T; z^T] = self._hz`` and ``S`` (3, 3, M).
 
         As ``AttitudeEKF._correct``: ``K = P H^T S^-1``, ``P <- sym(P + (K S - 2 P H^T) K^T)``,
         ``dx = K z``, in the sets of ``mask`` (None: all) whose ``S`` is invertible (and, with
-        ``gate``, whose NIS passes the accelerometer's gate).
+        ``gate``, whose NIS passes the accelerometer's gate). ``P H^T`` is (9, 3, M), the
+        innovations ``z`` (3, M).
 
-        :param z: innovations (3, M).
         :returns: (nis (M,), ok (M,), accepted (M,)).
         """
         m = self.M
+        hz = self._hz
+        pht = hz[0:9]
         s_inv, ok, n, s_sym = _inv_sym3(s)
-        v = np.einsum('jlm,lm->jm', s_inv, z)  # S^-1 z
-        nis = np.einsum('jm,jm->m', z, v)
+        kv = np.einsum('ilm,ljm->ijm', hz, s_inv)  # [K; (S^-1 z)^T]
+        dn = np.einsum('ijm,jm->im', kv, hz[9])  # [K z; z^T S^-1 z]
+        nis = dn[9]
         accepted = ok
         if mask is not None:
             accepted = accepted & mask
@@ -708,9 +714,9 @@ class BatchedEKF:
             accepted = accepted & ~(self._gate_on & (nis > self._c['accel_nis_gate']))
             n = np.count_nonzero(accepted)
         if n:
-            k = np.einsum('ilm,ljm->ijm', pht, s_inv)  # K (9, 3)
+            k = kv[0:9]
             p = self._p4
-            dx = np.einsum('ijm,jm->im', k, z)  # K z (9, M)
+            dx = dn[0:9]
             t = np.einsum('ilm,ljm->ijm', k, s_sym)  # K S
             t -= pht
             t -= pht
@@ -769,9 +775,10 @@ class BatchedEKF:
             c_g = cc
         if not isinstance(self._g_z, float):
             c_g = c_g * self._g_z
-        innovation = yc - (c_g + self._ba)
+        innovation = np.subtract(yc, c_g + self._ba, out=self._hz[9])
         hq = np.dot(_SKEW2, c_g).reshape(3, 3, m)
-        pht = np.einsum('ikm,jkm->ijm', self._P_cols_q, hq)  # P H^T, H = [hq, 0, I]
+        pht = self._hz[0:9]
+        np.einsum('ikm,jkm->ijm', self._P_cols_q, hq, out=pht)  # P H^T, H = [hq, 0, I]
         pht += self._P_cols_a
         s_mat = np.einsum('jkm,klm->jlm', hq, pht[0:3])
         s_mat += pht[6:9]  # H P H^T
@@ -782,7 +789,7 @@ class BatchedEKF:
             s_mat += self._adapt_external_accel(innovation, s_mat, r)
         else:
             s_mat += self._R_accel_mat
-        nis, ok, accepted = self._correct(pht, s_mat, innovation, gate=True)
+        nis, ok, accepted = self._correct(s_mat, gate=True)
         if np.count_nonzero(ok) < m:
             nis = np.where(ok, nis, np.nan)
         return nis, accepted
@@ -819,9 +826,10 @@ class BatchedEKF:
 
     def _zero_rate_update(self, z, mask):
         """Apply the zero-rate update ``z = lp(y_g) - b_g``, ``H = [0, I, 0]``."""
-        pht = self._P_cols_g.copy()  # P H^T
-        s_mat = pht[3:6] + self._R_zero_mat
-        self._correct(pht, s_mat, z, mask=mask)
+        hz = self._hz
+        np.copyto(hz[0:9], self._P_cols_g)  # P H^T
+        np.copyto(hz[9], z)
+        self._correct(hz[3:6] + self._R_zero_mat, mask=mask)
 
     def _adapt_external_accel(self, innovation, hph, r):
         hist = self._hist
@@ -856,7 +864,7 @@ class BatchedEKF:
         r3 = cc[-3:]
         accepted = none.copy()
         if self._all_aligned:
-            todo = np.ones(m, dtype=bool)
+            todo = self._ones.copy()
         else:
             todo = self._aligned.copy()
             yc = np.repeat(y[:, None], m, axis=1)
@@ -979,7 +987,9 @@ class BatchedEKF:
         """
         m = self.M
         hq = np.dot(_SKEW2, c_m).reshape(3, 3, m)
-        pht = np.einsum('ikm,jkm->ijm', self._P_cols_q, hq)  # P H^T, H = [hq, 0, 0]
+        hm = self._hm
+        pht = hm[0:9]
+        np.einsum('ikm,jkm->ijm', self._P_cols_q, hq, out=pht)  # P H^T, H = [hq, 0, 0]
         s_mat = np.einsum('jkm,klm->jlm', hq, pht[0:3])
         s_mat += self._R_mag_mat
         s_inv, ok, n_ok, _ = _inv_sym3(s_mat)
@@ -988,12 +998,13 @@ class BatchedEKF:
             n = np.count_nonzero(mask)
             if not n:
                 return mask
-        innovation = y[:, None] - c_m
-        # K_q = r3 k^T with k = S^-1 (P H^T)[0:3]^T r3; the bias rows of K are zero.
-        a = np.einsum('ilm,im->lm', pht[0:3], r3)  # (P H^T)[0:3]^T r3
+        np.subtract(y[:, None], c_m, out=hm[10])  # the innovations
+        # K_q = r3 k^T with k = S^-1 a, a = (P H^T)[0:3]^T r3; the bias rows of K are zero.
+        a = np.einsum('ilm,im->lm', pht[0:3], r3, out=hm[9])
         k = np.einsum('jlm,lm->jm', s_inv, a)
-        vv = np.einsum('ilm,lm->im', pht, k)  # P H^T k (9, M)
-        sk = np.einsum('jm,jm->m', k, a)  # k^T S k
+        vsz = np.einsum('ilm,lm->im', hm, k)  # [P H^T k; k^T S k = a^T k; z^T k]
+        vv = vsz[0:9]
+        sk = vsz[9]
         r3_col = r3[:, None]
         if n == m:
             p, pq, pqq, pqr, prq = self._P, self._P_rows_q, self._P_qq, self._P_qr, self._P_rq
@@ -1009,7 +1020,7 @@ class BatchedEKF:
         prq[...] = pqr.transpose(1, 0, 2)
         p81 = p.reshape(81, m)
         p81[_QQ_LOW] = p81[_QQ_UP]
-        np.multiply(r3, np.einsum('jm,jm->m', k, innovation), out=self._p4[0:3])
+        np.multiply(r3, vsz[10], out=self._p4[0:3])
         if n == m:
             self._rotate(self._q)
         else:
