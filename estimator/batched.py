@@ -127,8 +127,7 @@ _Q_ITEMS = np.array([0, 10, 20, 30, 40, 50, 60, 70, 80, 3, 13, 23, 27, 37, 47])
 _R5 = np.array([0, 1, 2, 0, 1])
 # 3x3 symmetric inverse by cofactors: the products of each cofactor's two terms of the six
 # entries, the full inverse of the six cofactors.
-_COF_I = np.array([3, 2, 1, 0, 1, 0, 4, 1, 2, 2, 0, 1])
-_COF_J = np.array([5, 4, 4, 5, 2, 3, 4, 5, 3, 2, 4, 1])
+_COF_IJ = np.array([3, 2, 1, 0, 1, 0, 4, 1, 2, 2, 0, 1, 5, 4, 4, 5, 2, 3, 4, 5, 3, 2, 4, 1])
 _S9 = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
 # The magnetometer update mirrors the attitude block's lower triangle from its upper one.
 _QQ_UP = np.array([1, 2, 11])
@@ -163,7 +162,8 @@ def _inv_sym3(s):
     """
     xs = np.dot(_SYM15, s.reshape(9, -1))
     x = xs[0:6]  # a b c d e f of [[a, b, c], [b, d, e], [c, e, f]]
-    pr = x[_COF_I] * x[_COF_J]
+    f = x[_COF_IJ]
+    pr = f[0:12] * f[12:24]
     cof = pr[0:6] - pr[6:12]  # c00 c01 c02 c11 c12 c22
     det = np.dot(_ONES3, x[0:3] * cof[0:3])[0]
     ok = det > 0.0
@@ -914,7 +914,8 @@ class BatchedEKF:
         t = self._time
         dip = np.dot(y, r3)
         dip /= -yn
-        np.clip(dip, -1.0, 1.0, out=dip)
+        np.maximum(dip, -1.0, out=dip)
+        np.minimum(dip, 1.0, out=dip)
         np.arcsin(dip, out=dip)
         strength = self._strength
         disturbed = None
