@@ -267,8 +267,14 @@ class BatchedEKF:
         self._F = np.empty((3, 6, m))  # [F11 F12]
         self._F4 = self._F.reshape(3, 2, 3, m)
         self._F18 = self._F.reshape(18, m)
+        # Work arrays of the updates (allocating arrays of P's size every step costs page
+        # faults once they are above the allocator's mmap threshold).
         self._hz = np.empty((10, 3, m))  # [P H^T; z^T] of the accelerometer / zero-rate update
+        self._kv = np.empty((10, 3, m))  # [K; (S^-1 z)^T]
+        self._kt = np.empty((9, 3, m))  # K S - 2 P H^T
+        self._x = np.empty((9, 9, m))  # P + (K S - 2 P H^T) K^T
         self._hm = np.empty((11, 3, m))  # [P H^T; a^T; z^T] of the magnetometer update
+        self._o = np.empty((3, 9, m))  # r3 (P H^T k)^T
         self._ones = np.ones(m, dtype=bool)
         self._T = np.empty((3, 9, m))  # attitude rows of F P
         self._T_r = self._T[:, 3:9]
@@ -703,7 +709,7 @@ class BatchedEKF:
         hz = self._hz
         pht = hz[0:9]
         s_inv, ok, n, s_sym = _inv_sym3(s)
-        kv = np.einsum('ilm,ljm->ijm', hz, s_inv)  # [K; (S^-1 z)^T]
+        kv = np.einsum('ilm,ljm->ijm', hz, s_inv, out=self._kv)  # [K; (S^-1 z)^T]
         dn = np.einsum('ijm,jm->im', kv, hz[9])  # [K z; z^T S^-1 z]
         nis = dn[9]
         accepted = ok
@@ -717,10 +723,10 @@ class BatchedEKF:
             k = kv[0:9]
             p = self._p4
             dx = dn[0:9]
-            t = np.einsum('ilm,ljm->ijm', k, s_sym)  # K S
+            t = np.einsum('ilm,ljm->ijm', k, s_sym, out=self._kt)  # K S
             t -= pht
             t -= pht
-            x = np.einsum('ilm,jlm->ijm', t, k)  # t K^T
+            x = np.einsum('ilm,jlm->ijm', t, k, out=self._x)  # t K^T
             x += self._P
             pn = self._P if n == m else np.empty_like(x)
             np.add(x, x.transpose(1, 0, 2), out=pn)
@@ -1012,7 +1018,7 @@ class BatchedEKF:
         else:
             p = self._P.copy()
             pq, pqq, pqr, prq = p[0:3], p[0:3, 0:3], p[0:3, 3:9], p[3:9, 0:3]
-        o = r3_col * vv[None]  # r3 vv^T (3, 9)
+        o = np.multiply(r3_col, vv[None], out=self._o)  # r3 vv^T (3, 9)
         pq -= o
         pqq -= o[:, 0:3].transpose(1, 0, 2)
         o = r3_col * r3[None]
