@@ -18,15 +18,18 @@ The cost of a step is mostly the number of numpy calls (about 1 us each) plus, f
 the products with ``P``, so the step is written with few calls:
 
 * quaternion algebra as constant maps (one BLAS call) of the outer product of the operands:
-  ``q (x) p = Q vec(q p^T)``, ``vec(C(q)) = D [vec(q q^T); 1]`` (with ``C(q) g``, the magnetic
-  model and the skew matrices folded in where the factors are equal in all sets);
+  ``q (x) p = Q vec(q p^T)``, ``vec(C(q)) = D [vec(q q^T); 1]`` (``C(q) g`` and a fixed
+  magnetic model ``C(q) m`` folded in when gravity and the reference are equal in all sets),
+  skew matrices as maps of their vectors;
 * products with ``P`` as ``einsum`` over the set axis; predict: only the attitude rows of ``F``
   differ from the identity, so the attitude rows of ``F P`` are ``T = [F11 F12] P[0:6]`` and the
   attitude block of ``F P F^T`` is ``T[:, 0:6] [F11 F12]^T``; ``Q`` is added on its diagonals;
 * the accelerometer and zero-rate updates form ``sym(P + (K S - 2 P H^T) K^T)`` as the single
-  filter does (algebraically Joseph's form; ``P - P H^T S^-1 H P``, equal in exact arithmetic,
-  differs in rounding by enough to be amplified along the poorly observed accelerometer-bias
-  direction); the magnetometer's projected gain ``K_q = r3 k^T`` (bias rows zero) makes it
+  filter does: Joseph's form expanded, whose first-order error in ``K`` is antisymmetric and
+  cancels in ``sym``. ``P - P H^T S^-1 H P``, equal in exact arithmetic, keeps ``K``'s rounding
+  error times ``cond(S)`` (thousands along gravity, where only the accelerometer bias and
+  noise enter ``S``) and drifted from the single filter by 2e-11 in ``q`` on the tests;
+* the magnetometer's projected gain ``K_q = r3 k^T`` (bias rows zero) makes its update
   ``P - r3 v^T - v r3^T + (k^T S k) r3 r3^T`` with ``v = P H^T k``: attitude rows and columns;
 * 3x3 inverses by cofactors (the 12 products of the six entries gathered at once).
 
