@@ -43,10 +43,9 @@ ROUND_SPREADS = (1.5, 0.4, 0.1)
 ROUND_SHARES = (0.5, 0.3, 0.2)
 # --metric choices: 9D, 6D, or both (each bag scored in both modes, one settings file).
 METRICS = ('9d', '6d', 'both')
-# Default regularisation: degrees of mean RMSE per squared decade away from the start. Without
-# it, a search on four BROAD trials from config/broad.yaml lowered the noise settings for a
-# small gain on them and scored 10.1 degrees on the left-out fast-translation trial (0.85 with
-# the start settings); see the README, "Tuning".
+# Default regularisation: degrees of mean RMSE per squared decade away from the start (a mild
+# prior: a move of one decade must gain 0.05 deg). It makes a search on few bags move less; it
+# cannot protect a kind of motion those bags lack (README, "Tuning": leave-one-out on BROAD).
 PRIOR_WEIGHT = 0.05
 # Without a sidecar a bag is scored after this long from its first estimate.
 SKIP_NO_SIDECAR_NS = 10_000_000_000
