@@ -749,9 +749,11 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
 # --- scoring --------------------------------------------------------------------------------
 
 def matched_truth(result):
-    """Return ``(index into the estimates, true q)`` for ground-truth samples with an estimate.
+    """Return ``(index into the estimates, true q, unmatched count)`` of the ground truth.
 
-    A ground-truth message is matched to the estimate with exactly its stamp.
+    A ground-truth message is matched to the estimate with exactly its stamp; the index (n,)
+    and the true quaternions (n, 4) are those of the matched samples, the count is how many
+    ground-truth samples had no estimate of their stamp.
     """
     stamps = result.stamps_ns
     idx = np.searchsorted(stamps, result.gt_stamps_ns)
