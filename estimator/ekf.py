@@ -166,16 +166,8 @@ def _sym33(s):
 
 
 def _dcm(q):
-    """Return ``C(q)`` (eq. 6.15) of a unit quaternion, without validation (hot path)."""
-    e1, e2, e3, eta = q
-    e11, e22, e33 = e1 * e1, e2 * e2, e3 * e3
-    e12, e13, e23 = e1 * e2, e1 * e3, e2 * e3
-    n1, n2, n3 = eta * e1, eta * e2, eta * e3
-    return np.array([
-        [1.0 - 2.0 * (e22 + e33), 2.0 * (e12 + n3), 2.0 * (e13 - n2)],
-        [2.0 * (e12 - n3), 1.0 - 2.0 * (e33 + e11), 2.0 * (e23 + n1)],
-        [2.0 * (e13 + n2), 2.0 * (e23 - n1), 1.0 - 2.0 * (e11 + e22)],
-    ])
+    """Return ``C(q)`` (eq. 6.15) of a unit quaternion as a (3, 3) array, without validation."""
+    return np.array(_dcm_floats(*q))
 
 
 def _skew_items(h, x, y, z):
