@@ -93,10 +93,7 @@ def prepare_bag(path):
     else:
         intervals = [(int(se[0]) + SKIP_NO_SIDECAR_NS, int(arrays.gt_stamps_ns.max()) + 1)]
     sr = arrays.gt_stamps_ns
-    in_iv = np.zeros(sr.shape, dtype=bool)
-    for a, b in intervals:
-        in_iv |= (sr >= a) & (sr < b)
-    ref_idx = np.flatnonzero(in_iv)
+    ref_idx = np.flatnonzero(metrics.in_intervals(sr, intervals))
     order = np.argsort(se, kind='stable')
     se_sorted = se[order]
     pos = np.searchsorted(se_sorted, sr[ref_idx], side='right') - 1
