@@ -341,11 +341,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
         estimates=estimates, counters=dict(core.counters), imu_count=inputs.imu_count,
         mag_count=inputs.mag_count, cpu_s=cpu_ns * 1e-9, filter_settings=fs,
         node_settings=ns, truth=truth, diagnostic_log=ObjectLog(items=diags))
-    if truth is not None:
-        result.metrics = score(result)
-        if sidecar is not None:
-            result.broad = broad_score(result, sidecar)
-    return result
+    return _scored(result, sidecar)
 
 
 def replay_bag(input_bag, output=None, filter_settings=None, node_settings=None, *,
@@ -739,14 +735,19 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
         estimates=estimates, counters=dict(core.counters), imu_count=state['imu'],
         mag_count=state['mag'], cpu_s=state['cpu_ns'] * 1e-9, filter_settings=fs,
         node_settings=ns, truth=truth.finish(), diagnostic_log=diags, spill=spill)
+    return _scored(result, sidecar)
+
+
+# --- scoring --------------------------------------------------------------------------------
+
+def _scored(result, sidecar):
+    """Fill in the scores of a replay with ground truth (and BROAD's with a sidecar)."""
     if result.truth is not None:
         result.metrics = score(result)
         if sidecar is not None:
             result.broad = broad_score(result, sidecar)
     return result
 
-
-# --- scoring --------------------------------------------------------------------------------
 
 def matched_truth(result):
     """Return ``(index into the estimates, true q, unmatched count)`` of the ground truth.
