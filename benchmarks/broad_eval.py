@@ -35,12 +35,30 @@ from estimator import bag, metrics, params  # noqa: E402
 from estimator.ekf import AttitudeEKF  # noqa: E402
 
 BROAD_DIR = REPO.parent / 'shared' / 'data' / 'broad'
-TRIALS = ('02_undisturbed_slow_rotation_B', '07_undisturbed_fast_rotation_B',
-          '15_undisturbed_fast_translation_A', '24_disturbed_tapping_A',
-          '30_disturbed_stationary_magnet_C')
-SHORT = tuple(t[:2] for t in TRIALS)
-# BROAD README anchors (VQF 2.1.2 defaults), degrees.
-VQF = {'9d': (1.38, 1.75, 2.31, 1.55, 2.57), '6d': (0.63, 1.55, 1.51, 0.84, 5.21)}
+
+
+def _index_trials(broad_dir=BROAD_DIR):
+    """Return the trial names the data folder's ``index.json`` lists (() without it)."""
+    index = Path(broad_dir) / 'index.json'
+    if not index.is_file():
+        return ()
+    return tuple(t['trial'] for t in json.loads(index.read_text())['trials'])
+
+
+TRIALS = _index_trials()
+# BROAD README anchors (VQF 2.1.2 defaults), degrees, per trial: (9D, 6D).
+VQF_TRIALS = {
+    '02_undisturbed_slow_rotation_B': (1.38, 0.63),
+    '04_undisturbed_slow_rotation_with_breaks_A': (1.07, 3.92),
+    '07_undisturbed_fast_rotation_B': (1.75, 1.55),
+    '08_undisturbed_fast_rotation_with_breaks_A': (3.34, 7.92),
+    '10_undisturbed_slow_translation_A': (1.80, 1.06),
+    '15_undisturbed_fast_translation_A': (2.31, 1.51),
+    '24_disturbed_tapping_A': (1.55, 0.84),
+    '26_disturbed_phone_vibration_A': (1.75, 1.06),
+    '30_disturbed_stationary_magnet_C': (2.57, 5.21),
+    '32_disturbed_attached_magnet_1cm': (7.67, 2.09),
+}
 
 
 def load_trial(name, broad_dir=BROAD_DIR, cache=None):
@@ -129,7 +147,6 @@ def evaluate(variants, modes=('9d', '6d'), trials=TRIALS, jobs=2, broad_dir=BROA
 def format_table(table, trials=TRIALS):
     """Return the table as Markdown rows, with VQF's anchors per mode."""
     short = [t[:2] for t in trials]
-    idx = [TRIALS.index(t) for t in trials]
     lines = ['| variant | mode | ' + ' | '.join(short) + ' | mean |',
              '|---|---|' + '---|' * (len(short) + 1)]
     modes = []
@@ -139,7 +156,8 @@ def format_table(table, trials=TRIALS):
         lines.append(f'| {variant} | {mode} | ' + ' | '.join(f'{x:.2f}' for x in r)
                      + f' | **{np.mean(r):.2f}** |')
     for mode in modes:
-        v = [VQF[mode][i] for i in idx]
+        v = [VQF_TRIALS[t][0 if mode == '9d' else 1] if t in VQF_TRIALS else math.nan
+             for t in trials]
         lines.append(f'| VQF 2.1.2 (README) | {mode} | ' + ' | '.join(f'{x:.2f}' for x in v)
                      + f' | {np.mean(v):.2f} |')
     return '\n'.join(lines)
@@ -185,8 +203,12 @@ def main(argv=None):
         p = params.merge_parameters((), ov)
         variants[vname] = dict(base, **p)
         params.settings_from_parameters(variants[vname])  # fail early on a bad value
-    trials = TRIALS if not args.trials else tuple(
-        t for t in TRIALS if any(t.startswith(x) for x in args.trials))
+    listed = _index_trials(args.broad_dir)
+    if not listed:
+        print(f'broad_eval: no index.json in {args.broad_dir}', file=sys.stderr)
+        return 2
+    trials = listed if not args.trials else tuple(
+        t for t in listed if any(t.startswith(x) for x in args.trials))
     modes = ('9d', '6d') if args.mode == 'both' else (args.mode,)
     t0 = time.time()
     table, infos = evaluate(variants, modes, trials, args.jobs, args.broad_dir, args.cache)

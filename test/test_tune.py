@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import BAGS_DIR, CONFIG_DIR
-from estimator import batched, cli, metrics, replay, tune
+from estimator import batched, cli, metrics, replay, simulate, tune
 from estimator.params import load_settings
 
 
@@ -113,12 +113,15 @@ def test_metric_both_scores_9d_then_6d_columns(auv, tmp_path, capsys):
     assert both[0, 0] != both[0, 1]
     with pytest.raises(ValueError, match='metric'):
         tune.metric_modes('7d')
+    # The command on a 30-s slice of the same scenario (the search's cost grows with the bag).
+    bag = tmp_path / 'auv_short'
+    simulate.write_scenario_bag(simulate.auv_scenario(seed=3, duration=30.0), bag)
     out = tmp_path / 'both.yaml'
-    assert cli.main(['tune', str(BAGS_DIR / 'auv_waves'), '--out', str(out), '--budget', '3',
+    assert cli.main(['tune', str(bag), '--out', str(out), '--budget', '3',
                      '--workers', '1', '--metric', 'both',
                      '--params-file', str(CONFIG_DIR / 'auv_waves.yaml')]) == 0
     text = capsys.readouterr().out
-    assert re.search(r'^auv_waves 9d\s+[0-9.]+\s+[0-9.]+$', text, re.M)
-    assert re.search(r'^auv_waves 6d\s+[0-9.]+\s+[0-9.]+$', text, re.M)
+    assert re.search(r'^auv_short 9d\s+[0-9.]+\s+[0-9.]+$', text, re.M)
+    assert re.search(r'^auv_short 6d\s+[0-9.]+\s+[0-9.]+$', text, re.M)
     fs_out, _ = load_settings([out])
     assert fs_out.use_mag  # one file for both modes: 6D is -p use_mag:=false
