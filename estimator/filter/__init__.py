@@ -1,0 +1,1 @@
+"""The filter as data: one layout (``layout``), a compiled kernel (``kernel``)."""
