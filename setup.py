@@ -1,22 +1,37 @@
 """Package set-up for the ament_python package ``estimator``."""
 
 from glob import glob
+import os
 
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
 
 package_name = 'estimator'
+here = os.path.dirname(os.path.abspath(__file__))
+filter_dir = os.path.join(here, 'estimator', 'filter')
+
+# The filter's C99 kernel. Absolute source paths: colcon builds from another directory,
+# where relative Extension sources are not found. No -march=native: the build must run on any
+# machine of the architecture.
+kernel = Extension(
+    'estimator.filter._kernel',
+    sources=[os.path.join(filter_dir, '_kernel.c')],
+    include_dirs=[filter_dir],
+    depends=[os.path.join(filter_dir, 'layout.h')],
+    extra_compile_args=['-std=c99', '-O2', '-fno-math-errno', '-ffp-contract=off', '-Wall'],
+)
 
 setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
+    ext_modules=[kernel],
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
-    zip_safe=True,
+    zip_safe=False,
     maintainer='estimator maintainers',
     maintainer_email='estimator@example.com',
     description='Quaternion indirect Kalman filter for AUV attitude (ROS 2 Jazzy).',

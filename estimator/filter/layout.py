@@ -463,7 +463,7 @@ def header():
         lines.append('')
     lines.append('/* REASONS */')
     for i, name in enumerate(REASONS):
-        lines.append(f'#define R_{_c_name(name)} {i}')
+        lines.append(f'#define RS_{_c_name(name)} {i}')
     lines.append(f'#define N_REASONS {len(REASONS)}')
     lines.append('')
     lines.append('/* switch codes */')

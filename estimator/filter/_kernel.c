@@ -1,0 +1,1499 @@
+/*
+ * The filter as a compiled kernel: EstimatorCore's input rules driving AttitudeEKF's
+ * quaternion indirect Kalman filter (estimator/core.py, estimator/ekf.py), on the arrays of
+ * estimator/filter/layout.py (offsets in the generated layout.h), in place.
+ *
+ * Conventions (seed note, Suh 2010): q = [e1, e2, e3, eta], C(q) maps world to body (eq.
+ * 6.15); error state x = [q_e, b_g, b_a], P (9, 9) row-major; the attitude error is on the
+ * body side, dtheta_body = 2 q_e. Every routine mirrors the method of AttitudeEKF of the same
+ * name (same branches, same order of operations where it matters), so the kernel equals the
+ * Python filter to round-off. Nothing is allocated per step; the GIL is released in the loop.
+ */
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#include "layout.h"
+
+/* Values no sensor of an AUV reports (estimator.core PLAUSIBLE_*). */
+#define PLAUSIBLE_GYRO 1.0e3
+#define PLAUSIBLE_ACCEL 1.0e4
+#define PLAUSIBLE_MAG 1.0
+/* Horizontal part of a heading vector: at least this fraction of its norm (ekf). */
+#define MIN_HORIZONTAL_FRACTION 1e-3
+/* Below this |w| dt the closed-form F uses its Taylor series (ekf._SMALL_ANGLE). */
+#define SMALL_ANGLE 1e-2
+/* Suh's adaptive estimate: number of innovations (ekf._EXTERNAL_ACCEL_WINDOW). */
+#define WINDOW 3
+
+/* One filter set: its settings and its state (pointers into the batch's arrays). */
+typedef struct {
+    const int64_t *sw;   /* SW_SIZE switches (shared) */
+    const double *ru;    /* RU_SIZE input rules (shared) */
+    const double *pa;    /* PA_SIZE parameters */
+    const double *co;    /* CO_SIZE derived coefficients */
+    double *f;           /* SF_SIZE float state */
+    int64_t *i;          /* SI_SIZE int state */
+} Set;
+
+/* The outcome of one measurement update (ekf.UpdateResult without the arrays). */
+typedef struct {
+    int accepted;
+    int reason;          /* RS_OK or an RS_ACCEL_* / RS_MAG_* code, or RS_HEADING_ALIGNED */
+    double nis;
+} Update;
+
+#define F_(s, name) ((s)->f[SF_##name])
+#define I_(s, name) ((s)->i[SI_##name])
+#define PA_(s, name) ((s)->pa[PA_##name])
+#define CO_(s, name) ((s)->co[CO_##name])
+#define P_(s) ((s)->f + SF_P)
+#define Q_(s) ((s)->f + SF_Q)
+
+/* ------------------------------------------------------------------ small helpers */
+
+static int finite3(const double *v)
+{
+    return isfinite(v[0]) && isfinite(v[1]) && isfinite(v[2]);
+}
+
+static double max_abs3(const double *v)
+{
+    double a = fabs(v[0]), b = fabs(v[1]), c = fabs(v[2]);
+    double m = a;            /* Python max(): the first of equal values */
+    if (b > m) m = b;
+    if (c > m) m = c;
+    return m;
+}
+
+/* min(1.0, max(-1.0, x)) with Python's semantics (a NaN x gives -1.0). */
+static double clip1(double x)
+{
+    double m = (x > -1.0) ? x : -1.0;
+    return (m < 1.0) ? m : 1.0;
+}
+
+static double norm3(const double *v)
+{
+    return sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+}
+
+static double dot3(const double *a, const double *b)
+{
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+
+/* c = a x b */
+static void cross3(const double *a, const double *b, double *c)
+{
+    c[0] = a[1] * b[2] - a[2] * b[1];
+    c[1] = a[2] * b[0] - a[0] * b[2];
+    c[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* C(q) (eq. 6.15), row-major 3x3 (ekf._dcm_floats). */
+static void dcm(const double *q, double *c)
+{
+    double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3];
+    double e11 = e1 * e1, e22 = e2 * e2, e33 = e3 * e3;
+    double e12 = e1 * e2, e13 = e1 * e3, e23 = e2 * e3;
+    double n1 = eta * e1, n2 = eta * e2, n3 = eta * e3;
+    c[0] = 1.0 - 2.0 * (e22 + e33); c[1] = 2.0 * (e12 + n3); c[2] = 2.0 * (e13 - n2);
+    c[3] = 2.0 * (e12 - n3); c[4] = 1.0 - 2.0 * (e33 + e11); c[5] = 2.0 * (e23 + n1);
+    c[6] = 2.0 * (e13 + n2); c[7] = 2.0 * (e23 - n1); c[8] = 1.0 - 2.0 * (e11 + e22);
+}
+
+/* r3 = C(q) up: the world vertical in body axes; up = +-e_z, so uz times C's third column. */
+static void vertical_in_body(const Set *s, double *r3)
+{
+    const double *q = Q_(s);
+    double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3];
+    double uz = s->co[CO_UP + 2];
+    r3[0] = 2.0 * (e1 * e3 - eta * e2) * uz;              /* 2 (e13 - n2) uz */
+    r3[1] = 2.0 * (e2 * e3 + eta * e1) * uz;              /* 2 (e23 + n1) uz */
+    r3[2] = (1.0 - 2.0 * (e1 * e1 + e2 * e2)) * uz;       /* (1 - 2 (e11 + e22)) uz */
+}
+
+static void flip_sign(Set *s)
+{
+    double *q = Q_(s);
+    if (q[3] < 0.0) {
+        q[0] = -q[0]; q[1] = -q[1]; q[2] = -q[2]; q[3] = -q[3];
+    }
+}
+
+/* The cofactor inverse of the symmetric [[a, b, c], [b, d, e], [c, e, f]] (ekf._inv_sym3):
+ * its upper triangle in m; 0 when the determinant is not positive and finite. */
+static int inv_sym3(const double *s, double *m)
+{
+    double a = s[0], b = s[1], c = s[2], d = s[3], e = s[4], f = s[5];
+    double c00 = d * f - e * e;
+    double c01 = c * e - b * f;
+    double c02 = b * e - c * d;
+    double det = a * c00 + b * c01 + c * c02;
+    if (!(det > 0.0 && isfinite(det))) return 0;
+    m[0] = c00 / det; m[1] = c01 / det; m[2] = c02 / det;
+    m[3] = (a * f - c * c) / det; m[4] = (b * c - a * e) / det; m[5] = (a * d - b * b) / det;
+    return 1;
+}
+
+/* Cholesky factor L (L L^T = S) of the symmetric S given as its upper triangle
+ * (ekf._cholesky3); l = (l00, l10, l11, l20, l21, l22); 0 when not positive definite. */
+static int cholesky3(const double *s, double *l)
+{
+    double a = s[0], b = s[1], c = s[2], d = s[3], e = s[4], f = s[5], r;
+    if (!(a > 0.0 && isfinite(a))) return 0;
+    l[0] = sqrt(a);
+    l[1] = b / l[0];
+    l[3] = c / l[0];
+    r = d - l[1] * l[1];
+    if (!(r > 0.0)) return 0;
+    l[2] = sqrt(r);
+    l[4] = (e - l[3] * l[1]) / l[2];
+    r = f - l[3] * l[3] - l[4] * l[4];
+    if (!(r > 0.0 && isfinite(r))) return 0;
+    l[5] = sqrt(r);
+    return 1;
+}
+
+/* Shepperd's method (quaternion.from_matrix): q with C(q) = c (row-major), normalised. */
+static void from_matrix(const double *c, double *q)
+{
+    double c11 = c[0], c12 = c[1], c13 = c[2], c21 = c[3], c22 = c[4], c23 = c[5];
+    double c31 = c[6], c32 = c[7], c33 = c[8];
+    double t = c11 + c22 + c33, sv, n;
+    int which = 0;                                     /* argmax of (T, c11, c22, c33) */
+    double best = t;
+    if (c11 > best) { best = c11; which = 1; }
+    if (c22 > best) { best = c22; which = 2; }
+    if (c33 > best) { best = c33; which = 3; }
+    if (which == 0) {                                  /* eta = sqrt(1 + T) / 2 */
+        sv = sqrt(fmax(1.0 + t, 0.0)) * 2.0;
+        if (!(sv > 0.0)) sv = 1.0;
+        q[0] = (c23 - c32) / sv; q[1] = (c31 - c13) / sv; q[2] = (c12 - c21) / sv;
+        q[3] = 0.25 * sv;
+    } else if (which == 1) {                           /* e1 = sqrt(1 + 2 c11 - T) / 2 */
+        sv = sqrt(fmax(1.0 + 2.0 * c11 - t, 0.0)) * 2.0;
+        if (!(sv > 0.0)) sv = 1.0;
+        q[0] = 0.25 * sv; q[1] = (c12 + c21) / sv; q[2] = (c13 + c31) / sv;
+        q[3] = (c23 - c32) / sv;
+    } else if (which == 2) {                           /* e2 */
+        sv = sqrt(fmax(1.0 + 2.0 * c22 - t, 0.0)) * 2.0;
+        if (!(sv > 0.0)) sv = 1.0;
+        q[0] = (c12 + c21) / sv; q[1] = 0.25 * sv; q[2] = (c23 + c32) / sv;
+        q[3] = (c31 - c13) / sv;
+    } else {                                           /* e3 */
+        sv = sqrt(fmax(1.0 + 2.0 * c33 - t, 0.0)) * 2.0;
+        if (!(sv > 0.0)) sv = 1.0;
+        q[0] = (c13 + c31) / sv; q[1] = (c23 + c32) / sv; q[2] = 0.25 * sv;
+        q[3] = (c12 - c21) / sv;
+    }
+    n = sqrt(((q[0] * q[0] + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3]);
+    q[0] /= n; q[1] /= n; q[2] /= n; q[3] /= n;
+}
+
+/* Eigen-decomposition of the symmetric 3x3 a (row-major) by cyclic Jacobi rotations:
+ * eigenvalues ascending in lam, eigenvectors as the columns of v (row-major). */
+static void jacobi_eig3(const double *a_in, double *lam, double *v)
+{
+    double a[9];
+    int sweep, p, q, r, k, order[3];
+    memcpy(a, a_in, sizeof a);
+    for (k = 0; k < 9; k++) v[k] = (k % 4 == 0) ? 1.0 : 0.0;
+    for (sweep = 0; sweep < 50; sweep++) {
+        double off = fabs(a[1]) + fabs(a[2]) + fabs(a[5]);
+        double scale = fabs(a[0]) + fabs(a[4]) + fabs(a[8]);
+        if (off == 0.0 || off <= 1e-300 || off < 1e-17 * scale) break;
+        for (p = 0; p < 2; p++) {
+            for (q = p + 1; q < 3; q++) {
+                double apq = a[3 * p + q], app, aqq, theta, t, c, sn;
+                if (apq == 0.0) continue;
+                app = a[3 * p + p];
+                aqq = a[3 * q + q];
+                theta = (aqq - app) / (2.0 * apq);            /* cot 2phi */
+                t = (theta >= 0.0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+                c = 1.0 / sqrt(t * t + 1.0);
+                sn = t * c;
+                for (r = 0; r < 3; r++) {                     /* A <- A J (columns p, q) */
+                    double arp = a[3 * r + p], arq = a[3 * r + q];
+                    a[3 * r + p] = c * arp - sn * arq;
+                    a[3 * r + q] = sn * arp + c * arq;
+                }
+                for (r = 0; r < 3; r++) {                     /* A <- J^T A (rows p, q) */
+                    double apr = a[3 * p + r], aqr = a[3 * q + r];
+                    a[3 * p + r] = c * apr - sn * aqr;
+                    a[3 * q + r] = sn * apr + c * aqr;
+                }
+                a[3 * p + q] = a[3 * q + p] = 0.0;
+                for (r = 0; r < 3; r++) {                     /* V <- V J */
+                    double vrp = v[3 * r + p], vrq = v[3 * r + q];
+                    v[3 * r + p] = c * vrp - sn * vrq;
+                    v[3 * r + q] = sn * vrp + c * vrq;
+                }
+            }
+        }
+    }
+    /* sort ascending (numpy.linalg.eigh's order) */
+    order[0] = 0; order[1] = 1; order[2] = 2;
+    for (p = 0; p < 2; p++)
+        for (q = 0; q < 2 - p; q++)
+            if (a[4 * order[q]] > a[4 * order[q + 1]]) {
+                k = order[q]; order[q] = order[q + 1]; order[q + 1] = k;
+            }
+    {
+        double w[9];
+        memcpy(w, v, sizeof w);
+        for (k = 0; k < 3; k++) {
+            lam[k] = a[4 * order[k]];
+            for (r = 0; r < 3; r++) v[3 * r + k] = w[3 * r + order[k]];
+        }
+    }
+}
+
+/* ----------------------------------------------------------- settings and reset */
+
+/* m = strength (cos dip n - sin dip u): the magnetic reference, world (ekf._update_mag_reference);
+ * NaN when the strength is not known yet. */
+static void update_mag_reference(Set *s)
+{
+    double strength = F_(s, MAG_STRENGTH), cd, sd;
+    const double *n = s->co + CO_MAG_NORTH, *u = s->co + CO_UP;
+    double *m = s->f + SF_MAG_REF;
+    if (isnan(strength)) {
+        m[0] = m[1] = m[2] = NAN;
+        return;
+    }
+    cd = cos(F_(s, MAG_DIP));
+    sd = sin(F_(s, MAG_DIP));
+    m[0] = strength * (cd * n[0] - sd * u[0]);
+    m[1] = strength * (cd * n[1] - sd * u[1]);
+    m[2] = strength * (cd * n[2] - sd * u[2]);
+}
+
+/* AttitudeEKF.reset: uninitialised, identity attitude, zero biases, P = P0 (diagonal). */
+static void filter_reset(Set *s)
+{
+    double *p = P_(s), *q = Q_(s);
+    int k;
+    I_(s, INITIALIZED) = 0;
+    q[0] = q[1] = q[2] = 0.0; q[3] = 1.0;
+    for (k = 0; k < 3; k++) {
+        s->f[SF_GYRO_BIAS + k] = 0.0;
+        s->f[SF_ACCEL_BIAS + k] = 0.0;
+    }
+    for (k = 0; k < 81; k++) p[k] = 0.0;
+    for (k = 0; k < 9; k++) p[10 * k] = s->co[CO_P0 + k / 3];
+    I_(s, HAS_GYRO_PREV) = 0;
+    I_(s, HEADING_ALIGNED) = 0;
+    I_(s, LAST_ACCEL_REASON) = -1;
+    I_(s, LAST_MAG_REASON) = -1;
+    /* _reset_robust_state */
+    F_(s, TIME) = 0.0;
+    F_(s, LAST_ACCEL_TIME) = NAN;
+    I_(s, HAS_LP_GYRO) = 0;
+    I_(s, REST_GYRO_OK) = 0;
+    F_(s, REST_TIME) = 0.0;
+    I_(s, AT_REST) = 0;
+    for (k = 0; k < 9; k++) {
+        s->f[SF_INNOVATIONS + k] = 0.0;
+        s->f[SF_R_EXTERNAL + k] = 0.0;
+    }
+    I_(s, N_INNOVATIONS) = 0;
+    I_(s, EXTERNAL_ACCEL) = 0;
+    I_(s, MAG_DISTURBED) = 0;
+    F_(s, MAG_DISTURBED_SINCE) = NAN;
+    I_(s, MAG_REFERENCE_SAMPLES) = 1;
+    F_(s, LAST_MAG_TIME) = NAN;
+    I_(s, SKIPPED_NIS) = 0;
+    I_(s, SKIPPED_MAG_DISTURBED) = 0;
+    I_(s, ZERO_RATE_UPDATES) = 0;
+    I_(s, EXTERNAL_ACCEL_UPDATES) = 0;
+    I_(s, MAG_REFERENCE_RENEWALS) = 0;
+    /* the magnetic reference: learned again, or the configured one (_configure) */
+    if (s->sw[SW_LEARN_MAGNETIC_REFERENCE]) {
+        F_(s, MAG_STRENGTH) = NAN;
+        F_(s, MAG_DIP) = NAN;
+    } else {
+        F_(s, MAG_STRENGTH) = PA_(s, MAGNETIC_FIELD_STRENGTH);
+        F_(s, MAG_DIP) = PA_(s, MAGNETIC_DIP);
+    }
+    update_mag_reference(s);
+}
+
+/* ------------------------------------------------------------------ initialisation */
+
+/* TRIAD (ekf._triad): the attitude mapping up to r3 exactly and magnetic north to m's
+ * horizontal part; 0 when m has no usable horizontal part. */
+static int triad(const Set *s, const double *r3, const double *m, double *q)
+{
+    double mr = dot3(m, r3), h[3], hn, mn, b2[3], b3[3], c[9];
+    const double *up = s->co + CO_UP, *no = s->co + CO_MAG_NORTH, *we = s->co + CO_MAG_WEST;
+    int i, j;
+    h[0] = m[0] - mr * r3[0];                          /* h = m - (m . r3) r3 */
+    h[1] = m[1] - mr * r3[1];
+    h[2] = m[2] - mr * r3[2];
+    hn = norm3(h);
+    mn = norm3(m);
+    if (mn == 0.0 || hn < MIN_HORIZONTAL_FRACTION * mn) return 0;
+    b2[0] = h[0] / hn; b2[1] = h[1] / hn; b2[2] = h[2] / hn;
+    cross3(r3, b2, b3);
+    /* C = body world^T: body columns (r3, b2, b3), world columns (up, north, up x north) */
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++)
+            c[3 * i + j] = (r3[i] * up[j] + b2[i] * no[j]) + b3[i] * we[j];
+    from_matrix(c, q);
+    return 1;
+}
+
+/* The strength and dip of the field m seen with the body vertical r3 (ekf._learn_mag_reference). */
+static void learn_mag_reference(Set *s, const double *r3, const double *m)
+{
+    double mn = norm3(m);
+    F_(s, MAG_STRENGTH) = mn;
+    F_(s, MAG_DIP) = asin(clip1(-dot3(m, r3) / mn));
+    update_mag_reference(s);
+}
+
+/* Give the attitude error about the world vertical the std sigma (ekf._set_heading_sigma):
+ * with proj = I - v v^T, P_qx <- proj P_qx, P_qq <- sym(proj P_qq proj) + sigma^2/4 v v^T. */
+static void set_heading_sigma(Set *s, double sigma)
+{
+    double c[9], v[3], pr[9], t[9], b[9], *p = P_(s);
+    const double *up = s->co + CO_UP;
+    int i, j, k;
+    if (PA_(s, INITIAL_HEADING_SIGMA) == PA_(s, INITIAL_ATTITUDE_SIGMA)) return;
+    dcm(Q_(s), c);
+    for (i = 0; i < 3; i++) v[i] = (c[3 * i] * up[0] + c[3 * i + 1] * up[1]) + c[3 * i + 2] * up[2];
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) pr[3 * i + j] = (i == j ? 1.0 : 0.0) - v[i] * v[j];
+    for (j = 3; j < 9; j++) {                          /* P[0:3, 3:9] <- proj P[0:3, 3:9] */
+        double x0 = p[j], x1 = p[9 + j], x2 = p[18 + j];
+        for (i = 0; i < 3; i++) {
+            double y = (pr[3 * i] * x0 + pr[3 * i + 1] * x1) + pr[3 * i + 2] * x2;
+            p[9 * i + j] = y;
+            p[9 * j + i] = y;
+        }
+    }
+    for (i = 0; i < 3; i++)                            /* t = proj P_qq */
+        for (j = 0; j < 3; j++)
+            t[3 * i + j] = (pr[3 * i] * p[j] + pr[3 * i + 1] * p[9 + j]) + pr[3 * i + 2] * p[18 + j];
+    for (i = 0; i < 3; i++)                            /* b = t proj */
+        for (j = 0; j < 3; j++)
+            b[3 * i + j] = (t[3 * i] * pr[j] + t[3 * i + 1] * pr[3 + j]) + t[3 * i + 2] * pr[6 + j];
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) {
+            double sym = (b[3 * i + j] + b[3 * j + i]) * 0.5;
+            p[9 * i + j] = sym + (0.25 * sigma * sigma) * (v[i] * v[j]);
+        }
+    (void)k;
+}
+
+/* AttitudeEKF.initialize(accel, mag): tilt from the accelerometer, heading from mag (TRIAD)
+ * or zero; 0 when the accelerometer is (nearly) zero (no tilt). mag may be NULL. */
+static int filter_initialize(Set *s, const double *a, const double *mag)
+{
+    double norm = norm3(a), r3[3], q[4], c[9];
+    int have_q = 0, has_prev = (int)I_(s, HAS_GYRO_PREV), k;
+    double prev[3];
+    if (norm < 1e-9) return 0;
+    for (k = 0; k < 3; k++) prev[k] = s->f[SF_GYRO_PREV + k];
+    filter_reset(s);
+    I_(s, HAS_GYRO_PREV) = has_prev;                   /* a sample given to predict before */
+    for (k = 0; k < 3; k++) s->f[SF_GYRO_PREV + k] = prev[k];
+    r3[0] = a[0] / norm; r3[1] = a[1] / norm; r3[2] = a[2] / norm;
+    if (mag != NULL && s->sw[SW_USE_MAG]) have_q = triad(s, r3, mag, q);
+    if (!have_q) {
+        /* zero heading: z_b = r3 up_z; roll, pitch of to_euler; from_euler(roll, pitch, 0) */
+        double uz = s->co[CO_UP + 2];
+        double z0 = r3[0] * uz, z1 = r3[1] * uz, z2 = r3[2] * uz;
+        double roll = atan2(z1, z2), pitch = asin(clip1(-z0));
+        double hr = 0.5 * roll, hp = 0.5 * pitch;
+        double cr = cos(hr), sr = sin(hr), cp = cos(hp), sp = sin(hp), cy = 1.0, sy = 0.0;
+        q[0] = sr * cp * cy - cr * sp * sy;
+        q[1] = cr * sp * cy + sr * cp * sy;
+        q[2] = cr * cp * sy - sr * sp * cy;
+        q[3] = cr * cp * cy + sr * sp * sy;
+    } else {
+        I_(s, HEADING_ALIGNED) = 1;
+        if (isnan(F_(s, MAG_STRENGTH))) learn_mag_reference(s, r3, mag);
+    }
+    memcpy(Q_(s), q, sizeof q);
+    if (s->sw[SW_SIGN_FLIP]) flip_sign(s);
+    dcm(Q_(s), c);
+    if (!I_(s, HEADING_ALIGNED)) set_heading_sigma(s, PA_(s, INITIAL_HEADING_SIGMA));
+    for (k = 0; k < 3; k++) {
+        s->f[SF_LP_ACCEL + k] = a[k];
+        /* accel_world_lp = C^T a */
+        s->f[SF_ACCEL_WORLD_LP + k] = (c[k] * a[0] + c[3 + k] * a[1]) + c[6 + k] * a[2];
+    }
+    F_(s, LAST_ACCEL_TIME) = 0.0;
+    I_(s, INITIALIZED) = 1;
+    return 1;
+}
+
+/* ------------------------------------------------------------------ prediction */
+
+/* q <- normalise(q (x) exp_increment(w, dt)) (ekf._exact_step). */
+static void exact_step(double *q, double w0, double w1, double w2, double dt)
+{
+    double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3];
+    double rate = sqrt(w0 * w0 + w1 * w1 + w2 * w2);
+    double half = 0.5 * rate * dt, sinc, b1, b2, b3, b0, x, y, z, w, n;
+    if (half < 1e-4) sinc = 0.5 * dt * (1.0 - half * half / 6.0);
+    else sinc = sin(half) / rate;
+    b1 = w0 * sinc; b2 = w1 * sinc; b3 = w2 * sinc; b0 = cos(half);
+    x = eta * b1 + b0 * e1 + e2 * b3 - e3 * b2;
+    y = eta * b2 + b0 * e2 + e3 * b1 - e1 * b3;
+    z = eta * b3 + b0 * e3 + e1 * b2 - e2 * b1;
+    w = eta * b0 - e1 * b1 - e2 * b2 - e3 * b3;
+    n = sqrt(x * x + y * y + z * z + w * w);
+    q[0] = x / n; q[1] = y / n; q[2] = z / n; q[3] = w / n;
+}
+
+/* Suh's third-order step as one product q (x) p (ekf._suh3_step). */
+static void suh3_step(double *q, const double *w, const double *wp, double dt)
+{
+    double w2 = dot3(w, w), t2 = dt * dt;
+    double a = 0.75 * dt - w2 * t2 * dt / 48.0;
+    double b = 0.25 * dt, c = t2 / 24.0, x[3], p[4], o[4], n;
+    double a1 = q[0], a2 = q[1], a3 = q[2], a0 = q[3], b1, b2, b3, b0;
+    cross3(w, wp, x);
+    p[0] = a * w[0] - b * wp[0] - c * x[0];
+    p[1] = a * w[1] - b * wp[1] - c * x[1];
+    p[2] = a * w[2] - b * wp[2] - c * x[2];
+    p[3] = 1.0 - w2 * t2 / 6.0 + c * dot3(w, wp);
+    b1 = p[0]; b2 = p[1]; b3 = p[2]; b0 = p[3];
+    o[0] = a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2;     /* ekf._qmul */
+    o[1] = a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3;
+    o[2] = a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1;
+    o[3] = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3;
+    n = sqrt(((o[0] * o[0] + o[1] * o[1]) + o[2] * o[2]) + o[3] * o[3]);
+    q[0] = o[0] / n; q[1] = o[1] / n; q[2] = o[2] / n; q[3] = o[3] / n;
+}
+
+/* Low-pass the raw gyro, decide the gyro half of the rest condition (ekf._rest_gyro_window). */
+static void rest_gyro_window(Set *s, const double *y, double dt)
+{
+    double *lp = s->f + SF_LP_GYRO, l0, l1, l2, thr2, d0, d1, d2;
+    if (!I_(s, HAS_LP_GYRO)) {
+        l0 = y[0]; l1 = y[1]; l2 = y[2];
+    } else {
+        double a = exp(-dt / PA_(s, REST_FILTER_TIME_CONSTANT)), b = 1.0 - a;
+        l0 = a * lp[0] + b * y[0]; l1 = a * lp[1] + b * y[1]; l2 = a * lp[2] + b * y[2];
+    }
+    lp[0] = l0; lp[1] = l1; lp[2] = l2;
+    I_(s, HAS_LP_GYRO) = 1;
+    thr2 = pow(PA_(s, REST_GYRO_THRESHOLD), 2.0);
+    d0 = y[0] - l0; d1 = y[1] - l1; d2 = y[2] - l2;
+    I_(s, REST_GYRO_OK) = (l0 * l0 + l1 * l1 + l2 * l2 < thr2 &&
+                           d0 * d0 + d1 * d1 + d2 * d2 < thr2);
+}
+
+/* The upper 3x6 block [F11, F12] of F = expm(A dt), row-major (ekf._transition_top). */
+static void transition_top(const Set *s, double w0, double w1, double w2, double dt, double *t)
+{
+    double a, b, c, rate2, theta2, s1, c1, s2, d0, d1, d2, xy, xz, yz;
+    double sx, sy, sz, cx, cy, cz, cxy, cxz, cyz, txy, txz, tyz;
+    if (s->sw[SW_A_MATRIX_BLOCK] == A_MATRIX_BLOCK_ZERO) {   /* F11 = I, F12 = -dt/2 I */
+        double h = -0.5 * dt;
+        double z[18] = {1.0, 0.0, 0.0, h, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, h, 0.0,
+                        0.0, 0.0, 1.0, 0.0, 0.0, h};
+        memcpy(t, z, sizeof z);
+        return;
+    }
+    a = w0 * w0; b = w1 * w1; c = w2 * w2;
+    rate2 = a + b + c;
+    theta2 = rate2 * dt * dt;
+    if (theta2 < SMALL_ANGLE * SMALL_ANGLE) {         /* series of sin, 1 - cos, x - sin */
+        s1 = dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0));
+        c1 = dt * dt * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0));
+        s2 = pow(dt, 3.0) * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0));
+    } else {
+        double rate = sqrt(rate2), sn = sin(rate * dt);
+        s1 = sn / rate;
+        c1 = (1.0 - cos(rate * dt)) / rate2;
+        s2 = (dt - sn / rate) / rate2;
+    }
+    d0 = -(b + c); d1 = -(a + c); d2 = -(a + b);      /* diagonal of [w x]^2 */
+    xy = w0 * w1; xz = w0 * w2; yz = w1 * w2;
+    sx = s1 * w0; sy = s1 * w1; sz = s1 * w2;
+    cx = c1 * w0; cy = c1 * w1; cz = c1 * w2;
+    cxy = c1 * xy; cxz = c1 * xz; cyz = c1 * yz;
+    txy = s2 * xy; txz = s2 * xz; tyz = s2 * yz;
+    /* F11 = I - s1 [w x] + c1 [w x]^2, F12 = -0.5 (dt I - c1 [w x] + s2 [w x]^2) */
+    t[0] = 1.0 + c1 * d0; t[1] = sz + cxy; t[2] = cxz - sy;
+    t[3] = -0.5 * (dt + s2 * d0); t[4] = -0.5 * (cz + txy); t[5] = -0.5 * (txz - cy);
+    t[6] = cxy - sz; t[7] = 1.0 + c1 * d1; t[8] = sx + cyz;
+    t[9] = -0.5 * (txy - cz); t[10] = -0.5 * (dt + s2 * d1); t[11] = -0.5 * (cx + tyz);
+    t[12] = sy + cxz; t[13] = cyz - sx; t[14] = 1.0 + c1 * d2;
+    t[15] = -0.5 * (cy + txz); t[16] = -0.5 * (tyz - cx); t[17] = -0.5 * (dt + s2 * d2);
+}
+
+/* P <- F P F^T + Q_d (ekf._propagate_covariance, ekf._process_noise). F is the identity
+ * outside its attitude rows [F11, F12, 0]: only P's attitude rows and columns change; the
+ * attitude block's upper triangle is mirrored, so P stays exactly symmetric. */
+static void propagate_covariance(Set *s, double w0, double w1, double w2, double dt)
+{
+    double f[18], t[27], *p = P_(s), q11, q12, q22, q33;
+    int i, j, k;
+    transition_top(s, w0, w1, w2, dt, f);
+    if (s->sw[SW_PROCESS_NOISE] == PROCESS_NOISE_CONTINUOUS) {
+        double qg = CO_(s, QG), qbg = CO_(s, QBG), qba = CO_(s, QBA);
+        q11 = qg * dt + qbg * pow(dt, 3.0) / 12.0;   /* 0.25 sg^2 dt + sbg^2 dt^3 / 12 */
+        q12 = -0.25 * qbg * dt * dt;                  /* -sbg^2 dt^2 / 4 */
+        q22 = qbg * dt;
+        q33 = qba * dt;
+    } else {
+        q11 = CO_(s, QG); q12 = 0.0; q22 = CO_(s, QBG); q33 = CO_(s, QBA);
+    }
+    for (i = 0; i < 3; i++)                           /* T = [F11 F12] P[0:6, :] (3, 9) */
+        for (j = 0; j < 9; j++) {
+            double acc = 0.0;
+            for (k = 0; k < 6; k++) acc += f[6 * i + k] * p[9 * k + j];
+            t[9 * i + j] = acc;
+        }
+    for (i = 0; i < 3; i++) {
+        for (j = i; j < 3; j++) {                     /* attitude block: T [F11 F12]^T */
+            double acc = 0.0;
+            for (k = 0; k < 6; k++) acc += t[9 * i + k] * f[6 * j + k];
+            if (i == j) acc += q11;
+            p[9 * i + j] = acc;
+            p[9 * j + i] = acc;
+        }
+        for (j = 3; j < 9; j++) {                     /* attitude rows x bias columns: T */
+            double v = t[9 * i + j];
+            if (j == i + 3) v += q12;
+            p[9 * i + j] = v;
+            p[9 * j + i] = v;
+        }
+    }
+    for (k = 3; k < 6; k++) p[10 * k] += q22;
+    for (k = 6; k < 9; k++) p[10 * k] += q33;
+}
+
+/* AttitudeEKF.predict(gyro, dt): propagate the attitude and the covariance over one step
+ * ending at this sample (dt > 0 and the gyro finite: the caller's rules ensure both). */
+static void filter_predict(Set *s, const double *y, double dt)
+{
+    double *prev = s->f + SF_GYRO_PREV, *q = Q_(s);
+    const double *bg = s->f + SF_GYRO_BIAS;
+    int has_prev = (int)I_(s, HAS_GYRO_PREV);
+    double pv[3] = {prev[0], prev[1], prev[2]}, w0, w1, w2;
+    prev[0] = y[0]; prev[1] = y[1]; prev[2] = y[2];
+    I_(s, HAS_GYRO_PREV) = 1;
+    if (!I_(s, INITIALIZED)) return;
+    if (s->sw[SW_INTEGRATOR] == INTEGRATOR_EXACT) {
+        if (s->sw[SW_GYRO_STEP_RATE] == GYRO_STEP_RATE_MEAN && has_prev) {
+            w0 = 0.5 * (y[0] + pv[0]) - bg[0];       /* mean of the two samples - b_g */
+            w1 = 0.5 * (y[1] + pv[1]) - bg[1];
+            w2 = 0.5 * (y[2] + pv[2]) - bg[2];
+        } else {
+            w0 = y[0] - bg[0]; w1 = y[1] - bg[1]; w2 = y[2] - bg[2];
+        }
+        exact_step(q, w0, w1, w2, dt);
+    } else {
+        double w[3], wp[3];
+        w0 = y[0] - bg[0]; w1 = y[1] - bg[1]; w2 = y[2] - bg[2];
+        w[0] = w0; w[1] = w1; w[2] = w2;
+        if (has_prev) {
+            wp[0] = pv[0] - bg[0]; wp[1] = pv[1] - bg[1]; wp[2] = pv[2] - bg[2];
+        } else {
+            wp[0] = w0; wp[1] = w1; wp[2] = w2;
+        }
+        suh3_step(q, w, wp, dt);
+    }
+    if (s->sw[SW_SIGN_FLIP] && q[3] < 0.0) {
+        q[0] = -q[0]; q[1] = -q[1]; q[2] = -q[2]; q[3] = -q[3];
+    }
+    F_(s, TIME) += dt;
+    if (s->sw[SW_REST_DETECTION]) rest_gyro_window(s, y, dt);
+    propagate_covariance(s, w0, w1, w2, dt);
+}
+
+/* ------------------------------------------------------------------ updates */
+
+/* Fold dx = [q_e, d b_g, d b_a] into the nominal state (ekf._apply_error):
+ * q <- normalise(q (x) [q_e, 1]), biases += d b (when biases). */
+static void apply_error(Set *s, const double *dx, int biases)
+{
+    double *q = Q_(s), d1 = dx[0], d2 = dx[1], d3 = dx[2];
+    double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3], x, y, z, w, n;
+    int k;
+    x = eta * d1 + e1 + e2 * d3 - e3 * d2;
+    y = eta * d2 + e2 + e3 * d1 - e1 * d3;
+    z = eta * d3 + e3 + e1 * d2 - e2 * d1;
+    w = eta - e1 * d1 - e2 * d2 - e3 * d3;
+    n = sqrt(x * x + y * y + z * z + w * w);
+    if (s->sw[SW_SIGN_FLIP] && w < 0.0) n = -n;
+    q[0] = x / n; q[1] = y / n; q[2] = z / n; q[3] = w / n;
+    if (biases)
+        for (k = 0; k < 6; k++) s->f[SF_GYRO_BIAS + k] += dx[3 + k];
+}
+
+/* The Kalman correction for the innovation z with the Jacobian rows hp = H P (3, 9), the
+ * innovation covariance sfull = H P H^T (3, 3) and R = r (ekf._correct): S = L L^T,
+ * M = S^-1 = L^-T L^-1, K = P H^T M; Joseph's form as P - B B^T + U U^T with
+ * B = P H^T L^-T, U = P H^T (M L - L^-T); the correction K z = P H^T (M z).
+ * gate > 0: an innovation with NIS above it is not applied. */
+static Update correct(Set *s, const double *z, const double *hp, const double *sfull,
+                      const double *r, double gate, int reason_singular, int reason_gate)
+{
+    Update out = {0, RS_OK, NAN};
+    double sv[6], l[6], *p = P_(s);
+    double i00, i11, i22, i10, i21, i20, w0, w1, w2, nis;
+    double m00, m01, m02, m11, m12, m22, w[21], y[63];
+    double l00, l10, l11, l20, l21, l22;
+    int i, j, k;
+    sv[0] = sfull[0] + r[0];
+    sv[1] = ((sfull[1] + r[1]) + (sfull[3] + r[3])) * 0.5;   /* symmetric S */
+    sv[2] = ((sfull[2] + r[2]) + (sfull[6] + r[6])) * 0.5;
+    sv[3] = sfull[4] + r[4];
+    sv[4] = ((sfull[5] + r[5]) + (sfull[7] + r[7])) * 0.5;
+    sv[5] = sfull[8] + r[8];
+    if (!cholesky3(sv, l)) {
+        out.reason = reason_singular;
+        return out;
+    }
+    l00 = l[0]; l10 = l[1]; l11 = l[2]; l20 = l[3]; l21 = l[4]; l22 = l[5];
+    i00 = 1.0 / l00; i11 = 1.0 / l11; i22 = 1.0 / l22;      /* L^-1 (lower triangular) */
+    i10 = -l10 * i00 * i11;
+    i21 = -l21 * i11 * i22;
+    i20 = (l10 * l21 - l11 * l20) * i00 * i11 * i22;
+    w0 = i00 * z[0];                                           /* L^-1 z */
+    w1 = i10 * z[0] + i11 * z[1];
+    w2 = i20 * z[0] + i21 * z[1] + i22 * z[2];
+    nis = w0 * w0 + w1 * w1 + w2 * w2;
+    out.nis = nis;
+    if (gate > 0.0 && nis > gate) {
+        out.reason = reason_gate;
+        return out;
+    }
+    m00 = i00 * i00 + i10 * i10 + i20 * i20;                   /* M = L^-T L^-1 */
+    m01 = i10 * i11 + i20 * i21;
+    m02 = i20 * i22;
+    m11 = i11 * i11 + i21 * i21;
+    m12 = i21 * i22;
+    m22 = i22 * i22;
+    /* W = [L^-1; L^T M - L^-1; (M z)^T] (7, 3): rows of [B, U, K z]^T = W H P */
+    w[0] = i00; w[1] = 0.0; w[2] = 0.0;
+    w[3] = i10; w[4] = i11; w[5] = 0.0;
+    w[6] = i20; w[7] = i21; w[8] = i22;
+    w[9] = l00 * m00 + l10 * m01 + l20 * m02 - i00;
+    w[10] = l00 * m01 + l10 * m11 + l20 * m12;
+    w[11] = l00 * m02 + l10 * m12 + l20 * m22;
+    w[12] = l11 * m01 + l21 * m02 - i10;
+    w[13] = l11 * m11 + l21 * m12 - i11;
+    w[14] = l11 * m12 + l21 * m22;
+    w[15] = l22 * m02 - i20;
+    w[16] = l22 * m12 - i21;
+    w[17] = l22 * m22 - i22;
+    w[18] = i00 * w0 + i10 * w1 + i20 * w2;
+    w[19] = i11 * w1 + i21 * w2;
+    w[20] = i22 * w2;
+    for (i = 0; i < 7; i++)                                    /* Y = W (H P), (7, 9) */
+        for (j = 0; j < 9; j++)
+            y[9 * i + j] = (w[3 * i] * hp[j] + w[3 * i + 1] * hp[9 + j]) + w[3 * i + 2] * hp[18 + j];
+    for (i = 0; i < 9; i++)                                    /* P <- P - B B^T + U U^T */
+        for (j = i; j < 9; j++) {
+            double bb = 0.0, uu = 0.0, v;
+            for (k = 0; k < 3; k++) {
+                bb += y[9 * k + i] * y[9 * k + j];
+                uu += y[9 * (3 + k) + i] * y[9 * (3 + k) + j];
+            }
+            v = (p[9 * i + j] - bb) + uu;
+            p[9 * i + j] = v;
+            p[9 * j + i] = v;
+        }
+    apply_error(s, y + 54, 1);
+    out.accepted = 1;
+    out.reason = RS_OK;
+    return out;
+}
+
+/* Low-pass the accelerometer, update the rest state, apply the zero-rate update at rest
+ * (ekf._rest_accel_window): z = lp(y_g) - b_g, H = [0, I, 0], R = zero_rate_noise^2 I. */
+static void rest_accel_window(Set *s, const double *y, double dt)
+{
+    double *lp = s->f + SF_LP_ACCEL, a, b, l0, l1, l2, d0, d1, d2, thr = PA_(s, REST_ACCEL_THRESHOLD);
+    a = exp(-dt / PA_(s, REST_FILTER_TIME_CONSTANT));
+    b = 1.0 - a;
+    l0 = a * lp[0] + b * y[0]; l1 = a * lp[1] + b * y[1]; l2 = a * lp[2] + b * y[2];
+    lp[0] = l0; lp[1] = l1; lp[2] = l2;
+    d0 = y[0] - l0; d1 = y[1] - l1; d2 = y[2] - l2;
+    if (I_(s, REST_GYRO_OK) && d0 * d0 + d1 * d1 + d2 * d2 < pow(thr, 2.0))
+        F_(s, REST_TIME) += dt;
+    else
+        F_(s, REST_TIME) = 0.0;
+    I_(s, AT_REST) = F_(s, REST_TIME) > 0.0 && F_(s, REST_TIME) >= PA_(s, REST_MIN_DURATION);
+    if (I_(s, AT_REST) && I_(s, HAS_LP_GYRO)) {
+        const double *g = s->f + SF_LP_GYRO, *bg = s->f + SF_GYRO_BIAS, *p = P_(s);
+        double z[3], hp[27], sf[9], r[9], rz = CO_(s, R_ZERO_RATE);
+        Update res;
+        int i, j;
+        z[0] = g[0] - bg[0]; z[1] = g[1] - bg[1]; z[2] = g[2] - bg[2];
+        for (i = 0; i < 3; i++)                               /* H P = P[3:6, :] */
+            for (j = 0; j < 9; j++) hp[9 * i + j] = p[9 * (3 + i) + j];
+        for (i = 0; i < 3; i++)                               /* H P H^T = P[3:6, 3:6] */
+            for (j = 0; j < 3; j++) {
+                sf[3 * i + j] = hp[9 * i + 3 + j];
+                r[3 * i + j] = (i == j) ? rz : 0.0;
+            }
+        res = correct(s, z, hp, sf, r, 0.0, RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE, RS_OK);
+        if (res.accepted) I_(s, ZERO_RATE_UPDATES) += 1;
+    }
+}
+
+/* Low-pass the specific force in the world frame, return it in body axes (ekf._lowpass_world):
+ * lp <- a lp + (1 - a) C^T y, y <- C lp. */
+static void lowpass_world(Set *s, double *y, double dt)
+{
+    double c[9], a, b, *lp = s->f + SF_ACCEL_WORLD_LP, l0, l1, l2;
+    dcm(Q_(s), c);
+    a = exp(-dt / PA_(s, ACCEL_LOWPASS_TIME_CONSTANT));
+    b = 1.0 - a;
+    l0 = a * lp[0] + b * (c[0] * y[0] + c[3] * y[1] + c[6] * y[2]);
+    l1 = a * lp[1] + b * (c[1] * y[0] + c[4] * y[1] + c[7] * y[2]);
+    l2 = a * lp[2] + b * (c[2] * y[0] + c[5] * y[1] + c[8] * y[2]);
+    lp[0] = l0; lp[1] = l1; lp[2] = l2;
+    y[0] = c[0] * l0 + c[1] * l1 + c[2] * l2;
+    y[1] = c[3] * l0 + c[4] * l1 + c[5] * l2;
+    y[2] = c[6] * l0 + c[7] * l1 + c[8] * l2;
+}
+
+/* Suh's adaptive external-acceleration covariance (ekf._adapt_external_accel): U = mean of
+ * r r^T over the last three innovations = sum lambda_i u_i u_i^T, mu_i = u_i^T S0 u_i with
+ * S0 = H P H^T + R; R_ext = sum over lambda_i > mu_i of (lambda_i - mu_i) u_i u_i^T when
+ * max(lambda_i - mu_i) >= gamma. Adds R_ext to r (3x3, in place). */
+static void adapt_external_accel(Set *s, const double *z, const double *s0, double *r)
+{
+    double *hist = s->f + SF_INNOVATIONS, *rext = s->f + SF_R_EXTERNAL;
+    double u[9], lam[3], v[9], mu[3], ex[3], emax;
+    int64_t n = I_(s, N_INNOVATIONS);
+    int i, j, k;
+    for (k = 0; k < 3; k++) hist[3 * (n % WINDOW) + k] = z[k];
+    I_(s, N_INNOVATIONS) = n + 1;
+    I_(s, EXTERNAL_ACCEL) = 0;
+    for (k = 0; k < 9; k++) rext[k] = 0.0;
+    if (n + 1 < WINDOW || !finite3(z)) return;
+    for (i = 0; i < 3; i++)                                   /* U = hist^T hist / 3 */
+        for (j = 0; j < 3; j++) {
+            double acc = 0.0;
+            for (k = 0; k < WINDOW; k++) acc += hist[3 * k + i] * hist[3 * k + j];
+            u[3 * i + j] = acc / WINDOW;
+        }
+    jacobi_eig3(u, lam, v);
+    emax = -INFINITY;
+    for (k = 0; k < 3; k++) {                                 /* mu_k = v_k^T S0 v_k */
+        double acc = 0.0;
+        for (i = 0; i < 3; i++)
+            for (j = 0; j < 3; j++) acc += v[3 * i + k] * s0[3 * i + j] * v[3 * j + k];
+        mu[k] = acc;
+        ex[k] = lam[k] - mu[k];
+        if (ex[k] > emax || isnan(ex[k])) emax = ex[k];
+    }
+    if (!(emax >= PA_(s, EXTERNAL_ACCEL_GAMMA))) return;
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) {
+            double acc = 0.0;
+            for (k = 0; k < 3; k++)
+                if (ex[k] > 0.0) acc += v[3 * i + k] * ex[k] * v[3 * j + k];
+            rext[3 * i + j] = acc;
+        }
+    I_(s, EXTERNAL_ACCEL) = 1;
+    I_(s, EXTERNAL_ACCEL_UPDATES) += 1;
+    for (k = 0; k < 9; k++) r[k] += rext[k];
+}
+
+/* AttitudeEKF.update_accel(y, cov): tilt and accelerometer bias. H = [2 [c x], 0, I] with
+ * c = C(q) g, innovation y - c - b_a. cov: the message's R (3x3) or NULL (accel_noise^2 I). */
+static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
+{
+    Update out = {0, RS_OK, NAN};
+    double y[3] = {y_in[0], y_in[1], y_in[2]}, r[9], dt, c0, c1, c2, z[3], h[3];
+    double hp[27], sf[9], *p = P_(s);
+    const double *q = Q_(s), *ba = s->f + SF_ACCEL_BIAS;
+    double gz = CO_(s, G_Z);
+    int i, j, k;
+    if (!I_(s, INITIALIZED)) {
+        out.reason = RS_OK;  /* not reached from the event loop */
+        return out;
+    }
+    if (cov != NULL) {
+        for (k = 0; k < 9; k++) r[k] = cov[k];
+    } else {
+        for (k = 0; k < 9; k++) r[k] = (k % 4 == 0) ? CO_(s, R_ACCEL) : 0.0;
+    }
+    if (!finite3(y) || (cov != NULL && !(finite3(r) && finite3(r + 3) && finite3(r + 6)))) {
+        out.reason = RS_ACCEL_NON_FINITE;
+        return out;
+    }
+    dt = F_(s, TIME) - F_(s, LAST_ACCEL_TIME);
+    F_(s, LAST_ACCEL_TIME) = F_(s, TIME);
+    if (s->sw[SW_REST_DETECTION]) rest_accel_window(s, y, dt);
+    if (PA_(s, ACCEL_LOWPASS_TIME_CONSTANT) > 0.0) lowpass_world(s, y, dt);
+    /* C(q) g with g = g_z e_z: g_z times C's third column */
+    c0 = 2.0 * (q[0] * q[2] - q[3] * q[1]) * gz;
+    c1 = 2.0 * (q[1] * q[2] + q[3] * q[0]) * gz;
+    c2 = (1.0 - 2.0 * (q[0] * q[0] + q[1] * q[1])) * gz;
+    z[0] = y[0] - (c0 + ba[0]);
+    z[1] = y[1] - (c1 + ba[1]);
+    z[2] = y[2] - (c2 + ba[2]);
+    h[0] = 2.0 * c0; h[1] = 2.0 * c1; h[2] = 2.0 * c2;
+    /* H P: row i = [h x]_i P[0:3, :] + P[6 + i, :]; [h x] rows (0, -hz, hy), (hz, 0, -hx),
+     * (-hy, hx, 0) */
+    for (j = 0; j < 9; j++) {
+        double p0 = p[j], p1 = p[9 + j], p2 = p[18 + j];
+        hp[j] = (-h[2] * p1 + h[1] * p2) + p[54 + j];
+        hp[9 + j] = (h[2] * p0 - h[0] * p2) + p[63 + j];
+        hp[18 + j] = (-h[1] * p0 + h[0] * p1) + p[72 + j];
+    }
+    for (i = 0; i < 3; i++) {                      /* H P H^T: (H P)[i, 0:3] [h x]_j^T + (H P)[i, 6 + j] */
+        const double *row = hp + 9 * i;
+        sf[3 * i + 0] = (-h[2] * row[1] + h[1] * row[2]) + row[6];
+        sf[3 * i + 1] = (h[2] * row[0] - h[0] * row[2]) + row[7];
+        sf[3 * i + 2] = (-h[1] * row[0] + h[0] * row[1]) + row[8];
+    }
+    if (s->sw[SW_ADAPTIVE_EXTERNAL_ACCEL]) {
+        double s0[9];
+        for (k = 0; k < 9; k++) s0[k] = sf[k] + r[k];
+        adapt_external_accel(s, z, s0, r);
+    }
+    out = correct(s, z, hp, sf, r, PA_(s, ACCEL_NIS_GATE),
+                  RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE, RS_ACCEL_NIS_GATE);
+    if (out.reason == RS_ACCEL_NIS_GATE) I_(s, SKIPPED_NIS) += 1;
+    return out;
+}
+
+/* The magnetic disturbance gate and the reference's learning (ekf._mag_disturbance):
+ * 1 when the sample disagrees with the reference's strength or dip (skip it). */
+static int mag_disturbance(Set *s, const double *y, const double *r3)
+{
+    double yn = norm3(y), dot, dip, tau, timeout;
+    double strength = F_(s, MAG_STRENGTH), mdip = F_(s, MAG_DIP);
+    double ntol = PA_(s, MAG_NORM_TOLERANCE), dtol = PA_(s, MAG_DIP_TOLERANCE);
+    int disturbed;
+    if (yn == 0.0) return 0;
+    dot = y[0] * r3[0] + y[1] * r3[1] + y[2] * r3[2];
+    dip = asin(clip1(-dot / yn));
+    disturbed = (ntol > 0.0 && fabs(yn - strength) > ntol * strength) ||
+                (dtol > 0.0 && fabs(dip - mdip) > dtol);
+    if (!disturbed) {
+        I_(s, MAG_DISTURBED) = 0;
+        F_(s, MAG_DISTURBED_SINCE) = NAN;
+        tau = PA_(s, MAG_REFERENCE_TIME_CONSTANT);
+        if (tau > 0.0 && s->sw[SW_LEARN_MAGNETIC_REFERENCE]) {
+            int64_t n = I_(s, MAG_REFERENCE_SAMPLES) + 1;
+            double dt = isnan(F_(s, LAST_MAG_TIME)) ? 0.0 : F_(s, TIME) - F_(s, LAST_MAG_TIME);
+            double a = 1.0 / (double)n, b = 1.0 - exp(-dt / tau);
+            I_(s, MAG_REFERENCE_SAMPLES) = n;
+            if (b > a) a = b;                              /* max(1 / n, 1 - exp(-dt / tau)) */
+            F_(s, MAG_STRENGTH) = strength + a * (yn - strength);
+            F_(s, MAG_DIP) = mdip + a * (dip - mdip);
+            update_mag_reference(s);
+        }
+        F_(s, LAST_MAG_TIME) = F_(s, TIME);
+        return 0;
+    }
+    if (isnan(F_(s, MAG_DISTURBED_SINCE))) F_(s, MAG_DISTURBED_SINCE) = F_(s, TIME);
+    timeout = PA_(s, MAG_DISTURBANCE_TIMEOUT);
+    if (timeout > 0.0 && F_(s, TIME) - F_(s, MAG_DISTURBED_SINCE) >= timeout) {
+        F_(s, MAG_STRENGTH) = yn;
+        F_(s, MAG_DIP) = dip;
+        update_mag_reference(s);
+        I_(s, MAG_REFERENCE_RENEWALS) += 1;
+        I_(s, MAG_REFERENCE_SAMPLES) = 1;
+        I_(s, MAG_DISTURBED) = 0;
+        F_(s, MAG_DISTURBED_SINCE) = NAN;
+        return 0;
+    }
+    I_(s, MAG_DISTURBED) = 1;
+    I_(s, SKIPPED_MAG_DISTURBED) += 1;
+    F_(s, LAST_MAG_TIME) = F_(s, TIME);
+    return 1;
+}
+
+/* The heading-only magnetometer correction (ekf._correct_heading): H = [2 [c x], 0, 0],
+ * gain K = e k^T with e = [u, 0, 0] and k = S^-1 (P H^T)^T e; Joseph's form for it is
+ * P - e g^T - g e^T with g = P H^T k - (k^T S k / 2) e; the correction (k . z) u. */
+static Update correct_heading(Set *s, const double *z, const double *c, const double *r,
+                              const double *u)
+{
+    Update out = {0, RS_OK, NAN};
+    double *p = P_(s), h0 = 2.0 * c[0], h1 = 2.0 * c[1], h2 = 2.0 * c[2];
+    double p00 = p[0], p01 = p[1], p02 = p[2], p11 = p[10], p12 = p[11], p22 = p[20];
+    double t00, t01, t02, t10, t11, t12, t20, t21, t22, sv[6], m[6], v0, v1, v2, nis;
+    double a0, a1, a2, k0, k1, k2, hs, w0, w1, w2, g[9], kz, dx[3];
+    double u0 = u[0], u1 = u[1], u2 = u[2];
+    int j;
+    /* T = P_qq H_s^T with H_s = [h x]: row i is h x P[i, 0:3] */
+    t00 = h1 * p02 - h2 * p01; t01 = h2 * p00 - h0 * p02; t02 = h0 * p01 - h1 * p00;
+    t10 = h1 * p12 - h2 * p11; t11 = h2 * p01 - h0 * p12; t12 = h0 * p11 - h1 * p01;
+    t20 = h1 * p22 - h2 * p12; t21 = h2 * p02 - h0 * p22; t22 = h0 * p12 - h1 * p02;
+    /* S = H_s T + R, upper triangle */
+    sv[0] = h1 * t20 - h2 * t10 + r[0];
+    sv[1] = h1 * t21 - h2 * t11 + 0.5 * (r[1] + r[3]);
+    sv[2] = h1 * t22 - h2 * t12 + 0.5 * (r[2] + r[6]);
+    sv[3] = h2 * t01 - h0 * t21 + r[4];
+    sv[4] = h2 * t02 - h0 * t22 + 0.5 * (r[5] + r[7]);
+    sv[5] = h0 * t12 - h1 * t02 + r[8];
+    if (!inv_sym3(sv, m)) {
+        out.reason = RS_MAG_SINGULAR_INNOVATION_COVARIANCE;
+        return out;
+    }
+    v0 = m[0] * z[0] + m[1] * z[1] + m[2] * z[2];           /* M z */
+    v1 = m[1] * z[0] + m[3] * z[1] + m[4] * z[2];
+    v2 = m[2] * z[0] + m[4] * z[1] + m[5] * z[2];
+    nis = z[0] * v0 + z[1] * v1 + z[2] * v2;
+    a0 = u0 * t00 + u1 * t10 + u2 * t20;                      /* a = T^T u */
+    a1 = u0 * t01 + u1 * t11 + u2 * t21;
+    a2 = u0 * t02 + u1 * t12 + u2 * t22;
+    k0 = m[0] * a0 + m[1] * a1 + m[2] * a2;                   /* k = M a */
+    k1 = m[1] * a0 + m[3] * a1 + m[4] * a2;
+    k2 = m[2] * a0 + m[4] * a1 + m[5] * a2;
+    hs = 0.5 * (k0 * (sv[0] * k0 + sv[1] * k1 + sv[2] * k2) +      /* k^T S k / 2 */
+                k1 * (sv[1] * k0 + sv[3] * k1 + sv[4] * k2) +
+                k2 * (sv[2] * k0 + sv[4] * k1 + sv[5] * k2));
+    w0 = k1 * h2 - k2 * h1; w1 = k2 * h0 - k0 * h2; w2 = k0 * h1 - k1 * h0;   /* k x h */
+    for (j = 0; j < 9; j++)                                   /* g = P[:, 0:3] w - hs e */
+        g[j] = w0 * p[9 * 0 + j] + w1 * p[9 * 1 + j] + w2 * p[9 * 2 + j];
+    /* rows 0..2 use the upper triangle of P_qq as the Python filter reads it */
+    g[0] = w0 * p00 + w1 * p01 + w2 * p02 - hs * u0;
+    g[1] = w0 * p01 + w1 * p11 + w2 * p12 - hs * u1;
+    g[2] = w0 * p02 + w1 * p12 + w2 * p22 - hs * u2;
+    {
+        /* P - e g^T - g e^T on the attitude rows and columns, symmetric by construction */
+        double q01 = p01 - (u0 * g[1] + g[0] * u1);
+        double q02 = p02 - (u0 * g[2] + g[0] * u2);
+        double q12 = p12 - (u1 * g[2] + g[1] * u2);
+        p[0] = p00 - 2.0 * u0 * g[0];
+        p[10] = p11 - 2.0 * u1 * g[1];
+        p[20] = p22 - 2.0 * u2 * g[2];
+        p[1] = p[9] = q01;
+        p[2] = p[18] = q02;
+        p[11] = p[19] = q12;
+        for (j = 3; j < 9; j++) {
+            double x = p[j] - u0 * g[j], y = p[9 + j] - u1 * g[j], zz = p[18 + j] - u2 * g[j];
+            p[j] = x; p[9 * j] = x;
+            p[9 + j] = y; p[9 * j + 1] = y;
+            p[18 + j] = zz; p[9 * j + 2] = zz;
+        }
+    }
+    kz = k0 * z[0] + k1 * z[1] + k2 * z[2];
+    dx[0] = kz * u0; dx[1] = kz * u1; dx[2] = kz * u2;
+    apply_error(s, dx, 0);
+    out.accepted = 1;
+    out.nis = nis;
+    out.reason = RS_OK;
+    return out;
+}
+
+/* AttitudeEKF.update_mag(y, cov): heading only; the first sample after an initialisation
+ * without one sets the heading (TRIAD). cov: the message's R or NULL (mag_noise^2 I). */
+static Update filter_update_mag(Set *s, const double *y, const double *cov)
+{
+    Update out = {0, RS_OK, NAN};
+    double r[9], r3[3], c[3], z[3];
+    const double *q = Q_(s), *mw = s->f + SF_MAG_REF;
+    int k, disturbed;
+    if (!I_(s, INITIALIZED) || !s->sw[SW_USE_MAG]) {
+        out.reason = I_(s, INITIALIZED) ? RS_MAG_DISABLED : RS_OK;
+        return out;
+    }
+    if (cov != NULL) {
+        for (k = 0; k < 9; k++) r[k] = cov[k];
+    } else {
+        for (k = 0; k < 9; k++) r[k] = (k % 4 == 0) ? CO_(s, R_MAG) : 0.0;
+    }
+    if (!finite3(y) || (cov != NULL && !(finite3(r) && finite3(r + 3) && finite3(r + 6)))) {
+        out.reason = RS_MAG_NON_FINITE;
+        return out;
+    }
+    vertical_in_body(s, r3);
+    if (!I_(s, HEADING_ALIGNED)) {
+        double qn[4];
+        if (!triad(s, r3, y, qn)) {
+            out.reason = RS_MAG_DEGENERATE;
+            return out;
+        }
+        if (((qn[0] * q[0] + qn[1] * q[1]) + qn[2] * q[2]) + qn[3] * q[3] < 0.0)
+            for (k = 0; k < 4; k++) qn[k] = -qn[k];           /* keep the sign continuous */
+        memcpy(Q_(s), qn, sizeof qn);
+        if (s->sw[SW_SIGN_FLIP]) flip_sign(s);
+        I_(s, HEADING_ALIGNED) = 1;
+        set_heading_sigma(s, PA_(s, INITIAL_ATTITUDE_SIGMA));
+        if (isnan(F_(s, MAG_STRENGTH))) learn_mag_reference(s, r3, y);
+        I_(s, MAG_REFERENCE_SAMPLES) = 1;
+        out.accepted = 1;
+        out.reason = RS_HEADING_ALIGNED;
+        return out;
+    }
+    if (isnan(mw[0])) {
+        /* heading already set (initialize with mag), reference not learned yet */
+        if (norm3(y) == 0.0) {
+            out.reason = RS_MAG_DEGENERATE;
+            return out;
+        }
+        learn_mag_reference(s, r3, y);
+    }
+    disturbed = CO_(s, MAG_GATING) != 0.0 && mag_disturbance(s, y, r3);
+    {
+        double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3], m0 = mw[0], m1 = mw[1], m2 = mw[2];
+        double e11 = e1 * e1, e22 = e2 * e2, e33 = e3 * e3;
+        double e12 = e1 * e2, e13 = e1 * e3, e23 = e2 * e3;
+        double n1 = eta * e1, n2 = eta * e2, n3 = eta * e3;
+        /* c = C(q) m */
+        c[0] = (1.0 - 2.0 * (e22 + e33)) * m0 + 2.0 * (e12 + n3) * m1 + 2.0 * (e13 - n2) * m2;
+        c[1] = 2.0 * (e12 - n3) * m0 + (1.0 - 2.0 * (e33 + e11)) * m1 + 2.0 * (e23 + n1) * m2;
+        c[2] = 2.0 * (e13 + n2) * m0 + 2.0 * (e23 - n1) * m1 + (1.0 - 2.0 * (e11 + e22)) * m2;
+    }
+    z[0] = y[0] - c[0]; z[1] = y[1] - c[1]; z[2] = y[2] - c[2];
+    if (disturbed) {
+        out.reason = RS_MAG_DISTURBED;
+        return out;
+    }
+    return correct_heading(s, z, c, r, r3);
+}
+
+/* ------------------------------------------------------------------ the core's rules */
+
+static void count(Set *s, int reason, int *last)
+{
+    s->i[SI_COUNTERS + reason] += 1;
+    *last = reason;
+}
+
+/* EstimatorCore._restart: reset the filter for a re-initialisation from this message. */
+static void core_restart(Set *s)
+{
+    filter_reset(s);
+    I_(s, HAS_PENDING_MAG) = 0;
+    F_(s, LAST_DT) = NAN;
+}
+
+static double trace_p(const Set *s)
+{
+    const double *p = s->f + SF_P;
+    double t = p[0];
+    int k;
+    for (k = 1; k < 9; k++) t += p[10 * k];
+    return t;
+}
+
+static int state_finite(const Set *s)
+{
+    const double *q = s->f + SF_Q;
+    return isfinite(trace_p(s)) && isfinite(q[0] + q[1] + q[2] + q[3]);
+}
+
+/* EstimatorCore._accel_skip_reason: why the accelerometer update is skipped, or -1. */
+static int accel_skip_reason(const Set *s, const double *gyro, const double *accel, int given)
+{
+    const double *ru = s->ru;
+    double norm, thr;
+    if (!given) return RS_ACCEL_NOT_PROVIDED;
+    if (ru[RU_MAX_ACCEL] > 0.0 && max_abs3(accel) >= ru[RU_MAX_ACCEL]) return RS_ACCEL_SATURATED;
+    if (ru[RU_MAX_GYRO_RATE] > 0.0 && max_abs3(gyro) >= ru[RU_MAX_GYRO_RATE])
+        return RS_GYRO_SATURATED;
+    norm = sqrt(accel[0] * accel[0] + accel[1] * accel[1] + accel[2] * accel[2]);
+    if (norm < ru[RU_FREE_FALL_THRESHOLD]) return RS_ACCEL_FREE_FALL;
+    thr = ru[RU_ACCEL_REJECTION_THRESHOLD];
+    if (thr > 0.0 && fabs(norm - PA_(s, GRAVITY)) > thr) return RS_ACCEL_OFF_GRAVITY;
+    return -1;
+}
+
+/* EstimatorCore.on_imu: returns the event's outcome (the last counted reason, or RS_OK /
+ * RS_INITIALIZED); *estimate is set to 1 when the message yields an estimate. */
+static int core_on_imu(Set *s, int64_t t, const double *v, int32_t flags, const double *cov,
+                       int *estimate)
+{
+    const double *gyro = v, *accel = v + 3;
+    int last = -1, outcome, given, skip;
+    *estimate = 0;
+    if (!(finite3(gyro) && finite3(accel))) { count(s, RS_IMU_NONFINITE, &last); return last; }
+    if (max_abs3(gyro) > PLAUSIBLE_GYRO || max_abs3(accel) > PLAUSIBLE_ACCEL) {
+        count(s, RS_IMU_IMPLAUSIBLE, &last);
+        return last;
+    }
+    if (flags & FLAG_NO_GYRO) { count(s, RS_IMU_NO_GYRO, &last); return last; }
+    if (t == 0) { count(s, RS_IMU_ZERO_STAMP, &last); return last; }
+    if (I_(s, HAS_LAST_IMU) && I_(s, INITIALIZED)) {
+        int64_t dt_ns = t - I_(s, LAST_IMU_NS);
+        if (dt_ns == 0) { count(s, RS_IMU_DUPLICATE_STAMP, &last); return last; }
+        if (dt_ns < 0) {
+            if ((double)(-dt_ns) <= s->ru[RU_TIME_JUMP_THRESHOLD] * 1e9) {
+                count(s, RS_IMU_OUT_OF_ORDER, &last);
+                return last;
+            }
+            count(s, RS_TIME_JUMP_BACK, &last);
+            core_restart(s);
+        } else if ((double)dt_ns > s->ru[RU_MAX_DT] * 1e9) {
+            count(s, RS_IMU_GAP, &last);
+            core_restart(s);
+        }
+    }
+    given = !(flags & FLAG_NO_ACCEL);
+    if (!I_(s, INITIALIZED)) {
+        if (accel_skip_reason(s, gyro, accel, given) >= 0) {
+            count(s, RS_IMU_NO_TILT, &last);
+            return last;
+        }
+        if (!filter_initialize(s, accel, (I_(s, HAS_PENDING_MAG) && s->sw[SW_USE_MAG])
+                                         ? s->f + SF_PENDING_MAG : NULL)) {
+            count(s, RS_IMU_NO_TILT, &last);
+            return last;
+        }
+        I_(s, LAST_IMU_NS) = t;
+        I_(s, HAS_LAST_IMU) = 1;
+        outcome = RS_INITIALIZED;
+    } else {
+        double dt = (double)(t - I_(s, LAST_IMU_NS)) * 1e-9;
+        F_(s, LAST_DT) = dt;
+        filter_predict(s, gyro, dt);
+        I_(s, LAST_IMU_NS) = t;
+        skip = accel_skip_reason(s, gyro, accel, given);
+        if (skip >= 0) {
+            count(s, skip, &last);
+            F_(s, LAST_NIS_ACCEL) = NAN;
+        } else {
+            const double *r = NULL;
+            Update res;
+            if (s->sw[SW_USE_MESSAGE_COVARIANCE]) {
+                if (flags & FLAG_COV_INVALID) count(s, RS_ACCEL_COV_INVALID, &last);
+                else if ((flags & FLAG_COV_GIVEN) && cov != NULL) r = cov;
+            }
+            res = filter_update_accel(s, accel, r);
+            I_(s, LAST_ACCEL_REASON) = res.reason;
+            F_(s, LAST_NIS_ACCEL) = res.nis;
+            if (!res.accepted) count(s, res.reason, &last);
+        }
+        outcome = RS_OK;
+    }
+    if (!state_finite(s)) {
+        count(s, RS_FILTER_NONFINITE, &last);
+        core_restart(s);
+        return last;
+    }
+    I_(s, IMU_COUNT) += 1;
+    *estimate = 1;
+    return last >= 0 ? last : outcome;
+}
+
+/* EstimatorCore.on_mag: returns the event's outcome. */
+static int core_on_mag(Set *s, int64_t t, const double *m, int32_t flags, const double *cov)
+{
+    int last = -1, k;
+    const double *r = NULL;
+    Update res;
+    if (!finite3(m)) { count(s, RS_MAG_NONFINITE, &last); return last; }
+    if (max_abs3(m) > PLAUSIBLE_MAG) { count(s, RS_MAG_IMPLAUSIBLE, &last); return last; }
+    if (t == 0) { count(s, RS_MAG_ZERO_STAMP, &last); return last; }
+    if (I_(s, INITIALIZED) && I_(s, HAS_LAST_IMU) &&
+            (double)(I_(s, LAST_IMU_NS) - t) > s->ru[RU_MAG_MAX_LAG] * 1e9) {
+        count(s, RS_MAG_STALE, &last);
+        return last;
+    }
+    I_(s, MAG_COUNT) += 1;
+    if (!I_(s, INITIALIZED)) {
+        for (k = 0; k < 3; k++) s->f[SF_PENDING_MAG + k] = m[k];
+        I_(s, HAS_PENDING_MAG) = 1;
+        return RS_MAG_PENDING;
+    }
+    if (!s->sw[SW_USE_MAG]) return RS_MAG_DISABLED;
+    if (s->sw[SW_USE_MESSAGE_COVARIANCE]) {
+        if (flags & FLAG_COV_INVALID) count(s, RS_MAG_COV_INVALID, &last);
+        else if ((flags & FLAG_COV_GIVEN) && cov != NULL) r = cov;
+    }
+    res = filter_update_mag(s, m, r);
+    I_(s, LAST_MAG_REASON) = res.reason;
+    F_(s, LAST_NIS_MAG) = res.nis;
+    if (!res.accepted) count(s, res.reason, &last);
+    if (!state_finite(s)) {
+        count(s, RS_FILTER_NONFINITE, &last);
+        core_restart(s);
+        return last;
+    }
+    if (last >= 0) return last;
+    return res.reason;
+}
+
+/* ------------------------------------------------------------------ the record */
+
+/* C^T (4 P_qe) C: the attitude error covariance about the world axes, row-major (9). */
+static void orientation_covariance_world(const Set *s, double *out)
+{
+    double c[9], a[9];
+    const double *p = s->f + SF_P;
+    double p00 = p[0], p01 = p[1], p02 = p[2], p11 = p[10], p12 = p[11], p22 = p[20];
+    int j;
+    dcm(s->f + SF_Q, c);
+    for (j = 0; j < 3; j++) {                              /* A = 4 P_qe C */
+        a[j] = 4.0 * (p00 * c[j] + p01 * c[3 + j] + p02 * c[6 + j]);
+        a[3 + j] = 4.0 * (p01 * c[j] + p11 * c[3 + j] + p12 * c[6 + j]);
+        a[6 + j] = 4.0 * (p02 * c[j] + p12 * c[3 + j] + p22 * c[6 + j]);
+    }
+    out[0] = c[0] * a[0] + c[3] * a[3] + c[6] * a[6];     /* upper triangle of C^T A */
+    out[1] = c[0] * a[1] + c[3] * a[4] + c[6] * a[7];
+    out[2] = c[0] * a[2] + c[3] * a[5] + c[6] * a[8];
+    out[4] = c[1] * a[1] + c[4] * a[4] + c[7] * a[7];
+    out[5] = c[1] * a[2] + c[4] * a[5] + c[7] * a[8];
+    out[8] = c[2] * a[2] + c[5] * a[5] + c[8] * a[8];
+    out[3] = out[1]; out[6] = out[2]; out[7] = out[5];
+}
+
+static void write_record(const Set *s, double *rec, int mode)
+{
+    const double *f = s->f;
+    int k;
+    for (k = 0; k < 4; k++) rec[RE_Q + k] = f[SF_Q + k];
+    if (mode == 1) return;
+    orientation_covariance_world(s, rec + RE_ORIENTATION_COVARIANCE);
+    for (k = 0; k < 3; k++) {
+        rec[RE_ATTITUDE_SIGMA + k] = 2.0 * sqrt(f[SF_P + 10 * k]);
+        rec[RE_GYRO_BIAS + k] = f[SF_GYRO_BIAS + k];
+        rec[RE_ACCEL_BIAS + k] = f[SF_ACCEL_BIAS + k];
+    }
+    rec[RE_TRACE_P] = trace_p(s);
+    rec[RE_NIS_ACCEL] = f[SF_LAST_NIS_ACCEL];
+}
+
+/* ------------------------------------------------------------------ Python glue */
+
+typedef struct {
+    Py_buffer b;
+    int held;
+} Buf;
+
+static void release(Buf *bufs, int n)
+{
+    int k;
+    for (k = 0; k < n; k++)
+        if (bufs[k].held) {
+            PyBuffer_Release(&bufs[k].b);
+            bufs[k].held = 0;
+        }
+}
+
+/* Get a C-contiguous buffer of the given item format ('d', 'q', 'b', 'i', 'h') and item
+ * count (-1: any); obj may be None when optional. */
+static int get_buf(PyObject *obj, Buf *out, const char *name, char fmt, Py_ssize_t count,
+                   int writable, int optional)
+{
+    Py_ssize_t itemsize;
+    const char *f;
+    out->held = 0;
+    if (obj == Py_None && optional) return 1;
+    if (PyObject_GetBuffer(obj, &out->b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
+                                         (writable ? PyBUF_WRITABLE : 0)) < 0) {
+        PyErr_Format(PyExc_ValueError, "%s must be a C-contiguous%s array", name,
+                     writable ? " writable" : "");
+        return 0;
+    }
+    out->held = 1;
+    f = out->b.format ? out->b.format : "B";
+    if (*f == '<' || *f == '=' || *f == '@') f++;
+    itemsize = out->b.itemsize;
+    if (!((fmt == 'd' && *f == 'd' && itemsize == 8) ||
+          (fmt == 'q' && (*f == 'q' || *f == 'l') && itemsize == 8) ||
+          (fmt == 'i' && (*f == 'i' || *f == 'l') && itemsize == 4) ||
+          (fmt == 'h' && *f == 'h' && itemsize == 2) ||
+          (fmt == 'b' && (*f == 'b' || *f == 'B') && itemsize == 1))) {
+        PyErr_Format(PyExc_ValueError, "%s has the wrong dtype (format %s, itemsize %zd)",
+                     name, f, itemsize);
+        return 0;
+    }
+    if (count >= 0 && out->b.len / itemsize != count) {
+        PyErr_Format(PyExc_ValueError, "%s must have %zd items, got %zd", name, count,
+                     out->b.len / itemsize);
+        return 0;
+    }
+    return 1;
+}
+
+static const char run_events_doc[] =
+    "run_events(switches, rules, params, coeffs, state_f, state_i, kinds, stamps, values,\n"
+    "           flags, covs, reasons, record_index, record, record_mode) -> None\n\n"
+    "Run the events through every set, in place (see estimator.filter.kernel).";
+
+static PyObject *run_events(PyObject *self, PyObject *args)
+{
+    PyObject *o[15];
+    Buf b[15];
+    Py_ssize_t m, n, k;
+    int record_mode, nb = 0;
+    const int64_t *sw;
+    const double *ru, *pa, *co, *values, *covs;
+    double *sf, *record;
+    int64_t *si;
+    const int8_t *kinds;
+    const int64_t *stamps, *rindex;
+    const int32_t *flags;
+    int16_t *reasons;
+    Py_ssize_t nrec, rec_size;
+    (void)self;
+    memset(b, 0, sizeof b);
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOOi", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &o[6], &o[7], &o[8], &o[9], &o[10], &o[11], &o[12], &o[13],
+                          &record_mode))
+        return NULL;
+    if (record_mode != 0 && record_mode != 1) {
+        PyErr_SetString(PyExc_ValueError, "record_mode must be 0 (full) or 1 (q only)");
+        return NULL;
+    }
+    rec_size = record_mode == 0 ? RE_SIZE : RQ_SIZE;
+#define GET(idx, name, fmt, cnt, wr, opt) \
+    do { nb = idx + 1; if (!get_buf(o[idx], &b[idx], name, fmt, cnt, wr, opt)) goto fail; } while (0)
+    GET(0, "switches", 'q', SW_SIZE, 0, 0);
+    GET(1, "rules", 'd', RU_SIZE, 0, 0);
+    GET(2, "params", 'd', -1, 0, 0);
+    m = b[2].b.len / 8 / PA_SIZE;
+    if (m < 1 || m * PA_SIZE * 8 != b[2].b.len) {
+        PyErr_SetString(PyExc_ValueError, "params must be (M, PA_SIZE) with M >= 1");
+        goto fail;
+    }
+    GET(3, "coeffs", 'd', m * CO_SIZE, 0, 0);
+    GET(4, "state_f", 'd', m * SF_SIZE, 1, 0);
+    GET(5, "state_i", 'q', m * SI_SIZE, 1, 0);
+    GET(6, "kinds", 'b', -1, 0, 0);
+    n = b[6].b.len;
+    GET(7, "stamps", 'q', n, 0, 0);
+    GET(8, "values", 'd', n * 6, 0, 0);
+    GET(9, "flags", 'i', n, 0, 0);
+    GET(10, "covs", 'd', n * 9, 0, 1);
+    GET(11, "reasons", 'h', n * m, 1, 1);
+    GET(12, "record_index", 'q', n, 0, 1);
+    GET(13, "record", 'd', -1, 1, 1);
+    if ((b[12].held != 0) != (b[13].held != 0)) {
+        PyErr_SetString(PyExc_ValueError, "record_index and record go together");
+        goto fail;
+    }
+    nrec = b[13].held ? b[13].b.len / 8 / (m * rec_size) : 0;
+    if (b[13].held && nrec * m * rec_size * 8 != b[13].b.len) {
+        PyErr_SetString(PyExc_ValueError, "record must be (R, M, record size)");
+        goto fail;
+    }
+    sw = b[0].b.buf; ru = b[1].b.buf; pa = b[2].b.buf; co = b[3].b.buf;
+    sf = b[4].b.buf; si = b[5].b.buf; kinds = b[6].b.buf; stamps = b[7].b.buf;
+    values = b[8].b.buf; flags = b[9].b.buf;
+    covs = b[10].held ? b[10].b.buf : NULL;
+    reasons = b[11].held ? b[11].b.buf : NULL;
+    rindex = b[12].held ? b[12].b.buf : NULL;
+    record = b[13].held ? b[13].b.buf : NULL;
+    if (rindex != NULL)
+        for (k = 0; k < n; k++)
+            if (rindex[k] >= nrec || rindex[k] < -1) {
+                PyErr_Format(PyExc_ValueError, "record_index[%zd] = %lld is outside [-1, %zd)",
+                             k, (long long)rindex[k], nrec);
+                goto fail;
+            }
+    Py_BEGIN_ALLOW_THREADS
+    for (k = 0; k < m; k++) {
+        Set s;
+        Py_ssize_t e;
+        s.sw = sw; s.ru = ru; s.pa = pa + k * PA_SIZE; s.co = co + k * CO_SIZE;
+        s.f = sf + k * SF_SIZE; s.i = si + k * SI_SIZE;
+        for (e = 0; e < n; e++) {
+            int outcome, est = 0;
+            const double *cov = covs ? covs + 9 * e : NULL;
+            if (kinds[e] == EV_IMU) {
+                outcome = core_on_imu(&s, stamps[e], values + 6 * e, flags[e], cov, &est);
+                if (rindex != NULL && rindex[e] >= 0) {
+                    double *rec = record + (rindex[e] * m + k) * rec_size;
+                    if (est) {
+                        write_record(&s, rec, record_mode);
+                    } else {
+                        Py_ssize_t j;
+                        for (j = 0; j < rec_size; j++) rec[j] = NAN;
+                    }
+                }
+            } else {
+                outcome = core_on_mag(&s, stamps[e], values + 6 * e, flags[e], cov);
+            }
+            if (reasons != NULL) reasons[e * m + k] = (int16_t)outcome;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 15);
+    Py_RETURN_NONE;
+fail:
+    release(b, nb > 15 ? 15 : nb);
+    return NULL;
+#undef GET
+}
+
+static const char reset_doc[] =
+    "reset(switches, rules, params, coeffs, state_f, state_i) -> None\n\n"
+    "Put every set into EstimatorCore's fresh state (uninitialised filter, no stamps).";
+
+static PyObject *reset(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    Buf b[6];
+    Py_ssize_t m, k;
+    int nb = 0;
+    (void)self;
+    memset(b, 0, sizeof b);
+    if (!PyArg_ParseTuple(args, "OOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5]))
+        return NULL;
+#define GET(idx, name, fmt, cnt, wr) \
+    do { nb = idx + 1; if (!get_buf(o[idx], &b[idx], name, fmt, cnt, wr, 0)) goto fail; } while (0)
+    GET(0, "switches", 'q', SW_SIZE, 0);
+    GET(1, "rules", 'd', RU_SIZE, 0);
+    GET(2, "params", 'd', -1, 0);
+    m = b[2].b.len / 8 / PA_SIZE;
+    if (m < 1 || m * PA_SIZE * 8 != b[2].b.len) {
+        PyErr_SetString(PyExc_ValueError, "params must be (M, PA_SIZE) with M >= 1");
+        goto fail;
+    }
+    GET(3, "coeffs", 'd', m * CO_SIZE, 0);
+    GET(4, "state_f", 'd', m * SF_SIZE, 1);
+    GET(5, "state_i", 'q', m * SI_SIZE, 1);
+    for (k = 0; k < m; k++) {
+        Set s;
+        int j;
+        s.sw = b[0].b.buf; s.ru = b[1].b.buf;
+        s.pa = (const double *)b[2].b.buf + k * PA_SIZE;
+        s.co = (const double *)b[3].b.buf + k * CO_SIZE;
+        s.f = (double *)b[4].b.buf + k * SF_SIZE;
+        s.i = (int64_t *)b[5].b.buf + k * SI_SIZE;
+        memset(s.f, 0, SF_SIZE * sizeof(double));
+        memset(s.i, 0, SI_SIZE * sizeof(int64_t));
+        filter_reset(&s);
+        for (j = 0; j < 3; j++) s.f[SF_PENDING_MAG + j] = NAN;
+        F_(&s, LAST_DT) = NAN;
+        F_(&s, LAST_NIS_ACCEL) = NAN;
+        F_(&s, LAST_NIS_MAG) = NAN;
+    }
+    release(b, 6);
+    Py_RETURN_NONE;
+fail:
+    release(b, nb);
+    return NULL;
+#undef GET
+}
+
+static PyMethodDef methods[] = {
+    {"run_events", run_events, METH_VARARGS, run_events_doc},
+    {"reset", reset, METH_VARARGS, reset_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_kernel",
+    "The filter's compiled kernel (see estimator.filter.kernel).", -1, methods,
+    NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__kernel(void)
+{
+    PyObject *mod = PyModule_Create(&module);
+    if (mod == NULL) return NULL;
+    if (PyModule_AddStringConstant(mod, "LAYOUT_HASH", LAYOUT_HASH) < 0) {
+        Py_DECREF(mod);
+        return NULL;
+    }
+    return mod;
+}
