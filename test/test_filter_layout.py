@@ -47,8 +47,8 @@ def test_state_views_are_views_by_name():
 
 def test_coefficients_follow_the_settings():
     fs = [FilterSettings(), FilterSettings(gravity=9.0, magnetic_declination=0.5)]
-    c = layout.View(layout.COEFFS, layout.coefficients(layout.encode_params(fs),
-                                                      layout.encode_switches(fs)))
+    coeffs = layout.coefficients(layout.encode_params(fs), layout.encode_switches(fs))
+    c = layout.View(layout.COEFFS, coeffs)
     assert c.g_z.tolist() == [9.80665, 9.0]
     assert np.allclose(c.mag_north[1], [np.sin(0.5), np.cos(0.5), 0.0])
     assert np.allclose(np.cross(c.up, c.mag_north), c.mag_west)

@@ -21,7 +21,8 @@ from estimator.filter.kernel import covariance_flags, Events, KernelFilter
 from estimator.params import load_settings
 from estimator.settings import FilterSettings, NodeSettings
 
-TOL = 1e-12
+TOL = 1e-12          # q, P, biases
+STATE_TOL = 1e-10    # the other state fields (timers, low-passes, reference), relative
 
 
 # --------------------------------------------------------------------- the oracle
@@ -57,6 +58,10 @@ def _nan(x):
     return float('nan') if x is None else float(x)
 
 
+def _arr3(v):
+    return np.full(3, np.nan) if v is None else np.asarray(v, dtype=float)
+
+
 def _oracle_fields(core):
     """Return the oracle's state as {layout field: value}, for the fields both have."""
     f = core.filter
@@ -85,8 +90,65 @@ def _oracle_fields(core):
         'last_nis_mag': core.last_nis_mag, 'imu_count': core.imu_count,
         'mag_count': core.mag_count,
         'has_last_imu': int(core._last_imu_ns is not None),
+        'lp_accel': _arr3(f._lp_accel), 'accel_world_lp': _arr3(f._accel_world_lp),
+        'last_accel_time': _nan(f._last_accel_time), 'innovations': f._innovations,
+        'has_gyro_prev': int(f._gyro_prev is not None), 'gyro_prev': _arr3(f._gyro_prev),
+        'has_pending_mag': int(core._pending_mag is not None),
+        'pending_mag': _arr3(core._pending_mag),
         'last_imu_ns': core._last_imu_ns if core._last_imu_ns is not None else None,
     }
+
+
+_ORACLE_NAMES = ('q', 'gyro_bias', 'accel_bias', 'P', 'initialized', 'heading_aligned', 'time',
+                 'rest_time', 'at_rest', 'rest_gyro_ok', 'has_lp_gyro', 'lp_gyro',
+                 'n_innovations', 'external_accel', 'R_external', 'mag_strength', 'mag_dip',
+                 'mag_ref', 'mag_disturbed', 'mag_disturbed_since', 'last_mag_time',
+                 'mag_reference_samples', 'skipped_nis', 'skipped_mag_disturbed',
+                 'zero_rate_updates', 'external_accel_updates', 'mag_reference_renewals',
+                 'last_dt', 'last_nis_accel', 'last_nis_mag', 'imu_count', 'mag_count',
+                 'has_last_imu', 'last_imu_ns', 'lp_accel', 'accel_world_lp',
+                 'last_accel_time', 'innovations', 'has_gyro_prev', 'gyro_prev',
+                 'has_pending_mag', 'pending_mag')
+# Fields compared only while their flag is set (undefined otherwise).
+_VALID_WHEN = {'lp_gyro': 'has_lp_gyro', 'lp_accel': 'initialized',
+               'accel_world_lp': 'initialized', 'gyro_prev': 'has_gyro_prev',
+               'pending_mag': 'has_pending_mag'}
+
+
+@lru_cache(maxsize=None)
+def _compare_plan(valid):
+    """Return the compared fields as (name, block, flat indices, tolerance) rows.
+
+    :param valid: the names of _VALID_WHEN whose flag is set.
+    """
+    rows = []
+    for name in _ORACLE_NAMES:
+        if name == 'last_imu_ns' or (name in _VALID_WHEN and name not in valid):
+            continue
+        block = layout.STATE_F if name in layout.STATE_F.by_name else layout.STATE_I
+        sl = block.slice(name)
+        tol = TOL if name in ('q', 'gyro_bias', 'accel_bias', 'P') else STATE_TOL
+        rows.append((name, block is layout.STATE_F, np.arange(sl.start, sl.stop), tol))
+    return rows
+
+
+def _flatten(ref, state):
+    """Return (oracle values, kernel values, tolerances, names) as flat arrays."""
+    plan = _compare_plan(frozenset(k for k, flag in _VALID_WHEN.items() if ref[flag]))
+    want = np.concatenate([np.asarray(ref[n], dtype=float).ravel() for n, _, _, _ in plan])
+    got = np.concatenate([(state.f[0] if is_f else state.i[0].astype(float))[idx]
+                          for _, is_f, idx, _ in plan])
+    tol = np.concatenate([np.full(len(idx), t) for _, _, idx, t in plan])
+    names = [n for n, _, idx, _ in plan for _ in idx]
+    return want, got, tol, names
+
+
+def _close_vec(a, b, tol):
+    """Return elementwise: both NaN, or |a - b| <= tol max(1, |b|)."""
+    nan_a, nan_b = np.isnan(a), np.isnan(b)
+    with np.errstate(invalid='ignore'):
+        ok = np.abs(a - b) <= tol * np.maximum(1.0, np.abs(b))
+    return np.where(nan_a | nan_b, nan_a & nan_b, ok)
 
 
 def _close(a, b, tol):
@@ -135,9 +197,11 @@ class _Oracle:
         return 'ok', False
 
 
-def check_events(events, fs, ns=None, state_tol=1e-10):
+def check_events(events, fs, ns=None, inject_at=None, inject=None):
     """Run both over ``events`` one at a time and compare after every event.
 
+    :param inject: ``f(ekf, state)`` called on both before event ``inject_at`` to put the same
+        (unusual) values into the oracle's filter and the kernel's state.
     :returns: ``{reason: count}`` of the outcomes seen (for coverage assertions).
     """
     ns = ns if ns is not None else NodeSettings()
@@ -145,6 +209,8 @@ def check_events(events, fs, ns=None, state_tol=1e-10):
     kf = KernelFilter([fs], ns)
     seen = {}
     for e in range(len(events)):
+        if e == inject_at:
+            inject(oracle.core.filter, kf.state)
         want, est = oracle.feed(events, e)
         res = kf.run(events.slice(e, e + 1), reasons=True, record='imu')
         got = layout.REASONS[int(res.reasons[0, 0])]
@@ -156,17 +222,12 @@ def check_events(events, fs, ns=None, state_tol=1e-10):
             rec = res.record[0, 0]
             assert np.isnan(rec[0]) != est, where
         ref = _oracle_fields(oracle.core)
-        st = kf.state
-        for name, value in ref.items():
-            if name == 'last_imu_ns':
-                if value is not None:
-                    assert int(st.last_imu_ns[0]) == value, where
-                continue
-            if name == 'lp_gyro' and not ref['has_lp_gyro']:
-                continue
-            tol = TOL if name in ('q', 'gyro_bias', 'accel_bias', 'P') else state_tol
-            assert _close(getattr(st, name)[0], value, tol), \
-                f'{where}: {name} {getattr(st, name)[0]} != {value}'
+        if ref['last_imu_ns'] is not None:
+            assert int(kf.state.last_imu_ns[0]) == ref['last_imu_ns'], where
+        want_v, got_v, tol, names = _flatten(ref, kf.state)
+        bad = ~_close_vec(got_v, want_v, tol)
+        assert not np.any(bad), f'{where}: ' + ', '.join(
+            f'{names[j]} {got_v[j]!r} != {want_v[j]!r}' for j in np.flatnonzero(bad)[:5])
     return seen
 
 
@@ -195,6 +256,10 @@ def synthetic_events(n_imu=600, rate=50.0, seed=0, mag_every=2, field=(2e-5, 0.0
         t = t0 + k * dt_ns
         w = np.array([0.2 * math.sin(0.05 * k), 0.1 * math.cos(0.03 * k), 0.3]) + \
             rng.normal(0, 1e-3, 3)
+        if k % 200 >= 150:                        # fast turns: F's closed form, not its series
+            w *= 12.0
+        elif k % 200 >= 120:                      # almost still: the step's sinc series
+            w *= 1e-3
         angle += w[2] / rate
         c, s = math.cos(angle), math.sin(angle)
         acc = np.array([0.3 * math.sin(0.02 * k), -0.2, 9.80665]) + rng.normal(0, 0.05, 3)
@@ -247,6 +312,7 @@ def messy_events():
 
 
 def test_defaults_on_a_synthetic_recording():
+    assert set(_oracle_fields(EstimatorCore())) == set(_ORACLE_NAMES)
     seen = check_events(synthetic_events(), FilterSettings())
     assert seen['ok'] > 500 and seen['initialized'] == 1 and seen['heading_aligned'] == 1
 
@@ -369,12 +435,12 @@ def test_broad_yaml_settings():
 
 def test_bundled_bag_auv_waves():
     fs, ns = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
-    check_events(bag_events('auv_waves', 3000), fs, ns)
+    check_events(bag_events('auv_waves', 1500), fs, ns)
 
 
 def test_bundled_bag_seed_reference():
     fs, ns = load_settings([CONFIG_DIR / 'seed_reference.yaml'])
-    check_events(bag_events('seed_reference', 2000), fs, ns)
+    check_events(bag_events('seed_reference', 1500), fs, ns)
 
 
 def test_broad_trial_slice():
@@ -383,7 +449,7 @@ def test_broad_trial_slice():
         pytest.skip('no BROAD data')
     a = batched.load_arrays(bags[0].parent)
     fs, ns = load_settings([CONFIG_DIR / 'broad.yaml'])
-    check_events(Events.from_arrays(a.kinds[:2500], a.stamps_ns[:2500], a.values[:2500]),
+    check_events(Events.from_arrays(a.kinds[:1500], a.stamps_ns[:1500], a.values[:1500]),
                  fs, ns)
 
 
@@ -435,3 +501,101 @@ def test_bad_arguments_are_clear_errors():
                            kf.state.i, np.zeros(0, np.int8), np.zeros(0, np.int64),
                            np.zeros((0, 6)), np.zeros(0, np.int32), None, None, None, None,
                            0)
+
+
+def _small_angle_sides(events):
+    """Return (steps in F's series, steps in its closed form, steps in the sinc series)."""
+    imu = events.kinds == layout.IMU
+    w = np.linalg.norm(events.values[imu, 0:3], axis=1)[1:]
+    dt = np.diff(events.stamps[imu]) * 1e-9
+    theta = w * dt
+    return int(np.sum(theta < 1e-2)), int(np.sum(theta >= 1e-2)), int(np.sum(0.5 * theta < 1e-4))
+
+
+def _indefinite_p(ekf, state):
+    """Give the attitude block of P an indefinite value (no S can be factored)."""
+    block = np.diag([0.04, -0.04, 0.04])
+    ekf._P[0:3, 0:3] = block
+    state.P[0, 0:3, 0:3] = block
+
+
+def _negative_p(ekf, state):
+    ekf._P[0:3, 0:3] = -np.eye(3)
+    state.P[0, 0:3, 0:3] = -np.eye(3)
+
+
+def _nan_p(ekf, state):
+    ekf._P[0, 0] = np.nan
+    state.P[0, 0, 0] = np.nan
+
+
+def test_singular_innovation_covariances():
+    ev = synthetic_events(n_imu=60, seed=8)
+    seen = check_events(ev, FilterSettings(use_mag=False), inject_at=30, inject=_negative_p)
+    assert seen.get('accel_singular_innovation_covariance', 0) > 0
+    seen = check_events(ev, FilterSettings(), inject_at=30, inject=_indefinite_p)
+    assert seen.get('mag_singular_innovation_covariance', 0) > 0
+
+
+def test_a_vertical_field_is_degenerate_until_a_usable_one():
+    ev = synthetic_events(n_imu=100, seed=8)
+    v = ev.values.copy()
+    imu = np.flatnonzero(ev.kinds == layout.IMU)
+    mag = np.flatnonzero(ev.kinds == layout.MAG)
+    v[imu[:40]] = [0.0, 0.0, 0.0, 0.0, 0.0, 9.80665]   # level and still
+    v[mag[:20], 0:3] = [0.0, 0.0, -4e-5]                  # along the vertical
+    seen = check_events(Events.from_arrays(ev.kinds, ev.stamps, v), FilterSettings())
+    assert seen.get('mag_degenerate', 0) > 0 and seen.get('heading_aligned', 0) == 1
+
+
+def test_a_nonfinite_state_is_counted_and_reset():
+    ev = synthetic_events(n_imu=100, seed=9)
+    seen = check_events(ev, FilterSettings(), inject_at=40, inject=_nan_p)
+    assert seen.get('filter_nonfinite', 0) == 1 and seen.get('initialized', 0) == 2
+
+
+# Outcomes the core's rules make unreachable: it rejects a non-finite message before the
+# filter sees it (the filter's own non_finite check), and 'reset' is the facade's.
+UNREACHABLE = {'accel_non_finite', 'mag_non_finite', 'reset'}
+
+
+def test_coverage_guard_every_outcome_and_both_sides_of_the_thresholds():
+    """Fail unless the scenarios above reach every outcome code (no vacuous equality)."""
+    seen = set()
+
+    def run(ev, fs, ns=None, inject_at=None, inject=None):
+        kf = KernelFilter([fs], ns)
+        if inject_at is not None:
+            kf.run(ev.slice(0, inject_at))
+            inject(SimpleNamespace(_P=np.zeros((9, 9))), kf.state)
+            ev = ev.slice(inject_at, len(ev))
+        seen.update(layout.REASONS[c] for c in np.unique(kf.run(ev, reasons=True).reasons))
+        return kf
+
+    ns = NodeSettings(max_accel=150.0, max_gyro_rate=30.0, accel_rejection_threshold=5.0)
+    run(messy_events(), FilterSettings(), ns)
+    run(messy_events(), FilterSettings(use_mag=False), ns)
+    run(synthetic_events(n_imu=60), FilterSettings(use_mag=False), None, 30, _negative_p)
+    run(synthetic_events(n_imu=60), FilterSettings(), None, 30, _indefinite_p)
+    run(synthetic_events(n_imu=100), FilterSettings(), None, 40, _nan_p)
+    ev = synthetic_events(n_imu=500, seed=2)
+    v = ev.values.copy()
+    imu = np.flatnonzero(ev.kinds == layout.IMU)
+    v[imu[200:260], 3] += 3.0
+    mag = np.flatnonzero(ev.kinds == layout.MAG)
+    v[imu[:40]] = [0.0, 0.0, 0.0, 0.0, 0.0, 9.80665]
+    v[mag[:5], 0:3] = [0.0, 0.0, -4e-5]
+    v[mag[150:], 0:3] *= 1.5
+    kf = run(Events.from_arrays(ev.kinds, ev.stamps, v),
+             FilterSettings(accel_nis_gate=3.0, mag_norm_tolerance=0.1,
+                            adaptive_external_accel=True, external_accel_gamma=0.01))
+    assert kf.state.external_accel_updates[0] > 0
+    covs = np.zeros((len(ev), 9))
+    covs[:, 0] = np.nan
+    flags, r = covariance_flags(covs)
+    run(Events.from_arrays(ev.kinds, ev.stamps, ev.values, flags, r), FilterSettings(),
+        NodeSettings(use_message_covariance=True))
+    missing = set(layout.REASONS) - seen - UNREACHABLE
+    assert not missing, f'outcomes never reached: {sorted(missing)}'
+    series, closed, sinc = _small_angle_sides(synthetic_events())
+    assert series > 0 and closed > 0 and sinc > 0

@@ -129,7 +129,7 @@
 #define RE_TRACE_P 16  /* () trace of P */
 #define RE_GYRO_BIAS 17  /* (3,) gyro bias estimate [rad/s] */
 #define RE_ACCEL_BIAS 20  /* (3,) accelerometer bias estimate [m/s^2] */
-#define RE_NIS_ACCEL 23  /* () NIS of this step's accelerometer update (NaN: none) */
+#define RE_NIS_ACCEL 23  /* () NIS of the last accelerometer update (NaN: none) */
 #define RE_SIZE 24
 
 /* RQ: float64 */

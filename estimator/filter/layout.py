@@ -196,7 +196,7 @@ STATE_F = Block('SF', np.float64, [
     Field('lp_accel', (3,), 'm/s^2', 'rest detector: low-passed accelerometer'),
     Field('rest_time', (), 's', 'rest detector: how long both rest conditions held'),
     Field('accel_world_lp', (3,), 'm/s^2', 'low-passed specific force, world'),
-    Field('innovations', (3, 3), 'm/s^2', "adaptive: ring of the last accelerometer innovations"),
+    Field('innovations', (3, 3), 'm/s^2', 'adaptive: ring of the last accelerometer innovations'),
     Field('R_external', (3, 3), '(m/s^2)^2', 'adaptive: last external-acceleration covariance'),
     Field('mag_strength', (), 'T', 'magnetic reference strength (NaN: not learned yet)'),
     Field('mag_dip', (), 'rad', 'magnetic reference dip (NaN: not learned yet)'),
@@ -220,7 +220,7 @@ STATE_I = Block('SI', np.int64, [
     Field('external_accel', (), 'bool', 'adaptive: the last update had its R inflated'),
     Field('mag_disturbed', (), 'bool', 'the last magnetometer sample was disturbed'),
     Field('mag_reference_samples', (), 'count', 'samples in the learned reference mean'),
-    Field('skipped_nis', (), 'count', "filter: accelerometer updates skipped by the NIS gate"),
+    Field('skipped_nis', (), 'count', 'filter: accelerometer updates skipped by the NIS gate'),
     Field('skipped_mag_disturbed', (), 'count', 'filter: magnetometer samples skipped'),
     Field('zero_rate_updates', (), 'count', 'filter: zero-rate updates applied'),
     Field('external_accel_updates', (), 'count', 'filter: updates with inflated R'),
@@ -244,7 +244,7 @@ RECORD = Block('RE', np.float64, [
     Field('trace_P', (), '', 'trace of P'),
     Field('gyro_bias', (3,), 'rad/s', 'gyro bias estimate'),
     Field('accel_bias', (3,), 'm/s^2', 'accelerometer bias estimate'),
-    Field('nis_accel', (), '', 'NIS of this step\'s accelerometer update (NaN: none)'),
+    Field('nis_accel', (), '', 'NIS of the last accelerometer update (NaN: none)'),
 ])
 RECORD_Q = Block('RQ', np.float64, [RECORD.fields[0]])  # the tuner's record: q only
 
