@@ -26,7 +26,8 @@ PARAMS ?= $(or $(wildcard config/$(notdir $(BAG:%/=%)).yaml),config/estimator.ya
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
+$(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml \
+		estimator/filter/_kernel.c estimator/filter/layout.h
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt -c constraints.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .

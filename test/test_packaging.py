@@ -30,7 +30,7 @@ REQUIRED_EXEC_DEPENDS = {
 # rosdep keys of the Python libraries the node needs.
 ROSDEP_KEYS = {'numpy': 'python3-numpy', 'yaml': 'python3-yaml'}
 COPY_IGNORE = shutil.ignore_patterns('.venv', 'build', 'install', 'log', '.git', '.pytest_cache',
-                                     '__pycache__', '*.egg-info', 'out')
+                                     '__pycache__', '*.egg-info', 'out', '*.so')
 
 
 def _package_xml():
@@ -169,3 +169,15 @@ def test_installed_executables_run(colcon_install, name):
                             timeout=60, cwd=colcon_install)
     assert result.returncode == 0, f'{name} --help exited {result.returncode}:\n{result.stderr}'
     assert f'usage: {name}' in result.stdout
+
+
+def test_installed_tree_has_the_compiled_kernel(colcon_install):
+    """The colcon build compiles the filter kernel and the installed package imports it."""
+    env, site = _installed_env(colcon_install)
+    code = ('from estimator.filter import kernel; print(kernel._kernel.__file__); '
+            'print(kernel.KernelFilter().M)')
+    result = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
+                            text=True, timeout=60, cwd=site.parent)
+    assert result.returncode == 0, result.stderr
+    path, m = result.stdout.split()
+    assert Path(path).is_relative_to(site) and m == '1'
