@@ -1,7 +1,9 @@
 """The one adapter from sensor messages to filter calls, shared by the node and the replay.
 
 ``EstimatorCore`` takes duck-typed ``sensor_msgs/Imu`` and ``sensor_msgs/MagneticField``
-messages (rclpy or rosbags classes: same field names) and drives ``AttitudeEKF``:
+messages (rclpy or rosbags classes: same field names) and runs each through the compiled
+filter kernel (``estimator.filter``: the rules below and ``AttitudeEKF``'s filter, in C, on the
+state arrays of ``estimator.filter.layout``; ``self.filter`` is its ``AttitudeEKF``-like view):
 
 1. The first valid IMU message initialises the filter from its accelerometer (and from the
    latest magnetometer message when one has arrived and ``use_mag`` is on) and already yields
@@ -48,7 +50,8 @@ import math
 
 import numpy as np
 
-from estimator.ekf import AttitudeEKF
+from estimator.filter import layout
+from estimator.filter.kernel import KernelEKF
 from estimator.settings import FilterSettings, NodeSettings
 
 OK, WARN, ERROR = 0, 1, 2
@@ -59,9 +62,10 @@ LATE_FRACTION = 0.5
 RATE_WINDOW = 200
 # Values no sensor of an AUV reports: such a message is rejected as corrupt, whatever the
 # settings (they keep the filter's arithmetic far from overflow).
-PLAUSIBLE_GYRO = 1.0e3  # rad/s, per component
-PLAUSIBLE_ACCEL = 1.0e4  # m/s^2, per component
-PLAUSIBLE_MAG = 1.0  # T, per component
+# (estimator.filter.layout holds them, the kernel applies them).
+PLAUSIBLE_GYRO = layout.PLAUSIBLE_GYRO  # rad/s, per component
+PLAUSIBLE_ACCEL = layout.PLAUSIBLE_ACCEL  # m/s^2, per component
+PLAUSIBLE_MAG = layout.PLAUSIBLE_MAG  # T, per component
 # A message covariance must be symmetric to this fraction of its largest element, and no
 # element may exceed MAX_COVARIANCE (in the unit squared of its field: far beyond any sensor).
 COV_SYMMETRY_TOLERANCE = 1e-9
@@ -108,6 +112,10 @@ REASON_TEXT = {
 }
 
 
+# The outcome codes of a message that counted nothing.
+_UNCOUNTED = frozenset(layout.REASON[r] for r in layout.UNCOUNTED)
+
+
 @dataclass
 class ImuEstimate:
     """The estimate for one IMU message, with what the output Imu copies from the input.
@@ -150,14 +158,6 @@ def stamp_ns(stamp):
 def _vec(v):
     """Return the x, y, z of a Vector3-like object as a tuple of floats."""
     return (float(v.x), float(v.y), float(v.z))
-
-
-def _finite(t):
-    return math.isfinite(t[0]) and math.isfinite(t[1]) and math.isfinite(t[2])
-
-
-def _max_abs(t):
-    return max(abs(t[0]), abs(t[1]), abs(t[2]))
 
 
 def _fmt(x):
@@ -212,9 +212,9 @@ class EstimatorCore:
     """
 
     def __init__(self, filter_settings=None, node_settings=None):
-        self.filter = AttitudeEKF(filter_settings if filter_settings is not None
-                                  else FilterSettings())
         self.node_settings = node_settings if node_settings is not None else NodeSettings()
+        self.filter = KernelEKF(filter_settings if filter_settings is not None
+                                else FilterSettings(), self.node_settings)
         self.counters = {}
         self._since_report = {}
         self._log = []
@@ -224,18 +224,29 @@ class EstimatorCore:
     # --- state --------------------------------------------------------------------------
 
     def _clear_state(self):
-        self._last_imu_ns = None
         self._last_imu_rx_ns = None
-        self._pending_mag = None
         self._imu_rx = deque(maxlen=RATE_WINDOW)
         self._mag_rx = deque(maxlen=RATE_WINDOW)
         self._first_status_ns = None
-        self._filter_mag_skips = 0
-        self.last_dt = float('nan')
-        self.last_nis_accel = float('nan')
-        self.last_nis_mag = float('nan')
-        self.imu_count = 0
-        self.mag_count = 0
+
+    def _state_value(self, name):
+        return self.filter.state.f[0, layout.STATE_F.offset[name]]
+
+    last_dt = property(lambda self: float(self._state_value('last_dt')),
+                       doc='dt of the last predicted step, s (NaN: none yet).')
+    last_nis_accel = property(lambda self: float(self._state_value('last_nis_accel')),
+                              doc='NIS of the last accelerometer update (NaN: none).')
+    last_nis_mag = property(lambda self: float(self._state_value('last_nis_mag')),
+                            doc='NIS of the last magnetometer update (NaN: none).')
+    imu_count = property(lambda self: int(self.filter.state.imu_count[0]),
+                         doc='IMU messages that yielded an estimate.')
+    mag_count = property(lambda self: int(self.filter.state.mag_count[0]),
+                         doc='Magnetometer messages accepted by the rules.')
+
+    @property
+    def _last_imu_ns(self):
+        st = self.filter.state
+        return int(st.last_imu_ns[0]) if st.has_last_imu[0] else None
 
     def _count(self, reason, now_ns=None, detail=''):
         """Count ``reason``; queue its log line unless one was queued < the throttle ago."""
@@ -255,6 +266,14 @@ class EstimatorCore:
         level = ERROR if REASON_LEVELS.get(reason, OK) == ERROR else WARN
         self._log.append((level, reason, line))
         self._log_state[reason] = (now_ns, 0)
+
+    def _count_new(self, before, rx, details):
+        """Count the reasons the kernel counted since the counters were ``before``."""
+        after = self.filter.counter_array()
+        for j in np.flatnonzero(after != before):
+            reason = layout.REASONS[j]
+            for _ in range(int(after[j] - before[j])):
+                self._count(reason, rx, details.get(reason, ''))
 
     def pop_log(self):
         """Return and clear the queued log lines ``[(level, reason, text)]``.
@@ -279,14 +298,18 @@ class EstimatorCore:
         self._clear_state()
         self._count('reset')
 
-    def _restart(self):
-        """Reset the filter for a re-initialisation from the current message (jump, gap)."""
-        self.filter.reset()
-        self._pending_mag = None
-        self._filter_mag_skips = 0
-        self.last_dt = float('nan')
-
     # --- messages -----------------------------------------------------------------------
+
+    def _cov_flags(self, cov):
+        """Return the ``FLAG_COV_*`` bit and R (9 floats or None) of a message covariance."""
+        if not self.node_settings.use_message_covariance:
+            return 0, None
+        r = message_covariance(cov)
+        if r is False:
+            return layout.FLAG_COV_INVALID, None
+        if r is None:
+            return 0, None
+        return layout.FLAG_COV_GIVEN, r.reshape(9)
 
     def on_imu(self, msg, now_ns=None):
         """Process one ``sensor_msgs/Imu``; return its ``ImuEstimate``, or None if rejected.
@@ -299,110 +322,42 @@ class EstimatorCore:
         rx = t if now_ns is None else int(now_ns)
         gyro = _vec(msg.angular_velocity)
         accel = _vec(msg.linear_acceleration)
-        if not (_finite(gyro) and _finite(accel)):
-            self._count('imu_nonfinite', rx)
-            return None
-        if _max_abs(gyro) > PLAUSIBLE_GYRO or _max_abs(accel) > PLAUSIBLE_ACCEL:
-            self._count('imu_implausible', rx)
-            return None
-        if _first(getattr(msg, 'angular_velocity_covariance', None)) == -1.0:
-            self._count('imu_no_gyro', rx)
-            return None
-        if t == 0:
-            self._count('imu_zero_stamp', rx)
-            return None
-        ns = self.node_settings
-        f = self.filter
-        last = self._last_imu_ns
-        if last is not None and f.initialized:
-            dt_ns = t - last
-            if dt_ns == 0:
-                self._count('imu_duplicate_stamp', rx)
-                return None
-            if dt_ns < 0:
-                if -dt_ns <= ns.time_jump_threshold * 1e9:
-                    self._count('imu_out_of_order', rx, f'{-dt_ns * 1e-9:.6g} s older')
-                    return None
-                self._count('time_jump_back', rx, f'by {-dt_ns * 1e-9:.6g} s')
-                self._restart()
-            elif dt_ns > ns.max_dt * 1e9:
-                self._count('imu_gap', rx, f'{dt_ns * 1e-9:.6g} s > max_dt {ns.max_dt:g} s')
-                self._restart()
+        gyro_cov = getattr(msg, 'angular_velocity_covariance', None)
         accel_cov = getattr(msg, 'linear_acceleration_covariance', None)
-        accel_given = _first(accel_cov) != -1.0
-        try:
-            if not f.initialized:
-                unusable = self._accel_skip_reason(gyro, accel, accel_given)
-                if unusable is not None:  # no tilt from it: wait for a usable sample
-                    self._count('imu_no_tilt', rx, unusable)
-                    return None
-                try:
-                    f.initialize(np.array(accel), self._pending_mag
-                                 if f.settings.use_mag else None)
-                except ValueError:  # a zero accelerometer reading gives no tilt
-                    self._count('imu_no_tilt', rx)
-                    return None
-                self._last_imu_ns = t
-            else:
-                dt = (t - self._last_imu_ns) * 1e-9
-                self.last_dt = dt
-                f.predict(np.array(gyro), dt)
-                self._last_imu_ns = t
-                skip = self._accel_skip_reason(gyro, accel, accel_given)
-                if skip is not None:
-                    self._count(skip, rx)
-                    self.last_nis_accel = float('nan')
-                else:
-                    r = None
-                    if ns.use_message_covariance:
-                        r = message_covariance(accel_cov)
-                        if r is False:
-                            self._count('accel_cov_invalid', rx)
-                            r = None
-                    res = f.update_accel(np.array(accel), r)
-                    self.last_nis_accel = res.nis
-                    if not res.accepted:
-                        self._count(_reason('accel', res.reason), rx)
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
-            self._count('filter_nonfinite', rx, str(err))
-            self._restart()
+        flags = 0
+        if _first(gyro_cov) == -1.0:
+            flags |= layout.FLAG_NO_GYRO
+        if _first(accel_cov) == -1.0:
+            flags |= layout.FLAG_NO_ACCEL
+        cov_flag, r = self._cov_flags(accel_cov)
+        f = self.filter
+        before = f.counter_array()
+        last = self._last_imu_ns
+        count = self.imu_count
+        outcome = f.imu(t, gyro, accel, flags | cov_flag, r)
+        if outcome not in _UNCOUNTED or cov_flag:
+            self._count_new(before, rx, self._imu_details(t, last))
+        if self.imu_count == count:
             return None
-        q = f.q
-        trace = f.trace_P
-        if not (math.isfinite(trace) and math.isfinite(q[0] + q[1] + q[2] + q[3])):
-            self._count('filter_nonfinite', rx)
-            self._restart()
-            return None
-        self.imu_count += 1
         self._last_imu_rx_ns = rx
         self._imu_rx.append(rx)
+        rec = f.record
         return ImuEstimate(
             stamp_ns=t, frame_id=msg.header.frame_id,
-            orientation=q,
-            orientation_covariance=np.asarray(f.orientation_covariance_world(),
-                                              dtype=float).reshape(9).copy(),
+            orientation=rec[layout.RECORD.slice('q')].copy(),
+            orientation_covariance=rec[layout.RECORD.slice('orientation_covariance')].copy(),
             angular_velocity=np.array(gyro),
-            angular_velocity_covariance=_cov9(getattr(msg, 'angular_velocity_covariance',
-                                                      None)),
+            angular_velocity_covariance=_cov9(gyro_cov),
             linear_acceleration=np.array(accel),
             linear_acceleration_covariance=_cov9(accel_cov))
 
-    def _accel_skip_reason(self, gyro, accel, accel_given):
-        """Return why the accelerometer update of a message is skipped, or None."""
-        ns = self.node_settings
-        if not accel_given:
-            return 'accel_not_provided'
-        if ns.max_accel > 0.0 and _max_abs(accel) >= ns.max_accel:
-            return 'accel_saturated'
-        if ns.max_gyro_rate > 0.0 and _max_abs(gyro) >= ns.max_gyro_rate:
-            return 'gyro_saturated'
-        norm = math.sqrt(accel[0] * accel[0] + accel[1] * accel[1] + accel[2] * accel[2])
-        if norm < ns.free_fall_threshold:
-            return 'accel_free_fall'
-        thr = ns.accel_rejection_threshold
-        if thr > 0.0 and abs(norm - self.filter.settings.gravity) > thr:
-            return 'accel_off_gravity'
-        return None
+    def _imu_details(self, t, last):
+        """Return the log details of the stamp rules for a message stamped ``t``."""
+        if last is None:
+            return {}
+        d = (t - last) * 1e-9
+        return {'imu_out_of_order': f'{-d:.6g} s older', 'time_jump_back': f'by {-d:.6g} s',
+                'imu_gap': f'{d:.6g} s > max_dt {self.node_settings.max_dt:g} s'}
 
     def on_mag(self, msg, now_ns=None):
         """Process one ``sensor_msgs/MagneticField`` (tesla, body axes).
@@ -413,48 +368,18 @@ class EstimatorCore:
         t = stamp_ns(msg.header.stamp)
         rx = t if now_ns is None else int(now_ns)
         m = _vec(msg.magnetic_field)
-        if not _finite(m):
-            self._count('mag_nonfinite', rx)
-            return None
-        if _max_abs(m) > PLAUSIBLE_MAG:
-            self._count('mag_implausible', rx)
-            return None
-        if t == 0:
-            self._count('mag_zero_stamp', rx)
-            return None
+        cov_flag, r = self._cov_flags(getattr(msg, 'magnetic_field_covariance', None)) \
+            if self.filter.settings.use_mag else (0, None)
         f = self.filter
-        ns = self.node_settings
-        if f.initialized and self._last_imu_ns is not None and \
-                self._last_imu_ns - t > ns.mag_max_lag * 1e9:
-            self._count('mag_stale', rx, f'{(self._last_imu_ns - t) * 1e-9:.6g} s old')
-            return None
-        self.mag_count += 1
-        self._mag_rx.append(rx)
-        mag = np.array(m)
-        if not f.initialized:
-            self._pending_mag = mag
-            return None
-        if not f.settings.use_mag:
-            return None
-        r = None
-        if ns.use_message_covariance:
-            r = message_covariance(getattr(msg, 'magnetic_field_covariance', None))
-            if r is False:
-                self._count('mag_cov_invalid', rx)
-                r = None
-        try:
-            res = f.update_mag(mag, r)
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
-            self._count('filter_nonfinite', rx, str(err))
-            self._restart()
-            return None
-        self.last_nis_mag = res.nis
-        if not res.accepted:
-            self._count(_reason('mag', res.reason), rx)
-        q = f.q
-        if not (math.isfinite(f.trace_P) and math.isfinite(q[0] + q[1] + q[2] + q[3])):
-            self._count('filter_nonfinite', rx)
-            self._restart()
+        before = f.counter_array()
+        last = self._last_imu_ns
+        count = self.mag_count
+        outcome = f.mag(t, m, cov_flag, r)
+        if self.mag_count != count:
+            self._mag_rx.append(rx)
+        if outcome not in _UNCOUNTED or cov_flag:
+            details = {} if last is None else {'mag_stale': f'{(last - t) * 1e-9:.6g} s old'}
+            self._count_new(before, rx, details)
         return None
 
     # --- parameters ---------------------------------------------------------------------
@@ -462,7 +387,7 @@ class EstimatorCore:
     def set_parameters(self, changes):
         """Validate all ``{name: value}`` changes, then apply them all, or none.
 
-        Filter settings are applied with ``AttitudeEKF.set_settings`` (state kept). Read-only
+        Filter settings are applied as ``AttitudeEKF.set_settings`` does (state kept). Read-only
         parameters (frames, QoS) cannot change once the core exists.
 
         :returns: ``(ok, reason)``; ``reason`` is '' on success.
@@ -486,8 +411,8 @@ class EstimatorCore:
             new_ns = ns.replaced(**n_changes) if n_changes else ns
         except ValueError as err:
             return False, str(err)
-        if new_fs != fs:
-            self.filter.set_settings(new_fs)
+        if new_fs != fs or new_ns != ns:
+            self.filter.set_settings(new_fs, new_ns)
         self.node_settings = new_ns
         return True, ''
 
@@ -579,13 +504,6 @@ class EstimatorCore:
         else:
             message = '; '.join(problems)
         return DiagnosticReport(level=level, message=message, values=values)
-
-
-def _reason(prefix, reason):
-    """Return the counter name of a filter rejection: ``<prefix>_<reason>`` (no doubling)."""
-    if not reason:
-        return f'{prefix}_rejected'
-    return reason if reason.startswith(prefix + '_') else f'{prefix}_{reason}'
 
 
 def _cov9(cov):

@@ -51,9 +51,11 @@ def test_first_imu_initialises_and_gives_an_estimate_then_matches_the_filter():
             ekf.update_accel(accel)
         assert est is not None
         assert est.stamp_ns == t and est.frame_id == 'imu'
-        np.testing.assert_array_equal(est.orientation, ekf.q)
-        np.testing.assert_array_equal(est.orientation_covariance,
-                                      ekf.orientation_covariance_world().ravel())
+        # the core runs the compiled kernel: the Python filter's results to round-off
+        np.testing.assert_allclose(est.orientation, ekf.q, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(est.orientation_covariance,
+                                   ekf.orientation_covariance_world().ravel(), rtol=1e-10,
+                                   atol=1e-18)
         np.testing.assert_array_equal(est.angular_velocity, gyro)
         np.testing.assert_array_equal(est.angular_velocity_covariance, np.eye(3).ravel())
     err = quat.angle_between(est.orientation, data[-1][4])

@@ -356,20 +356,15 @@ def test_log_lines_are_rate_limited_per_reason_and_count_what_they_stand_for():
     assert core.counters == {'imu_nonfinite': 300, 'imu_zero_stamp': 300}
 
 
-def test_a_filter_that_fails_is_reset_and_recovers(monkeypatch):
+def test_a_filter_that_fails_is_reset_and_recovers():
     core = EstimatorCore(FilterSettings(use_mag=False))
     good = [m for k, m in scenario(200) if k == IMU]
     for m in good[:50]:
         core.on_imu(m)
-
-    def broken(*args, **kwargs):
-        raise FloatingPointError('overflow')
-
-    monkeypatch.setattr(core.filter, 'update_accel', broken)
+    core.filter.state.accel_bias = np.full(3, np.nan)  # a step that failed: poisoned
     assert core.on_imu(good[50]) is None
-    monkeypatch.undo()
     assert core.counters == {'filter_nonfinite': 1} and not core.filter.initialized
-    monkeypatch.setattr(core.filter, '_q', np.full(4, np.nan))  # a poisoned state
+    core.filter.state.q = np.full(4, np.nan)  # poisoned while uninitialised
     core.on_imu(good[51])  # initialises again: the poisoned q is gone
     ests = [core.on_imu(m) for m in good[52:]]
     assert core.counters == {'filter_nonfinite': 1}

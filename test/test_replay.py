@@ -122,7 +122,8 @@ def test_cli_replay_reproduces_the_filter_and_writes_a_readable_bag(bags, tmp_pa
     pose = msgs['/attitude/pose']
     q = np.array([[m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
                    m.pose.orientation.w] for _, m in pose])
-    np.testing.assert_array_equal(q, expected)  # bit-identical to the hand-run filter
+    # the hand-run Python filter to round-off (the replay runs the compiled kernel)
+    np.testing.assert_allclose(q, expected, rtol=0, atol=1e-12)
     assert [bagio.stamp_to_ns(m.header.stamp) for _, m in pose] == list(sc.stamps_ns)
     assert [t for t, _ in pose] == list(sc.stamps_ns)
     assert {m.header.frame_id for _, m in pose} == {'world'}
@@ -131,7 +132,7 @@ def test_cli_replay_reproduces_the_filter_and_writes_a_readable_bag(bags, tmp_pa
     m0 = imu[-1][1]
     np.testing.assert_array_equal([m0.angular_velocity.x, m0.angular_velocity.y,
                                    m0.angular_velocity.z], sc.gyro[-1])
-    assert m0.orientation.w == expected[-1][3]
+    assert m0.orientation.w == pytest.approx(expected[-1][3], rel=0, abs=1e-12)
     cov = np.asarray(m0.orientation_covariance).reshape(3, 3)
     assert np.all(np.linalg.eigvalsh(cov) > 0) and m0.header.frame_id == 'imu_link'
     diags = msgs['/diagnostics']
@@ -153,14 +154,14 @@ def test_cli_replay_reproduces_the_filter_and_writes_a_readable_bag(bags, tmp_pa
         q2 = [(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
                m.pose.orientation.w)
               for _, _, _, m in reader.iter_decoded_messages(topics=['/attitude/pose'])]
-    np.testing.assert_array_equal(np.array(q2), expected)
+    np.testing.assert_array_equal(np.array(q2), q)  # the same bag, read another way
 
 
 def test_python_api_matches_the_cli_and_writes_nothing_without_output(bags):
     path, sc = bags['seed']
     fs = _settings_for(sc)
     r = replay_bag(path, None, fs)
-    np.testing.assert_array_equal(r.q, _direct_filter(sc, fs))
+    np.testing.assert_allclose(r.q, _direct_filter(sc, fs), rtol=0, atol=1e-12)
     assert r.sigma.shape == (len(sc.stamps_ns), 3) and np.all(r.sigma > 0)
     assert r.cpu_per_step_s > 0
     assert r.metrics['note_rmse'] > 0 and r.broad is None

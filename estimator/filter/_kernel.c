@@ -19,10 +19,6 @@
 
 #include "layout.h"
 
-/* Values no sensor of an AUV reports (estimator.core PLAUSIBLE_*). */
-#define PLAUSIBLE_GYRO 1.0e3
-#define PLAUSIBLE_ACCEL 1.0e4
-#define PLAUSIBLE_MAG 1.0
 /* Horizontal part of a heading vector: at least this fraction of its norm (ekf). */
 #define MIN_HORIZONTAL_FRACTION 1e-3
 /* Below this |w| dt the closed-form F uses its Taylor series (ekf._SMALL_ANGLE). */

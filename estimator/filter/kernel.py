@@ -12,10 +12,12 @@ here: there is no silent fall-back to a slower path.
 """
 
 from dataclasses import dataclass
+import math
 
 import numpy as np
 
 from estimator.filter import layout
+from estimator.quaternion import rotation_matrix
 from estimator.settings import FilterSettings, NodeSettings
 
 try:
@@ -225,3 +227,216 @@ class KernelFilter:
     def counters(self, k=0):
         """Return set ``k``'s counters ``{reason: count}`` as ``EstimatorCore.counters``."""
         return self.state.counter_dict(k)
+
+
+class KernelEKF:
+    """One filter with ``EstimatorCore``'s rules, driven message by message (the core's filter).
+
+    The read-only view of ``AttitudeEKF`` that ``EstimatorCore`` and its users read (``q``,
+    ``P``, biases, flags, counters of the robustness features), over the kernel's state of one
+    set, and the per-message entry points ``imu``/``mag`` that run one event through the
+    kernel without allocating arrays.
+
+    :param settings: ``FilterSettings``.
+    :param node_settings: ``NodeSettings`` (the input rules).
+    """
+
+    def __init__(self, settings=None, node_settings=None):
+        self._kf = KernelFilter([settings if settings is not None else FilterSettings()],
+                                node_settings)
+        self.state = self._kf.state
+        self._kinds = np.zeros(1, dtype=np.int8)
+        self._stamps = np.zeros(1, dtype=np.int64)
+        self._values = np.zeros((1, 6))
+        self._flags = np.zeros(1, dtype=np.int32)
+        self._covs = np.zeros((1, 9))
+        self._reasons = np.zeros((1, 1), dtype=np.int16)
+        self._rindex = np.zeros(1, dtype=np.int64)
+        self._record = np.zeros((1, 1, layout.RECORD.size))
+        self.record = self._record[0, 0]
+        self._f = self.state.f[0]
+        self._i = self.state.i[0]
+        self._sl = {name: layout.STATE_F.slice(name) for name in layout.STATE_F.names()}
+        self._io = dict(layout.STATE_I.offset)
+        self._fo = dict(layout.STATE_F.offset)
+
+    # --- running ------------------------------------------------------------------------
+
+    def _run(self, kind, stamp_ns, flags):
+        k = self._kf
+        self._kinds[0] = kind
+        self._stamps[0] = stamp_ns
+        self._flags[0] = flags
+        _kernel.run_events(k.switches, k.rules, k.params, k.coeffs, k.state.f, k.state.i,
+                           self._kinds, self._stamps, self._values, self._flags, self._covs,
+                           self._reasons, self._rindex, self._record, 0)
+        return int(self._reasons[0, 0])
+
+    def imu(self, stamp_ns, gyro, accel, flags=0, cov=None):
+        """Run one IMU message; return its outcome code (``layout.REASONS``).
+
+        When it yields an estimate (``imu_count`` grows) ``record`` holds it
+        (``layout.RECORD`` columns).
+
+        :param stamp_ns: header stamp, int ns.
+        :param gyro: 3 floats, rad/s, body. :param accel: 3 floats, m/s^2, body.
+        :param flags: ``layout.FLAG_*`` bits.
+        :param cov: the accelerometer R (9 floats, row-major) with ``FLAG_COV_GIVEN``.
+        """
+        v = self._values[0]
+        v[0], v[1], v[2] = gyro
+        v[3], v[4], v[5] = accel
+        if cov is not None:
+            self._covs[0] = cov
+        self._rindex[0] = 0
+        return self._run(layout.IMU, stamp_ns, flags)
+
+    def mag(self, stamp_ns, field, flags=0, cov=None):
+        """Run one magnetometer message (field in T, body); return its outcome code."""
+        v = self._values[0]
+        v[0], v[1], v[2] = field
+        if cov is not None:
+            self._covs[0] = cov
+        self._rindex[0] = -1
+        return self._run(layout.MAG, stamp_ns, flags)
+
+    def reset(self):
+        """Return to a fresh core's state (uninitialised filter, no stamps, counters zero)."""
+        self._kf.reset()
+
+    def counter_array(self):
+        """Return a copy of the (N_REASONS,) int64 counters."""
+        return self.state.i[0, layout.STATE_I.slice('counters')].copy()
+
+    # --- settings -----------------------------------------------------------------------
+
+    @property
+    def settings(self):
+        """Return the current ``FilterSettings``."""
+        return self._kf.settings_list[0]
+
+    @property
+    def node_settings(self):
+        """Return the ``NodeSettings`` whose input rules apply."""
+        return self._kf.node_settings
+
+    def set_settings(self, settings=None, node_settings=None):
+        """Apply new settings, keeping the attitude, covariance and biases (as AttitudeEKF).
+
+        :raises ValueError: when ``world_frame`` changes while the filter is initialised.
+        """
+        k = self._kf
+        old = self.settings
+        new = settings if settings is not None else old
+        if self.initialized and new.world_frame != old.world_frame:
+            raise ValueError('world_frame cannot be changed while the filter is initialised; '
+                             'call reset() first')
+        ns = node_settings if node_settings is not None else k.node_settings
+        k.settings_list = [new]
+        k.node_settings = ns
+        k.switches[:] = layout.encode_switches([new], ns)
+        k.rules[:] = layout.encode_rules(ns)
+        k.params[:] = layout.encode_params([new])
+        k.coeffs[:] = layout.coefficients(k.params, k.switches)
+        st = self.state
+        if new.use_mag and not old.use_mag:
+            st.heading_aligned = 0  # the heading may have drifted: align on the next sample
+        if new.learn_magnetic_reference and not old.learn_magnetic_reference:
+            st.mag_strength = np.nan
+            st.mag_dip = np.nan
+        if not new.learn_magnetic_reference:
+            st.mag_strength = new.magnetic_field_strength
+            st.mag_dip = new.magnetic_dip
+        strength, dip = float(st.mag_strength[0]), float(st.mag_dip[0])
+        if np.isnan(strength):
+            st.mag_ref = np.full(3, np.nan)
+        else:
+            cd, sd = math.cos(dip), math.sin(dip)
+            n = k.coeffs[0, layout.COEFFS.slice('mag_north')]
+            u = k.coeffs[0, layout.COEFFS.slice('up')]
+            st.mag_ref = [strength * (cd * n[j] - sd * u[j]) for j in range(3)]
+        if new.sign_flip and st.q[0, 3] < 0.0:
+            st.q = -st.q[0]
+
+    # --- the AttitudeEKF view -----------------------------------------------------------
+
+    def _fv(self, name):
+        return self._f[self._sl[name]].copy()
+
+    initialized = property(lambda self: bool(self._i[self._io['initialized']]),
+                           doc='True once initialised (until a reset).')
+    heading_aligned = property(lambda self: bool(self._i[self._io['heading_aligned']]),
+                               doc='True once a magnetometer sample has set the heading.')
+    at_rest = property(lambda self: bool(self._i[self._io['at_rest']]),
+                       doc='True while the rest detector holds.')
+    mag_disturbed = property(lambda self: bool(self._i[self._io['mag_disturbed']]),
+                             doc='True when the last magnetometer sample was disturbed.')
+    external_accel_detected = property(lambda self: bool(self._i[self._io['external_accel']]),
+                                       doc='True when the last update had its R inflated.')
+    zero_rate_updates = property(lambda self: int(self._i[self._io['zero_rate_updates']]),
+                                 doc='Zero-rate updates since the initialisation.')
+    external_accel_updates = property(
+        lambda self: int(self._i[self._io['external_accel_updates']]),
+        doc='Accelerometer updates with inflated R since the initialisation.')
+    mag_reference_renewals = property(
+        lambda self: int(self._i[self._io['mag_reference_renewals']]),
+        doc='References renewed by the disturbance timeout.')
+    rest_duration = property(lambda self: float(self._f[self._fo['rest_time']]),
+                             doc='How long both rest conditions have held, s.')
+
+    @property
+    def q(self):
+        """Return the attitude ``[x, y, z, w]`` (body orientation in the world), shape (4,)."""
+        return self._fv('q')
+
+    @property
+    def P(self):  # noqa: N802 (the field name)
+        """Return the error covariance of ``[q_e, b_g, b_a]``, shape (9, 9)."""
+        return self._fv('P').reshape(9, 9)
+
+    @property
+    def gyro_bias(self):
+        """Return the gyro bias estimate in rad/s, body axes, shape (3,)."""
+        return self._fv('gyro_bias')
+
+    @property
+    def accel_bias(self):
+        """Return the accelerometer bias estimate in m/s^2, body axes, shape (3,)."""
+        return self._fv('accel_bias')
+
+    @property
+    def trace_P(self):  # noqa: N802 (the field name)
+        """Return the trace of ``P``."""
+        return float(np.trace(self._f[self._sl['P']].reshape(9, 9)))
+
+    @property
+    def attitude_sigma(self):
+        """Return the attitude error std about the body axes in rad, ``2 sqrt(diag P_qe)``."""
+        return 2.0 * np.sqrt(np.diag(self._f[self._sl['P']].reshape(9, 9))[:3])
+
+    @property
+    def magnetic_reference(self):
+        """Return the magnetic reference in T, world frame, shape (3,), or None."""
+        m = self._fv('mag_ref')
+        return None if np.isnan(m[0]) else m
+
+    @property
+    def external_accel_covariance(self):
+        """Return the last adaptive external-acceleration covariance, (m/s^2)^2, (3, 3)."""
+        return self._fv('R_external').reshape(3, 3)
+
+    @property
+    def skipped_updates(self):
+        """Return ``{reason: count}`` of updates skipped since the initialisation."""
+        return {'accel_nis_gate': int(self._i[self._io['skipped_nis']]),
+                'mag_disturbed': int(self._i[self._io['skipped_mag_disturbed']])}
+
+    def orientation_covariance_world(self):
+        """Return the attitude error covariance about the world axes, rad^2, shape (3, 3).
+
+        ``C^T (4 P_qe) C`` with ``C = C(q)`` (the kernel records it with every estimate).
+        """
+        p = self._f[self._sl['P']].reshape(9, 9)[0:3, 0:3]
+        c = rotation_matrix(self._f[self._sl['q']])
+        out = c.T @ (4.0 * p) @ c
+        return 0.5 * (out + out.T)

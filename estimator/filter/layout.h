@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "2306ad7d832aac71"
+#define LAYOUT_HASH "fa04c96eb8fec0d6"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -186,6 +186,9 @@
 #define PROCESS_NOISE_CONTINUOUS 0
 #define PROCESS_NOISE_PER_STEP 1
 
+#define PLAUSIBLE_GYRO 1000.0
+#define PLAUSIBLE_ACCEL 10000.0
+#define PLAUSIBLE_MAG 1.0
 #define EV_IMU 0
 #define EV_MAG 1
 #define FLAG_NO_GYRO 1

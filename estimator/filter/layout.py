@@ -172,6 +172,12 @@ REASON = {name: i for i, name in enumerate(REASONS)}
 # Outcomes that are not counted in EstimatorCore.counters.
 UNCOUNTED = ('ok', 'initialized', 'heading_aligned', 'mag_pending', 'mag_disabled')
 
+# Values no sensor of an AUV reports: such a message is rejected as corrupt, whatever the
+# settings (they keep the filter's arithmetic far from overflow); per component.
+PLAUSIBLE_GYRO = 1.0e3   # rad/s
+PLAUSIBLE_ACCEL = 1.0e4  # m/s^2
+PLAUSIBLE_MAG = 1.0      # T
+
 # ---------------------------------------------------------------------- events
 
 IMU, MAG = 0, 1
@@ -257,7 +263,7 @@ def layout_hash():
         for f in b.fields:
             h.update(f'{f.name}{f.shape}'.encode())
     h.update(repr((REASONS, sorted(FLAGS.items()), sorted(_SWITCH_CHOICES.items()),
-                   IMU, MAG)).encode())
+                   IMU, MAG, PLAUSIBLE_GYRO, PLAUSIBLE_ACCEL, PLAUSIBLE_MAG)).encode())
     return h.hexdigest()[:16]
 
 
@@ -471,6 +477,9 @@ def header():
         for i, c in enumerate(choices):
             lines.append(f'#define {_c_name(name)}_{_c_name(c)} {i}')
     lines.append('')
+    lines.append(f'#define PLAUSIBLE_GYRO {PLAUSIBLE_GYRO!r}')
+    lines.append(f'#define PLAUSIBLE_ACCEL {PLAUSIBLE_ACCEL!r}')
+    lines.append(f'#define PLAUSIBLE_MAG {PLAUSIBLE_MAG!r}')
     lines.append(f'#define EV_IMU {IMU}')
     lines.append(f'#define EV_MAG {MAG}')
     for name, bit in FLAGS.items():
