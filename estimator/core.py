@@ -46,7 +46,6 @@ int nanoseconds.
 
 from collections import deque
 from dataclasses import dataclass, fields
-import math
 
 import numpy as np
 
@@ -114,6 +113,9 @@ REASON_TEXT = {
 
 # The outcome codes of a message that counted nothing.
 _UNCOUNTED = frozenset(layout.REASON[r] for r in layout.UNCOUNTED)
+# The outcomes of a magnetometer message the rules dropped (not in mag_count).
+_MAG_DROPPED_CODES = [layout.REASON[r] for r in (
+    'mag_nonfinite', 'mag_implausible', 'mag_zero_stamp', 'mag_stale')]
 
 
 @dataclass
@@ -381,6 +383,39 @@ class EstimatorCore:
             details = {} if last is None else {'mag_stale': f'{(last - t) * 1e-9:.6g} s old'}
             self._count_new(before, rx, details)
         return None
+
+    def run_events(self, events, record_mode='full'):
+        """Run a batch of events (``estimator.filter.kernel.Events``) through the kernel.
+
+        The same as ``on_imu`` / ``on_mag`` on each event in turn (arrival time = stamp),
+        without a Python step per event: the counters, the input rates and the diagnostics'
+        state are brought up to date from the batch's outcomes; no log lines are queued (a
+        replay does not log).
+
+        :param events: ``Events`` in arrival order.
+        :param record_mode: ``'full'`` or ``'q'``: the columns recorded per IMU event.
+        :returns: ``(RunResult, estimated)``: the result (outcome codes and a record row per
+            IMU event, NaN where it yielded no estimate) and the (R,) bool of the rows that
+            are estimates.
+        """
+        f = self.filter
+        before = f.counter_array()
+        res = f.run(events, record='imu', record_mode=record_mode)
+        after = f.counter_array()
+        for j in np.flatnonzero(after != before):
+            reason = layout.REASONS[j]
+            n = int(after[j] - before[j])
+            self.counters[reason] = self.counters.get(reason, 0) + n
+            self._since_report[reason] = self._since_report.get(reason, 0) + n
+        estimated = ~np.isnan(res.record[:, 0, 0])
+        if np.any(estimated):
+            st = events.stamps[res.record_events[estimated]]
+            self._imu_rx.extend(st[-RATE_WINDOW:].tolist())
+            self._last_imu_rx_ns = int(st[-1])
+        used = (events.kinds == layout.MAG) & ~np.isin(res.reasons[:, 0], _MAG_DROPPED_CODES)
+        if np.any(used):
+            self._mag_rx.extend(events.stamps[used][-RATE_WINDOW:].tolist())
+        return res, estimated
 
     # --- parameters ---------------------------------------------------------------------
 

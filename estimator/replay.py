@@ -29,6 +29,9 @@ import numpy as np
 from estimator import bag as bagio
 from estimator import metrics
 from estimator.core import EstimatorCore
+from estimator.filter import layout
+from estimator.filter.kernel import covariance_flags, Events
+from estimator.filter.layout import RECORD
 from estimator.params import load_settings
 from estimator.spill import ObjectLog, reblock, Spill, Table
 
@@ -390,39 +393,6 @@ class _OutOfOrder(Exception):
     """A header stamp arrived after later stamps were already replayed."""
 
 
-class _Stamp:
-    __slots__ = ('sec', 'nanosec')
-
-
-class _Header:
-    __slots__ = ('stamp', 'frame_id')
-
-    def __init__(self):
-        self.stamp = _Stamp()
-
-
-class _Vec:
-    __slots__ = ('x', 'y', 'z')
-
-
-class _MsgView:
-    """One reusable duck-typed Imu / MagneticField for ``EstimatorCore``.
-
-    It carries every field the core reads (header, vectors, their covariances; not the
-    input orientation) and is refilled for each message: the core copies what it keeps.
-    """
-
-    __slots__ = ('header', 'angular_velocity', 'linear_acceleration', 'magnetic_field',
-                 'angular_velocity_covariance', 'linear_acceleration_covariance',
-                 'magnetic_field_covariance')
-
-    def __init__(self):
-        self.header = _Header()
-        self.angular_velocity = _Vec()
-        self.linear_acceleration = _Vec()
-        self.magnetic_field = _Vec()
-
-
 def _decoder(reader, conn):
     """Return ``raws -> (stamps, frame_ids, values)`` for one connection of an open reader."""
     fast = bagio.same_definition(reader.typestore, conn.msgtype)
@@ -626,6 +596,27 @@ class _TruthSink:
         return table if table.n else None
 
 
+def _batch_events(kinds, stamps, vals, use_message_covariance):
+    """Return a batch of the stream (``_stream_events``' columns) as kernel ``Events``.
+
+    IMU rows: gyro in columns 13..15, its covariance 16..24, accelerometer 25..27, its
+    covariance 28..36; magnetometer rows: field 0..2, covariance 3..11.
+    """
+    imu = kinds == _IMU
+    values = np.zeros((len(kinds), 6))
+    values[imu, 0:3] = vals[imu, 13:16]
+    values[imu, 3:6] = vals[imu, 25:28]
+    values[~imu, 0:3] = vals[~imu, 0:3]
+    flags = np.where(imu & (vals[:, 16] == -1.0), layout.FLAG_NO_GYRO, 0)
+    flags |= np.where(imu & (vals[:, 28] == -1.0), layout.FLAG_NO_ACCEL, 0)
+    covs = None
+    if use_message_covariance:
+        raw = np.where(imu[:, None], vals[:, 28:37], vals[:, 3:12])
+        cov_flags, covs = covariance_flags(raw)
+        flags |= cov_flags
+    return Events.from_arrays(kinds, stamps, values, flags, covs)
+
+
 def _run_stream(spill, path, filter_settings, node_settings, output, progress, overwrite,
                 sidecar, hardware_id, imu_topic, mag_topic, gt_topic):
     """Do ``run_stream`` with the result's rows in ``spill``."""
@@ -640,14 +631,10 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
     diags = ObjectLog(spill, DIAGNOSTICS_ITEMS)
     state = {'cpu_ns': 0, 'imu': 0, 'mag': 0}
     clock = time.perf_counter_ns
-    f = core.filter
     total = sum(topics[t][1] for t in (imu_topic, mag_topic) if t in topics)
     bar = _progress(total, progress)
 
     def run(out):
-        view = _MsgView()
-        hdr, stp = view.header, view.header.stamp
-        gyr, acc, mag = view.angular_velocity, view.linear_acceleration, view.magnetic_field
         cpu_ns, n_imu, n_mag = 0, 0, 0
         next_diag, hw = None, hardware_id
         frame_ids = []
@@ -658,62 +645,47 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
                 if hw is None:
                     first_imu = np.flatnonzero(bk == _IMU)
                     hw = (frame_ids[bc[first_imu[0]]] if len(first_imu) else '') or 'imu'
-            secs, nsecs = np.divmod(bt, 1_000_000_000)
-            gcov, acov, mcov = list(bv[:, 16:25]), list(bv[:, 28:37]), list(bv[:, 3:12])
-            rows, ocov, q_rows, nis_rows, dbefore = [], [], [], [], []
-            (stamps, qs, sig, trace, bg, ba, nis), k0 = estimates.reserve(len(bt))
-            k = k0
-            # Columns: magnetic field (mag events), gyro and accel (IMU events).
-            for i, (t, sec, nsec, kind, code, x, y, z, gx, gy, gz, ax, ay, az) in enumerate(zip(
-                    bt.tolist(), secs.tolist(), nsecs.tolist(), bk.tolist(), bc.tolist(),
-                    *bv[:, [0, 1, 2, 13, 14, 15, 25, 26, 27]].T.tolist())):
+            events = _batch_events(bk, bt, bv, ns.use_message_covariance)
+            n_imu += int(np.count_nonzero(bk == _IMU))
+            n_mag += len(bk) - int(np.count_nonzero(bk == _IMU))
+            dbefore, recs, rec_events = [], [], []
+            i, n, n_est = 0, len(bt), 0
+            while i < n:
+                # events up to the next diagnostics time, then the report(s) due before
+                j = i + int(np.searchsorted(bt[i:], next_diag, side='left'))
+                if j > i:
+                    c0 = clock()
+                    res, estimated = core.run_events(events.slice(i, j))
+                    cpu_ns += clock() - c0
+                    recs.append(res.record[estimated, 0])
+                    rec_events.append(i + res.record_events[estimated])
+                    n_est += int(np.count_nonzero(estimated))
+                if j == n:
+                    break
+                t = int(bt[j])
                 while t >= next_diag:
                     if t - next_diag > 100 * period_ns:
                         next_diag = t
                     report = core.diagnostic_status(next_diag)
                     diags.append((next_diag, report))
-                    dbefore.append((k - k0, next_diag, report, hw))
+                    dbefore.append((n_est, next_diag, report, hw))
                     next_diag += period_ns
-                stp.sec = sec
-                stp.nanosec = nsec
-                if kind == _IMU:
-                    hdr.frame_id = frame_ids[code]
-                    gyr.x, gyr.y, gyr.z = gx, gy, gz
-                    acc.x, acc.y, acc.z = ax, ay, az
-                    view.angular_velocity_covariance = gcov[i]
-                    view.linear_acceleration_covariance = acov[i]
-                    c0 = clock()
-                    est = core.on_imu(view)
-                    if est is not None:
-                        sig[k] = f.attitude_sigma
-                        trace[k] = f.trace_P
-                        bg[k] = f.gyro_bias
-                        ba[k] = f.accel_bias
-                    cpu_ns += clock() - c0
-                    n_imu += 1
-                    if est is None:
-                        continue
-                    rows.append(i)
-                    q_rows.append(est.orientation)
-                    ocov.append(est.orientation_covariance)
-                    nis_rows.append(core.last_nis_accel)
-                    k += 1
-                else:
-                    mag.x, mag.y, mag.z = x, y, z
-                    view.magnetic_field_covariance = mcov[i]
-                    c0 = clock()
-                    core.on_mag(view)
-                    cpu_ns += clock() - c0
-                    n_mag += 1
-            if rows:
-                stamps[k0:k] = bt[rows]
-                qs[k0:k] = q_rows
-                nis[k0:k] = nis_rows
+                i = j
+            rec = np.concatenate(recs) if recs else np.empty((0, RECORD.size))
+            rows = np.concatenate(rec_events) if rec_events else np.empty(0, dtype=np.int64)
+            (stamps, qs, sig, trace, bg, ba, nis), k0 = estimates.reserve(len(rows))
+            k = k0 + len(rows)
+            stamps[k0:k] = bt[rows]
+            qs[k0:k] = rec[:, RECORD.slice('q')]
+            sig[k0:k] = rec[:, RECORD.slice('attitude_sigma')]
+            trace[k0:k] = rec[:, RECORD.offset['trace_P']]
+            bg[k0:k] = rec[:, RECORD.slice('gyro_bias')]
+            ba[k0:k] = rec[:, RECORD.slice('accel_bias')]
+            nis[k0:k] = rec[:, RECORD.offset['nis_accel']]
             if out is not None:
-                vals = bv[rows] if rows else np.empty((0, 37))
-                if rows:
-                    vals[:, 0:4] = qs[k0:k]
-                    vals[:, 4:13] = ocov
+                vals = bv[rows]
+                vals[:, 0:4] = qs[k0:k]
+                vals[:, 4:13] = rec[:, RECORD.slice('orientation_covariance')]
                 out.write_batch(stamps[k0:k], [frame_ids[c] for c in bc[rows].tolist()],
                                 vals, dbefore)
             estimates.commit(k - k0)

@@ -304,6 +304,10 @@ class KernelEKF:
         """Return to a fresh core's state (uninitialised filter, no stamps, counters zero)."""
         self._kf.reset()
 
+    def run(self, events, record=None, record_mode='full'):
+        """Run a batch of ``Events``; return the ``RunResult`` (with the outcome codes)."""
+        return self._kf.run(events, reasons=True, record=record, record_mode=record_mode)
+
     def counter_array(self):
         """Return a copy of the (N_REASONS,) int64 counters."""
         return self.state.i[0, layout.STATE_I.slice('counters')].copy()
