@@ -1,21 +1,21 @@
-"""Tune the noise settings on bags with ground truth (batched filter, BROAD-style RMSE).
+"""Tune the noise settings on bags with ground truth (batched kernel, BROAD-style RMSE).
 
 Searches the noise settings (in log space) that minimise the mean BROAD-style RMSE over the
 given bags: the movement intervals of the sidecar ``<bag>.broad.json`` beside a bag, or the
 whole bag after its first 10 s when there is none; ``--metric 9d`` scores the sign-invariant
 attitude angle with the magnetometer, ``6d`` without it (``use_mag`` false) after removing one
 constant heading offset per bag, ``both`` averages both over every bag (one settings file for
-9D and 6D). The search runs many parameter sets at once through
-``estimator.batched.BatchedEKF``: a Latin-hypercube round over +-1.5 decades around the start
-settings (the start itself included), then two refinement rounds (+-0.4 and +-0.1 decades)
-around the best so far. A set's objective is its mean RMSE plus a regularising penalty,
-``--prior-weight`` degrees per squared decade it lies from the start (a log-space prior
-around the start settings), so that a search on few bags keeps what the start was chosen for
-unless the data asks clearly for something else. ``--out`` receives the start parameters
-with the tuned values, as a ROS 2 parameter file the node and ``estimator replay`` accept; the
-before/after table (per bag and mean) is printed. ``--loo`` also runs the cross-check: for each
-bag, the same search on the other bags only (the first round is shared), then the left-out bag
-scored with the result.
+9D and 6D). The search runs many parameter sets at once through the compiled filter kernel
+(``estimator.filter``, the node's filter and input rules): a Latin-hypercube round over +-1.5
+decades around the start settings (the start itself included), then two refinement rounds
+(+-0.4 and +-0.1 decades) around the best so far. A set's objective is its mean RMSE plus a
+regularising penalty, ``--prior-weight`` degrees per squared decade it lies from the start (a
+log-space prior around the start settings), so that a search on few bags keeps what the start
+was chosen for unless the data asks clearly for something else. ``--out`` receives the start
+parameters with the tuned values, as a ROS 2 parameter file the node and ``estimator replay``
+accept; the before/after table (per bag and mean) is printed. ``--loo`` also runs the
+cross-check: for each bag, the same search on the other bags only (the first round is shared),
+then the left-out bag scored with the result.
 
 Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
 """
@@ -31,6 +31,7 @@ import numpy as np
 
 from estimator import batched, metrics
 from estimator import quaternion as qm
+from estimator.filter.kernel import Events, KernelFilter
 from estimator.params import _yaml_scalar, merge_parameters
 from estimator.settings import FilterSettings, settings_from_parameters
 
@@ -62,6 +63,10 @@ class TuneBag:
     :param ref_rows: (n,) row of the recorded estimates for each scored reference sample.
     :param ref_q: (n, 4) reference attitudes of the scored samples.
     :param n_missing: scored reference samples without an estimate of the same stamp.
+    :param sidecar: True when the scored intervals come from a BROAD sidecar.
+    :param events: the bag's inputs as kernel ``Events``.
+    :param record_events: (R,) event indices of the recorded estimates.
+    :param node_settings: ``NodeSettings`` whose input rules the filter applies (or None).
     """
 
     name: str
@@ -71,19 +76,35 @@ class TuneBag:
     ref_q: np.ndarray
     n_missing: int
     sidecar: bool
+    events: object = None
+    record_events: np.ndarray = None
+    node_settings: object = None
 
 
-def prepare_bag(path):
+def estimate_events(events, node_settings=None):
+    """Return the indices of the IMU events that yield an estimate (as EstimatorCore), (E,).
+
+    Which events these are follows the input rules (``node_settings``) and, only through a
+    non-finite state, the filter settings: they are found with the default filter.
+    """
+    kf = KernelFilter([FilterSettings()], node_settings)
+    res = kf.run(events, record='imu', record_mode='q')
+    return res.record_events[~np.isnan(res.record[:, 0, 0])]
+
+
+def prepare_bag(path, node_settings=None):
     """Read a bag with ground truth and work out its scored samples (BROAD's matching rule).
 
     :param path: the bag folder; its sidecar is ``<folder>.broad.json`` beside it, if any.
+    :param node_settings: ``NodeSettings`` (the input rules), default defaults.
     :raises ValueError: on an unreadable bag, one without ground truth or nothing to score.
     """
     path = Path(path)
     arrays = batched.load_arrays(path)
     if arrays.gt_q is None or not len(arrays.gt_q):
         raise ValueError(f'{path}: no ground truth (/ground_truth/pose) to tune against')
-    est = batched.estimate_events(arrays)
+    events = Events.from_arrays(arrays.kinds, arrays.stamps_ns, arrays.values)
+    est = estimate_events(events, node_settings)
     if not len(est):
         raise ValueError(f'{path}: no IMU message gives an estimate')
     se = arrays.stamps_ns[est]
@@ -103,7 +124,8 @@ def prepare_bag(path):
         raise ValueError(f'{path}: no estimate matches a ground-truth sample to score')
     record, rows = np.unique(est_idx, return_inverse=True)
     return TuneBag(path.name, arrays, record, rows, arrays.gt_q[ref_idx[ok]],
-                   int(np.count_nonzero(~ok)), side.is_file())
+                   int(np.count_nonzero(~ok)), side.is_file(), events, est[record],
+                   node_settings)
 
 
 def score_estimates(q_rec, bag, mode):
@@ -140,13 +162,19 @@ def _mode_settings(s, mode):
 
 
 def score_sets(bag, settings_list, mode='9d'):
-    """Return the BROAD RMSE (deg) of each parameter set on one bag, (M,)."""
+    """Return the BROAD RMSE (deg) of each parameter set on one bag, (M,).
+
+    The sets run at once through the compiled kernel (``estimator.filter``): the node's
+    filter with ``EstimatorCore``'s input rules (the bag's ``node_settings``).
+    """
     sets = [_mode_settings(s, mode) for s in settings_list]
     out = np.empty(len(sets))
     for i in range(0, len(sets), MAX_SETS_PER_RUN):
         chunk = sets[i:i + MAX_SETS_PER_RUN]
+        kf = KernelFilter(chunk, bag.node_settings)
+        res = kf.run(bag.events, record=bag.record_events, record_mode='q')
         with np.errstate(all='ignore'):
-            q = batched.run_arrays(bag.arrays, chunk, record=bag.record, dtype=np.float32)
+            q = res.record.transpose(0, 2, 1)  # (R, 4, M); NaN where no estimate
             out[i:i + len(chunk)] = score_estimates(q, bag, mode)
     return np.where(np.isfinite(out), out, np.inf)
 
@@ -386,9 +414,9 @@ def run(args):
         if not out.parent.is_dir():
             raise ValueError(f'the folder of --out {out} does not exist')
         params = merge_parameters(args.params_file, args.params)
-        start, _ = settings_from_parameters(params)
+        start, node = settings_from_parameters(params)
         start = _mode_settings(start, args.metric)
-        bags = [prepare_bag(b) for b in args.bags]
+        bags = [prepare_bag(b, node) for b in args.bags]
     except ValueError as err:  # BagError is a ValueError
         return _error(err)
     names = tunable_names(start, args.metric)
