@@ -1,0 +1,1042 @@
+"""The filter's readable reference: numpy in matrix form, on the arrays of ``layout``.
+
+This module is the specification of the filter (``estimator.filter.kernel`` is its compiled
+twin and is tested equal to it). It is written for reading against the seed note
+(``seed-notes.md`` section 2, after Suh 2010; eq. numbers are the note's) and the docstring of
+``estimator.ekf``, not for speed:
+
+* Nominal state ``q = [e1, e2, e3, eta]`` (``C(q)`` maps world to body, eq. 6.15), biases
+  ``b_g``, ``b_a``; error state ``x = [q_e, b_g, b_a]`` (9), covariance ``P``.
+* Prediction: ``q <- normalise(q (x) exp_increment(w, dt))`` (``exact``) or Suh's third-order
+  step (``suh3``); ``P <- F P F^T + Q_d`` with ``F = expm(A dt)`` in closed form,
+  ``A = [[-[w x], -0.5 I, 0], 0, 0]`` (``skew``) or ``[[0, -0.5 I, 0], 0, 0]`` (``zero``).
+* Updates: ``S = H P H^T + R``, ``K = P H^T S^-1``, Joseph's form
+  ``P <- (I - K H) P (I - K H)^T + K R K^T``, reset ``q <- normalise(q (x) [q_e, 1])``.
+  Accelerometer ``H_a = [2 [(C g) x], 0, I]``; magnetometer (heading only)
+  ``H_m = [2 [(C m) x], 0, 0]`` with the gain's attitude rows projected by ``r3 r3^T``
+  (``r3 = C(q) up``) and its bias rows zeroed; zero-rate update at rest ``H = [0, I, 0]``.
+* Robustness (``AttitudeEKF``): rest detection, world-frame accelerometer low-pass, Suh's
+  adaptive external acceleration, NIS gate, magnetic reference learning, norm/dip gate and
+  disturbance timeout, TRIAD heading alignment, initial heading sigma, sign flip.
+* Input rules (``EstimatorCore``, README "Robustness"): the same checks in the same order
+  with the same counters (``layout.REASONS``).
+
+Everything the filter knows is in the state arrays (``state_f`` (M, NF), ``state_i`` (M, NI)
+of ``layout.STATE_F`` / ``STATE_I``): nothing is kept between calls. The sets are independent
+filters; each event is applied to each set in a plain loop over the sets around matrix code,
+so sets may take different branches in the same step. The entry points ``reset`` and
+``run_events`` have the signature of the kernel's (``estimator.filter._kernel``).
+
+Threshold decisions (rest, gates, free fall, ...) use sums written out left to right
+(``_dot3``) so that every backend decides them on the same bits; the positive-definiteness
+test of ``S`` is the Cholesky pivot test of ``ekf._cholesky3`` (accelerometer, zero rate) and
+the cofactor determinant of ``ekf._inv_sym3`` (magnetometer), as ``AttitudeEKF`` decides it.
+"""
+
+import math
+
+import numpy as np
+
+from estimator import quaternion as quat
+from estimator.filter import layout
+
+# Values no sensor of an AUV reports (``estimator.core.PLAUSIBLE_*``): the message is rejected.
+PLAUSIBLE_GYRO = 1.0e3  # rad/s, per component
+PLAUSIBLE_ACCEL = 1.0e4  # m/s^2, per component
+PLAUSIBLE_MAG = 1.0  # T, per component
+# A field used for heading needs a horizontal part of at least this fraction of its norm.
+MIN_HORIZONTAL_FRACTION = 1e-3
+# Below this |w| dt the closed form of F uses its Taylor series (``ekf._SMALL_ANGLE``).
+SMALL_ANGLE = 1e-2
+# Below this half angle |w| dt / 2 the increment's sin(x)/x uses its series (``ekf``).
+SMALL_HALF_ANGLE = 1e-4
+# Suh's M: number of accelerometer innovations of the adaptive estimate.
+EXTERNAL_ACCEL_WINDOW = 3
+# An accelerometer reading below this norm gives no tilt (``AttitudeEKF.initialize``).
+MIN_TILT_NORM = 1e-9
+
+R = layout.REASON
+EYE3 = np.eye(3)
+EYE9 = np.eye(9)
+
+# The filter's update outcomes (``UpdateResult.reason``) as the core counts them.
+_ACCEL_REASON = {'ok': R['ok'], 'nis_gate': R['accel_nis_gate'],
+                 'singular_innovation_covariance': R['accel_singular_innovation_covariance'],
+                 'non_finite': R['accel_non_finite']}
+_MAG_REASON = {'ok': R['ok'], 'heading_aligned': R['heading_aligned'],
+               'mag_disabled': R['mag_disabled'], 'mag_disturbed': R['mag_disturbed'],
+               'degenerate': R['mag_degenerate'], 'non_finite': R['mag_non_finite'],
+               'singular_innovation_covariance': R['mag_singular_innovation_covariance']}
+
+
+# ----------------------------------------------------------------------------- access
+
+
+def _field_info(block):
+    return {f.name: (block.offset[f.name], f.size, f.shape) for f in block.fields}
+
+
+_INFO = {b.name: _field_info(b) for b in (layout.PARAMS, layout.COEFFS)}
+_STATE_INFO = {**{n: (0,) + v for n, v in _field_info(layout.STATE_F).items()},
+               **{n: (1,) + v for n, v in _field_info(layout.STATE_I).items()}}
+
+
+class _Row:
+    """Named access to one set's row of params or coeffs (scalars as floats, else views)."""
+
+    __slots__ = ('_row', '_info')
+
+    def __init__(self, block, row):
+        self._row = row
+        self._info = _INFO[block.name]
+
+    def __getattr__(self, name):
+        o, n, shape = self._info[name]
+        return self._row[o].item() if not shape else self._row[o:o + n].reshape(shape)
+
+
+class _SetState:
+    """One set's state: ``x.q`` is a view of its (4,) field, ``x.time`` a float, ``x.at_rest``
+    an int; assignment writes into the arrays (``x.time += dt``, ``x.P = p``)."""
+
+    __slots__ = ('_rows',)
+
+    def __init__(self, f_row, i_row):
+        object.__setattr__(self, '_rows', (f_row, i_row))
+
+    def __getattr__(self, name):
+        which, o, n, shape = _STATE_INFO[name]
+        row = self._rows[which]
+        return row[o].item() if not shape else row[o:o + n].reshape(shape)
+
+    def __setattr__(self, name, value):
+        which, o, n, shape = _STATE_INFO[name]
+        row = self._rows[which]
+        if not shape:
+            row[o] = value
+        else:
+            row[o:o + n].reshape(shape)[...] = value
+
+    def count(self, reason, event):
+        """Count ``reason`` (a ``layout.REASONS`` name) in the counters; note it in ``event``."""
+        self._rows[1][layout.STATE_I.offset['counters'] + R[reason]] += 1
+        event.last = R[reason]
+
+
+class _Run:
+    """What a run shares: the decoded switches and input rules."""
+
+    def __init__(self, switches, rules):
+        sw = np.asarray(switches, dtype=np.int64)
+        for name in layout.SWITCHES.names():
+            setattr(self, name, layout.switch(sw, name))
+        ru = np.asarray(rules, dtype=np.float64)
+        for name in layout.RULES.names():
+            setattr(self, name, float(ru[layout.RULES.offset[name]]))
+
+
+class _Event:
+    """The outcome of one event for one set: the last reason counted (-1: none)."""
+
+    __slots__ = ('last',)
+
+    def __init__(self):
+        self.last = -1
+
+
+class _Set:
+    """One filter set: its state ``x``, params ``p``, coeffs ``c`` and the run's ``sw``."""
+
+    def __init__(self, run, params_row, coeffs_row, f_row, i_row):
+        self.sw = run
+        self.p = _Row(layout.PARAMS, params_row)
+        self.c = _Row(layout.COEFFS, coeffs_row)
+        self.x = _SetState(f_row, i_row)
+
+
+# ----------------------------------------------------------------------------- algebra
+
+
+def _dot3(a, b):
+    """Return ``a . b`` of two 3-vectors summed left to right (thresholds: same bits)."""
+    return float(a[0]) * float(b[0]) + float(a[1]) * float(b[1]) + float(a[2]) * float(b[2])
+
+
+def _norm3(a):
+    """Return ``|a|`` of a 3-vector as ``sqrt(_dot3(a, a))``."""
+    return math.sqrt(_dot3(a, a))
+
+
+def _finite(a):
+    """Return True when every element is finite."""
+    return bool(np.all(np.isfinite(a)))
+
+
+def skew(p):
+    """Return ``[p x]`` (eq. 6.2): ``[p x] v = p x v``."""
+    return np.array(((0.0, -p[2], p[1]), (p[2], 0.0, -p[0]), (-p[1], p[0], 0.0)))
+
+
+def dcm(q):
+    """Return ``C(q) = (eta^2 - e.e) I + 2 e e^T - 2 eta [e x]`` (eq. 6.15), world to body."""
+    e, eta = q[0:3], q[3]
+    return (eta * eta - e @ e) * EYE3 + 2.0 * np.outer(e, e) - 2.0 * eta * skew(e)
+
+
+def qmul(a, b):
+    """Return ``a (x) b`` (seed note section 1): ``[a0 b_e + b0 a_e + a_e x b_e, a0 b0 -
+    a_e . b_e]`` with ``a0``, ``b0`` the scalar parts (Hamilton's product, scalar last)."""
+    ae, a0, be, b0 = a[0:3], a[3], b[0:3], b[3]
+    return np.append(a0 * be + b0 * ae + np.cross(ae, be), a0 * b0 - ae @ be)
+
+
+def exp_increment(w, dt):
+    """Return ``[w / |w| sin(|w| dt / 2), cos(|w| dt / 2)]``, the rotation of ``w`` held ``dt``.
+
+    ``sin(h) / |w|`` is the series ``dt / 2 (1 - h^2 / 6)`` for ``h = |w| dt / 2`` below
+    ``SMALL_HALF_ANGLE``.
+    """
+    rate = _norm3(w)
+    half = 0.5 * rate * dt
+    sinc = 0.5 * dt * (1.0 - half * half / 6.0) if half < SMALL_HALF_ANGLE else \
+        math.sin(half) / rate
+    return np.append(w * sinc, math.cos(half))
+
+
+def suh3_increment(w, w_prev, dt):
+    """Return ``p`` with Suh's third-order step ``M q = q (x) p`` (``ekf._suh3_step``).
+
+    ``p = [(3/4 T - |w|^2 T^3 / 48) w - T/4 w_prev - T^2 / 24 (w x w_prev),
+    1 - |w|^2 T^2 / 6 + T^2 / 24 (w . w_prev)]`` (from ``Omega(w) q = q (x) [w, 0]``).
+    """
+    w2 = w @ w
+    t2 = dt * dt
+    vec = (0.75 * dt - w2 * t2 * dt / 48.0) * w - 0.25 * dt * w_prev - \
+        t2 / 24.0 * np.cross(w, w_prev)
+    return np.append(vec, 1.0 - w2 * t2 / 6.0 + t2 / 24.0 * (w @ w_prev))
+
+
+def _normalise(q):
+    return q / math.sqrt(q @ q)
+
+
+def transition(w, dt, skew_block):
+    """Return ``F = expm(A dt)`` (9, 9) for ``A = [[A11, -0.5 I, 0], 0, 0]`` held over ``dt``.
+
+    ``skew`` (``A11 = -[w x]``): ``F11 = exp(-[w x] dt) = I - s1 [w x] + c1 [w x]^2``
+    (Rodrigues), ``F12 = -0.5 int_0^dt exp(-[w x] s) ds = -0.5 (dt I - c1 [w x] + s2 [w x]^2)``
+    with ``s1 = sin(theta) / |w|``, ``c1 = (1 - cos(theta)) / |w|^2``,
+    ``s2 = (dt - s1) / |w|^2``, ``theta = |w| dt`` (Taylor series below ``SMALL_ANGLE``).
+    ``zero`` (``A11 = 0``): ``F11 = I``, ``F12 = -0.5 dt I``. The bias rows are the identity.
+    """
+    f = np.eye(9)
+    if not skew_block:
+        f[0:3, 3:6] = -0.5 * dt * EYE3
+        return f
+    rate2 = _dot3(w, w)
+    theta2 = rate2 * dt * dt
+    if theta2 < SMALL_ANGLE ** 2:
+        s1 = dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0))
+        c1 = dt * dt * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0))
+        s2 = dt ** 3 * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0))
+    else:
+        rate = math.sqrt(rate2)
+        s1 = math.sin(rate * dt) / rate
+        c1 = (1.0 - math.cos(rate * dt)) / rate2
+        s2 = (dt - s1) / rate2
+    wx = skew(w)
+    wx2 = wx @ wx
+    f[0:3, 0:3] = EYE3 - s1 * wx + c1 * wx2
+    f[0:3, 3:6] = -0.5 * (dt * EYE3 - c1 * wx + s2 * wx2)
+    return f
+
+
+def process_noise(dt, c, continuous):
+    """Return ``Q_d`` (9, 9) of one step ``dt`` (``ekf`` module docstring).
+
+    ``continuous``: ``Q_d = int_0^dt F G Q_c G^T F^T`` with the rotation neglected in the bias
+    terms: ``Q11 = (qg dt + qbg dt^3 / 12) I``, ``Q12 = -qbg dt^2 / 4 I``, ``Q22 = qbg dt I``,
+    ``Q33 = qba dt I`` (``qg = gyro_noise^2 / 4``: ``w = [-0.5 n_g, n_bg, n_ba]``);
+    ``per_step``: ``diag(qg, qbg, qba)`` whatever ``dt`` (the note's reference code).
+    """
+    q = np.zeros((9, 9))
+    if continuous:
+        q11 = c.qg * dt + c.qbg * dt ** 3 / 12.0
+        q12, q22, q33 = -0.25 * c.qbg * dt * dt, c.qbg * dt, c.qba * dt
+    else:
+        q11, q12, q22, q33 = c.qg, 0.0, c.qbg, c.qba
+    q[0:3, 0:3] = q11 * EYE3
+    q[0:3, 3:6] = q[3:6, 0:3] = q12 * EYE3
+    q[3:6, 3:6] = q22 * EYE3
+    q[6:9, 6:9] = q33 * EYE3
+    return q
+
+
+def _symmetric(a):
+    return 0.5 * (a + a.T)
+
+
+def _positive_definite(s):
+    """Return True when ``S = L L^T`` exists: every Cholesky pivot positive and finite.
+
+    The pivots in the order of ``ekf._cholesky3``: ``s00``, ``s11 - l10^2``,
+    ``s22 - l20^2 - l21^2``.
+    """
+    a, b, c, d, e, f = s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2]
+    if not (a > 0.0 and math.isfinite(a)):
+        return False
+    l00 = math.sqrt(a)
+    l10, l20 = b / l00, c / l00
+    r = d - l10 * l10
+    if not r > 0.0:
+        return False
+    l21 = (e - l20 * l10) / math.sqrt(r)
+    r = f - l20 * l20 - l21 * l21
+    return bool(r > 0.0 and math.isfinite(r))
+
+
+def _invertible(s):
+    """Return True when ``det S`` (by cofactors of the first row) is positive and finite."""
+    a, b, c, d, e, f = s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2]
+    det = a * (d * f - e * e) + b * (c * e - b * f) + c * (b * e - c * d)
+    return bool(det > 0.0 and math.isfinite(det))
+
+
+# ----------------------------------------------------------------------------- filter
+
+
+def _mag_reference_update(st):
+    """Set ``m = strength (cos(dip) north - sin(dip) up)`` (world; NaN while not learned)."""
+    x, c = st.x, st.c
+    if math.isnan(x.mag_strength):
+        x.mag_ref = np.nan
+        return
+    x.mag_ref = x.mag_strength * (math.cos(x.mag_dip) * c.mag_north - math.sin(x.mag_dip) * c.up)
+
+
+def filter_reset(st):
+    """``AttitudeEKF.reset``: uninitialised, identity attitude, zero biases, ``P = P0``.
+
+    Fields whose validity flag is cleared (``gyro_prev``, ``lp_gyro``, ...) keep their values.
+    """
+    x, p, c = st.x, st.p, st.c
+    x.initialized = 0
+    x.q = (0.0, 0.0, 0.0, 1.0)
+    x.gyro_bias = 0.0
+    x.accel_bias = 0.0
+    x.P = np.diag(np.repeat(c.p0, 3))  # diag((sigma_att / 2)^2, sigma_bg^2, sigma_ba^2)
+    x.has_gyro_prev = 0
+    x.heading_aligned = 0
+    x.last_accel_reason = -1
+    x.last_mag_reason = -1
+    # _reset_robust_state
+    x.time = 0.0
+    x.last_accel_time = np.nan
+    x.has_lp_gyro = 0
+    x.rest_gyro_ok = 0
+    x.rest_time = 0.0
+    x.at_rest = 0
+    x.innovations = 0.0
+    x.n_innovations = 0
+    x.external_accel = 0
+    x.R_external = 0.0
+    x.mag_disturbed = 0
+    x.mag_disturbed_since = np.nan
+    x.mag_reference_samples = 1
+    x.last_mag_time = np.nan
+    x.skipped_nis = 0
+    x.skipped_mag_disturbed = 0
+    x.zero_rate_updates = 0
+    x.external_accel_updates = 0
+    x.mag_reference_renewals = 0
+    # The magnetic reference: learned again, or the configured one.
+    if st.sw.learn_magnetic_reference:
+        x.mag_strength = x.mag_dip = np.nan
+    else:
+        x.mag_strength = p.magnetic_field_strength
+        x.mag_dip = p.magnetic_dip
+    _mag_reference_update(st)
+
+
+def _flip_sign(x):
+    if x.q[3] < 0.0:
+        x.q = -x.q
+
+
+def triad(st, r3, m):
+    """Return the TRIAD attitude of the body vertical ``r3`` and the field ``m``, or None.
+
+    ``C = [r3, b2, r3 x b2] [up, north, up x north]^T`` maps the world's up to ``r3`` and
+    magnetic north to ``b2``, the direction of ``m``'s horizontal part ``m - (m . r3) r3``;
+    None when that part is below ``MIN_HORIZONTAL_FRACTION`` of ``|m|``.
+    """
+    h = m - _dot3(m, r3) * r3
+    hn, mn = _norm3(h), _norm3(m)
+    if mn == 0.0 or hn < MIN_HORIZONTAL_FRACTION * mn:
+        return None
+    b2 = h / hn
+    body = np.column_stack([r3, b2, np.cross(r3, b2)])
+    world = np.column_stack([st.c.up, st.c.mag_north, st.c.mag_west])
+    return quat.from_matrix(body @ world.T)
+
+
+def _learn_mag_reference(st, r3, m):
+    """Take the strength ``|m|`` and the dip ``asin(-m . r3 / |m|)`` of ``m`` as the reference."""
+    x = st.x
+    mn = _norm3(m)
+    x.mag_strength = mn
+    x.mag_dip = math.asin(min(1.0, max(-1.0, -_dot3(m, r3) / mn)))
+    _mag_reference_update(st)
+
+
+def set_heading_sigma(st, sigma):
+    """Give the attitude error about the world vertical ``v = C(q) up`` the std ``sigma``.
+
+    With ``proj = I - v v^T``: ``P_qx <- proj P_qx``, ``P_qq <- proj P_qq proj +
+    sigma^2 / 4 v v^T`` (``q_e`` is half the rotation angle). Nothing when the initial heading
+    and attitude sigmas are equal.
+    """
+    x, p = st.x, st.p
+    if p.initial_heading_sigma == p.initial_attitude_sigma:
+        return
+    v = dcm(x.q) @ st.c.up
+    proj = EYE3 - np.outer(v, v)
+    pm = x.P.copy()
+    pm[0:3, 3:9] = proj @ pm[0:3, 3:9]
+    pm[3:9, 0:3] = pm[0:3, 3:9].T
+    pm[0:3, 0:3] = _symmetric(proj @ pm[0:3, 0:3] @ proj) + 0.25 * sigma * sigma * np.outer(v, v)
+    x.P = pm
+
+
+def filter_initialize(st, accel, mag):
+    """``AttitudeEKF.initialize``: tilt from ``accel``, heading from ``mag`` (TRIAD) or zero.
+
+    :param accel: specific force, m/s^2, body (3,).
+    :param mag: field, T, body (3,), or None.
+    :returns: False when ``accel`` gives no tilt (nothing changed).
+    """
+    x, c = st.x, st.c
+    norm = _norm3(accel)
+    if norm < MIN_TILT_NORM:
+        return False
+    has_prev, prev = x.has_gyro_prev, x.gyro_prev.copy()
+    filter_reset(st)
+    x.has_gyro_prev, x.gyro_prev = has_prev, prev  # a sample given to predict before
+    r3 = accel / norm  # the world's up in body axes
+    q = triad(st, r3, mag) if mag is not None and st.sw.use_mag else None
+    if q is None:
+        # Zero heading: roll and pitch (to_euler's) of the body z axis z_b = C e_z.
+        z_b = r3 * c.up[2]
+        roll = math.atan2(z_b[1], z_b[2])
+        pitch = math.asin(min(1.0, max(-1.0, -z_b[0])))
+        q = quat.from_euler(roll, pitch, 0.0)
+    else:
+        x.heading_aligned = 1
+        if math.isnan(x.mag_strength):
+            _learn_mag_reference(st, r3, mag)
+    x.q = q
+    if st.sw.sign_flip:
+        _flip_sign(x)
+    if not x.heading_aligned:
+        set_heading_sigma(st, st.p.initial_heading_sigma)
+    x.lp_accel = accel
+    x.accel_world_lp = dcm(x.q).T @ accel
+    x.last_accel_time = 0.0
+    x.initialized = 1
+    return True
+
+
+def filter_predict(st, gyro, dt):
+    """``AttitudeEKF.predict``: propagate ``q`` and ``P`` over a step ``dt`` ending at ``gyro``.
+
+    ``exact``: the rate ``w = y_g - b_g`` (``y_g`` the mean of the previous and this sample,
+    or this one) held over the step; ``suh3``: Suh's step of this and the previous sample.
+
+    :param gyro: raw gyro, rad/s, body (3,).
+    :param dt: step, s, > 0.
+    """
+    x, sw = st.x, st.sw
+    prev = x.gyro_prev.copy() if x.has_gyro_prev else None
+    x.gyro_prev, x.has_gyro_prev = gyro, 1
+    if not x.initialized:
+        return
+    bg = x.gyro_bias.copy()
+    if sw.integrator == 'exact':
+        y = 0.5 * (gyro + prev) if sw.gyro_step_rate == 'mean' and prev is not None else gyro
+        w = y - bg
+        q = _normalise(qmul(x.q, exp_increment(w, dt)))
+    else:
+        w = gyro - bg
+        w_prev = w if prev is None else prev - bg
+        q = _normalise(qmul(x.q, suh3_increment(w, w_prev, dt)))
+    if sw.sign_flip and q[3] < 0.0:
+        q = -q
+    x.q = q
+    x.time += dt
+    if sw.rest_detection:
+        _rest_gyro_window(st, gyro, dt)
+    f = transition(w, dt, sw.a_matrix_block == 'skew')
+    x.P = _symmetric(f @ x.P @ f.T + process_noise(dt, st.c, sw.process_noise == 'continuous'))
+
+
+def _rest_gyro_window(st, y, dt):
+    """Low-pass the raw gyro (``a = exp(-dt / tau)``) and decide the gyro half of rest.
+
+    Rest needs ``|lp| < thr`` and ``|y - lp| < thr`` (``rest_gyro_threshold``).
+    """
+    x, p = st.x, st.p
+    if x.has_lp_gyro:
+        a = math.exp(-dt / p.rest_filter_time_constant)
+        lp = a * x.lp_gyro + (1.0 - a) * y
+    else:
+        lp = y
+    x.lp_gyro, x.has_lp_gyro = lp, 1
+    thr2 = p.rest_gyro_threshold ** 2
+    d = y - lp
+    x.rest_gyro_ok = int(_dot3(lp, lp) < thr2 and _dot3(d, d) < thr2)
+
+
+def _rest_accel_window(st, y, dt):
+    """Low-pass the accelerometer, update the rest time, apply the zero-rate update at rest.
+
+    At rest for ``rest_min_duration`` the low-passed raw gyro measures the gyro bias:
+    ``z = lp(y_g) - b_g``, ``H = [0, I, 0]``, ``R = zero_rate_noise^2 I``.
+    """
+    x, p = st.x, st.p
+    a = math.exp(-dt / p.rest_filter_time_constant)
+    lp = a * x.lp_accel + (1.0 - a) * y
+    x.lp_accel = lp
+    d = y - lp
+    if x.rest_gyro_ok and _dot3(d, d) < p.rest_accel_threshold ** 2:
+        x.rest_time += dt
+    else:
+        x.rest_time = 0.0
+    x.at_rest = int(x.rest_time > 0.0 and x.rest_time >= p.rest_min_duration)
+    if x.at_rest and x.has_lp_gyro:
+        h = np.zeros((3, 9))
+        h[:, 3:6] = EYE3
+        accepted, _, _ = _correct(st, x.lp_gyro - x.gyro_bias, h, st.c.r_zero_rate * EYE3)
+        if accepted:
+            x.zero_rate_updates += 1
+
+
+def _lowpass_world(st, y, dt):
+    """Return ``C lp`` after ``lp <- a lp + (1 - a) C^T y`` (world frame, ``C = C(q)``)."""
+    x = st.x
+    cm = dcm(x.q)
+    a = math.exp(-dt / st.p.accel_lowpass_time_constant)
+    lp = a * x.accel_world_lp + (1.0 - a) * (cm.T @ y)
+    x.accel_world_lp = lp
+    return cm @ lp
+
+
+def _apply_error(st, dx):
+    """Reset: ``q <- normalise(q (x) [q_e, 1])`` (sign flipped when on and ``eta < 0``),
+    biases ``+=`` their corrections; ``dx = [q_e, d b_g, d b_a]`` (9)."""
+    x = st.x
+    q = _normalise(qmul(x.q, np.append(dx[0:3], 1.0)))
+    if st.sw.sign_flip and q[3] < 0.0:
+        q = -q
+    x.q = q
+    x.gyro_bias = x.gyro_bias + dx[3:6]
+    x.accel_bias = x.accel_bias + dx[6:9]
+
+
+def _joseph(pm, k, h, r):
+    """Return Joseph's form ``(I - K H) P (I - K H)^T + K R K^T`` (valid for any gain K)."""
+    a = EYE9 - k @ h
+    return _symmetric(a @ pm @ a.T + k @ r @ k.T)
+
+
+def _correct(st, z, h, r, gate=0.0):
+    """Apply the Kalman correction of the innovation ``z`` (3) with ``H = h``, ``R = r``.
+
+    ``S = H P H^T + R`` (symmetrised); not positive definite: rejected
+    (``singular_innovation_covariance``). NIS ``z^T S^-1 z`` above ``gate > 0``: rejected
+    (``nis_gate``). Else ``K = P H^T S^-1``, Joseph's form, and the reset with ``K z``.
+
+    :returns: ``(accepted, reason, nis)``.
+    """
+    x = st.x
+    pm = x.P
+    hp = h @ pm
+    s = _symmetric(hp @ h.T + r)
+    if not _positive_definite(s):
+        return False, 'singular_innovation_covariance', math.nan
+    s_inv = np.linalg.inv(s)
+    nis = float(z @ s_inv @ z)
+    if gate > 0.0 and nis > gate:
+        return False, 'nis_gate', nis
+    k = hp.T @ s_inv  # K = P H^T S^-1
+    x.P = _joseph(pm, k, h, r)
+    _apply_error(st, k @ z)
+    return True, 'ok', nis
+
+
+def _adapt_external_accel(st, z, h, r):
+    """Return ``R`` plus Suh's adaptive external-acceleration covariance (Suh 2010).
+
+    ``U`` = mean of ``z z^T`` over the last ``EXTERNAL_ACCEL_WINDOW`` innovations; with
+    ``U = sum lambda_i u_i u_i^T`` and ``mu_i = u_i^T (H P H^T + R) u_i``: no external
+    acceleration while ``max(lambda_i - mu_i) < external_accel_gamma``, else
+    ``R_ext = sum over lambda_i > mu_i of (lambda_i - mu_i) u_i u_i^T``.
+    """
+    x = st.x
+    n = EXTERNAL_ACCEL_WINDOW
+    x.innovations[x.n_innovations % n] = z
+    x.n_innovations += 1
+    x.external_accel = 0
+    x.R_external = 0.0
+    if x.n_innovations < n or not _finite(z):
+        return r
+    hist = x.innovations
+    u = hist.T @ hist
+    u /= n
+    s0 = h @ x.P @ h.T + r
+    lam, vec = np.linalg.eigh(u)
+    mu = np.einsum('ij,ik,kj->j', vec, s0, vec)  # u_i^T S0 u_i
+    excess = lam - mu
+    if not excess.max() >= st.p.external_accel_gamma:
+        return r
+    pos = excess > 0.0
+    v = vec[:, pos]
+    x.R_external = (v * excess[pos]) @ v.T
+    x.external_accel = 1
+    x.external_accel_updates += 1
+    return r + x.R_external
+
+
+def filter_update_accel(st, y, r):
+    """``AttitudeEKF.update_accel``: tilt and accelerometer bias from one sample.
+
+    ``z = y - (C(q) g + b_a)``, ``H_a = [2 [(C g) x], 0, I]`` with ``g = g_z e_z`` (world).
+
+    :param y: specific force, m/s^2, body (3,).
+    :param r: its covariance R (3, 3), (m/s^2)^2.
+    :returns: ``(accepted, reason, nis)`` (``ekf.UpdateResult``'s).
+    """
+    x, p, sw = st.x, st.p, st.sw
+    if not x.initialized:
+        return False, 'not_initialized', math.nan
+    if not (_finite(y) and _finite(r)):
+        return False, 'non_finite', math.nan
+    dt = x.time - x.last_accel_time
+    x.last_accel_time = x.time
+    if sw.rest_detection:
+        _rest_accel_window(st, y, dt)
+    if p.accel_lowpass_time_constant > 0.0:
+        y = _lowpass_world(st, y, dt)
+    g_body = dcm(x.q) @ np.array((0.0, 0.0, st.c.g_z))
+    z = y - (g_body + x.accel_bias)
+    h = np.zeros((3, 9))
+    h[:, 0:3] = skew(2.0 * g_body)
+    h[:, 6:9] = EYE3
+    if sw.adaptive_external_accel:
+        r = _adapt_external_accel(st, z, h, r)
+    accepted, reason, nis = _correct(st, z, h, r, gate=p.accel_nis_gate)
+    if reason == 'nis_gate':
+        x.skipped_nis += 1
+    return accepted, reason, nis
+
+
+def _mag_disturbance(st, y, r3):
+    """Return True when ``y`` disagrees with the reference's strength or dip (skip it).
+
+    After ``mag_disturbance_timeout`` of continuous disagreement the sample becomes the new
+    reference and is used. An undisturbed sample is learned into a learned reference when
+    ``mag_reference_time_constant > 0`` (running mean, then low-pass).
+    """
+    x, p = st.x, st.p
+    yn = _norm3(y)
+    if yn == 0.0:
+        return False
+    dip = math.asin(min(1.0, max(-1.0, -_dot3(y, r3) / yn)))
+    disturbed = (p.mag_norm_tolerance > 0.0 and
+                 abs(yn - x.mag_strength) > p.mag_norm_tolerance * x.mag_strength) or (
+        p.mag_dip_tolerance > 0.0 and abs(dip - x.mag_dip) > p.mag_dip_tolerance)
+    if not disturbed:
+        x.mag_disturbed = 0
+        x.mag_disturbed_since = np.nan
+        tau = p.mag_reference_time_constant
+        if tau > 0.0 and st.sw.learn_magnetic_reference:
+            x.mag_reference_samples += 1
+            n = x.mag_reference_samples
+            dt = 0.0 if math.isnan(x.last_mag_time) else x.time - x.last_mag_time
+            a = max(1.0 / n, 1.0 - math.exp(-dt / tau))
+            x.mag_strength += a * (yn - x.mag_strength)
+            x.mag_dip += a * (dip - x.mag_dip)
+            _mag_reference_update(st)
+        x.last_mag_time = x.time
+        return False
+    if math.isnan(x.mag_disturbed_since):
+        x.mag_disturbed_since = x.time
+    timeout = p.mag_disturbance_timeout
+    if timeout > 0.0 and x.time - x.mag_disturbed_since >= timeout:
+        x.mag_strength, x.mag_dip = yn, dip
+        _mag_reference_update(st)
+        x.mag_reference_renewals += 1
+        x.mag_reference_samples = 1
+        x.mag_disturbed = 0
+        x.mag_disturbed_since = np.nan
+        return False
+    x.mag_disturbed = 1
+    x.skipped_mag_disturbed += 1
+    x.last_mag_time = x.time
+    return True
+
+
+def _correct_heading(st, z, c_m, r, r3):
+    """Apply the magnetometer correction: heading only, biases untouched (Suh's 2nd stage).
+
+    ``H = [2 [c x], 0, 0]`` with ``c = C(q) m``; ``S = H P H^T + R`` (singular: rejected);
+    ``K = P H^T S^-1`` with its attitude rows projected, ``K_q <- r3 r3^T K_q``, and its bias
+    rows zeroed; Joseph's form (valid for this gain) and the reset with ``K z``.
+
+    :returns: ``(accepted, reason, nis)``.
+    """
+    x = st.x
+    pm = x.P
+    h = np.zeros((3, 9))
+    h[:, 0:3] = skew(2.0 * c_m)
+    hp = h @ pm
+    s = _symmetric(hp @ h.T + r)
+    if not _invertible(s):
+        return False, 'singular_innovation_covariance', math.nan
+    s_inv = np.linalg.inv(s)
+    nis = float(z @ s_inv @ z)
+    k = hp.T @ s_inv
+    k[0:3] = np.outer(r3, r3) @ k[0:3]
+    k[3:9] = 0.0
+    x.P = _joseph(pm, k, h, r)
+    _apply_error(st, k @ z)
+    return True, 'ok', nis
+
+
+def filter_update_mag(st, y, r):
+    """``AttitudeEKF.update_mag``: the heading from one magnetometer sample.
+
+    The first sample after an initialisation without one sets the heading (TRIAD, tilt
+    kept, ``heading_aligned``); later samples pass the norm/dip gate, then correct the heading.
+
+    :param y: field, T, body (3,).
+    :param r: its covariance R (3, 3), T^2.
+    :returns: ``(accepted, reason, nis)``.
+    """
+    x, sw = st.x, st.sw
+    if not x.initialized:
+        return False, 'not_initialized', math.nan
+    if not sw.use_mag:
+        return False, 'mag_disabled', math.nan
+    if not (_finite(y) and _finite(r)):
+        return False, 'non_finite', math.nan
+    r3 = dcm(x.q) @ st.c.up  # the world vertical in body axes
+    if not x.heading_aligned:
+        q = triad(st, r3, y)
+        if q is None:
+            return False, 'degenerate', math.nan
+        if q @ x.q < 0.0:
+            q = -q  # keep the sign continuous
+        x.q = q
+        if sw.sign_flip:
+            _flip_sign(x)
+        x.heading_aligned = 1
+        set_heading_sigma(st, st.p.initial_attitude_sigma)
+        if math.isnan(x.mag_strength):
+            _learn_mag_reference(st, r3, y)
+        x.mag_reference_samples = 1
+        return True, 'heading_aligned', math.nan
+    if math.isnan(x.mag_ref[0]):
+        # Heading set at the initialisation, reference not learned yet: learn it now.
+        if _norm3(y) == 0.0:
+            return False, 'degenerate', math.nan
+        _learn_mag_reference(st, r3, y)
+    disturbed = st.c.mag_gating > 0.0 and _mag_disturbance(st, y, r3)
+    c_m = dcm(x.q) @ x.mag_ref  # after the gate: it may have renewed the reference
+    if disturbed:
+        return False, 'mag_disturbed', math.nan
+    return _correct_heading(st, y - c_m, c_m, r, r3)
+
+
+# ----------------------------------------------------------------------------- input rules
+
+
+def core_reset(st):
+    """A fresh ``EstimatorCore``: the filter reset, no stamps, no counts, no counters."""
+    st.x._rows[0][:] = 0.0
+    st.x._rows[1][:] = 0
+    filter_reset(st)
+    st.x.pending_mag = np.nan
+    st.x.last_dt = st.x.last_nis_accel = st.x.last_nis_mag = np.nan
+
+
+def core_restart(st):
+    """``EstimatorCore._restart``: the filter reset for a re-initialisation (jump, gap, ...)."""
+    filter_reset(st)
+    st.x.has_pending_mag = 0
+    st.x.last_dt = np.nan
+
+
+def _state_finite(x):
+    q = x.q
+    return math.isfinite(float(np.trace(x.P))) and math.isfinite(q[0] + q[1] + q[2] + q[3])
+
+
+def _max_abs(v):
+    return max(abs(v[0]), abs(v[1]), abs(v[2]))
+
+
+def accel_skip_reason(st, gyro, accel, given):
+    """Return why the accelerometer update of an IMU message is skipped, or None.
+
+    In this order: not provided, saturated (``max_accel``), gyro saturated
+    (``max_gyro_rate``), free fall (``|a| < free_fall_threshold``), off gravity
+    (``||a| - gravity| > accel_rejection_threshold``).
+    """
+    sw = st.sw
+    if not given:
+        return 'accel_not_provided'
+    if sw.max_accel > 0.0 and _max_abs(accel) >= sw.max_accel:
+        return 'accel_saturated'
+    if sw.max_gyro_rate > 0.0 and _max_abs(gyro) >= sw.max_gyro_rate:
+        return 'gyro_saturated'
+    norm = _norm3(accel)
+    if norm < sw.free_fall_threshold:
+        return 'accel_free_fall'
+    thr = sw.accel_rejection_threshold
+    if thr > 0.0 and abs(norm - st.p.gravity) > thr:
+        return 'accel_off_gravity'
+    return None
+
+
+def _measurement_r(st, flags, cov, configured, invalid_reason, event):
+    """Return the R of an update: the message's (``use_message_covariance``) or configured."""
+    if st.sw.use_message_covariance:
+        if flags & layout.FLAG_COV_INVALID:
+            st.x.count(invalid_reason, event)
+        elif flags & layout.FLAG_COV_GIVEN and cov is not None:
+            return cov.reshape(3, 3)
+    return configured * EYE3
+
+
+def core_on_imu(st, t, v, flags, cov):
+    """``EstimatorCore.on_imu`` for one set.
+
+    :param t: header stamp, int ns.
+    :param v: gyro rad/s then specific force m/s^2, body (6,).
+    :param flags: ``layout.FLAG_*`` bits; ``cov``: (9,) the R to use, or None.
+    :returns: ``(outcome, estimate)``: the last reason counted (else ``ok`` or
+        ``initialized``) and True when the message yields an estimate.
+    """
+    x, sw = st.x, st.sw
+    ev = _Event()
+    gyro, accel = v[0:3], v[3:6]
+    if not (_finite(gyro) and _finite(accel)):
+        x.count('imu_nonfinite', ev)
+        return ev.last, False
+    if _max_abs(gyro) > PLAUSIBLE_GYRO or _max_abs(accel) > PLAUSIBLE_ACCEL:
+        x.count('imu_implausible', ev)
+        return ev.last, False
+    if flags & layout.FLAG_NO_GYRO:
+        x.count('imu_no_gyro', ev)
+        return ev.last, False
+    if t == 0:
+        x.count('imu_zero_stamp', ev)
+        return ev.last, False
+    if x.has_last_imu and x.initialized:
+        dt_ns = t - x.last_imu_ns
+        if dt_ns == 0:
+            x.count('imu_duplicate_stamp', ev)
+            return ev.last, False
+        if dt_ns < 0:
+            if float(-dt_ns) <= sw.time_jump_threshold * 1e9:
+                x.count('imu_out_of_order', ev)
+                return ev.last, False
+            x.count('time_jump_back', ev)
+            core_restart(st)
+        elif float(dt_ns) > sw.max_dt * 1e9:
+            x.count('imu_gap', ev)
+            core_restart(st)
+    given = not flags & layout.FLAG_NO_ACCEL
+    if not x.initialized:
+        if accel_skip_reason(st, gyro, accel, given) is not None:
+            x.count('imu_no_tilt', ev)  # no tilt from it: wait for a usable sample
+            return ev.last, False
+        mag = x.pending_mag.copy() if x.has_pending_mag and sw.use_mag else None
+        if not filter_initialize(st, accel, mag):
+            x.count('imu_no_tilt', ev)
+            return ev.last, False
+        x.last_imu_ns, x.has_last_imu = t, 1
+        outcome = R['initialized']
+    else:
+        dt = float(t - x.last_imu_ns) * 1e-9
+        x.last_dt = dt
+        filter_predict(st, gyro, dt)
+        x.last_imu_ns = t
+        skip = accel_skip_reason(st, gyro, accel, given)
+        if skip is not None:
+            x.count(skip, ev)
+            x.last_nis_accel = np.nan
+        else:
+            r = _measurement_r(st, flags, cov, st.c.r_accel, 'accel_cov_invalid', ev)
+            accepted, reason, nis = filter_update_accel(st, accel, r)
+            x.last_accel_reason = _ACCEL_REASON[reason]
+            x.last_nis_accel = nis
+            if not accepted:
+                x.count(layout.REASONS[_ACCEL_REASON[reason]], ev)
+        outcome = R['ok']
+    if not _state_finite(x):
+        x.count('filter_nonfinite', ev)
+        core_restart(st)
+        return ev.last, False
+    x.imu_count += 1
+    return (ev.last if ev.last >= 0 else outcome), True
+
+
+def core_on_mag(st, t, v, flags, cov):
+    """``EstimatorCore.on_mag`` for one set; return the outcome (as ``core_on_imu``).
+
+    :param t: header stamp, int ns.
+    :param v: field in T, body, in ``v[0:3]``.
+    """
+    x, sw = st.x, st.sw
+    ev = _Event()
+    m = v[0:3]
+    if not _finite(m):
+        x.count('mag_nonfinite', ev)
+        return ev.last
+    if _max_abs(m) > PLAUSIBLE_MAG:
+        x.count('mag_implausible', ev)
+        return ev.last
+    if t == 0:
+        x.count('mag_zero_stamp', ev)
+        return ev.last
+    if x.initialized and x.has_last_imu and float(x.last_imu_ns - t) > sw.mag_max_lag * 1e9:
+        x.count('mag_stale', ev)
+        return ev.last
+    x.mag_count += 1
+    if not x.initialized:
+        x.pending_mag, x.has_pending_mag = m, 1  # kept for the initialisation
+        return R['mag_pending']
+    if not sw.use_mag:
+        return R['mag_disabled']
+    r = _measurement_r(st, flags, cov, st.c.r_mag, 'mag_cov_invalid', ev)
+    accepted, reason, nis = filter_update_mag(st, m, r)
+    code = _MAG_REASON[reason]
+    x.last_mag_reason = code
+    x.last_nis_mag = nis
+    if not accepted:
+        x.count(layout.REASONS[code], ev)
+    if not _state_finite(x):
+        x.count('filter_nonfinite', ev)
+        core_restart(st)
+    return ev.last if ev.last >= 0 else code
+
+
+# ----------------------------------------------------------------------------- record
+
+
+def write_record(x, out, mode):
+    """Write the estimate of set state ``x`` into ``out`` (``layout.RECORD`` or ``RECORD_Q``).
+
+    ``orientation_covariance = C^T (4 P_qe) C`` (rad^2, world axes: ``dtheta_body = 2 q_e``),
+    ``attitude_sigma = 2 sqrt(diag P_qe)``.
+    """
+    if mode == 1:
+        out[:] = x.q
+        return
+    rec = layout.View(layout.RECORD, out.reshape(1, -1))
+    pm = x.P
+    cm = dcm(x.q)
+    rec.q = x.q
+    rec.orientation_covariance = cm.T @ (4.0 * pm[0:3, 0:3]) @ cm
+    rec.attitude_sigma = 2.0 * np.sqrt(np.diag(pm)[0:3])
+    rec.trace_P = np.trace(pm)
+    rec.gyro_bias = x.gyro_bias
+    rec.accel_bias = x.accel_bias
+    rec.nis_accel = x.last_nis_accel
+
+
+# ----------------------------------------------------------------------------- entry points
+
+
+def _sets(switches, rules, params, coeffs, state_f, state_i):
+    params = np.asarray(params, dtype=np.float64)
+    m = params.shape[0] if params.ndim == 2 else 0
+    if params.shape != (m, layout.PARAMS.size) or m < 1:
+        raise ValueError(f'params must be (M, {layout.PARAMS.size}) with M >= 1, '
+                         f'got {params.shape}')
+    for name, a, block in (('coeffs', coeffs, layout.COEFFS), ('state_f', state_f,
+                           layout.STATE_F), ('state_i', state_i, layout.STATE_I)):
+        if not isinstance(a, np.ndarray) or a.shape != (m, block.size) or \
+                a.dtype != block.dtype:
+            raise ValueError(f'{name} must be an ({m}, {block.size}) {block.dtype} array')
+    if not (state_f.flags.writeable and state_i.flags.writeable):
+        raise ValueError('state_f and state_i must be writeable (updated in place)')
+    run = _Run(switches, rules)
+    return [_Set(run, params[k], coeffs[k], state_f[k], state_i[k]) for k in range(m)]
+
+
+def reset(switches, rules, params, coeffs, state_f, state_i):
+    """Put every set into a fresh ``EstimatorCore``'s state, in place (as the kernel's).
+
+    :param switches: (NS,) int64 ``layout.SWITCHES``.
+    :param rules: (NR,) float64 ``layout.RULES``.
+    :param params: (M, NP) float64 ``layout.PARAMS``.
+    :param coeffs: (M, NC) float64 ``layout.coefficients(params, switches)``.
+    :param state_f: (M, NF) float64 ``layout.STATE_F``, written.
+    :param state_i: (M, NI) int64 ``layout.STATE_I``, written.
+    """
+    for st in _sets(switches, rules, params, coeffs, state_f, state_i):
+        core_reset(st)
+
+
+def run_events(switches, rules, params, coeffs, state_f, state_i, kinds, stamps, values,
+               flags, covs, reasons, record_index, record, record_mode):
+    """Run events through every set with ``EstimatorCore``'s rules, in place (as the kernel's).
+
+    :param switches: rules, params, coeffs, state_f, state_i: as ``reset``.
+    :param kinds: (N,) int8 ``layout.IMU`` / ``layout.MAG``.
+    :param stamps: (N,) int64 header stamps, ns.
+    :param values: (N, 6) float64: IMU gyro rad/s and specific force m/s^2, body; MAG the field,
+        T, body, in columns 0..2.
+    :param flags: (N,) int32 ``layout.FLAG_*`` bits.
+    :param covs: (N, 9) float64 the R to use where ``FLAG_COV_GIVEN`` (row-major), or None.
+    :param reasons: (N, M) int16 written with each event's outcome per set (the last reason
+        counted, else ``ok``, ``initialized``, ``heading_aligned``, ``mag_pending`` or
+        ``mag_disabled``), or None.
+    :param record_index: (N,) int64 the record row of each IMU event (-1: none), or None.
+    :param record: (R, M, NREC) float64 written where ``record_index >= 0``: the estimate,
+        NaN where the set's event yielded none; or None.
+    :param record_mode: 0 for ``layout.RECORD`` columns, 1 for ``layout.RECORD_Q``.
+    """
+    sets = _sets(switches, rules, params, coeffs, state_f, state_i)
+    kinds = np.asarray(kinds)
+    n = kinds.shape[0]
+    stamps = np.asarray(stamps, dtype=np.int64)
+    values = np.asarray(values, dtype=np.float64)
+    flags = np.asarray(flags, dtype=np.int32)
+    if stamps.shape != (n,) or values.shape != (n, 6) or flags.shape != (n,) or \
+            (covs is not None and np.shape(covs) != (n, 9)):
+        raise ValueError('kinds (N,), stamps (N,), values (N, 6), flags (N,), covs (N, 9)')
+    if reasons is not None and np.shape(reasons) != (n, len(sets)):
+        raise ValueError(f'reasons must be ({n}, {len(sets)})')
+    if record is not None and record_index is None:
+        raise ValueError('record needs record_index')
+    stamps_l = stamps.tolist()
+    kinds_l = kinds.tolist()
+    flags_l = flags.tolist()
+    for k, st in enumerate(sets):
+        for e in range(n):
+            cov = None if covs is None else covs[e]
+            if kinds_l[e] == layout.IMU:
+                outcome, estimate = core_on_imu(st, stamps_l[e], values[e], flags_l[e], cov)
+                if record is not None and record_index[e] >= 0:
+                    out = record[record_index[e], k]
+                    if estimate:
+                        write_record(st.x, out, record_mode)
+                    else:
+                        out[:] = np.nan
+            else:
+                outcome = core_on_mag(st, stamps_l[e], values[e], flags_l[e], cov)
+            if reasons is not None:
+                reasons[e, k] = outcome
