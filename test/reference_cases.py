@@ -6,6 +6,7 @@ that both sides read: ``EstimatorCore`` (with ``AttitudeEKF``: the oracle) as du
 """
 
 from dataclasses import dataclass, field
+import functools
 import math
 from types import SimpleNamespace
 
@@ -210,9 +211,9 @@ def _exp(w, dt):
     return np.r_[math.sin(half) * w / rate, math.cos(half)]
 
 
-def motion(n=600, seed=0, rate_hz=100.0, frame='enu', mag_every=2, rest=(0, 150),
-           spin=(250, 330), spin_rate=(3.0, -2.0, 4.0), ext_accel=(400, 440),
-           magnet=(480, 560), magnet_field=(3e-5, 0.0, 2e-5), bias=(0.01, -0.02, 0.005),
+def motion(n=400, seed=0, rate_hz=100.0, frame='enu', mag_every=2, rest=(0, 120),
+           spin=(150, 200), spin_rate=(3.0, -2.0, 4.0), ext_accel=(230, 260),
+           magnet=(290, 350), magnet_field=(3e-5, 0.0, 2e-5), bias=(0.01, -0.02, 0.005),
            dip=1.0, strength=5e-5):
     """Return a recording of a vehicle: rest, slow turns, a fast spin, an external
     acceleration burst and a magnet near the sensor (index ranges of IMU samples).
@@ -337,10 +338,15 @@ def first_unusable(msgs):
     return early + list(msgs)
 
 
+@functools.lru_cache(maxsize=4)
+def _bag_arrays(path):
+    from estimator.batched import load_arrays
+    return load_arrays(path)
+
+
 def bag_messages(path, start=0, stop=None):
     """Return the messages ``start:stop`` of a bag (in the replay's order) as ``Msg``."""
-    from estimator.batched import load_arrays
-    a = load_arrays(path)
+    a = _bag_arrays(str(path))
     sl = slice(start, stop)
     return [Msg(int(k), int(t), v.copy()) for k, t, v in
             zip(a.kinds[sl], a.stamps_ns[sl], a.values[sl])]

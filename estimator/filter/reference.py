@@ -33,6 +33,7 @@ test of ``S`` is the Cholesky pivot test of ``ekf._cholesky3`` (accelerometer, z
 the cofactor determinant of ``ekf._inv_sym3`` (magnetometer), as ``AttitudeEKF`` decides it.
 """
 
+import functools
 import math
 
 import numpy as np
@@ -67,6 +68,34 @@ _MAG_REASON = {'ok': R['ok'], 'heading_aligned': R['heading_aligned'],
                'mag_disabled': R['mag_disabled'], 'mag_disturbed': R['mag_disturbed'],
                'degenerate': R['mag_degenerate'], 'non_finite': R['mag_non_finite'],
                'singular_innovation_covariance': R['mag_singular_innovation_covariance']}
+
+
+# Both sides of every threshold of the filter, as ``_reached`` names them; the tests' coverage
+# guard checks that their runs reached each (``trace_branches``).
+BRANCHES = (
+    'F: series', 'F: closed form',                     # |w| dt < SMALL_ANGLE
+    'increment: series', 'increment: closed form',     # |w| dt / 2 < SMALL_HALF_ANGLE
+    'S: positive definite', 'S: singular',             # accelerometer / zero-rate update
+    'mag S: invertible', 'mag S: singular',            # magnetometer update
+    'NIS: passed', 'NIS: gated',                       # accel_nis_gate > 0
+    'rest: moving', 'rest: at rest',                   # rest detector
+    'mag: undisturbed', 'mag: disturbed', 'mag: reference renewed',  # norm/dip gate, timeout
+    'heading: aligned', 'heading: degenerate',         # TRIAD at the first field
+    'init: TRIAD', 'init: zero heading',               # TRIAD at the initialisation
+    'adaptive: none', 'adaptive: external',            # Suh's external acceleration
+)
+_trace = None
+
+
+def trace_branches(counter):
+    """Count every branch reached (``BRANCHES``) into ``counter`` (a dict), or stop (None)."""
+    global _trace
+    _trace = counter
+
+
+def _reached(branch):
+    if _trace is not None:
+        _trace[branch] = _trace.get(branch, 0) + 1
 
 
 # ----------------------------------------------------------------------------- access
@@ -135,6 +164,12 @@ class _Run:
             setattr(self, name, float(ru[layout.RULES.offset[name]]))
 
 
+@functools.lru_cache(maxsize=64)
+def _run(switches, rules):
+    """Return the ``_Run`` of the switches' and rules' bytes (decoded once per run)."""
+    return _Run(np.frombuffer(switches, dtype=np.int64), np.frombuffer(rules, dtype=np.float64))
+
+
 class _Event:
     """The outcome of one event for one set: the last reason counted (-1: none)."""
 
@@ -177,6 +212,17 @@ def skew(p):
     return np.array(((0.0, -p[2], p[1]), (p[2], 0.0, -p[0]), (-p[1], p[0], 0.0)))
 
 
+def cross(a, b):
+    """Return ``a x b`` of two 3-vectors (``[a x] b``)."""
+    return np.array((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]))
+
+
+def _join(vector, scalar):
+    """Return the quaternion ``[vector, scalar]`` (4,)."""
+    return np.array((vector[0], vector[1], vector[2], scalar))
+
+
 def dcm(q):
     """Return ``C(q) = (eta^2 - e.e) I + 2 e e^T - 2 eta [e x]`` (eq. 6.15), world to body."""
     e, eta = q[0:3], q[3]
@@ -187,7 +233,7 @@ def qmul(a, b):
     """Return ``a (x) b`` (seed note section 1): ``[a0 b_e + b0 a_e + a_e x b_e, a0 b0 -
     a_e . b_e]`` with ``a0``, ``b0`` the scalar parts (Hamilton's product, scalar last)."""
     ae, a0, be, b0 = a[0:3], a[3], b[0:3], b[3]
-    return np.append(a0 * be + b0 * ae + np.cross(ae, be), a0 * b0 - ae @ be)
+    return _join(a0 * be + b0 * ae + cross(ae, be), a0 * b0 - ae @ be)
 
 
 def exp_increment(w, dt):
@@ -198,9 +244,13 @@ def exp_increment(w, dt):
     """
     rate = _norm3(w)
     half = 0.5 * rate * dt
-    sinc = 0.5 * dt * (1.0 - half * half / 6.0) if half < SMALL_HALF_ANGLE else \
-        math.sin(half) / rate
-    return np.append(w * sinc, math.cos(half))
+    if half < SMALL_HALF_ANGLE:
+        _reached('increment: series')
+        sinc = 0.5 * dt * (1.0 - half * half / 6.0)
+    else:
+        _reached('increment: closed form')
+        sinc = math.sin(half) / rate
+    return _join(w * sinc, math.cos(half))
 
 
 def suh3_increment(w, w_prev, dt):
@@ -212,8 +262,8 @@ def suh3_increment(w, w_prev, dt):
     w2 = w @ w
     t2 = dt * dt
     vec = (0.75 * dt - w2 * t2 * dt / 48.0) * w - 0.25 * dt * w_prev - \
-        t2 / 24.0 * np.cross(w, w_prev)
-    return np.append(vec, 1.0 - w2 * t2 / 6.0 + t2 / 24.0 * (w @ w_prev))
+        t2 / 24.0 * cross(w, w_prev)
+    return _join(vec, 1.0 - w2 * t2 / 6.0 + t2 / 24.0 * (w @ w_prev))
 
 
 def _normalise(q):
@@ -236,10 +286,12 @@ def transition(w, dt, skew_block):
     rate2 = _dot3(w, w)
     theta2 = rate2 * dt * dt
     if theta2 < SMALL_ANGLE ** 2:
+        _reached('F: series')
         s1 = dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0))
         c1 = dt * dt * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0))
         s2 = dt ** 3 * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0))
     else:
+        _reached('F: closed form')
         rate = math.sqrt(rate2)
         s1 = math.sin(rate * dt) / rate
         c1 = (1.0 - math.cos(rate * dt)) / rate2
@@ -375,7 +427,7 @@ def triad(st, r3, m):
     if mn == 0.0 or hn < MIN_HORIZONTAL_FRACTION * mn:
         return None
     b2 = h / hn
-    body = np.column_stack([r3, b2, np.cross(r3, b2)])
+    body = np.column_stack([r3, b2, cross(r3, b2)])
     world = np.column_stack([st.c.up, st.c.mag_north, st.c.mag_west])
     return quat.from_matrix(body @ world.T)
 
@@ -424,6 +476,7 @@ def filter_initialize(st, accel, mag):
     x.has_gyro_prev, x.gyro_prev = has_prev, prev  # a sample given to predict before
     r3 = accel / norm  # the world's up in body axes
     q = triad(st, r3, mag) if mag is not None and st.sw.use_mag else None
+    _reached('init: zero heading' if q is None else 'init: TRIAD')
     if q is None:
         # Zero heading: roll and pitch (to_euler's) of the body z axis z_b = C e_z.
         z_b = r3 * c.up[2]
@@ -512,6 +565,7 @@ def _rest_accel_window(st, y, dt):
     else:
         x.rest_time = 0.0
     x.at_rest = int(x.rest_time > 0.0 and x.rest_time >= p.rest_min_duration)
+    _reached('rest: at rest' if x.at_rest else 'rest: moving')
     if x.at_rest and x.has_lp_gyro:
         h = np.zeros((3, 9))
         h[:, 3:6] = EYE3
@@ -534,7 +588,7 @@ def _apply_error(st, dx):
     """Reset: ``q <- normalise(q (x) [q_e, 1])`` (sign flipped when on and ``eta < 0``),
     biases ``+=`` their corrections; ``dx = [q_e, d b_g, d b_a]`` (9)."""
     x = st.x
-    q = _normalise(qmul(x.q, np.append(dx[0:3], 1.0)))
+    q = _normalise(qmul(x.q, _join(dx[0:3], 1.0)))
     if st.sw.sign_flip and q[3] < 0.0:
         q = -q
     x.q = q
@@ -562,11 +616,16 @@ def _correct(st, z, h, r, gate=0.0):
     hp = h @ pm
     s = _symmetric(hp @ h.T + r)
     if not _positive_definite(s):
+        _reached('S: singular')
         return False, 'singular_innovation_covariance', math.nan
+    _reached('S: positive definite')
     s_inv = np.linalg.inv(s)
     nis = float(z @ s_inv @ z)
-    if gate > 0.0 and nis > gate:
-        return False, 'nis_gate', nis
+    if gate > 0.0:
+        if nis > gate:
+            _reached('NIS: gated')
+            return False, 'nis_gate', nis
+        _reached('NIS: passed')
     k = hp.T @ s_inv  # K = P H^T S^-1
     x.P = _joseph(pm, k, h, r)
     _apply_error(st, k @ z)
@@ -597,7 +656,9 @@ def _adapt_external_accel(st, z, h, r):
     mu = np.einsum('ij,ik,kj->j', vec, s0, vec)  # u_i^T S0 u_i
     excess = lam - mu
     if not excess.max() >= st.p.external_accel_gamma:
+        _reached('adaptive: none')
         return r
+    _reached('adaptive: external')
     pos = excess > 0.0
     v = vec[:, pos]
     x.R_external = (v * excess[pos]) @ v.T
@@ -655,6 +716,7 @@ def _mag_disturbance(st, y, r3):
                  abs(yn - x.mag_strength) > p.mag_norm_tolerance * x.mag_strength) or (
         p.mag_dip_tolerance > 0.0 and abs(dip - x.mag_dip) > p.mag_dip_tolerance)
     if not disturbed:
+        _reached('mag: undisturbed')
         x.mag_disturbed = 0
         x.mag_disturbed_since = np.nan
         tau = p.mag_reference_time_constant
@@ -672,6 +734,7 @@ def _mag_disturbance(st, y, r3):
         x.mag_disturbed_since = x.time
     timeout = p.mag_disturbance_timeout
     if timeout > 0.0 and x.time - x.mag_disturbed_since >= timeout:
+        _reached('mag: reference renewed')
         x.mag_strength, x.mag_dip = yn, dip
         _mag_reference_update(st)
         x.mag_reference_renewals += 1
@@ -679,6 +742,7 @@ def _mag_disturbance(st, y, r3):
         x.mag_disturbed = 0
         x.mag_disturbed_since = np.nan
         return False
+    _reached('mag: disturbed')
     x.mag_disturbed = 1
     x.skipped_mag_disturbed += 1
     x.last_mag_time = x.time
@@ -701,7 +765,9 @@ def _correct_heading(st, z, c_m, r, r3):
     hp = h @ pm
     s = _symmetric(hp @ h.T + r)
     if not _invertible(s):
+        _reached('mag S: singular')
         return False, 'singular_innovation_covariance', math.nan
+    _reached('mag S: invertible')
     s_inv = np.linalg.inv(s)
     nis = float(z @ s_inv @ z)
     k = hp.T @ s_inv
@@ -733,7 +799,9 @@ def filter_update_mag(st, y, r):
     if not x.heading_aligned:
         q = triad(st, r3, y)
         if q is None:
+            _reached('heading: degenerate')
             return False, 'degenerate', math.nan
+        _reached('heading: aligned')
         if q @ x.q < 0.0:
             q = -q  # keep the sign continuous
         x.q = q
@@ -972,7 +1040,8 @@ def _sets(switches, rules, params, coeffs, state_f, state_i):
             raise ValueError(f'{name} must be an ({m}, {block.size}) {block.dtype} array')
     if not (state_f.flags.writeable and state_i.flags.writeable):
         raise ValueError('state_f and state_i must be writeable (updated in place)')
-    run = _Run(switches, rules)
+    run = _run(np.asarray(switches, dtype=np.int64).tobytes(),
+               np.asarray(rules, dtype=np.float64).tobytes())
     return [_Set(run, params[k], coeffs[k], state_f[k], state_i[k]) for k in range(m)]
 
 
