@@ -129,7 +129,7 @@
 #define RE_TRACE_P 16  /* () trace of P */
 #define RE_GYRO_BIAS 17  /* (3,) gyro bias estimate [rad/s] */
 #define RE_ACCEL_BIAS 20  /* (3,) accelerometer bias estimate [m/s^2] */
-#define RE_NIS_ACCEL 23  /* () NIS of this step's accelerometer update (NaN: none) */
+#define RE_NIS_ACCEL 23  /* () NIS of the last accelerometer update (NaN: none) */
 #define RE_SIZE 24
 
 /* RQ: float64 */
@@ -137,40 +137,40 @@
 #define RQ_SIZE 4
 
 /* REASONS */
-#define R_OK 0
-#define R_INITIALIZED 1
-#define R_HEADING_ALIGNED 2
-#define R_MAG_PENDING 3
-#define R_MAG_DISABLED 4
-#define R_IMU_NONFINITE 5
-#define R_IMU_IMPLAUSIBLE 6
-#define R_IMU_NO_GYRO 7
-#define R_IMU_ZERO_STAMP 8
-#define R_IMU_DUPLICATE_STAMP 9
-#define R_IMU_OUT_OF_ORDER 10
-#define R_TIME_JUMP_BACK 11
-#define R_IMU_GAP 12
-#define R_IMU_NO_TILT 13
-#define R_MAG_NONFINITE 14
-#define R_MAG_IMPLAUSIBLE 15
-#define R_MAG_ZERO_STAMP 16
-#define R_MAG_STALE 17
-#define R_ACCEL_NOT_PROVIDED 18
-#define R_ACCEL_SATURATED 19
-#define R_GYRO_SATURATED 20
-#define R_ACCEL_FREE_FALL 21
-#define R_ACCEL_OFF_GRAVITY 22
-#define R_ACCEL_COV_INVALID 23
-#define R_MAG_COV_INVALID 24
-#define R_ACCEL_NIS_GATE 25
-#define R_ACCEL_SINGULAR_INNOVATION_COVARIANCE 26
-#define R_ACCEL_NON_FINITE 27
-#define R_MAG_DISTURBED 28
-#define R_MAG_SINGULAR_INNOVATION_COVARIANCE 29
-#define R_MAG_DEGENERATE 30
-#define R_MAG_NON_FINITE 31
-#define R_FILTER_NONFINITE 32
-#define R_RESET 33
+#define RS_OK 0
+#define RS_INITIALIZED 1
+#define RS_HEADING_ALIGNED 2
+#define RS_MAG_PENDING 3
+#define RS_MAG_DISABLED 4
+#define RS_IMU_NONFINITE 5
+#define RS_IMU_IMPLAUSIBLE 6
+#define RS_IMU_NO_GYRO 7
+#define RS_IMU_ZERO_STAMP 8
+#define RS_IMU_DUPLICATE_STAMP 9
+#define RS_IMU_OUT_OF_ORDER 10
+#define RS_TIME_JUMP_BACK 11
+#define RS_IMU_GAP 12
+#define RS_IMU_NO_TILT 13
+#define RS_MAG_NONFINITE 14
+#define RS_MAG_IMPLAUSIBLE 15
+#define RS_MAG_ZERO_STAMP 16
+#define RS_MAG_STALE 17
+#define RS_ACCEL_NOT_PROVIDED 18
+#define RS_ACCEL_SATURATED 19
+#define RS_GYRO_SATURATED 20
+#define RS_ACCEL_FREE_FALL 21
+#define RS_ACCEL_OFF_GRAVITY 22
+#define RS_ACCEL_COV_INVALID 23
+#define RS_MAG_COV_INVALID 24
+#define RS_ACCEL_NIS_GATE 25
+#define RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE 26
+#define RS_ACCEL_NON_FINITE 27
+#define RS_MAG_DISTURBED 28
+#define RS_MAG_SINGULAR_INNOVATION_COVARIANCE 29
+#define RS_MAG_DEGENERATE 30
+#define RS_MAG_NON_FINITE 31
+#define RS_FILTER_NONFINITE 32
+#define RS_RESET 33
 #define N_REASONS 34
 
 /* switch codes */
