@@ -215,8 +215,10 @@ def motion(n=400, seed=0, rate_hz=100.0, frame='enu', mag_every=2, rest=(0, 120)
            spin=(150, 200), spin_rate=(3.0, -2.0, 4.0), ext_accel=(230, 260),
            magnet=(290, 350), magnet_field=(3e-5, 0.0, 2e-5), bias=(0.01, -0.02, 0.005),
            dip=1.0, strength=5e-5):
-    """Return a recording of a vehicle: rest, slow turns, a fast spin, an external
-    acceleration burst and a magnet near the sensor (index ranges of IMU samples).
+    """Return a recording of a vehicle with rest, turns, a spin, a push and a magnet.
+
+    Rest, a fast spin, an external acceleration burst and a magnet near the sensor are given
+    as index ranges of IMU samples; between them the vehicle turns slowly.
 
     :param n: number of IMU samples; a magnetometer sample follows every ``mag_every``-th.
     :param frame: world frame of gravity and the field.

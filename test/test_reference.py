@@ -16,6 +16,8 @@ import pytest
 from reference_cases import Case, events, first_unusable, messy, motion, Msg, Oracle, \
     oracle_fields, counters as oracle_counters, bag_messages
 
+from estimator.core import EstimatorCore
+from estimator.ekf import AttitudeEKF
 from estimator.filter import layout, reference as ref
 from estimator.params import load_settings
 from estimator.settings import FilterSettings, NodeSettings
@@ -29,6 +31,12 @@ TESLA_FIELDS = ('mag_strength', 'mag_ref', 'pending_mag')
 # sees it (accel_non_finite, mag_non_finite), and 'reset' is counted by a facade's reset().
 UNREACHABLE = ('accel_non_finite', 'mag_non_finite', 'reset')
 BROAD_TRIAL = BROAD_DIR / '07_undisturbed_fast_rotation_B'
+# The oracle is today's Python filter: EstimatorCore's rules driving AttitudeEKF. Should the
+# core come to drive another backend, the comparison with it is skipped (not run against
+# that backend by mistake); test_reference_kernel compares the kernel with the reference.
+PYTHON_ORACLE = isinstance(EstimatorCore().filter, AttitudeEKF)
+needs_oracle = pytest.mark.skipif(not PYTHON_ORACLE, reason='EstimatorCore no longer drives '
+                                  'the Python AttitudeEKF (the oracle)')
 
 
 def _settings(path, **changes):
@@ -68,8 +76,8 @@ def _cases():
         'zero_block': lambda: Case('zero_block', motion(), d.replaced(a_matrix_block='zero')),
         'per_step': lambda: Case('per_step', motion(), d.replaced(process_noise='per_step')),
         'sign_flip': lambda: Case('sign_flip', motion(), d.replaced(sign_flip=True)),
-        'rest': lambda: Case('rest', motion(), d.replaced(rest_detection=True,
-                                                         initial_heading_sigma=0.05)),
+        'rest': lambda: Case('rest', motion(), d.replaced(
+            rest_detection=True, initial_heading_sigma=0.05)),
         'lowpass': lambda: Case('lowpass', motion(), d.replaced(accel_lowpass_time_constant=0.5)),
         'adaptive': lambda: Case('adaptive', motion(), d.replaced(adaptive_external_accel=True)),
         'nis_gate': lambda: Case('nis_gate', motion(), d.replaced(accel_nis_gate=16.3)),
@@ -238,6 +246,7 @@ def _skip_without_broad(name):
         pytest.skip('BROAD data not present (../shared/data/broad)')
 
 
+@needs_oracle
 @pytest.mark.parametrize('name', sorted(CASES))
 def test_reference_equals_the_oracle_after_every_event(name):
     _skip_without_broad(name)
@@ -246,6 +255,7 @@ def test_reference_equals_the_oracle_after_every_event(name):
     assert len(res.reasons) >= 2
 
 
+@needs_oracle
 def test_coverage_guard_every_reason_and_both_sides_of_every_threshold():
     reasons, branches = set(), set()
     for name in CASES:

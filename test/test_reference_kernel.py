@@ -21,10 +21,7 @@ from estimator.settings import FilterSettings, NodeSettings
 kernel = pytest.importorskip('estimator.filter._kernel', reason='the kernel is not built')
 
 _LIMIT_ABS = np.full(layout.STATE_F.size, TOL)
-_RELATIVE = np.zeros(layout.STATE_F.size, dtype=bool)
 _NIS = np.zeros(layout.STATE_F.size, dtype=bool)
-for _name in TESLA_FIELDS:
-    _RELATIVE[layout.STATE_F.slice(_name)] = True
 for _name in ('last_nis_accel', 'last_nis_mag'):
     _NIS[layout.STATE_F.slice(_name)] = True
 
@@ -44,8 +41,7 @@ def check_states(f_ref, i_ref, f_k, i_k, where):
     nan_r, nan_k = np.isnan(f_ref), np.isnan(f_k)
     err = np.where(nan_r | nan_k, 0.0, np.abs(f_ref - f_k))
     scale = np.abs(np.where(nan_r, 0.0, f_ref))
-    limit = np.where(_RELATIVE, TOL * scale, np.where(_NIS, NIS_TOL * np.maximum(1.0, scale),
-                                                        _LIMIT_ABS))
+    limit = np.where(_NIS, NIS_TOL * np.maximum(1.0, scale), _LIMIT_ABS)
     # Fields in tesla: relative to the field's scale (|m| ~ 5e-5 T), not per element.
     for name in TESLA_FIELDS:
         sl = layout.STATE_F.slice(name)

@@ -125,8 +125,11 @@ class _Row:
 
 
 class _SetState:
-    """One set's state: ``x.q`` is a view of its (4,) field, ``x.time`` a float, ``x.at_rest``
-    an int; assignment writes into the arrays (``x.time += dt``, ``x.P = p``)."""
+    """One set's state by field name, read and written in the arrays.
+
+    ``x.q`` is a view of its (4,) field, ``x.time`` a float, ``x.at_rest`` an int; assignment
+    writes into the arrays (``x.time += dt``, ``x.P = p``).
+    """
 
     __slots__ = ('_rows',)
 
@@ -230,8 +233,11 @@ def dcm(q):
 
 
 def qmul(a, b):
-    """Return ``a (x) b`` (seed note section 1): ``[a0 b_e + b0 a_e + a_e x b_e, a0 b0 -
-    a_e . b_e]`` with ``a0``, ``b0`` the scalar parts (Hamilton's product, scalar last)."""
+    """Return ``a (x) b``, Hamilton's product in the scalar-last order (seed note section 1).
+
+    ``a (x) b = [a0 b_e + b0 a_e + a_e x b_e, a0 b0 - a_e . b_e]`` with ``a0``, ``b0`` the
+    scalar parts.
+    """
     ae, a0, be, b0 = a[0:3], a[3], b[0:3], b[3]
     return _join(a0 * be + b0 * ae + cross(ae, be), a0 * b0 - ae @ be)
 
@@ -585,8 +591,11 @@ def _lowpass_world(st, y, dt):
 
 
 def _apply_error(st, dx):
-    """Reset: ``q <- normalise(q (x) [q_e, 1])`` (sign flipped when on and ``eta < 0``),
-    biases ``+=`` their corrections; ``dx = [q_e, d b_g, d b_a]`` (9)."""
+    """Fold the error estimate ``dx = [q_e, d b_g, d b_a]`` (9) into the nominal state.
+
+    ``q <- normalise(q (x) [q_e, 1])`` (sign flipped when on and ``eta < 0``), biases ``+=``
+    their corrections.
+    """
     x = st.x
     q = _normalise(qmul(x.q, _join(dx[0:3], 1.0)))
     if st.sw.sign_flip and q[3] < 0.0:
@@ -829,7 +838,7 @@ def filter_update_mag(st, y, r):
 
 
 def core_reset(st):
-    """A fresh ``EstimatorCore``: the filter reset, no stamps, no counts, no counters."""
+    """Put the set into a fresh ``EstimatorCore``'s state: filter reset, no stamps or counts."""
     st.x._rows[0][:] = 0.0
     st.x._rows[1][:] = 0
     filter_reset(st)
