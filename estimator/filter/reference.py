@@ -372,41 +372,29 @@ def _mag_reference_update(st):
     x.mag_ref = x.mag_strength * (math.cos(x.mag_dip) * c.mag_north - math.sin(x.mag_dip) * c.up)
 
 
+# The fields ``AttitudeEKF.reset`` (with ``_reset_robust_state``) sets, and their values
+# (NaN: None). P and the magnetic reference follow the settings (``filter_reset``).
+FILTER_RESET = {
+    'initialized': 0, 'q': (0.0, 0.0, 0.0, 1.0), 'gyro_bias': 0.0, 'accel_bias': 0.0,
+    'has_gyro_prev': 0, 'heading_aligned': 0, 'last_accel_reason': -1, 'last_mag_reason': -1,
+    'time': 0.0, 'last_accel_time': np.nan, 'has_lp_gyro': 0, 'rest_gyro_ok': 0,
+    'rest_time': 0.0, 'at_rest': 0, 'innovations': 0.0, 'n_innovations': 0,
+    'external_accel': 0, 'R_external': 0.0, 'mag_disturbed': 0, 'mag_disturbed_since': np.nan,
+    'mag_reference_samples': 1, 'last_mag_time': np.nan, 'skipped_nis': 0,
+    'skipped_mag_disturbed': 0, 'zero_rate_updates': 0, 'external_accel_updates': 0,
+    'mag_reference_renewals': 0,
+}
+
+
 def filter_reset(st):
     """``AttitudeEKF.reset``: uninitialised, identity attitude, zero biases, ``P = P0``.
 
     Fields whose validity flag is cleared (``gyro_prev``, ``lp_gyro``, ...) keep their values.
     """
     x, p, c = st.x, st.p, st.c
-    x.initialized = 0
-    x.q = (0.0, 0.0, 0.0, 1.0)
-    x.gyro_bias = 0.0
-    x.accel_bias = 0.0
+    for name, value in FILTER_RESET.items():
+        setattr(x, name, value)
     x.P = np.diag(np.repeat(c.p0, 3))  # diag((sigma_att / 2)^2, sigma_bg^2, sigma_ba^2)
-    x.has_gyro_prev = 0
-    x.heading_aligned = 0
-    x.last_accel_reason = -1
-    x.last_mag_reason = -1
-    # _reset_robust_state
-    x.time = 0.0
-    x.last_accel_time = np.nan
-    x.has_lp_gyro = 0
-    x.rest_gyro_ok = 0
-    x.rest_time = 0.0
-    x.at_rest = 0
-    x.innovations = 0.0
-    x.n_innovations = 0
-    x.external_accel = 0
-    x.R_external = 0.0
-    x.mag_disturbed = 0
-    x.mag_disturbed_since = np.nan
-    x.mag_reference_samples = 1
-    x.last_mag_time = np.nan
-    x.skipped_nis = 0
-    x.skipped_mag_disturbed = 0
-    x.zero_rate_updates = 0
-    x.external_accel_updates = 0
-    x.mag_reference_renewals = 0
     # The magnetic reference: learned again, or the configured one.
     if st.sw.learn_magnetic_reference:
         x.mag_strength = x.mag_dip = np.nan
@@ -620,25 +608,40 @@ def _correct(st, z, h, r, gate=0.0):
 
     :returns: ``(accepted, reason, nis)``.
     """
-    x = st.x
-    pm = x.P
-    hp = h @ pm
-    s = _symmetric(hp @ h.T + r)
-    if not _positive_definite(s):
-        _reached('S: singular')
+    terms = _gain_terms(st.x.P, h, r, _positive_definite, ('S: positive definite',
+                                                           'S: singular'))
+    if terms is None:
         return False, 'singular_innovation_covariance', math.nan
-    _reached('S: positive definite')
-    s_inv = np.linalg.inv(s)
+    pht, s_inv = terms
     nis = float(z @ s_inv @ z)
     if gate > 0.0:
         if nis > gate:
             _reached('NIS: gated')
             return False, 'nis_gate', nis
         _reached('NIS: passed')
-    k = hp.T @ s_inv  # K = P H^T S^-1
-    x.P = _joseph(pm, k, h, r)
-    _apply_error(st, k @ z)
+    _apply_gain(st, pht @ s_inv, h, r, z)  # K = P H^T S^-1
     return True, 'ok', nis
+
+
+def _gain_terms(pm, h, r, regular, branches):
+    """Return ``P H^T`` (9, 3) and ``S^-1`` of ``S = H P H^T + R`` (symmetrised), or None.
+
+    :param regular: the test ``S`` must pass (``_positive_definite`` or ``_invertible``).
+    :param branches: the names of the two outcomes of the test (passed, failed).
+    """
+    hp = h @ pm
+    s = _symmetric(hp @ h.T + r)
+    if not regular(s):
+        _reached(branches[1])
+        return None
+    _reached(branches[0])
+    return hp.T, np.linalg.inv(s)
+
+
+def _apply_gain(st, k, h, r, z):
+    """Apply the gain ``K`` (9, 3): Joseph's form for ``P``, then the reset with ``K z``."""
+    st.x.P = _joseph(st.x.P, k, h, r)
+    _apply_error(st, k @ z)
 
 
 def _adapt_external_accel(st, z, h, r):
@@ -767,24 +770,17 @@ def _correct_heading(st, z, c_m, r, r3):
 
     :returns: ``(accepted, reason, nis)``.
     """
-    x = st.x
-    pm = x.P
     h = np.zeros((3, 9))
     h[:, 0:3] = skew(2.0 * c_m)
-    hp = h @ pm
-    s = _symmetric(hp @ h.T + r)
-    if not _invertible(s):
-        _reached('mag S: singular')
+    terms = _gain_terms(st.x.P, h, r, _invertible, ('mag S: invertible', 'mag S: singular'))
+    if terms is None:
         return False, 'singular_innovation_covariance', math.nan
-    _reached('mag S: invertible')
-    s_inv = np.linalg.inv(s)
-    nis = float(z @ s_inv @ z)
-    k = hp.T @ s_inv
+    pht, s_inv = terms
+    k = pht @ s_inv  # K = P H^T S^-1, then projected: K_q <- r3 r3^T K_q, K_b <- 0
     k[0:3] = np.outer(r3, r3) @ k[0:3]
     k[3:9] = 0.0
-    x.P = _joseph(pm, k, h, r)
-    _apply_error(st, k @ z)
-    return True, 'ok', nis
+    _apply_gain(st, k, h, r, z)
+    return True, 'ok', float(z @ s_inv @ z)
 
 
 def filter_update_mag(st, y, r):
