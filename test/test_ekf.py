@@ -41,6 +41,19 @@ def tilt_error(q1, q2, frame):
     return math.acos(min(1.0, float(a @ b)))
 
 
+def field_azimuth(q, m_body, frame):
+    """Return the angle (rad) from north to a body-frame field seen in the world with ``q``.
+
+    Signed about the world's up, east of north positive in every frame.
+
+    :param q: body orientation in the world, x, y, z, w.
+    :param m_body: magnetometer reading in body axes, shape (3,).
+    :param frame: the world frame, ``enu``, ``ned`` or ``nwu``.
+    """
+    m_world = quat.rotation_matrix(q).T @ np.asarray(m_body)
+    return math.atan2(float(m_world @ EAST[frame]), float(m_world @ NORTH[frame]))
+
+
 def attitudes(rng):
     """Return test attitudes: random ones and the awkward ones (upside down, near vertical)."""
     qs = [random_quaternion(rng) for _ in range(6)]
@@ -288,6 +301,11 @@ def test_mag_update_changes_heading_only(frame):
     assert np.abs(after_up - before_up).max() < 1e-9
     assert np.array_equal(ekf.gyro_bias, bg) and np.array_equal(ekf.accel_bias, ba)
     assert quat.angle_between(ekf.q, q0) > 1e-3  # heading did move, in this same call
+    # ... and toward the heading the sample shows: the sample's horizontal part, taken to the
+    # world with the estimate, points closer to north after the update than before.
+    m_body = quat.rotate_to_body(q_wrong, world_field(frame, dip=0.9))
+    before, after = field_azimuth(q0, m_body, frame), field_azimuth(ekf.q, m_body, frame)
+    assert abs(after) < 0.9 * abs(before), (math.degrees(before), math.degrees(after))
 
 
 def run_stationary(frame, rng, steps=1500, dt=0.02, use_mag=True, start_error=0.5,

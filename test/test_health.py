@@ -1,7 +1,8 @@
 """Long-run numerical health of AttitudeEKF: 10^6 steps of mixed motion.
 
-``P`` stays symmetric positive definite (eigenvalues checked), ``||q|| = 1`` to 1e-12 and
-``trace(P)`` stays bounded. The loop calls the filter directly on precomputed arrays (no
+``P`` stays symmetric positive definite (eigenvalues checked), ``||q|| = 1`` to 1e-12,
+``trace(P)`` stays bounded and the estimate stays close to the true attitude (checked every
+``CHECK_EVERY`` steps, sign invariant, with a bound on the worst and on the mean error). The loop calls the filter directly on precomputed arrays (no
 message objects): one ``predict`` per step, an accelerometer update every second step and a
 magnetometer update every tenth.
 """
@@ -12,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+from estimator import metrics
 from estimator import quaternion as quat
 from estimator.ekf import AttitudeEKF
 from estimator.settings import FilterSettings
@@ -24,6 +26,14 @@ CHECK_EVERY = 10_000
 BLOCK = 10_000  # motion is precomputed per block of steps
 G = 9.80665
 MAG_WORLD = np.array([0.0, 2.0e-5, -4.0e-5])  # ENU, T
+# Bounds on the error to the true attitude at the check points (deg). Measured (seed 2024):
+# inclination max 1.1, mean 0.2; total max 32, mean 7.0. The heading error is large because
+# the magnetometer update leaves the gyro bias untouched (Suh 2010) and its vertical part is
+# learnt only as the body turns; a wrong sign in an update gives tens of degrees everywhere.
+MAX_INCLINATION_DEG = 4.0
+MEAN_INCLINATION_DEG = 0.6
+MAX_ERROR_DEG = 60.0
+MEAN_ERROR_DEG = 15.0
 
 
 def _qmul(a, b):
@@ -46,7 +56,9 @@ def _dcm(q):
 
 
 def _block(rng, k0, q):
-    """Return (gyro, accel, mag, q_end) for BLOCK steps from step k0 and attitude q.
+    """Return (gyro, accel, mag, q_true) for BLOCK steps from step k0 and attitude q.
+
+    ``q_true`` (BLOCK, 4) is the true attitude at each step (x, y, z, w, body in ENU).
 
     Mixed motion, one random body axis per block: slow swaying, fast spins (up to 6 rad/s),
     still periods, reversals; bursts of external acceleration, sensor noise, a gyro bias.
@@ -67,7 +79,7 @@ def _block(rng, k0, q):
     accel = c @ np.array([0.0, 0.0, G]) + ext + rng.normal(0.0, 0.05, (BLOCK, 3))
     mag = c @ MAG_WORLD + rng.normal(0.0, 2e-7, (BLOCK, 3))
     gyro = rate[:, None] * axis + rng.normal(0.0, 1e-3, (BLOCK, 3)) + [0.01, -0.02, 0.005]
-    return gyro, accel, mag, qs[-1]
+    return gyro, accel, mag, qs
 
 
 def _check(f, where, trace_max):
@@ -90,6 +102,7 @@ def test_a_million_steps_keep_p_spd_q_unit_and_trace_bounded():
     f = AttitudeEKF(fs)
     q0 = quat.from_euler(0.2, -0.1, 0.7)
     gyro, accel, mag, q_true = _block(rng, 0, q0)
+    errors = []  # (step, total and inclination error to the true attitude, deg)
     f.initialize(accel[0], mag[0])
     trace_max = float(np.trace(f.P)) * 1.5  # never above the initial uncertainty (+ margin)
     min_eig, traces = math.inf, []
@@ -99,7 +112,7 @@ def test_a_million_steps_keep_p_spd_q_unit_and_trace_bounded():
     while k < STEPS:
         i0 = k % BLOCK
         if i0 == 0:
-            gyro, accel, mag, q_true = _block(rng, k, q_true)
+            gyro, accel, mag, q_true = _block(rng, k, q_true[-1])
         for i in range(i0, BLOCK):
             predict(gyro[i], DT)
             if i % 2 == 0:
@@ -110,6 +123,9 @@ def test_a_million_steps_keep_p_spd_q_unit_and_trace_bounded():
             if k % CHECK_EVERY == 0 or k == STEPS:
                 e, tr = _check(f, k, trace_max)
                 min_eig, traces = min(min_eig, e), traces + [tr]
+                err = metrics.angle_errors(f.q, q_true[i])
+                errors.append((k, math.degrees(err.total[0]),
+                               math.degrees(err.inclination[0])))
             if k == STEPS:
                 break
     elapsed = time.perf_counter() - start
@@ -117,5 +133,16 @@ def test_a_million_steps_keep_p_spd_q_unit_and_trace_bounded():
     # Bounded and settled: the trace of the last 10 % stays within a factor of 3 of itself.
     tail = traces[-len(traces) // 10:]
     assert max(tail) <= 3.0 * min(tail), (min(tail), max(tail))
+    # Close to the truth all along (a wrong sign in an update drifts or diverges): the worst
+    # check point (in a fast spin or a burst of external acceleration) and the mean of all.
+    for col, name, bound, mean_bound in ((1, 'total', MAX_ERROR_DEG, MEAN_ERROR_DEG),
+                                         (2, 'inclination', MAX_INCLINATION_DEG,
+                                          MEAN_INCLINATION_DEG)):
+        worst = max(errors, key=lambda e: e[col])
+        mean = sum(e[col] for e in errors) / len(errors)
+        print(f'{name} error to the truth: mean {mean:.2f} deg, max {worst[col]:.2f} deg '
+              f'(step {worst[0]})')
+        assert worst[col] < bound, f'{name} error {worst[col]:.2f} deg at step {worst[0]}'
+        assert mean < mean_bound, f'mean {name} error {mean:.2f} deg'
     print(f'{STEPS} steps in {elapsed:.1f} s ({elapsed / STEPS * 1e6:.1f} us/step), '
           f'min eig(P) {min_eig:.3g}, trace(P) last {traces[-1]:.3g} max {max(traces):.3g}')
