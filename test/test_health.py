@@ -2,9 +2,10 @@
 
 ``P`` stays symmetric positive definite (eigenvalues checked), ``||q|| = 1`` to 1e-12,
 ``trace(P)`` stays bounded and the estimate stays close to the true attitude (checked every
-``CHECK_EVERY`` steps, sign invariant, with a bound on the worst and on the mean error). The loop calls the filter directly on precomputed arrays (no
-message objects): one ``predict`` per step, an accelerometer update every second step and a
-magnetometer update every tenth.
+``CHECK_EVERY`` steps, sign invariant, with a bound on the worst and on the mean error).
+The loop calls the filter directly on precomputed arrays (no message objects): one
+``predict`` per step, an accelerometer update every second step and a magnetometer update
+every tenth.
 """
 
 import math
