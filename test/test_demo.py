@@ -5,7 +5,8 @@ config/auv_waves.yaml --speed 0``: the real node as a subprocess (its default
 ``qos_reliability: best_effort`` subscriptions), ``BagPlayer`` in lock step, the estimates
 matched with the bag's ground truth by stamp and the RMSE report. The test runs that command
 on the first ``DURATION_S`` s of the bundled bag and checks every number the report prints
-against an offline replay of the same bag scored here by hand. ``BagPlayer``'s pacing at a speed factor is checked on its own.
+against an offline replay of the same bag scored here by hand. ``BagPlayer``'s pacing at a
+speed factor and ``rmse_report``'s pairing by stamp are checked on their own.
 
 The demo's topics are not namespaced, so it runs in the domain of the environment
 (``ROS_DOMAIN_ID``: ``make`` picks one per run; ``test/conftest.py`` sets a default).
