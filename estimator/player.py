@@ -154,8 +154,8 @@ class BagPlayer:
         :param executor: an rclpy executor holding the nodes to keep serving.
         :param speed: playback rate factor (2.0 = twice real time); ``<= 0``: as fast as
             possible (the executor still gets one non-blocking turn per message).
-        :param on_message: called as ``on_message(index, topic, log_time_ns)`` after each
-            publish, or None.
+        :param on_message: called as ``on_message(index, topic, log_time_ns)`` right after
+            each publish (before the lock-step wait), or None.
         :param should_stop: called before each message; playback stops when it returns true.
         :param wait_for: lock step: after each IMU message, spin until ``wait_for()`` is true
             (e.g. its estimate arrived) or ``wait_timeout_s`` passed; None: no waiting.
@@ -180,12 +180,13 @@ class BagPlayer:
             self.publishers[topic].publish(msg)
             self.sent[topic] += 1
             count += 1
+            # on_message first: a lock-step wait_for may count what on_message counts.
+            if on_message is not None:
+                on_message(i, topic, t)
             if wait_for is not None and topic == IMU_TOPIC:
                 deadline = time.monotonic() + wait_timeout_s
                 while not wait_for() and time.monotonic() < deadline:
                     executor.spin_once(timeout_sec=0.01)
-            if on_message is not None:
-                on_message(i, topic, t)
         return count
 
 

@@ -103,11 +103,11 @@ def test_make_run_at_speed_zero_reports_the_replays_rmse(bundled_bag):
         assert n == int(sel.sum())
         expected = (_rms_deg(total[sel]), _rms_deg(err.inclination[sel]),
                     _rms_deg(err.heading[sel]), math.degrees(total[sel].max()))
-        # The node's estimates are the replay's up to the order in which it takes an IMU
-        # and a magnetometer message that arrive together (separate DDS readers): seen up to
-        # 0.012 deg apart in RMSE on a loaded machine.
-        assert np.allclose((tot, inc, hdg, worst), expected, atol=0.05), (name, rows[name],
-                                                                          expected)
+        # The report prints 3 decimals; in lock step the node's estimates are the replay's
+        # (a magnetometer message sent while an IMU message was still in flight was taken
+        # before it: 0.005 deg apart here).
+        assert np.allclose((tot, inc, hdg, worst), expected, atol=1.5e-3), (name, rows[name],
+                                                                            expected)
     # The filter converged on this bag: the report is not all noise.
     assert rows['after'][1] < 2.0
 
