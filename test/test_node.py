@@ -40,6 +40,9 @@ DOMAIN_ID = 71
 NS = f'/node_test_{os.getpid()}'
 NODE_FQN = f'{NS}/attitude_estimator'
 SLICE_S = 12.0
+# Ceiling of every wait on a condition (an estimate, a reply, a report): generous, for a
+# loaded machine; a passing test waits only as long as the condition takes.
+CEILING_S = 30.0
 IMU, MAG = 0, 1
 EXCLUDED = {'.venv', '.git', 'build', 'install', 'log', 'bags', '__pycache__', '.pytest_cache'}
 
@@ -199,7 +202,7 @@ class Harness:
     def spin_for(self, seconds):
         self.spin_until(lambda: False, seconds)
 
-    def wait_ready(self, proc, mag=True, timeout_s=20.0):
+    def wait_ready(self, proc, mag=True, timeout_s=CEILING_S):
         ok = self.spin_until(
             lambda: proc.poll() is not None or (
                 self.imu_pub.get_subscription_count() > 0
@@ -208,27 +211,31 @@ class Harness:
                 and self.params.services_are_ready()
                 and self.reset_client.service_is_ready()), timeout_s)
         assert ok and proc.poll() is None, 'the node did not come up'
-        self.spin_for(0.3)
+        wait_matched(self)
 
-    def feed(self, evs, before_imu=None):
-        """Publish ``evs`` in lock step; ``before_imu(i)`` runs before the i-th IMU message."""
+    def feed(self, evs, before_imu=None, pubs=None):
+        """Publish ``evs`` in lock step; ``before_imu(i)`` runs before the i-th IMU message.
+
+        :param pubs: ``(imu publisher, magnetometer publisher)``; default the reliable ones.
+        """
+        imu_pub, mag_pub = pubs or (self.imu_pub, self.mag_pub)
         n_imu = 0
         for t, kind, msg in evs:
             if kind == MAG:
-                self.mag_pub.publish(msg)
+                mag_pub.publish(msg)
                 # Give the magnetometer sample a head start over the next IMU sample.
                 self.spin_for(0.002)
                 continue
             if before_imu is not None:
                 before_imu(n_imu)
             n = len(self.poses)
-            self.imu_pub.publish(msg)
-            assert self.spin_until(lambda: len(self.poses) > n, 5.0), \
+            imu_pub.publish(msg)
+            assert self.spin_until(lambda: len(self.poses) > n, CEILING_S), \
                 f'no estimate for the IMU message of stamp {t}'
             assert self.poses[-1][0] == t, (t, [p[0] for p in self.poses[-5:]], n)
             n_imu += 1
 
-    def call(self, future, timeout_s=5.0):
+    def call(self, future, timeout_s=CEILING_S):
         assert self.spin_until(future.done, timeout_s), 'service call timed out'
         return future.result()
 
@@ -261,9 +268,12 @@ def harness(context):
 
 
 def _params_file(path, world_frame, **extra):
+    """Write a parameter file; a value of None leaves the parameter at its default."""
     values = {'world_frame': world_frame, 'qos_reliability': 'reliable', **extra}
     lines = ['/**:', '  ros__parameters:']
     for k, v in values.items():
+        if v is None:
+            continue
         if isinstance(v, bool):
             v = 'true' if v else 'false'
         lines.append(f'    {k}: {v}')
@@ -384,7 +394,7 @@ def test_estimates_equal_replay(start_node, harness, events, bag_slice, tmp_path
     assert err <= 1e-9, f'max |q_node - q_replay| = {err:.3g}'
     assert harness.frames == {'odom_test'}
     # imu/data: the input with the estimate's orientation and covariance filled in.
-    assert harness.spin_until(lambda: len(harness.imu_out) == n_imu, 5.0)
+    assert harness.spin_until(lambda: len(harness.imu_out) == n_imu, CEILING_S)
     imu_evs = [m for _, k, m in events if k == IMU]
     for out, inp, q in zip(harness.imu_out[::97], imu_evs[::97], ref.q[::97]):
         o = out.orientation
@@ -477,7 +487,7 @@ def test_sign_flip_at_runtime(start_node, harness, bag_slice, tmp_path):
     assert harness.mag_pub.get_subscription_count() == 0
     (result,) = harness.set(use_mag=True)
     assert result.successful, result.reason
-    assert harness.spin_until(lambda: harness.mag_pub.get_subscription_count() > 0, 5.0)
+    assert harness.spin_until(lambda: harness.mag_pub.get_subscription_count() > 0, CEILING_S)
 
 
 def test_readme_parameter_table_is_current():
@@ -537,7 +547,7 @@ def test_diagnostics_timeout_and_reset(start_node, harness, events, bag_slice, t
     harness.feed(events[:first])
     t_stop = time.monotonic()
     assert harness.spin_until(lambda: any(s.level == b'\x02' and t > t_stop + 0.4
-                                          for t, s in harness.diags), 3.0)
+                                          for t, s in harness.diags), CEILING_S)
     levels = [s.level for _, s in harness.diags]
     assert b'\x00' in levels and levels[-1] == b'\x02'
     ok = [s for t, s in harness.diags if s.level == b'\x00'][-1]
@@ -571,10 +581,10 @@ def test_sigint_exits_cleanly(install, harness, bag_slice, tmp_path):
     t0 = time.monotonic()
     rc, err = node.stop()
     assert rc == 0 and 'Traceback' not in err, err
-    assert time.monotonic() - t0 < 5.0
+    assert time.monotonic() - t0 < 9.0  # before stop() kills it (10 s), even under load
 
 
-def wait_matched(h, timeout_s=10.0):
+def wait_matched(h, timeout_s=CEILING_S):
     """Wait until the harness's output subscriptions are matched with the node's publishers.
 
     ``wait_ready`` sees the node's publishers in the graph; under load the first estimates
@@ -583,4 +593,143 @@ def wait_matched(h, timeout_s=10.0):
     subs = [s for s in h.node.subscriptions if not s.topic_name.endswith('diagnostics')]
     assert h.spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), timeout_s), \
         'the outputs of the node did not match'
-    h.spin_for(0.2)
+    h.spin_for(0.2)  # the node's writers match the harness's readers at about the same time
+
+
+def _imu_indices(evs):
+    return [i for i, e in enumerate(evs) if e[1] == IMU]
+
+
+def test_default_best_effort_qos_takes_a_sensor_data_publisher(start_node, harness, events,
+                                                               bag_slice, tmp_path):
+    """Run the node with the default QoS (best effort) fed by best-effort publishers.
+
+    An IMU driver publishes with the sensor-data profile (best effort): it reaches only a
+    best-effort subscription. The harness's other publishers are reliable, so this test feeds
+    through publishers of its own.
+    """
+    from rclpy.qos import qos_profile_sensor_data, ReliabilityPolicy
+    from sensor_msgs.msg import Imu, MagneticField
+
+    _, frame = bag_slice
+    params = _params_file(tmp_path / 'p.yaml', frame, qos_reliability=None)
+    start_node(params)
+    fs, ns = load_settings([params])
+    assert ns.qos_reliability == 'best_effort'  # the default, what users run
+    for topic in ('imu/data_raw', 'imu/mag'):
+        infos = harness.node.get_subscriptions_info_by_topic(f'{NS}/{topic}')
+        assert [i.qos_profile.reliability for i in infos] == [ReliabilityPolicy.BEST_EFFORT]
+    imu_pub = harness.node.create_publisher(Imu, f'{NS}/imu/data_raw', qos_profile_sensor_data)
+    mag_pub = harness.node.create_publisher(MagneticField, f'{NS}/imu/mag',
+                                            qos_profile_sensor_data)
+    try:
+        assert harness.spin_until(lambda: imu_pub.get_subscription_count() > 0
+                                  and mag_pub.get_subscription_count() > 0, CEILING_S), \
+            'the node does not take best-effort (sensor data) input'
+        part = events[:_imu_indices(events)[300]]
+        harness.feed(part, pubs=(imu_pub, mag_pub))
+        ref = _offline(part, fs, ns)
+        assert [t for t, _ in harness.poses] == list(ref)
+        assert all(_q_close(q, ref[t]) for t, q in harness.poses)
+    finally:
+        harness.node.destroy_publisher(imu_pub)
+        harness.node.destroy_publisher(mag_pub)
+
+
+def test_use_mag_off_and_diagnostics_period_at_run_time(start_node, harness, events,
+                                                        bag_slice, tmp_path):
+    _, frame = bag_slice
+    params = _params_file(tmp_path / 'p.yaml', frame, diagnostics_period=5.0)
+    start_node(params)
+    fs, ns = load_settings([params])
+    part = events[:_imu_indices(events)[300]]
+    switch = 150
+
+    def before_imu(i):
+        if i == switch:
+            (result,) = harness.set(use_mag=False)
+            assert result.successful, result.reason
+
+    harness.feed(part, before_imu=before_imu)
+    # From the switch on the magnetometer is ignored: the node equals a core that never got
+    # the magnetometer messages sent after the switch (and no parameter change at all).
+    kept, n_imu = [], 0
+    for e in part:
+        if e[1] == MAG and n_imu > switch:
+            continue
+        n_imu += e[1] == IMU
+        kept.append(e)
+    without_mag = _offline(kept, fs, ns)
+    plain = _offline(part, fs, ns)
+    stamps = [t for t, _ in harness.poses]
+    assert stamps == list(plain)
+    assert all(_q_close(q, without_mag[t]) for t, q in harness.poses)
+    assert max(np.max(np.abs(np.subtract(without_mag[t], plain[t])))
+               for t in stamps[switch + 1:]) > 1e-3  # the magnetometer did matter
+    assert harness.get('use_mag') == {'use_mag': False}
+
+    # diagnostics_period at run time: from 5 s to 0.05 s, reports come at once and often ...
+    t_set = time.monotonic()
+    (result,) = harness.set(diagnostics_period=0.05)
+    assert result.successful, result.reason
+    assert harness.spin_until(lambda: sum(t > t_set for t, _ in harness.diags) >= 10,
+                              CEILING_S), \
+        'diagnostics_period changed to 0.05 s, but reports did not come faster'
+    values = {kv.key: kv.value for kv in harness.diags[-1][1].values}
+    assert values['use_mag'].lower() == 'false'
+    # ... and back to 5 s: at most the one already due in the next second.
+    (result,) = harness.set(diagnostics_period=5.0)
+    assert result.successful, result.reason
+    t_set = time.monotonic()
+    harness.spin_for(1.0)
+    assert sum(t > t_set for t, _ in harness.diags) <= 1
+
+
+def _rss_kib(pid):
+    """Return the resident set size of process ``pid`` in KiB (Linux ``/proc``)."""
+    for line in Path(f'/proc/{pid}/status').read_text().splitlines():
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1])
+    raise AssertionError(f'no VmRSS for process {pid}')
+
+
+NODE_RSS_WARMUP = 300
+NODE_RSS_MESSAGES = 2000
+NODE_RSS_GROWTH_KIB = 1536  # a leak of 800 bytes per message shows (measured: 16 KiB)
+
+
+def test_node_memory_stays_flat_over_a_long_run(start_node, harness, bag_slice, tmp_path):
+    """Feed a stationary IMU stream with a window of messages in flight; RSS stays flat."""
+    if not Path(f'/proc/{os.getpid()}/status').exists():
+        pytest.skip('needs Linux /proc')
+    from sensor_msgs.msg import Imu
+
+    frame = bag_slice[1]
+    params = _params_file(tmp_path / 'p.yaml', frame, use_mag=False)
+    node = start_node(params, mag=False)
+    up = -1.0 if frame == 'ned' else 1.0
+    msg = Imu()
+    msg.header.frame_id = 'imu_link'
+    msg.linear_acceleration.z = up * 9.80665
+    msg.angular_velocity.x = 0.01
+    msg.orientation_covariance[0] = -1.0
+    t0 = 1_800_000_000_000_000_000
+    window = 40  # fewer than the node's queue (50): nothing is dropped
+
+    def feed(k0, n):
+        for k in range(k0, k0 + n):
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t0 + k * 10_000_000,
+                                                                    1_000_000_000)
+            assert harness.spin_until(lambda: len(harness.poses) >= k - window, CEILING_S), k
+            harness.imu_pub.publish(msg)
+        assert harness.spin_until(lambda: len(harness.poses) == k0 + n, CEILING_S)
+
+    feed(0, NODE_RSS_WARMUP)
+    before = _rss_kib(node.proc.pid)
+    feed(NODE_RSS_WARMUP, NODE_RSS_MESSAGES)
+    after = _rss_kib(node.proc.pid)
+    print(f'node RSS {before} KiB after {NODE_RSS_WARMUP} messages, {after} KiB after '
+          f'{NODE_RSS_MESSAGES} more')
+    assert after - before < NODE_RSS_GROWTH_KIB, (before, after)
+    assert [t for t, _ in harness.poses] == [t0 + k * 10_000_000 for k in range(
+        NODE_RSS_WARMUP + NODE_RSS_MESSAGES)]
