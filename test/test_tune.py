@@ -1,5 +1,6 @@
 """estimator tune: its score equals BROAD's rule, and it improves a deliberately bad start."""
 
+import math
 import re
 
 import numpy as np
@@ -122,3 +123,102 @@ def test_metric_both_scores_9d_then_6d_columns(auv, tmp_path, capsys):
     assert re.search(r'^auv_waves 6d\s+[0-9.]+\s+[0-9.]+$', text, re.M)
     fs_out, _ = load_settings([out])
     assert fs_out.use_mag  # one file for both modes: 6D is -p use_mag:=false
+
+
+@pytest.fixture(scope='module')
+def small_bags(tmp_path_factory):
+    """Two short simulated AUV bags (different seeds; one mcap, one sqlite3)."""
+    root = tmp_path_factory.mktemp('tune_bags')
+    bags = []
+    for seed, storage in ((1, 'mcap'), (2, 'sqlite3')):
+        path = root / f'auv_seed{seed}'
+        assert cli.main(['simulate', 'auv', '--seed', str(seed), '--duration', '12',
+                         '--storage', storage, '--output', str(path)]) == 0
+        bags.append(path)
+    return bags
+
+
+def _tables(text):
+    """Return {title: {bag: (start, after)}} of the score tables ``estimator tune`` prints."""
+    tables, title = {}, None
+    for line in text.splitlines():
+        if line.endswith('deg:'):
+            title = line
+            tables[title] = {}
+        m = re.match(r'^(\S+)\s+([0-9.]+)\s+([0-9.]+)$', line)
+        if title is not None and m:
+            tables[title][m.group(1)] = (float(m.group(2)), float(m.group(3)))
+    return tables
+
+
+def test_tune_in_parallel_on_several_bags_with_loo(small_bags, tmp_path, capsys):
+    """Run ``--workers 2 --loo`` on two bags; replay what it printed with the single filter."""
+    out = tmp_path / 'tuned.yaml'
+    code = cli.main(['tune', *map(str, small_bags), '--out', str(out), '--budget', '6',
+                     '--workers', '2', '--loo',
+                     '--params-file', str(CONFIG_DIR / 'auv_waves.yaml')])
+    assert code == 0
+    text = capsys.readouterr().out
+    tables = _tables(text)
+    tuned = tables['9D RMSE, deg:']
+    loo = tables['leave-one-out (tuned on the other bags, scored on this one), deg:']
+    names = [b.name for b in small_bags]
+    assert set(tuned) == set(loo) == set(names) | {'mean'}
+
+    def replayed(bag, fs):
+        """Score one bag with the single filter (the node's code path), as tune scores it."""
+        res = replay.replay_bag(bag, filter_settings=fs, sidecar=None)
+        start = int(res.stamps_ns[0]) + tune.SKIP_NO_SIDECAR_NS
+        return metrics.broad_rmse(res.stamps_ns, res.q, res.gt_stamps_ns, res.gt_q,
+                                  [(start, int(res.gt_stamps_ns.max()) + 1)]).rmse_deg
+
+    # The written file scores what the table says on each bag (the pool's columns are the
+    # right bags).
+    fs, _ = load_settings([out])
+    start_fs, _ = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
+    for bag in small_bags:
+        assert replayed(bag, fs) == pytest.approx(tuned[bag.name][1], abs=1.5e-3)
+        assert replayed(bag, start_fs) == pytest.approx(tuned[bag.name][0], abs=1.5e-3)
+    # Leave-one-out: each bag scored with the set tuned on the other bag (printed to 4
+    # significant digits; test_loo_tunes_each_bag_on_the_others checks which bags it is
+    # tuned on).
+    lines = text.split('leave-one-out', 1)[1].splitlines()
+    for bag in small_bags:
+        (line,) = [ln for ln in lines if ln.strip().startswith(f'{bag.name}:')]
+        values = dict(item.split() for item in line.split(':', 1)[1].split(','))
+        loo_fs = start_fs.replaced(**{k: float(v) for k, v in values.items()})
+        assert replayed(bag, loo_fs) == pytest.approx(loo[bag.name][1], abs=2e-3)
+        assert loo[bag.name][0] == tuned[bag.name][0]
+
+
+def test_loo_tunes_each_bag_on_the_others(small_bags, monkeypatch, capsys):
+    """With made-up scores (bag 0 wants accel_noise 0.01, bag 1 wants 0.2), check the LOO sets.
+
+    The Evaluator is replaced (no filter runs): this checks what ``estimator tune --loo``
+    optimises for each left-out bag and what it prints.
+    """
+    targets = np.log10([0.01, 0.2])
+
+    class FakeEvaluator:
+        def __init__(self, bags, metric, workers=2, bar=None):
+            assert [b.name for b in bags] == [b.name for b in small_bags]
+
+        def __call__(self, sets):
+            x = np.log10([s.accel_noise for s in sets])[:, None]
+            return 1.0 + (x - targets[None, :]) ** 2
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(tune, 'Evaluator', FakeEvaluator)
+    out = small_bags[0].parent / 'loo.yaml'
+    assert cli.main(['tune', *map(str, small_bags), '--out', str(out), '--budget', '40',
+                     '--loo', '--prior-weight', '0', '-p', 'accel_noise:=0.05']) == 0
+    text = capsys.readouterr().out.split('leave-one-out', 1)[1]
+    for bag, other in ((0, 1), (1, 0)):
+        line = re.search(rf'^  {small_bags[bag].name}: (.*)$', text, re.M).group(1)
+        values = dict(item.split() for item in line.split(', '))
+        # Left out, the bag gets the other bag's best value.
+        assert abs(math.log10(float(values['accel_noise'])) - targets[other]) < 0.2, line
+    fs, _ = load_settings([out])
+    assert abs(math.log10(fs.accel_noise) - targets.mean()) < 0.2  # tuned on both
