@@ -225,6 +225,34 @@ def test_cli_writes_the_same_bag(tmp_path):
     assert not (tmp_path / 'a').exists()
 
 
+def test_cli_substeps_storage_and_overwrite(tmp_path):
+    """Check ``--substeps`` and ``--storage`` reach the bag, and ``--overwrite`` replaces it."""
+    import yaml
+
+    out = tmp_path / 'seed'
+    # 55 s: the seed scenario is still for 50 s; the first rotation makes the truths differ.
+    assert cli_main(['simulate', 'seed', '--output', str(out), '--duration', '55',
+                     '--substeps', '2', '--storage', 'sqlite3']) == 0
+    meta = yaml.safe_load((out / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['storage_identifier'] == 'sqlite3'
+    assert [f.suffix for f in out.iterdir() if f.name != 'metadata.yaml'] == ['.db3']
+    gt = bag.read_topic_arrays(out, [sim.GT_TOPIC])[sim.GT_TOPIC]['q']
+    two = sim.seed_scenario(seed=0, substeps=2, duration=55.0).q_true
+    default = sim.seed_scenario(seed=0, duration=55.0).q_true
+    np.testing.assert_array_equal(gt, two)
+    assert np.abs(gt - default).max() > 1e-7  # the option changed the truth
+    params = json.loads(bag.bag_info(out)['custom_data']['scenario.params'])
+    assert params['substeps'] == 2
+    # --overwrite: another bag under the same name (mcap, seed 1, 2 s).
+    assert cli_main(['simulate', 'seed', '--output', str(out), '--duration', '2',
+                     '--seed', '1', '--overwrite']) == 0
+    assert bag.bag_info(out)['topics'][sim.IMU_TOPIC][1] == 100
+    assert [f.suffix for f in out.iterdir() if f.name != 'metadata.yaml'] == ['.mcap']
+    gyro = bag.read_topic_arrays(out, [sim.IMU_TOPIC])[sim.IMU_TOPIC]['gyro']
+    np.testing.assert_array_equal(gyro, sim.seed_scenario(seed=1, duration=2.0).gyro)
+    assert not [p for p in tmp_path.iterdir() if p.name != 'seed']  # no partial folder left
+
+
 def test_bad_arguments():
     with pytest.raises(ValueError, match='truth'):
         sim.seed_scenario(truth='rk4')
