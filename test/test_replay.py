@@ -263,6 +263,50 @@ def test_existing_output_is_not_overwritten(bags, tmp_path):
     assert (out / 'keep').read_text() == 'x'
 
 
+def test_cli_topic_options_and_overwrite(bags, tmp_path):
+    """Replay a bag with its topics renamed (decoys on the default names) and overwrite."""
+    path, sc = bags['auv']
+    renamed = {replay.IMU_TOPIC: '/sensors/imu', replay.MAG_TOPIC: '/sensors/mag',
+               replay.GT_TOPIC: '/truth/pose'}
+    src = tmp_path / 'renamed'
+    with bagio.open_reader(path) as reader, bagio.BagWriter(src) as w:
+        conns = [c for c in reader.connections if c.topic in renamed]
+        for c in conns:
+            w.add_topic(renamed[c.topic], c.msgtype)
+            w.add_topic(c.topic, c.msgtype)  # a decoy: the first 40 messages only
+        count = {}
+        for conn, t, raw in reader.messages(connections=conns):
+            w.write(renamed[conn.topic], t, bytes(raw))
+            count[conn.topic] = count.get(conn.topic, 0) + 1
+            if count[conn.topic] <= 40:
+                w.write(conn.topic, t, bytes(raw))
+    settings = ['-p', 'world_frame:=ned', '-p', 'accel_noise:=0.3']
+    out = tmp_path / 'out'
+    code, stdout, stderr = _cli(['replay', src, '--imu-topic', '/sensors/imu',
+                                 '--mag-topic', '/sensors/mag', '--gt-topic', '/truth/pose',
+                                 '--output', out, '--json', *settings])
+    assert code == 0, stderr
+    got = json.loads(stdout.strip().splitlines()[-1])
+    code, stdout, stderr = _cli(['replay', path, '--json', *settings])
+    assert code == 0, stderr
+    ref = json.loads(stdout.strip().splitlines()[-1])
+    n = len(sc.stamps_ns)
+    assert (got['estimates'], got['mag_messages']) == (n, len(sc.mag_stamps_ns))
+    assert got['metrics']['matched'] == n
+    for key in ('estimates', 'imu_messages', 'mag_messages', 'rejected', 'metrics'):
+        assert got[key] == ref[key], key
+    first = bagio.read_topic_arrays(out, ['/attitude/pose'])['/attitude/pose']['q']
+
+    # --overwrite replaces the output bag (here with other settings: other estimates).
+    code, _, stderr = _cli(['replay', src, '--imu-topic', '/sensors/imu',
+                            '--mag-topic', '/sensors/mag', '--output', out, '--overwrite',
+                            '-p', 'world_frame:=ned', '-p', 'accel_noise:=2.0'])
+    assert code == 0, stderr
+    second = bagio.read_topic_arrays(out, ['/attitude/pose'])['/attitude/pose']['q']
+    assert len(second) == n and np.abs(second - first).max() > 1e-3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['out', 'renamed']
+
+
 def test_subprocess_cli_json_last_line(bags, tmp_path):
     import subprocess
     import sys
