@@ -1,6 +1,7 @@
 """Tests of ``estimator.quaternion``: every identity of section 1 of the seed notes."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -440,23 +441,35 @@ UNIT_ARGS = {
 }
 
 
+FINITE = 'must be finite'
+
+
 def _bad_values(valid):
-    """Return non-finite and wrongly shaped replacements for one valid argument."""
+    """Return non-finite and wrongly shaped replacements for one valid argument.
+
+    Each comes with the message (a regular expression) of the check it targets.
+    """
     a = np.asarray(valid, dtype=float)
     if a.ndim == 0:
-        return [np.nan, np.inf, -np.inf]
+        return [(np.nan, FINITE), (np.inf, FINITE), (-np.inf, FINITE)]
     nan, inf = a.copy(), a.copy()
     nan.flat[0] = np.nan
     inf.flat[-1] = np.inf
-    wrong_shape = np.zeros(a.shape[:-1] + (a.shape[-1] + 1,))
-    return [nan, inf, wrong_shape]
+    n = a.shape[-1]
+    wrong_shape = np.zeros(a.shape[:-1] + (n + 1,))
+    if a.shape[-2:] == (3, 3):  # a matrix: its own shape check
+        shape = re.escape('must have shape (..., 3, 3), got ' + str(wrong_shape.shape))
+    else:
+        shape = re.escape(f'must have a last axis of length {n}, got shape '
+                          + str(wrong_shape.shape))
+    return [(nan, FINITE), (inf, FINITE), (wrong_shape, shape)]
 
 
 def _cases():
     for name, (func, args) in PUBLIC.items():
         for i in range(len(args)):
-            for k, bad in enumerate(_bad_values(args[i])):
-                yield pytest.param(func, args, i, bad, id=f'{name}-arg{i}-{k}')
+            for k, (bad, message) in enumerate(_bad_values(args[i])):
+                yield pytest.param(func, args, i, bad, message, id=f'{name}-arg{i}-{k}')
 
 
 def test_every_public_function_is_covered():
@@ -471,11 +484,11 @@ def test_valid_arguments_are_accepted(name):
     assert np.all(np.isfinite(out))
 
 
-@pytest.mark.parametrize('func, args, index, bad', list(_cases()))
-def test_bad_arguments_raise(func, args, index, bad):
+@pytest.mark.parametrize('func, args, index, bad, message', list(_cases()))
+def test_bad_arguments_raise(func, args, index, bad, message):
     bad_args = list(args)
     bad_args[index] = bad
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=message):
         func(*bad_args)
 
 
@@ -498,18 +511,18 @@ def test_non_unit_quaternion_raises(name, index):
     np.zeros((3, 3)),
 ])
 def test_from_matrix_rejects_non_rotations(c):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=re.escape('must be a rotation matrix')):
         qm.from_matrix(c)
 
 
-@pytest.mark.parametrize('func, args', [
-    (qm.normalize, [[0.0, 0.0, 0.0, 0.0]]),
-    (qm.from_axis_angle, [[0.0, 0.0, 0.0], 1.0]),
-    (qm.matrix_from_axis_angle, [[0.0, 0.0, 0.0], 1.0]),
-    (qm.exp_increment, [V, [0.1, 0.2]]),
-    (qm.small_angle_increment, [V, 'a']),
-    (qm.suh_third_order_step, [[Q, Q], V, V, 0.01]),
+@pytest.mark.parametrize('func, args, message', [
+    (qm.normalize, [[0.0, 0.0, 0.0, 0.0]], 'zero norm'),
+    (qm.from_axis_angle, [[0.0, 0.0, 0.0], 1.0], 'axis must be non-zero'),
+    (qm.matrix_from_axis_angle, [[0.0, 0.0, 0.0], 1.0], 'axis must be non-zero'),
+    (qm.exp_increment, [V, [0.1, 0.2]], 'dt must be a scalar'),
+    (qm.small_angle_increment, [V, 'a'], 'dt must be a scalar'),
+    (qm.suh_third_order_step, [[Q, Q], V, V, 0.01], re.escape('q must have shape (4,)')),
 ])
-def test_degenerate_arguments_raise(func, args):
-    with pytest.raises(ValueError):
+def test_degenerate_arguments_raise(func, args, message):
+    with pytest.raises(ValueError, match=message):
         func(*args)
