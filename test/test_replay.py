@@ -546,3 +546,50 @@ def test_repeated_estimate_stamps_match_first_for_score_and_last_for_broad(
     assert got['missing'] == 4  # 5, 8, 14, 15 have no estimate
     with pytest.raises(ValueError, match='decrease'):
         replay.score(_hand_result(np.array([1, 2, 5, 4, 6], dtype=np.int64), gt_stamps, 2))
+
+
+# Measured: 2.3 MiB (the result rows fill their first chunk); keeping the raw bytes of every
+# message read makes it 8.2 MiB.
+REPLAY_RSS_GROWTH_KIB = 5120
+
+
+def test_streamed_replay_memory_stays_flat(monkeypatch):
+    """Record the RSS at each chunk the replay reads from the bundled 120 s bag: it is flat.
+
+    The streamed replay keeps its rows in a temporary file, so after its first chunks its
+    memory does not grow with the bag (the reliability soak in ``benchmarks/`` is the long
+    version). The RSS is read where the replay reads the bag (``bag.iter_raw_chunks``), so
+    the samples follow the messages read, whatever the machine's load.
+    """
+    status = Path('/proc/self/status')
+    path = BAGS_DIR / 'auv_waves'
+    if not status.exists() or not (path / 'metadata.yaml').exists():
+        pytest.skip('needs Linux /proc and bags/auv_waves')
+
+    def rss_kib():
+        for line in status.read_text().splitlines():
+            if line.startswith('VmRSS:'):
+                return int(line.split()[1])
+
+    samples = []  # (messages read, RSS in KiB)
+    chunks = bagio.iter_raw_chunks
+
+    def recording(*args, **kwargs):
+        n = 0
+        for reader, chunk in chunks(*args, **kwargs):
+            n += len(chunk)
+            samples.append((n, rss_kib()))
+            yield reader, chunk
+
+    monkeypatch.setattr(bagio, 'iter_raw_chunks', recording)
+    fs, ns = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
+    result = replay_bag(path, filter_settings=fs, node_settings=ns, sidecar=None)
+    assert result.n_estimates == 12000
+    result.close()
+    total = samples[-1][0]
+    first = [r for n, r in samples if n <= total / 3]
+    last = [r for n, r in samples if n > 2 * total / 3]
+    assert total == 27000 and len(first) > 5 and len(last) > 5
+    print(f'replay RSS: {first[-1]} KiB after a third of the messages, at most {max(last)} KiB '
+          'in the last third')
+    assert max(last) - first[-1] < REPLAY_RSS_GROWTH_KIB, (first[-1], max(last))
