@@ -5,7 +5,7 @@ config/auv_waves.yaml --speed 0``: the real node as a subprocess (its default
 ``qos_reliability: best_effort`` subscriptions), ``BagPlayer`` in lock step, the estimates
 matched with the bag's ground truth by stamp and the RMSE report. The test runs that command
 on the first ``DURATION_S`` s of the bundled bag and checks every number the report prints
-against an offline replay of the same bag scored here by hand. ``BagPlayer``'s pacing at a
+against the same messages run offline and scored here by hand. ``BagPlayer``'s pacing at a
 speed factor and ``rmse_report``'s pairing by stamp are checked on their own.
 
 The demo's topics are not namespaced, so it runs in the domain of the environment
@@ -25,8 +25,8 @@ import pytest
 
 from estimator import bag as bagio
 from estimator import metrics
+from estimator.core import EstimatorCore
 from estimator.params import load_settings
-from estimator.replay import replay_bag
 
 pytestmark = pytest.mark.ros
 
@@ -54,7 +54,7 @@ def bundled_bag():
     return BAG
 
 
-def test_make_run_at_speed_zero_reports_the_replays_rmse(bundled_bag):
+def test_make_run_at_speed_zero_reports_the_offline_rmse(bundled_bag):
     cmd = [sys.executable, '-m', 'estimator.demo', '--bag', str(bundled_bag),
            '--params-file', str(PARAMS), '--speed', '0', '--duration', str(DURATION_S)]
     proc = subprocess.run(cmd, cwd=REPO_ROOT, env=_env(), capture_output=True, text=True,
@@ -74,11 +74,21 @@ def test_make_run_at_speed_zero_reports_the_replays_rmse(bundled_bag):
     assert m, out
     assert [int(g) for g in m.groups()] == [n_played] * 3, out
 
-    # The offline replay of the same messages (the first n_played estimates of the bag),
-    # matched with the truth by stamp and scored by hand.
+    # The same messages offline, through the core the node and the replay share (in the
+    # replay's order), matched with the truth by stamp and scored by hand.
     fs, ns = load_settings([PARAMS])
-    ref = replay_bag(bundled_bag, filter_settings=fs, node_settings=ns)
-    stamps, q = ref.stamps_ns[:n_played], ref.q[:n_played]
+    core = EstimatorCore(fs, ns)
+    stamps, q = [], []
+    for topic, _, msg in bagio.iter_messages(bundled_bag, ['/imu/data_raw', '/imu/mag']):
+        if topic == '/imu/mag':
+            core.on_mag(msg)
+            continue
+        if len(stamps) == n_played:
+            break
+        est = core.on_imu(msg)
+        stamps.append(est.stamp_ns)
+        q.append(est.orientation)
+    stamps, q = np.array(stamps), np.array(q)
     gt = bagio.read_topic_arrays(bundled_bag, ['/ground_truth/pose'])['/ground_truth/pose']
     truth = {int(t): gq for t, gq in zip(gt['stamps_ns'], gt['q'])}
     assert all(int(t) in truth for t in stamps)
