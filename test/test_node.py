@@ -329,6 +329,16 @@ def start_node(install, harness, tmp_path):
         assert 'Traceback' not in err, err
 
 
+def _set_before(harness, index, **values):
+    """Return a ``before_imu`` for ``Harness.feed``: set ``values`` before IMU ``index``."""
+    def before_imu(i):
+        if i == index:
+            results = harness.set(**values)
+            assert all(r.successful for r in results), [r.reason for r in results]
+
+    return before_imu
+
+
 def _q_close(a, b, tol=1e-9):
     return np.max(np.abs(np.asarray(a) - np.asarray(b))) <= tol
 
@@ -413,12 +423,7 @@ def test_runtime_parameters_take_effect(start_node, harness, events, bag_slice, 
     half = sum(1 for e in events if e[1] == IMU) // 2
     changes = {'a_matrix_block': 'zero', 'accel_noise': 2.0, 'gyro_noise': 0.02}
 
-    def before_imu(i):
-        if i == half:
-            results = harness.set(**changes)
-            assert all(r.successful for r in results), [r.reason for r in results]
-
-    harness.feed(events, before_imu=before_imu)
+    harness.feed(events, before_imu=_set_before(harness, half, **changes))
     got = dict(harness.poses)
     plain = _offline(events, fs, ns)
     changed = _offline(events, fs, ns, changes_at=(half, changes))
@@ -463,12 +468,7 @@ def test_sign_flip_at_runtime(start_node, harness, bag_slice, tmp_path):
     evs = _spin_sequence(frame)
     switch = 150
 
-    def before_imu(i):
-        if i == switch:
-            (result,) = harness.set(sign_flip=True)
-            assert result.successful, result.reason
-
-    harness.feed(evs, before_imu=before_imu)
+    harness.feed(evs, before_imu=_set_before(harness, switch, sign_flip=True))
     plain = _offline(evs, fs, ns)
     stamps = [t for t, _ in harness.poses]
     got = dict(harness.poses)
@@ -645,12 +645,7 @@ def test_use_mag_off_and_diagnostics_period_at_run_time(start_node, harness, eve
     part = events[:_imu_indices(events)[300]]
     switch = 150
 
-    def before_imu(i):
-        if i == switch:
-            (result,) = harness.set(use_mag=False)
-            assert result.successful, result.reason
-
-    harness.feed(part, before_imu=before_imu)
+    harness.feed(part, before_imu=_set_before(harness, switch, use_mag=False))
     # From the switch on the magnetometer is ignored: the node equals a core that never got
     # the magnetometer messages sent after the switch (and no parameter change at all).
     kept, n_imu = [], 0
