@@ -10,15 +10,18 @@ quaternion written beside the case (x, y, z, w, the body's orientation in the wo
 The differential tests (batched against single, fast step against reference) share the
 frames and the magnetic reference with the code they check; these cases do not, so a swapped
 axis (north and east of NED), a wrong sign of the declination or an inverted quaternion fails
-here whatever the other tests say.
+here whatever the other tests say. The same bags go through the tuner's scoring too (the
+batched filter, ``estimator tune``), scored against the expected attitude as ground truth.
 """
 
+import json
 import math
 
 import numpy as np
 import pytest
 
 from estimator import bag as bagio
+from estimator import tune
 from estimator.replay import replay_bag
 from estimator.settings import FilterSettings, NodeSettings
 
@@ -26,7 +29,7 @@ G = 9.80665  # m/s^2
 FIELD = 50e-6  # T
 DIP = math.radians(60.0)  # the field points 60 degrees below the horizon (northern hemisphere)
 DECLINATION = math.radians(10.0)  # magnetic north 10 degrees east of true north
-IMU_HZ, MAG_HZ, SECONDS = 100, 25, 1.0
+IMU_HZ, MAG_HZ, SECONDS = 100, 25, 0.5
 T0_NS = 1_700_000_000_000_000_000
 S = math.sqrt(0.5)
 S5, C5, S40, C40 = (math.sin(math.radians(5.0)), math.cos(math.radians(5.0)),
@@ -92,7 +95,12 @@ def _readings(frame, axes, declination):
     return body @ specific_force, body @ field
 
 
-def _write_bag(path, accel, mag):
+def _write_bag(path, accel, mag, expected):
+    """Write the stationary readings, the expected attitude as ground truth, and a sidecar.
+
+    The BROAD sidecar (``<bag>.broad.json``) marks the whole bag as scored, so that the
+    tuner's scoring (which otherwise skips the first 10 s) scores every sample.
+    """
     imu_dt, mag_dt = 1_000_000_000 // IMU_HZ, 1_000_000_000 // MAG_HZ
     events = [(T0_NS + k * mag_dt, 0) for k in range(int(SECONDS * MAG_HZ))]
     events += [(T0_NS + k * imu_dt, 1) for k in range(int(SECONDS * IMU_HZ))]
@@ -100,11 +108,16 @@ def _write_bag(path, accel, mag):
     with bagio.BagWriter(path) as w:
         w.add_topic('/imu/data_raw', bagio.IMU)
         w.add_topic('/imu/mag', bagio.MAG)
+        w.add_topic('/ground_truth/pose', bagio.POSE)
         for t, kind in events:
             if kind == 0:
                 w.write('/imu/mag', t, bagio.mag_msg(t, 'imu_link', mag))
             else:
                 w.write('/imu/data_raw', t, bagio.imu_msg(t, 'imu_link', (0, 0, 0), accel))
+                w.write('/ground_truth/pose', t, bagio.pose_msg(t, 'world', expected))
+    end = T0_NS + int(SECONDS * IMU_HZ) * imu_dt
+    path.with_name(path.name + '.broad.json').write_text(json.dumps(
+        {'movement_intervals': [{'start_stamp_ns': T0_NS, 'end_stamp_ns': end}]}))
 
 
 def test_cases_are_right_handed_and_match_their_quaternion():
@@ -128,7 +141,7 @@ def test_known_attitude_through_replay(tmp_path, frame, name, x, y, z, declinati
                                        learn):
     accel, mag = _readings(frame, (x, y, z), declination)
     path = tmp_path / 'bag'
-    _write_bag(path, accel, mag)
+    _write_bag(path, accel, mag, expected)
     fs = FilterSettings(world_frame=frame, magnetic_declination=declination,
                         learn_magnetic_reference=learn, magnetic_dip=DIP,
                         magnetic_field_strength=FIELD)
@@ -139,3 +152,17 @@ def test_known_attitude_through_replay(tmp_path, frame, name, x, y, z, declinati
     dots = np.abs(q @ np.array(expected, dtype=float)) / np.linalg.norm(q, axis=1)
     err_deg = np.degrees(2.0 * np.arccos(np.clip(dots, -1.0, 1.0)))
     assert err_deg.max() < 0.01, (frame, name, err_deg.max(), q[-1])
+
+
+@pytest.mark.parametrize('frame,name,x,y,z,declination,expected', CASES,
+                         ids=[f'{c[0]}-{c[1]}' for c in CASES])
+def test_known_attitude_through_the_tuner(tmp_path, frame, name, x, y, z, declination,
+                                          expected):
+    """Score the same bags with ``estimator tune``'s scoring (the batched filter): zero error."""
+    accel, mag = _readings(frame, (x, y, z), declination)
+    path = tmp_path / 'bag'
+    _write_bag(path, accel, mag, expected)
+    fs = FilterSettings(world_frame=frame, magnetic_declination=declination)
+    bag = tune.prepare_bag(path)
+    (rmse_deg,) = tune.score_sets(bag, [fs], '9d')
+    assert rmse_deg < 0.01, (frame, name, rmse_deg)
