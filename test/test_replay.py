@@ -264,6 +264,50 @@ def test_existing_output_is_not_overwritten(bags, tmp_path):
     assert (out / 'keep').read_text() == 'x'
 
 
+def test_cli_topic_options_and_overwrite(bags, tmp_path):
+    """Replay a bag with its topics renamed (decoys on the default names) and overwrite."""
+    path, sc = bags['auv']
+    renamed = {replay.IMU_TOPIC: '/sensors/imu', replay.MAG_TOPIC: '/sensors/mag',
+               replay.GT_TOPIC: '/truth/pose'}
+    src = tmp_path / 'renamed'
+    with bagio.open_reader(path) as reader, bagio.BagWriter(src) as w:
+        conns = [c for c in reader.connections if c.topic in renamed]
+        for c in conns:
+            w.add_topic(renamed[c.topic], c.msgtype)
+            w.add_topic(c.topic, c.msgtype)  # a decoy: the first 40 messages only
+        count = {}
+        for conn, t, raw in reader.messages(connections=conns):
+            w.write(renamed[conn.topic], t, bytes(raw))
+            count[conn.topic] = count.get(conn.topic, 0) + 1
+            if count[conn.topic] <= 40:
+                w.write(conn.topic, t, bytes(raw))
+    settings = ['-p', 'world_frame:=ned', '-p', 'accel_noise:=0.3']
+    out = tmp_path / 'out'
+    code, stdout, stderr = _cli(['replay', src, '--imu-topic', '/sensors/imu',
+                                 '--mag-topic', '/sensors/mag', '--gt-topic', '/truth/pose',
+                                 '--output', out, '--json', *settings])
+    assert code == 0, stderr
+    got = json.loads(stdout.strip().splitlines()[-1])
+    code, stdout, stderr = _cli(['replay', path, '--json', *settings])
+    assert code == 0, stderr
+    ref = json.loads(stdout.strip().splitlines()[-1])
+    n = len(sc.stamps_ns)
+    assert (got['estimates'], got['mag_messages']) == (n, len(sc.mag_stamps_ns))
+    assert got['metrics']['matched'] == n
+    for key in ('estimates', 'imu_messages', 'mag_messages', 'rejected', 'metrics'):
+        assert got[key] == ref[key], key
+    first = bagio.read_topic_arrays(out, ['/attitude/pose'])['/attitude/pose']['q']
+
+    # --overwrite replaces the output bag (here with other settings: other estimates).
+    code, _, stderr = _cli(['replay', src, '--imu-topic', '/sensors/imu',
+                            '--mag-topic', '/sensors/mag', '--output', out, '--overwrite',
+                            '-p', 'world_frame:=ned', '-p', 'accel_noise:=2.0'])
+    assert code == 0, stderr
+    second = bagio.read_topic_arrays(out, ['/attitude/pose'])['/attitude/pose']['q']
+    assert len(second) == n and np.abs(second - first).max() > 1e-3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['out', 'renamed']
+
+
 def test_subprocess_cli_json_last_line(bags, tmp_path):
     import subprocess
     import sys
@@ -503,3 +547,50 @@ def test_repeated_estimate_stamps_match_first_for_score_and_last_for_broad(
     assert got['missing'] == 4  # 5, 8, 14, 15 have no estimate
     with pytest.raises(ValueError, match='decrease'):
         replay.score(_hand_result(np.array([1, 2, 5, 4, 6], dtype=np.int64), gt_stamps, 2))
+
+
+# Measured: 2.3 MiB (the result rows fill their first chunk); keeping the raw bytes of every
+# message read makes it 8.2 MiB.
+REPLAY_RSS_GROWTH_KIB = 5120
+
+
+def test_streamed_replay_memory_stays_flat(monkeypatch):
+    """Record the RSS at each chunk the replay reads from the bundled 120 s bag: it is flat.
+
+    The streamed replay keeps its rows in a temporary file, so after its first chunks its
+    memory does not grow with the bag (the reliability soak in ``benchmarks/`` is the long
+    version). The RSS is read where the replay reads the bag (``bag.iter_raw_chunks``), so
+    the samples follow the messages read, whatever the machine's load.
+    """
+    status = Path('/proc/self/status')
+    path = BAGS_DIR / 'auv_waves'
+    if not status.exists() or not (path / 'metadata.yaml').exists():
+        pytest.skip('needs Linux /proc and bags/auv_waves')
+
+    def rss_kib():
+        for line in status.read_text().splitlines():
+            if line.startswith('VmRSS:'):
+                return int(line.split()[1])
+
+    samples = []  # (messages read, RSS in KiB)
+    chunks = bagio.iter_raw_chunks
+
+    def recording(*args, **kwargs):
+        n = 0
+        for reader, chunk in chunks(*args, **kwargs):
+            n += len(chunk)
+            samples.append((n, rss_kib()))
+            yield reader, chunk
+
+    monkeypatch.setattr(bagio, 'iter_raw_chunks', recording)
+    fs, ns = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
+    result = replay_bag(path, filter_settings=fs, node_settings=ns, sidecar=None)
+    assert result.n_estimates == 12000
+    result.close()
+    total = samples[-1][0]
+    first = [r for n, r in samples if n <= total / 3]
+    last = [r for n, r in samples if n > 2 * total / 3]
+    assert total == 27000 and len(first) > 5 and len(last) > 5
+    print(f'replay RSS: {first[-1]} KiB after a third of the messages, at most {max(last)} KiB '
+          'in the last third')
+    assert max(last) - first[-1] < REPLAY_RSS_GROWTH_KIB, (first[-1], max(last))
