@@ -7,6 +7,9 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.estimator-installed
+# The README's executables. setup.cfg sends the editable install's scripts to lib/estimator
+# (the layout of ros2 run and colcon); tools/venv_scripts.py puts wrappers into bin as well.
+SCRIPTS := $(VENV)/bin/estimator $(VENV)/bin/attitude_estimator
 
 # DDS stays on this machine: no multicast onto the network, and a domain id of our own.
 # Unless ROS_DOMAIN_ID is set, each make run picks one in 1..100, so that two runs on the
@@ -24,7 +27,7 @@ PARAMS ?= $(or $(wildcard config/$(notdir $(BAG:%/=%)).yaml),config/estimator.ya
 
 .PHONY: run test venv clean
 
-venv: $(STAMP)
+venv: $(STAMP) $(SCRIPTS)
 
 $(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,10 +35,13 @@ $(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	@touch $@
 
-run: $(STAMP)
+$(SCRIPTS): $(STAMP) tools/venv_scripts.py
+	$(PY) tools/venv_scripts.py estimator $(VENV)/bin
+
+run: venv
 	$(PY) -m estimator.demo --bag $(BAG) --params-file $(PARAMS) --speed $(SPEED)
 
-test: $(STAMP)
+test: venv
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 clean:
