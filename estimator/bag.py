@@ -445,6 +445,26 @@ def bag_info(path):
                 'end_ns': reader.end_time, 'message_count': reader.message_count}
 
 
+WORLD_FRAME_KEYS = ('scenario.world_frame', 'world_frame')
+
+
+def bag_world_frame(path):
+    """Return the world frame a bag's metadata declares (``enu``, ``ned``, ``nwu``), or None.
+
+    :param path: the bag folder; its ``custom_data`` key ``scenario.world_frame`` (written by
+        ``estimator simulate``) or ``world_frame`` names the frame.
+    :raises BagError: when the bag cannot be opened.
+    """
+    from estimator.settings import WORLD_FRAMES
+
+    custom = bag_info(path).get('custom_data') or {}
+    for key in WORLD_FRAME_KEYS:
+        value = str(custom.get(key, '')).strip().strip('"').lower()
+        if value in WORLD_FRAMES:
+            return value
+    return None
+
+
 def iter_messages(path, topics=None):
     """Yield ``(topic, log_time_ns, msg)`` in log-time order.
 

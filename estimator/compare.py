@@ -72,7 +72,9 @@ def add_arguments(parser):
 def run(args):
     """Run ``estimator compare``; return the exit code."""
     try:
-        fs, ns = load_settings(args.params_file, args.params)
+        fs, ns, frame_note = replay.settings_for_bag(args.input_bag, args.params_file,
+                                                     args.params, *replay.parameter_scope(args))
+        print(frame_note, flush=True)
         rows = compare_bag(args.input_bag, fs, ns, imu_topic=args.imu_topic,
                            mag_topic=args.mag_topic, gt_topic=args.gt_topic)
     except ValueError as err:

@@ -32,6 +32,8 @@ import time
 
 import numpy as np
 
+from estimator.bag import bag_world_frame
+
 NODE_EXECUTABLE = 'attitude_estimator'
 GROUND_TRUTH_TOPIC = '/ground_truth/pose'
 WORLD_FRAMES = ('enu', 'ned', 'nwu')
@@ -190,22 +192,6 @@ def build_parser():
     p.add_argument('--startup-timeout', type=float, default=20.0,
                    help='seconds to wait for the node to come up (default 20)')
     return p
-
-
-def bag_world_frame(bag):
-    """Return the world frame a bag's metadata names (``enu``, ``ned``, ``nwu``), or None.
-
-    :param bag: the bag folder; ``custom_data`` key ``scenario.world_frame`` (written by
-        ``estimator simulate``) or ``world_frame``.
-    """
-    from estimator.bag import bag_info
-
-    custom = bag_info(bag).get('custom_data') or {}
-    for key in ('scenario.world_frame', 'world_frame'):
-        value = str(custom.get(key, '')).strip().strip('"').lower()
-        if value in WORLD_FRAMES:
-            return value
-    return None
 
 
 def run(args):

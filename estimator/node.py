@@ -18,6 +18,7 @@ from dataclasses import fields, MISSING
 import math
 import sys
 
+from estimator.params import is_standard_parameter
 from estimator.settings import FilterSettings, NodeSettings, parameter_fields
 
 NODE_NAME = 'attitude_estimator'
@@ -191,8 +192,8 @@ def _make_node_class():
             self._coerce_integer_overrides()
             for f in parameter_fields():
                 self.declare_parameter(f.name, _default(f), parameter_descriptor(f))
-            unknown = sorted(set(getattr(self, '_parameter_overrides', None) or {})
-                             - _OUR_NAMES - {'use_sim_time', 'start_type_description_service'})
+            unknown = sorted(n for n in getattr(self, '_parameter_overrides', None) or {}
+                             if n not in _OUR_NAMES and not is_standard_parameter(n))
             if unknown:
                 self.get_logger().warning(
                     f'ignoring unknown parameter(s): {", ".join(unknown)} (see --help)')

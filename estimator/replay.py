@@ -29,7 +29,8 @@ import numpy as np
 from estimator import bag as bagio
 from estimator import metrics
 from estimator.core import EstimatorCore
-from estimator.params import load_settings
+from estimator.params import DEFAULT_NODE_NAME, merge_parameters
+from estimator.settings import settings_from_parameters
 from estimator.spill import ObjectLog, reblock, Spill, Table
 
 IMU_TOPIC = '/imu/data_raw'
@@ -920,10 +921,21 @@ def settings_dict(fs, ns):
 def add_settings_arguments(parser):
     """Add ``--params-file`` and ``-p NAME:=VALUE`` (shared with compare and tune)."""
     parser.add_argument('--params-file', action='append', default=[], metavar='YAML',
-                        help='ROS 2 parameter file (/** or attitude_estimator -> '
-                             'ros__parameters); may be given more than once')
+                        help='ROS 2 parameter file (node keys as rcl reads them: /**, '
+                             '/**/attitude_estimator, /ns/attitude_estimator, ...; the output '
+                             'of ros2 param dump); may be given more than once')
     parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
                         dest='params', help='override one parameter, typed like --ros-args -p')
+    parser.add_argument('--node-name', default=DEFAULT_NODE_NAME,
+                        help='node name whose parameter file entries apply (default '
+                             f'{DEFAULT_NODE_NAME})')
+    parser.add_argument('--namespace', default='/',
+                        help='namespace of that node, as the node would run in it (default /)')
+
+
+def parameter_scope(args):
+    """Return ``(node_name, namespace)`` of parsed ``add_settings_arguments`` arguments."""
+    return (getattr(args, 'node_name', DEFAULT_NODE_NAME), getattr(args, 'namespace', '/'))
 
 
 def add_topic_arguments(parser):
@@ -1004,12 +1016,44 @@ def format_report(result):
     return lines
 
 
+def settings_for_bag(bag, params_files=(), overrides=(), node_name=DEFAULT_NODE_NAME,
+                     namespace='/'):
+    """Return ``(FilterSettings, NodeSettings, note)`` for replaying ``bag``.
+
+    The world frame is the parameters' when a file or override sets ``world_frame``; else the
+    one the bag's metadata declares (``bag.bag_world_frame``); else the default (ENU).
+
+    :param bag: the input bag folder.
+    :param params_files: parameter files (``--params-file``), in order.
+    :param overrides: ``name:=value`` strings (``-p``).
+    :param node_name: the node whose parameter file entries apply.
+    :param namespace: that node's namespace.
+    :returns: the settings and a line saying which world frame is used and why.
+    :raises ValueError: on bad parameters or an unreadable bag.
+    """
+    params = merge_parameters(params_files, overrides, node_name, namespace)
+    declared = bagio.bag_world_frame(bag)
+    if 'world_frame' in params:
+        source = 'from the parameters'
+        if declared is not None and declared != params['world_frame']:
+            source += f'; the bag declares {declared}'
+    elif declared is not None:
+        params['world_frame'] = declared
+        source = "from the bag's metadata"
+    else:
+        source = 'the default; the bag declares none'
+    fs, ns = settings_from_parameters(params)
+    return fs, ns, f'world frame: {fs.world_frame} ({source})'
+
+
 def run(args):
     """Run ``estimator replay``; return the exit code."""
     prog = 'estimator replay'
     try:
-        fs, ns = load_settings(args.params_file, args.params)
         input_bag = Path(args.input_bag)
+        fs, ns, frame_note = settings_for_bag(input_bag, args.params_file, args.params,
+                                              *parameter_scope(args))
+        print(frame_note, flush=True)
         sidecar = args.broad_sidecar
         if sidecar is not None and not Path(sidecar).is_file():
             raise ValueError(f'BROAD sidecar {sidecar} does not exist')

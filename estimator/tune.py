@@ -385,7 +385,8 @@ def run(args):
         out = Path(args.out)
         if not out.parent.is_dir():
             raise ValueError(f'the folder of --out {out} does not exist')
-        params = merge_parameters(args.params_file, args.params)
+        from estimator.replay import parameter_scope
+        params = merge_parameters(args.params_file, args.params, *parameter_scope(args))
         start, _ = settings_from_parameters(params)
         start = _mode_settings(start, args.metric)
         bags = [prepare_bag(b) for b in args.bags]

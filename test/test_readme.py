@@ -24,7 +24,7 @@ VENV_BIN = REPO_ROOT / '.venv' / 'bin'
 NOT_RUN = {
     'make test': 'it is this test suite',
     'make run': 'plays the 120-s bag at the recorded rate (2 minutes); the command make would '
-                'run is checked against the demo\'s --help',
+                "run is checked against the demo's --help",
     'colcon build': 'needs a ROS 2 installation (test_packaging.py runs colcon build itself)',
     'source install/setup.bash': 'needs the colcon install tree of a ROS 2 workspace',
     'ros2 run': 'the ros2 command line is not installed here (test_packaging.py runs the '
