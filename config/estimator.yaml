@@ -97,8 +97,40 @@
     # After this long of continuously disturbed samples take the current field as the new
     #   reference (strength and dip) and use it again; 0 = never [s]
     mag_disturbance_timeout: 0.0
-    # frame_id of the published pose (the world frame) (read-only)
-    world_frame_id: world
+    # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
+    #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
+    world_frame_id: ''
+    # frame_id of the frame whose orientation is published (output Imu header, TF child); empty
+    #   = the IMU message's frame_id, or base_link when a mounting is set (read-only)
+    body_frame_id: ''
+    # Mounting: x of the IMU's orientation in the vehicle body as a quaternion x y z w (the
+    #   rotation of the TF transform base_link -> imu_link); all outputs are then the body
+    #   frame's; 0 0 0 1 = no mounting (read-only)
+    mounting_qx: 0.0
+    # Mounting quaternion: y (read-only)
+    mounting_qy: 0.0
+    # Mounting quaternion: z (read-only)
+    mounting_qz: 0.0
+    # Mounting quaternion: w (the quaternion is normalised; zero is refused) (read-only)
+    mounting_qw: 1.0
+    # Mounting as angles instead: roll of the IMU in the body, about the body's fixed x axis
+    #   (as static_transform_publisher); set the angles or the quaternion, not both [rad]
+    #   (read-only)
+    mounting_roll: 0.0
+    # Mounting angles: pitch, about the body's fixed y axis [rad] (read-only)
+    mounting_pitch: 0.0
+    # Mounting angles: yaw, about the body's fixed z axis [rad] (read-only)
+    mounting_yaw: 0.0
+    # Broadcast the world -> body transform on /tf (tf2_msgs/TFMessage) with every estimate;
+    #   needs tf2_msgs (read-only)
+    publish_tf: false
+    # Diagnostics WARN when the IMU rate (over the last diagnostics window) is below this, less
+    #   imu_rate_tolerance (as diagnostic_updater's FrequencyStatus); 0 = off [Hz]
+    min_imu_rate: 0.0
+    # Diagnostics WARN when the IMU rate is above this, plus imu_rate_tolerance; 0 = off [Hz]
+    max_imu_rate: 0.0
+    # Fraction of min_imu_rate / max_imu_rate the IMU rate may fall below or exceed them
+    imu_rate_tolerance: 0.1
     # Period of /diagnostics (bag time in replay) [s]
     diagnostics_period: 1.0
     # No IMU message for this long turns diagnostics to ERROR [s]

@@ -10,7 +10,10 @@ Topics (REP 145, relative names, remappable):
   (sensor_msgs/MagneticField), best effort (sensor data) or reliable per ``qos_reliability``;
 - publishes ``attitude/pose`` (geometry_msgs/PoseStamped, stamp = the IMU stamp,
   frame_id = ``world_frame_id``), ``imu/data`` (the input Imu with orientation and its
-  covariance filled in) and ``/diagnostics`` (diagnostic_msgs/DiagnosticArray);
+  covariance filled in), ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) and, with
+  ``publish_tf``, ``/tf`` (tf2_msgs/TFMessage: world frame -> body frame);
+- with a mounting (``mounting_*``) the orientation and the output Imu are the vehicle body's
+  (``body_frame_id``), not the IMU's (:mod:`estimator.mounting`);
 - serves ``~/reset`` (std_srvs/Trigger): re-initialise from the next samples.
 """
 
@@ -18,6 +21,8 @@ from dataclasses import fields, MISSING
 import math
 import sys
 
+from estimator.diagnostics import RateCheck, status_name
+from estimator.mounting import Mounting, world_frame_id
 from estimator.params import is_standard_parameter
 from estimator.settings import FilterSettings, NodeSettings, parameter_fields
 
@@ -29,7 +34,7 @@ IMU_OUT_TOPIC = 'imu/data'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 RESET_SERVICE = '~/reset'
 SUBSCRIPTION_DEPTH = 50
-DIAGNOSTIC_NAME = 'attitude_estimator: filter'  # as the replay's
+TF_TOPIC = '/tf'
 
 _FILTER_NAMES = frozenset(f.name for f in fields(FilterSettings))
 _NODE_NAMES = frozenset(f.name for f in fields(NodeSettings))
@@ -113,6 +118,8 @@ def usage():
         'and orientation_covariance',
         f'  pub  {DIAGNOSTICS_TOPIC:<16} diagnostic_msgs/DiagnosticArray  every '
         'diagnostics_period',
+        f'  pub  {TF_TOPIC:<16} tf2_msgs/TFMessage         with publish_tf: world frame -> '
+        'body frame',
         f'  srv  {RESET_SERVICE:<16} std_srvs/Trigger           re-initialise from the '
         'next samples',
         '',
@@ -225,7 +232,12 @@ def _make_node_class():
             self._reset_srv = self.create_service(Trigger, RESET_SERVICE, self._on_reset)
             self._diag_timer = self.create_timer(node_settings.diagnostics_period,
                                                  self._publish_diagnostics)
-            self._world_frame_id = node_settings.world_frame_id
+            self._world_frame_id = world_frame_id(filter_settings.world_frame,
+                                                  node_settings.world_frame_id)
+            self._mounting = Mounting.from_settings(node_settings)
+            self._rate_check = RateCheck.from_settings(node_settings)
+            self._diag_name = status_name(self.get_fully_qualified_name())
+            self._tf_pub, self._tf_classes = self._tf_publisher(node_settings.publish_tf)
             self._msg_classes = (DiagnosticArray, DiagnosticStatus, KeyValue, PoseStamped)
             self._mag_msg_class = MagneticField
             self._qos = qos
@@ -234,6 +246,24 @@ def _make_node_class():
                 f'use_mag={filter_settings.use_mag}, qos={node_settings.qos_reliability}, '
                 f'subscribed to {self.resolve_topic_name(IMU_TOPIC)}'
                 + (f' and {self.resolve_topic_name(MAG_TOPIC)}' if self._mag_sub else ''))
+
+        def _tf_publisher(self, publish_tf):
+            """Return the ``/tf`` publisher and message classes, or (None, None) when off.
+
+            :raises ValueError: when ``publish_tf`` is set and tf2_msgs is not importable.
+            """
+            if not publish_tf:
+                return None, None
+            try:
+                from geometry_msgs.msg import TransformStamped
+                from tf2_msgs.msg import TFMessage
+            except ImportError as exc:
+                raise ValueError(
+                    'publish_tf: true needs the ROS package tf2_msgs (rosdep key tf2_msgs, '
+                    f'Debian ros-jazzy-tf2-msgs), which is not importable here ({exc}); '
+                    'install it or set publish_tf: false') from None
+            # tf2's /tf: what tf2_ros.TransformBroadcaster creates (reliable, depth 100).
+            return self.create_publisher(TFMessage, TF_TOPIC, 100), (TFMessage, TransformStamped)
 
         @property
         def core(self):
@@ -317,6 +347,7 @@ def _make_node_class():
             self._log_core()
             if est is None:
                 return
+            est = self._mounting.estimate(est)  # the body frame's (identity: the IMU's)
             q = est.orientation
             pose = self._msg_classes[3]()
             pose.header.stamp = msg.header.stamp
@@ -328,7 +359,27 @@ def _make_node_class():
             out.orientation.x, out.orientation.y = float(q[0]), float(q[1])
             out.orientation.z, out.orientation.w = float(q[2]), float(q[3])
             out.orientation_covariance = [float(v) for v in est.orientation_covariance]
+            if not self._mounting.is_identity:
+                w, a = est.angular_velocity, est.linear_acceleration
+                out.angular_velocity.x, out.angular_velocity.y = float(w[0]), float(w[1])
+                out.angular_velocity.z = float(w[2])
+                out.linear_acceleration.x, out.linear_acceleration.y = float(a[0]), float(a[1])
+                out.linear_acceleration.z = float(a[2])
+                out.angular_velocity_covariance = [
+                    float(v) for v in est.angular_velocity_covariance]
+                out.linear_acceleration_covariance = [
+                    float(v) for v in est.linear_acceleration_covariance]
+            out.header.frame_id = est.frame_id
             self._imu_pub.publish(out)
+            if self._tf_pub is not None:
+                tf_message, transform_stamped = self._tf_classes
+                t = transform_stamped()
+                t.header.stamp = msg.header.stamp
+                t.header.frame_id = self._world_frame_id
+                t.child_frame_id = est.frame_id
+                r = t.transform.rotation
+                r.x, r.y, r.z, r.w = o.x, o.y, o.z, o.w
+                self._tf_pub.publish(tf_message(transforms=[t]))
 
         def _on_reset(self, request, response):
             self._core.reset()
@@ -340,10 +391,11 @@ def _make_node_class():
         def _publish_diagnostics(self):
             diagnostic_array, diagnostic_status, key_value, _ = self._msg_classes
             now = self.get_clock().now()
-            report = self._core.diagnostic_status(now.nanoseconds)
+            report = self._rate_check.apply(self._core.diagnostic_status(now.nanoseconds),
+                                            self._core.imu_count, now.nanoseconds)
             status = diagnostic_status()
             status.level = bytes([int(report.level)])
-            status.name = DIAGNOSTIC_NAME
+            status.name = self._diag_name
             status.message = str(report.message)
             status.hardware_id = self.get_fully_qualified_name()
             status.values = [key_value(key=str(k), value=str(v)) for k, v in report.values]

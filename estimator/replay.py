@@ -4,7 +4,9 @@ Reads ``/imu/data_raw`` and ``/imu/mag`` (MCAP or sqlite3 storage) in header-sta
 keep the order in the bag) and feeds them to the same ``EstimatorCore`` the ROS node uses.
 With ``--output`` it writes an MCAP bag with ``/attitude/pose`` (PoseStamped in the world
 frame), ``/imu/data`` (the input Imu with orientation and its covariance filled in) and
-``/diagnostics`` (every ``diagnostics_period`` s of bag time). The bag is written under a
+``/diagnostics`` (every ``diagnostics_period`` s of bag time) and ``/tf`` (the world -> body
+transform of every estimate, tf2_msgs/TFMessage). With a mounting (``mounting_*``) the
+outputs are the body frame's (:mod:`estimator.mounting`). The bag is written under a
 temporary name and renamed when complete, so a failed replay leaves nothing under the output
 name.
 
@@ -28,7 +30,10 @@ import numpy as np
 
 from estimator import bag as bagio
 from estimator import metrics
+from estimator import mounting
+from estimator import tf_bag
 from estimator.core import EstimatorCore
+from estimator.diagnostics import RateCheck, status_name
 from estimator.params import DEFAULT_NODE_NAME, merge_parameters
 from estimator.settings import settings_from_parameters
 from estimator.spill import ObjectLog, reblock, Spill, Table
@@ -39,7 +44,7 @@ GT_TOPIC = '/ground_truth/pose'
 POSE_TOPIC = '/attitude/pose'
 IMU_OUT_TOPIC = '/imu/data'
 DIAG_TOPIC = '/diagnostics'
-DIAG_NAME = 'attitude_estimator: filter'
+DIAG_NAME = status_name('/' + DEFAULT_NODE_NAME)  # the node's in the root namespace
 DIAG_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
 
 _IMU, _MAG = 0, 1
@@ -233,18 +238,28 @@ def _output_writer(output, input_path, fs, ns, overwrite):
 
 
 class _OutputBag:
-    """The replay's output topics on an open ``BagWriter``."""
+    """The replay's output topics on an open ``BagWriter``.
 
-    def __init__(self, writer, world_frame_id):
+    :param writer: the open ``BagWriter``.
+    :param fs: the ``FilterSettings`` (world frame).
+    :param ns: the ``NodeSettings`` (frame ids, mounting).
+    """
+
+    def __init__(self, writer, fs, ns):
         self.w = writer
-        self.world = world_frame_id
+        self.world = mounting.world_frame_id(fs.world_frame, ns.world_frame_id)
+        self.mounting = mounting.Mounting.from_settings(ns)
         writer.add_topic(POSE_TOPIC, bagio.POSE)
         writer.add_topic(IMU_OUT_TOPIC, bagio.IMU)
         writer.add_topic(DIAG_TOPIC, DIAG_ARRAY)
+        writer.add_topic(tf_bag.TF_TOPIC, tf_bag.TF_MESSAGE)
 
     def estimate(self, est):
+        est = self.mounting.estimate(est)
         t = est.stamp_ns
         self.w.write(POSE_TOPIC, t, bagio.pose_msg(t, self.world, est.orientation))
+        self.w.write(tf_bag.TF_TOPIC, t,
+                     tf_bag.tf_message(t, self.world, est.frame_id, est.orientation))
         self.w.write(IMU_OUT_TOPIC, t, bagio.imu_msg(
             t, est.frame_id, est.angular_velocity, est.linear_acceleration,
             orientation=est.orientation, orientation_cov=est.orientation_covariance,
@@ -280,6 +295,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
     """
     core = EstimatorCore(filter_settings, node_settings)
     fs, ns = core.filter.settings, core.node_settings
+    rate = RateCheck.from_settings(ns)
     estimates = Table(ESTIMATE_COLUMNS, None, RECORD_ROWS)
     (stamps, qs, sig, trace, bg, ba, nis), _ = estimates.reserve(inputs.imu_count)
     period_ns = int(round(ns.diagnostics_period * 1e9))
@@ -298,7 +314,8 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
             while t >= next_diag:
                 if t - next_diag > 100 * period_ns:
                     next_diag = t
-                report = core.diagnostic_status(next_diag)
+                report = rate.apply(core.diagnostic_status(next_diag), core.imu_count,
+                                    next_diag)
                 diags.append((next_diag, report))
                 if out is not None:
                     out.diagnostics(next_diag, report, hw)
@@ -329,7 +346,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
     try:
         if output is not None:
             with _output_writer(output, inputs.path, fs, ns, overwrite) as w:
-                run(_OutputBag(w, ns.world_frame_id))
+                run(_OutputBag(w, fs, ns))
         else:
             run(None)
     finally:
@@ -516,6 +533,19 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
         yield pend[0], pend[2], pend[3], pend[4]
 
 
+def _by_frame(stamps, ids, encode):
+    """Return ``encode(stamps, frame_id, rows)`` of each frame id's rows, in row order."""
+    m = len(stamps)
+    if m and all(x == ids[0] for x in ids):
+        return encode(stamps, ids[0], slice(None))
+    out = [None] * m
+    for fid in set(ids):
+        sel = [j for j in range(m) if ids[j] == fid]
+        for j, raw in zip(sel, encode(stamps[sel], fid, sel)):
+            out[j] = raw
+    return out
+
+
 class _FastOutput(_OutputBag):
     """The replay's output topics, serialised in bulk per batch (bytes equal rosbags')."""
 
@@ -525,18 +555,14 @@ class _FastOutput(_OutputBag):
         :param diags_before: ``[(j, t, report, hw)]``: diagnostics written before estimate j.
         """
         m = len(stamps)
+        imu_vals, ids = self.mounting.output_rows(imu_vals, ids)
         pose_vals = np.zeros((m, 7))
         pose_vals[:, 3:7] = imu_vals[:, 0:4]
         poses = bagio.encode_stamped(stamps, self.world, pose_vals, bagio.POSE)
-        if m and all(x == ids[0] for x in ids):
-            imus = bagio.encode_stamped(stamps, ids[0], imu_vals, bagio.IMU)
-        else:
-            imus = [None] * m
-            for fid in set(ids):
-                sel = [j for j in range(m) if ids[j] == fid]
-                for j, raw in zip(sel, bagio.encode_stamped(stamps[sel], fid, imu_vals[sel],
-                                                            bagio.IMU)):
-                    imus[j] = raw
+        imus = _by_frame(stamps, ids, lambda st, fid, sel: bagio.encode_stamped(
+            st, fid, imu_vals[sel], bagio.IMU))
+        tfs = _by_frame(stamps, ids, lambda st, fid, sel: tf_bag.encode_tf(
+            st, self.world, fid, imu_vals[sel, 0:4]))
         items = []
         add = items.append
         d = 0
@@ -546,6 +572,7 @@ class _FastOutput(_OutputBag):
                 add(self._diag(*diags_before[d][1:]))
                 d += 1
             add((POSE_TOPIC, tl[j], poses[j]))
+            add((tf_bag.TF_TOPIC, tl[j], tfs[j]))
             add((IMU_OUT_TOPIC, tl[j], imus[j]))
         for item in diags_before[d:]:
             add(self._diag(*item[1:]))
@@ -635,6 +662,7 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
         raise bagio.BagError(f'{path}: the IMU topic {imu_topic} has no messages')
     core = EstimatorCore(filter_settings, node_settings)
     fs, ns = core.filter.settings, core.node_settings
+    rate = RateCheck.from_settings(ns)
     estimates = Table(ESTIMATE_COLUMNS, spill, RECORD_ROWS)
     truth = _TruthSink(spill)
     period_ns = int(round(ns.diagnostics_period * 1e9))
@@ -671,7 +699,8 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
                 while t >= next_diag:
                     if t - next_diag > 100 * period_ns:
                         next_diag = t
-                    report = core.diagnostic_status(next_diag)
+                    report = rate.apply(core.diagnostic_status(next_diag), core.imu_count,
+                                        next_diag)
                     diags.append((next_diag, report))
                     dbefore.append((k - k0, next_diag, report, hw))
                     next_diag += period_ns
@@ -725,7 +754,7 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
     try:
         if output is not None:
             with _output_writer(output, path, fs, ns, overwrite) as w:
-                run(_FastOutput(w, ns.world_frame_id))
+                run(_FastOutput(w, fs, ns))
         else:
             run(None)
     finally:

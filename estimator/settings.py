@@ -77,6 +77,7 @@ class _Validated:
                     and not isinstance(value, bool):
                 object.__setattr__(self, f.name, float(value))
                 value = float(value)
+
             msg = _check_field(f, value)
             if msg is not None:
                 raise ValueError(msg)
@@ -224,7 +225,48 @@ class NodeSettings(_Validated):
     """Settings of the front ends (node and replay) that are not filter settings."""
 
     world_frame_id: str = setting(
-        'world', 'frame_id of the published pose (the world frame)', read_only=True)
+        '', 'frame_id of the world frame (pose header, TF parent); empty = follows world_frame: '
+        'world for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes)',
+        read_only=True)
+    body_frame_id: str = setting(
+        '', 'frame_id of the frame whose orientation is published (output Imu header, TF '
+        "child); empty = the IMU message's frame_id, or base_link when a mounting is set",
+        read_only=True)
+    mounting_qx: float = setting(
+        0.0, "Mounting: x of the IMU's orientation in the vehicle body as a quaternion x y z w "
+        '(the rotation of the TF transform base_link -> imu_link); all outputs are then the '
+        "body frame's; 0 0 0 1 = no mounting", low=-1.0, high=1.0, read_only=True)
+    mounting_qy: float = setting(
+        0.0, 'Mounting quaternion: y', low=-1.0, high=1.0, read_only=True)
+    mounting_qz: float = setting(
+        0.0, 'Mounting quaternion: z', low=-1.0, high=1.0, read_only=True)
+    mounting_qw: float = setting(
+        1.0, 'Mounting quaternion: w (the quaternion is normalised; zero is refused)',
+        low=-1.0, high=1.0,
+        read_only=True)
+    mounting_roll: float = setting(
+        0.0, "Mounting as angles instead: roll of the IMU in the body, about the body's fixed x "
+        'axis (as static_transform_publisher); set the angles or the quaternion, not both',
+        unit='rad', low=-math.pi, high=math.pi, read_only=True)
+    mounting_pitch: float = setting(
+        0.0, "Mounting angles: pitch, about the body's fixed y axis", unit='rad',
+        low=-math.pi, high=math.pi, read_only=True)
+    mounting_yaw: float = setting(
+        0.0, "Mounting angles: yaw, about the body's fixed z axis", unit='rad',
+        low=-math.pi, high=math.pi, read_only=True)
+    publish_tf: bool = setting(
+        False, 'Broadcast the world -> body transform on /tf (tf2_msgs/TFMessage) with every '
+        'estimate; needs tf2_msgs', read_only=True)
+    min_imu_rate: float = setting(
+        0.0, 'Diagnostics WARN when the IMU rate (over the last diagnostics window) is below '
+        "this, less imu_rate_tolerance (as diagnostic_updater's FrequencyStatus); 0 = off",
+        unit='Hz', low=0.0, high=1e6)
+    max_imu_rate: float = setting(
+        0.0, 'Diagnostics WARN when the IMU rate is above this, plus imu_rate_tolerance; '
+        '0 = off', unit='Hz', low=0.0, high=1e6)
+    imu_rate_tolerance: float = setting(
+        0.1, 'Fraction of min_imu_rate / max_imu_rate the IMU rate may fall below or exceed '
+        'them', low=0.0, high=10.0)
     diagnostics_period: float = setting(
         1.0, 'Period of /diagnostics (bag time in replay)', unit='s', low=0.01, high=3600.0)
     input_timeout: float = setting(
@@ -268,6 +310,17 @@ class NodeSettings(_Validated):
     log_throttle_period: float = setting(
         5.0, 'At most one log line per kind of rejected or skipped input in this period; the '
         'line counts the ones it stands for', unit='s', low=0.0, high=3600.0)
+
+    def _check_consistency(self):
+        """Check the mounting (a usable rotation, one form only) and the IMU rate bounds."""
+        from estimator.mounting import mounting_quaternion
+
+        mounting_quaternion(
+            (self.mounting_qx, self.mounting_qy, self.mounting_qz, self.mounting_qw),
+            (self.mounting_roll, self.mounting_pitch, self.mounting_yaw))
+        if 0.0 < self.max_imu_rate < self.min_imu_rate:
+            raise ValueError(f'max_imu_rate {self.max_imu_rate:g} Hz is below min_imu_rate '
+                             f'{self.min_imu_rate:g} Hz')
 
 
 def settings_from_parameters(params):
