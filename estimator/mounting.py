@@ -75,6 +75,16 @@ def world_frame_id(world_frame, frame_id=''):
         raise ValueError(f'unknown world frame {world_frame!r}') from None
 
 
+def _rotate(r, v):
+    """Return ``r @ v`` for vectors ``v`` (..., 3) (for rows ``V``: ``V r^T``), element-wise.
+
+    The same operations in the same order for any leading shape, so that one estimate and a
+    batch of them (node and replay, the replay's two paths) give bit-identical results.
+    """
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([r[i, 0] * x + r[i, 1] * y + r[i, 2] * z for i in range(3)], axis=-1)
+
+
 class Mounting:
     """Turns the IMU-frame outputs of the filter into the body frame's.
 
@@ -114,7 +124,7 @@ class Mounting:
         """Return vectors in IMU axes, shape (..., 3), in body axes."""
         if self.is_identity:
             return np.asarray(v_imu, dtype=float)
-        return np.asarray(v_imu, dtype=float) @ self.r_bi.T
+        return _rotate(self.r_bi, np.asarray(v_imu, dtype=float))
 
     def covariances(self, cov_imu):
         """Return row-major (..., 9) covariances of IMU-axis vectors in body axes, R S R^T.
@@ -125,7 +135,9 @@ class Mounting:
         if self.is_identity:
             return c
         m = c.reshape(c.shape[:-1] + (3, 3))
-        out = (self.r_bi @ m @ self.r_bi.T).reshape(c.shape)
+        mrt = _rotate(self.r_bi, m)  # M R^T (_rotate maps the rows)
+        out = np.swapaxes(_rotate(self.r_bi, np.swapaxes(mrt, -1, -2)), -1, -2)  # R M R^T
+        out = out.reshape(c.shape)
         keep = c[..., 0] == -1.0
         return np.where(keep[..., None], c, out)
 
