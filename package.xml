@@ -18,8 +18,18 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
+  <!-- /tf with publish_tf: true (the node refuses it with a clear error without tf2_msgs) -->
+  <exec_depend>tf2_msgs</exec_depend>
+  <!-- launch/attitude_estimator.launch.py -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- the estimator command (replay, compare, tune, simulate): bags, plots, progress bars.
+       rosbags has no Debian package: its rosdep key installs it with pip. -->
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>

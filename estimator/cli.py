@@ -28,13 +28,47 @@ def build_parser():
     for name, module_name in SUBCOMMANDS.items():
         if importlib.util.find_spec(module_name) is None:
             continue
-        module = importlib.import_module(module_name)
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as err:  # a missing library: the others still work
+            why = missing_dependency(err)
+            p = sub.add_parser(name, help=f'(unavailable: {why})', add_help=False)
+            p.add_argument('rest', nargs=argparse.REMAINDER)
+            p.set_defaults(_run=lambda args, why=why: _unavailable(args, why))
+            continue
         summary = (module.__doc__ or name).strip().splitlines()[0]
         p = sub.add_parser(name, help=summary, description=module.__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
+
+
+# Python libraries of the offline tools: how to install each (rosdep key; pip name).
+INSTALL_HINTS = {
+    'rosbags': 'rosdep key python3-rosbags-pip, or pip install rosbags',
+    'matplotlib': 'rosdep key python3-matplotlib, or pip install matplotlib',
+    'tqdm': 'rosdep key python3-tqdm, or pip install tqdm',
+    'numpy': 'rosdep key python3-numpy, or pip install numpy',
+    'yaml': 'rosdep key python3-yaml, or pip install PyYAML',
+}
+
+
+def missing_dependency(err):
+    """Return a one-line text naming the library an ``ImportError`` misses and its install.
+
+    :param err: the ``ImportError`` (``ModuleNotFoundError``) raised by an import.
+    """
+    module = (getattr(err, 'name', None) or '').split('.')[0]
+    if not module:
+        return ' '.join(str(err).split())
+    hint = INSTALL_HINTS.get(module)
+    return f'needs the Python package {module}' + (f' ({hint})' if hint else '')
+
+
+def _unavailable(args, why):
+    print(f'estimator {args.command}: error: this command {why}', file=sys.stderr)
+    return 2
 
 
 def main(argv=None):

@@ -17,6 +17,12 @@ def _break_wraps(t, angle_deg):
     return np.insert(t, jumps, np.nan), np.insert(angle_deg, jumps, np.nan)
 
 
+def require_matplotlib():
+    """Import matplotlib (Agg backend); raise ImportError when it is not installed."""
+    import matplotlib
+    matplotlib.use('Agg')
+
+
 def plot_replay(result, path, title=''):
     """Save a figure of a ``ReplayResult`` to ``path`` (PNG).
 

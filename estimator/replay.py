@@ -22,7 +22,9 @@ Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
 from dataclasses import dataclass, field
 import json
 import math
+import os
 from pathlib import Path
+import shutil
 import sys
 import time
 
@@ -1075,6 +1077,35 @@ def settings_for_bag(bag, params_files=(), overrides=(), node_name=DEFAULT_NODE_
     return fs, ns, f'world frame: {fs.world_frame} ({source})'
 
 
+def check_output_folder(path, option):
+    """Raise ValueError unless the folder ``path`` would be written in is a writable folder.
+
+    :param path: the file or bag folder to write.
+    :param option: the command line option that named it, for the message.
+    """
+    folder = Path(path).absolute().parent
+    for p in [folder] + list(folder.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ValueError(f'{option} {path}: {p} is a file, not a folder')
+            break
+    if not folder.is_dir():
+        raise ValueError(f'{option} {path}: the folder {folder} does not exist')
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f'{option} {path}: the folder {folder} is not writable')
+
+
+def plot_module():
+    """Return :mod:`estimator.plot` with matplotlib, or raise ValueError saying what is missing."""
+    try:
+        from estimator import plot
+        plot.require_matplotlib()
+    except ImportError as err:
+        from estimator.cli import missing_dependency
+        raise ValueError(f'--plot {missing_dependency(err)}') from None
+    return plot
+
+
 def run(args):
     """Run ``estimator replay``; return the exit code."""
     prog = 'estimator replay'
@@ -1092,6 +1123,11 @@ def run(args):
             out = Path(args.output)
             if out.exists() and not args.overwrite:
                 raise ValueError(f'output {out} exists already (use --overwrite)')
+            check_output_folder(out, '--output')
+        plot = None
+        if args.plot:  # before the replay: a plot that cannot be written leaves no bag
+            plot = plot_module()
+            check_output_folder(Path(args.plot), '--plot')
         result = replay_bag(input_bag, args.output, fs, ns, imu_topic=args.imu_topic,
                             mag_topic=args.mag_topic, gt_topic=args.gt_topic,
                             sidecar=sidecar, progress=sys.stderr.isatty(),
@@ -1101,11 +1137,12 @@ def run(args):
     try:
         for line in format_report(result):
             print(line)
-        if args.plot:  # the only part that loads the result's arrays
-            from estimator import plot
+        if plot is not None:  # the only part that loads the result's arrays
             try:
                 plot.plot_replay(result, args.plot, title=input_bag.name)
             except (OSError, ValueError) as err:
+                if args.output:  # a failed replay leaves nothing under the output name
+                    shutil.rmtree(args.output, ignore_errors=True)
                 return error(prog, f'cannot write the plot {args.plot}: {err}')
             print(f'plot: {args.plot}')
         if args.output:

@@ -32,6 +32,7 @@ import numpy as np
 from estimator import batched, metrics
 from estimator import quaternion as qm
 from estimator.params import _yaml_scalar, merge_parameters
+from estimator.replay import add_settings_arguments, parameter_scope
 from estimator.settings import FilterSettings, settings_from_parameters
 
 # Settings the search may change (those whose start value is > 0; mag_noise only in 9d,
@@ -347,7 +348,6 @@ def format_table(names, before, after, title_after='tuned'):
 
 def add_arguments(parser):
     """Add the ``estimator tune`` arguments to ``parser``."""
-    from estimator.replay import add_settings_arguments
     parser.add_argument('bags', nargs='+', metavar='BAG', help='rosbag2 bags with ground truth')
     parser.add_argument('--out', required=True, metavar='YAML',
                         help='parameter file to write (start parameters + tuned values)')
@@ -385,7 +385,6 @@ def run(args):
         out = Path(args.out)
         if not out.parent.is_dir():
             raise ValueError(f'the folder of --out {out} does not exist')
-        from estimator.replay import parameter_scope
         params = merge_parameters(args.params_file, args.params, *parameter_scope(args))
         start, _ = settings_from_parameters(params)
         start = _mode_settings(start, args.metric)

@@ -10,7 +10,7 @@ import os
 import subprocess
 import sys
 
-from conftest import BAGS_DIR, REPO_ROOT
+from conftest import BAGS_DIR, REPO_ROOT, write_bag_slice
 import numpy as np
 import pytest
 
@@ -28,22 +28,8 @@ MOUNT = ['mounting_roll:=0.2', 'mounting_pitch:=-0.1', 'mounting_yaw:=1.5']
 @pytest.fixture(scope='module')
 def ned_slice(tmp_path_factory):
     """Write the first SLICE_S s of bags/auv_waves (NED, metadata kept); return its path."""
-    source = BAGS_DIR / 'auv_waves'
-    out = tmp_path_factory.mktemp('slice') / 'auv_slice'
-    info = bagio.bag_info(source)
-    with bagio.open_reader(source) as reader, \
-            bagio.BagWriter(out, custom_data=info['custom_data']) as w:
-        conns = [c for c in reader.connections
-                 if c.topic in ('/imu/data_raw', '/imu/mag', '/ground_truth/pose')]
-        for c in conns:
-            w.add_topic(c.topic, c.msgtype)
-        t0 = None
-        for conn, t, raw in reader.messages(connections=conns):
-            t0 = t if t0 is None else t0
-            if t - t0 > SLICE_S * 1e9:
-                break
-            w.write(conn.topic, t, bytes(raw))
-    return out
+    return write_bag_slice(BAGS_DIR / 'auv_waves',
+                           tmp_path_factory.mktemp('slice') / 'auv_slice', SLICE_S)
 
 
 def _outputs(path):

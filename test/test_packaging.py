@@ -27,8 +27,14 @@ REQUIRED_EXEC_DEPENDS = {
     'rclpy', 'rcl_interfaces', 'sensor_msgs', 'geometry_msgs', 'diagnostic_msgs', 'std_msgs',
     'std_srvs', 'python3-numpy', 'python3-yaml',
 }
-# rosdep keys of the Python libraries the node needs.
-ROSDEP_KEYS = {'numpy': 'python3-numpy', 'yaml': 'python3-yaml'}
+# rosdep keys of the Python libraries (not ROS packages) the executables import.
+ROSDEP_KEYS = {'numpy': 'python3-numpy', 'yaml': 'python3-yaml', 'rosbags': 'python3-rosbags-pip',
+               'matplotlib': 'python3-matplotlib', 'tqdm': 'python3-tqdm'}
+# ROS packages imported only where they are optional, so not installed here (pip wheels).
+NOT_INSTALLED_ROS = {'tf2_msgs': 'publish_tf only; refused with a clear error without it',
+                     'launch': 'the launch file', 'launch_ros': 'the launch file'}
+
+
 COPY_IGNORE = shutil.ignore_patterns('.venv', 'build', 'install', 'log', '.git', '.pytest_cache',
                                      '__pycache__', '*.egg-info', 'out')
 
@@ -82,7 +88,7 @@ def test_every_import_is_declared():
     problems = []
     for path in sorted((REPO_ROOT / PACKAGE).glob('*.py')):
         for module in sorted(_third_party_imports(path) - {PACKAGE}):
-            if _is_ros(module):
+            if _is_ros(module) or module in NOT_INSTALLED_ROS:
                 if module not in exec_depends:
                     problems.append(f'{path.name}: ROS package {module} is no exec_depend')
                 continue
@@ -94,23 +100,102 @@ def test_every_import_is_declared():
     assert not problems, '\n'.join(problems)
 
 
-def test_node_needs_only_declared_dependencies():
-    """Check that what ``attitude_estimator`` imports is all in package.xml (rosdep keys)."""
-    exec_depends = {e.text for e in _package_xml().findall('exec_depend')}
-    seen, todo, needed = set(), ['node'], set()
+def _entry_point_modules():
+    """Return the modules of the console_scripts of setup.py (``name = module:function``)."""
+    tree = ast.parse((REPO_ROOT / 'setup.py').read_text())
+    specs = [n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)
+             and isinstance(n.value, str) and re.match(r'^\w+ = [\w.]+:\w+$', n.value)]
+    assert specs, 'setup.py declares no console_scripts'
+    return {spec.split(' = ')[1].split(':')[0] for spec in specs}
+
+
+def _own_imports(path):
+    """Return the names of the package's modules ``path`` imports, anywhere in it.
+
+    Besides import statements, the module names of ``SUBCOMMANDS``-style strings
+    (``'estimator.replay'``, imported with importlib) count.
+    """
+    tree = ast.parse(path.read_text(), filename=str(path))
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name.split('.')[1] for a in node.names
+                         if a.name.startswith(PACKAGE + '.'))
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            if node.module == PACKAGE:
+                names.update(a.name for a in node.names)
+            elif node.module.startswith(PACKAGE + '.'):
+                names.add(node.module.split('.')[1])
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            m = re.fullmatch(rf'{PACKAGE}\.(\w+)', node.value)
+            if m:
+                names.add(m.group(1))
+    return names
+
+
+def _closure(start):
+    """Return ``(modules, third-party imports)`` reachable from the modules ``start``."""
+    seen, todo, needed = set(), [m.split('.')[1] for m in start], set()
     while todo:
         name = todo.pop()
-        if name in seen or not (REPO_ROOT / PACKAGE / f'{name}.py').exists():
+        path = REPO_ROOT / PACKAGE / f'{name}.py'
+        if name in seen or not path.exists():
             continue
         seen.add(name)
-        source = (REPO_ROOT / PACKAGE / f'{name}.py').read_text()
-        todo.extend(re.findall(rf'^\s*(?:from {PACKAGE}\.|from {PACKAGE} import |import '
-                               rf'{PACKAGE}\.)(\w+)', source, re.M))
-        needed |= _third_party_imports(REPO_ROOT / PACKAGE / f'{name}.py') - {PACKAGE}
-    missing = sorted(m for m in needed
-                     if (m if _is_ros(m) else ROSDEP_KEYS.get(m, f'<no rosdep key: {m}>'))
-                     not in exec_depends)
-    assert not missing, f'the node imports {missing} (modules {sorted(seen)})'
+        todo.extend(_own_imports(path))
+        needed |= _third_party_imports(path) - {PACKAGE}
+    return seen, needed
+
+
+def _rosdep_key(module):
+    if module in NOT_INSTALLED_ROS or _is_ros(module):
+        return module
+    return ROSDEP_KEYS.get(module, f'<no rosdep key: {module}>')
+
+
+def test_every_executable_needs_only_declared_dependencies():
+    """Check the import closure of every entry point (and the launch file) against package.xml."""
+    exec_depends = {e.text for e in _package_xml().findall('exec_depend')}
+    modules, needed = _closure(_entry_point_modules())
+    assert {'node', 'cli', 'replay', 'plot', 'bag', 'tune'} <= modules, modules
+    needed |= _third_party_imports(REPO_ROOT / 'launch' / 'attitude_estimator.launch.py')
+    missing = sorted(f'{m} ({_rosdep_key(m)})' for m in needed
+                     if _rosdep_key(m) not in exec_depends)
+    assert not missing, f'package.xml lacks exec_depend for {missing} (modules {sorted(modules)})'
+    for module in needed - set(NOT_INSTALLED_ROS):
+        assert _is_ros(module) or module in ROSDEP_KEYS, f'{module}: add its rosdep key'
+
+
+def test_closure_check_sees_lazy_imports(tmp_path):
+    """The closure follows imports inside functions and importlib names (a check that bites)."""
+    modules, needed = _closure({'estimator.cli'})
+    assert 'matplotlib' in needed  # plot.py imports it inside a function
+    assert 'rosbags' in needed and 'tqdm' in needed
+
+
+@pytest.mark.parametrize('blocked', ['matplotlib', 'rosbags', 'tqdm'])
+def test_estimator_help_without_an_optional_library(blocked, tmp_path):
+    """``estimator --help`` works without the library; a command that needs it says so."""
+    code = ('import sys\n'
+            f'sys.modules[{blocked!r}] = None\n'
+            'from estimator.cli import main\n'
+            'sys.exit(main(sys.argv[1:]))\n')
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    result = subprocess.run([sys.executable, '-c', code, '--help'], capture_output=True,
+                            text=True, timeout=60, env=env)
+    assert result.returncode == 0 and 'replay' in result.stdout, result.stderr
+    assert 'Traceback' not in result.stderr
+    if blocked == 'tqdm':  # only the progress bar needs it (on a terminal)
+        return
+    args = ['replay', str(REPO_ROOT / 'bags' / 'seed_reference'), '--plot',
+            str(tmp_path / 'x.png'), '--output', str(tmp_path / 'out')]
+    result = subprocess.run([sys.executable, '-c', code] + args, capture_output=True,
+                            text=True, timeout=120, env=env)
+    assert 'Traceback' not in result.stderr, result.stderr
+    assert not (tmp_path / 'out').exists() and not (tmp_path / 'x.png').exists()
+    assert result.returncode == 2
+    assert f'needs the Python package {blocked}' in result.stderr
+    assert ROSDEP_KEYS[blocked] in result.stderr
 
 
 @pytest.fixture(scope='module')
@@ -152,6 +237,7 @@ def test_install_tree(colcon_install):
     yamls = sorted(p.name for p in (REPO_ROOT / 'config').glob('*.yaml'))
     assert yamls, 'config/ has no parameter file'
     assert sorted(p.name for p in (share / PACKAGE / 'config').glob('*.yaml')) == yamls
+    assert (share / PACKAGE / 'launch' / 'attitude_estimator.launch.py').is_file()
     for name in ('attitude_estimator', 'estimator'):
         exe = colcon_install / PACKAGE / 'lib' / PACKAGE / name
         assert exe.is_file() and os.access(exe, os.X_OK), f'{exe} missing or not executable'

@@ -22,6 +22,7 @@ from estimator import simulate
 from estimator import spill
 from estimator.cli import main
 from estimator.ekf import AttitudeEKF
+from estimator.mounting import world_frame_id
 from estimator.params import load_settings
 from estimator.replay import replay_bag
 from estimator.settings import FilterSettings
@@ -118,14 +119,14 @@ def test_cli_replay_reproduces_the_filter_and_writes_a_readable_bag(bags, tmp_pa
 
     expected = _direct_filter(sc, fs)
     msgs = _read_rosbags(out)
-    assert set(msgs) == {'/attitude/pose', '/imu/data', '/diagnostics'}
+    assert set(msgs) == {'/attitude/pose', '/imu/data', '/diagnostics', '/tf'}
     pose = msgs['/attitude/pose']
     q = np.array([[m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
                    m.pose.orientation.w] for _, m in pose])
     np.testing.assert_array_equal(q, expected)  # bit-identical to the hand-run filter
     assert [bagio.stamp_to_ns(m.header.stamp) for _, m in pose] == list(sc.stamps_ns)
     assert [t for t, _ in pose] == list(sc.stamps_ns)
-    assert {m.header.frame_id for _, m in pose} == {'world'}
+    assert {m.header.frame_id for _, m in pose} == {world_frame_id(sc.world_frame)}
     imu = msgs['/imu/data']
     assert len(imu) == n
     m0 = imu[-1][1]
