@@ -228,3 +228,52 @@ def test_publish_tf_without_tf2_msgs_is_refused():
     assert result.returncode == 1, result.stderr
     assert 'publish_tf: true needs the ROS package tf2_msgs' in result.stderr
     assert math.isfinite(len(result.stderr)) and 'Traceback' not in result.stderr
+
+
+def _resolve(msg, path):
+    """Return the field of ``msg`` a Foxglove message path names (up to its first ``.@``)."""
+    fields = path.split('.@')[0]
+    value = msg
+    for part in [p for p in fields.split('.') if p]:
+        name, _, index = part.partition('[')
+        value = getattr(value, name)
+        if index:
+            value = value[int(index.rstrip(']'))]
+    return value
+
+
+def test_foxglove_layout_matches_the_output_bag(ned_slice, tmp_path):
+    """Every panel of config/foxglove_layout.json reads a topic and field the bags have."""
+    import json
+    import re
+
+    layout = json.loads((REPO_ROOT / 'config' / 'foxglove_layout.json').read_text())
+    panels = layout['configById']
+
+    def leaves(node):
+        if isinstance(node, str):
+            return [node]
+        return leaves(node['first']) + leaves(node['second'])
+
+    assert sorted(leaves(layout['layout'])) == sorted(panels)
+    assert any(k.startswith('3D!') for k in panels)
+    fs, ns = load_settings((), ['world_frame:=ned'])
+    replay_bag(ned_slice, tmp_path / 'out', fs, ns).close()
+    first = {}
+    for bag in (tmp_path / 'out', ned_slice):
+        for topic, _, msg in bagio.iter_messages(bag):
+            first.setdefault(topic, msg)
+    assert TF_TOPIC in first
+    paths = [p['value'] for c in panels.values() for p in c.get('paths', [])]
+    paths += [c['topicPath'] for c in panels.values() if 'topicPath' in c]
+    paths += [c['topicToRender'] for c in panels.values() if 'topicToRender' in c]
+    paths += list(panels['3D!attitude']['topics'])
+    assert len(paths) >= 10
+    for path in paths:
+        topic = re.match(r'(/[\w/]+?)(?=\.|$)', path).group(1)
+        assert topic in first, f'{path}: no {topic} in the output or input bag'
+        value = _resolve(first[topic], path[len(topic):])
+        if '.@rpy' in path:
+            assert {'x', 'y', 'z', 'w'} <= set(vars(value)), path
+        elif path.startswith('/imu/data.'):
+            assert isinstance(float(value), float), path

@@ -27,8 +27,12 @@ NOT_RUN = {
                 "run is checked against the demo's --help",
     'colcon build': 'needs a ROS 2 installation (test_packaging.py runs colcon build itself)',
     'source install/setup.bash': 'needs the colcon install tree of a ROS 2 workspace',
+    'rosdep install': 'needs rosdep and a ROS 2 installation (test_packaging.py checks '
+                      'package.xml against the imports)',
     'ros2 run': 'the ros2 command line is not installed here (test_packaging.py runs the '
                 'installed executables)',
+    'ros2 launch': 'launch_ros is not installed here (test_launch.py starts the node with the '
+                   "launch file's arguments)",
     '.venv/bin/estimator tune': 'a search over BROAD takes minutes (test_tune.py runs the tuner)',
     '.venv/bin/python benchmarks/': 'a benchmark (minutes, prints timings); its options are '
                                     'checked against its --help',
