@@ -22,6 +22,7 @@ import sys
 import tarfile
 import time
 
+from conftest import write_bag_slice
 import numpy as np
 import pytest
 
@@ -101,20 +102,7 @@ def install(tmp_path_factory):
 def bag_slice(tmp_path_factory):
     """Write the first ``SLICE_S`` s of the bundled bag as a bag; return (path, world_frame)."""
     source = _source_bag()
-    out = tmp_path_factory.mktemp('slice') / 'slice'
-    info = bagio.bag_info(source)
-    with bagio.open_reader(source) as reader, \
-            bagio.BagWriter(out, custom_data=info.get('custom_data') or None) as w:
-        conns = [c for c in reader.connections
-                 if c.topic in ('/imu/data_raw', '/imu/mag', '/ground_truth/pose')]
-        for c in conns:
-            w.add_topic(c.topic, c.msgtype)
-        t0 = None
-        for conn, t, raw in reader.messages(connections=conns):
-            t0 = t if t0 is None else t0
-            if t - t0 > SLICE_S * 1e9:
-                break
-            w.write(conn.topic, t, bytes(raw))
+    out = write_bag_slice(source, tmp_path_factory.mktemp('slice') / 'slice', SLICE_S)
     return out, _world_frame(source)
 
 
