@@ -530,7 +530,7 @@ def test_diagnostics_timeout_and_reset(start_node, harness, events, bag_slice, t
     assert b'\x00' in levels and levels[-1] == b'\x02'
     ok = [s for t, s in harness.diags if s.level == b'\x00'][-1]
     values = {kv.key: kv.value for kv in ok.values}
-    assert ok.name.startswith('attitude_estimator')
+    assert ok.name == f'{NODE_FQN.lstrip("/")}: filter'  # the full name: instances apart
     trace = float(values['covariance_trace'])
     assert math.isfinite(trace) and 0.0 < trace < ns.trace_warn_threshold
     err = harness.diags[-1][1]
