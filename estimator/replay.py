@@ -4,7 +4,9 @@ Reads ``/imu/data_raw`` and ``/imu/mag`` (MCAP or sqlite3 storage) in header-sta
 keep the order in the bag) and feeds them to the same ``EstimatorCore`` the ROS node uses.
 With ``--output`` it writes an MCAP bag with ``/attitude/pose`` (PoseStamped in the world
 frame), ``/imu/data`` (the input Imu with orientation and its covariance filled in) and
-``/diagnostics`` (every ``diagnostics_period`` s of bag time). The bag is written under a
+``/diagnostics`` (every ``diagnostics_period`` s of bag time) and ``/tf`` (the world -> body
+transform of every estimate, tf2_msgs/TFMessage). With a mounting (``mounting_*``) the
+outputs are the body frame's (:mod:`estimator.mounting`). The bag is written under a
 temporary name and renamed when complete, so a failed replay leaves nothing under the output
 name.
 
@@ -20,7 +22,9 @@ Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
 from dataclasses import dataclass, field
 import json
 import math
+import os
 from pathlib import Path
+import shutil
 import sys
 import time
 
@@ -28,11 +32,15 @@ import numpy as np
 
 from estimator import bag as bagio
 from estimator import metrics
+from estimator import mounting
+from estimator import tf_bag
 from estimator.core import EstimatorCore
+from estimator.diagnostics import RateCheck, status_name
 from estimator.filter import layout
 from estimator.filter.kernel import covariance_flags, Events
 from estimator.filter.layout import RECORD
-from estimator.params import load_settings
+from estimator.params import DEFAULT_NODE_NAME, merge_parameters
+from estimator.settings import settings_from_parameters
 from estimator.spill import ObjectLog, reblock, Spill, Table
 
 IMU_TOPIC = '/imu/data_raw'
@@ -41,7 +49,7 @@ GT_TOPIC = '/ground_truth/pose'
 POSE_TOPIC = '/attitude/pose'
 IMU_OUT_TOPIC = '/imu/data'
 DIAG_TOPIC = '/diagnostics'
-DIAG_NAME = 'attitude_estimator: filter'
+DIAG_NAME = status_name('/' + DEFAULT_NODE_NAME)  # the node's in the root namespace
 DIAG_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
 
 _IMU, _MAG = 0, 1
@@ -235,18 +243,28 @@ def _output_writer(output, input_path, fs, ns, overwrite):
 
 
 class _OutputBag:
-    """The replay's output topics on an open ``BagWriter``."""
+    """The replay's output topics on an open ``BagWriter``.
 
-    def __init__(self, writer, world_frame_id):
+    :param writer: the open ``BagWriter``.
+    :param fs: the ``FilterSettings`` (world frame).
+    :param ns: the ``NodeSettings`` (frame ids, mounting).
+    """
+
+    def __init__(self, writer, fs, ns):
         self.w = writer
-        self.world = world_frame_id
+        self.world = mounting.world_frame_id(fs.world_frame, ns.world_frame_id)
+        self.mounting = mounting.Mounting.from_settings(ns)
         writer.add_topic(POSE_TOPIC, bagio.POSE)
         writer.add_topic(IMU_OUT_TOPIC, bagio.IMU)
         writer.add_topic(DIAG_TOPIC, DIAG_ARRAY)
+        writer.add_topic(tf_bag.TF_TOPIC, tf_bag.TF_MESSAGE)
 
     def estimate(self, est):
+        est = self.mounting.estimate(est)
         t = est.stamp_ns
         self.w.write(POSE_TOPIC, t, bagio.pose_msg(t, self.world, est.orientation))
+        self.w.write(tf_bag.TF_TOPIC, t,
+                     tf_bag.tf_message(t, self.world, est.frame_id, est.orientation))
         self.w.write(IMU_OUT_TOPIC, t, bagio.imu_msg(
             t, est.frame_id, est.angular_velocity, est.linear_acceleration,
             orientation=est.orientation, orientation_cov=est.orientation_covariance,
@@ -282,6 +300,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
     """
     core = EstimatorCore(filter_settings, node_settings)
     fs, ns = core.filter.settings, core.node_settings
+    rate = RateCheck.from_settings(ns)
     estimates = Table(ESTIMATE_COLUMNS, None, RECORD_ROWS)
     (stamps, qs, sig, trace, bg, ba, nis), _ = estimates.reserve(inputs.imu_count)
     period_ns = int(round(ns.diagnostics_period * 1e9))
@@ -300,7 +319,8 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
             while t >= next_diag:
                 if t - next_diag > 100 * period_ns:
                     next_diag = t
-                report = core.diagnostic_status(next_diag)
+                report = rate.apply(core.diagnostic_status(next_diag), core.imu_count,
+                                    next_diag)
                 diags.append((next_diag, report))
                 if out is not None:
                     out.diagnostics(next_diag, report, hw)
@@ -331,7 +351,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
     try:
         if output is not None:
             with _output_writer(output, inputs.path, fs, ns, overwrite) as w:
-                run(_OutputBag(w, ns.world_frame_id))
+                run(_OutputBag(w, fs, ns))
         else:
             run(None)
     finally:
@@ -485,6 +505,19 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
         yield pend[0], pend[2], pend[3], pend[4]
 
 
+def _by_frame(stamps, ids, encode):
+    """Return ``encode(stamps, frame_id, rows)`` of each frame id's rows, in row order."""
+    m = len(stamps)
+    if m and all(x == ids[0] for x in ids):
+        return encode(stamps, ids[0], slice(None))
+    out = [None] * m
+    for fid in set(ids):
+        sel = [j for j in range(m) if ids[j] == fid]
+        for j, raw in zip(sel, encode(stamps[sel], fid, sel)):
+            out[j] = raw
+    return out
+
+
 class _FastOutput(_OutputBag):
     """The replay's output topics, serialised in bulk per batch (bytes equal rosbags')."""
 
@@ -494,18 +527,14 @@ class _FastOutput(_OutputBag):
         :param diags_before: ``[(j, t, report, hw)]``: diagnostics written before estimate j.
         """
         m = len(stamps)
+        imu_vals, ids = self.mounting.output_rows(imu_vals, ids)
         pose_vals = np.zeros((m, 7))
         pose_vals[:, 3:7] = imu_vals[:, 0:4]
         poses = bagio.encode_stamped(stamps, self.world, pose_vals, bagio.POSE)
-        if m and all(x == ids[0] for x in ids):
-            imus = bagio.encode_stamped(stamps, ids[0], imu_vals, bagio.IMU)
-        else:
-            imus = [None] * m
-            for fid in set(ids):
-                sel = [j for j in range(m) if ids[j] == fid]
-                for j, raw in zip(sel, bagio.encode_stamped(stamps[sel], fid, imu_vals[sel],
-                                                            bagio.IMU)):
-                    imus[j] = raw
+        imus = _by_frame(stamps, ids, lambda st, fid, sel: bagio.encode_stamped(
+            st, fid, imu_vals[sel], bagio.IMU))
+        tfs = _by_frame(stamps, ids, lambda st, fid, sel: tf_bag.encode_tf(
+            st, self.world, fid, imu_vals[sel, 0:4]))
         items = []
         add = items.append
         d = 0
@@ -515,6 +544,7 @@ class _FastOutput(_OutputBag):
                 add(self._diag(*diags_before[d][1:]))
                 d += 1
             add((POSE_TOPIC, tl[j], poses[j]))
+            add((tf_bag.TF_TOPIC, tl[j], tfs[j]))
             add((IMU_OUT_TOPIC, tl[j], imus[j]))
         for item in diags_before[d:]:
             add(self._diag(*item[1:]))
@@ -625,6 +655,7 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
         raise bagio.BagError(f'{path}: the IMU topic {imu_topic} has no messages')
     core = EstimatorCore(filter_settings, node_settings)
     fs, ns = core.filter.settings, core.node_settings
+    rate = RateCheck.from_settings(ns)
     estimates = Table(ESTIMATE_COLUMNS, spill, RECORD_ROWS)
     truth = _TruthSink(spill)
     period_ns = int(round(ns.diagnostics_period * 1e9))
@@ -666,7 +697,8 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
                 while t >= next_diag:
                     if t - next_diag > 100 * period_ns:
                         next_diag = t
-                    report = core.diagnostic_status(next_diag)
+                    report = rate.apply(core.diagnostic_status(next_diag), core.imu_count,
+                                        next_diag)
                     diags.append((next_diag, report))
                     dbefore.append((n_est, next_diag, report, hw))
                     next_diag += period_ns
@@ -696,7 +728,7 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
     try:
         if output is not None:
             with _output_writer(output, path, fs, ns, overwrite) as w:
-                run(_FastOutput(w, ns.world_frame_id))
+                run(_FastOutput(w, fs, ns))
         else:
             run(None)
     finally:
@@ -892,10 +924,21 @@ def settings_dict(fs, ns):
 def add_settings_arguments(parser):
     """Add ``--params-file`` and ``-p NAME:=VALUE`` (shared with compare and tune)."""
     parser.add_argument('--params-file', action='append', default=[], metavar='YAML',
-                        help='ROS 2 parameter file (/** or attitude_estimator -> '
-                             'ros__parameters); may be given more than once')
+                        help='ROS 2 parameter file (node keys as rcl reads them: /**, '
+                             '/**/attitude_estimator, /ns/attitude_estimator, ...; the output '
+                             'of ros2 param dump); may be given more than once')
     parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
                         dest='params', help='override one parameter, typed like --ros-args -p')
+    parser.add_argument('--node-name', default=DEFAULT_NODE_NAME,
+                        help='node name whose parameter file entries apply (default '
+                             f'{DEFAULT_NODE_NAME})')
+    parser.add_argument('--namespace', default='/',
+                        help='namespace of that node, as the node would run in it (default /)')
+
+
+def parameter_scope(args):
+    """Return ``(node_name, namespace)`` of parsed ``add_settings_arguments`` arguments."""
+    return (getattr(args, 'node_name', DEFAULT_NODE_NAME), getattr(args, 'namespace', '/'))
 
 
 def add_topic_arguments(parser):
@@ -976,12 +1019,73 @@ def format_report(result):
     return lines
 
 
+def settings_for_bag(bag, params_files=(), overrides=(), node_name=DEFAULT_NODE_NAME,
+                     namespace='/'):
+    """Return ``(FilterSettings, NodeSettings, note)`` for replaying ``bag``.
+
+    The world frame is the parameters' when a file or override sets ``world_frame``; else the
+    one the bag's metadata declares (``bag.bag_world_frame``); else the default (ENU).
+
+    :param bag: the input bag folder.
+    :param params_files: parameter files (``--params-file``), in order.
+    :param overrides: ``name:=value`` strings (``-p``).
+    :param node_name: the node whose parameter file entries apply.
+    :param namespace: that node's namespace.
+    :returns: the settings and a line saying which world frame is used and why.
+    :raises ValueError: on bad parameters or an unreadable bag.
+    """
+    params = merge_parameters(params_files, overrides, node_name, namespace)
+    declared = bagio.bag_world_frame(bag)
+    if 'world_frame' in params:
+        source = 'from the parameters'
+        if declared is not None and declared != params['world_frame']:
+            source += f'; the bag declares {declared}'
+    elif declared is not None:
+        params['world_frame'] = declared
+        source = "from the bag's metadata"
+    else:
+        source = 'the default; the bag declares none'
+    fs, ns = settings_from_parameters(params)
+    return fs, ns, f'world frame: {fs.world_frame} ({source})'
+
+
+def check_output_folder(path, option):
+    """Raise ValueError unless the folder ``path`` would be written in is a writable folder.
+
+    :param path: the file or bag folder to write.
+    :param option: the command line option that named it, for the message.
+    """
+    folder = Path(path).absolute().parent
+    for p in [folder] + list(folder.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ValueError(f'{option} {path}: {p} is a file, not a folder')
+            break
+    if not folder.is_dir():
+        raise ValueError(f'{option} {path}: the folder {folder} does not exist')
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f'{option} {path}: the folder {folder} is not writable')
+
+
+def plot_module():
+    """Return :mod:`estimator.plot` with matplotlib, or raise ValueError saying what is missing."""
+    try:
+        from estimator import plot
+        plot.require_matplotlib()
+    except ImportError as err:
+        from estimator.cli import missing_dependency
+        raise ValueError(f'--plot {missing_dependency(err)}') from None
+    return plot
+
+
 def run(args):
     """Run ``estimator replay``; return the exit code."""
     prog = 'estimator replay'
     try:
-        fs, ns = load_settings(args.params_file, args.params)
         input_bag = Path(args.input_bag)
+        fs, ns, frame_note = settings_for_bag(input_bag, args.params_file, args.params,
+                                              *parameter_scope(args))
+        print(frame_note, flush=True)
         sidecar = args.broad_sidecar
         if sidecar is not None and not Path(sidecar).is_file():
             raise ValueError(f'BROAD sidecar {sidecar} does not exist')
@@ -991,6 +1095,11 @@ def run(args):
             out = Path(args.output)
             if out.exists() and not args.overwrite:
                 raise ValueError(f'output {out} exists already (use --overwrite)')
+            check_output_folder(out, '--output')
+        plot = None
+        if args.plot:  # before the replay: a plot that cannot be written leaves no bag
+            plot = plot_module()
+            check_output_folder(Path(args.plot), '--plot')
         result = replay_bag(input_bag, args.output, fs, ns, imu_topic=args.imu_topic,
                             mag_topic=args.mag_topic, gt_topic=args.gt_topic,
                             sidecar=sidecar, progress=sys.stderr.isatty(),
@@ -1000,11 +1109,12 @@ def run(args):
     try:
         for line in format_report(result):
             print(line)
-        if args.plot:  # the only part that loads the result's arrays
-            from estimator import plot
+        if plot is not None:  # the only part that loads the result's arrays
             try:
                 plot.plot_replay(result, args.plot, title=input_bag.name)
             except (OSError, ValueError) as err:
+                if args.output:  # a failed replay leaves nothing under the output name
+                    shutil.rmtree(args.output, ignore_errors=True)
                 return error(prog, f'cannot write the plot {args.plot}: {err}')
             print(f'plot: {args.plot}')
         if args.output:

@@ -22,6 +22,7 @@ import sys
 import tarfile
 import time
 
+from conftest import write_bag_slice
 import numpy as np
 import pytest
 
@@ -104,20 +105,7 @@ def install(tmp_path_factory):
 def bag_slice(tmp_path_factory):
     """Write the first ``SLICE_S`` s of the bundled bag as a bag; return (path, world_frame)."""
     source = _source_bag()
-    out = tmp_path_factory.mktemp('slice') / 'slice'
-    info = bagio.bag_info(source)
-    with bagio.open_reader(source) as reader, \
-            bagio.BagWriter(out, custom_data=info.get('custom_data') or None) as w:
-        conns = [c for c in reader.connections
-                 if c.topic in ('/imu/data_raw', '/imu/mag', '/ground_truth/pose')]
-        for c in conns:
-            w.add_topic(c.topic, c.msgtype)
-        t0 = None
-        for conn, t, raw in reader.messages(connections=conns):
-            t0 = t if t0 is None else t0
-            if t - t0 > SLICE_S * 1e9:
-                break
-            w.write(conn.topic, t, bytes(raw))
+    out = write_bag_slice(source, tmp_path_factory.mktemp('slice') / 'slice', SLICE_S)
     return out, _world_frame(source)
 
 
@@ -552,7 +540,7 @@ def test_diagnostics_timeout_and_reset(start_node, harness, events, bag_slice, t
     assert b'\x00' in levels and levels[-1] == b'\x02'
     ok = [s for t, s in harness.diags if s.level == b'\x00'][-1]
     values = {kv.key: kv.value for kv in ok.values}
-    assert ok.name.startswith('attitude_estimator')
+    assert ok.name == f'{NODE_FQN.lstrip("/")}: filter'  # the full name: instances apart
     trace = float(values['covariance_trace'])
     assert math.isfinite(trace) and 0.0 < trace < ns.trace_warn_threshold
     err = harness.diags[-1][1]
