@@ -15,6 +15,7 @@ SUBCOMMANDS = {
     'replay': 'estimator.replay',
     'compare': 'estimator.compare',
     'tune': 'estimator.tune',
+    'evaluate': 'estimator.evaluate',
 }
 
 

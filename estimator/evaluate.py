@@ -1,0 +1,196 @@
+"""Evaluate one settings file on many bags with ground truth: a per-bag table and the mean.
+
+Replays every bag through ``estimator.replay.replay_bag`` (the node's code path, one
+``EstimatorCore`` per bag) with the settings of ``--params-file`` / ``-p`` and prints, per bag:
+the scored samples (ground-truth samples matched by an estimate of their stamp), the
+sign-invariant attitude error RMSE (total, inclination, heading; degrees), BROAD's score over
+the movement intervals where a sidecar ``<bag>.broad.json`` lies beside the bag (9D with
+``use_mag``, heading-aligned 6D without), and the number of counted rejections (every counter
+of the core: rejected or dropped messages, skipped updates, re-initialisations). The last row
+is the mean over the bags (BROAD's over the bags with a sidecar). ``--json`` prints one JSON
+object instead, ``--csv`` CSV rows. The bags run in parallel on the executor
+(``--workers``, ``--ray``); each is read where it is. A progress bar over the bags appears on
+stderr when it is a terminal.
+
+Exit codes: 0 success; 2 bad arguments, a missing bag, or a bag that could not be evaluated
+(its row says why; the other bags are still printed).
+"""
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+import sys
+
+from estimator import executor as ex
+from estimator import replay
+from estimator.params import load_settings
+
+PROG = 'estimator evaluate'
+# Columns of the table (and of --csv): key, header, format.
+COLUMNS = (('bag', 'bag', '{}'), ('samples', 'samples', '{:d}'),
+           ('rmse_deg', 'RMSE', '{:.3f}'), ('inclination_rmse_deg', 'incl', '{:.3f}'),
+           ('heading_rmse_deg', 'heading', '{:.3f}'), ('broad_rmse_deg', 'BROAD', '{:.3f}'),
+           ('rejected', 'rejected', '{:d}'))
+MEAN_KEYS = ('samples', 'rmse_deg', 'inclination_rmse_deg', 'heading_rmse_deg',
+             'broad_rmse_deg', 'rejected')
+
+
+def evaluate_bag(path, filter_settings, node_settings):
+    """Replay one bag and return its row (a small dict; the unit of work of ``evaluate``).
+
+    :param path: the bag folder, read where it is (a path every worker can read).
+    :param filter_settings: ``FilterSettings``; ``node_settings``: ``NodeSettings``.
+    :returns: ``{'bag', 'path', 'samples', 'missing', 'rmse_deg', 'inclination_rmse_deg',
+        'heading_rmse_deg', 'max_error_deg', 'broad_mode', 'broad_rmse_deg',
+        'broad_scored', 'rejected', 'counters', 'error'}``; ``error`` is None or why the bag
+        could not be scored (then the scores are None).
+    """
+    path = Path(path)
+    row = {'bag': path.name, 'path': str(path), 'samples': 0, 'missing': 0, 'rmse_deg': None,
+           'inclination_rmse_deg': None, 'heading_rmse_deg': None, 'max_error_deg': None,
+           'broad_mode': None, 'broad_rmse_deg': None, 'broad_scored': 0, 'rejected': 0,
+           'counters': {}, 'error': None}
+    try:
+        result = replay.replay_bag(path, None, filter_settings, node_settings,
+                                   sidecar='auto', progress=False)
+    except (ValueError, OSError) as err:  # BagError is a ValueError
+        row['error'] = ' '.join(str(err).split())
+        return row
+    try:
+        m = result.metrics
+        row['counters'] = dict(sorted(result.counters.items()))
+        row['rejected'] = int(sum(result.counters.values()))
+        if result.truth is None:
+            row['error'] = 'no ground truth in the bag'
+            return row
+        row['samples'] = int(m.get('matched', 0))
+        row['missing'] = int(m.get('missing', 0))
+        if row['samples'] < 2:
+            row['error'] = 'fewer than two ground-truth samples matched by an estimate'
+            return row
+        for k, src in (('rmse_deg', 'angle_rmse_deg'),
+                       ('inclination_rmse_deg', 'inclination_rmse_deg'),
+                       ('heading_rmse_deg', 'heading_rmse_deg'),
+                       ('max_error_deg', 'max_error_deg')):
+            row[k] = replay._finite_or_none(m[src])
+        if result.broad:
+            row['broad_mode'] = result.broad['mode']
+            row['broad_rmse_deg'] = replay._finite_or_none(result.broad['rmse_deg'])
+            row['broad_scored'] = int(result.broad['scored'])
+    finally:
+        result.close()
+    return row
+
+
+def mean_row(rows):
+    """Return the mean row over the rows without an error (each key over its non-None values).
+
+    :returns: a row dict with ``bag`` ``mean``, ``bags`` the count, None where no value.
+    """
+    ok = [r for r in rows if r['error'] is None]
+    out = {'bag': 'mean', 'bags': len(ok)}
+    for k in MEAN_KEYS:
+        vals = [r[k] for r in ok if r[k] is not None]
+        out[k] = (math.fsum(vals) / len(vals)) if vals else None
+    return out
+
+
+def _cell(value, fmt):
+    if value is None:
+        return '-'
+    if fmt == '{:d}' and isinstance(value, float):
+        return f'{value:.1f}'
+    return fmt.format(value)
+
+
+def format_table(rows):
+    """Return the text table: one line per bag, then the mean."""
+    mean = mean_row(rows)
+    cells = [[h for _, h, _ in COLUMNS]]
+    for r in rows + [mean]:
+        cells.append([_cell(r.get(k), f) for k, _, f in COLUMNS])
+    widths = [max(len(c[i]) for c in cells) for i in range(len(COLUMNS))]
+    lines = []
+    for j, c in enumerate(cells):
+        line = '  '.join(c[i].ljust(widths[i]) if i == 0 else c[i].rjust(widths[i])
+                         for i in range(len(c)))
+        if 0 < j <= len(rows) and rows[j - 1]['error'] is not None:
+            line += f'  error: {rows[j - 1]["error"]}'
+        lines.append(line)
+    return lines
+
+
+def format_csv(rows):
+    """Return CSV text: a header, one line per bag, then the mean (empty cells for none)."""
+    buf = io.StringIO()
+    keys = [k for k, _, _ in COLUMNS] + ['missing', 'max_error_deg', 'broad_mode', 'error']
+    w = csv.writer(buf, lineterminator='\n')
+    w.writerow(keys)
+    for r in rows + [mean_row(rows)]:
+        w.writerow(['' if r.get(k) is None else repr(r[k]) if isinstance(r[k], float)
+                    else r[k] for k in keys])
+    return buf.getvalue()
+
+
+def evaluate(bags, filter_settings, node_settings, executor=None, progress=False):
+    """Evaluate settings on bags; return their rows in the order of ``bags``.
+
+    :param bags: bag folders.
+    :param executor: ``executor.LocalExecutor`` or ``RayExecutor`` (None: this process).
+    :param progress: show a tqdm bar over the bags on stderr.
+    """
+    executor = executor or ex.LocalExecutor(1)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(bags), unit='bag', file=sys.stderr, leave=False)
+    try:
+        return executor.map(evaluate_bag, [(str(b), filter_settings, node_settings)
+                                           for b in bags],
+                            on_result=None if bar is None else lambda i, r: bar.update(1))
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def add_arguments(parser):
+    """Add the ``estimator evaluate`` arguments to ``parser``."""
+    parser.add_argument('bags', nargs='+', metavar='BAG', help='rosbag2 bags with ground truth')
+    replay.add_settings_arguments(parser)
+    fmt = parser.add_mutually_exclusive_group()
+    fmt.add_argument('--json', action='store_true',
+                     help='print one JSON object (rows, mean, settings) instead of the table')
+    fmt.add_argument('--csv', action='store_true', help='print CSV instead of the table')
+    ex.add_arguments(parser)
+
+
+def run(args):
+    """Run ``estimator evaluate``; return the exit code."""
+    try:
+        fs, ns = load_settings(args.params_file, args.params)
+        for b in args.bags:
+            if not Path(b).exists():
+                raise ValueError(f'bag {b} does not exist')
+        executor = ex.make_executor(args.workers, args.ray)
+    except (ValueError, ex.ExecutorError) as err:
+        return replay.error(PROG, err)
+    try:
+        rows = evaluate(args.bags, fs, ns, executor, progress=sys.stderr.isatty())
+    except ex.ExecutorError as err:
+        return replay.error(PROG, err)
+    finally:
+        executor.close()
+    if args.json:
+        print(json.dumps({'bags': rows, 'mean': mean_row(rows),
+                          'settings': replay.settings_dict(fs, ns)}))
+    elif args.csv:
+        sys.stdout.write(format_csv(rows))
+    else:
+        for line in format_table(rows):
+            print(line)
+    failed = [r for r in rows if r['error'] is not None]
+    for r in failed:
+        print(f'{PROG}: error: {r["path"]}: {r["error"]}', file=sys.stderr)
+    return 2 if failed else 0
