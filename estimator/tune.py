@@ -20,7 +20,7 @@ scored with the result.
 Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
 """
 
-from concurrent.futures import ProcessPoolExecutor
+from collections import OrderedDict
 from dataclasses import dataclass
 import math
 from pathlib import Path
@@ -62,6 +62,7 @@ class TuneBag:
     :param ref_rows: (n,) row of the recorded estimates for each scored reference sample.
     :param ref_q: (n, 4) reference attitudes of the scored samples.
     :param n_missing: scored reference samples without an estimate of the same stamp.
+    :param path: the bag folder as given (tasks name the bag by it).
     """
 
     name: str
@@ -71,6 +72,7 @@ class TuneBag:
     ref_q: np.ndarray
     n_missing: int
     sidecar: bool
+    path: str = ''
 
 
 def prepare_bag(path):
@@ -103,7 +105,7 @@ def prepare_bag(path):
         raise ValueError(f'{path}: no estimate matches a ground-truth sample to score')
     record, rows = np.unique(est_idx, return_inverse=True)
     return TuneBag(path.name, arrays, record, rows, arrays.gt_q[ref_idx[ok]],
-                   int(np.count_nonzero(~ok)), side.is_file())
+                   int(np.count_nonzero(~ok)), side.is_file(), str(path))
 
 
 def score_estimates(q_rec, bag, mode):
@@ -151,16 +153,59 @@ def score_sets(bag, settings_list, mode='9d'):
     return np.where(np.isfinite(out), out, np.inf)
 
 
-_WORKER_BAGS = None
+# Prepared bags kept by each process (a worker of the pool or of Ray, or the calling process):
+# the tasks name a bag by its path, the worker reads it once and keeps the last few.
+BAG_CACHE_SIZE = 8
+_BAG_CACHE = OrderedDict()
 
 
-def _init_worker(bags):
-    global _WORKER_BAGS
-    _WORKER_BAGS = bags
+def _cache_key(path):
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError:
+        return (str(p), None)
+    return (str(p), st.st_mtime_ns)
 
 
-def _task(b, settings_list, mode):
-    return b, score_sets(_WORKER_BAGS[b], settings_list, mode)
+def remember_bag(bag):
+    """Keep a prepared ``TuneBag`` in this process's cache (under its path)."""
+    _BAG_CACHE[_cache_key(bag.path)] = bag
+    _BAG_CACHE.move_to_end(_cache_key(bag.path))
+    while len(_BAG_CACHE) > BAG_CACHE_SIZE:
+        _BAG_CACHE.popitem(last=False)
+    return bag
+
+
+def cached_bag(path):
+    """Return the prepared bag at ``path``, from this process's cache or read now.
+
+    :raises ValueError: as ``prepare_bag``.
+    """
+    key = _cache_key(path)
+    bag = _BAG_CACHE.get(key)
+    if bag is None:
+        return remember_bag(prepare_bag(path))
+    _BAG_CACHE.move_to_end(key)
+    return bag
+
+
+def check_task(path):
+    """Prepare the bag at ``path`` in this worker; return ``(name, error or None)``."""
+    try:
+        return cached_bag(path).name, None
+    except ValueError as err:  # BagError is a ValueError
+        return Path(path).name, ' '.join(str(err).split())
+
+
+def score_task(path, settings_list, mode):
+    """Return ``score_sets`` of the bag at ``path`` (read where it is): the executor's task.
+
+    :param path: bag folder every worker can read.
+    :param settings_list: the ``FilterSettings`` of the batch; ``mode``: ``9d`` or ``6d``.
+    :returns: (M,) RMSE in degrees.
+    """
+    return score_sets(cached_bag(path), settings_list, mode)
 
 
 def metric_modes(metric):
@@ -171,39 +216,60 @@ def metric_modes(metric):
 
 
 class Evaluator:
-    """Score parameter sets on every bag, in a pool of ``workers`` processes (0: in process).
+    """Score parameter sets on every bag, as tasks on an executor (``estimator.executor``).
 
-    Columns of the result: bag ``b`` in the ``k``-th mode of ``metric_modes(metric)`` is
-    column ``k * B + b`` (``both``: the 9D scores of all bags, then their 6D scores).
+    A task is one bag (its path), a batch of at most ``MAX_SETS_PER_RUN`` parameter sets and
+    a mode; it returns their RMSE. Columns of the result: bag ``b`` in the ``k``-th mode of
+    ``metric_modes(metric)`` is column ``k * B + b`` (``both``: the 9D scores of all bags,
+    then their 6D scores). The result does not depend on the executor or its workers.
+
+    :param bags: ``TuneBag`` objects or bag paths.
+    :param executor: ``LocalExecutor`` or ``RayExecutor`` (None: a local one of ``workers``).
+    :param workers: processes of the default executor (1: this process).
+    :param bar: a tqdm bar advanced by the set-bag pairs scored, or None.
     """
 
-    def __init__(self, bags, mode, workers=2, bar=None):
-        self.bags = bags
+    def __init__(self, bags, mode, workers=2, bar=None, executor=None):
+        from estimator.executor import LocalExecutor
+        self.paths = []
+        for b in bags:
+            if isinstance(b, TuneBag):
+                remember_bag(b)
+                b = b.path
+            self.paths.append(str(b))
         self.modes = metric_modes(mode)
         self.bar = bar
-        self.pool = ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(bags,)) \
-            if workers > 1 else None
+        self._own = executor is None
+        self.executor = LocalExecutor(max(1, workers)) if executor is None else executor
+
+    def check(self):
+        """Read every bag on the executor; return their names or raise the first error.
+
+        :raises ValueError: naming the first bag that cannot be scored.
+        """
+        names = []
+        for name, err in self.executor.map(check_task, [(p,) for p in self.paths]):
+            if err is not None:
+                raise ValueError(err)
+            names.append(name)
+        return names
 
     def __call__(self, settings_list):
         """Return (M, B * number of modes) RMSE in degrees."""
-        nb = len(self.bags)
+        nb = len(self.paths)
         out = np.empty((len(settings_list), nb * len(self.modes)))
-        tasks = [(b, settings_list[i:i + MAX_SETS_PER_RUN], i, k)
-                 for i in range(0, len(settings_list), MAX_SETS_PER_RUN)
-                 for k in range(len(self.modes)) for b in range(nb)]
-        if self.pool is None:
-            for b, chunk, i, k in tasks:
-                out[i:i + len(chunk), k * nb + b] = score_sets(self.bags[b], chunk,
-                                                               self.modes[k])
-                self._advance(len(chunk))
-        else:
-            futures = {self.pool.submit(_task, b, chunk, self.modes[k]): (i, len(chunk), k)
-                       for b, chunk, i, k in tasks}
-            for fut in futures:
-                i, n, k = futures[fut]
-                b, res = fut.result()
-                out[i:i + n, k * nb + b] = res
-                self._advance(n)
+        slots = [(i, min(MAX_SETS_PER_RUN, len(settings_list) - i), k * nb + b)
+                 for b in range(nb) for k in range(len(self.modes))
+                 for i in range(0, len(settings_list), MAX_SETS_PER_RUN)]
+        tasks = [(self.paths[c % nb], settings_list[i:i + n], self.modes[c // nb])
+                 for i, n, c in slots]
+
+        def done(j, res):
+            i, n, c = slots[j]
+            out[i:i + n, c] = res
+            self._advance(n)
+
+        self.executor.map(score_task, tasks, on_result=done)
         return out
 
     def _advance(self, n):
@@ -211,8 +277,9 @@ class Evaluator:
             self.bar.update(n)
 
     def close(self):
-        if self.pool is not None:
-            self.pool.shutdown()
+        """Stop the executor when this evaluator made it."""
+        if self._own:
+            self.executor.close()
 
 
 def tunable_names(start, mode):
@@ -326,6 +393,165 @@ def search(evaluate, start, names, budget, objectives, seed=0, prior_weight=0.0)
     return [(s, sc, start_scores) for s, sc, _ in best]
 
 
+SEARCHES = ('lhs', 'optuna')
+SAMPLERS = ('cmaes', 'tpe')
+# Parameter sets asked of Optuna per batch by default (one batched run per bag and mode).
+OPTUNA_BATCH = 32
+# An objective that is not finite (a diverged set) is told as this many degrees.
+WORST_OBJECTIVE = 1e4
+
+
+def search_box(start, names):
+    """Return ``{name: (low, high)}``: +-1.5 decades around the start, within the bounds."""
+    box = {}
+    for n in names:
+        lo, hi = _bounds(n)
+        c = math.log10(getattr(start, n))
+        box[n] = (10.0 ** max(lo, c - ROUND_SPREADS[0]), 10.0 ** min(hi, c + ROUND_SPREADS[0]))
+    return box
+
+
+def make_sampler(kind, seed, batch):
+    """Return an Optuna sampler: ``cmaes`` (CMA-ES, one generation per batch) or ``tpe``.
+
+    :param seed: its seed (the search gives each batch its own, so that a resumed study
+        asks what an uninterrupted one would).
+    :param batch: parameter sets asked per round (CMA-ES's population size).
+    """
+    import optuna
+    if kind == 'cmaes':
+        return optuna.samplers.CmaEsSampler(seed=seed, popsize=batch,
+                                            warn_independent_sampling=False)
+    if kind == 'tpe':
+        return optuna.samplers.TPESampler(seed=seed, multivariate=True,
+                                          warn_independent_sampling=False)
+    raise ValueError(f'sampler must be one of {", ".join(SAMPLERS)}, got {kind!r}')
+
+
+def open_studies(count, storage_path=None, resume=False, config=None):
+    """Create (or, with ``resume``, load) one Optuna study per objective.
+
+    :param count: number of objectives.
+    :param storage_path: the journal file (``--study``), or None to keep the studies in memory.
+    :param config: dict stored with a new study and checked against a resumed one.
+    :raises ValueError: when resuming without a study, or a new study would overwrite one,
+        or the stored study was made with another ``config``.
+    """
+    import optuna
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if storage_path is None:
+        if resume:
+            raise ValueError('--resume needs --study FILE')
+        storage = optuna.storages.InMemoryStorage()
+    else:
+        backend = optuna.storages.journal.JournalFileBackend(str(storage_path))
+        storage = optuna.storages.JournalStorage(backend)
+    existing = {s.study_name for s in optuna.get_all_study_summaries(storage)}
+    studies = []
+    for k in range(count):
+        name = f'objective-{k}'
+        if resume:
+            if name not in existing:
+                raise ValueError(f'--resume: no study {name} in {storage_path}')
+            study = optuna.load_study(study_name=name, storage=storage)
+            stored = study.user_attrs.get('config')
+            if config is not None and stored != config:
+                diff = sorted(k for k in set(stored or {}) | set(config)
+                              if (stored or {}).get(k) != config.get(k))
+                raise ValueError(f'--resume: the study in {storage_path} was made with other '
+                                 f'arguments ({", ".join(diff)})')
+        else:
+            if name in existing:
+                raise ValueError(f'the study file {storage_path} holds a study already: '
+                                 'add --resume to go on with it, or name a new file')
+            study = optuna.create_study(study_name=name, storage=storage,
+                                        direction='minimize')
+            if config is not None:
+                study.set_user_attr('config', config)
+        studies.append(study)
+    return studies
+
+
+def _settings_of(start, params):
+    return start.replaced(**{n: float(v) for n, v in params.items()})
+
+
+def optuna_search(evaluate, start, names, budget, objectives, seed=0, prior_weight=0.0,
+                  sampler='cmaes', batch=OPTUNA_BATCH, studies=None):
+    """Minimise each objective with Optuna's ask-and-tell; return the best per objective.
+
+    Each objective has its own study (``open_studies``); every round asks up to ``batch``
+    parameter sets of each study, scores all of them in one ``evaluate`` call (one batched
+    run per bag) and tells each study its sets' objective: the mean RMSE over its bags plus
+    ``prior_penalty`` (as ``search``). The start is scored in the first round and is the
+    result when no set beats it. ``budget`` counts the start, as in ``search``. A study
+    interrupted between ask and tell keeps its asked sets as running trials: the next call
+    on it scores those first, so a resumed search loses nothing and, resumed at a round's
+    end, asks what an uninterrupted one would (each round's sampler is seeded from ``seed``,
+    the objective and the trials done).
+
+    :param evaluate: callable ``settings_list -> (M, B)`` RMSE.
+    :param objectives: list of column-index lists.
+    :param sampler: ``cmaes`` or ``tpe``.
+    :param batch: parameter sets per study and round (>= 1).
+    :param studies: from ``open_studies`` (None: new studies in memory).
+    :returns: list per objective of ``(best FilterSettings, its (B,) RMSE, start (B,) RMSE)``.
+    """
+    import optuna
+    from optuna.trial import TrialState
+    if batch < 1:
+        raise ValueError(f'batch must be >= 1, got {batch}')
+    if studies is None:
+        studies = open_studies(len(objectives))
+    if len(studies) != len(objectives):
+        raise ValueError('one study per objective is needed')
+    dists = {n: optuna.distributions.FloatDistribution(lo, hi, log=True)
+             for n, (lo, hi) in search_box(start, names).items()}
+    n_trials = budget - 1
+    start_scores = studies[0].user_attrs.get('start_scores')
+    while True:
+        asked = []  # (study index, trial number, FilterSettings)
+        for k, st in enumerate(studies):
+            for t in st.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+                asked.append((k, t.number, _settings_of(start, t.params)))
+        if not asked:
+            for k, st in enumerate(studies):
+                done = len(st.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
+                m = min(batch, n_trials - done)
+                if m <= 0:
+                    continue
+                st.sampler = make_sampler(sampler, (seed * 1009 + k) * 100003 + done, batch)
+                for _ in range(m):
+                    t = st.ask(dists)
+                    asked.append((k, t.number, _settings_of(start, t.params)))
+        if not asked and start_scores is not None:
+            break
+        sets = [s for _, _, s in asked]
+        if start_scores is None:
+            sets = [start] + sets
+        sc = evaluate(sets)
+        if start_scores is None:
+            start_scores = [float(x) for x in sc[0]]
+            studies[0].set_user_attr('start_scores', start_scores)
+            sc = sc[1:]
+        pen = prior_penalty(sets[-len(asked):] if asked else [], start, names, prior_weight)
+        for (k, number, _), row, p in zip(asked, sc, pen):
+            value = float(np.mean(row[objectives[k]]) + p)
+            studies[k].set_user_attr(f'scores-{number}', [float(x) for x in row])
+            studies[k].tell(number, value if math.isfinite(value) else WORST_OBJECTIVE)
+    start_scores = np.asarray(start_scores)
+    results = []
+    for k, (st, obj) in enumerate(zip(studies, objectives)):
+        best = (start, start_scores, float(np.mean(start_scores[obj])))
+        attrs = st.user_attrs
+        for t in st.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+            if t.value < best[2]:
+                best = (_settings_of(start, t.params),
+                        np.asarray(attrs[f'scores-{t.number}']), t.value)
+        results.append((best[0], best[1], start_scores))
+    return results
+
+
 def write_params(path, params, tuned, header_lines):
     """Write a ROS 2 parameter file: ``params`` with ``tuned`` values, under ``/**``."""
     merged = dict(params)
@@ -363,9 +589,22 @@ def add_arguments(parser):
                         help='regularisation: degrees of RMSE a set must gain per squared '
                              'decade it moves from the start (0: plain mean RMSE; default '
                              f'{PRIOR_WEIGHT})')
-    parser.add_argument('--workers', type=int, default=2, help='processes (bags in parallel)')
     parser.add_argument('--seed', type=int, default=0, help='seed of the search')
+    parser.add_argument('--search', choices=SEARCHES, default='lhs',
+                        help='lhs: Latin hypercube and two refinement rounds; optuna: '
+                             "Optuna's ask-and-tell with --sampler (needs optuna)")
+    parser.add_argument('--sampler', choices=SAMPLERS, default='cmaes',
+                        help='the Optuna sampler (default cmaes)')
+    parser.add_argument('--batch', type=int, default=OPTUNA_BATCH, metavar='N',
+                        help='Optuna: parameter sets asked per round and objective '
+                             f'(default {OPTUNA_BATCH})')
+    parser.add_argument('--study', metavar='FILE',
+                        help='Optuna: keep the study in this journal file (resumable)')
+    parser.add_argument('--resume', action='store_true',
+                        help='Optuna: go on with the study in --study FILE')
     add_settings_arguments(parser)
+    from estimator import executor
+    executor.add_arguments(parser)
 
 
 def _error(message):
@@ -373,8 +612,16 @@ def _error(message):
     return 2
 
 
+def _study_config(args, names, bags):
+    return {'bags': [str(b) for b in bags], 'names': list(names), 'metric': args.metric,
+            'budget': args.budget, 'loo': bool(args.loo), 'seed': args.seed,
+            'sampler': args.sampler, 'batch': args.batch,
+            'prior_weight': float(args.prior_weight)}
+
+
 def run(args):
     """Run ``estimator tune``; return the exit code."""
+    from estimator import executor as ex
     try:
         if args.budget < 3:
             raise ValueError(f'--budget must be >= 3, got {args.budget}')
@@ -382,41 +629,83 @@ def run(args):
             raise ValueError(f'--prior-weight must be >= 0, got {args.prior_weight}')
         if args.loo and len(args.bags) < 2:
             raise ValueError('--loo needs at least two bags')
+        if args.search == 'lhs' and (args.study or args.resume):
+            raise ValueError('--study and --resume need --search optuna')
+        if args.resume and not args.study:
+            raise ValueError('--resume needs --study FILE')
+        if args.batch < 1:
+            raise ValueError(f'--batch must be >= 1, got {args.batch}')
+        if args.search == 'optuna':
+            try:
+                import optuna  # noqa: F401
+            except ImportError:
+                raise ValueError('--search optuna needs the optuna package '
+                                 '(pip install -r requirements.txt)') from None
         out = Path(args.out)
         if not out.parent.is_dir():
             raise ValueError(f'the folder of --out {out} does not exist')
         params = merge_parameters(args.params_file, args.params)
         start, _ = settings_from_parameters(params)
         start = _mode_settings(start, args.metric)
-        bags = [prepare_bag(b) for b in args.bags]
-    except ValueError as err:  # BagError is a ValueError
+        for b in args.bags:
+            if not Path(b).exists():
+                raise ValueError(f'bag {b} does not exist')
+        names = tunable_names(start, args.metric)
+        if not names:
+            raise ValueError('no noise setting with a value > 0 to tune')
+        executor = ex.make_executor(args.workers, args.ray)
+    except (ValueError, ex.ExecutorError) as err:  # BagError is a ValueError
         return _error(err)
-    names = tunable_names(start, args.metric)
-    if not names:
-        return _error('no noise setting with a value > 0 to tune')
-    nb = len(bags)
+    try:
+        return _run(args, params, start, names, executor)
+    except (ValueError, ex.ExecutorError) as err:
+        return _error(err)
+    finally:
+        executor.close()
+
+
+def _run(args, params, start, names, executor):
+    nb = len(args.bags)
     modes = metric_modes(args.metric)
+    ev = Evaluator(args.bags, args.metric, executor=executor)
+    names_of_bags = ev.check()
     ncol = nb * len(modes)
     objectives = [list(range(ncol))]
     if args.loo:
         objectives += [[c for c in range(ncol) if c % nb != i] for i in range(nb)]
-    sizes = round_sizes(args.budget)
-    total = (sizes[0] + len(objectives) * sum(sizes[1:])) * ncol
+    studies = None
+    if args.search == 'optuna':
+        studies = open_studies(len(objectives), args.study, args.resume,
+                               _study_config(args, names, args.bags))
+        total = (1 + len(objectives) * (args.budget - 1)) * ncol
+        how = (f'optuna {args.sampler}, batches of {args.batch}'
+               + (f', study {args.study}' + (' (resumed)' if args.resume else '')
+                  if args.study else ''))
+    else:
+        sizes = round_sizes(args.budget)
+        total = (sizes[0] + len(objectives) * sum(sizes[1:])) * ncol
+        how = f'lhs rounds {"/".join(map(str, sizes))}'
     print(f'tuning {", ".join(names)} on {nb} bag(s), metric {args.metric}, budget '
-          f'{args.budget} (rounds {"/".join(map(str, sizes))}'
-          + (f', {len(objectives) - 1} leave-one-out searches' if args.loo else '') + ')')
+          f'{args.budget} ({how}'
+          + (f', {len(objectives) - 1} leave-one-out searches' if args.loo else '')
+          + f'; {executor.describe()})')
     try:
         from tqdm import tqdm
-        bar = tqdm(total=total, unit='set-bag', file=sys.stderr, mininterval=1.0)
+        bar = tqdm(total=total, unit='set-bag', file=sys.stderr, mininterval=1.0,
+                   disable=not sys.stderr.isatty())
     except ImportError:  # pragma: no cover - tqdm is a pinned dependency
         bar = None
+    ev.bar = bar
     t0 = time.perf_counter()
-    ev = Evaluator(bags, args.metric, workers=min(args.workers, nb), bar=bar)
     try:
-        results = search(ev, start, names, args.budget, objectives, seed=args.seed,
-                         prior_weight=args.prior_weight)
+        if args.search == 'optuna':
+            results = optuna_search(ev, start, names, args.budget, objectives, seed=args.seed,
+                                    prior_weight=args.prior_weight, sampler=args.sampler,
+                                    batch=args.batch, studies=studies)
+        else:
+            results = search(ev, start, names, args.budget, objectives, seed=args.seed,
+                             prior_weight=args.prior_weight)
     finally:
-        ev.close()
         if bar is not None:
             bar.close()
     elapsed = time.perf_counter() - t0
@@ -424,19 +713,22 @@ def run(args):
     tuned = {n: getattr(best, n) for n in names}
     if args.metric == '6d':
         tuned['use_mag'] = False
-    names_of_bags = [b.name for b in bags]
     label = names_of_bags if len(modes) == 1 else [
         f'{n} {m}' for m in modes for n in names_of_bags]
+    pw = prior_penalty([best], start, names, args.prior_weight)[0]
     header = [f'Tuned by `estimator tune --metric {args.metric} --budget {args.budget} '
-              f'--prior-weight {args.prior_weight:g}` on: '
-              f'{", ".join(names_of_bags)}',
+              f'--prior-weight {args.prior_weight:g} --search {args.search}'
+              + (f' --sampler {args.sampler} --batch {args.batch}'
+                 if args.search == 'optuna' else '')
+              + f'` on: {", ".join(names_of_bags)}',
               f'mean {args.metric.upper()} RMSE {np.mean(before):.3f} deg (start) -> '
               f'{np.mean(after):.3f} deg (tuned)']
-    write_params(out, params, tuned, header)
-    print(f'searched {sum(sizes) if not args.loo else total // ncol} parameter sets in '
-          f'{elapsed:.1f} s')
+    write_params(args.out, params, tuned, header)
+    print(f'searched {total // ncol} parameter sets in {elapsed:.1f} s')
     print('tuned: ' + ', '.join(f'{n} {getattr(start, n):.4g} -> {tuned[n]:.4g}'
                                 for n in names))
+    print(f'objective (mean RMSE + prior): {np.mean(before):.4f} -> '
+          f'{np.mean(after) + pw:.4f} deg')
     print(f'{args.metric.upper()} RMSE, deg:')
     for line in format_table(label, before, after):
         print(line)
@@ -449,5 +741,5 @@ def run(args):
             s = results[1 + i][0]
             print(f'  {names_of_bags[i]}: '
                   + ', '.join(f'{n} {getattr(s, n):.4g}' for n in names))
-    print(f'output: {out}')
+    print(f'output: {args.out}')
     return 0
