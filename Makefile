@@ -26,9 +26,12 @@ PARAMS ?= $(or $(wildcard config/$(notdir $(BAG:%/=%)).yaml),config/estimator.ya
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
+# requirements-cluster.txt (Ray, the optional cluster extra) is installed too: the tests of
+# the Ray executor need it.
+$(STAMP): requirements.txt requirements-cluster.txt constraints.txt setup.py setup.cfg package.xml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt -c constraints.txt
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt \
+		-r requirements-cluster.txt -c constraints.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	@touch $@
 

@@ -16,6 +16,8 @@ setup(
         ('share/' + package_name + '/config', glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
+    # Ray for `estimator evaluate/tune --ray` (pip install '.[cluster]'); never the node's.
+    extras_require={'cluster': ['ray==2.61.0']},
     zip_safe=True,
     maintainer='estimator maintainers',
     maintainer_email='estimator@example.com',

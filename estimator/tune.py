@@ -423,8 +423,7 @@ def make_sampler(kind, seed, batch):
         return optuna.samplers.CmaEsSampler(seed=seed, popsize=batch,
                                             warn_independent_sampling=False)
     if kind == 'tpe':
-        return optuna.samplers.TPESampler(seed=seed, multivariate=True,
-                                          warn_independent_sampling=False)
+        return optuna.samplers.TPESampler(seed=seed, multivariate=True)
     raise ValueError(f'sampler must be one of {", ".join(SAMPLERS)}, got {kind!r}')
 
 

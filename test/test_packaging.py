@@ -76,9 +76,13 @@ def _is_ros(module):
 
 
 def test_every_import_is_declared():
-    """Check ROS imports against package.xml and the other libraries against requirements.txt."""
+    """Check ROS imports against package.xml and the other libraries against requirements.txt.
+
+    Ray, the optional cluster extra, is in requirements-cluster.txt (and setup.py's extras).
+    """
     exec_depends = {e.text for e in _package_xml().findall('exec_depend')}
-    requirements = (REPO_ROOT / 'requirements.txt').read_text().lower().replace('_', '-')
+    requirements = ''.join((REPO_ROOT / name).read_text() for name in (
+        'requirements.txt', 'requirements-cluster.txt')).lower().replace('_', '-')
     problems = []
     for path in sorted((REPO_ROOT / PACKAGE).glob('*.py')):
         for module in sorted(_third_party_imports(path) - {PACKAGE}):
