@@ -1,0 +1,206 @@
+"""Throughput of ``estimator evaluate`` and of one tuning round against the number of workers.
+
+Measures, in one run on the same bags: ``evaluate.evaluate`` (one single-filter replay per
+bag, the node's code path) and one tuning round (``tune.Evaluator``: ``--sets`` parameter sets
+scored on every bag by the batched filter) on a local process pool of 1 and of 2 workers
+(``--workers``), optionally also on a local Ray instance (``--ray``); prints bags per second,
+set-bags per second and the ratio of each to 1 worker. The round is timed twice: cold (each
+worker reads the bags it is given first) and warm (the bags are in the workers' caches).
+
+``--searches BUDGET`` also runs the three searches of ``estimator tune`` (lhs, optuna with
+CMA-ES, optuna with TPE) with the same evaluation budget on the bags and prints the objective
+each reaches (mean RMSE plus the prior) and its time: the measurement behind the README's
+choice of sampler.
+
+Without BAG arguments it simulates ``--bags`` AUV bags of ``--duration`` s in a temporary
+folder. Tune's start is ``--params-file`` / ``-p`` (default ``config/auv_waves.yaml`` with a
+deliberately poor ``accel_noise`` and ``gyro_noise``, so that the searches have work to do).
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_fleet.py [BAG ...] [--bags 4] [--duration 60]
+        [--sets 64] [--workers 1 2] [--ray] [--searches 49] [--params-file YAML] [-p N:=V]
+"""
+
+import argparse
+import os
+from pathlib import Path
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from estimator import evaluate, executor, simulate, tune  # noqa: E402
+from estimator.params import load_settings, merge_parameters  # noqa: E402
+from estimator.settings import settings_from_parameters  # noqa: E402
+
+POOR_START = ['accel_noise:=0.01', 'gyro_noise:=0.01']
+
+
+def _timed(fn, args):
+    """Run ``fn(*args)`` and return ``(its result, the CPU time it took in its process)``."""
+    c0 = time.process_time()
+    res = fn(*args)
+    return res, time.process_time() - c0
+
+
+class CpuCounting:
+    """An executor that adds up the CPU time its tasks took in the workers (``cpu_s``)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.cpu_s = 0.0
+
+    def map(self, fn, tasks, on_result=None):
+        """Run the tasks on the inner executor, counting their CPU time."""
+        def done(i, r):
+            self.cpu_s += r[1]
+            if on_result is not None:
+                on_result(i, r[0])
+        return [r[0] for r in self.inner.map(_timed, [(fn, t) for t in tasks], done)]
+
+    def close(self):
+        """Close the inner executor."""
+        self.inner.close()
+
+
+def _make_executor(kind, workers):
+    if kind == 'ray':
+        return CpuCounting(executor.RayExecutor('local', workers))
+    return CpuCounting(executor.LocalExecutor(workers))
+
+
+def measure(bags, start, names, sets, kind, workers):
+    """Return wall times (evaluate, cold round, warm round), CPU times and the round's scores.
+
+    The CPU times are those the tasks of evaluate and of the warm round took in the workers.
+    """
+    _, ns = load_settings([])
+    ex = _make_executor(kind, workers)
+    try:
+        t0 = time.perf_counter()
+        rows = evaluate.evaluate(bags, start, ns, ex)
+        t_eval = time.perf_counter() - t0
+        cpu_eval = ex.cpu_s
+        bad = [r for r in rows if r['error']]
+        if bad:
+            raise SystemExit(f'{bad[0]["path"]}: {bad[0]["error"]}')
+        rng = np.random.default_rng(0)
+        cands = tune.candidates(start, names, sets, 1.5, rng, include_center=True)
+        ev = tune.Evaluator(bags, '9d', executor=ex)
+        t0 = time.perf_counter()
+        ev.check()
+        first = ev(cands)
+        t_cold = time.perf_counter() - t0
+        cpu0 = ex.cpu_s
+        t0 = time.perf_counter()
+        second = ev(cands)
+        t_warm = time.perf_counter() - t0
+        cpu_warm = ex.cpu_s - cpu0
+        np.testing.assert_array_equal(first, second)
+    finally:
+        ex.close()
+    return (t_eval, t_cold, t_warm), (cpu_eval, cpu_warm), first
+
+
+def compare_searches(bags, start, names, budget, workers, prior_weight, batch):
+    """Run lhs, optuna-cmaes and optuna-tpe with one budget; print objective and time."""
+    ex = executor.LocalExecutor(workers)
+    ev = tune.Evaluator(bags, '9d', executor=ex)
+    ev.check()
+    obj = [list(range(len(bags)))]
+    print(f'\nsearches, budget {budget} parameter sets each, {len(bags)} bags, prior '
+          f'{prior_weight:g}, optuna batches of {batch}:')
+    print(f'{"search":<14} {"objective":>10} {"mean RMSE":>10} {"time s":>8}')
+    try:
+        for name in ('lhs', 'cmaes', 'tpe'):
+            t0 = time.perf_counter()
+            if name == 'lhs':
+                res = tune.search(ev, start, names, budget, obj, prior_weight=prior_weight)
+            else:
+                res = tune.optuna_search(ev, start, names, budget, obj,
+                                         prior_weight=prior_weight, sampler=name,
+                                         batch=batch)
+            dt = time.perf_counter() - t0
+            best, after, before = res[0]
+            pen = tune.prior_penalty([best], start, names, prior_weight)[0]
+            if name == 'lhs':
+                print(f'{"start":<14} {np.mean(before):10.4f} {np.mean(before):10.4f}')
+            print(f'{name:<14} {np.mean(after) + pen:10.4f} {np.mean(after):10.4f} '
+                  f'{dt:8.1f}')
+    finally:
+        ex.close()
+
+
+def main(argv=None):
+    """Run the benchmark; print the table."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument('bags', nargs='*', metavar='BAG')
+    p.add_argument('--bags', dest='n_bags', type=int, default=4,
+                   help='simulated bags when no BAG is given')
+    p.add_argument('--duration', type=float, default=60.0, help='s of each simulated bag')
+    p.add_argument('--sets', type=int, default=64, help='parameter sets of the tuning round')
+    p.add_argument('--workers', type=int, nargs='+', default=[1, 2])
+    p.add_argument('--ray', action='store_true', help='also time a local Ray instance')
+    p.add_argument('--searches', type=int, default=0, metavar='BUDGET',
+                   help='also compare the three searches with this budget')
+    p.add_argument('--no-throughput', action='store_true',
+                   help='only compare the searches (--searches)')
+    p.add_argument('--batch', type=int, default=tune.OPTUNA_BATCH, help='optuna batch')
+    p.add_argument('--prior-weight', type=float, default=tune.PRIOR_WEIGHT)
+    p.add_argument('--params-file', action='append', default=None)
+    p.add_argument('-p', '--param', action='append', default=None, dest='params')
+    args = p.parse_args(argv)
+    files = args.params_file or [str(REPO / 'config' / 'auv_waves.yaml')]
+    overrides = args.params if args.params is not None else (
+        POOR_START if args.params_file is None else [])
+    start, _ = settings_from_parameters(merge_parameters(files, overrides))
+    names = tune.tunable_names(start, '9d')
+    with tempfile.TemporaryDirectory() as tmp:
+        bags = args.bags
+        if not bags:
+            for i in range(args.n_bags):
+                path = Path(tmp) / f'auv{i}'
+                simulate.write_scenario_bag(
+                    simulate.auv_scenario(seed=i, duration=args.duration), path)
+                bags.append(str(path))
+        print(f'{len(bags)} bags; tuning round: {args.sets} sets of {", ".join(names)}; '
+              f'start {" ".join(overrides) or "as the file"}')
+        print(f'load average {" ".join(f"{x:.1f}" for x in os.getloadavg())}')
+        print(f'{"executor":<18} {"evaluate bags/s":>16} {"x":>6} {"round cold set-bag/s":>21} '
+              f'{"x":>6} {"round warm set-bag/s":>21} {"x":>6} {"task cpu s eval/warm":>21}')
+        base = None
+        ref_scores = None
+        runs = [('pool', w) for w in args.workers] + \
+            ([('ray', max(args.workers))] if args.ray else [])
+        if args.no_throughput:
+            runs = []
+        for kind, w in runs:
+            (t_eval, t_cold, t_warm), cpu, scores = measure(bags, start, names, args.sets,
+                                                            kind, w)
+            if ref_scores is None:
+                ref_scores = scores
+            same = np.array_equal(scores, ref_scores)
+            rates = (len(bags) / t_eval, args.sets * len(bags) / t_cold,
+                     args.sets * len(bags) / t_warm)
+            base = base or rates
+            label = f'{kind} {w} worker{"s" if w > 1 else ""}'
+            print(f'{label:<18} {rates[0]:16.3f} {rates[0] / base[0]:6.2f} '
+                  f'{rates[1]:21.1f} {rates[1] / base[1]:6.2f} {rates[2]:21.1f} '
+                  f'{rates[2] / base[2]:6.2f} {cpu[0]:10.1f} {cpu[1]:10.1f}'
+                  + ('' if same else '  SCORES DIFFER'))
+        if runs:
+            print(f'load average {" ".join(f"{x:.1f}" for x in os.getloadavg())}')
+        if args.searches:
+            compare_searches(bags, start, names, args.searches, max(args.workers),
+                             args.prior_weight, args.batch)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
