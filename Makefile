@@ -33,6 +33,9 @@ $(STAMP): requirements.txt requirements-cluster.txt constraints.txt setup.py set
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt \
 		-r requirements-cluster.txt -c constraints.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	@# setup.cfg puts the scripts in lib/estimator (where ros2 run looks); the README's
+	@# .venv/bin/estimator is a link to it.
+	ln -sf ../lib/estimator/estimator $(VENV)/bin/estimator
 	@touch $@
 
 run: $(STAMP)

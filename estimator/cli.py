@@ -24,7 +24,8 @@ def build_parser():
     parser = argparse.ArgumentParser(
         prog='estimator',
         description='Offline tools of the attitude estimator: simulate scenarios, replay '
-                    'rosbag2 bags through the filter, compare settings, tune noise.')
+                    'rosbag2 bags through the filter, compare settings, evaluate settings on '
+                    'many bags, tune noise.')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
     for name, module_name in SUBCOMMANDS.items():
         if importlib.util.find_spec(module_name) is None:

@@ -6,9 +6,14 @@ whole bag after its first 10 s when there is none; ``--metric 9d`` scores the si
 attitude angle with the magnetometer, ``6d`` without it (``use_mag`` false) after removing one
 constant heading offset per bag, ``both`` averages both over every bag (one settings file for
 9D and 6D). The search runs many parameter sets at once through
-``estimator.batched.BatchedEKF``: a Latin-hypercube round over +-1.5 decades around the start
-settings (the start itself included), then two refinement rounds (+-0.4 and +-0.1 decades)
-around the best so far. A set's objective is its mean RMSE plus a regularising penalty,
+``estimator.batched.BatchedEKF``. ``--search lhs`` (default): a Latin-hypercube round over
++-1.5 decades around the start settings (the start itself included), then two refinement
+rounds (+-0.4 and +-0.1 decades) around the best so far. ``--search optuna``: Optuna's
+ask-and-tell over the same +-1.5 decades (log scale), ``--batch`` sets asked per round and
+scored in one batched run per bag, with ``--sampler cmaes`` (CMA-ES, one generation per
+round) or ``tpe``; ``--study FILE`` keeps the study in Optuna's journal file, and
+``--resume`` goes on with an interrupted one (the sets asked but not told are scored first;
+nothing is lost). A set's objective is its mean RMSE plus a regularising penalty,
 ``--prior-weight`` degrees per squared decade it lies from the start (a log-space prior
 around the start settings), so that a search on few bags keeps what the start was chosen for
 unless the data asks clearly for something else. ``--out`` receives the start parameters
@@ -16,6 +21,10 @@ with the tuned values, as a ROS 2 parameter file the node and ``estimator replay
 before/after table (per bag and mean) is printed. ``--loo`` also runs the cross-check: for each
 bag, the same search on the other bags only (the first round is shared), then the left-out bag
 scored with the result.
+
+The work runs as tasks (a bag's path, a batch of parameter sets, a mode) on
+``estimator.executor``: a local process pool (``--workers``, default every core) or a Ray
+cluster (``--ray``); each worker reads the bags where they are and keeps the last few.
 
 Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
 """
