@@ -78,6 +78,7 @@ def test_evaluate_table_json_and_csv_agree_with_the_replay(fleet, capsys):
             assert row['broad_rmse_deg'] == res.broad['rmse_deg']
             assert row['broad_mode'] == '9D'
     assert data['bags'][0]['broad_rmse_deg'] is not None  # auv1 has the sidecar
+    assert evaluate.evaluate(paths, fs, ns) == data['bags']  # the Python API
     mean = data['mean']
     assert mean['bags'] == 2
     assert mean['rmse_deg'] == pytest.approx(np.mean([r['rmse_deg'] for r in data['bags']]))
@@ -309,8 +310,8 @@ def ray_local():
         ray.shutdown()
 
 
-def test_ray_gives_the_same_table_and_tuned_file_as_the_pool(ray_local, fleet, tmp_path,
-                                                            capsys):
+def test_ray_gives_the_same_table_and_tuned_file_as_the_pool(
+        ray_local, fleet, tmp_path, capsys):
     paths, _ = fleet
     bags = [str(p) for p in paths]
     tables = [_run(capsys, ['evaluate', *bags, *PARAMS, '--json', *how])[1]
