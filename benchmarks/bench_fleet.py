@@ -19,7 +19,8 @@ deliberately poor ``accel_noise`` and ``gyro_noise``, so that the searches have 
 Usage::
 
     .venv/bin/python benchmarks/bench_fleet.py [BAG ...] [--bags 4] [--duration 60]
-        [--sets 64] [--workers 1 2] [--ray] [--searches 49] [--params-file YAML] [-p N:=V]
+        [--sets 64] [--workers 1 2] [--ray] [--searches 49 [--seeds 0 1 2] [--batch 8]]
+        [--no-throughput] [--params-file YAML] [-p N:=V]
 """
 
 import argparse
@@ -108,31 +109,42 @@ def measure(bags, start, names, sets, kind, workers):
     return (t_eval, t_cold, t_warm), (cpu_eval, cpu_warm), first
 
 
-def compare_searches(bags, start, names, budget, workers, prior_weight, batch):
-    """Run lhs, optuna-cmaes and optuna-tpe with one budget; print objective and time."""
+def compare_searches(bags, start, names, budget, workers, prior_weight, batch, seeds):
+    """Run lhs, optuna-cmaes and optuna-tpe with one budget; print objective and time.
+
+    :param seeds: the search seeds; each search runs once per seed, the mean is printed too.
+    """
     ex = executor.LocalExecutor(workers)
     ev = tune.Evaluator(bags, '9d', executor=ex)
     ev.check()
     obj = [list(range(len(bags)))]
     print(f'\nsearches, budget {budget} parameter sets each, {len(bags)} bags, prior '
-          f'{prior_weight:g}, optuna batches of {batch}:')
-    print(f'{"search":<14} {"objective":>10} {"mean RMSE":>10} {"time s":>8}')
+          f'{prior_weight:g}, optuna batches of {batch}, seeds {" ".join(map(str, seeds))}:')
+    print(f'{"search":<8} {"seed":>5} {"objective":>10} {"mean RMSE":>10} {"time s":>8}')
     try:
         for name in ('lhs', 'cmaes', 'tpe'):
-            t0 = time.perf_counter()
-            if name == 'lhs':
-                res = tune.search(ev, start, names, budget, obj, prior_weight=prior_weight)
-            else:
-                res = tune.optuna_search(ev, start, names, budget, obj,
-                                         prior_weight=prior_weight, sampler=name,
-                                         batch=batch)
-            dt = time.perf_counter() - t0
-            best, after, before = res[0]
-            pen = tune.prior_penalty([best], start, names, prior_weight)[0]
-            if name == 'lhs':
-                print(f'{"start":<14} {np.mean(before):10.4f} {np.mean(before):10.4f}')
-            print(f'{name:<14} {np.mean(after) + pen:10.4f} {np.mean(after):10.4f} '
-                  f'{dt:8.1f}')
+            got = []
+            for seed in seeds:
+                t0 = time.perf_counter()
+                if name == 'lhs':
+                    res = tune.search(ev, start, names, budget, obj, seed=seed,
+                                      prior_weight=prior_weight)
+                else:
+                    res = tune.optuna_search(ev, start, names, budget, obj, seed=seed,
+                                             prior_weight=prior_weight, sampler=name,
+                                             batch=batch)
+                dt = time.perf_counter() - t0
+                best, after, before = res[0]
+                pen = tune.prior_penalty([best], start, names, prior_weight)[0]
+                if name == 'lhs' and not got:
+                    print(f'{"start":<8} {"":>5} {np.mean(before):10.4f} '
+                          f'{np.mean(before):10.4f}')
+                got.append((np.mean(after) + pen, np.mean(after), dt))
+                print(f'{name:<8} {seed:5d} {got[-1][0]:10.4f} {got[-1][1]:10.4f} {dt:8.1f}',
+                      flush=True)
+            if len(seeds) > 1:
+                m = np.mean(got, axis=0)
+                print(f'{name:<8} {"mean":>5} {m[0]:10.4f} {m[1]:10.4f} {m[2]:8.1f}')
     finally:
         ex.close()
 
@@ -151,6 +163,7 @@ def main(argv=None):
                    help='also compare the three searches with this budget')
     p.add_argument('--no-throughput', action='store_true',
                    help='only compare the searches (--searches)')
+    p.add_argument('--seeds', type=int, nargs='+', default=[0], help='search seeds')
     p.add_argument('--batch', type=int, default=tune.OPTUNA_BATCH, help='optuna batch')
     p.add_argument('--prior-weight', type=float, default=tune.PRIOR_WEIGHT)
     p.add_argument('--params-file', action='append', default=None)
@@ -198,7 +211,7 @@ def main(argv=None):
             print(f'load average {" ".join(f"{x:.1f}" for x in os.getloadavg())}')
         if args.searches:
             compare_searches(bags, start, names, args.searches, max(args.workers),
-                             args.prior_weight, args.batch)
+                             args.prior_weight, args.batch, args.seeds)
     return 0
 
 

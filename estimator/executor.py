@@ -21,6 +21,7 @@ output does not depend on the executor or the number of workers.
 from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
 from concurrent.futures.process import BrokenProcessPool
 import os
+import socket
 
 # How often a task whose worker died is run again.
 RETRIES = 3
@@ -131,6 +132,22 @@ def import_ray():
     return ray
 
 
+def _check_reachable(address, timeout_s=10.0):
+    """Raise ``ExecutorError`` unless a TCP connection to ``host:port`` opens in time.
+
+    (``ray.init`` would retry an unreachable head for minutes.)
+    """
+    host, _, port = address.removeprefix('ray://').rpartition(':')
+    try:
+        port = int(port)
+    except ValueError:
+        raise ExecutorError(f'--ray: {address} is not auto, local or host:port') from None
+    try:
+        socket.create_connection((host or 'localhost', port), timeout=timeout_s).close()
+    except OSError as err:
+        raise ExecutorError(f'cannot reach the Ray head at {address}: {err}') from None
+
+
 class RayExecutor:
     """Run tasks as Ray tasks, one CPU each, on a Ray cluster.
 
@@ -152,6 +169,8 @@ class RayExecutor:
         self._started = False
         if not self.ray.is_initialized():
             kwargs = {'include_dashboard': False, 'log_to_driver': False}
+            if address not in ('auto', 'local'):
+                _check_reachable(address)
             try:
                 if address == 'local':
                     self.ray.init(num_cpus=workers or default_workers(), **kwargs)

@@ -287,6 +287,16 @@ def test_ray_missing_is_a_clear_error(fleet, monkeypatch, capsys):
     assert "pip install '.[cluster]'" in err
 
 
+def test_an_unreachable_ray_head_is_a_clear_error(fleet, capsys):
+    pytest.importorskip('ray', reason='ray is not installed (the cluster extra)')
+    paths, _ = fleet
+    code, _, err = _run(capsys, ['evaluate', str(paths[0]), *PARAMS, '--ray', '127.0.0.1:1'])
+    assert code == 2
+    assert err.startswith('estimator evaluate: error: cannot reach the Ray head at 127.0.0.1:1')
+    code, _, err = _run(capsys, ['evaluate', str(paths[0]), *PARAMS, '--ray', 'nowhere'])
+    assert code == 2 and 'not auto, local or host:port' in err
+
+
 def test_the_node_imports_neither_ray_nor_optuna():
     code = ('import sys, estimator.node, estimator.cli; '
             'print(sorted(m for m in ("ray", "optuna") if m in sys.modules))')
