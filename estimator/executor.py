@@ -21,6 +21,7 @@ output does not depend on the executor or the number of workers.
 from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
 from concurrent.futures.process import BrokenProcessPool
 import os
+import signal
 import socket
 
 # How often a task whose worker died is run again.
@@ -37,6 +38,11 @@ def default_workers():
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+def _ignore_sigint():
+    """Leave Ctrl-C to the calling process, which stops the pool (no traceback per worker)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class LocalExecutor:
@@ -78,6 +84,13 @@ class LocalExecutor:
                 if on_result is not None:
                     on_result(i, results[i])
             return results
+        try:
+            return self._map_pool(fn, tasks, results, on_result)
+        except BaseException:  # Ctrl-C or a task's error: stop the workers, do not wait
+            self._discard_pool(terminate=True)
+            raise
+
+    def _map_pool(self, fn, tasks, results, on_result):
         todo = list(range(len(tasks)))
         failures = 0
         while todo:
@@ -109,11 +122,14 @@ class LocalExecutor:
 
     def _get_pool(self):
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers)
+            self._pool = ProcessPoolExecutor(self.workers, initializer=_ignore_sigint)
         return self._pool
 
-    def _discard_pool(self):
+    def _discard_pool(self, terminate=False):
         if self._pool is not None:
+            if terminate:  # the running tasks' results are not wanted
+                for proc in list(getattr(self._pool, '_processes', {}).values()):
+                    proc.terminate()
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
@@ -201,6 +217,15 @@ class RayExecutor:
             remote = ray.remote(num_cpus=1, max_retries=self.retries)(fn)
             self._remote[fn] = remote
         refs = [remote.remote(*t) for t in tasks]
+        try:
+            return self._gather(refs, on_result)
+        except BaseException:  # Ctrl-C or a failed task: the other tasks are not wanted
+            for r in refs:
+                ray.cancel(r)
+            raise
+
+    def _gather(self, refs, on_result):
+        ray = self.ray
         index = {ref: i for i, ref in enumerate(refs)}
         results = [None] * len(refs)
         pending = list(refs)
@@ -211,14 +236,10 @@ class RayExecutor:
                     res = ray.get(ref)
                 except ray.exceptions.RayTaskError as err:
                     cause = getattr(err, 'cause', None)
-                    for r in pending:
-                        ray.cancel(r)
                     if isinstance(cause, Exception):
                         raise cause from None
                     raise ExecutorError(f'a Ray task failed: {err}') from None
                 except ray.exceptions.RayError as err:  # worker died more than retries times
-                    for r in pending:
-                        ray.cancel(r)
                     raise ExecutorError('a Ray task failed for good: '
                                         f'{" ".join(str(err).split())[:300]}') from None
                 results[index[ref]] = res
