@@ -32,6 +32,8 @@ setup(
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools'],
+    # Ray for `estimator evaluate/tune --ray` (pip install '.[cluster]'); never the node's.
+    extras_require={'cluster': ['ray==2.61.0']},
     zip_safe=False,
     maintainer='estimator maintainers',
     maintainer_email='estimator@example.com',
