@@ -1,6 +1,7 @@
 """estimator tune: its score equals BROAD's rule, and it improves a deliberately bad start."""
 
 import math
+from pathlib import Path
 import re
 
 import numpy as np
@@ -203,8 +204,13 @@ def test_loo_tunes_each_bag_on_the_others(small_bags, monkeypatch, capsys):
     targets = np.log10([0.01, 0.2])
 
     class FakeEvaluator:
-        def __init__(self, bags, metric, workers=2, bar=None):
-            assert [b.name for b in bags] == [b.name for b in small_bags]
+        def __init__(self, bags, metric, workers=2, bar=None, executor=None,
+                     node_settings=None):
+            self.names = [Path(b).name for b in bags]
+            assert self.names == [b.name for b in small_bags]
+
+        def check(self):
+            return self.names
 
         def __call__(self, sets):
             x = np.log10([s.accel_noise for s in sets])[:, None]
