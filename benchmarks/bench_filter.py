@@ -10,6 +10,13 @@ benchmark prints the median time per step of each (``perf_counter`` around every
 ratio, and the largest difference of ``q`` and ``P`` between the two (they must agree to
 1e-12). Target (performance issue): at least 7x.
 
+Beside them, in the same run, the compiled kernel (``estimator.filter``) on the same steps:
+one step called from Python (``KernelEKF.imu`` + ``.mag``: two kernel calls with
+``EstimatorCore``'s input rules) and the kernel's own loop over the steps' arrays (one
+``run_events`` call, per sample), with their ratios to AttitudeEKF's step and the largest
+difference of the final ``q`` from AttitudeEKF's (issue 12 targets: <= 3 us per call,
+<= 0.7 us per sample in the loop).
+
 The reference multiplies quaternions with the textbook formula and ``np.cross``, as
 ``quaternion.multiply`` does; ``np.cross`` on 3-vectors is slow (three calls are about a third
 of the reference step). ``--explicit-product`` writes the product out component by component
@@ -34,6 +41,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from estimator.ekf import AttitudeEKF  # noqa: E402
+from estimator.filter import layout  # noqa: E402
+from estimator.filter.kernel import Events, KernelEKF, KernelFilter  # noqa: E402
 from estimator.settings import FilterSettings  # noqa: E402
 
 
@@ -252,6 +261,58 @@ def compare(settings, gyro, accel, mag, dt, product=qmul):
     return t_fast, t_ref, dq, dp
 
 
+def kernel_events(gyro, accel, mag, dt):
+    """Return the steps as kernel ``Events``: mag 0, IMU 0 (initialises), then IMU k, mag k."""
+    n = len(gyro)
+    kinds = np.empty(2 * n, dtype=np.int8)
+    kinds[0::2], kinds[1::2] = layout.IMU, layout.MAG
+    kinds[0], kinds[1] = layout.MAG, layout.IMU
+    stamps = 1_000_000_000 + np.repeat(np.arange(n, dtype=np.int64), 2) * int(round(dt * 1e9))
+    values = np.zeros((2 * n, 6))
+    imu = kinds == layout.IMU
+    values[imu, 0:3], values[imu, 3:6] = gyro, accel
+    values[~imu, 0:3] = mag
+    return Events.from_arrays(kinds, stamps, values)
+
+
+def kernel_timings(settings, gyro, accel, mag, dt):
+    """Time the compiled kernel on the same steps; return (per-call times, loop us, dq).
+
+    Per call: one step = ``KernelEKF.imu`` + ``KernelEKF.mag`` (two kernel calls from Python,
+    with ``EstimatorCore``'s rules), timed as ``compare`` times AttitudeEKF. Loop: one
+    ``run_events`` over all the steps' arrays, per sample. ``dq``: the largest difference of the
+    final ``q`` from AttitudeEKF's (both paths).
+    """
+    ev = kernel_events(gyro, accel, mag, dt)
+    ref = AttitudeEKF(settings)
+    ref.initialize(accel[0], mag[0])
+    for k in range(1, len(gyro)):
+        ref.predict(gyro[k], dt)
+        ref.update_accel(accel[k])
+        ref.update_mag(mag[k])
+    one = KernelEKF(settings)
+    one.mag(int(ev.stamps[0]), mag[0])
+    one.imu(int(ev.stamps[1]), gyro[0], accel[0])
+    clock = time.perf_counter
+    n = len(gyro)
+    times = np.empty(n - 1)
+    g, a, m = gyro.tolist(), accel.tolist(), mag.tolist()
+    st = ev.stamps[0::2].tolist()
+    imu, upd = one.imu, one.mag
+    for k in range(1, n):
+        t0 = clock()
+        imu(st[k], g[k], a[k])
+        upd(st[k], m[k])
+        times[k - 1] = clock() - t0
+    dq = float(np.abs(one.q - ref.q).max())
+    batch = KernelFilter([settings])
+    t0 = clock()
+    batch.run(ev)
+    loop_us = (clock() - t0) / n * 1e6
+    dq = max(dq, float(np.abs(batch.state.q[0] - ref.q).max()))
+    return times, loop_us, dq
+
+
 def main(argv=None):
     """Run the benchmark and print the figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -278,6 +339,13 @@ def main(argv=None):
               f'  reference numpy {mr:6.1f} us (p90 {pr:6.1f})'
               f'  ratio {mr / mf:5.2f}x  max |dq| {dq:.1e}  max |dP| {dp:.1e}')
         worst = max(worst, dq, dp)
+        t_kernel, loop_us, dqk = kernel_timings(settings, gyro, accel, mag, dt)
+        mk, pk = np.median(t_kernel) * 1e6, np.percentile(t_kernel, 90) * 1e6
+        print(f'round {r + 1}: kernel per call {mk:6.2f} us (p90 {pk:6.2f})'
+              f'  kernel loop {loop_us:6.3f} us per sample'
+              f'  AttitudeEKF / kernel per call {mf / mk:6.1f}x, / kernel loop '
+              f'{mf / loop_us:6.1f}x  max |dq| vs AttitudeEKF {dqk:.1e}')
+        worst = max(worst, dqk)
     if worst > 1e-12:
         print(f'FAIL: the two differ by {worst:.1e} > 1e-12')
         return 1
