@@ -1,7 +1,8 @@
 """The compiled kernel equals AttitudeEKF driven by EstimatorCore, after every event.
 
-The oracle is today's filter: ``EstimatorCore`` (input rules) driving ``AttitudeEKF``, fed
-duck-typed messages made from the same event arrays. After every event the kernel's q, P and
+The oracle is the filter as it was before the kernel: ``EstimatorCore``'s input rules in
+Python (``python_core.PythonCore``) driving ``AttitudeEKF``, fed duck-typed messages made from
+the same event arrays. After every event the kernel's q, P and
 biases agree to 1e-12, every other state field (timers, low-passes, reference, flags) to
 round-off, the counters exactly, and the event's outcome is the last reason the core counted.
 """
@@ -15,11 +16,11 @@ import numpy as np
 import pytest
 
 from estimator import batched
-from estimator.core import EstimatorCore
 from estimator.filter import layout
 from estimator.filter.kernel import covariance_flags, Events, KernelFilter
 from estimator.params import load_settings
 from estimator.settings import FilterSettings, NodeSettings
+from python_core import PythonCore
 
 TOL = 1e-12          # q, P, biases
 STATE_TOL = 1e-10    # the other state fields (timers, low-passes, reference), relative
@@ -163,7 +164,7 @@ class _Oracle:
     """An EstimatorCore that remembers the last reason counted per message."""
 
     def __init__(self, fs, ns):
-        self.core = EstimatorCore(fs, ns)
+        self.core = PythonCore(fs, ns)
         self.last = None
         count = self.core._count
 
@@ -312,7 +313,7 @@ def messy_events():
 
 
 def test_defaults_on_a_synthetic_recording():
-    assert set(_oracle_fields(EstimatorCore())) == set(_ORACLE_NAMES)
+    assert set(_oracle_fields(PythonCore())) == set(_ORACLE_NAMES)
     seen = check_events(synthetic_events(), FilterSettings())
     assert seen['ok'] > 500 and seen['initialized'] == 1 and seen['heading_aligned'] == 1
 
@@ -599,3 +600,36 @@ def test_coverage_guard_every_outcome_and_both_sides_of_the_thresholds():
     assert not missing, f'outcomes never reached: {sorted(missing)}'
     series, closed, sinc = _small_angle_sides(synthetic_events())
     assert series > 0 and closed > 0 and sinc > 0
+
+
+def test_estimator_core_equals_the_python_core_on_messy_input():
+    """The node's and the replay's EstimatorCore (kernel) equals the rules in Python."""
+    from estimator.core import EstimatorCore
+    ns = NodeSettings(max_accel=150.0, max_gyro_rate=30.0, accel_rejection_threshold=5.0)
+    fs = FilterSettings(rest_detection=True, mag_norm_tolerance=0.2)
+    ev = messy_events()
+    core, ref = EstimatorCore(fs, ns), PythonCore(fs, ns)
+    batch = EstimatorCore(fs, ns)
+    res, estimated = batch.run_events(ev)
+    rows = iter(res.record[estimated, 0])
+    n_est = 0
+    for e in range(len(ev)):
+        msg = _message(ev, e)
+        if ev.kinds[e] == layout.IMU:
+            got, want = core.on_imu(msg), ref.on_imu(msg)
+            assert (got is None) == (want is None), e
+            if got is not None:
+                n_est += 1
+                assert np.abs(got.orientation - want.orientation).max() < TOL, e
+                assert np.abs(got.orientation_covariance
+                              - want.orientation_covariance).max() < TOL, e
+                assert np.array_equal(next(rows)[0:4], got.orientation), e
+        else:
+            core.on_mag(msg)
+            ref.on_mag(msg)
+        assert core.counters == ref.counters, e
+    assert n_est > 300 and core.counters == batch.counters
+    assert core.imu_count == ref.imu_count == batch.imu_count
+    assert core.mag_count == ref.mag_count == batch.mag_count
+    lines = core.pop_log()
+    assert {r for _, r, _ in lines} == set(core.counters)

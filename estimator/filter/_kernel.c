@@ -804,6 +804,19 @@ static void adapt_external_accel(Set *s, const double *z, const double *s0, doub
     for (k = 0; k < 9; k++) r[k] += rext[k];
 }
 
+/* R = the message's covariance cov (3x3 row-major) or, when cov is NULL, r_diag I; 0 when the
+ * measurement y or cov is not finite (the filter's non_finite rejection). */
+static int measurement_covariance(const double *y, const double *cov, double r_diag, double *r)
+{
+    int k;
+    if (cov != NULL) {
+        for (k = 0; k < 9; k++) r[k] = cov[k];
+    } else {
+        for (k = 0; k < 9; k++) r[k] = (k % 4 == 0) ? r_diag : 0.0;
+    }
+    return finite3(y) && (cov == NULL || (finite3(r) && finite3(r + 3) && finite3(r + 6)));
+}
+
 /* AttitudeEKF.update_accel(y, cov): tilt and accelerometer bias. H = [2 [c x], 0, I] with
  * c = C(q) g, innovation y - c - b_a. cov: the message's R (3x3) or NULL (accel_noise^2 I). */
 static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
@@ -818,12 +831,7 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
         out.reason = RS_OK;  /* not reached from the event loop */
         return out;
     }
-    if (cov != NULL) {
-        for (k = 0; k < 9; k++) r[k] = cov[k];
-    } else {
-        for (k = 0; k < 9; k++) r[k] = (k % 4 == 0) ? CO_(s, R_ACCEL) : 0.0;
-    }
-    if (!finite3(y) || (cov != NULL && !(finite3(r) && finite3(r + 3) && finite3(r + 6)))) {
+    if (!measurement_covariance(y, cov, CO_(s, R_ACCEL), r)) {
         out.reason = RS_ACCEL_NON_FINITE;
         return out;
     }
@@ -999,12 +1007,7 @@ static Update filter_update_mag(Set *s, const double *y, const double *cov)
         out.reason = I_(s, INITIALIZED) ? RS_MAG_DISABLED : RS_OK;
         return out;
     }
-    if (cov != NULL) {
-        for (k = 0; k < 9; k++) r[k] = cov[k];
-    } else {
-        for (k = 0; k < 9; k++) r[k] = (k % 4 == 0) ? CO_(s, R_MAG) : 0.0;
-    }
-    if (!finite3(y) || (cov != NULL && !(finite3(r) && finite3(r + 3) && finite3(r + 6)))) {
+    if (!measurement_covariance(y, cov, CO_(s, R_MAG), r)) {
         out.reason = RS_MAG_NON_FINITE;
         return out;
     }
@@ -1101,6 +1104,19 @@ static int accel_skip_reason(const Set *s, const double *gyro, const double *acc
     return -1;
 }
 
+/* With use_message_covariance: the message's R (valid per the pre-pass), or NULL for the
+ * configured noise; an invalid one is counted as invalid_reason. */
+static const double *message_r(Set *s, int32_t flags, const double *cov, int invalid_reason,
+                               int *last)
+{
+    if (!s->sw[SW_USE_MESSAGE_COVARIANCE]) return NULL;
+    if (flags & FLAG_COV_INVALID) {
+        count(s, invalid_reason, last);
+        return NULL;
+    }
+    return ((flags & FLAG_COV_GIVEN) && cov != NULL) ? cov : NULL;
+}
+
 /* EstimatorCore.on_imu: returns the event's outcome (the last counted reason, or RS_OK /
  * RS_INITIALIZED); *estimate is set to 1 when the message yields an estimate. */
 static int core_on_imu(Set *s, int64_t t, const double *v, int32_t flags, const double *cov,
@@ -1155,13 +1171,8 @@ static int core_on_imu(Set *s, int64_t t, const double *v, int32_t flags, const 
             count(s, skip, &last);
             F_(s, LAST_NIS_ACCEL) = NAN;
         } else {
-            const double *r = NULL;
-            Update res;
-            if (s->sw[SW_USE_MESSAGE_COVARIANCE]) {
-                if (flags & FLAG_COV_INVALID) count(s, RS_ACCEL_COV_INVALID, &last);
-                else if ((flags & FLAG_COV_GIVEN) && cov != NULL) r = cov;
-            }
-            res = filter_update_accel(s, accel, r);
+            const double *r = message_r(s, flags, cov, RS_ACCEL_COV_INVALID, &last);
+            Update res = filter_update_accel(s, accel, r);
             I_(s, LAST_ACCEL_REASON) = res.reason;
             F_(s, LAST_NIS_ACCEL) = res.nis;
             if (!res.accepted) count(s, res.reason, &last);
@@ -1199,10 +1210,7 @@ static int core_on_mag(Set *s, int64_t t, const double *m, int32_t flags, const 
         return RS_MAG_PENDING;
     }
     if (!s->sw[SW_USE_MAG]) return RS_MAG_DISABLED;
-    if (s->sw[SW_USE_MESSAGE_COVARIANCE]) {
-        if (flags & FLAG_COV_INVALID) count(s, RS_MAG_COV_INVALID, &last);
-        else if ((flags & FLAG_COV_GIVEN) && cov != NULL) r = cov;
-    }
+    r = message_r(s, flags, cov, RS_MAG_COV_INVALID, &last);
     res = filter_update_mag(s, m, r);
     I_(s, LAST_MAG_REASON) = res.reason;
     F_(s, LAST_NIS_MAG) = res.nis;

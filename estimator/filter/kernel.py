@@ -229,6 +229,12 @@ class KernelFilter:
         return self.state.counter_dict(k)
 
 
+def _int_field(name, kind, doc):
+    """Return a read-only property of the int state field ``name`` of set 0 as ``kind``."""
+    offset = layout.STATE_I.offset[name]
+    return property(lambda self: kind(self._i[offset]), doc=doc)
+
+
 class KernelEKF:
     """One filter with ``EstimatorCore``'s rules, driven message by message (the core's filter).
 
@@ -257,7 +263,6 @@ class KernelEKF:
         self._f = self.state.f[0]
         self._i = self.state.i[0]
         self._sl = {name: layout.STATE_F.slice(name) for name in layout.STATE_F.names()}
-        self._io = dict(layout.STATE_I.offset)
         self._fo = dict(layout.STATE_F.offset)
 
     # --- running ------------------------------------------------------------------------
@@ -367,24 +372,21 @@ class KernelEKF:
     def _fv(self, name):
         return self._f[self._sl[name]].copy()
 
-    initialized = property(lambda self: bool(self._i[self._io['initialized']]),
-                           doc='True once initialised (until a reset).')
-    heading_aligned = property(lambda self: bool(self._i[self._io['heading_aligned']]),
-                               doc='True once a magnetometer sample has set the heading.')
-    at_rest = property(lambda self: bool(self._i[self._io['at_rest']]),
-                       doc='True while the rest detector holds.')
-    mag_disturbed = property(lambda self: bool(self._i[self._io['mag_disturbed']]),
-                             doc='True when the last magnetometer sample was disturbed.')
-    external_accel_detected = property(lambda self: bool(self._i[self._io['external_accel']]),
-                                       doc='True when the last update had its R inflated.')
-    zero_rate_updates = property(lambda self: int(self._i[self._io['zero_rate_updates']]),
-                                 doc='Zero-rate updates since the initialisation.')
-    external_accel_updates = property(
-        lambda self: int(self._i[self._io['external_accel_updates']]),
-        doc='Accelerometer updates with inflated R since the initialisation.')
-    mag_reference_renewals = property(
-        lambda self: int(self._i[self._io['mag_reference_renewals']]),
-        doc='References renewed by the disturbance timeout.')
+    initialized = _int_field('initialized', bool, 'True once initialised (until a reset).')
+    heading_aligned = _int_field('heading_aligned', bool,
+                                 'True once a magnetometer sample has set the heading.')
+    at_rest = _int_field('at_rest', bool, 'True while the rest detector holds.')
+    mag_disturbed = _int_field('mag_disturbed', bool,
+                               'True when the last magnetometer sample was disturbed.')
+    external_accel_detected = _int_field('external_accel', bool,
+                                         'True when the last update had its R inflated.')
+    zero_rate_updates = _int_field('zero_rate_updates', int,
+                                   'Zero-rate updates since the initialisation.')
+    external_accel_updates = _int_field(
+        'external_accel_updates', int,
+        'Accelerometer updates with inflated R since the initialisation.')
+    mag_reference_renewals = _int_field('mag_reference_renewals', int,
+                                        'References renewed by the disturbance timeout.')
     rest_duration = property(lambda self: float(self._f[self._fo['rest_time']]),
                              doc='How long both rest conditions have held, s.')
 
@@ -432,8 +434,8 @@ class KernelEKF:
     @property
     def skipped_updates(self):
         """Return ``{reason: count}`` of updates skipped since the initialisation."""
-        return {'accel_nis_gate': int(self._i[self._io['skipped_nis']]),
-                'mag_disturbed': int(self._i[self._io['skipped_mag_disturbed']])}
+        return {'accel_nis_gate': int(self.state.skipped_nis[0]),
+                'mag_disturbed': int(self.state.skipped_mag_disturbed[0])}
 
     def orientation_covariance_world(self):
         """Return the attitude error covariance about the world axes, rad^2, shape (3, 3).
