@@ -52,3 +52,29 @@ def test_coefficients_follow_the_settings():
     assert c.g_z.tolist() == [9.80665, 9.0]
     assert np.allclose(c.mag_north[1], [np.sin(0.5), np.cos(0.5), 0.0])
     assert np.allclose(np.cross(c.up, c.mag_north), c.mag_west)
+
+
+def test_a_stale_kernel_build_is_an_import_error(monkeypatch):
+    import importlib
+    import sys
+
+    from estimator.filter import _kernel
+    assert _kernel.LAYOUT_HASH == layout.layout_hash()
+    monkeypatch.setattr(layout, 'layout_hash', lambda: 'not-the-build')
+    monkeypatch.delitem(sys.modules, 'estimator.filter.kernel', raising=False)
+    with pytest.raises(ImportError, match='stale'):
+        importlib.import_module('estimator.filter.kernel')
+    monkeypatch.undo()
+    importlib.import_module('estimator.filter.kernel')
+
+
+def test_a_missing_kernel_build_is_an_import_error(monkeypatch):
+    import importlib
+    import sys
+
+    import estimator.filter
+    monkeypatch.setitem(sys.modules, 'estimator.filter._kernel', None)  # import fails
+    monkeypatch.delattr(estimator.filter, '_kernel', raising=False)
+    monkeypatch.delitem(sys.modules, 'estimator.filter.kernel', raising=False)
+    with pytest.raises(ImportError, match='missing'):
+        importlib.import_module('estimator.filter.kernel')
