@@ -3,7 +3,8 @@
 One "step" is what a BROAD sample costs: ``predict`` + ``update_accel`` + ``update_mag``.
 Prints the time per step and per set-step at 1, 64, 256 and 1024 parameter sets, and the
 single ``AttitudeEKF`` step measured in the same run. Target (performance issue): 0.3 us per
-set-step at 1024 sets.
+set-step at 1024 sets. Beside each ``BatchedEKF`` line, the compiled kernel
+(``estimator.filter``, what ``estimator tune`` now runs) on the same steps and sets.
 
 The default settings are the plain filter's; ``--params-file config/broad.yaml`` times the
 configuration ``estimator tune`` runs on BROAD (rest detector, low-pass, learned and gated
@@ -29,8 +30,10 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from bench_filter import kernel_events  # noqa: E402 (benchmarks/ is the script's folder)
 from estimator.batched import BatchedEKF  # noqa: E402
 from estimator.ekf import AttitudeEKF  # noqa: E402
+from estimator.filter.kernel import KernelFilter  # noqa: E402
 from estimator.params import load_settings  # noqa: E402
 from estimator.settings import FilterSettings  # noqa: E402
 
@@ -57,6 +60,21 @@ def _run(make, gyro, accel, mag, dt, clock, repeat):
     return best
 
 
+def _run_kernel(sets, events, n, clock, repeat):
+    """Return the best time per step of the compiled kernel running ``sets`` over ``events``.
+
+    The events are the same steps (mag 0 and IMU 0 initialise, then IMU k, mag k), run by one
+    ``KernelFilter.run`` call with ``EstimatorCore``'s input rules.
+    """
+    best = math.inf
+    for _ in range(repeat):
+        kf = KernelFilter(sets)
+        t0 = clock()
+        kf.run(events)
+        best = min(best, (clock() - t0) / (n - 1))
+    return best
+
+
 def main(argv=None):
     """Run the benchmark; print one line per configuration."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -78,6 +96,7 @@ def main(argv=None):
         base = FilterSettings(gravity=9.81, accel_noise=1.0, learn_magnetic_reference=False,
                               magnetic_field_strength=4.4e-5, magnetic_dip=1.21)
     clock = time.thread_time if args.cpu else time.perf_counter
+    events = kernel_events(gyro, accel, mag, dt)
     single = _run(lambda: AttitudeEKF(base), gyro, accel, mag, dt, clock, args.repeat)
     print(f'single AttitudeEKF: {single * 1e6:8.1f} us per step')
     rng = np.random.default_rng(1)
@@ -88,6 +107,10 @@ def main(argv=None):
         t = _run(lambda: BatchedEKF(sets), gyro, accel, mag, dt, clock, args.repeat)
         print(f'batched M={m:5d}: {t * 1e6:8.1f} us per step, {t / m * 1e6:8.3f} us per '
               f'set-step ({single / (t / m):6.1f}x the single filter per set)')
+        tk = _run_kernel(sets, events, len(gyro), clock, args.repeat)
+        print(f'kernel  M={m:5d}: {tk * 1e6:8.1f} us per step, {tk / m * 1e6:8.3f} us per '
+              f'set-step ({single / (tk / m):6.1f}x the single filter per set, '
+              f'{t / tk:5.1f}x BatchedEKF)')
 
 
 if __name__ == '__main__':
