@@ -412,8 +412,12 @@ class KernelEKF:
 
     @property
     def trace_P(self):  # noqa: N802 (the field name)
-        """Return the trace of ``P``."""
-        return float(np.trace(self._f[self._sl['P']].reshape(9, 9)))
+        """Return the trace of ``P``, summed in the kernel's order (as its record has it)."""
+        diag = self._f[self._sl['P']][0::10].tolist()
+        t = diag[0]
+        for x in diag[1:]:
+            t += x
+        return t
 
     @property
     def attitude_sigma(self):
