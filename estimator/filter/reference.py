@@ -334,30 +334,45 @@ def _symmetric(a):
     return 0.5 * (a + a.T)
 
 
-def _positive_definite(s):
-    """Return True when ``S = L L^T`` exists: every Cholesky pivot positive and finite.
+def inverse_by_cholesky(s):
+    """Return ``S^-1 = L^-T L^-1`` from the Cholesky factor ``S = L L^T``, or None.
 
-    The pivots in the order of ``ekf._cholesky3``: ``s00``, ``s11 - l10^2``,
-    ``s22 - l20^2 - l21^2``.
+    None when a pivot ``s_jj - sum_k<j l_jk^2`` (subtracted in that order) is not positive
+    and finite: ``S`` is not positive definite.
+
+    :param s: symmetric (3, 3); its lower triangle is read.
+    """
+    low = np.zeros((3, 3))
+    for j in range(3):
+        pivot = s[j, j]
+        for k in range(j):
+            pivot -= low[j, k] * low[j, k]
+        if not (pivot > 0.0 and math.isfinite(pivot)):
+            return None
+        low[j, j] = math.sqrt(pivot)
+        for i in range(j + 1, 3):
+            v = s[i, j]
+            for k in range(j):
+                v -= low[i, k] * low[j, k]
+            low[i, j] = v / low[j, j]
+    low_inv = np.linalg.inv(low)
+    return low_inv.T @ low_inv
+
+
+def inverse_by_cofactors(s):
+    """Return ``S^-1 = adj(S) / det(S)``, or None when ``det S`` is not positive and finite.
+
+    ``det S`` by cofactors of the first row (``ekf._inv_sym3``).
+
+    :param s: symmetric (3, 3); its upper triangle is read.
     """
     a, b, c, d, e, f = s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2]
-    if not (a > 0.0 and math.isfinite(a)):
-        return False
-    l00 = math.sqrt(a)
-    l10, l20 = b / l00, c / l00
-    r = d - l10 * l10
-    if not r > 0.0:
-        return False
-    l21 = (e - l20 * l10) / math.sqrt(r)
-    r = f - l20 * l20 - l21 * l21
-    return bool(r > 0.0 and math.isfinite(r))
-
-
-def _invertible(s):
-    """Return True when ``det S`` (by cofactors of the first row) is positive and finite."""
-    a, b, c, d, e, f = s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2]
-    det = a * (d * f - e * e) + b * (c * e - b * f) + c * (b * e - c * d)
-    return bool(det > 0.0 and math.isfinite(det))
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * c00 + b * c01 + c * c02
+    if not (det > 0.0 and math.isfinite(det)):
+        return None
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    return np.array(((c00, c01, c02), (c01, c11, c12), (c02, c12, c22))) / det
 
 
 # ----------------------------------------------------------------------------- filter
@@ -608,8 +623,8 @@ def _correct(st, z, h, r, gate=0.0):
 
     :returns: ``(accepted, reason, nis)``.
     """
-    terms = _gain_terms(st.x.P, h, r, _positive_definite, ('S: positive definite',
-                                                           'S: singular'))
+    terms = _gain_terms(st.x.P, h, r, inverse_by_cholesky, ('S: positive definite',
+                                                            'S: singular'))
     if terms is None:
         return False, 'singular_innovation_covariance', math.nan
     pht, s_inv = terms
@@ -623,19 +638,17 @@ def _correct(st, z, h, r, gate=0.0):
     return True, 'ok', nis
 
 
-def _gain_terms(pm, h, r, regular, branches):
+def _gain_terms(pm, h, r, inverse, branches):
     """Return ``P H^T`` (9, 3) and ``S^-1`` of ``S = H P H^T + R`` (symmetrised), or None.
 
-    :param regular: the test ``S`` must pass (``_positive_definite`` or ``_invertible``).
-    :param branches: the names of the two outcomes of the test (passed, failed).
+    :param inverse: ``inverse_by_cholesky`` or ``inverse_by_cofactors``: None when ``S`` is
+        singular for it.
+    :param branches: the names of the two outcomes (inverted, singular).
     """
     hp = h @ pm
-    s = _symmetric(hp @ h.T + r)
-    if not regular(s):
-        _reached(branches[1])
-        return None
-    _reached(branches[0])
-    return hp.T, np.linalg.inv(s)
+    s_inv = inverse(_symmetric(hp @ h.T + r))
+    _reached(branches[1] if s_inv is None else branches[0])
+    return None if s_inv is None else (hp.T, s_inv)
 
 
 def _apply_gain(st, k, h, r, z):
@@ -772,7 +785,8 @@ def _correct_heading(st, z, c_m, r, r3):
     """
     h = np.zeros((3, 9))
     h[:, 0:3] = skew(2.0 * c_m)
-    terms = _gain_terms(st.x.P, h, r, _invertible, ('mag S: invertible', 'mag S: singular'))
+    terms = _gain_terms(st.x.P, h, r, inverse_by_cofactors, ('mag S: invertible',
+                                                             'mag S: singular'))
     if terms is None:
         return False, 'singular_innovation_covariance', math.nan
     pht, s_inv = terms

@@ -1,0 +1,373 @@
+"""The comparison of the numpy reference with the oracle and the kernel, event by event.
+
+Each case of ``CASES`` (settings and a recording of ``reference_cases``) runs once per test
+session through the reference one event at a time; after every event the reference's state is
+compared with the oracle's (``EstimatorCore`` driving ``AttitudeEKF``, today's Python filter)
+and with the compiled kernel's (run in lockstep on its own copy of the state), each while it is
+available. ``test_reference`` and ``test_reference_kernel`` assert the two comparisons.
+"""
+
+import functools
+import math
+
+from conftest import BAGS_DIR, BROAD_DIR, CONFIG_DIR
+import numpy as np
+from reference_cases import bag_messages, Case, counters as oracle_counters, events, \
+    first_unusable, messy, motion, Msg, Oracle, oracle_fields
+
+from estimator.core import EstimatorCore
+from estimator.ekf import AttitudeEKF
+from estimator.filter import layout, reference as ref
+from estimator.params import load_settings
+from estimator.settings import FilterSettings, NodeSettings
+
+try:
+    from estimator.filter import _kernel as KERNEL
+except ImportError:  # not built: the kernel comparison is skipped
+    KERNEL = None
+
+TOL = 1e-12
+# The NIS z^T S^-1 z carries the condition number of S (along gravity S is little more than
+# R): relative to max(1, NIS).
+NIS_TOL = 1e-10
+TESLA_FIELDS = ('mag_strength', 'mag_ref', 'pending_mag')
+# Reasons no event can produce: the core checks every value's finiteness before the filter
+# sees it (accel_non_finite, mag_non_finite), and 'reset' is counted by a facade's reset().
+UNREACHABLE = ('accel_non_finite', 'mag_non_finite', 'reset')
+BROAD_TRIAL = BROAD_DIR / '07_undisturbed_fast_rotation_B'
+BROAD_CASES = ('broad_rest', 'broad_fast')
+# The oracle is today's Python filter: EstimatorCore's rules driving AttitudeEKF. Should the
+# core come to drive another backend, the comparison with it is not run (never against that
+# backend by mistake); the kernel is compared with the reference either way.
+PYTHON_ORACLE = isinstance(EstimatorCore().filter, AttitudeEKF)
+
+
+def _settings(path, **changes):
+    fs, ns = load_settings([str(path)])
+    return fs.replaced(**changes), ns
+
+
+def _bag(path, start, stop):
+    return bag_messages(path, start, stop)
+
+
+def _no_tilt_then_degenerate():
+    """Zero accelerometer first (no free-fall rule: initialize refuses it), then a zero field."""
+    msgs = motion(200, seed=4)
+    zero = msgs[0].v.copy()
+    zero[3:6] = 0.0
+    first_mag = next(k for k, m in enumerate(msgs) if m.kind == layout.MAG)
+    msgs[first_mag] = Msg(layout.MAG, msgs[first_mag].t, np.zeros(6))
+    return [Msg(layout.IMU, msgs[0].t - 1_000_000, zero)] + msgs
+
+
+def _cases():
+    """Return ``{name: (case factory)}``; factories make the recordings on demand."""
+    d = FilterSettings()
+    rules = NodeSettings(max_accel=50.0, max_gyro_rate=30.0, accel_rejection_threshold=3.0,
+                         use_message_covariance=True)
+    gate = dict(mag_norm_tolerance=0.05, mag_dip_tolerance=0.1, mag_reference_time_constant=2.0,
+                mag_disturbance_timeout=0.3)
+    broad = CONFIG_DIR / 'broad.yaml'
+    c = {
+        'defaults': lambda: Case('defaults', motion()),
+        'ned': lambda: Case('ned', motion(frame='ned'), d.replaced(world_frame='ned')),
+        'nwu': lambda: Case('nwu', motion(frame='nwu', dip=-0.6),
+                            d.replaced(world_frame='nwu', magnetic_declination=0.4)),
+        'suh3': lambda: Case('suh3', motion(), d.replaced(integrator='suh3')),
+        'latest': lambda: Case('latest', motion(), d.replaced(gyro_step_rate='latest')),
+        'zero_block': lambda: Case('zero_block', motion(), d.replaced(a_matrix_block='zero')),
+        'per_step': lambda: Case('per_step', motion(), d.replaced(process_noise='per_step')),
+        'sign_flip': lambda: Case('sign_flip', motion(), d.replaced(sign_flip=True)),
+        'rest': lambda: Case('rest', motion(), d.replaced(
+            rest_detection=True, initial_heading_sigma=0.05)),
+        'lowpass': lambda: Case('lowpass', motion(), d.replaced(accel_lowpass_time_constant=0.5)),
+        'adaptive': lambda: Case('adaptive', motion(), d.replaced(adaptive_external_accel=True)),
+        'nis_gate': lambda: Case('nis_gate', motion(), d.replaced(accel_nis_gate=16.3)),
+        'mag_gate': lambda: Case('mag_gate', motion(), d.replaced(**gate)),
+        'fixed_reference': lambda: Case('fixed_reference', motion(), d.replaced(
+            learn_magnetic_reference=False, magnetic_dip=1.0, magnetic_field_strength=5e-5,
+            mag_norm_tolerance=0.1, mag_dip_tolerance=0.05)),
+        'no_mag': lambda: Case('no_mag', first_unusable(motion()), d.replaced(
+            use_mag=False, initial_heading_sigma=0.02)),
+        'start_with_mag': lambda: Case('start_with_mag', first_unusable(motion()),
+                                       d.replaced(initial_heading_sigma=0.05)),
+        'no_tilt_degenerate': lambda: Case('no_tilt_degenerate', _no_tilt_then_degenerate(),
+                                           ns=NodeSettings(free_fall_threshold=0.0)),
+        'messy': lambda: Case('messy', messy(motion()), ns=NodeSettings()),
+        'messy_rules': lambda: Case('messy_rules', messy(motion()), d.replaced(
+            rest_detection=True, accel_nis_gate=30.0, adaptive_external_accel=True, **gate),
+            rules),
+        'nonfinite': lambda: Case('nonfinite', motion(), d.replaced(**gate)),
+        'broad_yaml': lambda: Case('broad_yaml', motion(), *_settings(broad)),
+        'auv_waves': lambda: Case('auv_waves', list(_bag(BAGS_DIR / 'auv_waves', 0, 1000)),
+                                  *_settings(CONFIG_DIR / 'auv_waves.yaml')),
+        'seed_reference': lambda: Case(
+            'seed_reference', list(_bag(BAGS_DIR / 'seed_reference', 6000, 7200)),
+            *_settings(CONFIG_DIR / 'seed_reference.yaml')),
+        'seed_reference_flip': lambda: Case(
+            'seed_reference_flip', list(_bag(BAGS_DIR / 'seed_reference', 13000, 14000)),
+            *_settings(CONFIG_DIR / 'seed_reference.yaml', sign_flip=True,
+                       a_matrix_block='zero')),
+        'broad_rest': lambda: Case('broad_rest', list(_bag(BROAD_TRIAL, 0, 1200)),
+                                   *_settings(broad)),
+        'broad_fast': lambda: Case('broad_fast', list(_bag(BROAD_TRIAL, 20000, 21500)),
+                                   *_settings(broad)),
+    }
+    return c
+
+
+CASES = _cases()
+
+
+def _nonfinite_events(case):
+    """Return the indices of the first IMU event from 250 and the first MAG event from 330."""
+    kinds = [m.kind for m in case.msgs]
+    return (next(k for k in range(250, len(kinds)) if kinds[k] == layout.IMU),
+            next(k for k in range(330, len(kinds)) if kinds[k] == layout.MAG))
+
+
+# Injections of a non-finite covariance (the filter's "should not happen" path): before these
+# events P[0, 0] = NaN in both the oracle and the reference.
+INJECT = {'nonfinite': _nonfinite_events}
+
+
+def arrays(settings_list, ns):
+    sw = layout.encode_switches(settings_list, ns)
+    ru = layout.encode_rules(ns)
+    pa = layout.encode_params(settings_list)
+    co = layout.coefficients(pa, sw)
+    st = layout.State(len(settings_list))
+    ref.reset(sw, ru, pa, co, st.f, st.i)
+    return sw, ru, pa, co, st
+
+
+MIXED = [
+    FilterSettings(rest_detection=True, accel_nis_gate=12.0, mag_norm_tolerance=0.05,
+                   mag_disturbance_timeout=0.3),
+    FilterSettings(rest_detection=True, rest_min_duration=0.2, accel_nis_gate=1e4,
+                   mag_norm_tolerance=0.5, gravity=9.0),
+    FilterSettings(rest_detection=True, rest_gyro_threshold=1e-4, accel_noise=0.01,
+                   mag_dip_tolerance=0.02, initial_heading_sigma=0.05),
+    FilterSettings(rest_detection=True, accel_nis_gate=3.0, gyro_noise=1e-2),
+]
+
+
+_SF = {f.name: layout.STATE_F.slice(f.name) for f in layout.STATE_F.fields}
+_SI = {f.name: layout.STATE_I.slice(f.name) for f in layout.STATE_I.fields}
+
+
+def _field_at(block, j):
+    return next(f.name for f in block.fields if block.slice(f.name).start <= j <
+                block.slice(f.name).stop)
+
+
+def check_state(f_row, i_row, theirs, where):
+    """Assert the state rows equal the oracle's fields ``theirs`` (``oracle_fields``).
+
+    Floats to ``TOL`` (fields in tesla: relative to the field's largest element; NIS
+    ``NIS_TOL`` relative), NaN where the oracle has None; ints exactly.
+
+    :returns: (NF,) the absolute differences (0 where the oracle has no value).
+    """
+    want = np.full(layout.STATE_F.size, np.nan)
+    limit = np.full(layout.STATE_F.size, np.inf)
+    for name, v in theirs.items():
+        if name in _SI:
+            mine = i_row[_SI[name]].tolist()
+            assert mine == np.ravel(v).tolist(), f'{where}: {name} {mine} != {v}'
+            continue
+        sl = _SF[name]
+        v = np.ravel(np.asarray(v, dtype=float))
+        want[sl] = v
+        if name in TESLA_FIELDS:
+            limit[sl] = TOL * max(float(np.max(np.abs(np.nan_to_num(v)))), 1e-300)
+        elif name.startswith('last_nis'):
+            limit[sl] = NIS_TOL * np.maximum(1.0, np.abs(np.nan_to_num(v)))
+        else:
+            limit[sl] = TOL
+    known = np.isfinite(limit)
+    nan_mine, nan_want = np.isnan(f_row), np.isnan(want)
+    bad = known & (nan_mine != nan_want)
+    err = np.where(known & ~nan_want, np.abs(f_row - np.nan_to_num(want)), 0.0)
+    bad |= err > limit
+    if np.any(bad):
+        j = int(np.flatnonzero(bad)[0])
+        name = _field_at(layout.STATE_F, j)
+        raise AssertionError(f'{where}: {name} reference {f_row[_SF[name]]} != oracle '
+                             f'{want[_SF[name]]} (limit {limit[j]:.3g})')
+    return err
+
+
+_LIMIT_ABS = np.full(layout.STATE_F.size, TOL)
+_NIS = np.zeros(layout.STATE_F.size, dtype=bool)
+for _name in ('last_nis_accel', 'last_nis_mag'):
+    _NIS[layout.STATE_F.slice(_name)] = True
+
+
+def check_states(f_ref, i_ref, f_k, i_k, where):
+    """Assert two (M, NF) / (M, NI) states agree (see the module docstring)."""
+    if not np.array_equal(i_ref, i_k):
+        k, j = np.argwhere(i_ref != i_k)[0]
+        name = _field_at(layout.STATE_I, j)
+        raise AssertionError(f'{where} set {k}: {name} reference {i_ref[k, j]} != kernel '
+                             f'{i_k[k, j]}')
+    nan_r, nan_k = np.isnan(f_ref), np.isnan(f_k)
+    err = np.where(nan_r | nan_k, 0.0, np.abs(f_ref - f_k))
+    scale = np.abs(np.where(nan_r, 0.0, f_ref))
+    limit = np.where(_NIS, NIS_TOL * np.maximum(1.0, scale), _LIMIT_ABS)
+    # Fields in tesla: relative to the field's scale (|m| ~ 5e-5 T), not per element.
+    for name in TESLA_FIELDS:
+        sl = layout.STATE_F.slice(name)
+        limit[:, sl] = TOL * np.max(scale[:, sl], axis=1, keepdims=True)
+    bad = (nan_r != nan_k) | (err > limit)
+    if np.any(bad):
+        k, j = np.argwhere(bad)[0]
+        name = _field_at(layout.STATE_F, j)
+        sl = layout.STATE_F.slice(name)
+        raise AssertionError(f'{where} set {k}: {name} reference {f_ref[k, sl]} != kernel '
+                             f'{f_k[k, sl]}')
+    return err
+
+
+class Side:
+    """One comparison of a case (with the oracle or the kernel).
+
+    :param ran: False when that side is not available (no Python oracle, kernel not built).
+    :param error: the first difference found (an ``AssertionError`` text), or None.
+    :param reasons: the outcome and counted reason codes reached while it was compared.
+    :param worst: (NF,) the largest absolute difference of each state float.
+    """
+
+    def __init__(self, ran):
+        self.ran = ran
+        self.error = None
+        self.reasons = set()
+        self.worst = np.zeros(layout.STATE_F.size)
+        self.events = 0
+
+
+class Run:
+    """The reference's run of one case and its comparisons ``oracle`` and ``kernel``."""
+
+    def __init__(self):
+        self.oracle = Side(PYTHON_ORACLE)
+        self.kernel = Side(KERNEL is not None)
+        self.branches = {}
+
+
+def _compare_oracle(side, oracle, msg, st, reasons, rec, where):
+    code, est = oracle.step(msg)
+    assert reasons[0, 0] == code, \
+        f'{where}: outcome {layout.REASONS[reasons[0, 0]]} != {layout.REASONS[code]}'
+    side.reasons.add(int(code))
+    counters = st.i[0, _SI['counters']]
+    assert counters.tolist() == oracle_counters(oracle.core).tolist(), \
+        f'{where}: counters {st.counter_dict()} != {oracle.core.counters}'
+    np.maximum(side.worst, check_state(st.f[0], st.i[0], oracle_fields(oracle.core), where),
+               out=side.worst)
+    if msg.kind == layout.IMU:
+        assert (est is None) == bool(np.isnan(rec[0])), f'{where}: estimate'
+        if est is not None:
+            rq, rc = layout.RECORD.slice('q'), layout.RECORD.slice('orientation_covariance')
+            assert np.max(np.abs(rec[rq] - est.orientation)) <= TOL, f'{where}: record q'
+            assert np.max(np.abs(rec[rc] - est.orientation_covariance)) <= TOL, \
+                f'{where}: record orientation_covariance'
+    side.events += 1
+
+
+def _compare_kernel(side, st, kst, reasons, k_reasons, rec, k_rec, is_imu, where):
+    assert reasons[0, 0] == k_reasons[0, 0], (
+        f'{where}: outcome {layout.REASONS[reasons[0, 0]]} != kernel '
+        f'{layout.REASONS[k_reasons[0, 0]]}')
+    side.reasons.add(int(reasons[0, 0]))
+    np.maximum(side.worst, check_states(st.f, st.i, kst.f, kst.i, where)[0], out=side.worst)
+    if is_imu:
+        a, b = rec, k_rec
+        assert np.array_equal(np.isnan(a), np.isnan(b)), f'{where}: record'
+        ok = ~np.isnan(a)
+        assert np.all(np.abs(a[ok] - b[ok]) <= NIS_TOL * np.maximum(1.0, np.abs(a[ok]))), \
+            f'{where}: record {a} != kernel {b}'
+    side.events += 1
+
+
+@functools.lru_cache(maxsize=None)
+def run_case(name):
+    """Run case ``name`` once: the reference event by event, compared with both sides.
+
+    A side's first difference is kept in its ``error`` and ends that side's comparison; the
+    other side carries on.
+    """
+    case = CASES[name]()
+    inject = INJECT[name](case) if name in INJECT else ()
+    out = Run()
+    sw, ru, pa, co, st = arrays([case.fs], case.ns)
+    kst = layout.State(1)
+    if out.kernel.ran:
+        KERNEL.reset(sw, ru, pa, co, kst.f, kst.i)
+        check_states(st.f, st.i, kst.f, kst.i, f'{name}: after reset')
+    oracle = Oracle(case.fs, case.ns) if out.oracle.ran else None
+    ev = events(case.msgs)
+    reasons, k_reasons = np.zeros((1, 1), dtype=np.int16), np.zeros((1, 1), dtype=np.int16)
+    rindex = np.zeros(1, dtype=np.int64)
+    record, k_record = np.zeros((1, 1, layout.RECORD.size)), np.zeros((1, 1, layout.RECORD.size))
+    oracle_on, kernel_on = out.oracle.ran, out.kernel.ran
+    ref.trace_branches(out.branches)
+    try:
+        for e, msg in enumerate(case.msgs):
+            where = f'{name} event {e}'
+            one = tuple(a[e:e + 1] for a in ev)
+            if e in inject:
+                st.P[0, 0, 0] = kst.P[0, 0, 0] = math.nan
+                if oracle_on:
+                    oracle.core.filter._P[0, 0] = math.nan
+            ref.run_events(sw, ru, pa, co, st.f, st.i, *one, reasons, rindex, record, 0)
+            if kernel_on:
+                KERNEL.run_events(sw, ru, pa, co, kst.f, kst.i, *one, k_reasons, rindex,
+                                  k_record, 0)
+                try:
+                    _compare_kernel(out.kernel, st, kst, reasons, k_reasons, record[0, 0],
+                                    k_record[0, 0], msg.kind == layout.IMU, where)
+                except AssertionError as err:
+                    out.kernel.error, kernel_on = str(err), False
+            if oracle_on:
+                try:
+                    _compare_oracle(out.oracle, oracle, msg, st, reasons, record[0, 0], where)
+                except AssertionError as err:
+                    out.oracle.error, oracle_on = str(err), False
+    finally:
+        ref.trace_branches(None)
+    counted = set(np.flatnonzero(st.counters[0]).tolist())
+    for side in (out.oracle, out.kernel):
+        if side.ran and side.error is None:
+            side.reasons |= counted
+    return out
+
+
+def check_side(side, name):
+    """Assert a case's comparison ``side`` found no difference and compared every event."""
+    assert side.error is None, side.error
+    assert side.events == len(CASES[name]().msgs)
+    q, p = layout.STATE_F.slice('q'), layout.STATE_F.slice('P')
+    assert side.worst[q].max() <= TOL and side.worst[p].max() <= TOL
+    assert len(side.reasons) >= 2
+
+
+def check_coverage(sides, names):
+    """Assert the comparisons reached every reason code and both sides of every threshold.
+
+    :param sides: ``'oracle'`` or ``'kernel'``; ``names``: the cases to gather over.
+    """
+    reached, branches = set(), set()
+    for name in names:
+        run = run_case(name)
+        side = getattr(run, sides)
+        assert side.error is None, side.error
+        reached |= side.reasons
+        branches |= set(run.branches)
+    missing = [r for r in layout.REASONS if layout.REASON[r] not in reached and
+               r not in UNREACHABLE]
+    assert not missing, f'reason codes never reached in the {sides} comparison: {missing}'
+    missing = [b for b in ref.BRANCHES if b not in branches]
+    assert not missing, f'branches never reached in the {sides} comparison: {missing}'
+    assert not branches - set(ref.BRANCHES)
