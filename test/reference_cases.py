@@ -1,8 +1,9 @@
 """Input recordings and the oracle driver shared by the reference's and the kernel's tests.
 
 A recording is a list of messages (``Msg``: kind, stamp, values, the raw covariance fields)
-that both sides read: ``EstimatorCore`` (with ``AttitudeEKF``: the oracle) as duck-typed
-``sensor_msgs`` messages, the backends as ``layout`` event arrays (``events``).
+that both sides read: the oracle (today's Python filter: ``EstimatorCore``'s rules driving
+``AttitudeEKF``, kept as ``python_core.PythonCore`` since the core drives the kernel) as
+duck-typed ``sensor_msgs`` messages, the backends as ``layout`` event arrays (``events``).
 """
 
 from dataclasses import dataclass, field
@@ -14,6 +15,7 @@ import numpy as np
 
 from estimator import quaternion as quat
 from estimator.core import EstimatorCore, message_covariance
+from estimator.ekf import AttitudeEKF
 from estimator.filter import layout
 from estimator.settings import FilterSettings, NodeSettings
 
@@ -98,8 +100,21 @@ def events(msgs):
 # ----------------------------------------------------------------------------- the oracle
 
 
+def python_core_class():
+    """Return the class of today's Python filter (the core's rules driving AttitudeEKF), or None.
+
+    ``python_core.PythonCore`` (the rules moved there when ``EstimatorCore`` began to drive the
+    kernel), else ``EstimatorCore`` while it drives ``AttitudeEKF``.
+    """
+    try:
+        from python_core import PythonCore
+        return PythonCore
+    except ImportError:
+        return EstimatorCore if isinstance(EstimatorCore().filter, AttitudeEKF) else None
+
+
 class Oracle:
-    """``EstimatorCore`` + ``AttitudeEKF`` fed message by message, with each event's outcome.
+    """Today's Python filter fed message by message, with each event's outcome.
 
     ``step(msg)`` returns ``(outcome, estimate)``: the last reason counted in the event (else
     ``ok``/``initialized``/``heading_aligned``/``mag_pending``/``mag_disabled``) as a
@@ -107,7 +122,7 @@ class Oracle:
     """
 
     def __init__(self, fs, ns):
-        self.core = EstimatorCore(fs, ns)
+        self.core = python_core_class()(fs, ns)
         self._last = None
         count = self.core._count
 

@@ -13,10 +13,8 @@ import math
 from conftest import BAGS_DIR, BROAD_DIR, CONFIG_DIR
 import numpy as np
 from reference_cases import bag_messages, Case, counters as oracle_counters, events, \
-    first_unusable, messy, motion, Msg, Oracle, oracle_fields
+    first_unusable, messy, motion, Msg, Oracle, oracle_fields, python_core_class
 
-from estimator.core import EstimatorCore
-from estimator.ekf import AttitudeEKF
 from estimator.filter import layout, reference as ref
 from estimator.params import load_settings
 from estimator.settings import FilterSettings, NodeSettings
@@ -36,10 +34,10 @@ TESLA_FIELDS = ('mag_strength', 'mag_ref', 'pending_mag')
 UNREACHABLE = ('accel_non_finite', 'mag_non_finite', 'reset')
 BROAD_TRIAL = BROAD_DIR / '07_undisturbed_fast_rotation_B'
 BROAD_CASES = ('broad_rest', 'broad_fast')
-# The oracle is today's Python filter: EstimatorCore's rules driving AttitudeEKF. Should the
-# core come to drive another backend, the comparison with it is not run (never against that
-# backend by mistake); the kernel is compared with the reference either way.
-PYTHON_ORACLE = isinstance(EstimatorCore().filter, AttitudeEKF)
+# The oracle is today's Python filter: EstimatorCore's rules driving AttitudeEKF
+# (python_core.PythonCore). Without it the comparison with it is not run (never against
+# another backend by mistake); the kernel is compared with the reference either way.
+PYTHON_ORACLE = python_core_class() is not None
 
 
 def _settings(path, **changes):

@@ -1,6 +1,7 @@
-"""The numpy reference (estimator.filter.reference) against AttitudeEKF + EstimatorCore.
+"""The numpy reference (estimator.filter.reference) against today's Python filter.
 
-After every event of every case: q, P and the biases to 1e-12, every other state field the
+The oracle: ``EstimatorCore``'s input rules driving ``AttitudeEKF`` (``python_core``). After
+every event of every case: q, P and the biases to 1e-12, every other state field the
 oracle has to 1e-12 (relative for fields in tesla), the event's outcome code, the counters and
 the int fields exactly. Then: mixed sets in one call equal the sets one by one, a state copied
 after k events continues as one run, and a coverage guard: every reason code and both sides of
@@ -17,8 +18,8 @@ from reference_compare import arrays, BROAD_CASES, BROAD_TRIAL, CASES, check_cov
 from estimator.filter import layout, reference as ref
 from estimator.settings import FilterSettings, NodeSettings
 
-needs_oracle = pytest.mark.skipif(not PYTHON_ORACLE, reason='EstimatorCore no longer drives '
-                                  'the Python AttitudeEKF (the oracle)')
+needs_oracle = pytest.mark.skipif(not PYTHON_ORACLE, reason='no Python oracle (the core\'s '
+                                  'rules driving AttitudeEKF)')
 
 
 def skip_without_broad(name):

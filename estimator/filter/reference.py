@@ -41,10 +41,9 @@ import numpy as np
 from estimator import quaternion as quat
 from estimator.filter import layout
 
-# Values no sensor of an AUV reports (``estimator.core.PLAUSIBLE_*``): the message is rejected.
-PLAUSIBLE_GYRO = 1.0e3  # rad/s, per component
-PLAUSIBLE_ACCEL = 1.0e4  # m/s^2, per component
-PLAUSIBLE_MAG = 1.0  # T, per component
+# Values no sensor of an AUV reports: the message is rejected (rad/s, m/s^2, T per component).
+PLAUSIBLE_GYRO, PLAUSIBLE_ACCEL, PLAUSIBLE_MAG = (layout.PLAUSIBLE_GYRO, layout.PLAUSIBLE_ACCEL,
+                                                  layout.PLAUSIBLE_MAG)
 # A field used for heading needs a horizontal part of at least this fraction of its norm.
 MIN_HORIZONTAL_FRACTION = 1e-3
 # Below this |w| dt the closed form of F uses its Taylor series (``ekf._SMALL_ANGLE``).
