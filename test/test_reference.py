@@ -18,8 +18,8 @@ from reference_compare import arrays, BROAD_CASES, BROAD_TRIAL, CASES, check_cov
 from estimator.filter import layout, reference as ref
 from estimator.settings import FilterSettings, NodeSettings
 
-needs_oracle = pytest.mark.skipif(not PYTHON_ORACLE, reason='no Python oracle (the core\'s '
-                                  'rules driving AttitudeEKF)')
+needs_oracle = pytest.mark.skipif(not PYTHON_ORACLE, reason='no Python oracle (the rules of '
+                                  'EstimatorCore driving AttitudeEKF)')
 
 
 def skip_without_broad(name):
