@@ -2,8 +2,9 @@
 
 This module is the specification of the filter (``estimator.filter.kernel`` is its compiled
 twin and is tested equal to it). It is written for reading against the seed note
-(``seed-notes.md`` section 2, after Suh 2010; eq. numbers are the note's) and the docstring of
-``estimator.ekf``, not for speed:
+(``seed-notes.md`` section 2, after Suh 2010) and the docstring of ``estimator.ekf``, not for
+speed; equation numbers (6.x) are those of the design note, which numbers its quaternion
+algebra only: the filter's equations are named after section 2 of ``seed-notes.md``.
 
 * Nominal state ``q = [e1, e2, e3, eta]`` (``C(q)`` maps world to body, eq. 6.15), biases
   ``b_g``, ``b_a``; error state ``x = [q_e, b_g, b_a]`` (9), covariance ``P``.
@@ -28,9 +29,13 @@ so sets may take different branches in the same step. The entry points ``reset``
 ``run_events`` have the signature of the kernel's (``estimator.filter._kernel``).
 
 Threshold decisions (rest, gates, free fall, ...) use sums written out left to right
-(``_dot3``) so that every backend decides them on the same bits; the positive-definiteness
-test of ``S`` is the Cholesky pivot test of ``ekf._cholesky3`` (accelerometer, zero rate) and
-the cofactor determinant of ``ekf._inv_sym3`` (magnetometer), as ``AttitudeEKF`` decides it.
+(``_dot3``) so that every backend decides them on the same bits. ``S^-1`` comes from the
+Cholesky factor ``S = L L^T`` (accelerometer, zero rate: singular when a pivot is not
+positive) or from the cofactors (magnetometer: singular when ``det S`` is not positive), as
+``AttitudeEKF`` decides it. Rounding differs from the kernel's unrolled arithmetic: the tests
+hold q, P and the biases to 1e-12 after every event; with a stiff tuning (``accel_noise``
+0.01, where the first update shrinks the attitude variance ~4000 times) q differs by up to
+~7e-12 and the NIS by ~2e-10 relative.
 """
 
 import functools
