@@ -21,13 +21,14 @@ import json
 import os
 from pathlib import Path
 import shutil
-import tempfile
 
 import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import get_typestore, Stores
+
+from estimator import interrupt
 
 IMU = 'sensor_msgs/msg/Imu'
 MAG = 'sensor_msgs/msg/MagneticField'
@@ -208,9 +209,12 @@ def _fast_mcap_ok(writer, storage):
 class BagWriter:
     """Write a rosbag2 bag (metadata version 9); use as a context manager.
 
-    The bag is written under a temporary sibling folder of ``path`` and moved to ``path``
-    only when the ``with`` block ends without an exception; on an exception the temporary
-    folder is removed and nothing is left under ``path``.
+    The bag is written under a temporary sibling folder of ``path``
+    (``.<name>.partial-<pid>-<random>``, locked while open) and moved to ``path`` only when
+    the ``with`` block ends without an exception; on an exception (``KeyboardInterrupt``
+    included) the temporary folder is removed and nothing is left under ``path``. Stale
+    temporary folders of ``path`` (left by a killed process) are removed on entry
+    (``estimator.interrupt.remove_stale_partials``).
 
     :param path: the bag folder to create; it must not exist unless ``overwrite``.
     :param storage: ``mcap`` (default) or ``sqlite3``.
@@ -239,6 +243,7 @@ class BagWriter:
         self.overwrite = bool(overwrite)
         self._writer = None
         self._tmpdir = None
+        self._partial = None
         self._connections = {}
         self.custom_data = {}
         for key, value in (custom_data or {}).items():
@@ -258,15 +263,17 @@ class BagWriter:
             raise BagError(f'{self.path} exists already; not overwriting')
         parent = self.path.parent
         parent.mkdir(parents=True, exist_ok=True)
-        self._tmpdir = Path(tempfile.mkdtemp(prefix=f'.{self.path.name}.partial-', dir=parent))
+        interrupt.remove_stale_partials(self.path)
+        self._partial = interrupt.Partial(self.path, folder=True)
+        self._tmpdir = self._partial.path
         writer = Writer(self._tmpdir / self.path.name, version=METADATA_VERSION,
                         storage_plugin=STORAGES[self.storage])
         if self.compression == 'zstd':
             writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         try:
             writer.open()
-        except Exception:
-            shutil.rmtree(self._tmpdir, ignore_errors=True)
+        except BaseException:
+            self._partial.remove()
             raise
         for key, value in self.custom_data.items():
             writer.set_custom_data(key, value)
@@ -374,22 +381,24 @@ class BagWriter:
         """Finish and move the bag into place, or remove everything on an exception."""
         writer, self._writer = self._writer, None
         tmpdir, self._tmpdir = self._tmpdir, None
+        partial, self._partial = self._partial, None
         try:
             if exc_type is not None:
                 writer.abort()
                 return False
             writer.close()
-            if self.path.exists() and self.overwrite:
-                if self.path.is_dir():
-                    shutil.rmtree(self.path)
-                else:
-                    self.path.unlink()
-            os.replace(tmpdir / self.path.name, self.path)
+            with interrupt.signals_deferred():  # SIGINT/SIGTERM: after the rename
+                if self.path.exists() and self.overwrite:
+                    if self.path.is_dir():
+                        shutil.rmtree(self.path)
+                    else:
+                        self.path.unlink()
+                os.replace(tmpdir / self.path.name, self.path)
         except BaseException:
             if exc_type is None:
                 raise
         finally:
-            shutil.rmtree(tmpdir, ignore_errors=True)
+            partial.remove()
         return False
 
 

@@ -2,12 +2,16 @@
 
 Each subcommand lives in its own module, which provides ``add_arguments(parser)`` and
 ``run(args) -> int`` (the exit code) and a module docstring whose first line is the help text.
+SIGINT and SIGTERM stop a subcommand the same way (``estimator.interrupt``): its outputs are
+complete or absent, and the exit code is 130 after SIGINT, 143 after SIGTERM.
 """
 
 import argparse
 import importlib
 import importlib.util
 import sys
+
+from estimator import interrupt
 
 # Subcommand name -> module. Modules are imported only when present.
 SUBCOMMANDS = {
@@ -44,11 +48,15 @@ def main(argv=None):
     if not getattr(args, '_run', None):
         parser.print_help()
         return 2
+    interrupt.handle_sigterm()
     try:
         return int(args._run(args) or 0)
-    except KeyboardInterrupt:
-        print('estimator: interrupted', file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM (interrupt.Terminated)
+        code = interrupt.exit_code(exc)
+        name = 'SIGTERM' if code == interrupt.EXIT_SIGTERM else 'SIGINT'
+        print(f'estimator {args.command}: interrupted ({name}); no partial output left',
+              file=sys.stderr)
+        return code
     except OSError as err:  # e.g. a full disk while writing the output: one line, exit 2
         print(f'estimator {args.command}: error: {" ".join(str(err).split())}',
               file=sys.stderr)

@@ -14,7 +14,12 @@ convergence time and the CPU time per filter step. With a BROAD sidecar
 (``<bag>.broad.json`` beside the bag, or ``--broad-sidecar``) it also prints BROAD's score over
 the movement intervals: 9D with the magnetometer, 6D (heading-aligned) without.
 
-Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
+A replay stopped by SIGINT or SIGTERM removes its temporary bag and exits with 130 or 143;
+one killed outright (SIGKILL) leaves only the temporary folder ``.<OUTPUT>.partial-<pid>-*``
+beside the output, which the next replay to the same output removes (it prints one line).
+
+Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr), 130 after
+SIGINT, 143 after SIGTERM.
 """
 
 from dataclasses import dataclass, field
@@ -27,7 +32,7 @@ import time
 import numpy as np
 
 from estimator import bag as bagio
-from estimator import metrics
+from estimator import interrupt, metrics
 from estimator.core import EstimatorCore
 from estimator.params import load_settings
 from estimator.spill import ObjectLog, reblock, Spill, Table
@@ -1019,6 +1024,7 @@ def run(args):
             out = Path(args.output)
             if out.exists() and not args.overwrite:
                 raise ValueError(f'output {out} exists already (use --overwrite)')
+            interrupt.remove_stale_partials(out, prog)
         result = replay_bag(input_bag, args.output, fs, ns, imu_topic=args.imu_topic,
                             mag_topic=args.mag_topic, gt_topic=args.gt_topic,
                             sidecar=sidecar, progress=sys.stderr.isatty(),

@@ -17,19 +17,24 @@ before/after table (per bag and mean) is printed. ``--loo`` also runs the cross-
 bag, the same search on the other bags only (the first round is shared), then the left-out bag
 scored with the result.
 
-Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
+``--out`` is written under a temporary name and renamed when complete: a search stopped by
+SIGINT or SIGTERM writes nothing (exit code 130 or 143) and leaves an existing file as it was.
+
+Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr), 130 after
+SIGINT, 143 after SIGTERM.
 """
 
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 import math
 from pathlib import Path
+import signal
 import sys
 import time
 
 import numpy as np
 
-from estimator import batched, metrics
+from estimator import batched, interrupt, metrics
 from estimator import quaternion as qm
 from estimator.params import _yaml_scalar, merge_parameters
 from estimator.settings import FilterSettings, settings_from_parameters
@@ -157,6 +162,11 @@ _WORKER_BAGS = None
 def _init_worker(bags):
     global _WORKER_BAGS
     _WORKER_BAGS = bags
+    # Ctrl-C reaches the whole process group: the main process stops the workers
+    # (Evaluator.abort), which would otherwise each print a KeyboardInterrupt traceback.
+    # SIGTERM kills a worker (a forked one inherits the main process's handler).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _task(b, settings_list, mode):
@@ -213,6 +223,20 @@ class Evaluator:
     def close(self):
         if self.pool is not None:
             self.pool.shutdown()
+
+    def abort(self):
+        """Stop the workers now, their running tasks unfinished (on SIGINT/SIGTERM)."""
+        if self.pool is not None:
+            # shutdown() alone waits for the running tasks (tens of seconds on a big budget);
+            # ProcessPoolExecutor has no public way to stop its processes before 3.14.
+            procs = list((getattr(self.pool, '_processes', None) or {}).values())
+            for proc in procs:
+                proc.terminate()
+            for proc in procs:
+                proc.join(5.0)
+            # The pool sees its workers gone (broken): its threads end without waiting.
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
 
 
 def tunable_names(start, mode):
@@ -332,7 +356,7 @@ def write_params(path, params, tuned, header_lines):
     merged.update(tuned)
     lines = [f'# {h}' for h in header_lines] + ['/**:', '  ros__parameters:']
     lines += [f'    {k}: {_yaml_scalar(v)}' for k, v in merged.items()]
-    Path(path).write_text('\n'.join(lines) + '\n', encoding='utf-8')
+    interrupt.write_text(path, '\n'.join(lines) + '\n', prog='estimator tune')
 
 
 def format_table(names, before, after, title_after='tuned'):
@@ -415,6 +439,9 @@ def run(args):
     try:
         results = search(ev, start, names, args.budget, objectives, seed=args.seed,
                          prior_weight=args.prior_weight)
+    except KeyboardInterrupt:  # SIGINT or SIGTERM: nothing is written
+        ev.abort()
+        raise
     finally:
         ev.close()
         if bar is not None:
