@@ -103,6 +103,9 @@
     diagnostics_period: 1.0
     # No IMU message for this long turns diagnostics to ERROR [s]
     input_timeout: 1.0
+    # With use_mag: no magnetometer message for this long turns diagnostics to WARN (the
+    #   heading is then held by the gyro alone); 0 = off [s]
+    mag_timeout: 1.0
     # Reliability of the IMU and magnetometer subscriptions (best_effort | reliable)
     #   (read-only)
     qos_reliability: best_effort

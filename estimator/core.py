@@ -499,6 +499,34 @@ class EstimatorCore:
             return 0.0
         return (len(times) - 1) / ((times[-1] - times[0]) * 1e-9)
 
+    def heading_sigma_deg(self):
+        """Return the std of the attitude error about the world's vertical axis, degrees.
+
+        The world frames (ENU, NED, NWU) all have z vertical: this is the heading's std,
+        from the orientation covariance about the world axes. It grows while the heading is
+        held by the gyro alone (no magnetometer, or ``use_mag`` off).
+        """
+        cov = np.asarray(self.filter.orientation_covariance_world(), dtype=float)
+        return math.degrees(math.sqrt(max(float(cov[2, 2]), 0.0)))
+
+    def _mag_silence(self, now_ns):
+        """Return the diagnostics problem of a quiet magnetometer, or None (``mag_timeout``).
+
+        With ``use_mag`` and ``mag_timeout`` > 0: no accepted magnetometer message for
+        ``mag_timeout`` s (in the clock of ``now_ns``), or none at all for that long since
+        the first report.
+        """
+        timeout = self.node_settings.mag_timeout
+        if timeout <= 0.0 or not self.filter.settings.use_mag:
+            return None
+        last = self._mag_rx[-1] if self._mag_rx else None
+        since = (now_ns - (last if last is not None else self._first_status_ns)) * 1e-9
+        if since < timeout:
+            return None
+        if last is None:
+            return f'no magnetometer message received in {since:.3g} s'
+        return f'no magnetometer message for {since:.3g} s: heading from the gyro only'
+
     def diagnostic_status(self, now_ns):
         """Return a ``DiagnosticReport`` of the filter and its inputs at time ``now_ns``.
 
@@ -506,7 +534,8 @@ class EstimatorCore:
         that long since the first call), or a reason of level ERROR (``REASON_LEVELS``)
         occurred since the previous report; WARN when the IMU is late (no message for
         ``LATE_FRACTION * input_timeout``), the filter is not initialised, the covariance
-        trace exceeds ``trace_warn_threshold``, the magnetometer is disturbed or a reason of
+        trace exceeds ``trace_warn_threshold``, the magnetometer is disturbed or quiet
+        (``mag_timeout``: no magnetometer message for that long with ``use_mag``) or a reason of
         level WARN occurred since the previous report (the message names the reasons and
         their counts since then); OK otherwise.
 
@@ -550,6 +579,11 @@ class EstimatorCore:
             values += [(f'gyro_bias_{a}_rad_s', _fmt(b)) for a, b in zip('xyz', bg)]
             values += [(f'accel_bias_{a}_m_s2', _fmt(b)) for a, b in zip('xyz', ba)]
             values += [('orientation_xyzw', ' '.join(_fmt(c) for c in q))]
+            values += [('heading_sigma_deg', _fmt(self.heading_sigma_deg()))]
+        quiet = self._mag_silence(now_ns)
+        if quiet is not None:
+            level = max(level, WARN)
+            problems.append(quiet)
         if mag_disturbed and self.filter.settings.use_mag:
             level = max(level, WARN)
             problems.append('magnetic disturbance: magnetometer updates skipped')
@@ -567,6 +601,8 @@ class EstimatorCore:
             ('last_nis_accel', _fmt(self.last_nis_accel)),
             ('last_nis_mag', _fmt(self.last_nis_mag)),
             ('time_since_last_imu_s', _fmt(since)),
+            ('time_since_last_mag_s', _fmt((now_ns - self._mag_rx[-1]) * 1e-9
+                                           if self._mag_rx else float('nan'))),
             ('imu_messages', str(self.imu_count)),
             ('mag_messages', str(self.mag_count)),
             ('use_mag', str(bool(f.settings.use_mag))),

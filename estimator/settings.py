@@ -230,6 +230,10 @@ class NodeSettings(_Validated):
     input_timeout: float = setting(
         1.0, 'No IMU message for this long turns diagnostics to ERROR', unit='s',
         low=0.001, high=3600.0)
+    mag_timeout: float = setting(
+        1.0, 'With use_mag: no magnetometer message for this long turns diagnostics to WARN '
+        '(the heading is then held by the gyro alone); 0 = off', unit='s', low=0.0,
+        high=3600.0)
     qos_reliability: str = setting(
         'best_effort', 'Reliability of the IMU and magnetometer subscriptions',
         choices=QOS_RELIABILITIES, read_only=True)
