@@ -453,6 +453,152 @@ def auv_scenario(seed=0, duration=120.0):
 SCENARIOS = {'seed': seed_scenario, 'auv': auv_scenario}
 
 
+# --- a messy copy: the faults of a real recording ---------------------------------------------
+
+# The faults ``messy_copy`` puts in, each ``MESSY_COUNT`` times (the spike once).
+MESSY_FAULTS = ('imu_nan_gyro', 'imu_inf_accel', 'zero_accel', 'zero_stamp', 'duplicate_stamp',
+                'backward_stamp', 'mag_nan')
+MESSY_COUNT = 3
+# A backward stamp repeats the sample this many IMU periods before the one it follows.
+MESSY_BACKWARD_STEPS = 5
+# The magnetometer spike: the sample scaled by this (a magnet brought past the sensor).
+MESSY_SPIKE_FACTOR = 5.0
+
+
+@dataclass
+class MessyRecording:
+    """A scenario with faults, in the order its messages arrive (``messy_copy``).
+
+    :param scenario: the messy ``Scenario``: its IMU rows in arrival order (zero, repeated
+        and backward stamps included, the dropout removed); its ground truth is valid only
+        where ``gt_valid``.
+    :param clean: the scenario it was made from.
+    :param gt_valid: (N,) bool: the row is an original sample with its own stamp (False for
+        an inserted repeat and a zero stamp).
+    :param arrival_ns: (N,) int64 the time each IMU row arrives (its original stamp; an
+        inserted row arrives right after the one it follows).
+    :param source: (N,) int index of each IMU row in ``clean``.
+    :param mag_source: (M,) int index of each magnetometer row in ``clean``.
+    :param faults: ``{fault: [time after the start, s]}`` and ``dropout`` (start, end) s.
+    """
+
+    scenario: Scenario
+    clean: Scenario
+    gt_valid: np.ndarray
+    arrival_ns: np.ndarray
+    source: np.ndarray
+    mag_source: np.ndarray
+    faults: dict
+
+    def events(self):
+        """Return ``[(arrival ns, kind, message)]`` in arrival order (``arrival_events``)."""
+        return arrival_events(self.scenario, self.arrival_ns)
+
+
+def arrival_events(scenario, arrival_ns=None):
+    """Return a scenario's messages ``[(arrival ns, kind, message)]`` in arrival order.
+
+    Kind 0 is IMU, 1 magnetometer; the messages are ``estimator.bag`` (rosbags) ``Imu`` /
+    ``MagneticField`` objects, as a driver would deliver them: what ``EstimatorCore`` (or the
+    node) sees live. A magnetometer sample arrives at its stamp; of an IMU row and a
+    magnetometer sample arriving together the IMU row comes first.
+
+    :param scenario: a ``Scenario``.
+    :param arrival_ns: (N,) int64 arrival time of each IMU row (default: its stamp).
+    """
+    s = scenario
+    arrival = s.stamps_ns if arrival_ns is None else arrival_ns
+    evs = [(int(a), 0, i) for i, a in enumerate(arrival)]
+    evs += [(int(t), 1, k) for k, t in enumerate(s.mag_stamps_ns)]
+    evs.sort(key=lambda e: (e[0], e[1], e[2]))  # stable for the rows of one arrival
+    return [(a, kind, bagio.imu_msg(int(s.stamps_ns[i]), IMU_FRAME, s.gyro[i], s.accel[i])
+             if kind == 0 else bagio.mag_msg(int(s.mag_stamps_ns[i]), IMU_FRAME, s.mag[i]))
+            for a, kind, i in evs]
+
+
+def messy_copy(scenario, seed=0, dropout_start_s=None, dropout_s=2.0, count=MESSY_COUNT):
+    """Return a ``MessyRecording``: ``scenario`` with the faults of a real recording.
+
+    Faults (each ``count`` times, at random times of ``numpy.random.default_rng(seed)`` from
+    5 s on and away from the dropout): a NaN gyro component, an Inf accelerometer
+    component, an all-zero accelerometer, a zero stamp, a repeated sample (same stamp), a
+    backward stamp (the sample of ``MESSY_BACKWARD_STEPS`` periods before, again), a NaN
+    magnetometer sample; once: a magnetometer spike (the sample times
+    ``MESSY_SPIKE_FACTOR``); and a dropout of ``dropout_s`` s of both sensors (IMU and
+    magnetometer, a driver that stalls) starting at ``dropout_start_s`` (default: 30 % into
+    the recording).
+
+    :param scenario: a ``Scenario`` (``seed_scenario``, ``auv_scenario``).
+    :param seed: seed of the fault times.
+    :param dropout_start_s: start of the dropout, s after the first sample; None: 30 %.
+    :param dropout_s: length of the dropout, s (0: none).
+    :param count: how many of each fault.
+    :raises ValueError: when the recording is too short for the faults.
+    """
+    s = scenario
+    t = (s.stamps_ns - s.stamps_ns[0]) * 1e-9
+    t_mag = (s.mag_stamps_ns - s.stamps_ns[0]) * 1e-9
+    duration = float(t[-1])
+    d0 = 0.3 * duration if dropout_start_s is None else float(dropout_start_s)
+    d1 = d0 + float(dropout_s)
+    if not (dropout_s >= 0 and 0.0 <= d0 and d1 < duration) or count < 0:
+        raise ValueError(f'the dropout {d0:g}-{d1:g} s must lie inside the {duration:g}-s '
+                         'recording (and count >= 0)')
+    rng = np.random.default_rng(seed)
+    keep = ~((t >= d0) & (t < d1))
+    allowed = np.flatnonzero(keep & (t >= 5.0) & ~((t >= d0 - 1.0) & (t < d1 + 1.0)))
+    need = len(MESSY_FAULTS) * count + 1
+    if len(allowed) < 4 * need:
+        raise ValueError(f'the {duration:g}-s recording is too short for the faults')
+    picks = rng.choice(allowed, size=need, replace=False)
+    at = {f: np.sort(picks[i * count:(i + 1) * count]) for i, f in enumerate(MESSY_FAULTS)}
+    gyro, accel, stamps = s.gyro.copy(), s.accel.copy(), s.stamps_ns.copy()
+    axes = rng.integers(0, 3, size=(2, count))
+    gyro[at['imu_nan_gyro'], axes[0]] = np.nan
+    accel[at['imu_inf_accel'], axes[1]] = np.inf
+    accel[at['zero_accel']] = 0.0
+    stamps[at['zero_stamp']] = 0
+    # Rows in arrival order: the kept samples, each repeat after the sample it repeats, each
+    # backward one after the sample it follows.
+    extra = {int(r): [int(r)] for r in at['duplicate_stamp']}
+    for r in at['backward_stamp']:
+        extra.setdefault(int(r), []).append(int(r) - MESSY_BACKWARD_STEPS)
+    rows, valid, arrive = [], [], []
+    for r in np.flatnonzero(keep).tolist():
+        rows.append(r)
+        valid.append(stamps[r] != 0)
+        arrive.append(s.stamps_ns[r])
+        for e in extra.get(r, ()):
+            rows.append(e)
+            valid.append(False)
+            arrive.append(s.stamps_ns[r])
+    rows = np.asarray(rows)
+    mag_keep = np.flatnonzero(~((t_mag >= d0) & (t_mag < d1)))
+    mag = s.mag[mag_keep].copy()
+    tk = t_mag[mag_keep]
+    mag_ok = np.flatnonzero((tk >= 5.0) & ~((tk >= d0 - 1.0) & (tk < d1 + 1.0)))
+    bad_mag = rng.choice(mag_ok, size=count + 1, replace=False)
+    mag[bad_mag[:count], rng.integers(0, 3, size=count)] = np.nan
+    mag[bad_mag[count]] *= MESSY_SPIKE_FACTOR
+    faults = {f: [float(t[r]) for r in at[f]] for f in MESSY_FAULTS if f != 'mag_nan'}
+    faults['mag_nan'] = sorted(float(tk[k]) for k in bad_mag[:count])
+    faults['mag_spike'] = [float(tk[bad_mag[count]])]
+    faults['dropout'] = (d0, d1)
+    messy = Scenario(
+        name=s.name, seed=s.seed, truth_mode=s.truth_mode, world_frame=s.world_frame,
+        description=s.description + f' Messy copy (seed {seed}): ' + ', '.join(
+            f'{k} at {v}' for k, v in faults.items()) + '.',
+        dt=s.dt, stamps_ns=stamps[rows], gyro=gyro[rows], accel=accel[rows],
+        mag_stamps_ns=s.mag_stamps_ns[mag_keep], mag=mag, q_true=s.q_true[rows],
+        omega_true=s.omega_true[rows], gyro_bias=s.gyro_bias[rows],
+        accel_bias=s.accel_bias[rows], g=s.g, m=s.m, noise=s.noise,
+        position=s.position[rows],
+        params=dict(s.params, messy_seed=int(seed), messy_faults=faults))
+    return MessyRecording(scenario=messy, clean=s, gt_valid=np.asarray(valid, dtype=bool),
+                          arrival_ns=np.asarray(arrive, dtype=np.int64), source=rows,
+                          mag_source=mag_keep, faults=faults)
+
+
 # --- bag --------------------------------------------------------------------------------------
 
 def scenario_custom_data(scenario):
@@ -479,13 +625,15 @@ def scenario_custom_data(scenario):
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
 
 
-def write_scenario_bag(scenario, path, storage='mcap', overwrite=False):
+def write_scenario_bag(scenario, path, storage='mcap', overwrite=False, gt_valid=None):
     """Write ``scenario`` as a rosbag2 bag (topics in the module docstring).
 
     :param scenario: a ``Scenario``.
     :param path: bag folder to create.
     :param storage: ``mcap`` or ``sqlite3``.
     :param overwrite: replace an existing bag.
+    :param gt_valid: (N,) bool: write the ground truth of these IMU rows only (None: all;
+        ``MessyRecording.gt_valid`` for a messy copy).
     """
     s = scenario
     events = [(int(ts), 0, k) for k, ts in enumerate(s.stamps_ns)]
@@ -499,8 +647,9 @@ def write_scenario_bag(scenario, path, storage='mcap', overwrite=False):
         for ts, kind, k in events:
             if kind == 0:
                 w.write(IMU_TOPIC, ts, bagio.imu_msg(ts, IMU_FRAME, s.gyro[k], s.accel[k]))
-                w.write(GT_TOPIC, ts, bagio.pose_msg(ts, WORLD_FRAME_ID, s.q_true[k],
-                                                     s.position[k]))
+                if gt_valid is None or gt_valid[k]:
+                    w.write(GT_TOPIC, ts, bagio.pose_msg(ts, WORLD_FRAME_ID, s.q_true[k],
+                                                         s.position[k]))
             else:
                 w.write(MAG_TOPIC, ts, bagio.mag_msg(ts, IMU_FRAME, s.mag[k]))
 

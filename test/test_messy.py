@@ -1,0 +1,141 @@
+"""A messy recording with the package defaults: today's behaviour, and the issue's goals.
+
+``estimator.simulate.messy_copy`` puts the faults of a real recording into the seed
+scenario (fixed seeds): NaN/Inf fields, zero accelerometer, zero, repeated and backward
+stamps, a magnetometer spike, and a 2-s dropout of both sensors during motion (at 118 s, in
+the turn about z at 0.4-0.6 rad/s). The core is fed in arrival order, as the node would be
+(a replay sorts by stamp), with the package defaults but for the scenario's world frame.
+
+What holds today is asserted; the goals of the reliability issue that fail today (no jump
+after the dropout, the messy RMSE within 25 % of the clean one) are ``xfail(strict=True)``
+with the numbers measured when they were written, so the dropout-policy work sees them
+turn green (and must then drop the marks).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from estimator import metrics, simulate
+from estimator.core import EstimatorCore
+from estimator.settings import FilterSettings, NodeSettings
+
+DROPOUT_AT_S = 118.0
+SKIP_S = 20.0
+
+
+def _run(events, world_frame):
+    """Feed ``events`` to a core with the defaults; return ({stamp: q}, core)."""
+    core = EstimatorCore(FilterSettings(world_frame=world_frame), NodeSettings())
+    out = {}
+    for _, kind, msg in events:
+        if kind == 1:
+            core.on_mag(msg)
+        else:
+            est = core.on_imu(msg)
+            if est is not None:
+                assert est.stamp_ns not in out  # one estimate per stamp
+                out[est.stamp_ns] = est.orientation.copy()
+    return out, core
+
+
+def _errors(out, scenario):
+    """Return (time after the start s, error deg) of the estimates at the scenario's stamps."""
+    index = {int(t): i for i, t in enumerate(scenario.stamps_ns)}
+    stamps = np.array(sorted(t for t in out if t in index), dtype=np.int64)
+    q = np.array([out[t] for t in stamps])
+    q_true = scenario.q_true[[index[t] for t in stamps]]
+    err = np.degrees(metrics.angle_errors(q, q_true).total)
+    return (stamps - scenario.stamps_ns[0]) * 1e-9, err
+
+
+@pytest.fixture(scope='module')
+def runs():
+    clean = simulate.seed_scenario(seed=0)
+    messy = simulate.messy_copy(clean, seed=0, dropout_start_s=DROPOUT_AT_S)
+    c_out, c_core = _run(simulate.arrival_events(clean), clean.world_frame)
+    m_out, m_core = _run(messy.events(), clean.world_frame)
+    return {'clean': clean, 'messy': messy, 'c_out': c_out, 'm_out': m_out,
+            'c_core': c_core, 'm_core': m_core, 'c_err': _errors(c_out, clean),
+            'm_err': _errors(m_out, clean)}
+
+
+def _rmse_after(t, err, skip_s=SKIP_S):
+    return math.sqrt(float(np.mean(np.square(err[t >= skip_s]))))
+
+
+def _after_dropout(runs):
+    t, err = runs['m_err']
+    d1 = runs['messy'].faults['dropout'][1]
+    post = t >= d1
+    over = np.flatnonzero(post & (err >= 2.0))
+    settle_s = float(t[over[-1]] - d1) if len(over) else 0.0
+    return float(np.max(err[post & (t < d1 + 5.0)])), settle_s
+
+
+def test_messy_copy_is_reproducible_and_has_its_faults():
+    clean = simulate.seed_scenario(seed=0, duration=60.0)
+    a = simulate.messy_copy(clean, seed=3, dropout_start_s=30.0)
+    b = simulate.messy_copy(clean, seed=3, dropout_start_s=30.0)
+    assert a.faults == b.faults
+    assert np.array_equal(a.scenario.gyro, b.scenario.gyro, equal_nan=True)
+    s = a.scenario
+    n = simulate.MESSY_COUNT
+    assert np.count_nonzero(np.isnan(s.gyro).any(axis=1)) == n
+    assert np.count_nonzero(np.isinf(s.accel).any(axis=1)) == n
+    assert np.count_nonzero(~s.accel.any(axis=1)) == n
+    assert np.count_nonzero(s.stamps_ns == 0) == n
+    assert np.count_nonzero(np.isnan(s.mag).any(axis=1)) == n
+    assert len(s.stamps_ns) == len(clean.stamps_ns) - 100 + 2 * n  # 2 s at 50 Hz out
+    d0, d1 = a.faults['dropout']
+    t = (s.stamps_ns[s.stamps_ns > 0] - clean.stamps_ns[0]) * 1e-9
+    assert (d0, d1) == (30.0, 32.0) and not np.any((t >= d0) & (t < d1))
+    assert not a.gt_valid[s.stamps_ns == 0].any() and np.count_nonzero(~a.gt_valid) == 3 * n
+    norms = np.linalg.norm(s.mag, axis=1)
+    assert np.nanmax(norms) == pytest.approx(
+        simulate.MESSY_SPIKE_FACTOR * np.linalg.norm(clean.m), rel=0.05)
+    with pytest.raises(ValueError, match='inside'):
+        simulate.messy_copy(clean, dropout_start_s=59.0)
+
+
+def test_messy_recording_today_every_fault_counted_every_estimate_sane(runs):
+    counters = runs['m_core'].counters
+    n = simulate.MESSY_COUNT
+    assert counters == {'imu_nonfinite': 2 * n, 'imu_zero_stamp': n,
+                        'imu_duplicate_stamp': n, 'imu_out_of_order': n,
+                        'accel_free_fall': n, 'imu_gap': 1, 'mag_nonfinite': n}, counters
+    assert runs['c_core'].counters == {}
+    for q in runs['m_out'].values():
+        assert np.all(np.isfinite(q)) and abs(float(np.linalg.norm(q)) - 1.0) < 1e-9
+    # Before the dropout the messy run stays with the clean one (the faults are rejected
+    # or skipped; the spike is taken with the defaults: no disturbance detection).
+    t, err = runs['m_err']
+    tc, errc = runs['c_err']
+    before = (t >= SKIP_S) & (t < DROPOUT_AT_S)
+    clean_before = tc < DROPOUT_AT_S
+    assert _rmse_after(t[before], err[before]) < \
+        1.5 * _rmse_after(tc[clean_before], errc[clean_before])
+    # Today after the dropout: re-initialised from one sample taken in motion (no
+    # magnetometer sample yet), the error jumps (measured: 61.5 deg; the issue's own messy
+    # copy gave 111 deg) and is back under 2 deg within 0.32 s, when the magnetometer's first
+    # samples correct the heading. The bounds are kept here to see a change.
+    worst, settle_s = _after_dropout(runs)
+    assert 30.0 < worst < 90.0 and settle_s < 1.0, (worst, settle_s)
+    rm, rc = _rmse_after(*runs['m_err']), _rmse_after(*runs['c_err'])
+    print(f'clean RMSE after {SKIP_S:g} s {rc:.3f} deg, messy {rm:.3f} deg ({rm / rc:.2f}x); '
+          f'after the dropout: max {worst:.1f} deg, under 2 deg after {settle_s:.2f} s')
+
+
+@pytest.mark.xfail(strict=True, reason='dropout policy not built yet: the filter is '
+                   're-initialised from one sample in motion (max 61.5 deg measured)')
+def test_goal_no_jump_after_a_dropout_during_motion(runs):
+    worst, settle_s = _after_dropout(runs)
+    assert worst <= 10.0 and settle_s <= 5.0, (worst, settle_s)
+
+
+@pytest.mark.xfail(strict=True, reason='messy RMSE after 20 s 0.744 deg vs clean 0.326 deg '
+                   '(2.28x) measured; goal: within 25 %')
+def test_goal_messy_rmse_within_25_percent_of_clean(runs):
+    rm, rc = _rmse_after(*runs['m_err']), _rmse_after(*runs['c_err'])
+    assert rm <= 1.25 * rc, (rm, rc)
