@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 from pathlib import Path
+import re
 import signal
 import subprocess
 import sys
@@ -83,8 +84,14 @@ class DiagnosticsListener:
         for r in inside:
             levels[r[1]] = levels.get(r[1], 0) + 1
         level, message, values = inside[-1][1:] if inside else (None, '', [])
+        # The kinds of messages, numbers replaced by N, with how many reports had each.
+        kinds = {}
+        for r in inside:
+            for part in r[2].split('; '):
+                kind = re.sub(r'-?[0-9][0-9.e+-]*', 'N', part)
+                kinds[kind] = kinds.get(kind, 0) + 1
         return {'level': level, 'message': message, 'values': dict(values),
-                'reports_by_level': levels, 'messages': sorted({r[2] for r in inside})}
+                'reports_by_level': levels, 'message_kinds': kinds}
 
 
 def _percentiles(lat_ms):
@@ -200,7 +207,8 @@ def report(r):
         + ' '.join(f'{x:.2f}' for x in r['load_average']),
         'diagnostics during the run: reports by level '
         + ', '.join(f'{k}: {v}' for k, v in sorted(d['reports_by_level'].items()))
-        + '; messages: ' + ' | '.join(d['messages']),
+        + '; their message parts (numbers as N): '
+        + ' | '.join(f'{k} ({v})' for k, v in sorted(d['message_kinds'].items())),
         f'last report during the run: level {d["level"]} ({d["message"]}), its values:',
     ]
     lines += [f'  {k} = {v}' for k, v in d['values'].items()]

@@ -3,8 +3,9 @@
 The node (``estimator.node``'s class, real rclpy, loopback DDS) runs in this process on an
 executor thread of its own; a test-side node in the main thread publishes into it and reads
 its ``attitude/pose`` and ``/diagnostics``. The expected behaviour of each case is the
-README's ("Robustness: live faults"). The 1 kHz case has a publisher process of its own
-(``python test/test_live_faults.py --publish NS RATE SECONDS``).
+README's ("Robustness: live faults"). The 1 kHz case has a publisher process and a process
+of two parameter clients of its own (``python test/test_live_faults.py --publish NS RATE
+SECONDS``, ``--storm NS SECONDS OUT``).
 
 Domain: ``ROS_DOMAIN_ID`` of the environment (``conftest.py`` sets a default), discovery on
 localhost, topics in a namespace of this pytest process.
@@ -416,10 +417,60 @@ def _change_set(client, k):
 NAMES = ('accel_noise', 'gyro_noise', 'max_dt', 'mag_timeout')
 
 
-def test_parameters_from_two_clients_at_1khz_are_all_or_nothing(live, tmp_path):
+def storm(ns, seconds, out_path):
+    """Set parameters from two clients at once for ``seconds`` s, reading them too (a process).
+
+    Writes ``{'applied': [...], 'rejected': [...], 'snapshots': [...]}`` (tuples of
+    ``NAMES`` values) as JSON to ``out_path``.
+    """
+    import json
+
     import rclpy
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter, parameter_value_to_python
     from rclpy.parameter_client import AsyncParameterClient
+
+    rclpy.init()
+    executor = SingleThreadedExecutor()
+    clients = {}
+    for c in 'AB':
+        node = rclpy.create_node(f'live_faults_client_{c}')
+        executor.add_node(node)
+        clients[c] = AsyncParameterClient(node, f'{ns}/attitude_estimator')
+    deadline = time.monotonic() + 20.0
+    while not all(cl.services_are_ready() for cl in clients.values()):
+        assert time.monotonic() < deadline, 'the parameter services did not come up'
+        executor.spin_once(timeout_sec=0.05)
+    applied, rejected, snapshots = [], [], []
+    k = {c: 0 for c in clients}
+    pending = {}
+    get = None
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end or pending or get is not None:
+        for c, cl in clients.items():
+            if c in pending and pending[c][0].done():
+                fut, change = pending.pop(c)
+                res = fut.result().result  # one result for the whole (atomic) set
+                (applied if res.successful else rejected).append([change[n] for n in NAMES])
+            if c not in pending and time.monotonic() < t_end:
+                change = _change_set(c, k[c])
+                k[c] += 1
+                pending[c] = (cl.set_parameters_atomically(
+                    [Parameter(n, value=v) for n, v in change.items()]), change)
+        if get is not None and get.done():
+            snapshots.append([parameter_value_to_python(v) for v in get.result().values])
+            get = None
+        if get is None and time.monotonic() < t_end:
+            get = clients['A'].get_parameters(list(NAMES))
+        executor.spin_once(timeout_sec=0.01)
+    Path(out_path).write_text(json.dumps({'applied': applied, 'rejected': rejected,
+                                          'snapshots': snapshots}))
+    executor.shutdown()
+    rclpy.try_shutdown()
+
+
+def test_parameters_from_two_clients_at_1khz_are_all_or_nothing(live, tmp_path):
+    import json
 
     lv = live(use_mag=False, diagnostics_period=0.5, max_dt=1.0, mag_timeout=1.0)
     core = lv.node.core
@@ -432,68 +483,54 @@ def test_parameters_from_two_clients_at_1khz_are_all_or_nothing(live, tmp_path):
         return real_on_imu(msg, now_ns)
 
     core.on_imu = on_imu
-    start = dict(zip(NAMES, (core.filter_settings.accel_noise, core.filter_settings.gyro_noise,
-                             1.0, 1.0)))
-    env = dict(os.environ, PYTHONPATH=f'{REPO_ROOT}{os.pathsep}{os.environ.get("PYTHONPATH", "")}')
-    proc = subprocess.Popen([sys.executable, __file__, '--publish', NS, '1000', '6'], env=env,
-                            stdout=subprocess.PIPE, text=True)
+    start = (core.filter_settings.accel_noise, core.filter_settings.gyro_noise, 1.0, 1.0)
+    env = dict(os.environ,
+               PYTHONPATH=f'{REPO_ROOT}{os.pathsep}{os.environ.get("PYTHONPATH", "")}')
+    out = tmp_path / 'storm.json'
+    pub = subprocess.Popen([sys.executable, __file__, '--publish', NS, '1000', '8'], env=env,
+                           stdout=subprocess.DEVNULL)
+    clients = None
     try:
-        clients = {}
-        for c in 'AB':
-            side = rclpy.create_node(f'live_faults_client_{c}', context=lv.ctx)
-            lv.executor.add_node(side)
-            clients[c] = AsyncParameterClient(side, NODE_FQN)
-        reader = clients['A']
-        assert lv.spin_until(lambda: all(cl.services_are_ready() for cl in clients.values())
-                             and len(seen) > 500, 30.0), len(seen)
-        applied = [tuple(start[n] for n in NAMES)]
-        rejected = []
-        snapshots = []
-        k = {c: 0 for c in clients}
-        pending = {}
-        get = None
+        # This thread only waits: the node's thread has the interpreter to itself.
+        deadline = time.monotonic() + 30.0
+        while len(seen) < 500:
+            assert time.monotonic() < deadline and pub.poll() is None, len(seen)
+            time.sleep(0.05)
+        clients = subprocess.Popen([sys.executable, __file__, '--storm', NS, '3', str(out)],
+                                   env=env)
+        # Counted from the storm's start: its set-up (discovery) included, a margin.
         n0 = len(seen)
-        t_end = time.monotonic() + 3.0
-        while time.monotonic() < t_end or pending:
-            for c, cl in clients.items():
-                if c in pending and pending[c][0].done():
-                    fut, change = pending.pop(c)
-                    res = fut.result().result  # one result for the whole (atomic) set
-                    (applied if res.successful else rejected).append(
-                        tuple(change[n] for n in NAMES))
-                if c not in pending and time.monotonic() < t_end:
-                    change = _change_set(c, k[c])
-                    k[c] += 1
-                    pending[c] = (cl.set_parameters_atomically(
-                        [Parameter(n, value=v) for n, v in change.items()]), change)
-            if get is not None and get.done():
-                snapshots.append(tuple(parameter_value_to_python(v)
-                                       for v in get.result().values))
-                get = None
-            if get is None and time.monotonic() < t_end:
-                get = reader.get_parameters(list(NAMES))
-            lv.executor.spin_once(timeout_sec=0.001)
+        assert clients.wait(60) == 0
         n_msgs = len(seen) - n0
     finally:
-        proc.wait(30)
-    assert sum(k.values()) >= 20 and len(rejected) >= 2, (k, len(rejected))
+        for proc in (pub, clients):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    res = json.loads(out.read_text())
+    applied = [start] + [tuple(r) for r in res['applied']]
+    rejected = [tuple(r) for r in res['rejected']]
+    snapshots = [tuple(r) for r in res['snapshots']]
+    assert len(applied) >= 20 and len(rejected) >= 2, (len(applied), len(rejected))
     assert all(r[0] >= 0.9 for r in rejected)  # exactly the invalid sets were refused
     ok = set(applied)
     assert len(ok) == len(applied)  # distinct sets: a tuple seen names the set it came from
     print(f'{len(applied) - 1} change sets applied, {len(rejected)} refused, '
-          f'{len(snapshots)} parameter reads, {n_msgs} IMU messages in the 3 s')
+          f'{len(snapshots)} parameter reads, {n_msgs} IMU messages processed meanwhile')
     # What the filter ran with, message by message, and what the parameters showed: always
     # one whole applied set (or the start), never a mix and never part of a refused one.
     torn = [s for s in seen if s not in ok]
     assert not torn, torn[:5]
     torn = [s for s in snapshots if s not in ok]
     assert len(snapshots) >= 10 and not torn, torn[:5]
-    # The storm ran while messages came in (1 kHz sent; the node in this process, sharing its
-    # GIL with the test side, takes a part of them: best effort, the rest dropped).
+    # The storm ran while messages came in: 1 kHz sent, best effort (the node takes what it
+    # can: about 1 kHz on an idle machine, a few hundred a second on a loaded one).
     assert n_msgs > 300, n_msgs
-    assert len({s for s in seen[n0:]}) > 5  # and the filter did see the changes
+    assert len(set(seen[n0:])) > 5  # and the filter did see the changes
 
 
 if __name__ == '__main__':
     if sys.argv[1:2] == ['--publish']:
         publish(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]))
+    elif sys.argv[1:2] == ['--storm']:
+        storm(sys.argv[2], float(sys.argv[3]), sys.argv[4])
