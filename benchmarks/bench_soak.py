@@ -56,15 +56,37 @@ def rss_mib(pid):
 
 
 class DiagnosticsListener:
-    """Keep the last ``/diagnostics`` status of one node (by its ``hardware_id``)."""
+    """Keep the ``/diagnostics`` statuses of one node (by its ``hardware_id``).
 
-    def __init__(self, node, hardware_id):
+    A node and an executor thread of its own, so that ``PoseListener`` (``bench_node``'s)
+    stays as it is measured there.
+    """
+
+    def __init__(self, ns, hardware_id):
+        import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
 
         self.hardware_id = hardware_id
         self.reports = []  # (monotonic receipt time, level, message, [(key, value)])
         self._lock = threading.Lock()
-        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        self.node = rclpy.create_node('bench_soak_diagnostics', namespace=ns)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self._stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self):
+        while not self._stop:
+            self.executor.spin_once(timeout_sec=0.1)
+
+    def close(self):
+        """Stop the executor thread and destroy the node."""
+        self._stop = True
+        self.thread.join(timeout=2.0)
+        self.node.destroy_node()
 
     def _on_diag(self, msg):
         now = time.monotonic()
@@ -113,7 +135,7 @@ def soak(args):
     node = subprocess.Popen([sys.executable, '-m', 'estimator.node', '--ros-args',
                              '-r', f'__ns:={ns}'], env=env, cwd=str(REPO))
     listener = PoseListener(ns)
-    diag = DiagnosticsListener(listener.node, f'{ns}/attitude_estimator')
+    diag = DiagnosticsListener(ns, f'{ns}/attitude_estimator')
     chunks, samples = [], []
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -151,6 +173,7 @@ def soak(args):
             sent = json.loads(out.read_text())
     finally:
         listener.close()
+        diag.close()
         node.send_signal(signal.SIGINT)
         try:
             node_rc = node.wait(timeout=10)
