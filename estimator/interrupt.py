@@ -101,7 +101,7 @@ class Partial:
     :param folder: create a folder (for a bag) instead of a file.
     """
 
-    def __init__(self, path, folder=False):
+    def __init__(self, path, folder=False, suffix=''):
         self.target = Path(path)
         parent = self.target.parent
         prefix = f'{partial_prefix(self.target)}{os.getpid()}-'
@@ -109,7 +109,7 @@ class Partial:
             self.path = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
             self.fd = os.open(self.path, os.O_RDONLY)
         else:
-            self.fd, name = tempfile.mkstemp(prefix=prefix, dir=parent)
+            self.fd, name = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=parent)
             self.path = Path(name)
         _lock(self.fd)
 
@@ -205,23 +205,24 @@ def remove_stale_partials(path, prog=None):
     return removed
 
 
-def write_text(path, text, prog=None):
-    """Write a text file under a temporary name and rename it: complete or not there at all.
+@contextmanager
+def output_file(path, prog=None):
+    """Yield a temporary path beside ``path``; rename it to ``path`` when the block ends well.
 
-    Stale temporary files of the same output are removed first (see ``remove_stale_partials``).
+    On an exception (``KeyboardInterrupt``, SIGTERM's ``Terminated`` included) the temporary
+    file is removed and ``path`` is as it was; the rename itself is not interrupted
+    (``signals_deferred``). Stale temporary files of ``path`` are removed first
+    (``remove_stale_partials``). The temporary name ends like ``path`` (its suffix), so a
+    writer that picks the format from the name (matplotlib) picks the same.
 
     :param path: the output file (replaced when it exists).
-    :param text: its content (UTF-8).
     :param prog: the command name for the line about a removed stale temporary file.
     """
     path = Path(path)
     remove_stale_partials(path, prog)
-    part = Partial(path)
+    part = Partial(path, suffix=path.suffix)
     try:
-        with open(part.fd, 'w', encoding='utf-8', closefd=False) as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
+        yield part.path
         with signals_deferred():
             os.chmod(part.path, 0o666 & ~_umask())
             os.replace(part.path, path)
@@ -229,6 +230,20 @@ def write_text(path, text, prog=None):
     except BaseException:
         part.remove()
         raise
+
+
+def write_text(path, text, prog=None):
+    """Write a text file under a temporary name and rename it: complete or not there at all.
+
+    :param path: the output file (replaced when it exists); see ``output_file``.
+    :param text: its content (UTF-8).
+    :param prog: the command name for the line about a removed stale temporary file.
+    """
+    with output_file(path, prog) as tmp:
+        with open(tmp, 'w', encoding='utf-8') as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
 
 
 def _umask():

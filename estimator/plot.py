@@ -1,5 +1,7 @@
 """Plots of a replay (matplotlib, Agg backend: no display needed)."""
 
+from pathlib import Path
+
 import numpy as np
 
 from estimator import metrics
@@ -110,5 +112,10 @@ def plot_replay(result, path, title=''):
         sub += f', BROAD {b["mode"]} {b["rmse_deg"]:.2f} deg'
     fig.suptitle(f'{title}\n{sub}' if title else sub, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    from estimator.interrupt import output_file
+
+    try:
+        with output_file(path) as tmp:  # complete or absent, also on SIGINT/SIGTERM
+            fig.savefig(tmp, dpi=80, format=Path(path).suffix[1:].lower() or 'png')
+    finally:
+        plt.close(fig)
