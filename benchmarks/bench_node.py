@@ -50,6 +50,40 @@ def _ros_env(domain_id):
     return env
 
 
+def start_node(domain_id, name):
+    """Start ``python -m estimator.node`` (defaults) in a namespace of its own, with rclpy.
+
+    Sets this process's DDS environment (loopback, ``domain_id``) and calls ``rclpy.init()``.
+
+    :param domain_id: ROS_DOMAIN_ID of the run.
+    :param name: namespace prefix; the namespace is ``/<name>_<pid>``.
+    :returns: ``(node process, namespace, environment of the run)``.
+    """
+    env = _ros_env(domain_id)
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    ns = f'/{name}_{os.getpid()}'
+    import rclpy
+
+    rclpy.init()
+    node = subprocess.Popen([sys.executable, '-m', 'estimator.node', '--ros-args',
+                             '-r', f'__ns:={ns}'], env=env, cwd=str(REPO))
+    return node, ns, env
+
+
+def stop_node(node):
+    """Stop the node process (SIGINT; killed after 10 s) and rclpy; return its exit code."""
+    import rclpy
+
+    node.send_signal(signal.SIGINT)
+    try:
+        rc = node.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        node.kill()
+        rc = node.wait()
+    rclpy.try_shutdown()
+    return rc
+
+
 def _cpu_seconds(pid):
     """Return user + system CPU time of process ``pid`` in s (``/proc/<pid>/stat``)."""
     with open(f'/proc/{pid}/stat') as f:
@@ -210,14 +244,7 @@ def main(argv=None):
     ap.add_argument('--domain-id', type=int, default=87)
     args = ap.parse_args(argv)
 
-    env = _ros_env(args.domain_id)
-    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
-    ns = f'/bench_node_{os.getpid()}'
-    import rclpy
-
-    rclpy.init()
-    node = subprocess.Popen([sys.executable, '-m', 'estimator.node', '--ros-args',
-                             '-r', f'__ns:={ns}'], env=env, cwd=str(REPO))
+    node, ns, env = start_node(args.domain_id, 'bench_node')
     listener = PoseListener(ns)
     results = []
     code = 0
@@ -241,13 +268,7 @@ def main(argv=None):
         code = 0 if ok else 1
     finally:
         listener.close()
-        node.send_signal(signal.SIGINT)
-        try:
-            node.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            node.kill()
-            node.wait()
-        rclpy.try_shutdown()
+        stop_node(node)
     return code
 
 

@@ -29,7 +29,6 @@ import json
 import os
 from pathlib import Path
 import re
-import signal
 import subprocess
 import sys
 import tempfile
@@ -41,7 +40,8 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from bench_node import _cpu_seconds, _ros_env, PoseListener, REPO, WARMUP_S  # noqa: E402
+from bench_node import (  # noqa: E402
+    _cpu_seconds, PoseListener, start_node, stop_node, WARMUP_S)
 
 TAIL_S = 2.0  # waited after the last message for the last poses and a diagnostics report
 
@@ -126,14 +126,7 @@ def _percentiles(lat_ms):
 
 def soak(args):
     """Run the soak; return the figures as a dict."""
-    env = _ros_env(args.domain_id)
-    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
-    ns = f'/bench_soak_{os.getpid()}'
-    import rclpy
-
-    rclpy.init()
-    node = subprocess.Popen([sys.executable, '-m', 'estimator.node', '--ros-args',
-                             '-r', f'__ns:={ns}'], env=env, cwd=str(REPO))
+    node, ns, env = start_node(args.domain_id, 'bench_soak')
     listener = PoseListener(ns)
     diag = DiagnosticsListener(ns, f'{ns}/attitude_estimator')
     chunks, samples = [], []
@@ -174,13 +167,7 @@ def soak(args):
     finally:
         listener.close()
         diag.close()
-        node.send_signal(signal.SIGINT)
-        try:
-            node_rc = node.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            node.kill()
-            node_rc = node.wait()
-        rclpy.try_shutdown()
+        node_rc = stop_node(node)
     stamps = np.array(sent['stamps'], dtype=np.int64)
     rec = np.concatenate([c for c in chunks if len(c)] or [np.zeros((0, 2), np.int64)])
     got = np.isin(stamps, rec[:, 0])
