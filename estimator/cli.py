@@ -48,7 +48,7 @@ def main(argv=None):
     if not getattr(args, '_run', None):
         parser.print_help()
         return 2
-    interrupt.handle_sigterm()
+    previous = interrupt.handle_sigterm()  # for this command only (main may be called in-process)
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM (interrupt.Terminated)
@@ -61,6 +61,8 @@ def main(argv=None):
         print(f'estimator {args.command}: error: {" ".join(str(err).split())}',
               file=sys.stderr)
         return 2
+    finally:
+        interrupt.restore_sigterm(previous)
 
 
 if __name__ == '__main__':

@@ -42,11 +42,20 @@ def _raise_terminated(signum, frame):
 
 
 def handle_sigterm():
-    """Make SIGTERM raise ``Terminated`` in the main thread (no-op outside the main thread)."""
+    """Make SIGTERM raise ``Terminated`` in the main thread; return the previous handler.
+
+    Outside the main thread nothing changes (and None is returned).
+    """
     try:
-        signal.signal(signal.SIGTERM, _raise_terminated)
+        return signal.signal(signal.SIGTERM, _raise_terminated)
     except ValueError:  # not the main thread: the default action stays
-        pass
+        return None
+
+
+def restore_sigterm(previous):
+    """Put back the SIGTERM handler ``handle_sigterm`` replaced (None: nothing to do)."""
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def exit_code(exc):

@@ -150,3 +150,12 @@ def test_tune_stopped_by_signal_writes_nothing(tmp_path, sig):
     assert 'Traceback' not in err, err
     assert sorted(os.listdir(tmp_path)) == ['tuned.yaml']
     assert (tmp_path / 'tuned.yaml').read_text() == '# kept\n'
+
+
+def test_cli_sigterm_handler_is_for_the_command_only(tmp_path, capsys):
+    from estimator import cli
+
+    before = signal.getsignal(signal.SIGTERM)
+    assert cli.main(['replay', str(tmp_path / 'missing')]) == 2
+    assert signal.getsignal(signal.SIGTERM) is before
+    assert 'no such bag' in capsys.readouterr().err
