@@ -41,8 +41,14 @@ def default_workers():
 
 
 def _ignore_sigint():
-    """Leave Ctrl-C to the calling process, which stops the pool (no traceback per worker)."""
+    """Leave Ctrl-C to the calling process, which stops the pool (no traceback per worker).
+
+    SIGTERM gets its default action back: a forked worker inherits the calling process's
+    handler (``estimator.interrupt``: SIGTERM as an exception), with which ``terminate()``
+    would not stop it.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 class LocalExecutor:

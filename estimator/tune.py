@@ -26,7 +26,11 @@ The work runs as tasks (a bag's path, a batch of parameter sets, a mode) on
 ``estimator.executor``: a local process pool (``--workers``, default every core) or a Ray
 cluster (``--ray``); each worker reads the bags where they are and keeps the last few.
 
-Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr).
+``--out`` is written under a temporary name and renamed when complete: a search stopped by
+SIGINT or SIGTERM writes nothing (exit code 130 or 143) and leaves an existing file as it was.
+
+Exit codes: 0 success, 2 bad arguments or unreadable input (one line on stderr), 130 after
+SIGINT, 143 after SIGTERM.
 """
 
 from collections import OrderedDict
@@ -38,7 +42,7 @@ import time
 
 import numpy as np
 
-from estimator import batched, metrics
+from estimator import batched, interrupt, metrics
 from estimator import quaternion as qm
 from estimator.filter.kernel import Events, KernelFilter
 from estimator.params import _yaml_scalar, merge_parameters
@@ -603,7 +607,7 @@ def write_params(path, params, tuned, header_lines):
     merged.update(tuned)
     lines = [f'# {h}' for h in header_lines] + ['/**:', '  ros__parameters:']
     lines += [f'    {k}: {_yaml_scalar(v)}' for k, v in merged.items()]
-    Path(path).write_text('\n'.join(lines) + '\n', encoding='utf-8')
+    interrupt.write_text(path, '\n'.join(lines) + '\n', prog='estimator tune')
 
 
 def format_table(names, before, after, title_after='tuned'):
