@@ -138,3 +138,16 @@
     # At most one log line per kind of rejected or skipped input in this period; the line
     #   counts the ones it stands for [s]
     log_throttle_period: 5.0
+    # How the node takes and sends messages: raw = CDR bytes decoded and encoded by the package
+    #   (rclpy's deserialisation only for unusual layouts), objects = rclpy message objects
+    #   (raw | objects) (read-only)
+    message_path: raw
+    # rclpy executor of the node: events = rclpy.experimental.EventsExecutor, single_threaded =
+    #   SingleThreadedExecutor (events | single_threaded) (read-only)
+    executor: events
+    # Publish every n-th estimate on attitude/pose and imu/data (every sample is filtered); 1 =
+    #   every estimate
+    publish_every_n: 1
+    # Publish at most this many estimates per second of IMU header-stamp time (every sample is
+    #   filtered); 0 = no limit [Hz]
+    publish_max_rate: 0.0

@@ -21,6 +21,7 @@ import json
 import os
 from pathlib import Path
 import shutil
+import struct
 import tempfile
 
 import numpy as np
@@ -682,6 +683,49 @@ def decode_stamped(raws, msgtype, deserialize=None, fast=True):
         ids[i] = msg.header.frame_id
         vals[i] = _flat_values(msg, msgtype)
     return stamps, ids, vals, int(len(bad))
+
+
+_STAMP_LEN = struct.Struct('<iII')  # header sec, nanosec and the frame_id's length
+_DOUBLES = {}
+_FRAME_IDS = {}  # the frame_id bytes (NUL included) of messages seen -> str
+
+
+def decode_one(raw, msgtype):
+    """Decode one Imu, MagneticField or PoseStamped message of the standard layout.
+
+    The scalar twin of ``decode_stamped`` for one message at a time (the live node): it
+    accepts exactly the messages ``decode_stamped`` reads without its fallback
+    (little-endian CDR, a length that adds up, a NUL-terminated UTF-8 frame_id) and returns
+    None for every other one, which the caller then decodes another way. Per message it costs
+    a few struct calls instead of the numpy set-up of a bulk call.
+
+    :param raw: the CDR bytes of one message of type ``msgtype``.
+    :param msgtype: ``sensor_msgs/msg/Imu``, ``sensor_msgs/msg/MagneticField`` or
+        ``geometry_msgs/msg/PoseStamped``.
+    :returns: ``(sec int, nanosec int, frame_id str, values tuple of K floats)`` with the
+        fields after the header in CDR order (see ``FLAT_FIELDS``), or None.
+    """
+    unpack = _DOUBLES.get(msgtype)
+    if unpack is None:
+        unpack = _DOUBLES[msgtype] = struct.Struct(f'<{_n_values(msgtype)}d').unpack_from
+    n = len(raw)
+    d0 = n - 4 - 8 * _n_values(msgtype)
+    if d0 < 16 or d0 % 8 or raw[:4] != CDR_LE:
+        return None
+    sec, nanosec, slen = _STAMP_LEN.unpack_from(raw, 4)
+    if slen < 1 or (12 + slen + 7) & ~7 != d0 or raw[15 + slen] != 0:
+        return None
+    key = raw[16:16 + slen]
+    frame_id = _FRAME_IDS.get(key)
+    if frame_id is None:
+        try:
+            frame_id = key[:-1].decode()
+        except UnicodeDecodeError:
+            return None
+        if len(_FRAME_IDS) > 255:
+            _FRAME_IDS.clear()
+        _FRAME_IDS[key] = frame_id
+    return sec, nanosec, frame_id, unpack(raw, 4 + d0)
 
 
 def split_values(values, msgtype):

@@ -176,6 +176,7 @@ def _make_node_class():
     from std_srvs.srv import Trigger
 
     from estimator.core import EstimatorCore
+    from estimator.node_io import PublishGate, RawCodec
     from estimator.settings import settings_from_parameters
 
     class AttitudeEstimatorNode(Node):
@@ -216,21 +217,31 @@ def _make_node_class():
             # The magnetometer subscription is created first: when an IMU and a magnetometer
             # message are ready in the same wait, the executor takes them in creation order,
             # so a magnetometer sample sent before an IMU sample is used before it.
+            self._mag_msg_class = MagneticField
+            self._qos = qos
+            self._gate = PublishGate()
+            self._raw = None
+            if node_settings.message_path == 'raw':
+                from rclpy.serialization import deserialize_message
+
+                self._raw = RawCodec(node_settings.world_frame_id, deserialize_message, Imu,
+                                     MagneticField)
+            self._raw_logged = dict.fromkeys(self._raw.counts, 0) if self._raw else {}
             self._mag_sub = None
             if filter_settings.use_mag:
-                self._mag_sub = self.create_subscription(
-                    MagneticField, MAG_TOPIC, self._on_mag, qos)
-            self._imu_sub = self.create_subscription(Imu, IMU_TOPIC, self._on_imu, qos)
+                self._mag_sub = self._subscribe_mag()
+            raw = self._raw is not None
+            self._imu_sub = self.create_subscription(
+                Imu, IMU_TOPIC, self._on_imu_raw if raw else self._on_imu, qos, raw=raw)
             self._reset_srv = self.create_service(Trigger, RESET_SERVICE, self._on_reset)
             self._diag_timer = self.create_timer(node_settings.diagnostics_period,
                                                  self._publish_diagnostics)
             self._world_frame_id = node_settings.world_frame_id
             self._msg_classes = (DiagnosticArray, DiagnosticStatus, KeyValue, PoseStamped)
-            self._mag_msg_class = MagneticField
-            self._qos = qos
             self.get_logger().info(
                 f'{NODE_NAME}: world_frame={filter_settings.world_frame}, '
                 f'use_mag={filter_settings.use_mag}, qos={node_settings.qos_reliability}, '
+                f'message_path={node_settings.message_path}, '
                 f'subscribed to {self.resolve_topic_name(IMU_TOPIC)}'
                 + (f' and {self.resolve_topic_name(MAG_TOPIC)}' if self._mag_sub else ''))
 
@@ -281,8 +292,7 @@ def _make_node_class():
             """Follow stored changes the node itself uses: diagnostics period, use_mag."""
             for p in params:
                 if p.name == 'use_mag' and p.value and self._mag_sub is None:
-                    self._mag_sub = self.create_subscription(
-                        self._mag_msg_class, MAG_TOPIC, self._on_mag, self._qos)
+                    self._mag_sub = self._subscribe_mag()
                 if p.name == 'diagnostics_period':
                     self._diag_timer.cancel()
                     self.destroy_timer(self._diag_timer)
@@ -307,15 +317,73 @@ def _make_node_class():
                 else:
                     self.get_logger().warning(f'{reason}: {text}')
 
+        def _subscribe_mag(self):
+            """Create the magnetometer subscription of the node's message path."""
+            raw = self._raw is not None
+            return self.create_subscription(
+                self._mag_msg_class, MAG_TOPIC, self._on_mag_raw if raw else self._on_mag,
+                self._qos, raw=raw)
+
         def _on_mag(self, msg):
             self._core.on_mag(msg, now_ns=self.get_clock().now().nanoseconds)
             self._log_core()
 
-        def _on_imu(self, msg):
+        def _on_mag_raw(self, data):
+            msg = self._raw.mag(data)
+            if msg is None:
+                self._log_raw()
+                return
+            self._on_mag(msg)
+
+        def _estimate(self, msg):
+            """Filter one IMU message; return its estimate when it is to be published."""
             est = self._core.on_imu(msg, now_ns=self.get_clock().now().nanoseconds)
             self._log_core()
             if est is None:
+                return None
+            ns = self._core.node_settings
+            if not self._gate.due(est.stamp_ns, ns.publish_every_n, ns.publish_max_rate):
+                return None
+            return est
+
+        def _on_imu_raw(self, data):
+            raw = self._raw
+            msg = raw.imu(data)
+            if msg is None:
+                self._log_raw()
                 return
+            est = self._estimate(msg)
+            if est is None:
+                return
+            if msg is not raw.imu_view:  # decoded by rclpy: an unusual layout
+                self._publish(msg, est)
+                return
+            self._pose_pub.publish(raw.pose_bytes(est))
+            self._imu_pub.publish(raw.imu_bytes(data, est))
+
+        def _log_raw(self):
+            """Log undecodable raw messages: at most one line per log_throttle_period."""
+            counts = self._raw.counts
+            new = {k: counts[k] - self._raw_logged[k] for k in counts if k.endswith('able')}
+            if not any(new.values()):
+                return
+            now = self.get_clock().now().nanoseconds
+            period = self._core.node_settings.log_throttle_period * 1e9
+            if now - self._raw_logged.get('_at', -math.inf) < period:
+                return
+            self._raw_logged.update(counts, _at=now)
+            self.get_logger().warning(
+                'undecodable message(s) dropped: '
+                + ', '.join(f'{n} {k.split("_")[0]}' for k, n in new.items() if n)
+                + f'; last: {self._raw.last_error}')
+
+        def _on_imu(self, msg):
+            est = self._estimate(msg)
+            if est is not None:
+                self._publish(msg, est)
+
+        def _publish(self, msg, est):
+            """Publish the pose and the output Imu of an estimate as rclpy messages."""
             q = est.orientation
             pose = self._msg_classes[3]()
             pose.header.stamp = msg.header.stamp
@@ -345,11 +413,22 @@ def _make_node_class():
             status.name = DIAGNOSTIC_NAME
             status.message = str(report.message)
             status.hardware_id = self.get_fully_qualified_name()
-            status.values = [key_value(key=str(k), value=str(v)) for k, v in report.values]
+            status.values = [key_value(key=str(k), value=str(v))
+                             for k, v in report.values + self._io_diagnostics(now.nanoseconds)]
             arr = diagnostic_array()
             arr.header.stamp = now.to_msg()
             arr.status = [status]
             self._diag_pub.publish(arr)
+
+        def _io_diagnostics(self, now_ns):
+            """Return the node's own diagnostics values: publish rate, raw-path counts."""
+            rate = self._gate.rate(now_ns)
+            values = [('publish_rate', 'nan' if math.isnan(rate) else f'{rate:.6g}'),
+                      ('published', self._gate.published),
+                      ('message_path', self._core.node_settings.message_path)]
+            if self._raw is not None:
+                values += sorted(self._raw.counts.items())
+            return values
 
     return AttitudeEstimatorNode
 
@@ -385,6 +464,8 @@ def main(args=None):
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
+    from estimator.node_io import make_executor, spin
+
     rclpy.init(args=[sys.argv[0] if sys.argv else NODE_NAME] + argv)
     node = None
     code = 0
@@ -399,7 +480,7 @@ def main(args=None):
                 print(f'{NODE_NAME}: invalid parameters: {exc}', file=sys.stderr)
                 return 1
             raise
-        rclpy.spin(node)
+        spin(node, make_executor(node.core.node_settings.executor))
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
     finally:

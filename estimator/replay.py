@@ -29,6 +29,7 @@ import numpy as np
 from estimator import bag as bagio
 from estimator import metrics
 from estimator.core import EstimatorCore
+from estimator.msgview import MsgView
 from estimator.params import load_settings
 from estimator.spill import ObjectLog, reblock, Spill, Table
 
@@ -390,39 +391,6 @@ class _OutOfOrder(Exception):
     """A header stamp arrived after later stamps were already replayed."""
 
 
-class _Stamp:
-    __slots__ = ('sec', 'nanosec')
-
-
-class _Header:
-    __slots__ = ('stamp', 'frame_id')
-
-    def __init__(self):
-        self.stamp = _Stamp()
-
-
-class _Vec:
-    __slots__ = ('x', 'y', 'z')
-
-
-class _MsgView:
-    """One reusable duck-typed Imu / MagneticField for ``EstimatorCore``.
-
-    It carries every field the core reads (header, vectors, their covariances; not the
-    input orientation) and is refilled for each message: the core copies what it keeps.
-    """
-
-    __slots__ = ('header', 'angular_velocity', 'linear_acceleration', 'magnetic_field',
-                 'angular_velocity_covariance', 'linear_acceleration_covariance',
-                 'magnetic_field_covariance')
-
-    def __init__(self):
-        self.header = _Header()
-        self.angular_velocity = _Vec()
-        self.linear_acceleration = _Vec()
-        self.magnetic_field = _Vec()
-
-
 def _decoder(reader, conn):
     """Return ``raws -> (stamps, frame_ids, values)`` for one connection of an open reader."""
     fast = bagio.same_definition(reader.typestore, conn.msgtype)
@@ -645,7 +613,7 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
     bar = _progress(total, progress)
 
     def run(out):
-        view = _MsgView()
+        view = MsgView()
         hdr, stp = view.header, view.header.stamp
         gyr, acc, mag = view.angular_velocity, view.linear_acceleration, view.magnetic_field
         cpu_ns, n_imu, n_mag = 0, 0, 0

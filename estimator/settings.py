@@ -14,6 +14,8 @@ INTEGRATORS = ('exact', 'suh3')
 GYRO_STEP_RATES = ('mean', 'latest')
 PROCESS_NOISE_MODELS = ('continuous', 'per_step')
 QOS_RELIABILITIES = ('best_effort', 'reliable')
+MESSAGE_PATHS = ('raw', 'objects')
+EXECUTORS = ('events', 'single_threaded')
 
 
 def setting(default, description, *, unit='', low=None, high=None, choices=None,
@@ -268,6 +270,19 @@ class NodeSettings(_Validated):
     log_throttle_period: float = setting(
         5.0, 'At most one log line per kind of rejected or skipped input in this period; the '
         'line counts the ones it stands for', unit='s', low=0.0, high=3600.0)
+    message_path: str = setting(
+        'raw', 'How the node takes and sends messages: raw = CDR bytes decoded and encoded by the '
+        "package (rclpy's deserialisation only for unusual layouts), objects = rclpy message "
+        'objects', choices=MESSAGE_PATHS, read_only=True)
+    executor: str = setting(
+        'events', 'rclpy executor of the node: events = rclpy.experimental.EventsExecutor, '
+        'single_threaded = SingleThreadedExecutor', choices=EXECUTORS, read_only=True)
+    publish_every_n: int = setting(
+        1, 'Publish every n-th estimate on attitude/pose and imu/data (every sample is '
+        'filtered); 1 = every estimate', low=1, high=1000000)
+    publish_max_rate: float = setting(
+        0.0, 'Publish at most this many estimates per second of IMU header-stamp time (every '
+        'sample is filtered); 0 = no limit', unit='Hz', low=0.0, high=1e6)
 
 
 def settings_from_parameters(params):

@@ -34,7 +34,7 @@ pytestmark = pytest.mark.ros
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BAGS = (REPO_ROOT / 'bags' / 'auv_waves', REPO_ROOT / 'bags' / 'seed_reference')
-DOMAIN_ID = 71
+DOMAIN_ID = int(os.environ.get('NODE_TEST_DOMAIN_ID', '71'))  # a free domain of your own
 # Concurrent pytest sessions (several checkouts, CI) share the domain: each session's node
 # lives in a namespace of its own, so no session sees another's messages.
 NS = f'/node_test_{os.getpid()}'

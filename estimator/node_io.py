@@ -1,0 +1,231 @@
+"""The live node's message path and executor, kept apart from the node's ROS interface.
+
+- ``RawCodec``: Imu and MagneticField CDR bytes (a ``raw=True`` subscription) decoded into a
+  reusable ``MsgView`` for ``EstimatorCore`` (``bag.decode_one``: the standard little-endian
+  layout), with rclpy's own deserialisation as the counted fallback for anything else and a
+  counted drop for bytes nothing decodes; ``attitude/pose`` and ``imu/data`` built as CDR bytes
+  (the pose from a template made by ``bag.encode_stamped``, the output Imu from the input's
+  bytes with orientation and its covariance written in).
+- ``PublishGate``: output decimation (every n-th estimate, at most a rate in header-stamp
+  time) while every sample is filtered; it also measures the publish rate.
+- ``make_executor`` / ``spin``: the executor of ``main`` (``events``:
+  ``rclpy.experimental.EventsExecutor``, or rclpy's ``single_threaded``).
+
+rclpy is imported only inside the functions that need it.
+"""
+
+import math
+import struct
+
+from estimator import bag as bagio
+from estimator.msgview import MsgView
+from estimator.settings import EXECUTORS
+
+# How long one EventsExecutor spin call runs before the loop checks the context again (a
+# shutdown also wakes the executor at once).
+SPIN_PERIOD_S = 1.0
+
+_N_IMU = 37  # float64 fields of an Imu after its header (bag.FLAT_FIELDS)
+_N_MAG = 12
+_IMU_OUT = struct.Struct('<13d')  # orientation x, y, z, w and its covariance (9)
+
+
+class RawCodec:
+    """Decode Imu / MagneticField CDR bytes for the core; encode the node's outputs as bytes.
+
+    :param world_frame_id: frame_id of the published pose.
+    :param deserialize: ``f(bytes, msg_class) -> message`` for the layouts ``bag.decode_one``
+        does not read (rclpy's ``rclpy.serialization.deserialize_message``); it raises on
+        bytes that do not decode.
+    :param imu_class: the Imu message class given to ``deserialize``.
+    :param mag_class: the MagneticField message class given to ``deserialize``.
+    """
+
+    def __init__(self, world_frame_id, deserialize, imu_class, mag_class):
+        self._deserialize = deserialize
+        self._imu_class = imu_class
+        self._mag_class = mag_class
+        self.imu_view = MsgView()
+        self.mag_view = MsgView()
+        # Counts of the messages decoded by the fallback and of those nothing decoded.
+        self.counts = {'imu_fallback': 0, 'mag_fallback': 0, 'imu_undecodable': 0,
+                       'mag_undecodable': 0}
+        self.last_error = ''
+        template = bagio.encode_stamped([0], str(world_frame_id), [[0.0] * 7], bagio.POSE)[0]
+        head = template[12:len(template) - 7 * 8]  # frame_id's length, the frame_id, padding
+        self._pose = struct.Struct(f'<4siI{len(head)}s7d')
+        self._pose_head = head
+        self._pose_len = len(template)
+
+    def imu(self, data):
+        """Return the Imu of CDR bytes for ``EstimatorCore.on_imu``, or None when undecodable.
+
+        :param data: the CDR bytes of a ``sensor_msgs/Imu``.
+        :returns: ``imu_view`` refilled (standard layout), an rclpy ``Imu`` (fallback,
+            counted in ``imu_fallback``) or None (counted in ``imu_undecodable``, reason in
+            ``last_error``).
+        """
+        got = bagio.decode_one(data, bagio.IMU)
+        if got is None:
+            return self._fallback(data, self._imu_class, 'imu')
+        v = self.imu_view
+        st = v.header.stamp
+        st.sec, st.nanosec, v.header.frame_id, vals = got
+        g, a = v.angular_velocity, v.linear_acceleration
+        g.x, g.y, g.z = vals[13], vals[14], vals[15]
+        a.x, a.y, a.z = vals[25], vals[26], vals[27]
+        v.angular_velocity_covariance = vals[16:25]
+        v.linear_acceleration_covariance = vals[28:37]
+        return v
+
+    def mag(self, data):
+        """Return the MagneticField of CDR bytes for ``EstimatorCore.on_mag``, or None.
+
+        :param data: the CDR bytes of a ``sensor_msgs/MagneticField``.
+        :returns: ``mag_view`` refilled, an rclpy ``MagneticField`` (fallback) or None; see
+            ``imu``.
+        """
+        got = bagio.decode_one(data, bagio.MAG)
+        if got is None:
+            return self._fallback(data, self._mag_class, 'mag')
+        v = self.mag_view
+        st = v.header.stamp
+        st.sec, st.nanosec, v.header.frame_id, vals = got
+        m = v.magnetic_field
+        m.x, m.y, m.z = vals[0], vals[1], vals[2]
+        v.magnetic_field_covariance = vals[3:12]
+        return v
+
+    def _fallback(self, data, msg_class, kind):
+        try:
+            msg = self._deserialize(bytes(data), msg_class)
+        except Exception as err:  # noqa: B902 - rclpy raises RMWError (and others) on garbage
+            self.counts[f'{kind}_undecodable'] += 1
+            self.last_error = f'{len(data)} bytes: {" ".join(str(err).split())[:200]}'
+            return None
+        self.counts[f'{kind}_fallback'] += 1
+        return msg
+
+    def pose_bytes(self, est):
+        """Return the CDR bytes of the ``geometry_msgs/PoseStamped`` of an estimate.
+
+        :param est: the ``ImuEstimate`` (stamp = the IMU stamp, orientation x, y, z, w).
+        """
+        sec, nanosec = divmod(est.stamp_ns, 1_000_000_000)
+        q = est.orientation
+        return self._pose.pack(bagio.CDR_LE, sec, nanosec, self._pose_head, 0.0, 0.0, 0.0,
+                               float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+    def imu_bytes(self, data, est):
+        """Return the input Imu's CDR bytes with the estimate's orientation and covariance.
+
+        :param data: the input's CDR bytes, of the layout ``imu`` decoded into ``imu_view``.
+        :param est: its ``ImuEstimate``.
+        """
+        d = len(data) - 8 * _N_IMU
+        q = est.orientation
+        c = est.orientation_covariance
+        return b''.join((data[:d], _IMU_OUT.pack(
+            float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(c[0]), float(c[1]),
+            float(c[2]), float(c[3]), float(c[4]), float(c[5]), float(c[6]), float(c[7]),
+            float(c[8])), data[d + 8 * 13:]))
+
+
+class PublishGate:
+    """Decide which estimates are published; every one is filtered all the same.
+
+    An estimate is published when at least ``every_n`` estimates were made since the last
+    published one (it included) and, with ``max_rate`` > 0, its header stamp is at least
+    ``1 / max_rate`` s after the last published stamp. A stamp before the last published one
+    (the filter restarted after a jump back in time) is published and restarts the count.
+    The settings are read at each call, so a parameter change applies from the next estimate.
+    """
+
+    def __init__(self):
+        """Start with nothing published."""
+        self._since = 0
+        self._last_ns = None
+        self.published = 0
+        self.estimates = 0
+        self._mark = (None, 0)
+
+    def due(self, stamp_ns, every_n, max_rate):
+        """Count one estimate; return True when it is to be published.
+
+        :param stamp_ns: its header stamp, int ns.
+        :param every_n: publish every n-th estimate, int >= 1.
+        :param max_rate: at most this many per second of header-stamp time, Hz; 0 = no limit.
+        """
+        self.estimates += 1
+        self._since += 1
+        last = self._last_ns
+        if last is None or stamp_ns < last:
+            ok = True
+        else:
+            ok = self._since >= every_n and (
+                max_rate <= 0.0 or (stamp_ns - last) * max_rate >= 1e9 * (1.0 - 1e-9))
+        if ok:
+            self._since = 0
+            self._last_ns = stamp_ns
+            self.published += 1
+        return ok
+
+    def rate(self, now_ns):
+        """Return the publish rate (Hz) since the previous call, and mark ``now_ns``.
+
+        :param now_ns: the time of this call (the node clock), int ns.
+        :returns: published estimates per second since the previous call; NaN on the first.
+        """
+        t0, n0 = self._mark
+        self._mark = (now_ns, self.published)
+        if t0 is None or now_ns <= t0:
+            return math.nan
+        return (self.published - n0) * 1e9 / (now_ns - t0)
+
+
+def make_executor(name, context=None):
+    """Return a new executor of ``name`` (one of ``EXECUTORS``).
+
+    :param name: ``events`` (``rclpy.experimental.EventsExecutor``) or ``single_threaded``.
+    :param context: the rclpy context, or None for the default one.
+    :raises ValueError: on another name.
+    """
+    if name == 'events':
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    if name == 'single_threaded':
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f'executor must be one of {", ".join(EXECUTORS)}, got {name!r}')
+
+
+def spin(node, executor):
+    """Run ``node``'s callbacks on ``executor`` until its context shuts down.
+
+    The EventsExecutor is spun in calls of ``SPIN_PERIOD_S`` with a deadline
+    (``spin_until_future_complete`` of a future that never completes): in the Jazzy wheel its
+    ``spin()`` and ``spin_once()`` without a timeout busy-wait and deliver no timer and at most
+    one subscription callback (see README "Live node"), while the calls with a deadline work.
+    Other executors are spun as ``rclpy.spin`` does.
+
+    :param node: the rclpy node.
+    :param executor: from ``make_executor``.
+    :raises rclpy.executors.ExternalShutdownException: when the context shuts down while
+        spinning (SIGINT, SIGTERM), as ``rclpy.spin`` does.
+    """
+    from rclpy.executors import Executor
+    from rclpy.task import Future
+
+    executor.add_node(node)
+    try:
+        if not isinstance(executor, Executor):  # the EventsExecutor (a C++ class)
+            never = Future()
+            while executor.context.ok():
+                executor.spin_until_future_complete(never, timeout_sec=SPIN_PERIOD_S)
+        else:
+            while executor.context.ok():
+                executor.spin_once()
+    finally:
+        executor.remove_node(node)
