@@ -1,10 +1,14 @@
 """The live node over loopback: drops, latency publish -> ``attitude/pose``, CPU, highest rate.
 
-Starts ``python -m estimator.node`` (loopback DDS: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``,
-a domain id and a namespace of its own) and, for each rate, a publisher process that sends
-synthetic ``sensor_msgs/Imu`` at the IMU rate and ``sensor_msgs/MagneticField`` at a tenth of
-it (1 kHz + 100 Hz first), each stamped with its publish time (``time.time_ns()``). This process
-subscribes to the node's ``attitude/pose`` (stamp = the IMU stamp) and measures:
+Runs ``python -m estimator.node`` once per configuration (``--configs``, default the old
+``objects`` message path on the ``single_threaded`` executor and the new ``raw`` path on the
+``events`` executor), side by side in one run (loopback DDS: ``ROS_AUTOMATIC_DISCOVERY_RANGE=
+LOCALHOST``, a domain id and a namespace of its own). For each configuration and rate a
+publisher process sends synthetic ``sensor_msgs/Imu`` at the IMU rate and
+``sensor_msgs/MagneticField`` at a tenth of it (1 kHz + 100 Hz first), each stamped with its
+publish time (``time.time_ns()``) and sent as CDR bytes, so that the publisher keeps up at high
+rates. This process subscribes to the node's ``attitude/pose`` (raw, the stamp read from the
+bytes) and measures:
 
 - **dropped**: IMU messages published in the measured window without a pose back;
 - **latency**: receipt time minus stamp, p50 / p99 / max, in ms (same machine, same clock);
@@ -16,8 +20,10 @@ subscribes to the node's ``attitude/pose`` (stamp = the IMU stamp) and measures:
 Usage::
 
     .venv/bin/python benchmarks/bench_node.py [--duration 60] [--ramp 2000 3000 4000]
+        [--configs objects:single_threaded raw:events]
 
-Target (performance issue): no drops at 1 kHz, p99 under 2 ms.
+Targets (issue 20, 1 kHz + 100 Hz for 60 s): 0 drops, p99 <= 1 ms, node CPU <= 20 % of a core;
+highest rate without drops >= 5 kHz.
 """
 
 import argparse
@@ -26,6 +32,7 @@ import math
 import os
 from pathlib import Path
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -40,6 +47,7 @@ if str(REPO) not in sys.path:
 
 WARMUP_S = 1.0  # published before the measured window (node start-up, discovery)
 TAIL_S = 1.0  # waited after the last message for the last poses
+_STAMP = struct.Struct('<iI')
 
 
 def _ros_env(domain_id):
@@ -62,11 +70,16 @@ def _cpu_seconds(pid):
 def publish(ns, rate, duration, out_path, mag_every=10):
     """Publish IMU at ``rate`` Hz (and mag every ``mag_every``-th) for warm-up + ``duration``.
 
-    Writes ``{'stamps': [...], 'window': [t0, t1], 'late': n}`` as JSON to ``out_path``: the
-    stamps (ns) of the IMU messages in the measured window.
+    The messages go out as CDR bytes (``bag.encode_stamped`` templates, the stamp and the gyro
+    packed in per message). Writes ``{'stamps': [...], 'late': n, 'elapsed': s}`` as JSON to
+    ``out_path``: the stamps (ns) of the IMU messages in the measured window.
     """
+    import struct
+
     import rclpy
     from sensor_msgs.msg import Imu, MagneticField
+
+    from estimator import bag as bagio
 
     rclpy.init()
     node = rclpy.create_node('bench_publisher', namespace=ns)
@@ -78,10 +91,17 @@ def publish(ns, rate, duration, out_path, mag_every=10):
             raise SystemExit('publisher: the node did not subscribe within 20 s')
         time.sleep(0.05)
     time.sleep(0.5)
-    imu, mag = Imu(), MagneticField()
-    imu.header.frame_id = mag.header.frame_id = 'imu'
-    imu.linear_acceleration.z = 9.80665
-    mag.magnetic_field.y, mag.magnetic_field.z = 2.7e-5, -4.2e-5
+    imu_vals = [0.0] * 37
+    imu_vals[3] = 1.0  # orientation w
+    imu_vals[4] = -1.0  # orientation_covariance[0]: no orientation
+    imu_vals[27] = 9.80665  # linear_acceleration.z
+    mag_vals = [0.0] * 12
+    mag_vals[1], mag_vals[2] = 2.7e-5, -4.2e-5
+    imu_t = bytearray(bagio.encode_stamped([0], 'imu', [imu_vals], bagio.IMU)[0])
+    mag_t = bytearray(bagio.encode_stamped([0], 'imu', [mag_vals], bagio.MAG)[0])
+    stamp = struct.Struct('<iI')
+    gyro_at = len(imu_t) - 8 * (37 - 13)  # angular_velocity: values 13..15
+    gyro = struct.Struct('<3d')
     period = 1.0 / rate
     n_warm = int(round(WARMUP_S * rate))
     n = n_warm + int(round(duration * rate))
@@ -98,13 +118,12 @@ def publish(ns, rate, duration, out_path, mag_every=10):
         t = time.time_ns()
         sec, nsec = divmod(t, 1_000_000_000)
         phase = 2.0 * math.pi * 0.2 * k * period
-        imu.angular_velocity.x = 0.3 * math.sin(phase)
-        imu.angular_velocity.z = 0.2 * math.cos(phase)
         if k % mag_every == 0:
-            mag.header.stamp.sec, mag.header.stamp.nanosec = sec, nsec
-            mag_pub.publish(mag)
-        imu.header.stamp.sec, imu.header.stamp.nanosec = sec, nsec
-        imu_pub.publish(imu)
+            stamp.pack_into(mag_t, 4, sec, nsec)
+            mag_pub.publish(bytes(mag_t))
+        stamp.pack_into(imu_t, 4, sec, nsec)
+        gyro.pack_into(imu_t, gyro_at, 0.3 * math.sin(phase), 0.0, 0.2 * math.cos(phase))
+        imu_pub.publish(bytes(imu_t))
         if k >= n_warm:
             stamps.append(t)
     Path(out_path).write_text(json.dumps({'stamps': stamps, 'late': late,
@@ -128,17 +147,18 @@ class PoseListener:
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                          reliability=ReliabilityPolicy.RELIABLE)
         self.records = []
-        self.node.create_subscription(PoseStamped, 'attitude/pose', self._on_pose, qos)
+        self.node.create_subscription(PoseStamped, 'attitude/pose', self._on_pose, qos,
+                                      raw=True)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self._stop = False
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
 
-    def _on_pose(self, msg):
+    def _on_pose(self, data):
         now = time.time_ns()
-        s = msg.header.stamp
-        self.records.append((s.sec * 1_000_000_000 + s.nanosec, now))
+        sec, nanosec = _STAMP.unpack_from(data, 4)  # after the CDR encapsulation header
+        self.records.append((sec * 1_000_000_000 + nanosec, now))
 
     def _spin(self):
         while not self._stop:
@@ -194,8 +214,52 @@ def _print(r, label):
           f'(publisher achieved {r["achieved_rate"]:.0f} Hz)', flush=True)
 
 
+def _start_node(ns, env, message_path, executor):
+    return subprocess.Popen(
+        [sys.executable, '-m', 'estimator.node', '--ros-args', '-r', f'__ns:={ns}',
+         '-p', f'message_path:={message_path}', '-p', f'executor:={executor}'],
+        env=env, cwd=str(REPO))
+
+
+def _stop(proc):
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        return None
+
+
+def run_config(config, args, env, tmp):
+    """Measure one ``message_path:executor`` configuration; return its results and best rate."""
+    message_path, executor = config.split(':')
+    ns = f'/bench_node_{os.getpid()}_{message_path}_{executor}'
+    node = _start_node(ns, env, message_path, executor)
+    listener = PoseListener(ns)
+    results, best = [], None
+    try:
+        r = run_rate(listener, node.pid, ns, args.rate, args.duration, env, tmp)
+        _print(r, f'{config} main ({args.duration:.0f} s)')
+        results.append(r)
+        best = args.rate if r['dropped'] == 0 else None
+        for rate in args.ramp:
+            r = run_rate(listener, node.pid, ns, rate, args.ramp_duration, env, tmp)
+            _print(r, f'{config} ramp ({args.ramp_duration:.0f} s)')
+            results.append(r)
+            if r['dropped'] or r['achieved_rate'] < 0.98 * rate:
+                break
+            best = rate
+    finally:
+        listener.close()
+        rc = _stop(node)
+    if rc != 0:
+        print(f'{config}: the node exited with {rc} on SIGINT', flush=True)
+    return results, best
+
+
 def main(argv=None):
-    """Run the benchmark; print one line per rate."""
+    """Run the benchmark; print one line per configuration and rate, then a summary."""
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == '--publish':
         ns, rate, duration, out = argv[1:5]
@@ -204,50 +268,43 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--duration', type=float, default=60.0, help='s at --rate (default 60)')
     ap.add_argument('--rate', type=int, default=1000, help='IMU rate of the main run, Hz')
-    ap.add_argument('--ramp', type=int, nargs='*', default=[1500, 2000, 3000, 4000, 6000],
+    ap.add_argument('--ramp', type=int, nargs='*', default=[2000, 3000, 4000, 5000, 6000, 8000],
                     help='IMU rates tried after the main run, until one drops messages')
     ap.add_argument('--ramp-duration', type=float, default=10.0)
+    ap.add_argument('--configs', nargs='+', default=['objects:single_threaded', 'raw:events'],
+                    help='message_path:executor of each node measured (default: old and new)')
     ap.add_argument('--domain-id', type=int, default=87)
     args = ap.parse_args(argv)
+    for c in args.configs:
+        if c.count(':') != 1:
+            ap.error(f'--configs entries are message_path:executor, got {c!r}')
 
     env = _ros_env(args.domain_id)
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
-    ns = f'/bench_node_{os.getpid()}'
     import rclpy
 
     rclpy.init()
-    node = subprocess.Popen([sys.executable, '-m', 'estimator.node', '--ros-args',
-                             '-r', f'__ns:={ns}'], env=env, cwd=str(REPO))
-    listener = PoseListener(ns)
-    results = []
-    code = 0
+    summary = []
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            r = run_rate(listener, node.pid, ns, args.rate, args.duration, env, tmp)
-            _print(r, f'main ({args.duration:.0f} s)')
-            results.append(r)
-            best = args.rate if r['dropped'] == 0 else None
-            for rate in args.ramp:
-                r = run_rate(listener, node.pid, ns, rate, args.ramp_duration, env, tmp)
-                _print(r, f'ramp ({args.ramp_duration:.0f} s)')
-                results.append(r)
-                if r['dropped'] or r['achieved_rate'] < 0.98 * rate:
-                    break
-                best = rate
-        main_r = results[0]
-        print(f'highest rate without drops: {best} Hz' if best else 'drops at every rate')
-        ok = main_r['dropped'] == 0 and main_r['p99_ms'] < 2.0
-        print(f'target (no drops at {args.rate} Hz, p99 < 2 ms): {"met" if ok else "NOT met"}')
-        code = 0 if ok else 1
+            for config in args.configs:
+                results, best = run_config(config, args, env, tmp)
+                summary.append((config, results[0], best))
     finally:
-        listener.close()
-        node.send_signal(signal.SIGINT)
-        try:
-            node.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            node.kill()
-            node.wait()
         rclpy.try_shutdown()
+    print(f'load average at the end: {" ".join(f"{x:.2f}" for x in os.getloadavg())} '
+          f'({os.cpu_count()} cores)')
+    code = 0
+    base = summary[0][1]
+    for config, r, best in summary:
+        ok = r['dropped'] == 0 and r['p99_ms'] <= 1.0 and r['cpu_percent'] <= 20.0
+        ok_rate = best is not None and best >= 5000
+        print(f'{config}: {args.rate} Hz: dropped {r["dropped"]}, p99 {r["p99_ms"]:.3f} ms, '
+              f'CPU {r["cpu_percent"]:.1f} % ({r["cpu_percent"] / base["cpu_percent"]:.2f} x '
+              f'{summary[0][0]}); highest rate without drops: {best or "none"} Hz; '
+              f'targets (0 drops, p99 <= 1 ms, CPU <= 20 %; >= 5 kHz): '
+              f'{"met" if ok else "NOT met"}; {"met" if ok_rate else "NOT met"}')
+        code = code if (ok and ok_rate) else 1
     return code
 
 

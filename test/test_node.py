@@ -10,7 +10,9 @@ through ``rclpy.parameter_client.AsyncParameterClient`` (what ``ros2 param`` use
 
 Everything runs in ROS domain ``DOMAIN_ID`` (this module's own), discovery on localhost only,
 and in a namespace of this pytest process (``-r __ns:=...``: the topics are relative).
-``NODE_TEST_BAG=<bag>`` runs the tests on another bag (IMU, magnetometer, ground truth).
+``NODE_TEST_BAG=<bag>`` runs the tests on another bag (IMU, magnetometer, ground truth);
+``NODE_TEST_DOMAIN_ID`` sets the domain, ``NODE_TEST_EXECUTOR`` and ``NODE_TEST_MESSAGE_PATH``
+the node's executor and message path of every test.
 """
 
 import math
@@ -41,6 +43,10 @@ NS = f'/node_test_{os.getpid()}'
 NODE_FQN = f'{NS}/attitude_estimator'
 SLICE_S = 12.0
 IMU, MAG = 0, 1
+# NODE_TEST_EXECUTOR=single_threaded / NODE_TEST_MESSAGE_PATH=objects run every node test with
+# the other executor / message path (the defaults are events / raw).
+_PATH_OVERRIDES = {k: os.environ[f'NODE_TEST_{k.upper()}'] for k in ('executor', 'message_path')
+                   if os.environ.get(f'NODE_TEST_{k.upper()}')}
 EXCLUDED = {'.venv', '.git', 'build', 'install', 'log', 'bags', '__pycache__', '.pytest_cache'}
 
 
@@ -261,7 +267,8 @@ def harness(context):
 
 
 def _params_file(path, world_frame, **extra):
-    values = {'world_frame': world_frame, 'qos_reliability': 'reliable', **extra}
+    values = {'world_frame': world_frame, 'qos_reliability': 'reliable', **_PATH_OVERRIDES,
+              **extra}
     lines = ['/**:', '  ros__parameters:']
     for k, v in values.items():
         if isinstance(v, bool):
@@ -584,3 +591,132 @@ def wait_matched(h, timeout_s=10.0):
     assert h.spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), timeout_s), \
         'the outputs of the node did not match'
     h.spin_for(0.2)
+
+
+def _outputs(h):
+    """Return the harness's recorded outputs as comparable tuples (poses, imu/data)."""
+    imu = [(m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id,
+            (m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w),
+            tuple(m.orientation_covariance), tuple(m.angular_velocity_covariance),
+            (m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z))
+           for m in h.imu_out]
+    return list(h.poses), sorted(h.frames), imu
+
+
+def test_raw_and_object_paths_publish_identical_outputs(start_node, harness, events,
+                                                         bag_slice, tmp_path):
+    frame = bag_slice[1]
+    evs = events[:1200]
+    n_imu = sum(1 for e in evs if e[1] == IMU)
+    got = {}
+    for path, executor in (('objects', 'single_threaded'), ('raw', 'events')):
+        params = _params_file(tmp_path / f'{path}.yaml', frame, message_path=path,
+                              executor=executor, world_frame_id='odom_test')
+        node = start_node(params)
+        wait_matched(harness)
+        harness.feed(evs)
+        assert harness.spin_until(lambda: len(harness.imu_out) == n_imu, 10.0)
+        got[path] = _outputs(harness)
+        rc, err = node.stop()
+        assert rc == 0 and 'Traceback' not in err, err
+        assert f'message_path={path}' in node.log_path.read_text() + err
+    assert len(got['raw'][0]) == n_imu > 100
+    assert got['raw'] == got['objects']
+
+
+def _big_endian(msg):
+    """Return the big-endian CDR bytes of an rclpy Imu."""
+    v = msg.angular_velocity
+    a = msg.linear_acceleration
+    t = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    m = bagio.imu_msg(t, msg.header.frame_id, (v.x, v.y, v.z), (a.x, a.y, a.z),
+                      gyro_cov=list(msg.angular_velocity_covariance),
+                      accel_cov=list(msg.linear_acceleration_covariance))
+    return bytes(bagio.TYPESTORE.serialize_cdr(m, bagio.IMU, little_endian=False))
+
+
+def test_raw_path_survives_garbage_and_reads_big_endian(start_node, harness, events,
+                                                        bag_slice, tmp_path):
+    params = _params_file(tmp_path / 'p.yaml', bag_slice[1], diagnostics_period=0.1)
+    start_node(params)
+    fs, ns = load_settings([params])
+    evs = list(events[:600])
+    imu_at = [i for i, e in enumerate(evs) if e[1] == IMU]
+    k = imu_at[100]
+    evs[k] = (evs[k][0], IMU, _big_endian(evs[k][2]))
+    rng = np.random.default_rng(7)
+    good = bagio.serialize(bagio.imu_msg(1, 'imu', [0.0, 0.0, 0.0], [0.0, 0.0, 9.8]))
+    # Not b'': an empty payload on a reliable Fast DDS writer stalls that writer's stream
+    # (the reader never gets it, nor anything after it), whatever the subscriber does.
+    garbage = [b'\x00', good[:40], good[:100], bytes(rng.integers(0, 256, 324, dtype=np.uint8)),
+               b'\x00\x01\x00\x00' + bytes(rng.integers(0, 256, 500, dtype=np.uint8))]
+    sent = {'imu': 0, 'mag': 0}
+
+    def before_imu(i):
+        if i in (50, 150):
+            for raw in garbage:
+                harness.imu_pub.publish(raw)
+                harness.mag_pub.publish(raw)
+                sent['imu'] += 1
+                sent['mag'] += 1
+
+    harness.feed(evs, before_imu=before_imu)
+    want = _offline(events[:600], fs, ns)
+    assert len(harness.poses) == len(want)
+    assert all(_q_close(q, want[t]) for t, q in harness.poses)
+
+    def counts():
+        for _, s in reversed(harness.diags):
+            return {kv.key: kv.value for kv in s.values}
+        return {}
+    expect = {'imu_undecodable': str(sent['imu']), 'mag_undecodable': str(sent['mag']),
+              'imu_fallback': '1', 'mag_fallback': '0', 'message_path': 'raw'}
+    assert harness.spin_until(
+        lambda: all(counts().get(key) == v for key, v in expect.items()), 5.0), counts()
+
+
+def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
+    params = _params_file(tmp_path / 'p.yaml', bag_slice[1], publish_every_n=4,
+                          diagnostics_period=0.1)
+    start_node(params)
+    wait_matched(harness)
+    fs, ns = load_settings([params])
+    evs = events[:1500]
+    imu_stamps = [t for t, kind, _ in evs if kind == IMU]
+    half = len(imu_stamps) // 2
+    n_imu = 0
+    for t, kind, msg in evs:
+        if kind == MAG:
+            harness.mag_pub.publish(msg)
+            harness.spin_for(0.002)
+            continue
+        if n_imu == half:
+            (result,) = harness.set(publish_every_n=1)
+            assert result.successful, result.reason
+        n = len(harness.poses)
+        harness.imu_pub.publish(msg)
+        if n_imu >= half or n_imu % 4 == 0:
+            assert harness.spin_until(lambda: len(harness.poses) > n, 5.0), n_imu
+            assert harness.poses[-1][0] == t
+        else:
+            harness.spin_for(0.002)
+        n_imu += 1
+    # Every 4th estimate, then every one; each equals the estimate of a run that filtered
+    # every sample.
+    expect = imu_stamps[:half][::4] + imu_stamps[half:]
+    assert harness.spin_until(lambda: len(harness.poses) == len(expect), 5.0)
+    assert [t for t, _ in harness.poses] == expect
+    want = _offline(evs, fs, ns)
+    assert all(_q_close(q, want[t]) for t, q in harness.poses)
+    assert harness.spin_until(lambda: len(harness.imu_out) == len(expect), 5.0)
+
+    def published():
+        for _, s in reversed(harness.diags):
+            return {kv.key: kv.value for kv in s.values}
+        return {}
+    assert harness.spin_until(lambda: published().get('published') == str(len(expect)), 5.0)
+    # ... and once the input stops, a period with nothing published.
+    assert harness.spin_until(lambda: float(published()['publish_rate']) == 0.0, 5.0)
+    rates = [float({kv.key: kv.value for kv in s.values}['publish_rate'])
+             for _, s in harness.diags]
+    assert any(r > 0.0 for r in rates)
