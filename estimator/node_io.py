@@ -171,10 +171,10 @@ class PublishGate:
         return ok
 
     def rate(self, now_ns):
-        """Return the publish rate (Hz) since the previous call, and mark ``now_ns``.
+        """Return the estimates published per second since the previous call; mark ``now_ns``.
 
         :param now_ns: the time of this call (the node clock), int ns.
-        :returns: published estimates per second since the previous call; NaN on the first.
+        :returns: the publish rate in Hz; NaN on the first call.
         """
         t0, n0 = self._mark
         self._mark = (now_ns, self.published)

@@ -604,7 +604,7 @@ def _outputs(h):
 
 
 def test_raw_and_object_paths_publish_identical_outputs(start_node, harness, events,
-                                                         bag_slice, tmp_path):
+                                                        bag_slice, tmp_path):
     frame = bag_slice[1]
     evs = events[:1200]
     n_imu = sum(1 for e in evs if e[1] == IMU)
