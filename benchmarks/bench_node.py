@@ -203,6 +203,10 @@ def run_rate(listener, node_pid, ns, rate, duration, env, tmp):
         'p50_ms': float(np.percentile(lat_ms, 50)), 'p99_ms': float(np.percentile(lat_ms, 99)),
         'max_ms': float(np.max(lat_ms)),
         'cpu_percent': 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
+        # Node CPU per IMU message taken (its tenth of a magnetometer message included): less
+        # dependent on the machine's load than the rest.
+        'cpu_us_per_imu': 1e6 * (cpu1 - cpu0) / max(len(stamps) * (wall1 - wall0) / duration
+                                                    - (len(stamps) - int(got.sum())), 1),
     }
 
 
@@ -210,8 +214,8 @@ def _print(r, label):
     print(f'{label}: {r["rate"]:5d} Hz IMU + {r["rate"] // 10} Hz mag: sent {r["sent"]}, '
           f'dropped {r["dropped"]} ({100.0 * r["dropped"] / max(r["sent"], 1):.2f} %), '
           f'latency p50 {r["p50_ms"]:.3f} ms p99 {r["p99_ms"]:.3f} ms max {r["max_ms"]:.1f} ms, '
-          f'node CPU {r["cpu_percent"]:.0f} % of a core '
-          f'(publisher achieved {r["achieved_rate"]:.0f} Hz)', flush=True)
+          f'node CPU {r["cpu_percent"]:.0f} % of a core ({r["cpu_us_per_imu"]:.0f} us per IMU '
+          f'message) (publisher achieved {r["achieved_rate"]:.0f} Hz)', flush=True)
 
 
 def _start_node(ns, env, message_path, executor):
@@ -229,6 +233,64 @@ def _stop(proc):
         proc.kill()
         proc.wait()
         return None
+
+
+def callback_costs(n=2000):
+    """Return ``{message_path or 'core': us of CPU per IMU message}`` of the callbacks.
+
+    Per message: what the executor and the callback do without DDS and the executor's wait:
+    for ``objects`` rclpy's deserialisation (the executor's take) and ``_on_imu``, for ``raw``
+    ``_on_imu_raw`` of the bytes; both publish their outputs (serialised, no subscriber).
+    ``core``: ``EstimatorCore`` alone on ready messages (the filter's share). A magnetometer
+    message goes with every tenth IMU message, as in the live runs.
+    """
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import Imu, MagneticField
+
+    from estimator import bag as bagio
+    from estimator.node import node_class
+
+    t0 = 1_800_000_000_000_000_000
+    imus, mags = [], []
+    for k in range(n):
+        t = t0 + k * 1_000_000
+        phase = 2.0 * math.pi * 0.2 * k * 1e-3
+        imus.append(bagio.serialize(bagio.imu_msg(
+            t, 'imu', [0.3 * math.sin(phase), 0.0, 0.2 * math.cos(phase)],
+            [0.0, 0.0, 9.80665])))
+        mags.append(bagio.serialize(bagio.mag_msg(t, 'imu', [0.0, 2.7e-5, -4.2e-5])))
+    from estimator.core import EstimatorCore
+
+    core = EstimatorCore()
+    msgs = [deserialize_message(r, Imu) for r in imus]
+    mag_msgs = [deserialize_message(r, MagneticField) for r in mags]
+    c0 = time.process_time()
+    for k in range(n):
+        if k % 10 == 0:
+            core.on_mag(mag_msgs[k], now_ns=k)
+        core.on_imu(msgs[k], now_ns=k)
+    out = {'core': 1e6 * (time.process_time() - c0) / n}
+    for path in ('objects', 'raw'):
+        node = node_class()(namespace=f'/bench_cost_{os.getpid()}', parameter_overrides=[
+            Parameter('message_path', value=path)])
+        try:
+            c0 = time.process_time()
+            for k in range(n):
+                if path == 'raw':
+                    if k % 10 == 0:
+                        node._on_mag_raw(mags[k])
+                    node._on_imu_raw(imus[k])
+                else:
+                    if k % 10 == 0:
+                        node._on_mag(deserialize_message(mags[k], MagneticField))
+                    node._on_imu(deserialize_message(imus[k], Imu))
+            out[path] = 1e6 * (time.process_time() - c0) / n
+            if node.core.imu_count != n:
+                raise RuntimeError(f'{path}: {node.core.imu_count} of {n} IMU messages used')
+        finally:
+            node.destroy_node()
+    return out
 
 
 def run_config(config, args, env, tmp):
@@ -274,6 +336,8 @@ def main(argv=None):
     ap.add_argument('--configs', nargs='+', default=['objects:single_threaded', 'raw:events'],
                     help='message_path:executor of each node measured (default: old and new)')
     ap.add_argument('--domain-id', type=int, default=87)
+    ap.add_argument('--costs-only', action='store_true',
+                    help='measure only the in-process callback costs (no DDS, a few seconds)')
     args = ap.parse_args(argv)
     for c in args.configs:
         if c.count(':') != 1:
@@ -286,6 +350,13 @@ def main(argv=None):
     rclpy.init()
     summary = []
     try:
+        costs = callback_costs()
+        print(f'callbacks in-process (no DDS, no executor wait), CPU per IMU message: '
+              f'objects {costs["objects"]:.0f} us, raw {costs["raw"]:.0f} us '
+              f'({costs["raw"] / costs["objects"]:.2f} x), of which EstimatorCore alone '
+              f'{costs["core"]:.0f} us', flush=True)
+        if args.costs_only:
+            return 0
         with tempfile.TemporaryDirectory() as tmp:
             for config in args.configs:
                 results, best = run_config(config, args, env, tmp)

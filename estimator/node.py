@@ -220,6 +220,7 @@ def _make_node_class():
             self._mag_msg_class = MagneticField
             self._qos = qos
             self._gate = PublishGate()
+            self._clock_handle = self.get_clock().handle
             self._raw = None
             if node_settings.message_path == 'raw':
                 from rclpy.serialization import deserialize_message
@@ -324,8 +325,12 @@ def _make_node_class():
                 self._mag_msg_class, MAG_TOPIC, self._on_mag_raw if raw else self._on_mag,
                 self._qos, raw=raw)
 
+        def _now_ns(self):
+            """Return the node clock's time in int ns (``get_clock().now()`` without a Time)."""
+            return self._clock_handle.get_now().nanoseconds
+
         def _on_mag(self, msg):
-            self._core.on_mag(msg, now_ns=self.get_clock().now().nanoseconds)
+            self._core.on_mag(msg, now_ns=self._now_ns())
             self._log_core()
 
         def _on_mag_raw(self, data):
@@ -337,7 +342,7 @@ def _make_node_class():
 
         def _estimate(self, msg):
             """Filter one IMU message; return its estimate when it is to be published."""
-            est = self._core.on_imu(msg, now_ns=self.get_clock().now().nanoseconds)
+            est = self._core.on_imu(msg, now_ns=self._now_ns())
             self._log_core()
             if est is None:
                 return None
@@ -367,7 +372,7 @@ def _make_node_class():
             new = {k: counts[k] - self._raw_logged[k] for k in counts if k.endswith('able')}
             if not any(new.values()):
                 return
-            now = self.get_clock().now().nanoseconds
+            now = self._now_ns()
             period = self._core.node_settings.log_throttle_period * 1e9
             if now - self._raw_logged.get('_at', -math.inf) < period:
                 return

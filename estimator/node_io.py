@@ -112,9 +112,8 @@ class RawCodec:
         :param est: the ``ImuEstimate`` (stamp = the IMU stamp, orientation x, y, z, w).
         """
         sec, nanosec = divmod(est.stamp_ns, 1_000_000_000)
-        q = est.orientation
         return self._pose.pack(bagio.CDR_LE, sec, nanosec, self._pose_head, 0.0, 0.0, 0.0,
-                               float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+                               *_floats(est.orientation))
 
     def imu_bytes(self, data, est):
         """Return the input Imu's CDR bytes with the estimate's orientation and covariance.
@@ -123,12 +122,14 @@ class RawCodec:
         :param est: its ``ImuEstimate``.
         """
         d = len(data) - 8 * _N_IMU
-        q = est.orientation
-        c = est.orientation_covariance
-        return b''.join((data[:d], _IMU_OUT.pack(
-            float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(c[0]), float(c[1]),
-            float(c[2]), float(c[3]), float(c[4]), float(c[5]), float(c[6]), float(c[7]),
-            float(c[8])), data[d + 8 * 13:]))
+        return b''.join((data[:d], _IMU_OUT.pack(*_floats(est.orientation),
+                                                 *_floats(est.orientation_covariance)),
+                         data[d + 8 * 13:]))
+
+
+def _floats(a):
+    """Return a numpy array (or a sequence) of numbers as a list of Python floats."""
+    return a.tolist() if hasattr(a, 'tolist') else [float(x) for x in a]
 
 
 class PublishGate:
