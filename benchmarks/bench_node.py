@@ -183,9 +183,9 @@ def run_rate(listener, node_pid, ns, rate, duration, env, tmp):
     pub = subprocess.Popen(cmd, env=env)
     # CPU of the node over the measured window (the publisher's warm-up excluded).
     time.sleep(0.5 + WARMUP_S)
-    cpu0, wall0 = _cpu_seconds(node_pid), time.monotonic()
+    cpu0, wall0, ns0 = _cpu_seconds(node_pid), time.monotonic(), time.time_ns()
     rc = pub.wait()
-    cpu1, wall1 = _cpu_seconds(node_pid), time.monotonic()
+    cpu1, wall1, ns1 = _cpu_seconds(node_pid), time.monotonic(), time.time_ns()
     time.sleep(TAIL_S)
     if rc != 0:
         raise RuntimeError(f'publisher exited with {rc}')
@@ -203,10 +203,10 @@ def run_rate(listener, node_pid, ns, rate, duration, env, tmp):
         'p50_ms': float(np.percentile(lat_ms, 50)), 'p99_ms': float(np.percentile(lat_ms, 99)),
         'max_ms': float(np.max(lat_ms)),
         'cpu_percent': 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
-        # Node CPU per IMU message taken (its tenth of a magnetometer message included): less
-        # dependent on the machine's load than the rest.
-        'cpu_us_per_imu': 1e6 * (cpu1 - cpu0) / max(len(stamps) * (wall1 - wall0) / duration
-                                                    - (len(stamps) - int(got.sum())), 1),
+        # Node CPU per pose received in the CPU window (a tenth of a magnetometer message
+        # included): less dependent on the machine's load than the rest, when nothing drops.
+        'cpu_us_per_imu': 1e6 * (cpu1 - cpu0) / max(
+            int(np.count_nonzero((rec[:, 1] >= ns0) & (rec[:, 1] < ns1))) if len(rec) else 0, 1),
     }
 
 
@@ -214,8 +214,8 @@ def _print(r, label):
     print(f'{label}: {r["rate"]:5d} Hz IMU + {r["rate"] // 10} Hz mag: sent {r["sent"]}, '
           f'dropped {r["dropped"]} ({100.0 * r["dropped"] / max(r["sent"], 1):.2f} %), '
           f'latency p50 {r["p50_ms"]:.3f} ms p99 {r["p99_ms"]:.3f} ms max {r["max_ms"]:.1f} ms, '
-          f'node CPU {r["cpu_percent"]:.0f} % of a core ({r["cpu_us_per_imu"]:.0f} us per IMU '
-          f'message) (publisher achieved {r["achieved_rate"]:.0f} Hz)', flush=True)
+          f'node CPU {r["cpu_percent"]:.0f} % of a core ({r["cpu_us_per_imu"]:.0f} us per pose) '
+          f'(publisher achieved {r["achieved_rate"]:.0f} Hz)', flush=True)
 
 
 def _start_node(ns, env, message_path, executor):

@@ -65,12 +65,10 @@ class RawCodec:
             counted in ``imu_fallback``) or None (counted in ``imu_undecodable``, reason in
             ``last_error``).
         """
-        got = bagio.decode_one(data, bagio.IMU)
-        if got is None:
-            return self._fallback(data, self._imu_class, 'imu')
         v = self.imu_view
-        st = v.header.stamp
-        st.sec, st.nanosec, v.header.frame_id, vals = got
+        vals = _decode_into(v, data, bagio.IMU)
+        if vals is None:
+            return self._fallback(data, self._imu_class, 'imu')
         g, a = v.angular_velocity, v.linear_acceleration
         g.x, g.y, g.z = vals[13], vals[14], vals[15]
         a.x, a.y, a.z = vals[25], vals[26], vals[27]
@@ -85,12 +83,10 @@ class RawCodec:
         :returns: ``mag_view`` refilled, an rclpy ``MagneticField`` (fallback) or None; see
             ``imu``.
         """
-        got = bagio.decode_one(data, bagio.MAG)
-        if got is None:
-            return self._fallback(data, self._mag_class, 'mag')
         v = self.mag_view
-        st = v.header.stamp
-        st.sec, st.nanosec, v.header.frame_id, vals = got
+        vals = _decode_into(v, data, bagio.MAG)
+        if vals is None:
+            return self._fallback(data, self._mag_class, 'mag')
         m = v.magnetic_field
         m.x, m.y, m.z = vals[0], vals[1], vals[2]
         v.magnetic_field_covariance = vals[3:12]
@@ -125,6 +121,20 @@ class RawCodec:
         return b''.join((data[:d], _IMU_OUT.pack(*_floats(est.orientation),
                                                  *_floats(est.orientation_covariance)),
                          data[d + 8 * 13:]))
+
+
+def _decode_into(view, data, msgtype):
+    """Decode ``data`` with ``bag.decode_one``: fill ``view``'s header, return the values.
+
+    :returns: the values after the header (tuple), or None when the layout is not the standard
+        one (the view is then untouched).
+    """
+    got = bagio.decode_one(data, msgtype)
+    if got is None:
+        return None
+    st = view.header.stamp
+    st.sec, st.nanosec, view.header.frame_id, vals = got
+    return vals
 
 
 def _floats(a):

@@ -216,8 +216,12 @@ class Harness:
         assert ok and proc.poll() is None, 'the node did not come up'
         self.spin_for(0.3)
 
-    def feed(self, evs, before_imu=None):
-        """Publish ``evs`` in lock step; ``before_imu(i)`` runs before the i-th IMU message."""
+    def feed(self, evs, before_imu=None, published=None):
+        """Publish ``evs`` in lock step; ``before_imu(i)`` runs before the i-th IMU message.
+
+        :param published: ``f(i) -> bool``: whether the i-th IMU message gets an estimate
+            published (default: every one); the others are not waited for.
+        """
         n_imu = 0
         for t, kind, msg in evs:
             if kind == MAG:
@@ -229,6 +233,10 @@ class Harness:
                 before_imu(n_imu)
             n = len(self.poses)
             self.imu_pub.publish(msg)
+            if published is not None and not published(n_imu):
+                self.spin_for(0.002)
+                n_imu += 1
+                continue
             assert self.spin_until(lambda: len(self.poses) > n, 5.0), \
                 f'no estimate for the IMU message of stamp {t}'
             assert self.poses[-1][0] == t, (t, [p[0] for p in self.poses[-5:]], n)
@@ -684,23 +692,13 @@ def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
     evs = events[:1500]
     imu_stamps = [t for t, kind, _ in evs if kind == IMU]
     half = len(imu_stamps) // 2
-    n_imu = 0
-    for t, kind, msg in evs:
-        if kind == MAG:
-            harness.mag_pub.publish(msg)
-            harness.spin_for(0.002)
-            continue
-        if n_imu == half:
+
+    def before_imu(i):
+        if i == half:
             (result,) = harness.set(publish_every_n=1)
             assert result.successful, result.reason
-        n = len(harness.poses)
-        harness.imu_pub.publish(msg)
-        if n_imu >= half or n_imu % 4 == 0:
-            assert harness.spin_until(lambda: len(harness.poses) > n, 5.0), n_imu
-            assert harness.poses[-1][0] == t
-        else:
-            harness.spin_for(0.002)
-        n_imu += 1
+
+    harness.feed(evs, before_imu, published=lambda i: i >= half or i % 4 == 0)
     # Every 4th estimate, then every one; each equals the estimate of a run that filtered
     # every sample.
     expect = imu_stamps[:half][::4] + imu_stamps[half:]
