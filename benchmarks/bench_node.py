@@ -147,8 +147,8 @@ class PoseListener:
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                          reliability=ReliabilityPolicy.RELIABLE)
         self.records = []
-        self.node.create_subscription(PoseStamped, 'attitude/pose', self._on_pose, qos,
-                                      raw=True)
+        self.sub = self.node.create_subscription(PoseStamped, 'attitude/pose', self._on_pose,
+                                                 qos, raw=True)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self._stop = False
@@ -293,6 +293,63 @@ def callback_costs(n=2000):
     return out
 
 
+def executor_costs(n=3000):
+    """Return ``{executor: us of CPU per message}`` of taking and dispatching raw messages.
+
+    In-process and without a filter: ``n`` Imu messages (CDR bytes) are published into a deep
+    reliable queue first, then the executor delivers them all to a callback that only counts;
+    the CPU of that delivery (``time.process_time``, DDS threads included) over ``n``.
+    """
+    import rclpy
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.signals import SignalHandlerOptions
+    from rclpy.task import Future
+    from sensor_msgs.msg import Imu
+
+    from estimator import bag as bagio
+    from estimator.node_io import make_executor
+
+    raw = bagio.serialize(bagio.imu_msg(1, 'imu', [0.0, 0.0, 0.0], [0.0, 0.0, 9.8]))
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=n,
+                     reliability=ReliabilityPolicy.RELIABLE)
+    out = {}
+    for name in ('single_threaded', 'events'):
+        ctx = rclpy.context.Context()
+        rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            ns = f'/bench_exec_{os.getpid()}_{name}'
+            node = rclpy.create_node('taker', namespace=ns, context=ctx)
+            feeder = rclpy.create_node('feeder', namespace=ns, context=ctx)
+            got = [0]
+            done = Future()
+
+            def on_msg(data, got=got, done=done):
+                got[0] += 1
+                if got[0] == n:
+                    done.set_result(True)
+            node.create_subscription(Imu, 'imu', on_msg, qos, raw=True)
+            pub = feeder.create_publisher(Imu, 'imu', qos)
+            deadline = time.monotonic() + 30.0
+            while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            for _ in range(n):
+                pub.publish(raw)
+            time.sleep(1.0)
+            ex = make_executor(name, context=ctx)
+            ex.add_node(node)
+            c0 = time.process_time()
+            ex.spin_until_future_complete(done, timeout_sec=60.0)
+            out[name] = 1e6 * (time.process_time() - c0) / max(got[0], 1)
+            if got[0] != n:
+                raise RuntimeError(f'{name}: {got[0]} of {n} messages delivered')
+            ex.remove_node(node)
+            node.destroy_node()
+            feeder.destroy_node()
+        finally:
+            ctx.try_shutdown()
+    return out
+
+
 def run_config(config, args, env, tmp):
     """Measure one ``message_path:executor`` configuration; return its results and best rate."""
     message_path, executor = config.split(':')
@@ -301,6 +358,14 @@ def run_config(config, args, env, tmp):
     listener = PoseListener(ns)
     results, best = [], None
     try:
+        # The node up and its pose publisher matched before anything is measured: its
+        # start-up is not in the CPU window and no early pose is lost to discovery.
+        deadline = time.monotonic() + 60.0
+        while listener.sub.get_publisher_count() == 0:
+            if time.monotonic() > deadline or node.poll() is not None:
+                raise RuntimeError(f'{config}: the node did not come up')
+            time.sleep(0.05)
+        time.sleep(1.0)
         r = run_rate(listener, node.pid, ns, args.rate, args.duration, env, tmp)
         _print(r, f'{config} main ({args.duration:.0f} s)')
         results.append(r)
@@ -337,7 +402,7 @@ def main(argv=None):
                     help='message_path:executor of each node measured (default: old and new)')
     ap.add_argument('--domain-id', type=int, default=87)
     ap.add_argument('--costs-only', action='store_true',
-                    help='measure only the in-process callback costs (no DDS, a few seconds)')
+                    help='measure only the in-process costs of the callbacks and executors')
     args = ap.parse_args(argv)
     for c in args.configs:
         if c.count(':') != 1:
@@ -355,6 +420,11 @@ def main(argv=None):
               f'objects {costs["objects"]:.0f} us, raw {costs["raw"]:.0f} us '
               f'({costs["raw"] / costs["objects"]:.2f} x), of which EstimatorCore alone '
               f'{costs["core"]:.0f} us', flush=True)
+        costs = executor_costs()
+        print(f'executors in-process (raw messages taken and dispatched to a counting '
+              f'callback), CPU per message: single_threaded {costs["single_threaded"]:.0f} us, '
+              f'events {costs["events"]:.0f} us '
+              f'({costs["events"] / costs["single_threaded"]:.2f} x)', flush=True)
         if args.costs_only:
             return 0
         with tempfile.TemporaryDirectory() as tmp:

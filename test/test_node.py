@@ -718,3 +718,8 @@ def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
     rates = [float({kv.key: kv.value for kv in s.values}['publish_rate'])
              for _, s in harness.diags]
     assert any(r > 0.0 for r in rates)
+    # The diagnostics timer made anew at run time keeps running (on either executor).
+    (result,) = harness.set(diagnostics_period=0.05)
+    assert result.successful, result.reason
+    n = len(harness.diags)
+    assert harness.spin_until(lambda: len(harness.diags) >= n + 10, 10.0)
