@@ -645,7 +645,8 @@ def _big_endian(msg):
 
 def test_raw_path_survives_garbage_and_reads_big_endian(start_node, harness, events,
                                                         bag_slice, tmp_path):
-    params = _params_file(tmp_path / 'p.yaml', bag_slice[1], diagnostics_period=0.1)
+    params = _params_file(tmp_path / 'p.yaml', bag_slice[1], diagnostics_period=0.1,
+                          message_path='raw')
     start_node(params)
     fs, ns = load_settings([params])
     evs = list(events[:600])
