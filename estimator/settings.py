@@ -56,15 +56,15 @@ def _check_field(f, value):
     if isinstance(default, (int, float)):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             return f'{name} must be a number, got {value!r}'
-        if isinstance(default, int) and not isinstance(default, bool) and \
-                not isinstance(value, int):
-            return f'{name} must be an integer, got {value!r}'
         if not math.isfinite(value):
             return f'{name} must be finite, got {value!r}'
         lo, hi = meta['low'], meta['high']
         if (lo is not None and value < lo) or (hi is not None and value > hi):
             unit = f' {meta["unit"]}' if meta['unit'] else ''
             return f'{name} must be in [{lo}, {hi}]{unit}, got {value!r}'
+        if isinstance(default, int) and not isinstance(default, bool) and \
+                not isinstance(value, int):
+            return f'{name} must be an integer, got {value!r}'
         return None
     return None
 

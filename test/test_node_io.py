@@ -282,3 +282,16 @@ def test_spin_runs_subscriptions_timers_and_services_until_shutdown(name):
     assert time.monotonic() - t0 < 25.0
     node.destroy_node()
     other.destroy_node()
+
+
+def test_new_settings_are_validated():
+    from estimator.settings import NodeSettings
+
+    assert NodeSettings().message_path == 'raw' and NodeSettings().executor == 'events'
+    assert (NodeSettings().publish_every_n, NodeSettings().publish_max_rate) == (1, 0.0)
+    for bad, words in (({'publish_every_n': 2.5}, 'integer'), ({'publish_every_n': 0}, 'in'),
+                       ({'publish_max_rate': -1.0}, 'in'), ({'message_path': 'cdr'}, 'raw'),
+                       ({'executor': 'multi'}, 'single_threaded')):
+        with pytest.raises(ValueError, match=words):
+            NodeSettings(**bad)
+    assert NodeSettings(publish_max_rate=50).publish_max_rate == 50.0
