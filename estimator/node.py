@@ -214,9 +214,6 @@ def _make_node_class():
             self._pose_pub = self.create_publisher(PoseStamped, POSE_TOPIC, 10)
             self._imu_pub = self.create_publisher(Imu, IMU_OUT_TOPIC, 10)
             self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-            # The magnetometer subscription is created first: when an IMU and a magnetometer
-            # message are ready in the same wait, the executor takes them in creation order,
-            # so a magnetometer sample sent before an IMU sample is used before it.
             self._mag_msg_class = MagneticField
             self._qos = qos
             self._gate = PublishGate()
@@ -227,7 +224,10 @@ def _make_node_class():
 
                 self._raw = RawCodec(node_settings.world_frame_id, deserialize_message, Imu,
                                      MagneticField)
-            self._raw_logged = dict.fromkeys(self._raw.counts, 0) if self._raw else {}
+            self._raw_logged = (None, 0)  # (node time, undecodable count) of the last line
+            # The magnetometer subscription is created first: when an IMU and a magnetometer
+            # message are ready in the same wait, the executor takes them in creation order,
+            # so a magnetometer sample sent before an IMU sample is used before it.
             self._mag_sub = None
             if filter_settings.use_mag:
                 self._mag_sub = self._subscribe_mag()
@@ -369,18 +369,17 @@ def _make_node_class():
         def _log_raw(self):
             """Log undecodable raw messages: at most one line per log_throttle_period."""
             counts = self._raw.counts
-            new = {k: counts[k] - self._raw_logged[k] for k in counts if k.endswith('able')}
-            if not any(new.values()):
-                return
+            total = counts['imu_undecodable'] + counts['mag_undecodable']
+            at, logged = self._raw_logged
             now = self._now_ns()
-            period = self._core.node_settings.log_throttle_period * 1e9
-            if now - self._raw_logged.get('_at', -math.inf) < period:
+            if at is not None and \
+                    now - at < self._core.node_settings.log_throttle_period * 1e9:
                 return
-            self._raw_logged.update(counts, _at=now)
+            self._raw_logged = (now, total)
             self.get_logger().warning(
-                'undecodable message(s) dropped: '
-                + ', '.join(f'{n} {k.split("_")[0]}' for k, n in new.items() if n)
-                + f'; last: {self._raw.last_error}')
+                f'{total - logged} undecodable message(s) dropped since the last such line '
+                f'({counts["imu_undecodable"]} Imu, {counts["mag_undecodable"]} MagneticField '
+                f'in all); the last: {self._raw.last_error}')
 
         def _on_imu(self, msg):
             est = self._estimate(msg)
@@ -419,7 +418,8 @@ def _make_node_class():
             status.message = str(report.message)
             status.hardware_id = self.get_fully_qualified_name()
             status.values = [key_value(key=str(k), value=str(v))
-                             for k, v in report.values + self._io_diagnostics(now.nanoseconds)]
+                             for k, v in list(report.values)
+                             + self._io_diagnostics(now.nanoseconds)]
             arr = diagnostic_array()
             arr.header.stamp = now.to_msg()
             arr.status = [status]

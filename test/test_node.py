@@ -647,7 +647,7 @@ def test_raw_path_survives_garbage_and_reads_big_endian(start_node, harness, eve
                                                         bag_slice, tmp_path):
     params = _params_file(tmp_path / 'p.yaml', bag_slice[1], diagnostics_period=0.1,
                           message_path='raw')
-    start_node(params)
+    node = start_node(params)
     fs, ns = load_settings([params])
     evs = list(events[:600])
     imu_at = [i for i, e in enumerate(evs) if e[1] == IMU]
@@ -682,6 +682,11 @@ def test_raw_path_survives_garbage_and_reads_big_endian(start_node, harness, eve
               'imu_fallback': '1', 'mag_fallback': '0', 'message_path': 'raw'}
     assert harness.spin_until(
         lambda: all(counts().get(key) == v for key, v in expect.items()), 5.0), counts()
+    # Logged at most once per log_throttle_period (5 s): one line per batch at most.
+    assert harness.spin_until(lambda: 'undecodable message(s) dropped' in (
+        node.err_path.read_text() + node.log_path.read_text()), 5.0)
+    text = node.err_path.read_text() + node.log_path.read_text()
+    assert 1 <= text.count('undecodable message(s) dropped') <= 2, text
 
 
 def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
