@@ -26,7 +26,6 @@ from estimator.settings import EXECUTORS
 SPIN_PERIOD_S = 1.0
 
 _N_IMU = 37  # float64 fields of an Imu after its header (bag.FLAT_FIELDS)
-_N_MAG = 12
 _IMU_OUT = struct.Struct('<13d')  # orientation x, y, z, w and its covariance (9)
 
 
@@ -55,7 +54,6 @@ class RawCodec:
         head = template[12:len(template) - 7 * 8]  # frame_id's length, the frame_id, padding
         self._pose = struct.Struct(f'<4siI{len(head)}s7d')
         self._pose_head = head
-        self._pose_len = len(template)
 
     def imu(self, data):
         """Return the Imu of CDR bytes for ``EstimatorCore.on_imu``, or None when undecodable.
