@@ -184,6 +184,7 @@ def _make_node_class():
     from std_srvs.srv import Trigger
 
     from estimator.core import EstimatorCore
+    from estimator.node_io import PublishGate, RawCodec
     from estimator.settings import settings_from_parameters
 
     class AttitudeEstimatorNode(Node):
@@ -221,14 +222,27 @@ def _make_node_class():
             self._pose_pub = self.create_publisher(PoseStamped, POSE_TOPIC, 10)
             self._imu_pub = self.create_publisher(Imu, IMU_OUT_TOPIC, 10)
             self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+            self._mag_msg_class = MagneticField
+            self._qos = qos
+            self._gate = PublishGate()
+            self._clock_handle = self.get_clock().handle
+            self._raw = None
+            if node_settings.message_path == 'raw':
+                from rclpy.serialization import deserialize_message
+
+                self._raw = RawCodec(world_frame_id(filter_settings.world_frame,
+                                                    node_settings.world_frame_id),
+                                     deserialize_message, Imu, MagneticField)
+            self._raw_logged = (None, 0)  # (node time, undecodable count) of the last line
             # The magnetometer subscription is created first: when an IMU and a magnetometer
             # message are ready in the same wait, the executor takes them in creation order,
             # so a magnetometer sample sent before an IMU sample is used before it.
             self._mag_sub = None
             if filter_settings.use_mag:
-                self._mag_sub = self.create_subscription(
-                    MagneticField, MAG_TOPIC, self._on_mag, qos)
-            self._imu_sub = self.create_subscription(Imu, IMU_TOPIC, self._on_imu, qos)
+                self._mag_sub = self._subscribe_mag()
+            raw = self._raw is not None
+            self._imu_sub = self.create_subscription(
+                Imu, IMU_TOPIC, self._on_imu_raw if raw else self._on_imu, qos, raw=raw)
             self._reset_srv = self.create_service(Trigger, RESET_SERVICE, self._on_reset)
             self._diag_timer = self.create_timer(node_settings.diagnostics_period,
                                                  self._publish_diagnostics)
@@ -238,12 +252,13 @@ def _make_node_class():
             self._rate_check = RateCheck.from_settings(node_settings)
             self._diag_name = status_name(self.get_fully_qualified_name())
             self._tf_pub, self._tf_classes = self._tf_publisher(node_settings.publish_tf)
+            # The raw path's byte templates hold the IMU frame's outputs without /tf.
+            self._objects_out = not self._mounting.is_identity or self._tf_pub is not None
             self._msg_classes = (DiagnosticArray, DiagnosticStatus, KeyValue, PoseStamped)
-            self._mag_msg_class = MagneticField
-            self._qos = qos
             self.get_logger().info(
                 f'{NODE_NAME}: world_frame={filter_settings.world_frame}, '
                 f'use_mag={filter_settings.use_mag}, qos={node_settings.qos_reliability}, '
+                f'message_path={node_settings.message_path}, '
                 f'subscribed to {self.resolve_topic_name(IMU_TOPIC)}'
                 + (f' and {self.resolve_topic_name(MAG_TOPIC)}' if self._mag_sub else ''))
 
@@ -312,8 +327,7 @@ def _make_node_class():
             """Follow stored changes the node itself uses: diagnostics period, use_mag."""
             for p in params:
                 if p.name == 'use_mag' and p.value and self._mag_sub is None:
-                    self._mag_sub = self.create_subscription(
-                        self._mag_msg_class, MAG_TOPIC, self._on_mag, self._qos)
+                    self._mag_sub = self._subscribe_mag()
                 if p.name == 'diagnostics_period':
                     self._diag_timer.cancel()
                     self.destroy_timer(self._diag_timer)
@@ -338,15 +352,85 @@ def _make_node_class():
                 else:
                     self.get_logger().warning(f'{reason}: {text}')
 
+        def _subscribe_mag(self):
+            """Create the magnetometer subscription of the node's message path."""
+            raw = self._raw is not None
+            return self.create_subscription(
+                self._mag_msg_class, MAG_TOPIC, self._on_mag_raw if raw else self._on_mag,
+                self._qos, raw=raw)
+
+        def _now_ns(self):
+            """Return the node clock's time in int ns (``get_clock().now()`` without a Time)."""
+            return self._clock_handle.get_now().nanoseconds
+
         def _on_mag(self, msg):
-            self._core.on_mag(msg, now_ns=self.get_clock().now().nanoseconds)
+            self._core.on_mag(msg, now_ns=self._now_ns())
             self._log_core()
 
-        def _on_imu(self, msg):
-            est = self._core.on_imu(msg, now_ns=self.get_clock().now().nanoseconds)
+        def _on_mag_raw(self, data):
+            msg = self._raw.mag(data)
+            if msg is None:
+                self._log_raw()
+                return
+            self._on_mag(msg)
+
+        def _estimate(self, msg):
+            """Filter one IMU message; return its estimate when it is to be published."""
+            est = self._core.on_imu(msg, now_ns=self._now_ns())
             self._log_core()
             if est is None:
+                return None
+            ns = self._core.node_settings
+            if not self._gate.due(est.stamp_ns, ns.publish_every_n, ns.publish_max_rate):
+                return None
+            return est
+
+        def _on_imu_raw(self, data):
+            raw = self._raw
+            msg = raw.imu(data)
+            if msg is None:
+                self._log_raw()
                 return
+            est = self._estimate(msg)
+            if est is None:
+                return
+            if msg is not raw.imu_view:  # decoded by rclpy: an unusual layout
+                self._publish(msg, est)
+                return
+            if self._objects_out:
+                # A mounting changes the output Imu's readings and frame, /tf is a message of
+                # its own: build the outputs as messages (the raw input decoded once more).
+                self._publish(raw.deserialize_imu(data), est)
+                return
+            self._pose_pub.publish(raw.pose_bytes(est))
+            self._imu_pub.publish(raw.imu_bytes(data, est))
+
+        def _log_raw(self):
+            """Log undecodable raw messages: at most one line per log_throttle_period."""
+            counts = self._raw.counts
+            total = counts['imu_undecodable'] + counts['mag_undecodable']
+            at, logged = self._raw_logged
+            now = self._now_ns()
+            if at is not None and \
+                    now - at < self._core.node_settings.log_throttle_period * 1e9:
+                return
+            self._raw_logged = (now, total)
+            self.get_logger().warning(
+                f'{total - logged} undecodable message(s) dropped since the last such line '
+                f'({counts["imu_undecodable"]} Imu, {counts["mag_undecodable"]} MagneticField '
+                f'in all); the last: {self._raw.last_error}')
+
+        def _on_imu(self, msg):
+            est = self._estimate(msg)
+            if est is not None:
+                self._publish(msg, est)
+
+        def _publish(self, msg, est):
+            """Publish the pose, the output Imu (and /tf) of an estimate as rclpy messages.
+
+            :param msg: the input ``sensor_msgs/Imu`` (rclpy class; reused as the output).
+            :param est: its ``ImuEstimate`` (the IMU frame's; the mounting is applied here).
+            """
             est = self._mounting.estimate(est)  # the body frame's (identity: the IMU's)
             q = est.orientation
             pose = self._msg_classes[3]()
@@ -398,11 +482,23 @@ def _make_node_class():
             status.name = self._diag_name
             status.message = str(report.message)
             status.hardware_id = self.get_fully_qualified_name()
-            status.values = [key_value(key=str(k), value=str(v)) for k, v in report.values]
+            status.values = [key_value(key=str(k), value=str(v))
+                             for k, v in list(report.values)
+                             + self._io_diagnostics(now.nanoseconds)]
             arr = diagnostic_array()
             arr.header.stamp = now.to_msg()
             arr.status = [status]
             self._diag_pub.publish(arr)
+
+        def _io_diagnostics(self, now_ns):
+            """Return the node's own diagnostics values: publish rate, raw-path counts."""
+            rate = self._gate.rate(now_ns)
+            values = [('publish_rate', 'nan' if math.isnan(rate) else f'{rate:.6g}'),
+                      ('published', self._gate.published),
+                      ('message_path', self._core.node_settings.message_path)]
+            if self._raw is not None:
+                values += sorted(self._raw.counts.items())
+            return values
 
     return AttitudeEstimatorNode
 
@@ -438,6 +534,8 @@ def main(args=None):
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
+    from estimator.node_io import make_executor, spin
+
     rclpy.init(args=[sys.argv[0] if sys.argv else NODE_NAME] + argv)
     node = None
     code = 0
@@ -452,7 +550,7 @@ def main(args=None):
                 print(f'{NODE_NAME}: invalid parameters: {exc}', file=sys.stderr)
                 return 1
             raise
-        rclpy.spin(node)
+        spin(node, make_executor(node.core.node_settings.executor))
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
     finally:

@@ -14,6 +14,8 @@ INTEGRATORS = ('exact', 'suh3')
 GYRO_STEP_RATES = ('mean', 'latest')
 PROCESS_NOISE_MODELS = ('continuous', 'per_step')
 QOS_RELIABILITIES = ('best_effort', 'reliable')
+MESSAGE_PATHS = ('raw', 'objects')
+EXECUTORS = ('events', 'single_threaded')
 
 
 def setting(default, description, *, unit='', low=None, high=None, choices=None,
@@ -54,15 +56,15 @@ def _check_field(f, value):
     if isinstance(default, (int, float)):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             return f'{name} must be a number, got {value!r}'
-        if isinstance(default, int) and not isinstance(default, bool) and \
-                not isinstance(value, int):
-            return f'{name} must be an integer, got {value!r}'
         if not math.isfinite(value):
             return f'{name} must be finite, got {value!r}'
         lo, hi = meta['low'], meta['high']
         if (lo is not None and value < lo) or (hi is not None and value > hi):
             unit = f' {meta["unit"]}' if meta['unit'] else ''
             return f'{name} must be in [{lo}, {hi}]{unit}, got {value!r}'
+        if isinstance(default, int) and not isinstance(default, bool) and \
+                not isinstance(value, int):
+            return f'{name} must be an integer, got {value!r}'
         return None
     return None
 
@@ -314,6 +316,19 @@ class NodeSettings(_Validated):
     log_throttle_period: float = setting(
         5.0, 'At most one log line per kind of rejected or skipped input in this period; the '
         'line counts the ones it stands for', unit='s', low=0.0, high=3600.0)
+    message_path: str = setting(
+        'raw', 'How the node takes and sends messages: raw = CDR bytes decoded and encoded by the '
+        "package (rclpy's deserialisation only for unusual layouts), objects = rclpy message "
+        'objects', choices=MESSAGE_PATHS, read_only=True)
+    executor: str = setting(
+        'events', 'rclpy executor of the node: events = rclpy.experimental.EventsExecutor, '
+        'single_threaded = SingleThreadedExecutor', choices=EXECUTORS, read_only=True)
+    publish_every_n: int = setting(
+        1, 'Publish every n-th estimate on attitude/pose and imu/data (every sample is '
+        'filtered); 1 = every estimate', low=1, high=1000000)
+    publish_max_rate: float = setting(
+        0.0, 'Publish at most this many estimates per second of IMU header-stamp time (every '
+        'sample is filtered); 0 = no limit', unit='Hz', low=0.0, high=1e6)
 
     def _check_consistency(self):
         """Check the mounting (a usable rotation, one form only) and the IMU rate bounds."""

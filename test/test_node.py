@@ -10,7 +10,9 @@ through ``rclpy.parameter_client.AsyncParameterClient`` (what ``ros2 param`` use
 
 Everything runs in ROS domain ``DOMAIN_ID`` (this module's own), discovery on localhost only,
 and in a namespace of this pytest process (``-r __ns:=...``: the topics are relative).
-``NODE_TEST_BAG=<bag>`` runs the tests on another bag (IMU, magnetometer, ground truth).
+``NODE_TEST_BAG=<bag>`` runs the tests on another bag (IMU, magnetometer, ground truth);
+``NODE_TEST_DOMAIN_ID`` sets the domain, ``NODE_TEST_EXECUTOR`` and ``NODE_TEST_MESSAGE_PATH``
+the node's executor and message path of every test.
 """
 
 import math
@@ -35,7 +37,7 @@ pytestmark = pytest.mark.ros
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BAGS = (REPO_ROOT / 'bags' / 'auv_waves', REPO_ROOT / 'bags' / 'seed_reference')
-DOMAIN_ID = 71
+DOMAIN_ID = int(os.environ.get('NODE_TEST_DOMAIN_ID', '71'))  # a free domain of your own
 # Concurrent pytest sessions (several checkouts, CI) share the domain: each session's node
 # lives in a namespace of its own, so no session sees another's messages.
 NS = f'/node_test_{os.getpid()}'
@@ -45,6 +47,10 @@ SLICE_S = 12.0
 # loaded machine; a passing test waits only as long as the condition takes.
 CEILING_S = 30.0
 IMU, MAG = 0, 1
+# NODE_TEST_EXECUTOR=single_threaded / NODE_TEST_MESSAGE_PATH=objects run every node test with
+# the other executor / message path (the defaults are events / raw).
+_PATH_OVERRIDES = {k: os.environ[f'NODE_TEST_{k.upper()}'] for k in ('executor', 'message_path')
+                   if os.environ.get(f'NODE_TEST_{k.upper()}')}
 EXCLUDED = {'.venv', '.git', 'build', 'install', 'log', 'bags', '__pycache__', '.pytest_cache'}
 
 
@@ -201,9 +207,11 @@ class Harness:
         assert ok and proc.poll() is None, 'the node did not come up'
         wait_matched(self)
 
-    def feed(self, evs, before_imu=None, pubs=None):
+    def feed(self, evs, before_imu=None, published=None, pubs=None):
         """Publish ``evs`` in lock step; ``before_imu(i)`` runs before the i-th IMU message.
 
+        :param published: ``f(i) -> bool``: whether the i-th IMU message gets an estimate
+            published (default: every one); the others are not waited for.
         :param pubs: ``(imu publisher, magnetometer publisher)``; default the reliable ones.
         """
         imu_pub, mag_pub = pubs or (self.imu_pub, self.mag_pub)
@@ -218,6 +226,10 @@ class Harness:
                 before_imu(n_imu)
             n = len(self.poses)
             imu_pub.publish(msg)
+            if published is not None and not published(n_imu):
+                self.spin_for(0.002)
+                n_imu += 1
+                continue
             assert self.spin_until(lambda: len(self.poses) > n, CEILING_S), \
                 f'no estimate for the IMU message of stamp {t}'
             assert self.poses[-1][0] == t, (t, [p[0] for p in self.poses[-5:]], n)
@@ -257,7 +269,8 @@ def harness(context):
 
 def _params_file(path, world_frame, **extra):
     """Write a parameter file; a value of None leaves the parameter at its default."""
-    values = {'world_frame': world_frame, 'qos_reliability': 'reliable', **extra}
+    values = {'world_frame': world_frame, 'qos_reliability': 'reliable', **_PATH_OVERRIDES,
+              **extra}
     lines = ['/**:', '  ros__parameters:']
     for k, v in values.items():
         if v is None:
@@ -716,3 +729,133 @@ def test_node_memory_stays_flat_over_a_long_run(start_node, harness, bag_slice, 
     assert after - before < NODE_RSS_GROWTH_KIB, (before, after)
     assert [t for t, _ in harness.poses] == [t0 + k * 10_000_000 for k in range(
         NODE_RSS_WARMUP + NODE_RSS_MESSAGES)]
+
+
+def _outputs(h):
+    """Return the harness's recorded outputs as comparable tuples (poses, imu/data)."""
+    imu = [(m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id,
+            (m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w),
+            tuple(m.orientation_covariance), tuple(m.angular_velocity_covariance),
+            (m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z))
+           for m in h.imu_out]
+    return list(h.poses), sorted(h.frames), imu
+
+
+def test_raw_and_object_paths_publish_identical_outputs(start_node, harness, events,
+                                                        bag_slice, tmp_path):
+    frame = bag_slice[1]
+    evs = events[:1200]
+    n_imu = sum(1 for e in evs if e[1] == IMU)
+    got = {}
+    for path, executor in (('objects', 'single_threaded'), ('raw', 'events')):
+        params = _params_file(tmp_path / f'{path}.yaml', frame, message_path=path,
+                              executor=executor, world_frame_id='odom_test')
+        node = start_node(params)
+        wait_matched(harness)
+        harness.feed(evs)
+        assert harness.spin_until(lambda: len(harness.imu_out) == n_imu, 10.0)
+        got[path] = _outputs(harness)
+        rc, err = node.stop()
+        assert rc == 0 and 'Traceback' not in err, err
+        assert f'message_path={path}' in node.log_path.read_text() + err
+    assert len(got['raw'][0]) == n_imu > 100
+    assert got['raw'] == got['objects']
+
+
+def _big_endian(msg):
+    """Return the big-endian CDR bytes of an rclpy Imu."""
+    v = msg.angular_velocity
+    a = msg.linear_acceleration
+    t = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    m = bagio.imu_msg(t, msg.header.frame_id, (v.x, v.y, v.z), (a.x, a.y, a.z),
+                      gyro_cov=list(msg.angular_velocity_covariance),
+                      accel_cov=list(msg.linear_acceleration_covariance))
+    return bytes(bagio.TYPESTORE.serialize_cdr(m, bagio.IMU, little_endian=False))
+
+
+def test_raw_path_survives_garbage_and_reads_big_endian(start_node, harness, events,
+                                                        bag_slice, tmp_path):
+    params = _params_file(tmp_path / 'p.yaml', bag_slice[1], diagnostics_period=0.1,
+                          message_path='raw')
+    node = start_node(params)
+    fs, ns = load_settings([params])
+    evs = list(events[:600])
+    imu_at = [i for i, e in enumerate(evs) if e[1] == IMU]
+    k = imu_at[100]
+    evs[k] = (evs[k][0], IMU, _big_endian(evs[k][2]))
+    rng = np.random.default_rng(7)
+    good = bagio.serialize(bagio.imu_msg(1, 'imu', [0.0, 0.0, 0.0], [0.0, 0.0, 9.8]))
+    # Not b'': an empty payload on a reliable Fast DDS writer stalls that writer's stream
+    # (the reader never gets it, nor anything after it), whatever the subscriber does.
+    garbage = [b'\x00', good[:40], good[:100], bytes(rng.integers(0, 256, 324, dtype=np.uint8)),
+               b'\x00\x01\x00\x00' + bytes(rng.integers(0, 256, 500, dtype=np.uint8))]
+    sent = {'imu': 0, 'mag': 0}
+
+    def before_imu(i):
+        if i in (50, 150):
+            for raw in garbage:
+                harness.imu_pub.publish(raw)
+                harness.mag_pub.publish(raw)
+                sent['imu'] += 1
+                sent['mag'] += 1
+
+    harness.feed(evs, before_imu=before_imu)
+    want = _offline(events[:600], fs, ns)
+    assert len(harness.poses) == len(want)
+    assert all(_q_close(q, want[t]) for t, q in harness.poses)
+
+    def counts():
+        for _, s in reversed(harness.diags):
+            return {kv.key: kv.value for kv in s.values}
+        return {}
+    expect = {'imu_undecodable': str(sent['imu']), 'mag_undecodable': str(sent['mag']),
+              'imu_fallback': '1', 'mag_fallback': '0', 'message_path': 'raw'}
+    assert harness.spin_until(
+        lambda: all(counts().get(key) == v for key, v in expect.items()), 5.0), counts()
+    # Logged at most once per log_throttle_period (5 s): one line per batch at most.
+    assert harness.spin_until(lambda: 'undecodable message(s) dropped' in (
+        node.err_path.read_text() + node.log_path.read_text()), 5.0)
+    text = node.err_path.read_text() + node.log_path.read_text()
+    assert 1 <= text.count('undecodable message(s) dropped') <= 2, text
+
+
+def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
+    params = _params_file(tmp_path / 'p.yaml', bag_slice[1], publish_every_n=4,
+                          diagnostics_period=0.1)
+    start_node(params)
+    wait_matched(harness)
+    fs, ns = load_settings([params])
+    evs = events[:1500]
+    imu_stamps = [t for t, kind, _ in evs if kind == IMU]
+    half = len(imu_stamps) // 2
+
+    def before_imu(i):
+        if i == half:
+            (result,) = harness.set(publish_every_n=1)
+            assert result.successful, result.reason
+
+    harness.feed(evs, before_imu, published=lambda i: i >= half or i % 4 == 0)
+    # Every 4th estimate, then every one; each equals the estimate of a run that filtered
+    # every sample.
+    expect = imu_stamps[:half][::4] + imu_stamps[half:]
+    assert harness.spin_until(lambda: len(harness.poses) == len(expect), 5.0)
+    assert [t for t, _ in harness.poses] == expect
+    want = _offline(evs, fs, ns)
+    assert all(_q_close(q, want[t]) for t, q in harness.poses)
+    assert harness.spin_until(lambda: len(harness.imu_out) == len(expect), 5.0)
+
+    def published():
+        for _, s in reversed(harness.diags):
+            return {kv.key: kv.value for kv in s.values}
+        return {}
+    assert harness.spin_until(lambda: published().get('published') == str(len(expect)), 5.0)
+    # ... and once the input stops, a period with nothing published.
+    assert harness.spin_until(lambda: float(published()['publish_rate']) == 0.0, 5.0)
+    rates = [float({kv.key: kv.value for kv in s.values}['publish_rate'])
+             for _, s in harness.diags]
+    assert any(r > 0.0 for r in rates)
+    # The diagnostics timer made anew at run time keeps running (on either executor).
+    (result,) = harness.set(diagnostics_period=0.05)
+    assert result.successful, result.reason
+    n = len(harness.diags)
+    assert harness.spin_until(lambda: len(harness.diags) >= n + 10, 10.0)
