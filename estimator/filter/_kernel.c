@@ -360,7 +360,7 @@ static void set_heading_sigma(Set *s, double sigma)
 {
     double c[9], v[3], pr[9], t[9], b[9], *p = P_(s);
     const double *up = s->co + CO_UP;
-    int i, j, k;
+    int i, j;
     if (PA_(s, INITIAL_HEADING_SIGMA) == PA_(s, INITIAL_ATTITUDE_SIGMA)) return;
     dcm(Q_(s), c);
     for (i = 0; i < 3; i++) v[i] = (c[3 * i] * up[0] + c[3 * i + 1] * up[1]) + c[3 * i + 2] * up[2];
@@ -385,7 +385,6 @@ static void set_heading_sigma(Set *s, double sigma)
             double sym = (b[3 * i + j] + b[3 * j + i]) * 0.5;
             p[9 * i + j] = sym + (0.25 * sigma * sigma) * (v[i] * v[j]);
         }
-    (void)k;
 }
 
 /* AttitudeEKF.initialize(accel, mag): tilt from the accelerometer, heading from mag (TRIAD)
