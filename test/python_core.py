@@ -59,12 +59,7 @@ class PythonCore:
         self.last_dt = float('nan')
 
     def on_imu(self, msg, now_ns=None):
-        """Process one ``sensor_msgs/Imu``; return its ``ImuEstimate``, or None if rejected.
-
-        :param msg: the message (rclpy or rosbags class).
-        :param now_ns: arrival time in the clock later passed to ``diagnostic_status``, int ns;
-            default: the header stamp (right for a replay in bag time).
-        """
+        """Apply the rules to an Imu message in Python; return its ImuEstimate or None."""
         t = stamp_ns(msg.header.stamp)
         rx = t if now_ns is None else int(now_ns)
         gyro = _vec(msg.angular_velocity)
@@ -175,11 +170,7 @@ class PythonCore:
         return None
 
     def on_mag(self, msg, now_ns=None):
-        """Process one ``sensor_msgs/MagneticField`` (tesla, body axes).
-
-        :param msg: the message (rclpy or rosbags class).
-        :param now_ns: arrival time, int ns (see ``on_imu``).
-        """
+        """Apply the rules to a MagneticField message in Python (tesla, body axes)."""
         t = stamp_ns(msg.header.stamp)
         rx = t if now_ns is None else int(now_ns)
         m = _vec(msg.magnetic_field)

@@ -270,12 +270,27 @@ static void update_mag_reference(Set *s)
     m[2] = strength * (cd * n[2] - sd * u[2]);
 }
 
+/* The int and float state fields AttitudeEKF.reset (with _reset_robust_state) clears to 0,
+ * to NaN ("None"), and the ones it sets to -1. */
+static const int reset_zero_i[] = {
+    SI_INITIALIZED, SI_HAS_GYRO_PREV, SI_HEADING_ALIGNED, SI_HAS_LP_GYRO, SI_REST_GYRO_OK,
+    SI_AT_REST, SI_N_INNOVATIONS, SI_EXTERNAL_ACCEL, SI_MAG_DISTURBED, SI_SKIPPED_NIS,
+    SI_SKIPPED_MAG_DISTURBED, SI_ZERO_RATE_UPDATES, SI_EXTERNAL_ACCEL_UPDATES,
+    SI_MAG_REFERENCE_RENEWALS};
+static const int reset_minus_one_i[] = {SI_LAST_ACCEL_REASON, SI_LAST_MAG_REASON};
+static const int reset_nan_f[] = {SF_LAST_ACCEL_TIME, SF_MAG_DISTURBED_SINCE, SF_LAST_MAG_TIME};
+
+#define COUNT_OF(a) ((int)(sizeof(a) / sizeof((a)[0])))
+
 /* AttitudeEKF.reset: uninitialised, identity attitude, zero biases, P = P0 (diagonal). */
 static void filter_reset(Set *s)
 {
     double *p = P_(s), *q = Q_(s);
     int k;
-    I_(s, INITIALIZED) = 0;
+    for (k = 0; k < COUNT_OF(reset_zero_i); k++) s->i[reset_zero_i[k]] = 0;
+    for (k = 0; k < COUNT_OF(reset_minus_one_i); k++) s->i[reset_minus_one_i[k]] = -1;
+    for (k = 0; k < COUNT_OF(reset_nan_f); k++) s->f[reset_nan_f[k]] = NAN;
+    I_(s, MAG_REFERENCE_SAMPLES) = 1;
     q[0] = q[1] = q[2] = 0.0; q[3] = 1.0;
     for (k = 0; k < 3; k++) {
         s->f[SF_GYRO_BIAS + k] = 0.0;
@@ -283,32 +298,12 @@ static void filter_reset(Set *s)
     }
     for (k = 0; k < 81; k++) p[k] = 0.0;
     for (k = 0; k < 9; k++) p[10 * k] = s->co[CO_P0 + k / 3];
-    I_(s, HAS_GYRO_PREV) = 0;
-    I_(s, HEADING_ALIGNED) = 0;
-    I_(s, LAST_ACCEL_REASON) = -1;
-    I_(s, LAST_MAG_REASON) = -1;
-    /* _reset_robust_state */
     F_(s, TIME) = 0.0;
-    F_(s, LAST_ACCEL_TIME) = NAN;
-    I_(s, HAS_LP_GYRO) = 0;
-    I_(s, REST_GYRO_OK) = 0;
     F_(s, REST_TIME) = 0.0;
-    I_(s, AT_REST) = 0;
     for (k = 0; k < 9; k++) {
         s->f[SF_INNOVATIONS + k] = 0.0;
         s->f[SF_R_EXTERNAL + k] = 0.0;
     }
-    I_(s, N_INNOVATIONS) = 0;
-    I_(s, EXTERNAL_ACCEL) = 0;
-    I_(s, MAG_DISTURBED) = 0;
-    F_(s, MAG_DISTURBED_SINCE) = NAN;
-    I_(s, MAG_REFERENCE_SAMPLES) = 1;
-    F_(s, LAST_MAG_TIME) = NAN;
-    I_(s, SKIPPED_NIS) = 0;
-    I_(s, SKIPPED_MAG_DISTURBED) = 0;
-    I_(s, ZERO_RATE_UPDATES) = 0;
-    I_(s, EXTERNAL_ACCEL_UPDATES) = 0;
-    I_(s, MAG_REFERENCE_RENEWALS) = 0;
     /* the magnetic reference: learned again, or the configured one (_configure) */
     if (s->sw[SW_LEARN_MAGNETIC_REFERENCE]) {
         F_(s, MAG_STRENGTH) = NAN;
