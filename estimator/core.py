@@ -335,11 +335,10 @@ class EstimatorCore:
         f = self.filter
         before = f.counter_array()
         last = self._last_imu_ns
-        count = self.imu_count
         outcome = f.imu(t, gyro, accel, flags | cov_flag, r)
         if outcome not in _UNCOUNTED or cov_flag:
             self._count_new(before, rx, self._imu_details(t, last))
-        if self.imu_count == count:
+        if not f.estimated:
             return None
         self._last_imu_rx_ns = rx
         self._imu_rx.append(rx)

@@ -1473,9 +1473,120 @@ fail:
 #undef GET
 }
 
+/* One set bound once for the per-message calls: the arrays' data pointers, with references
+ * to the arrays held by the capsule (the facade writes them in place, never reallocates). */
+typedef struct {
+    Set s;
+    double *record;
+    PyObject *refs[7];
+} Bound;
+
+#define BOUND_NAME "estimator.filter._kernel.Bound"
+
+static void bound_free(PyObject *capsule)
+{
+    Bound *b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    int k;
+    if (b == NULL) return;
+    for (k = 0; k < 7; k++) Py_XDECREF(b->refs[k]);
+    PyMem_Free(b);
+}
+
+static const char bind_doc[] =
+    "bind(switches, rules, params, coeffs, state_f, state_i, record) -> capsule\n\n"
+    "Bind one set (M = 1) and a record row for imu() and mag().";
+
+static PyObject *bind(PyObject *self, PyObject *args)
+{
+    PyObject *o[7], *capsule;
+    Buf b[7];
+    Bound *bd;
+    int k, nb = 0;
+    static const char *names[7] = {"switches", "rules", "params", "coeffs", "state_f",
+                                   "state_i", "record"};
+    static const char fmts[7] = {'q', 'd', 'd', 'd', 'd', 'q', 'd'};
+    static const Py_ssize_t counts[7] = {SW_SIZE, RU_SIZE, PA_SIZE, CO_SIZE, SF_SIZE, SI_SIZE,
+                                         RE_SIZE};
+    (void)self;
+    memset(b, 0, sizeof b);
+    if (!PyArg_ParseTuple(args, "OOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6]))
+        return NULL;
+    for (k = 0; k < 7; k++) {
+        nb = k + 1;
+        if (!get_buf(o[k], &b[k], names[k], fmts[k], counts[k], k >= 4, 0)) {
+            release(b, nb);
+            return NULL;
+        }
+    }
+    bd = PyMem_Calloc(1, sizeof(Bound));
+    if (bd == NULL) {
+        release(b, 7);
+        return PyErr_NoMemory();
+    }
+    bd->s.sw = b[0].b.buf; bd->s.ru = b[1].b.buf; bd->s.pa = b[2].b.buf;
+    bd->s.co = b[3].b.buf; bd->s.f = b[4].b.buf; bd->s.i = b[5].b.buf;
+    bd->record = b[6].b.buf;
+    for (k = 0; k < 7; k++) {
+        Py_INCREF(o[k]);
+        bd->refs[k] = o[k];
+    }
+    release(b, 7);
+    capsule = PyCapsule_New(bd, BOUND_NAME, bound_free);
+    if (capsule == NULL) {
+        for (k = 0; k < 7; k++) Py_DECREF(bd->refs[k]);
+        PyMem_Free(bd);
+    }
+    return capsule;
+}
+
+static const char imu_doc[] =
+    "imu(bound, stamp_ns, gx, gy, gz, ax, ay, az, flags) -> int\n\n"
+    "One IMU message (no message covariance) through the bound set: the outcome code, plus 256\n"
+    "when it yields an estimate (then written to the bound record row).";
+
+static PyObject *imu(PyObject *self, PyObject *args)
+{
+    PyObject *capsule;
+    long long t;
+    double v[6];
+    int flags, est = 0, outcome;
+    Bound *b;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OLddddddi", &capsule, &t, &v[0], &v[1], &v[2], &v[3], &v[4],
+                          &v[5], &flags))
+        return NULL;
+    b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    if (b == NULL) return NULL;
+    outcome = core_on_imu(&b->s, (int64_t)t, v, (int32_t)flags, NULL, &est);
+    if (est) write_record(&b->s, b->record, 0);
+    return PyLong_FromLong(outcome + (est ? 256 : 0));
+}
+
+static const char mag_doc[] =
+    "mag(bound, stamp_ns, mx, my, mz, flags) -> int\n\n"
+    "One magnetometer message (no message covariance) through the bound set: its outcome.";
+
+static PyObject *mag(PyObject *self, PyObject *args)
+{
+    PyObject *capsule;
+    long long t;
+    double v[3];
+    int flags;
+    Bound *b;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OLdddi", &capsule, &t, &v[0], &v[1], &v[2], &flags))
+        return NULL;
+    b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    if (b == NULL) return NULL;
+    return PyLong_FromLong(core_on_mag(&b->s, (int64_t)t, v, (int32_t)flags, NULL));
+}
+
 static PyMethodDef methods[] = {
     {"run_events", run_events, METH_VARARGS, run_events_doc},
     {"reset", reset, METH_VARARGS, reset_doc},
+    {"bind", bind, METH_VARARGS, bind_doc},
+    {"imu", imu, METH_VARARGS, imu_doc},
+    {"mag", mag, METH_VARARGS, mag_doc},
     {NULL, NULL, 0, NULL},
 };
 

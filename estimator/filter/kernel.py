@@ -263,6 +263,11 @@ class KernelEKF:
         self._f = self.state.f[0]
         self._i = self.state.i[0]
         self._sl = {name: layout.STATE_F.slice(name) for name in layout.STATE_F.names()}
+        k = self._kf
+        # The per-message calls: the arrays bound once (they are only ever written in place).
+        self._bound = _kernel.bind(k.switches, k.rules, k.params, k.coeffs, k.state.f,
+                                   k.state.i, self.record)
+        self.estimated = False
         self._fo = dict(layout.STATE_F.offset)
 
     # --- running ------------------------------------------------------------------------
@@ -280,7 +285,7 @@ class KernelEKF:
     def imu(self, stamp_ns, gyro, accel, flags=0, cov=None):
         """Run one IMU message; return its outcome code (``layout.REASONS``).
 
-        When it yields an estimate (``imu_count`` grows) ``record`` holds it
+        When it yields an estimate (``estimated`` is then True) ``record`` holds it
         (``layout.RECORD`` columns).
 
         :param stamp_ns: header stamp, int ns.
@@ -288,20 +293,29 @@ class KernelEKF:
         :param flags: ``layout.FLAG_*`` bits.
         :param cov: the accelerometer R (9 floats, row-major) with ``FLAG_COV_GIVEN``.
         """
+        if cov is None:
+            g0, g1, g2 = gyro
+            a0, a1, a2 = accel
+            code = _kernel.imu(self._bound, stamp_ns, g0, g1, g2, a0, a1, a2, flags)
+            self.estimated = code >= 256
+            return code & 255
         v = self._values[0]
         v[0], v[1], v[2] = gyro
         v[3], v[4], v[5] = accel
-        if cov is not None:
-            self._covs[0] = cov
+        self._covs[0] = cov
         self._rindex[0] = 0
-        return self._run(layout.IMU, stamp_ns, flags)
+        code = self._run(layout.IMU, stamp_ns, flags)
+        self.estimated = not math.isnan(self.record[0])
+        return code
 
     def mag(self, stamp_ns, field, flags=0, cov=None):
         """Run one magnetometer message (field in T, body); return its outcome code."""
+        if cov is None:
+            m0, m1, m2 = field
+            return _kernel.mag(self._bound, stamp_ns, m0, m1, m2, flags)
         v = self._values[0]
         v[0], v[1], v[2] = field
-        if cov is not None:
-            self._covs[0] = cov
+        self._covs[0] = cov
         self._rindex[0] = -1
         return self._run(layout.MAG, stamp_ns, flags)
 
