@@ -279,8 +279,10 @@ def kernel_timings(settings, gyro, accel, mag, dt):
     """Time the compiled kernel on the same steps; return (per-call times, loop us, dq).
 
     Per call: one step = ``KernelEKF.imu`` + ``KernelEKF.mag`` (two kernel calls from Python,
-    with ``EstimatorCore``'s rules), timed as ``compare`` times AttitudeEKF. Loop: one
-    ``run_events`` over all the steps' arrays, per sample. ``dq``: the largest difference of the
+    with ``EstimatorCore``'s rules), timed as ``compare`` times AttitudeEKF (median of the
+    steps). Loop: one ``run_events`` over all the steps' arrays, the thread's CPU time per
+    sample (one long call: its wall time would include every preemption on a shared machine,
+    which the medians leave out). ``dq``: the largest difference of the
     final ``q`` from AttitudeEKF's (both paths).
     """
     ev = kernel_events(gyro, accel, mag, dt)
@@ -306,9 +308,9 @@ def kernel_timings(settings, gyro, accel, mag, dt):
         times[k - 1] = clock() - t0
     dq = float(np.abs(one.q - ref.q).max())
     batch = KernelFilter([settings])
-    t0 = clock()
+    t0 = time.thread_time()  # CPU time: one long call, so preemption would count in wall time
     batch.run(ev)
-    loop_us = (clock() - t0) / n * 1e6
+    loop_us = (time.thread_time() - t0) / n * 1e6
     dq = max(dq, float(np.abs(batch.state.q[0] - ref.q).max()))
     return times, loop_us, dq
 
@@ -342,7 +344,7 @@ def main(argv=None):
         t_kernel, loop_us, dqk = kernel_timings(settings, gyro, accel, mag, dt)
         mk, pk = np.median(t_kernel) * 1e6, np.percentile(t_kernel, 90) * 1e6
         print(f'round {r + 1}: kernel per call {mk:6.2f} us (p90 {pk:6.2f})'
-              f'  kernel loop {loop_us:6.3f} us per sample'
+              f'  kernel loop {loop_us:6.3f} us CPU per sample'
               f'  AttitudeEKF / kernel per call {mf / mk:6.1f}x, / kernel loop '
               f'{mf / loop_us:6.1f}x  max |dq| vs AttitudeEKF {dqk:.1e}')
         worst = max(worst, dqk)
