@@ -270,12 +270,27 @@ static void update_mag_reference(Set *s)
     m[2] = strength * (cd * n[2] - sd * u[2]);
 }
 
+/* The int and float state fields AttitudeEKF.reset (with _reset_robust_state) clears to 0,
+ * to NaN ("None"), and the ones it sets to -1. */
+static const int reset_zero_i[] = {
+    SI_INITIALIZED, SI_HAS_GYRO_PREV, SI_HEADING_ALIGNED, SI_HAS_LP_GYRO, SI_REST_GYRO_OK,
+    SI_AT_REST, SI_N_INNOVATIONS, SI_EXTERNAL_ACCEL, SI_MAG_DISTURBED, SI_SKIPPED_NIS,
+    SI_SKIPPED_MAG_DISTURBED, SI_ZERO_RATE_UPDATES, SI_EXTERNAL_ACCEL_UPDATES,
+    SI_MAG_REFERENCE_RENEWALS};
+static const int reset_minus_one_i[] = {SI_LAST_ACCEL_REASON, SI_LAST_MAG_REASON};
+static const int reset_nan_f[] = {SF_LAST_ACCEL_TIME, SF_MAG_DISTURBED_SINCE, SF_LAST_MAG_TIME};
+
+#define COUNT_OF(a) ((int)(sizeof(a) / sizeof((a)[0])))
+
 /* AttitudeEKF.reset: uninitialised, identity attitude, zero biases, P = P0 (diagonal). */
 static void filter_reset(Set *s)
 {
     double *p = P_(s), *q = Q_(s);
     int k;
-    I_(s, INITIALIZED) = 0;
+    for (k = 0; k < COUNT_OF(reset_zero_i); k++) s->i[reset_zero_i[k]] = 0;
+    for (k = 0; k < COUNT_OF(reset_minus_one_i); k++) s->i[reset_minus_one_i[k]] = -1;
+    for (k = 0; k < COUNT_OF(reset_nan_f); k++) s->f[reset_nan_f[k]] = NAN;
+    I_(s, MAG_REFERENCE_SAMPLES) = 1;
     q[0] = q[1] = q[2] = 0.0; q[3] = 1.0;
     for (k = 0; k < 3; k++) {
         s->f[SF_GYRO_BIAS + k] = 0.0;
@@ -283,32 +298,12 @@ static void filter_reset(Set *s)
     }
     for (k = 0; k < 81; k++) p[k] = 0.0;
     for (k = 0; k < 9; k++) p[10 * k] = s->co[CO_P0 + k / 3];
-    I_(s, HAS_GYRO_PREV) = 0;
-    I_(s, HEADING_ALIGNED) = 0;
-    I_(s, LAST_ACCEL_REASON) = -1;
-    I_(s, LAST_MAG_REASON) = -1;
-    /* _reset_robust_state */
     F_(s, TIME) = 0.0;
-    F_(s, LAST_ACCEL_TIME) = NAN;
-    I_(s, HAS_LP_GYRO) = 0;
-    I_(s, REST_GYRO_OK) = 0;
     F_(s, REST_TIME) = 0.0;
-    I_(s, AT_REST) = 0;
     for (k = 0; k < 9; k++) {
         s->f[SF_INNOVATIONS + k] = 0.0;
         s->f[SF_R_EXTERNAL + k] = 0.0;
     }
-    I_(s, N_INNOVATIONS) = 0;
-    I_(s, EXTERNAL_ACCEL) = 0;
-    I_(s, MAG_DISTURBED) = 0;
-    F_(s, MAG_DISTURBED_SINCE) = NAN;
-    I_(s, MAG_REFERENCE_SAMPLES) = 1;
-    F_(s, LAST_MAG_TIME) = NAN;
-    I_(s, SKIPPED_NIS) = 0;
-    I_(s, SKIPPED_MAG_DISTURBED) = 0;
-    I_(s, ZERO_RATE_UPDATES) = 0;
-    I_(s, EXTERNAL_ACCEL_UPDATES) = 0;
-    I_(s, MAG_REFERENCE_RENEWALS) = 0;
     /* the magnetic reference: learned again, or the configured one (_configure) */
     if (s->sw[SW_LEARN_MAGNETIC_REFERENCE]) {
         F_(s, MAG_STRENGTH) = NAN;
@@ -360,7 +355,7 @@ static void set_heading_sigma(Set *s, double sigma)
 {
     double c[9], v[3], pr[9], t[9], b[9], *p = P_(s);
     const double *up = s->co + CO_UP;
-    int i, j, k;
+    int i, j;
     if (PA_(s, INITIAL_HEADING_SIGMA) == PA_(s, INITIAL_ATTITUDE_SIGMA)) return;
     dcm(Q_(s), c);
     for (i = 0; i < 3; i++) v[i] = (c[3 * i] * up[0] + c[3 * i + 1] * up[1]) + c[3 * i + 2] * up[2];
@@ -385,7 +380,6 @@ static void set_heading_sigma(Set *s, double sigma)
             double sym = (b[3 * i + j] + b[3 * j + i]) * 0.5;
             p[9 * i + j] = sym + (0.25 * sigma * sigma) * (v[i] * v[j]);
         }
-    (void)k;
 }
 
 /* AttitudeEKF.initialize(accel, mag): tilt from the accelerometer, heading from mag (TRIAD)
@@ -1479,9 +1473,120 @@ fail:
 #undef GET
 }
 
+/* One set bound once for the per-message calls: the arrays' data pointers, with references
+ * to the arrays held by the capsule (the facade writes them in place, never reallocates). */
+typedef struct {
+    Set s;
+    double *record;
+    PyObject *refs[7];
+} Bound;
+
+#define BOUND_NAME "estimator.filter._kernel.Bound"
+
+static void bound_free(PyObject *capsule)
+{
+    Bound *b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    int k;
+    if (b == NULL) return;
+    for (k = 0; k < 7; k++) Py_XDECREF(b->refs[k]);
+    PyMem_Free(b);
+}
+
+static const char bind_doc[] =
+    "bind(switches, rules, params, coeffs, state_f, state_i, record) -> capsule\n\n"
+    "Bind one set (M = 1) and a record row for imu() and mag().";
+
+static PyObject *bind(PyObject *self, PyObject *args)
+{
+    PyObject *o[7], *capsule;
+    Buf b[7];
+    Bound *bd;
+    int k, nb = 0;
+    static const char *names[7] = {"switches", "rules", "params", "coeffs", "state_f",
+                                   "state_i", "record"};
+    static const char fmts[7] = {'q', 'd', 'd', 'd', 'd', 'q', 'd'};
+    static const Py_ssize_t counts[7] = {SW_SIZE, RU_SIZE, PA_SIZE, CO_SIZE, SF_SIZE, SI_SIZE,
+                                         RE_SIZE};
+    (void)self;
+    memset(b, 0, sizeof b);
+    if (!PyArg_ParseTuple(args, "OOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6]))
+        return NULL;
+    for (k = 0; k < 7; k++) {
+        nb = k + 1;
+        if (!get_buf(o[k], &b[k], names[k], fmts[k], counts[k], k >= 4, 0)) {
+            release(b, nb);
+            return NULL;
+        }
+    }
+    bd = PyMem_Calloc(1, sizeof(Bound));
+    if (bd == NULL) {
+        release(b, 7);
+        return PyErr_NoMemory();
+    }
+    bd->s.sw = b[0].b.buf; bd->s.ru = b[1].b.buf; bd->s.pa = b[2].b.buf;
+    bd->s.co = b[3].b.buf; bd->s.f = b[4].b.buf; bd->s.i = b[5].b.buf;
+    bd->record = b[6].b.buf;
+    for (k = 0; k < 7; k++) {
+        Py_INCREF(o[k]);
+        bd->refs[k] = o[k];
+    }
+    release(b, 7);
+    capsule = PyCapsule_New(bd, BOUND_NAME, bound_free);
+    if (capsule == NULL) {
+        for (k = 0; k < 7; k++) Py_DECREF(bd->refs[k]);
+        PyMem_Free(bd);
+    }
+    return capsule;
+}
+
+static const char imu_doc[] =
+    "imu(bound, stamp_ns, gx, gy, gz, ax, ay, az, flags) -> int\n\n"
+    "One IMU message (no message covariance) through the bound set: the outcome code, plus 256\n"
+    "when it yields an estimate (then written to the bound record row).";
+
+static PyObject *imu(PyObject *self, PyObject *args)
+{
+    PyObject *capsule;
+    long long t;
+    double v[6];
+    int flags, est = 0, outcome;
+    Bound *b;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OLddddddi", &capsule, &t, &v[0], &v[1], &v[2], &v[3], &v[4],
+                          &v[5], &flags))
+        return NULL;
+    b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    if (b == NULL) return NULL;
+    outcome = core_on_imu(&b->s, (int64_t)t, v, (int32_t)flags, NULL, &est);
+    if (est) write_record(&b->s, b->record, 0);
+    return PyLong_FromLong(outcome + (est ? 256 : 0));
+}
+
+static const char mag_doc[] =
+    "mag(bound, stamp_ns, mx, my, mz, flags) -> int\n\n"
+    "One magnetometer message (no message covariance) through the bound set: its outcome.";
+
+static PyObject *mag(PyObject *self, PyObject *args)
+{
+    PyObject *capsule;
+    long long t;
+    double v[3];
+    int flags;
+    Bound *b;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OLdddi", &capsule, &t, &v[0], &v[1], &v[2], &flags))
+        return NULL;
+    b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    if (b == NULL) return NULL;
+    return PyLong_FromLong(core_on_mag(&b->s, (int64_t)t, v, (int32_t)flags, NULL));
+}
+
 static PyMethodDef methods[] = {
     {"run_events", run_events, METH_VARARGS, run_events_doc},
     {"reset", reset, METH_VARARGS, reset_doc},
+    {"bind", bind, METH_VARARGS, bind_doc},
+    {"imu", imu, METH_VARARGS, imu_doc},
+    {"mag", mag, METH_VARARGS, mag_doc},
     {NULL, NULL, 0, NULL},
 };
 
