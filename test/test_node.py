@@ -612,7 +612,8 @@ def test_default_best_effort_qos_takes_a_sensor_data_publisher(start_node, harne
     from sensor_msgs.msg import Imu, MagneticField
 
     _, frame = bag_slice
-    params = _params_file(tmp_path / 'p.yaml', frame, qos_reliability=None)
+    params = _params_file(tmp_path / 'p.yaml', frame, qos_reliability=None,
+                          diagnostics_period=0.1)
     start_node(params)
     fs, ns = load_settings([params])
     assert ns.qos_reliability == 'best_effort'  # the default, what users run
@@ -627,6 +628,24 @@ def test_default_best_effort_qos_takes_a_sensor_data_publisher(start_node, harne
                                   and mag_pub.get_subscription_count() > 0, CEILING_S), \
             'the node does not take best-effort (sensor data) input'
         part = events[:_imu_indices(events)[300]]
+        # Best effort drops what a reader not yet matched would get: send the first IMU and
+        # magnetometer messages until the node has taken both, then reset it.
+        imu0 = next(e for e in part if e[1] == IMU)
+        mag0 = next(e for e in part if e[1] == MAG)
+
+        def taken():
+            mags = [int(kv.value) for _, st in harness.diags for kv in st.values
+                    if kv.key == 'mag_messages']
+            return any(t == imu0[0] for t, _ in harness.poses) and any(m > 0 for m in mags)
+
+        deadline = time.monotonic() + CEILING_S
+        while not taken():
+            assert time.monotonic() < deadline, 'best-effort messages never reached the node'
+            mag_pub.publish(mag0[2])
+            imu_pub.publish(imu0[2])
+            harness.spin_until(taken, 0.3)
+        assert harness.reset().success
+        harness.clear()
         harness.feed(part, pubs=(imu_pub, mag_pub))
         ref = _offline(part, fs, ns)
         assert [t for t, _ in harness.poses] == list(ref)
