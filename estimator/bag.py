@@ -21,7 +21,6 @@ import json
 import os
 from pathlib import Path
 import shutil
-import struct
 import tempfile
 
 import numpy as np
@@ -30,9 +29,10 @@ from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import get_typestore, Stores
 
-IMU = 'sensor_msgs/msg/Imu'
-MAG = 'sensor_msgs/msg/MagneticField'
-POSE = 'geometry_msgs/msg/PoseStamped'
+# The CDR layouts without rosbags (the live node uses them too), re-exported here.
+from estimator.cdr import (  # noqa: F401 - re-exported
+    _header_block, _n_values, CDR_LE, decode_one, encode_stamped, FLAT_FIELDS, IMU, MAG, POSE)
+
 
 STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 COMPRESSIONS = ('auto', 'none', 'zstd')
@@ -530,25 +530,8 @@ def read_topic_arrays(path, topics):
     return out
 
 
-# --- fast CDR paths -------------------------------------------------------------------------
-#
-# Imu, MagneticField and PoseStamped are a std_msgs/Header (int32 sec, uint32 nanosec,
-# string frame_id) followed only by float64s. In little-endian CDR (encapsulation header
-# 00 01 00 00) the doubles start at the first multiple of 8 (counted from the end of the
-# 4-byte encapsulation header) after the frame_id's NUL, so once the frame_id's length is known
-# the whole message is a fixed layout that numpy reads and writes in bulk. Anything else
-# (big-endian, a length that does not add up, a missing NUL, bad UTF-8) goes through rosbags.
+# --- fast CDR paths (the layouts: estimator/cdr.py) ----------------------------------------
 
-CDR_LE = b'\x00\x01\x00\x00'
-
-# Float64 fields after the header: (field path, count), in CDR order.
-FLAT_FIELDS = {
-    IMU: (('orientation', 4), ('orientation_covariance', 9), ('angular_velocity', 3),
-          ('angular_velocity_covariance', 9), ('linear_acceleration', 3),
-          ('linear_acceleration_covariance', 9)),
-    MAG: (('magnetic_field', 3), ('magnetic_field_covariance', 9)),
-    POSE: (('pose.position', 3), ('pose.orientation', 4)),
-}
 _XYZW = {3: ('x', 'y', 'z'), 4: ('x', 'y', 'z', 'w')}
 
 
@@ -564,24 +547,6 @@ def _flat_values(msg, msgtype):
         else:
             out.extend(float(getattr(obj, a)) for a in _XYZW[count])
     return out
-
-
-def _n_values(msgtype):
-    try:
-        return sum(c for _, c in FLAT_FIELDS[msgtype])
-    except KeyError:
-        raise ValueError(f'no fast CDR path for {msgtype!r}; one of '
-                         f'{", ".join(FLAT_FIELDS)}') from None
-
-
-def _header_block(frame_id):
-    """Return ``(bytes of strlen + frame_id + NUL + padding, d0)``; d0 = offset of the doubles.
-
-    d0 is counted from the end of the 4-byte encapsulation header.
-    """
-    s = frame_id.encode() + b'\x00'
-    d0 = (12 + len(s) + 7) & ~7
-    return len(s).to_bytes(4, 'little') + s + b'\x00' * (d0 - 12 - len(s)), d0
 
 
 def _decode_group(rows, k):
@@ -685,49 +650,6 @@ def decode_stamped(raws, msgtype, deserialize=None, fast=True):
     return stamps, ids, vals, int(len(bad))
 
 
-_STAMP_LEN = struct.Struct('<iII')  # header sec, nanosec and the frame_id's length
-_DOUBLES = {}
-_FRAME_IDS = {}  # the frame_id bytes (NUL included) of messages seen -> str
-
-
-def decode_one(raw, msgtype):
-    """Decode one Imu, MagneticField or PoseStamped message of the standard layout.
-
-    The scalar twin of ``decode_stamped`` for one message at a time (the live node): it
-    accepts exactly the messages ``decode_stamped`` reads without its fallback
-    (little-endian CDR, a length that adds up, a NUL-terminated UTF-8 frame_id) and returns
-    None for every other one, which the caller then decodes another way. Per message it costs
-    a few struct calls instead of the numpy set-up of a bulk call.
-
-    :param raw: the CDR bytes of one message of type ``msgtype``.
-    :param msgtype: ``sensor_msgs/msg/Imu``, ``sensor_msgs/msg/MagneticField`` or
-        ``geometry_msgs/msg/PoseStamped``.
-    :returns: ``(sec int, nanosec int, frame_id str, values tuple of K floats)`` with the
-        fields after the header in CDR order (see ``FLAT_FIELDS``), or None.
-    """
-    unpack = _DOUBLES.get(msgtype)
-    if unpack is None:
-        unpack = _DOUBLES[msgtype] = struct.Struct(f'<{_n_values(msgtype)}d').unpack_from
-    n = len(raw)
-    d0 = n - 4 - 8 * _n_values(msgtype)
-    if d0 < 16 or d0 % 8 or raw[:4] != CDR_LE:
-        return None
-    sec, nanosec, slen = _STAMP_LEN.unpack_from(raw, 4)
-    if slen < 1 or (12 + slen + 7) & ~7 != d0 or raw[15 + slen] != 0:
-        return None
-    key = raw[16:16 + slen]
-    frame_id = _FRAME_IDS.get(key)
-    if frame_id is None:
-        try:
-            frame_id = key[:-1].decode()
-        except UnicodeDecodeError:
-            return None
-        if len(_FRAME_IDS) > 255:
-            _FRAME_IDS.clear()
-        _FRAME_IDS[key] = frame_id
-    return sec, nanosec, frame_id, unpack(raw, 4 + d0)
-
-
 def split_values(values, msgtype):
     """Return ``{field path: (n, count) view}`` of ``decode_stamped``'s values."""
     out, c = {}, 0
@@ -735,38 +657,6 @@ def split_values(values, msgtype):
         out[path] = values[:, c:c + count]
         c += count
     return out
-
-
-def encode_stamped(stamps_ns, frame_id, values, msgtype):
-    """Serialise Imu, MagneticField or PoseStamped messages in bulk; return a list of bytes.
-
-    The bytes equal rosbags' ``serialize_cdr`` of the same message (little-endian CDR).
-
-    :param stamps_ns: (n,) header stamps in ns, int.
-    :param frame_id: one frame_id for all n messages, str.
-    :param values: (n, K) float64 fields after the header in CDR order (see ``FLAT_FIELDS``).
-    :param msgtype: one of the three types.
-    """
-    k = _n_values(msgtype)
-    stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
-    values = np.asarray(values, dtype='<f8')
-    n = len(stamps)
-    if values.shape != (n, k):
-        raise ValueError(f'values must have shape ({n}, {k}) for {msgtype}, '
-                         f'got {values.shape}')
-    block, d0 = _header_block(str(frame_id))
-    sec, nsec = np.divmod(stamps, 1_000_000_000)
-    if n and (sec.min() < -2**31 or sec.max() >= 2**31):
-        raise ValueError('stamps do not fit a builtin_interfaces/Time (int32 seconds)')
-    length = 4 + d0 + 8 * k
-    out = np.empty((n, length), dtype=np.uint8)
-    out[:, :4] = np.frombuffer(CDR_LE, dtype=np.uint8)
-    out[:, 4:8] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
-    out[:, 8:12] = nsec.astype('<u4').view(np.uint8).reshape(n, 4)
-    out[:, 12:4 + d0] = np.frombuffer(block, dtype=np.uint8)
-    out[:, 4 + d0:] = np.ascontiguousarray(values).view(np.uint8).reshape(n, 8 * k)
-    blob = out.tobytes()
-    return [blob[i:i + length] for i in range(0, n * length, length)]
 
 
 def same_definition(typestore, msgtype):

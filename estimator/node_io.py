@@ -1,10 +1,10 @@
 """The live node's message path and executor, kept apart from the node's ROS interface.
 
 - ``RawCodec``: Imu and MagneticField CDR bytes (a ``raw=True`` subscription) decoded into a
-  reusable ``MsgView`` for ``EstimatorCore`` (``bag.decode_one``: the standard little-endian
+  reusable ``MsgView`` for ``EstimatorCore`` (``cdr.decode_one``: the standard little-endian
   layout), with rclpy's own deserialisation as the counted fallback for anything else and a
   counted drop for bytes nothing decodes; ``attitude/pose`` and ``imu/data`` built as CDR bytes
-  (the pose from a template made by ``bag.encode_stamped``, the output Imu from the input's
+  (the pose from a template made by ``cdr.encode_stamped``, the output Imu from the input's
   bytes with orientation and its covariance written in).
 - ``PublishGate``: output decimation (every n-th estimate, at most a rate in header-stamp
   time) while every sample is filtered; it also measures the publish rate.
@@ -17,7 +17,7 @@ rclpy is imported only inside the functions that need it.
 import math
 import struct
 
-from estimator import bag as bagio
+from estimator import cdr
 from estimator.msgview import MsgView
 from estimator.settings import EXECUTORS
 
@@ -25,7 +25,7 @@ from estimator.settings import EXECUTORS
 # shutdown also wakes the executor at once).
 SPIN_PERIOD_S = 1.0
 
-_N_IMU = 37  # float64 fields of an Imu after its header (bag.FLAT_FIELDS)
+_N_IMU = 37  # float64 fields of an Imu after its header (cdr.FLAT_FIELDS)
 _IMU_OUT = struct.Struct('<13d')  # orientation x, y, z, w and its covariance (9)
 
 
@@ -33,7 +33,7 @@ class RawCodec:
     """Decode Imu / MagneticField CDR bytes for the core; encode the node's outputs as bytes.
 
     :param world_frame_id: frame_id of the published pose.
-    :param deserialize: ``f(bytes, msg_class) -> message`` for the layouts ``bag.decode_one``
+    :param deserialize: ``f(bytes, msg_class) -> message`` for the layouts ``cdr.decode_one``
         does not read (rclpy's ``rclpy.serialization.deserialize_message``); it raises on
         bytes that do not decode.
     :param imu_class: the Imu message class given to ``deserialize``.
@@ -50,7 +50,7 @@ class RawCodec:
         self.counts = {'imu_fallback': 0, 'mag_fallback': 0, 'imu_undecodable': 0,
                        'mag_undecodable': 0}
         self.last_error = ''
-        template = bagio.encode_stamped([0], str(world_frame_id), [[0.0] * 7], bagio.POSE)[0]
+        template = cdr.encode_stamped([0], str(world_frame_id), [[0.0] * 7], cdr.POSE)[0]
         head = template[12:len(template) - 7 * 8]  # frame_id's length, the frame_id, padding
         self._pose = struct.Struct(f'<4siI{len(head)}s7d')
         self._pose_head = head
@@ -64,7 +64,7 @@ class RawCodec:
             ``last_error``).
         """
         v = self.imu_view
-        vals = _decode_into(v, data, bagio.IMU)
+        vals = _decode_into(v, data, cdr.IMU)
         if vals is None:
             return self._fallback(data, self._imu_class, 'imu')
         g, a = v.angular_velocity, v.linear_acceleration
@@ -82,7 +82,7 @@ class RawCodec:
             ``imu``.
         """
         v = self.mag_view
-        vals = _decode_into(v, data, bagio.MAG)
+        vals = _decode_into(v, data, cdr.MAG)
         if vals is None:
             return self._fallback(data, self._mag_class, 'mag')
         m = v.magnetic_field
@@ -106,7 +106,7 @@ class RawCodec:
         :param est: the ``ImuEstimate`` (stamp = the IMU stamp, orientation x, y, z, w).
         """
         sec, nanosec = divmod(est.stamp_ns, 1_000_000_000)
-        return self._pose.pack(bagio.CDR_LE, sec, nanosec, self._pose_head, 0.0, 0.0, 0.0,
+        return self._pose.pack(cdr.CDR_LE, sec, nanosec, self._pose_head, 0.0, 0.0, 0.0,
                                *_floats(est.orientation))
 
     def imu_bytes(self, data, est):
@@ -122,12 +122,12 @@ class RawCodec:
 
 
 def _decode_into(view, data, msgtype):
-    """Decode ``data`` with ``bag.decode_one``: fill ``view``'s header, return the values.
+    """Decode ``data`` with ``cdr.decode_one``: fill ``view``'s header, return the values.
 
     :returns: the values after the header (tuple), or None when the layout is not the standard
         one (the view is then untouched).
     """
-    got = bagio.decode_one(data, msgtype)
+    got = cdr.decode_one(data, msgtype)
     if got is None:
         return None
     st = view.header.stamp

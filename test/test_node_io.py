@@ -1,6 +1,6 @@
 """The live node's message path without a node: raw CDR decoding and encoding, decimation.
 
-``bag.decode_one`` must accept exactly what ``bag.decode_stamped`` reads without its fallback
+``cdr.decode_one`` must accept exactly what ``bag.decode_stamped`` reads without its fallback
 and decode it to the same numbers; ``RawCodec`` must hand the core what rclpy's own
 deserialisation would, build output bytes equal to rosbags' serialisation of the same
 messages, and count (never raise on) bytes that nothing decodes. The executor helper is run
@@ -16,6 +16,7 @@ import pytest
 
 from conftest import BAGS_DIR
 from estimator import bag
+from estimator import cdr
 from estimator.core import EstimatorCore
 from estimator.node_io import make_executor, PublishGate, RawCodec
 
@@ -47,7 +48,7 @@ def test_decode_one_equals_decode_stamped_on_bundled_messages():
         bulk = bag.decode_stamped(rs, msgtype)
         assert bulk[3] == 0
         for i, raw in enumerate(rs):
-            _same(bag.decode_one(raw, msgtype), bulk, i)
+            _same(cdr.decode_one(raw, msgtype), bulk, i)
 
 
 @pytest.mark.parametrize('msgtype', TYPES)
@@ -78,7 +79,7 @@ def test_decode_one_accepts_exactly_what_the_bulk_decoder_reads(msgtype):
     for raw in cases:
         calls.clear()
         bulk = bag.decode_stamped([raw], msgtype, deserialize=fallback)
-        one = bag.decode_one(raw, msgtype)
+        one = cdr.decode_one(raw, msgtype)
         if one is None:
             assert bulk[3] == 1 and calls == [raw], raw
         else:
