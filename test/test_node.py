@@ -699,8 +699,16 @@ def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
     imu_stamps = [t for t, kind, _ in evs if kind == IMU]
     half = len(imu_stamps) // 2
 
+    def last_values():
+        for _, s in reversed(harness.diags):
+            return {kv.key: kv.value for kv in s.values}
+        return {}
+
     def before_imu(i):
         if i == half:
+            # The IMU messages not waited for are all filtered before the change (the
+            # parameter service and the topic are separate channels).
+            assert harness.spin_until(lambda: last_values().get('imu_messages') == str(i), 10.0)
             (result,) = harness.set(publish_every_n=1)
             assert result.successful, result.reason
 
@@ -713,14 +721,9 @@ def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
     want = _offline(evs, fs, ns)
     assert all(_q_close(q, want[t]) for t, q in harness.poses)
     assert harness.spin_until(lambda: len(harness.imu_out) == len(expect), 5.0)
-
-    def published():
-        for _, s in reversed(harness.diags):
-            return {kv.key: kv.value for kv in s.values}
-        return {}
-    assert harness.spin_until(lambda: published().get('published') == str(len(expect)), 5.0)
+    assert harness.spin_until(lambda: last_values().get('published') == str(len(expect)), 5.0)
     # ... and once the input stops, a period with nothing published.
-    assert harness.spin_until(lambda: float(published()['publish_rate']) == 0.0, 5.0)
+    assert harness.spin_until(lambda: float(last_values()['publish_rate']) == 0.0, 5.0)
     rates = [float({kv.key: kv.value for kv in s.values}['publish_rate'])
              for _, s in harness.diags]
     assert any(r > 0.0 for r in rates)
