@@ -9,6 +9,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -174,6 +175,26 @@ def test_pool_runs_the_tasks_of_a_killed_worker_again(fleet, tmp_path):
             pool.map(_always_die, [(1,), (2,)])
     finally:
         pool.close()
+
+
+def _sleep(seconds):
+    time.sleep(seconds)
+    return os.getpid()
+
+
+def test_ctrl_c_stops_the_pool_at_once():
+    pool = executor.LocalExecutor(2)
+
+    def interrupt(i, pid):
+        raise KeyboardInterrupt
+
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        pool.map(_sleep, [(0.0,), (0.0,), (60.0,), (60.0,)], on_result=interrupt)
+    assert time.monotonic() - t0 < 30.0  # the 60-s tasks were not waited for
+    assert pool._pool is None
+    assert pool.map(_sleep, [(0.0,)] * 2) and pool._pool is not None  # usable again
+    pool.close()
 
 
 def _fake_evaluate(sets):
