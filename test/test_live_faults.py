@@ -321,7 +321,10 @@ def test_magnetometer_quiet_warns_and_heading_sigma_grows(live):
         for name, edge in (('quiet', quiet[0]), ('back', quiet[1])):
             if t >= edge and name not in phase:
                 phase[name] = time.monotonic()
+        n = len(lv.poses)
         lv.imu_pub.publish(msg)
+        # Each estimate awaited (none lost to a full queue on a loaded machine).
+        assert lv.spin_until(lambda: len(lv.poses) > n, 5.0), f'no estimate for stamp {t}'
     t_feed_end = time.monotonic()
     lv.spin_for(0.5)
     before = lv.diags_after(start + 2.0)
@@ -359,10 +362,16 @@ def test_magnetometer_quiet_warns_and_heading_sigma_grows(live):
 def test_imu_rate_halving_is_reported(live):
     lv = live(process=True, use_mag=False, diagnostics_period=0.2)
     achieved = []
-    for rate in (200.0, 100.0):
+    sent = 0
+    # 100 Hz, then 50 Hz: rates a node on a loaded machine still keeps up with (the rate is
+    # measured in the node's clock as it takes the messages: a node that lags reports the
+    # rate it manages). Each phase is longer than the 200-message window.
+    for rate, seconds in ((100.0, 3.0), (50.0, 5.0)):
         t0 = time.monotonic()
-        n = lv.stream(lv.imu_pub, 2.5, rate)
+        n = lv.stream(lv.imu_pub, seconds, rate)
         achieved.append(n / (time.monotonic() - t0))
+        sent += n
+        lv.spin_until(lambda: len(lv.poses) >= sent, 2.0)  # the node has caught up
         t_end = time.monotonic()
         assert lv.spin_until(lambda: lv.diags_after(t_end), 5.0)
         reported = float(lv.diags_after(t_end)[0][3]['imu_rate_hz'])
