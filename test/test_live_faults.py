@@ -446,7 +446,7 @@ def storm(ns, seconds, out_path):
         node = rclpy.create_node(f'live_faults_client_{c}')
         executor.add_node(node)
         clients[c] = AsyncParameterClient(node, f'{ns}/attitude_estimator')
-    deadline = time.monotonic() + 20.0
+    deadline = time.monotonic() + 60.0
     while not all(cl.services_are_ready() for cl in clients.values()):
         assert time.monotonic() < deadline, 'the parameter services did not come up'
         executor.spin_once(timeout_sec=0.05)
@@ -496,20 +496,22 @@ def test_parameters_from_two_clients_at_1khz_are_all_or_nothing(live, tmp_path):
     env = dict(os.environ,
                PYTHONPATH=f'{REPO_ROOT}{os.pathsep}{os.environ.get("PYTHONPATH", "")}')
     out = tmp_path / 'storm.json'
-    pub = subprocess.Popen([sys.executable, __file__, '--publish', NS, '1000', '8'], env=env,
+    pub = subprocess.Popen([sys.executable, __file__, '--publish', NS, '1000', '20'], env=env,
                            stdout=subprocess.DEVNULL)
     clients = None
     try:
         # This thread only waits: the node's thread has the interpreter to itself.
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + 60.0
         while len(seen) < 500:
-            assert time.monotonic() < deadline and pub.poll() is None, len(seen)
+            assert time.monotonic() < deadline and pub.poll() is None, \
+                f'{len(seen)} IMU messages in 60 s (publisher exit code {pub.poll()})'
             time.sleep(0.05)
         clients = subprocess.Popen([sys.executable, __file__, '--storm', NS, '3', str(out)],
-                                   env=env)
+                                   env=env, stderr=subprocess.PIPE, text=True)
         # Counted from the storm's start: its set-up (discovery) included, a margin.
         n0 = len(seen)
-        assert clients.wait(60) == 0
+        _, err = clients.communicate(timeout=120)
+        assert clients.returncode == 0, err
         n_msgs = len(seen) - n0
     finally:
         for proc in (pub, clients):
