@@ -748,6 +748,9 @@ def test_node_memory_stays_flat_over_a_long_run(start_node, harness, bag_slice, 
     assert after - before < NODE_RSS_GROWTH_KIB, (before, after)
     assert [t for t, _ in harness.poses] == [t0 + k * 10_000_000 for k in range(
         NODE_RSS_WARMUP + NODE_RSS_MESSAGES)]
+    # Nothing of this run left in flight for the next test's harness (its imu/data too).
+    assert harness.spin_until(
+        lambda: len(harness.imu_out) == NODE_RSS_WARMUP + NODE_RSS_MESSAGES, CEILING_S)
 
 
 def _outputs(h):
