@@ -134,21 +134,25 @@ def format_csv(rows):
     return buf.getvalue()
 
 
-def evaluate(bags, filter_settings, node_settings, executor=None, progress=False):
+def evaluate(bags, filter_settings, node_settings, executor=None, progress=False,
+             per_bag=None):
     """Evaluate settings on bags; return their rows in the order of ``bags``.
 
     :param bags: bag folders.
     :param executor: ``executor.LocalExecutor`` or ``RayExecutor`` (None: this process).
     :param progress: show a tqdm bar over the bags on stderr.
+    :param per_bag: ``[(FilterSettings, NodeSettings)]`` per bag (e.g. each bag's declared
+        world frame, ``replay.settings_for_bag``), or None for the same settings on all.
     """
     executor = executor or ex.LocalExecutor(1)
+    settings = per_bag if per_bag is not None else [(filter_settings, node_settings)] * len(bags)
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(bags), unit='bag', file=sys.stderr, leave=False)
     try:
-        return executor.map(evaluate_bag, [(str(b), filter_settings, node_settings)
-                                           for b in bags],
+        return executor.map(evaluate_bag, [(str(b), fs, ns)
+                                           for b, (fs, ns) in zip(bags, settings)],
                             on_result=None if bar is None else lambda i, r: bar.update(1))
     finally:
         if bar is not None:
@@ -169,15 +173,21 @@ def add_arguments(parser):
 def run(args):
     """Run ``estimator evaluate``; return the exit code."""
     try:
-        fs, ns = load_settings(args.params_file, args.params)
+        fs, ns = load_settings(args.params_file, args.params,
+                               *replay.parameter_scope(args))
+        per_bag = []
         for b in args.bags:
             if not Path(b).exists():
                 raise ValueError(f'bag {b} does not exist')
+            # The world frame a bag declares, unless the parameters set one (as replay).
+            per_bag.append(replay.settings_for_bag(b, args.params_file, args.params,
+                                                   *replay.parameter_scope(args))[:2])
         executor = ex.make_executor(args.workers, args.ray)
     except (ValueError, ex.ExecutorError) as err:
         return replay.error(PROG, err)
     try:
-        rows = evaluate(args.bags, fs, ns, executor, progress=sys.stderr.isatty())
+        rows = evaluate(args.bags, fs, ns, executor, progress=sys.stderr.isatty(),
+                        per_bag=per_bag)
     except ex.ExecutorError as err:
         return replay.error(PROG, err)
     finally:

@@ -775,7 +775,7 @@ def test_raw_and_object_paths_publish_identical_outputs(start_node, harness, eve
         node = start_node(params)
         wait_matched(harness)
         harness.feed(evs)
-        assert harness.spin_until(lambda: len(harness.imu_out) == n_imu, 10.0)
+        assert harness.spin_until(lambda: len(harness.imu_out) == n_imu, CEILING_S)
         got[path] = _outputs(harness)
         rc, err = node.stop()
         assert rc == 0 and 'Traceback' not in err, err
@@ -833,7 +833,7 @@ def test_raw_path_survives_garbage_and_reads_big_endian(start_node, harness, eve
     expect = {'imu_undecodable': str(sent['imu']), 'mag_undecodable': str(sent['mag']),
               'imu_fallback': '1', 'mag_fallback': '0', 'message_path': 'raw'}
     assert harness.spin_until(
-        lambda: all(counts().get(key) == v for key, v in expect.items()), 5.0), counts()
+        lambda: all(counts().get(key) == v for key, v in expect.items()), CEILING_S), counts()
     # Logged at most once per log_throttle_period (5 s): one line per batch at most.
     assert harness.spin_until(lambda: 'undecodable message(s) dropped' in (
         node.err_path.read_text() + node.log_path.read_text()), 5.0)
@@ -860,7 +860,8 @@ def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
         if i == half:
             # The IMU messages not waited for are all filtered before the change (the
             # parameter service and the topic are separate channels).
-            assert harness.spin_until(lambda: last_values().get('imu_messages') == str(i), 10.0)
+            assert harness.spin_until(
+                lambda: last_values().get('imu_messages') == str(i), CEILING_S)
             (result,) = harness.set(publish_every_n=1)
             assert result.successful, result.reason
 
@@ -868,14 +869,15 @@ def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
     # Every 4th estimate, then every one; each equals the estimate of a run that filtered
     # every sample.
     expect = imu_stamps[:half][::4] + imu_stamps[half:]
-    assert harness.spin_until(lambda: len(harness.poses) == len(expect), 5.0)
+    assert harness.spin_until(lambda: len(harness.poses) == len(expect), CEILING_S)
     assert [t for t, _ in harness.poses] == expect
     want = _offline(evs, fs, ns)
     assert all(_q_close(q, want[t]) for t, q in harness.poses)
-    assert harness.spin_until(lambda: len(harness.imu_out) == len(expect), 5.0)
-    assert harness.spin_until(lambda: last_values().get('published') == str(len(expect)), 5.0)
+    assert harness.spin_until(lambda: len(harness.imu_out) == len(expect), CEILING_S)
+    assert harness.spin_until(
+        lambda: last_values().get('published') == str(len(expect)), CEILING_S)
     # ... and once the input stops, a period with nothing published.
-    assert harness.spin_until(lambda: float(last_values()['publish_rate']) == 0.0, 5.0)
+    assert harness.spin_until(lambda: float(last_values()['publish_rate']) == 0.0, CEILING_S)
     rates = [float({kv.key: kv.value for kv in s.values}['publish_rate'])
              for _, s in harness.diags]
     assert any(r > 0.0 for r in rates)
@@ -883,4 +885,4 @@ def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
     (result,) = harness.set(diagnostics_period=0.05)
     assert result.successful, result.reason
     n = len(harness.diags)
-    assert harness.spin_until(lambda: len(harness.diags) >= n + 10, 10.0)
+    assert harness.spin_until(lambda: len(harness.diags) >= n + 10, CEILING_S)

@@ -33,6 +33,10 @@ ROSDEP_KEYS = {'numpy': 'python3-numpy', 'yaml': 'python3-yaml', 'rosbags': 'pyt
 # ROS packages imported only where they are optional, so not installed here (pip wheels).
 NOT_INSTALLED_ROS = {'tf2_msgs': 'publish_tf only; refused with a clear error without it',
                      'launch': 'the launch file', 'launch_ros': 'the launch file'}
+# Python libraries without a rosdep key, imported only inside the functions of an optional
+# feature that says what to install when they are missing (README: pip-only dependencies).
+PIP_ONLY_OPTIONAL = {'optuna': 'estimator tune --search optuna (requirements.txt)',
+                     'ray': "estimator evaluate/tune --ray (pip install '.[cluster]')"}
 
 
 COPY_IGNORE = shutil.ignore_patterns('.venv', 'build', 'install', 'log', '.git', '.pytest_cache',
@@ -163,10 +167,10 @@ def test_every_executable_needs_only_declared_dependencies():
     modules, needed = _closure(_entry_point_modules())
     assert {'node', 'cli', 'replay', 'plot', 'bag', 'tune'} <= modules, modules
     needed |= _third_party_imports(REPO_ROOT / 'launch' / 'attitude_estimator.launch.py')
-    missing = sorted(f'{m} ({_rosdep_key(m)})' for m in needed
+    missing = sorted(f'{m} ({_rosdep_key(m)})' for m in needed - set(PIP_ONLY_OPTIONAL)
                      if _rosdep_key(m) not in exec_depends)
     assert not missing, f'package.xml lacks exec_depend for {missing} (modules {sorted(modules)})'
-    for module in needed - set(NOT_INSTALLED_ROS):
+    for module in needed - set(NOT_INSTALLED_ROS) - set(PIP_ONLY_OPTIONAL):
         assert _is_ros(module) or module in ROSDEP_KEYS, f'{module}: add its rosdep key'
 
 

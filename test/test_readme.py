@@ -34,6 +34,11 @@ NOT_RUN = {
     'ros2 launch': 'launch_ros is not installed here (test_launch.py starts the node with the '
                    "launch file's arguments)",
     '.venv/bin/estimator tune': 'a search over BROAD takes minutes (test_tune.py runs the tuner)',
+    'ray start': 'starts a Ray cluster across machines (test_fleet.py runs a local Ray '
+                 'instance)',
+    '.venv/bin/estimator evaluate "$FLEET"': 'needs a Ray cluster and a folder of bags on '
+                                             'every machine (test_fleet.py runs evaluate on '
+                                             'a local Ray instance)',
     '.venv/bin/python benchmarks/': 'a benchmark (minutes, prints timings); its options are '
                                     'checked against its --help',
 }
