@@ -179,9 +179,14 @@ def run(args):
         for b in args.bags:
             if not Path(b).exists():
                 raise ValueError(f'bag {b} does not exist')
-            # The world frame a bag declares, unless the parameters set one (as replay).
-            per_bag.append(replay.settings_for_bag(b, args.params_file, args.params,
-                                                   *replay.parameter_scope(args))[:2])
+            # The world frame a bag declares, unless the parameters set one (as replay); a
+            # bag whose metadata cannot be read keeps the parameters' settings and gets its
+            # row's error from the replay.
+            try:
+                per_bag.append(replay.settings_for_bag(b, args.params_file, args.params,
+                                                       *replay.parameter_scope(args))[:2])
+            except ValueError:
+                per_bag.append((fs, ns))
         executor = ex.make_executor(args.workers, args.ray)
     except (ValueError, ex.ExecutorError) as err:
         return replay.error(PROG, err)
