@@ -1,10 +1,12 @@
-"""Score AttitudeEKF on the BROAD trials (9D and 6D) next to VQF's anchors (development tool).
+"""Score the filter on the BROAD trials (9D and 6D) next to VQF's anchors (development tool).
 
-Runs the filter the way ``EstimatorCore`` drives it on these bags (IMU message before the
-magnetometer message of the same stamp): sample 0 initialises from its accelerometer (no
-magnetometer yet) and yields the first estimate, its magnetometer sample then aligns the
-heading; every later sample: ``predict`` (dt from the stamps), ``update_accel``, estimate,
-then ``update_mag`` (9D only). Scored with ``estimator.metrics.broad_rmse`` (BROAD's rule).
+Runs each trial through ``EstimatorCore.run_events`` (the compiled kernel with the node's input
+rules: what ``estimator replay`` and ``estimator evaluate`` run) on the bag's IMU and
+magnetometer arrays (``estimator.bag.load_arrays``) with the bag's declared world frame unless
+the parameters set one (``replay.settings_for_bag``'s rule), and scores the estimates with
+``estimator.metrics.broad_rmse`` (BROAD's rule). The BROAD column of
+``estimator evaluate BAGS --params-file FILE`` (9D) and of the same with ``-p use_mag:=false``
+(6D) gives the same numbers; this tool reads each bag once and runs variants side by side.
 
 Usage::
 
@@ -32,7 +34,9 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from estimator import bag, metrics, params  # noqa: E402
-from estimator.ekf import AttitudeEKF  # noqa: E402
+from estimator.core import EstimatorCore  # noqa: E402
+from estimator.filter import layout  # noqa: E402
+from estimator.filter.kernel import Events  # noqa: E402
 
 BROAD_DIR = REPO.parent / 'shared' / 'data' / 'broad'
 
@@ -62,65 +66,59 @@ VQF_TRIALS = {
 
 
 def load_trial(name, broad_dir=BROAD_DIR, cache=None):
-    """Return the arrays of one trial: stamps, gyro, accel, mag, reference and intervals.
+    """Return the arrays of one trial: events, reference, intervals and the declared frame.
+
+    ``kinds``, ``stamps``, ``values`` (``bag.load_arrays``: the replay's order), ``ref_stamps``,
+    ``ref_q``, ``intervals`` (ns) and ``world_frame`` (the bag's metadata's, '' if none).
 
     :param name: trial folder name.
     :param broad_dir: folder of the BROAD bags.
     :param cache: folder for the ``.npz`` cache, or None for the system temp folder.
     """
     cache = Path(cache) if cache else Path(tempfile.gettempdir()) / 'estimator_broad_cache'
-    path = cache / f'{name}.npz'
+    path = cache / f'{name}.events.npz'
     if path.exists():
         d = dict(np.load(path))
     else:
         folder = Path(broad_dir) / name
-        t = bag.read_topic_arrays(folder, ['/imu/data_raw', '/imu/mag', '/ground_truth/pose'])
-        imu, mag, gt = t['/imu/data_raw'], t['/imu/mag'], t['/ground_truth/pose']
-        if not np.array_equal(imu['stamps_ns'], mag['stamps_ns']):
-            raise ValueError(f'{name}: IMU and magnetometer stamps differ')
-        d = dict(stamps=imu['stamps_ns'], gyro=imu['gyro'], accel=imu['accel'],
-                 mag=mag['mag'], ref_stamps=gt['stamps_ns'], ref_q=gt['q'],
+        a = bag.load_arrays(folder)
+        d = dict(kinds=a.kinds, stamps=a.stamps_ns, values=a.values, ref_stamps=a.gt_stamps_ns,
+                 ref_q=a.gt_q, world_frame=np.array(bag.bag_world_frame(folder) or ''),
                  intervals=np.array(metrics.load_broad_intervals(folder), dtype=np.int64))
         cache.mkdir(parents=True, exist_ok=True)
         np.savez(path, **d)
     return d
 
 
-def run_filter(settings, d):
-    """Run ``AttitudeEKF(settings)`` over a trial's arrays; return (N, 4) estimates and it."""
-    ekf = AttitudeEKF(settings)
-    stamps, gyro, accel, mag = d['stamps'], d['gyro'], d['accel'], d['mag']
-    use_mag = settings.use_mag
-    n = len(stamps)
-    out = np.empty((n, 4))
-    ekf.initialize(accel[0])
-    out[0] = ekf.q
-    if use_mag:
-        ekf.update_mag(mag[0])
-    dts = np.diff(stamps) * 1e-9
-    for k in range(1, n):
-        ekf.predict(gyro[k], dts[k - 1])
-        ekf.update_accel(accel[k])
-        out[k] = ekf._q
-        if use_mag:
-            ekf.update_mag(mag[k])
-    return out, ekf
+def run_filter(settings, node_settings, d):
+    """Run a trial through ``EstimatorCore.run_events``; return (stamps, (E, 4) q, core)."""
+    core = EstimatorCore(settings, node_settings)
+    events = Events.from_arrays(d['kinds'], d['stamps'], d['values'])
+    res, estimated = core.run_events(events, record_mode='q')
+    stamps = events.stamps[res.record_events[estimated]]
+    return stamps, res.record[estimated, 0, :], core
 
 
 def score_trial(job):
     """Return ``(trial, mode, rmse_deg, info)`` for ``job = (trial, param dict, mode, ...)``."""
     name, param_dict, mode, broad_dir, cache = job
-    fs, _ = params.settings_from_parameters(dict(param_dict, use_mag=(mode == '9d')))
     d = load_trial(name, broad_dir, cache)
+    p = dict(param_dict, use_mag=(mode == '9d'))
+    frame = str(d['world_frame'])
+    if 'world_frame' not in param_dict and frame:
+        p['world_frame'] = frame  # the bag's declared frame, as replay.settings_for_bag
+    fs, ns = params.settings_from_parameters(p)
     t0 = time.perf_counter()
-    q, ekf = run_filter(fs, d)
+    stamps, q, core = run_filter(fs, ns, d)
     elapsed = time.perf_counter() - t0
     intervals = [tuple(int(x) for x in iv) for iv in d['intervals']]
-    sc = metrics.broad_rmse(d['stamps'], q, d['ref_stamps'], d['ref_q'], intervals, mode)
-    info = dict(seconds=elapsed, us_per_step=1e6 * elapsed / len(q), missing=sc.n_missing,
-                skipped=ekf.skipped_updates, zero_rate=ekf.zero_rate_updates,
-                external=ekf.external_accel_updates, renewals=ekf.mag_reference_renewals,
-                gyro_bias=ekf.gyro_bias.tolist())
+    sc = metrics.broad_rmse(stamps, q, d['ref_stamps'], d['ref_q'], intervals, mode)
+    f = core.filter
+    n_imu = int(np.count_nonzero(d['kinds'] == layout.IMU))
+    info = dict(seconds=elapsed, us_per_step=1e6 * elapsed / max(n_imu, 1),
+                missing=sc.n_missing, skipped=f.skipped_updates,
+                zero_rate=f.zero_rate_updates, external=f.external_accel_updates,
+                renewals=f.mag_reference_renewals, gyro_bias=f.gyro_bias.tolist())
     return name, mode, sc.rmse_deg, info
 
 
@@ -214,7 +212,8 @@ def main(argv=None):
     table, infos = evaluate(variants, modes, trials, args.jobs, args.broad_dir, args.cache)
     print(format_table(table, trials))
     us = [i['us_per_step'] for v in infos.values() for i in v]
-    print(f'\n{len(us)} runs in {time.time() - t0:.0f} s, {np.mean(us):.0f} us per step')
+    print(f'\n{len(us)} runs in {time.time() - t0:.0f} s, {np.mean(us):.2f} us per IMU sample '
+          '(the filter)')
     for key, inf in infos.items():
         sk = [i['skipped'] for i in inf]
         print(f'{key[0]} {key[1]}: zero-rate updates {[i["zero_rate"] for i in inf]}, '

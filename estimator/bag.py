@@ -12,11 +12,15 @@ Reading: ``open_reader`` / ``iter_messages`` (any rosbag2 bag, MCAP or sqlite3, 
 bag (missing path, not a bag, truncated or corrupt file) raises ``BagError`` with a one-line
 message.
 
+Filter inputs: ``load_arrays`` (a bag's IMU and magnetometer messages in the replay's order as
+the arrays of the filter's events, with the ground truth; ``BagArrays``).
+
 Message builders (``imu_msg``, ``mag_msg``, ``pose_msg``) make rosbags message objects, which
 have the same field names as the rclpy ones. Stamps are int nanoseconds.
 """
 
 from contextlib import contextmanager
+from dataclasses import dataclass
 import json
 import os
 from pathlib import Path
@@ -729,3 +733,55 @@ def iter_raw_chunks(path, topics, chunk_size=1024):
             raise BagError(f'{path}: corrupt or truncated bag: {_one_line(err)}') from None
         if chunk:
             yield reader, chunk
+
+
+# --- a bag as the filter's input arrays ---------------------------------------------------
+
+
+@dataclass
+class BagArrays:
+    """A bag's inputs in the replay's order, and its ground truth.
+
+    :param kinds: (N,) int8, 0 = IMU, 1 = magnetometer (``estimator.filter.layout.IMU`` /
+        ``MAG``), in header-stamp order (ties: bag order).
+    :param stamps_ns: (N,) int64 header stamps.
+    :param values: (N, 6) float64: gyro rad/s and specific force m/s^2, body (IMU) or the
+        field in T, body (magnetometer, the first three columns; the others zero).
+    :param gt_stamps_ns: (G,) int64 or None; ``gt_q``: (G, 4) x, y, z, w or None.
+    :param name: a label (the bag's folder name).
+    """
+
+    kinds: np.ndarray
+    stamps_ns: np.ndarray
+    values: np.ndarray
+    gt_stamps_ns: np.ndarray = None
+    gt_q: np.ndarray = None
+    name: str = ''
+
+
+def load_arrays(path):
+    """Read a bag's IMU, magnetometer and ground-truth messages (``replay.load_inputs``' order).
+
+    The values only: the messages' covariance fields are not read.
+
+    :param path: the bag folder.
+    :returns: ``BagArrays``.
+    :raises BagError: when the bag cannot be read or has no IMU topic.
+    """
+    from estimator import replay  # replay reads bags with this module
+    path = Path(path)
+    inputs = replay.load_inputs(path)
+    n = len(inputs.events)
+    kinds = np.empty(n, dtype=np.int8)
+    stamps = np.empty(n, dtype=np.int64)
+    values = np.zeros((n, 6))
+    for i, (t, kind, msg) in enumerate(inputs.events):
+        kinds[i] = kind
+        stamps[i] = t
+        if kind == replay._IMU:
+            g, a = msg.angular_velocity, msg.linear_acceleration
+            values[i] = (g.x, g.y, g.z, a.x, a.y, a.z)
+        else:
+            f = msg.magnetic_field
+            values[i, 0:3] = (f.x, f.y, f.z)
+    return BagArrays(kinds, stamps, values, inputs.gt_stamps_ns, inputs.gt_q, path.name)

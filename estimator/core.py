@@ -212,12 +212,14 @@ class EstimatorCore:
 
     :param filter_settings: ``FilterSettings`` of the filter (default: defaults).
     :param node_settings: ``NodeSettings`` of the front end (diagnostics, frames, hygiene).
+    :param backend: ``'kernel'`` (the compiled filter) or ``'reference'`` (its numpy
+        specification, slow: tests and debugging).
     """
 
-    def __init__(self, filter_settings=None, node_settings=None):
+    def __init__(self, filter_settings=None, node_settings=None, backend='kernel'):
         self.node_settings = node_settings if node_settings is not None else NodeSettings()
         self.filter = KernelEKF(filter_settings if filter_settings is not None
-                                else FilterSettings(), self.node_settings)
+                                else FilterSettings(), self.node_settings, backend)
         self.counters = {}
         self._since_report = {}
         self._log = []

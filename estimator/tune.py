@@ -42,8 +42,9 @@ import time
 
 import numpy as np
 
-from estimator import batched, interrupt, metrics
+from estimator import interrupt, metrics
 from estimator import quaternion as qm
+from estimator.bag import load_arrays
 from estimator.filter.kernel import Events, KernelFilter
 from estimator.params import _yaml_scalar, merge_parameters
 from estimator.replay import add_settings_arguments, parameter_scope
@@ -72,13 +73,13 @@ MAX_SETS_PER_RUN = 256
 class TuneBag:
     """A bag prepared for scoring: inputs, which estimates to record, the reference.
 
-    :param arrays: ``batched.BagArrays``.
+    :param arrays: ``estimator.bag.BagArrays``.
     :param record: (R,) indices into the bag's estimates to record.
     :param ref_rows: (n,) row of the recorded estimates for each scored reference sample.
     :param ref_q: (n, 4) reference attitudes of the scored samples.
     :param n_missing: scored reference samples without an estimate of the same stamp.
     :param path: the bag folder as given (tasks name the bag by it).
-        :param events: the bag's inputs as kernel ``Events``.
+    :param events: the bag's inputs as kernel ``Events``.
     :param record_events: (R,) event indices of the recorded estimates.
     :param node_settings: ``NodeSettings`` whose input rules the filter applies (or None).
     """
@@ -115,7 +116,7 @@ def prepare_bag(path, node_settings=None):
     :raises ValueError: on an unreadable bag, one without ground truth or nothing to score.
     """
     path = Path(path)
-    arrays = batched.load_arrays(path)
+    arrays = load_arrays(path)
     if arrays.gt_q is None or not len(arrays.gt_q):
         raise ValueError(f'{path}: no ground truth (/ground_truth/pose) to tune against')
     events = Events.from_arrays(arrays.kinds, arrays.stamps_ns, arrays.values)

@@ -8,7 +8,9 @@ the accelerometer and magnetometer updates, in place, with the GIL released.
 
 The kernel is built by ``setup.py`` (``make venv``, ``pip install -e .``, ``colcon build``). A
 missing or stale build (its layout hash differs from ``layout.py``'s) raises ``ImportError``
-here: there is no silent fall-back to a slower path.
+here: there is no silent fall-back to a slower path. The numpy reference
+(``estimator.filter.reference``, the specification, slow) is selected explicitly with
+``backend='reference'``: the same facade on the same arrays (tests, benchmarks, debugging).
 """
 
 from dataclasses import dataclass
@@ -35,6 +37,24 @@ if _kernel.LAYOUT_HASH != layout.layout_hash():  # pragma: no cover (a stale bui
         '`make venv` after touching setup.py, or colcon build)')
 
 RECORD_MODES = {'full': (0, layout.RECORD), 'q': (1, layout.RECORD_Q)}
+# The implementations of the entry points ``reset`` and ``run_events`` on the same arrays.
+BACKENDS = ('kernel', 'reference')
+
+
+def backend_module(backend):
+    """Return the module with the entry points of ``backend`` (one of ``BACKENDS``).
+
+    ``'kernel'``: the compiled ``estimator.filter._kernel``; ``'reference'``: the numpy
+    ``estimator.filter.reference``.
+
+    :raises ValueError: on another name.
+    """
+    if backend == 'kernel':
+        return _kernel
+    if backend == 'reference':
+        from estimator.filter import reference
+        return reference
+    raise ValueError(f'backend must be one of {", ".join(BACKENDS)}, got {backend!r}')
 
 
 @dataclass
@@ -149,9 +169,12 @@ class KernelFilter:
     :param settings_list: ``FilterSettings`` per set (one, or a list; the bool/str settings
         must agree across the sets).
     :param node_settings: ``NodeSettings`` (the input rules), default defaults.
+    :param backend: ``'kernel'`` (compiled) or ``'reference'`` (numpy, the specification).
     """
 
-    def __init__(self, settings_list=None, node_settings=None):
+    def __init__(self, settings_list=None, node_settings=None, backend='kernel'):
+        self.backend = backend
+        self._impl = backend_module(backend)
         if settings_list is None:
             settings_list = [FilterSettings()]
         elif isinstance(settings_list, FilterSettings):
@@ -178,8 +201,8 @@ class KernelFilter:
 
     def reset(self):
         """Put every set into a fresh ``EstimatorCore``'s state (counters cleared)."""
-        _kernel.reset(self.switches, self.rules, self.params, self.coeffs, self.state.f,
-                      self.state.i)
+        self._impl.reset(self.switches, self.rules, self.params, self.coeffs, self.state.f,
+                         self.state.i)
 
     def set_state(self, state):
         """Replace the state by a copy of ``state`` (a ``layout.State`` of ``M`` sets)."""
@@ -219,9 +242,10 @@ class KernelFilter:
             rec = np.empty((len(idx), m, block.size))
             out.record = rec
             out.record_events = idx
-        _kernel.run_events(self.switches, self.rules, self.params, self.coeffs, self.state.f,
-                           self.state.i, events.kinds, events.stamps, events.values,
-                           events.flags, events.covs, out.reasons, rindex, rec, mode)
+        self._impl.run_events(self.switches, self.rules, self.params, self.coeffs,
+                              self.state.f, self.state.i, events.kinds, events.stamps,
+                              events.values, events.flags, events.covs, out.reasons, rindex,
+                              rec, mode)
         return out
 
     def counters(self, k=0):
@@ -245,11 +269,12 @@ class KernelEKF:
 
     :param settings: ``FilterSettings``.
     :param node_settings: ``NodeSettings`` (the input rules).
+    :param backend: ``'kernel'`` or ``'reference'`` (as ``KernelFilter``'s).
     """
 
-    def __init__(self, settings=None, node_settings=None):
+    def __init__(self, settings=None, node_settings=None, backend='kernel'):
         self._kf = KernelFilter([settings if settings is not None else FilterSettings()],
-                                node_settings)
+                                node_settings, backend)
         self.state = self._kf.state
         self._kinds = np.zeros(1, dtype=np.int8)
         self._stamps = np.zeros(1, dtype=np.int64)
@@ -264,22 +289,30 @@ class KernelEKF:
         self._i = self.state.i[0]
         self._sl = {name: layout.STATE_F.slice(name) for name in layout.STATE_F.names()}
         k = self._kf
-        # The per-message calls: the arrays bound once (they are only ever written in place).
+        # The kernel's per-message calls: the arrays bound once (only ever written in place).
         self._bound = _kernel.bind(k.switches, k.rules, k.params, k.coeffs, k.state.f,
-                                   k.state.i, self.record)
+                                   k.state.i, self.record) if backend == 'kernel' else None
         self.estimated = False
         self._fo = dict(layout.STATE_F.offset)
 
     # --- running ------------------------------------------------------------------------
 
-    def _run(self, kind, stamp_ns, flags):
+    @property
+    def backend(self):
+        """Return the backend's name (``'kernel'`` or ``'reference'``)."""
+        return self._kf.backend
+
+    def _run(self, kind, stamp_ns, flags, cov):
         k = self._kf
         self._kinds[0] = kind
         self._stamps[0] = stamp_ns
         self._flags[0] = flags
-        _kernel.run_events(k.switches, k.rules, k.params, k.coeffs, k.state.f, k.state.i,
-                           self._kinds, self._stamps, self._values, self._flags, self._covs,
-                           self._reasons, self._rindex, self._record, 0)
+        if cov is not None:
+            self._covs[0] = cov
+        k._impl.run_events(k.switches, k.rules, k.params, k.coeffs, k.state.f, k.state.i,
+                           self._kinds, self._stamps, self._values, self._flags,
+                           None if cov is None else self._covs, self._reasons, self._rindex,
+                           self._record, 0)
         return int(self._reasons[0, 0])
 
     def imu(self, stamp_ns, gyro, accel, flags=0, cov=None):
@@ -293,7 +326,7 @@ class KernelEKF:
         :param flags: ``layout.FLAG_*`` bits.
         :param cov: the accelerometer R (9 floats, row-major) with ``FLAG_COV_GIVEN``.
         """
-        if cov is None:
+        if cov is None and self._bound is not None:
             g0, g1, g2 = gyro
             a0, a1, a2 = accel
             code = _kernel.imu(self._bound, stamp_ns, g0, g1, g2, a0, a1, a2, flags)
@@ -302,22 +335,21 @@ class KernelEKF:
         v = self._values[0]
         v[0], v[1], v[2] = gyro
         v[3], v[4], v[5] = accel
-        self._covs[0] = cov
         self._rindex[0] = 0
-        code = self._run(layout.IMU, stamp_ns, flags)
+        code = self._run(layout.IMU, stamp_ns, flags, cov)
         self.estimated = not math.isnan(self.record[0])
         return code
 
     def mag(self, stamp_ns, field, flags=0, cov=None):
         """Run one magnetometer message (field in T, body); return its outcome code."""
-        if cov is None:
+        if cov is None and self._bound is not None:
             m0, m1, m2 = field
             return _kernel.mag(self._bound, stamp_ns, m0, m1, m2, flags)
         v = self._values[0]
         v[0], v[1], v[2] = field
-        self._covs[0] = cov
+        v[3] = v[4] = v[5] = 0.0
         self._rindex[0] = -1
-        return self._run(layout.MAG, stamp_ns, flags)
+        return self._run(layout.MAG, stamp_ns, flags, cov)
 
     def reset(self):
         """Return to a fresh core's state (uninitialised filter, no stamps, counters zero)."""

@@ -1,17 +1,22 @@
-"""Tests of the robustness features of AttitudeEKF: rest detection, external acceleration, gates.
+"""The filter's robustness features: rest detection, external acceleration, gates.
 
 Synthetic, seeded scenarios in ENU: a body turning at a constant rate (or at rest) with exact
 truth, gyro bias and white noise; the accelerometer reads ``C(q) g`` plus an optional external
-acceleration, the magnetometer ``C(q) m`` plus an optional disturbance.
+acceleration, the magnetometer ``C(q) m`` plus an optional disturbance. The filter is the
+facade ``KernelEKF`` fed message by message (the kernel; the cheap tests run the numpy
+reference too: the two are equal after every event, ``test_reference_kernel``).
 """
 
 import math
 
 import numpy as np
+import pytest
+from reference_steps import ReferenceSteps
 
 from estimator import metrics
 from estimator import quaternion as quat
-from estimator.ekf import AttitudeEKF
+from estimator.filter import layout
+from estimator.filter.kernel import BACKENDS, KernelEKF
 from estimator.settings import FilterSettings
 
 G = 9.80665
@@ -47,35 +52,49 @@ def simulate(rng, steps, rate=(0.0, 0.0, 0.0), q0=None, ext=None, mag_fn=None,
     return truth, gyro, accel, mag
 
 
-def run(settings, truth, gyro, accel, mag, observe=None):
-    """Run the filter as the core does (sample 0 initialises); return estimates (N, 4)."""
-    ekf = AttitudeEKF(settings)
-    ekf.initialize(accel[0], mag[0] if settings.use_mag else None)
+T0 = 1_000_000_000
+DT_NS = 10_000_000
+
+
+def run(settings, truth, gyro, accel, mag, observe=None, backend='kernel'):
+    """Run the filter message by message (sample 0's field first: it initialises with it).
+
+    Sample k: its IMU message (predict, accelerometer update, estimate), then its
+    magnetometer message; ``observe(k, filter, imu outcome name)`` after both.
+
+    :returns: estimates (N, 4) and the ``KernelEKF``.
+    """
+    f = KernelEKF(settings, backend=backend)
+    f.mag(T0, mag[0])
+    assert layout.REASONS[f.imu(T0, gyro[0], accel[0])] == 'initialized'
     out = np.empty_like(truth)
-    out[0] = ekf.q
+    out[0] = f.q
     for k in range(1, len(truth)):
-        ekf.predict(gyro[k], DT)
-        ekf.update_accel(accel[k])
-        ekf.update_mag(mag[k])
-        out[k] = ekf.q
+        t = T0 + k * DT_NS
+        code = f.imu(t, gyro[k], accel[k])
+        assert f.estimated
+        f.mag(t, mag[k])
+        out[k] = f.q
         if observe is not None:
-            observe(k, ekf)
-    return out, ekf
+            observe(k, f, layout.REASONS[code])
+    return out, f
 
 
-def test_rest_detected_at_rest_not_in_slow_constant_rotation():
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_rest_detected_at_rest_not_in_slow_constant_rotation(backend):
     rng = np.random.default_rng(1)
     s = FilterSettings(rest_detection=True, use_mag=False)
     flags = []
-    run(s, *simulate(rng, 300), observe=lambda k, f: flags.append(f.at_rest))
+    run(s, *simulate(rng, 300), observe=lambda k, f, c: flags.append(f.at_rest),
+        backend=backend)
     flags = np.array(flags)
     # 1 s minimum duration at 100 Hz: from about sample 100 on, at rest throughout
     assert not flags[:90].any()
     assert flags[110:].all()
     # 0.1 rad/s about the vertical: the accelerometer is constant, only the gyro tells
     seen = []
-    _, ekf = run(s, *simulate(rng, 600, rate=(0.0, 0.0, 0.1)),
-                 observe=lambda k, f: seen.append(f.at_rest))
+    _, ekf = run(s, *simulate(rng, 600 if backend == 'kernel' else 200, rate=(0.0, 0.0, 0.1)),
+                 observe=lambda k, f, c: seen.append(f.at_rest), backend=backend)
     assert not any(seen)
     assert ekf.zero_rate_updates == 0 and ekf.rest_duration == 0.0
 
@@ -103,7 +122,7 @@ def test_adaptive_external_acceleration_bounds_the_tilt_error():
     s = FilterSettings(use_mag=False)
     q_plain, _ = run(s, truth, *sensors)
     q_adapt, ekf = run(s.replaced(adaptive_external_accel=True), truth, *sensors,
-                       observe=lambda k, f: detected.append(f.external_accel_detected))
+                       observe=lambda k, f, c: detected.append(f.external_accel_detected))
     tilt_plain = metrics.angle_errors(q_plain, truth).inclination
     tilt_adapt = metrics.angle_errors(q_adapt, truth).inclination
     assert math.degrees(tilt_plain[300:600].max()) > 10.0
@@ -123,7 +142,7 @@ def test_nis_gate_skips_outliers():
     s = FilterSettings(use_mag=False, accel_nis_gate=16.3)
     gated = []
     q, ekf = run(s, truth, gyro, accel, mag,
-                 observe=lambda k, f: gated.append(f.last_accel_update.reason == 'nis_gate'))
+                 observe=lambda k, f, c: gated.append(c == 'accel_nis_gate'))
     gated = np.nonzero(gated)[0] + 1  # sample indices
     assert set(outliers) <= set(gated)
     assert len(gated) <= len(outliers) + 3  # chi-square 0.1 %: about one normal sample
@@ -151,7 +170,7 @@ def test_mag_disturbance_is_skipped_then_recovered():
     base = FilterSettings(initial_gyro_bias_sigma=0.03, rest_detection=False)
     flags = []
     q_gate, ekf = run(base.replaced(mag_norm_tolerance=0.1, mag_dip_tolerance=0.1), truth,
-                      *sensors, observe=lambda k, f: flags.append(f.mag_disturbed))
+                      *sensors, observe=lambda k, f, c: flags.append(f.mag_disturbed))
     q_plain, _ = run(base, truth, *sensors)
     heading_gate = np.abs(metrics.angle_errors(q_gate, truth).heading)
     heading_plain = np.abs(metrics.angle_errors(q_plain, truth).heading)
@@ -160,7 +179,8 @@ def test_mag_disturbance_is_skipped_then_recovered():
     flags = np.array(flags)
     assert flags[1999:3999].all() and not flags[:1999].any() and not flags[4000:].any()
     assert ekf.skipped_updates['mag_disturbed'] == 2000
-    assert ekf.last_mag_update.accepted and ekf.mag_reference_renewals == 0
+    assert ekf.state.last_mag_reason[0] == layout.REASON['ok']
+    assert ekf.mag_reference_renewals == 0
     assert math.degrees(heading_gate[5000:].max()) < 1.0
 
 
@@ -173,7 +193,7 @@ def test_long_disturbance_renews_the_reference():
     _, ekf = run(s, truth, *sensors)
     assert ekf.mag_reference_renewals == 1
     assert ekf.skipped_updates['mag_disturbed'] in (500, 501)  # 5 s at 100 Hz
-    assert not ekf.mag_disturbed and ekf.last_mag_update.reason == 'ok'
+    assert not ekf.mag_disturbed and ekf.state.last_mag_reason[0] == layout.REASON['ok']
     assert abs(np.linalg.norm(ekf.magnetic_reference) / np.linalg.norm(FIELD) - 1.2) < 0.02
 
 
@@ -194,7 +214,7 @@ def test_learned_reference_averages_the_samples():
 
 def test_initial_heading_sigma():
     s = FilterSettings(use_mag=False, initial_attitude_sigma=0.2, initial_heading_sigma=0.01)
-    ekf = AttitudeEKF(s)
+    ekf = ReferenceSteps(s)
     q = quat.from_euler(0.3, -0.4, 1.0)
     ekf.initialize(quat.rotate_to_body(q, G * UP))
     v = quat.rotate_to_body(ekf.q, UP)  # the world vertical in body axes
@@ -204,7 +224,7 @@ def test_initial_heading_sigma():
     h /= np.linalg.norm(h)
     assert abs(math.sqrt(4.0 * h @ p @ h) - 0.2) < 1e-12
     # 9D: the magnetometer sets the heading, with initial_attitude_sigma
-    ekf9 = AttitudeEKF(s.replaced(use_mag=True))
+    ekf9 = ReferenceSteps(s.replaced(use_mag=True))
     ekf9.initialize(quat.rotate_to_body(q, G * UP))
     assert ekf9.update_mag(quat.rotate_to_body(q, FIELD)).reason == 'heading_aligned'
     v = quat.rotate_to_body(ekf9.q, UP)
