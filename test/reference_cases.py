@@ -1,21 +1,19 @@
-"""Input recordings and the oracle driver shared by the reference's and the kernel's tests.
+"""Input recordings shared by the reference's and the kernel's tests.
 
-A recording is a list of messages (``Msg``: kind, stamp, values, the raw covariance fields)
-that both sides read: the oracle (today's Python filter: ``EstimatorCore``'s rules driving
-``AttitudeEKF``, kept as ``python_core.PythonCore`` since the core drives the kernel) as
-duck-typed ``sensor_msgs`` messages, the backends as ``layout`` event arrays (``events``).
+A recording is a list of messages (``Msg``: kind, stamp, values, the raw covariance fields);
+the backends read it as ``layout`` event arrays (``events``: the covariance fields decided by
+``EstimatorCore``'s rule, ``core.message_covariance``).
 """
 
 from dataclasses import dataclass, field
 import functools
 import math
-from types import SimpleNamespace
 
 import numpy as np
 
 from estimator import quaternion as quat
-from estimator.core import EstimatorCore, message_covariance
-from estimator.ekf import AttitudeEKF
+from estimator.bag import load_arrays
+from estimator.core import message_covariance
 from estimator.filter import layout
 from estimator.settings import FilterSettings, NodeSettings
 
@@ -52,23 +50,6 @@ class Case:
     ns: NodeSettings = field(default_factory=NodeSettings)
 
 
-def _vec(x, y, z):
-    return SimpleNamespace(x=float(x), y=float(y), z=float(z))
-
-
-def ros_message(m):
-    """Return the duck-typed ``sensor_msgs`` message of ``m`` (what ``EstimatorCore`` reads)."""
-    hdr = SimpleNamespace(stamp=SimpleNamespace(sec=m.t // 10 ** 9, nanosec=m.t % 10 ** 9),
-                          frame_id='imu')
-    if m.kind == layout.IMU:
-        return SimpleNamespace(header=hdr, angular_velocity=_vec(*m.v[0:3]),
-                               linear_acceleration=_vec(*m.v[3:6]),
-                               angular_velocity_covariance=list(m.gyro_cov),
-                               linear_acceleration_covariance=list(m.accel_cov))
-    return SimpleNamespace(header=hdr, magnetic_field=_vec(*m.v[0:3]),
-                           magnetic_field_covariance=list(m.mag_cov))
-
-
 def events(msgs):
     """Return ``(kinds, stamps, values, flags, covs)`` of a recording (layout's events).
 
@@ -95,124 +76,6 @@ def events(msgs):
             flags[i] |= layout.FLAG_COV_GIVEN
             covs[i] = r.reshape(9)
     return kinds, stamps, values, flags, covs
-
-
-# ----------------------------------------------------------------------------- the oracle
-
-
-def python_core_class():
-    """Return the class of today's Python filter (the core's rules driving AttitudeEKF), or None.
-
-    ``python_core.PythonCore`` (the rules moved there when ``EstimatorCore`` began to drive the
-    kernel), else ``EstimatorCore`` while it drives ``AttitudeEKF``.
-    """
-    try:
-        from python_core import PythonCore
-        return PythonCore
-    except ImportError:
-        return EstimatorCore if isinstance(EstimatorCore().filter, AttitudeEKF) else None
-
-
-class Oracle:
-    """Today's Python filter fed message by message, with each event's outcome.
-
-    ``step(msg)`` returns ``(outcome, estimate)``: the last reason counted in the event (else
-    ``ok``/``initialized``/``heading_aligned``/``mag_pending``/``mag_disabled``) as a
-    ``layout.REASONS`` code, and the ``ImuEstimate`` or None.
-    """
-
-    def __init__(self, fs, ns):
-        self.core = python_core_class()(fs, ns)
-        self._last = None
-        count = self.core._count
-
-        def counting(reason, now_ns=None, detail=''):
-            self._last = reason
-            count(reason, now_ns, detail)
-
-        self.core._count = counting
-
-    def step(self, m):
-        core, f = self.core, self.core.filter
-        self._last = None
-        was_initialized = f.initialized
-        if m.kind == layout.IMU:
-            est = core.on_imu(ros_message(m))
-            if self._last is not None:
-                return layout.REASON[self._last], est
-            return layout.REASON['ok' if was_initialized else 'initialized'], est
-        core.on_mag(ros_message(m))
-        if self._last is not None:
-            return layout.REASON[self._last], None
-        if not f.initialized:
-            return layout.REASON['mag_pending'], None
-        if not f.settings.use_mag:
-            return layout.REASON['mag_disabled'], None
-        return layout.REASON[f.last_mag_update.reason], None
-
-
-def oracle_fields(core):
-    """Return the oracle's state as ``{state field: value}`` for the fields it has.
-
-    Float fields are compared to a tolerance, int fields exactly (``layout.STATE_I``).
-    """
-    f = core.filter
-    nan = math.nan
-    out = {
-        'q': f.q, 'gyro_bias': f.gyro_bias, 'accel_bias': f.accel_bias, 'P': f.P,
-        'initialized': int(f.initialized), 'heading_aligned': int(f.heading_aligned),
-        'imu_count': core.imu_count, 'mag_count': core.mag_count,
-        'last_dt': core.last_dt, 'last_nis_accel': core.last_nis_accel,
-        'last_nis_mag': core.last_nis_mag,
-        'has_last_imu': int(core._last_imu_ns is not None),
-        'has_pending_mag': int(core._pending_mag is not None),
-        'has_gyro_prev': int(f._gyro_prev is not None),
-        'time': f._time, 'rest_time': f.rest_duration, 'at_rest': int(f.at_rest),
-        'rest_gyro_ok': int(f._rest_gyro_ok), 'has_lp_gyro': int(f._lp_gyro is not None),
-        'n_innovations': f._n_innovations, 'external_accel': int(f.external_accel_detected),
-        'R_external': f.external_accel_covariance,
-        'mag_disturbed': int(f.mag_disturbed),
-        'mag_reference_samples': f._mag_reference_samples,
-        'skipped_nis': f.skipped_updates['accel_nis_gate'],
-        'skipped_mag_disturbed': f.skipped_updates['mag_disturbed'],
-        'zero_rate_updates': f.zero_rate_updates,
-        'external_accel_updates': f.external_accel_updates,
-        'mag_reference_renewals': f.mag_reference_renewals,
-        'mag_strength': nan if f._mag_strength is None else f._mag_strength,
-        'mag_dip': nan if f._mag_dip is None else f._mag_dip,
-        'mag_ref': np.full(3, nan) if f._mw is None else np.array(f._mw),
-        'mag_disturbed_since': nan if f._mag_disturbed_since is None
-        else f._mag_disturbed_since,
-        'last_mag_time': nan if f._last_mag_time is None else f._last_mag_time,
-        'last_accel_time': nan if f._last_accel_time is None else f._last_accel_time,
-    }
-    if core._last_imu_ns is not None:
-        out['last_imu_ns'] = core._last_imu_ns
-    if core._pending_mag is not None:
-        out['pending_mag'] = core._pending_mag
-    if f._gyro_prev is not None:
-        out['gyro_prev'] = np.array(f._gyro_prev)
-    if f._lp_gyro is not None:
-        out['lp_gyro'] = np.array(f._lp_gyro)
-    if f.initialized:
-        out['lp_accel'] = np.array(f._lp_accel)
-        out['accel_world_lp'] = np.array(f._accel_world_lp)
-        out['innovations'] = f._innovations.copy()
-    acc, mag = f.last_accel_update, f.last_mag_update
-    out['last_accel_reason'] = -1 if acc is None else layout.REASON[
-        'ok' if acc.reason == 'ok' else 'accel_' + acc.reason]
-    out['last_mag_reason'] = -1 if mag is None else layout.REASON[
-        mag.reason if mag.reason in ('ok', 'heading_aligned', 'mag_disturbed')
-        else 'mag_' + mag.reason]
-    return out
-
-
-def counters(core):
-    """Return the oracle's counters as a (NREASONS,) int array."""
-    c = np.zeros(len(layout.REASONS), dtype=np.int64)
-    for name, v in core.counters.items():
-        c[layout.REASON[name]] = v
-    return c
 
 
 # ----------------------------------------------------------------------------- recordings
@@ -356,14 +219,14 @@ def first_unusable(msgs):
 
 
 @functools.lru_cache(maxsize=4)
-def _bag_arrays(path):
-    from estimator.batched import load_arrays
+def bag_arrays(path):
+    """Return ``estimator.bag.load_arrays(path)`` (read once per test session)."""
     return load_arrays(path)
 
 
 def bag_messages(path, start=0, stop=None):
     """Return the messages ``start:stop`` of a bag (in the replay's order) as ``Msg``."""
-    a = _bag_arrays(str(path))
+    a = bag_arrays(str(path))
     sl = slice(start, stop)
     return [Msg(int(k), int(t), v.copy()) for k, t, v in
             zip(a.kinds[sl], a.stamps_ns[sl], a.values[sl])]

@@ -1,10 +1,10 @@
-"""The comparison of the numpy reference with the oracle and the kernel, event by event.
+"""The comparison of the numpy reference with the compiled kernel, event by event.
 
 Each case of ``CASES`` (settings and a recording of ``reference_cases``) runs once per test
 session through the reference one event at a time; after every event the reference's state is
-compared with the oracle's (``EstimatorCore`` driving ``AttitudeEKF``, today's Python filter)
-and with the compiled kernel's (run in lockstep on its own copy of the state), each while it is
-available. ``test_reference`` and ``test_reference_kernel`` assert the two comparisons.
+compared with the kernel's (run in lockstep on its own copy of the state): every field, the
+event's outcome and the estimate. ``test_reference_kernel`` asserts the comparison and that the
+cases reached every reason code and both sides of every threshold (``reference.BRANCHES``).
 """
 
 import functools
@@ -12,8 +12,7 @@ import math
 
 from conftest import BAGS_DIR, BROAD_DIR, CONFIG_DIR
 import numpy as np
-from reference_cases import bag_messages, Case, counters as oracle_counters, events, \
-    first_unusable, messy, motion, Msg, Oracle, oracle_fields, python_core_class
+from reference_cases import bag_messages, Case, events, first_unusable, messy, motion, Msg
 
 from estimator.filter import layout, reference as ref
 from estimator.params import load_settings
@@ -34,10 +33,6 @@ TESLA_FIELDS = ('mag_strength', 'mag_ref', 'pending_mag')
 UNREACHABLE = ('accel_non_finite', 'mag_non_finite', 'reset')
 BROAD_TRIAL = BROAD_DIR / '07_undisturbed_fast_rotation_B'
 BROAD_CASES = ('broad_rest', 'broad_fast')
-# The oracle is today's Python filter: EstimatorCore's rules driving AttitudeEKF
-# (python_core.PythonCore). Without it the comparison with it is not run (never against
-# another backend by mistake); the kernel is compared with the reference either way.
-PYTHON_ORACLE = python_core_class() is not None
 
 
 def _settings(path, **changes):
@@ -126,7 +121,7 @@ def _nonfinite_events(case):
 
 
 # Injections of a non-finite covariance (the filter's "should not happen" path): before these
-# events P[0, 0] = NaN in both the oracle and the reference.
+# events P[0, 0] = NaN in both the reference and the kernel.
 INJECT = {'nonfinite': _nonfinite_events}
 
 
@@ -160,47 +155,14 @@ def _field_at(block, j):
                 block.slice(f.name).stop)
 
 
-def check_state(f_row, i_row, theirs, where):
-    """Assert the state rows equal the oracle's fields ``theirs`` (``oracle_fields``).
-
-    Floats to ``TOL`` (fields in tesla: relative to the field's largest element; NIS
-    ``NIS_TOL`` relative), NaN where the oracle has None; ints exactly.
-
-    :returns: (NF,) the absolute differences (0 where the oracle has no value).
-    """
-    want = np.full(layout.STATE_F.size, np.nan)
-    limit = np.full(layout.STATE_F.size, np.inf)
-    for name, v in theirs.items():
-        if name in _SI:
-            mine = i_row[_SI[name]].tolist()
-            assert mine == np.ravel(v).tolist(), f'{where}: {name} {mine} != {v}'
-            continue
-        sl = _SF[name]
-        v = np.ravel(np.asarray(v, dtype=float))
-        want[sl] = v
-        if name in TESLA_FIELDS:
-            limit[sl] = TOL * max(float(np.max(np.abs(np.nan_to_num(v)))), 1e-300)
-        elif name.startswith('last_nis'):
-            limit[sl] = NIS_TOL * np.maximum(1.0, np.abs(np.nan_to_num(v)))
-        else:
-            limit[sl] = TOL
-    known = np.isfinite(limit)
-    nan_mine, nan_want = np.isnan(f_row), np.isnan(want)
-    bad = known & (nan_mine != nan_want)
-    err = np.where(known & ~nan_want, np.abs(f_row - np.nan_to_num(want)), 0.0)
-    bad |= err > limit
-    if np.any(bad):
-        j = int(np.flatnonzero(bad)[0])
-        name = _field_at(layout.STATE_F, j)
-        raise AssertionError(f'{where}: {name} reference {f_row[_SF[name]]} != oracle '
-                             f'{want[_SF[name]]} (limit {limit[j]:.3g})')
-    return err
-
-
 _LIMIT_ABS = np.full(layout.STATE_F.size, TOL)
 _NIS = np.zeros(layout.STATE_F.size, dtype=bool)
 for _name in ('last_nis_accel', 'last_nis_mag'):
     _NIS[layout.STATE_F.slice(_name)] = True
+# Fields that may grow far beyond 1 (the adaptive external-acceleration covariance reaches
+# ~100 (m/s^2)^2 in a strong burst): TOL relative to max(1, |value|).
+_RELATIVE = np.zeros(layout.STATE_F.size, dtype=bool)
+_RELATIVE[layout.STATE_F.slice('R_external')] = True
 
 
 def check_states(f_ref, i_ref, f_k, i_k, where):
@@ -213,7 +175,8 @@ def check_states(f_ref, i_ref, f_k, i_k, where):
     nan_r, nan_k = np.isnan(f_ref), np.isnan(f_k)
     err = np.where(nan_r | nan_k, 0.0, np.abs(f_ref - f_k))
     scale = np.abs(np.where(nan_r, 0.0, f_ref))
-    limit = np.where(_NIS, NIS_TOL * np.maximum(1.0, scale), _LIMIT_ABS)
+    limit = np.where(_NIS, NIS_TOL * np.maximum(1.0, scale),
+                     np.where(_RELATIVE, TOL * np.maximum(1.0, scale), _LIMIT_ABS))
     # Fields in tesla: relative to the field's scale (|m| ~ 5e-5 T), not per element.
     for name in TESLA_FIELDS:
         sl = layout.STATE_F.slice(name)
@@ -229,9 +192,9 @@ def check_states(f_ref, i_ref, f_k, i_k, where):
 
 
 class Side:
-    """One comparison of a case (with the oracle or the kernel).
+    """The comparison of a case with the kernel.
 
-    :param ran: False when that side is not available (no Python oracle, kernel not built).
+    :param ran: False when the kernel is not built.
     :param error: the first difference found (an ``AssertionError`` text), or None.
     :param reasons: the outcome and counted reason codes reached while it was compared.
     :param worst: (NF,) the largest absolute difference of each state float.
@@ -246,32 +209,11 @@ class Side:
 
 
 class Run:
-    """The reference's run of one case and its comparisons ``oracle`` and ``kernel``."""
+    """The reference's run of one case, its comparison ``kernel`` and the branches reached."""
 
     def __init__(self):
-        self.oracle = Side(PYTHON_ORACLE)
         self.kernel = Side(KERNEL is not None)
         self.branches = {}
-
-
-def _compare_oracle(side, oracle, msg, st, reasons, rec, where):
-    code, est = oracle.step(msg)
-    assert reasons[0, 0] == code, \
-        f'{where}: outcome {layout.REASONS[reasons[0, 0]]} != {layout.REASONS[code]}'
-    side.reasons.add(int(code))
-    counters = st.i[0, _SI['counters']]
-    assert counters.tolist() == oracle_counters(oracle.core).tolist(), \
-        f'{where}: counters {st.counter_dict()} != {oracle.core.counters}'
-    np.maximum(side.worst, check_state(st.f[0], st.i[0], oracle_fields(oracle.core), where),
-               out=side.worst)
-    if msg.kind == layout.IMU:
-        assert (est is None) == bool(np.isnan(rec[0])), f'{where}: estimate'
-        if est is not None:
-            rq, rc = layout.RECORD.slice('q'), layout.RECORD.slice('orientation_covariance')
-            assert np.max(np.abs(rec[rq] - est.orientation)) <= TOL, f'{where}: record q'
-            assert np.max(np.abs(rec[rc] - est.orientation_covariance)) <= TOL, \
-                f'{where}: record orientation_covariance'
-    side.events += 1
 
 
 def _compare_kernel(side, st, kst, reasons, k_reasons, rec, k_rec, is_imu, where):
@@ -291,10 +233,10 @@ def _compare_kernel(side, st, kst, reasons, k_reasons, rec, k_rec, is_imu, where
 
 @functools.lru_cache(maxsize=None)
 def run_case(name):
-    """Run case ``name`` once: the reference event by event, compared with both sides.
+    """Run case ``name`` once: the reference event by event, compared with the kernel.
 
-    A side's first difference is kept in its ``error`` and ends that side's comparison; the
-    other side carries on.
+    The first difference is kept in ``kernel.error`` and ends the comparison (the reference
+    carries on: its branches are still traced).
     """
     case = CASES[name]()
     inject = INJECT[name](case) if name in INJECT else ()
@@ -304,12 +246,11 @@ def run_case(name):
     if out.kernel.ran:
         KERNEL.reset(sw, ru, pa, co, kst.f, kst.i)
         check_states(st.f, st.i, kst.f, kst.i, f'{name}: after reset')
-    oracle = Oracle(case.fs, case.ns) if out.oracle.ran else None
     ev = events(case.msgs)
     reasons, k_reasons = np.zeros((1, 1), dtype=np.int16), np.zeros((1, 1), dtype=np.int16)
     rindex = np.zeros(1, dtype=np.int64)
     record, k_record = np.zeros((1, 1, layout.RECORD.size)), np.zeros((1, 1, layout.RECORD.size))
-    oracle_on, kernel_on = out.oracle.ran, out.kernel.ran
+    kernel_on = out.kernel.ran
     ref.trace_branches(out.branches)
     try:
         for e, msg in enumerate(case.msgs):
@@ -317,8 +258,6 @@ def run_case(name):
             one = tuple(a[e:e + 1] for a in ev)
             if e in inject:
                 st.P[0, 0, 0] = kst.P[0, 0, 0] = math.nan
-                if oracle_on:
-                    oracle.core.filter._P[0, 0] = math.nan
             ref.run_events(sw, ru, pa, co, st.f, st.i, *one, reasons, rindex, record, 0)
             if kernel_on:
                 KERNEL.run_events(sw, ru, pa, co, kst.f, kst.i, *one, k_reasons, rindex,
@@ -328,17 +267,10 @@ def run_case(name):
                                     k_record[0, 0], msg.kind == layout.IMU, where)
                 except AssertionError as err:
                     out.kernel.error, kernel_on = str(err), False
-            if oracle_on:
-                try:
-                    _compare_oracle(out.oracle, oracle, msg, st, reasons, record[0, 0], where)
-                except AssertionError as err:
-                    out.oracle.error, oracle_on = str(err), False
     finally:
         ref.trace_branches(None)
-    counted = set(np.flatnonzero(st.counters[0]).tolist())
-    for side in (out.oracle, out.kernel):
-        if side.ran and side.error is None:
-            side.reasons |= counted
+    if out.kernel.ran and out.kernel.error is None:
+        out.kernel.reasons |= set(np.flatnonzero(st.counters[0]).tolist())
     return out
 
 
@@ -351,15 +283,16 @@ def check_side(side, name):
     assert len(side.reasons) >= 2
 
 
-def check_coverage(sides, names):
+def check_coverage(names):
     """Assert the comparisons reached every reason code and both sides of every threshold.
 
-    :param sides: ``'oracle'`` or ``'kernel'``; ``names``: the cases to gather over.
+    :param names: the cases to gather over.
     """
+    sides = 'kernel'
     reached, branches = set(), set()
     for name in names:
         run = run_case(name)
-        side = getattr(run, sides)
+        side = run.kernel
         assert side.error is None, side.error
         reached |= side.reasons
         branches |= set(run.branches)

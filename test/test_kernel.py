@@ -1,10 +1,13 @@
-"""The compiled kernel equals AttitudeEKF driven by EstimatorCore, after every event.
+"""The compiled kernel equals the numpy reference event by event, on scenarios of its own.
 
-The oracle is the filter as it was before the kernel: ``EstimatorCore``'s input rules in
-Python (``python_core.PythonCore``) driving ``AttitudeEKF``, fed duck-typed messages made from
-the same event arrays. After every event the kernel's q, P and
-biases agree to 1e-12, every other state field (timers, low-passes, reference, flags) to
-round-off, the counters exactly, and the event's outcome is the last reason the core counted.
+Beside the cases of ``test_reference_kernel``: synthetic recordings that cross F's series and
+closed form, every model choice and world frame, rest, the adaptive estimate, the NIS gate,
+the magnetometer's gates and timeout, messy input with every input rule on, message
+covariances, the bundled bags and a BROAD slice, and injected states (singular S, a
+non-finite P). Both backends run through the facade ``KernelFilter`` in lockstep; after every
+event the outcome codes are equal, the whole state agrees (``reference_compare.check_states``:
+q, P, biases to 1e-12, ints exactly) and so does the estimate. ``EstimatorCore`` per message
+(the node's path) equals its batch entry point (the replay's) and the core on the reference.
 """
 
 from functools import lru_cache
@@ -14,19 +17,19 @@ from types import SimpleNamespace
 from conftest import BAGS_DIR, BROAD_DIR, CONFIG_DIR
 import numpy as np
 import pytest
+from reference_cases import bag_arrays
+from reference_compare import BROAD_TRIAL, check_states, NIS_TOL
 
-from estimator import batched
+from estimator.core import message_covariance
 from estimator.filter import layout
 from estimator.filter.kernel import covariance_flags, Events, KernelFilter
 from estimator.params import load_settings
 from estimator.settings import FilterSettings, NodeSettings
-from python_core import PythonCore
 
-TOL = 1e-12          # q, P, biases
-STATE_TOL = 1e-10    # the other state fields (timers, low-passes, reference), relative
+TOL = 1e-12          # q and the world covariance of the estimates
 
 
-# --------------------------------------------------------------------- the oracle
+# --------------------------------------------------------------------- lockstep
 
 
 def _stamp(t):
@@ -55,180 +58,39 @@ def _message(events, e):
                            magnetic_field_covariance=cov)
 
 
-def _nan(x):
-    return float('nan') if x is None else float(x)
-
-
-def _arr3(v):
-    return np.full(3, np.nan) if v is None else np.asarray(v, dtype=float)
-
-
-def _oracle_fields(core):
-    """Return the oracle's state as {layout field: value}, for the fields both have."""
-    f = core.filter
-    lp_gyro = f._lp_gyro
-    mw = f._mw
-    return {
-        'q': f.q, 'gyro_bias': f.gyro_bias, 'accel_bias': f.accel_bias, 'P': f.P,
-        'initialized': int(f.initialized), 'heading_aligned': int(f.heading_aligned),
-        'time': f._time, 'rest_time': f._rest_time, 'at_rest': int(f._at_rest),
-        'rest_gyro_ok': int(f._rest_gyro_ok), 'has_lp_gyro': int(lp_gyro is not None),
-        'lp_gyro': np.full(3, np.nan) if lp_gyro is None else np.array(lp_gyro),
-        'n_innovations': f._n_innovations, 'external_accel': int(f._external_accel),
-        'R_external': f._R_external,
-        'mag_strength': _nan(f._mag_strength), 'mag_dip': _nan(f._mag_dip),
-        'mag_ref': np.full(3, np.nan) if mw is None else np.array(mw),
-        'mag_disturbed': int(f._mag_disturbed),
-        'mag_disturbed_since': _nan(f._mag_disturbed_since),
-        'last_mag_time': _nan(f._last_mag_time),
-        'mag_reference_samples': f._mag_reference_samples,
-        'skipped_nis': f._skipped['accel_nis_gate'],
-        'skipped_mag_disturbed': f._skipped['mag_disturbed'],
-        'zero_rate_updates': f.zero_rate_updates,
-        'external_accel_updates': f.external_accel_updates,
-        'mag_reference_renewals': f.mag_reference_renewals,
-        'last_dt': core.last_dt, 'last_nis_accel': core.last_nis_accel,
-        'last_nis_mag': core.last_nis_mag, 'imu_count': core.imu_count,
-        'mag_count': core.mag_count,
-        'has_last_imu': int(core._last_imu_ns is not None),
-        'lp_accel': _arr3(f._lp_accel), 'accel_world_lp': _arr3(f._accel_world_lp),
-        'last_accel_time': _nan(f._last_accel_time), 'innovations': f._innovations,
-        'has_gyro_prev': int(f._gyro_prev is not None), 'gyro_prev': _arr3(f._gyro_prev),
-        'has_pending_mag': int(core._pending_mag is not None),
-        'pending_mag': _arr3(core._pending_mag),
-        'last_imu_ns': core._last_imu_ns if core._last_imu_ns is not None else None,
-    }
-
-
-_ORACLE_NAMES = ('q', 'gyro_bias', 'accel_bias', 'P', 'initialized', 'heading_aligned', 'time',
-                 'rest_time', 'at_rest', 'rest_gyro_ok', 'has_lp_gyro', 'lp_gyro',
-                 'n_innovations', 'external_accel', 'R_external', 'mag_strength', 'mag_dip',
-                 'mag_ref', 'mag_disturbed', 'mag_disturbed_since', 'last_mag_time',
-                 'mag_reference_samples', 'skipped_nis', 'skipped_mag_disturbed',
-                 'zero_rate_updates', 'external_accel_updates', 'mag_reference_renewals',
-                 'last_dt', 'last_nis_accel', 'last_nis_mag', 'imu_count', 'mag_count',
-                 'has_last_imu', 'last_imu_ns', 'lp_accel', 'accel_world_lp',
-                 'last_accel_time', 'innovations', 'has_gyro_prev', 'gyro_prev',
-                 'has_pending_mag', 'pending_mag')
-# Fields compared only while their flag is set (undefined otherwise).
-_VALID_WHEN = {'lp_gyro': 'has_lp_gyro', 'lp_accel': 'initialized',
-               'accel_world_lp': 'initialized', 'gyro_prev': 'has_gyro_prev',
-               'pending_mag': 'has_pending_mag'}
-
-
-@lru_cache(maxsize=None)
-def _compare_plan(valid):
-    """Return the compared fields as (name, block, flat indices, tolerance) rows.
-
-    :param valid: the names of _VALID_WHEN whose flag is set.
-    """
-    rows = []
-    for name in _ORACLE_NAMES:
-        if name == 'last_imu_ns' or (name in _VALID_WHEN and name not in valid):
-            continue
-        block = layout.STATE_F if name in layout.STATE_F.by_name else layout.STATE_I
-        sl = block.slice(name)
-        tol = TOL if name in ('q', 'gyro_bias', 'accel_bias', 'P') else STATE_TOL
-        rows.append((name, block is layout.STATE_F, np.arange(sl.start, sl.stop), tol))
-    return rows
-
-
-def _flatten(ref, state):
-    """Return (oracle values, kernel values, tolerances, names) as flat arrays."""
-    plan = _compare_plan(frozenset(k for k, flag in _VALID_WHEN.items() if ref[flag]))
-    want = np.concatenate([np.asarray(ref[n], dtype=float).ravel() for n, _, _, _ in plan])
-    got = np.concatenate([(state.f[0] if is_f else state.i[0].astype(float))[idx]
-                          for _, is_f, idx, _ in plan])
-    tol = np.concatenate([np.full(len(idx), t) for _, _, idx, t in plan])
-    names = [n for n, _, idx, _ in plan for _ in idx]
-    return want, got, tol, names
-
-
-def _close_vec(a, b, tol):
-    """Return elementwise: both NaN, or |a - b| <= tol max(1, |b|)."""
-    nan_a, nan_b = np.isnan(a), np.isnan(b)
-    with np.errstate(invalid='ignore'):
-        ok = np.abs(a - b) <= tol * np.maximum(1.0, np.abs(b))
-    return np.where(nan_a | nan_b, nan_a & nan_b, ok)
-
-
-def _close(a, b, tol):
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    same_nan = np.isnan(a) == np.isnan(b)
-    diff = np.where(np.isnan(a) | np.isnan(b), 0.0, np.abs(a - b))
-    scale = np.maximum(1.0, np.abs(np.nan_to_num(b)))
-    return bool(np.all(same_nan) and np.all(diff <= tol * scale))
-
-
-class _Oracle:
-    """An EstimatorCore that remembers the last reason counted per message."""
-
-    def __init__(self, fs, ns):
-        self.core = PythonCore(fs, ns)
-        self.last = None
-        count = self.core._count
-
-        def counting(reason, now_ns=None, detail=''):
-            self.last = reason
-            count(reason, now_ns, detail)
-        self.core._count = counting
-
-    def feed(self, events, e):
-        """Process event ``e``; return (outcome name, yielded an estimate)."""
-        self.last = None
-        msg = _message(events, e)
-        if events.kinds[e] == layout.IMU:
-            was = self.core.filter.initialized
-            est = self.core.on_imu(msg)
-            if self.last is not None:
-                return self.last, est is not None
-            return ('ok' if was else 'initialized'), est is not None
-        was_init = self.core.filter.initialized
-        res_before = self.core.filter.last_mag_update
-        self.core.on_mag(msg)
-        if self.last is not None:
-            return self.last, False
-        if not was_init:
-            return 'mag_pending', False
-        if not self.core.filter.settings.use_mag:
-            return 'mag_disabled', False
-        res = self.core.filter.last_mag_update
-        if res is not None and res is not res_before and res.reason == 'heading_aligned':
-            return 'heading_aligned', False
-        return 'ok', False
+def _records_agree(a, b, where):
+    assert np.array_equal(np.isnan(a), np.isnan(b)), where
+    ok = ~np.isnan(a)
+    assert np.all(np.abs(a[ok] - b[ok]) <= NIS_TOL * np.maximum(1.0, np.abs(a[ok]))), where
 
 
 def check_events(events, fs, ns=None, inject_at=None, inject=None):
-    """Run both over ``events`` one at a time and compare after every event.
+    """Run the kernel and the reference over ``events`` one at a time, compare after each.
 
-    :param inject: ``f(ekf, state)`` called on both before event ``inject_at`` to put the same
-        (unusual) values into the oracle's filter and the kernel's state.
-    :returns: ``{reason: count}`` of the outcomes seen (for coverage assertions).
+    :param inject: ``f(state)`` called on both states before event ``inject_at`` to put the
+        same (unusual) values into them.
+    :returns: ``{outcome name: count}`` of the outcomes seen (for coverage assertions).
     """
     ns = ns if ns is not None else NodeSettings()
-    oracle = _Oracle(fs, ns)
     kf = KernelFilter([fs], ns)
+    rf = KernelFilter([fs], ns, backend='reference')
+    check_states(rf.state.f, rf.state.i, kf.state.f, kf.state.i, 'after reset')
     seen = {}
     for e in range(len(events)):
         if e == inject_at:
-            inject(oracle.core.filter, kf.state)
-        want, est = oracle.feed(events, e)
-        res = kf.run(events.slice(e, e + 1), reasons=True, record='imu')
-        got = layout.REASONS[int(res.reasons[0, 0])]
-        seen[want] = seen.get(want, 0) + 1
-        where = f'event {e} (kind {events.kinds[e]}, want {want}, got {got})'
-        assert got == want, where
-        assert kf.counters() == oracle.core.counters, where
-        if events.kinds[e] == layout.IMU:
-            rec = res.record[0, 0]
-            assert np.isnan(rec[0]) != est, where
-        ref = _oracle_fields(oracle.core)
-        if ref['last_imu_ns'] is not None:
-            assert int(kf.state.last_imu_ns[0]) == ref['last_imu_ns'], where
-        want_v, got_v, tol, names = _flatten(ref, kf.state)
-        bad = ~_close_vec(got_v, want_v, tol)
-        assert not np.any(bad), f'{where}: ' + ', '.join(
-            f'{names[j]} {got_v[j]!r} != {want_v[j]!r}' for j in np.flatnonzero(bad)[:5])
+            inject(rf.state)
+            inject(kf.state)
+        one = events.slice(e, e + 1)
+        want = rf.run(one, reasons=True, record='imu')
+        got = kf.run(one, reasons=True, record='imu')
+        name = layout.REASONS[int(want.reasons[0, 0])]
+        seen[name] = seen.get(name, 0) + 1
+        where = f'event {e} (kind {events.kinds[e]}, reference {name}, kernel ' \
+                f'{layout.REASONS[int(got.reasons[0, 0])]})'
+        assert got.reasons[0, 0] == want.reasons[0, 0], where
+        check_states(rf.state.f, rf.state.i, kf.state.f, kf.state.i, where)
+        _records_agree(want.record, got.record, where)
+    assert kf.counters() == rf.counters()
     return seen
 
 
@@ -237,7 +99,7 @@ def check_events(events, fs, ns=None, inject_at=None, inject=None):
 
 @lru_cache(maxsize=None)
 def _bag(name):
-    a = batched.load_arrays(BAGS_DIR / name)
+    a = bag_arrays(str(BAGS_DIR / name))
     return a.kinds, a.stamps_ns, a.values
 
 
@@ -313,7 +175,6 @@ def messy_events():
 
 
 def test_defaults_on_a_synthetic_recording():
-    assert set(_oracle_fields(PythonCore())) == set(_ORACLE_NAMES)
     seen = check_events(synthetic_events(), FilterSettings())
     assert seen['ok'] > 500 and seen['initialized'] == 1 and seen['heading_aligned'] == 1
 
@@ -399,34 +260,23 @@ def test_message_covariances():
     covs[11, 0] = np.nan                          # invalid
     covs[12] = 0.0                                # unknown: configured noise
     covs[13, 0] = -2.0                            # not positive definite
+    covs[14, 0] = -1.0                            # unknown (the -1 convention)
+    covs[15, [1, 3]] = 1e-12                      # symmetric to round-off: valid
     flags, r = covariance_flags(covs)
-    assert flags[10] == flags[11] == flags[13] == layout.FLAG_COV_INVALID and flags[12] == 0
+    assert flags[10] == flags[11] == flags[13] == layout.FLAG_COV_INVALID
+    assert flags[12] == flags[14] == 0
+    # The batch pre-pass decides as the core's per-message rule (message_covariance).
+    for row, flag, rr in zip(covs, flags, r):
+        want = message_covariance(row)
+        if want is False:
+            assert flag == layout.FLAG_COV_INVALID
+        elif want is None:
+            assert flag == 0
+        else:
+            assert flag == layout.FLAG_COV_GIVEN and np.array_equal(rr, want.reshape(9))
     ev = Events.from_arrays(ev.kinds, ev.stamps, ev.values, flags, r)
-    # the oracle reads the raw covariance; give it the same (symmetric where valid)
-    raw = covs.copy()
-    ok = flags == layout.FLAG_COV_GIVEN
-    raw[ok] = r[ok]
-    oracle_ev = Events(ev.kinds, ev.stamps, ev.values, ev.flags, raw)
-    ns = NodeSettings(use_message_covariance=True)
-    seen = _check_pair(oracle_ev, ev, FilterSettings(), ns)
+    seen = check_events(ev, FilterSettings(), NodeSettings(use_message_covariance=True))
     assert seen.get('accel_cov_invalid', 0) + seen.get('mag_cov_invalid', 0) >= 3
-
-
-def _check_pair(oracle_events, kernel_events, fs, ns):
-    """check_events with the oracle fed raw covariances and the kernel the pre-pass ones."""
-    oracle = _Oracle(fs, ns)
-    kf = KernelFilter([fs], ns)
-    seen = {}
-    for e in range(len(kernel_events)):
-        want, _ = oracle.feed(oracle_events, e)
-        res = kf.run(kernel_events.slice(e, e + 1), reasons=True)
-        got = layout.REASONS[int(res.reasons[0, 0])]
-        seen[want] = seen.get(want, 0) + 1
-        assert got == want, e
-        assert kf.counters() == oracle.core.counters, e
-        assert _close(kf.state.q[0], oracle.core.filter.q, TOL), e
-        assert _close(kf.state.P[0], oracle.core.filter.P, TOL), e
-    return seen
 
 
 def test_broad_yaml_settings():
@@ -445,13 +295,13 @@ def test_bundled_bag_seed_reference():
 
 
 def test_broad_trial_slice():
-    bags = sorted(p for p in BROAD_DIR.glob('**/metadata.yaml')) if BROAD_DIR.exists() else []
-    if not bags:
-        pytest.skip('no BROAD data')
-    a = batched.load_arrays(bags[0].parent)
+    """A slice from the middle of the BROAD trial of ``reference_compare`` (read once)."""
+    if not BROAD_TRIAL.exists():
+        pytest.skip(f'no BROAD data ({BROAD_DIR})')
+    a = bag_arrays(str(BROAD_TRIAL))
     fs, ns = load_settings([CONFIG_DIR / 'broad.yaml'])
-    check_events(Events.from_arrays(a.kinds[:1500], a.stamps_ns[:1500], a.values[:1500]),
-                 fs, ns)
+    sl = slice(50000, 51500)
+    check_events(Events.from_arrays(a.kinds[sl], a.stamps_ns[sl], a.values[sl]), fs, ns)
 
 
 def test_mixed_sets_in_one_call_equal_the_sets_one_by_one():
@@ -513,20 +363,16 @@ def _small_angle_sides(events):
     return int(np.sum(theta < 1e-2)), int(np.sum(theta >= 1e-2)), int(np.sum(0.5 * theta < 1e-4))
 
 
-def _indefinite_p(ekf, state):
+def _indefinite_p(state):
     """Give the attitude block of P an indefinite value (no S can be factored)."""
-    block = np.diag([0.04, -0.04, 0.04])
-    ekf._P[0:3, 0:3] = block
-    state.P[0, 0:3, 0:3] = block
+    state.P[0, 0:3, 0:3] = np.diag([0.04, -0.04, 0.04])
 
 
-def _negative_p(ekf, state):
-    ekf._P[0:3, 0:3] = -np.eye(3)
+def _negative_p(state):
     state.P[0, 0:3, 0:3] = -np.eye(3)
 
 
-def _nan_p(ekf, state):
-    ekf._P[0, 0] = np.nan
+def _nan_p(state):
     state.P[0, 0, 0] = np.nan
 
 
@@ -568,7 +414,7 @@ def test_coverage_guard_every_outcome_and_both_sides_of_the_thresholds():
         kf = KernelFilter([fs], ns)
         if inject_at is not None:
             kf.run(ev.slice(0, inject_at))
-            inject(SimpleNamespace(_P=np.zeros((9, 9))), kf.state)
+            inject(kf.state)
             ev = ev.slice(inject_at, len(ev))
         seen.update(layout.REASONS[c] for c in np.unique(kf.run(ev, reasons=True).reasons))
         return kf
@@ -602,13 +448,19 @@ def test_coverage_guard_every_outcome_and_both_sides_of_the_thresholds():
     assert series > 0 and closed > 0 and sinc > 0
 
 
-def test_estimator_core_equals_the_python_core_on_messy_input():
-    """The node's and the replay's EstimatorCore (kernel) equals the rules in Python."""
+@pytest.mark.parametrize('backend', ['kernel', 'reference'])
+def test_estimator_core_per_message_equals_its_batch_and_the_reference(backend):
+    """The node's path (``on_imu``/``on_mag``) equals the replay's (``run_events``).
+
+    On messy input with every rule on: the estimates, the counters, the counts and the log
+    lines' reasons; ``backend='reference'``: the core on the reference equals the kernel's.
+    """
     from estimator.core import EstimatorCore
     ns = NodeSettings(max_accel=150.0, max_gyro_rate=30.0, accel_rejection_threshold=5.0)
     fs = FilterSettings(rest_detection=True, mag_norm_tolerance=0.2)
     ev = messy_events()
-    core, ref = EstimatorCore(fs, ns), PythonCore(fs, ns)
+    core, other = EstimatorCore(fs, ns), EstimatorCore(fs, ns, backend=backend)
+    assert other.filter.backend == backend
     batch = EstimatorCore(fs, ns)
     res, estimated = batch.run_events(ev)
     rows = iter(res.record[estimated, 0])
@@ -616,7 +468,7 @@ def test_estimator_core_equals_the_python_core_on_messy_input():
     for e in range(len(ev)):
         msg = _message(ev, e)
         if ev.kinds[e] == layout.IMU:
-            got, want = core.on_imu(msg), ref.on_imu(msg)
+            got, want = core.on_imu(msg), other.on_imu(msg)
             assert (got is None) == (want is None), e
             if got is not None:
                 n_est += 1
@@ -626,10 +478,10 @@ def test_estimator_core_equals_the_python_core_on_messy_input():
                 assert np.array_equal(next(rows)[0:4], got.orientation), e
         else:
             core.on_mag(msg)
-            ref.on_mag(msg)
-        assert core.counters == ref.counters, e
+            other.on_mag(msg)
+        assert core.counters == other.counters, e
     assert n_est > 300 and core.counters == batch.counters
-    assert core.imu_count == ref.imu_count == batch.imu_count
-    assert core.mag_count == ref.mag_count == batch.mag_count
+    assert core.imu_count == other.imu_count == batch.imu_count
+    assert core.mag_count == other.mag_count == batch.mag_count
     lines = core.pop_log()
     assert {r for _, r, _ in lines} == set(core.counters)

@@ -1,26 +1,19 @@
-"""The numpy reference (estimator.filter.reference) against today's Python filter.
+"""The numpy reference (estimator.filter.reference) on its own: batching, state, arguments.
 
-The oracle: ``EstimatorCore``'s input rules driving ``AttitudeEKF`` (``python_core``). After
-every event of every case: q, P and the biases to 1e-12, every other state field the
-oracle has to 1e-12 (relative for fields in tesla), the event's outcome code, the counters and
-the int fields exactly. Then: mixed sets in one call equal the sets one by one, a state copied
-after k events continues as one run, and a coverage guard: every reason code and both sides of
-every threshold were reached by the cases compared here.
+Mixed sets in one call equal the sets one by one, a state copied after k events continues as
+one run, the record's modes, clear errors for bad arguments, and its constants are the core's.
+(The reference against the kernel after every event: ``test_reference_kernel``; its algebra
+and behaviour step by step: ``test_filter_math``, ``test_filter_features``.)
 """
 
 from conftest import BROAD_DIR
 import numpy as np
 import pytest
 from reference_cases import events, messy, motion
-from reference_compare import arrays, BROAD_CASES, BROAD_TRIAL, CASES, check_coverage, \
-    check_side, MIXED, PYTHON_ORACLE, run_case
+from reference_compare import arrays, BROAD_CASES, BROAD_TRIAL, CASES, MIXED
 
 from estimator.filter import layout, reference as ref
 from estimator.settings import FilterSettings, NodeSettings
-
-needs_oracle = pytest.mark.skipif(not PYTHON_ORACLE, reason='no Python oracle (the rules of '
-                                  'EstimatorCore driving AttitudeEKF)')
-
 
 def skip_without_broad(name):
     """Skip a case of the BROAD data when it is not there."""
@@ -31,18 +24,6 @@ def skip_without_broad(name):
 def available_cases():
     """Return the names of the cases whose data are present."""
     return [n for n in CASES if n not in BROAD_CASES or BROAD_TRIAL.exists()]
-
-
-@needs_oracle
-@pytest.mark.parametrize('name', sorted(CASES))
-def test_reference_equals_the_oracle_after_every_event(name):
-    skip_without_broad(name)
-    check_side(run_case(name).oracle, name)
-
-
-@needs_oracle
-def test_coverage_guard_every_reason_and_both_sides_of_every_threshold():
-    check_coverage('oracle', available_cases())
 
 
 # ----------------------------------------------------------------------------- batching
@@ -131,9 +112,9 @@ def test_bad_arguments_are_clear_errors():
         ref.run_events(sw, ru, pa, co, st.f, st.i, *ev, None, None, np.zeros((4, 1, 4)), 1)
 
 
-def test_constants_equal_the_oracles():
-    from estimator import core, ekf
+def test_constants_equal_the_cores():
+    from estimator import core
     assert (ref.PLAUSIBLE_GYRO, ref.PLAUSIBLE_ACCEL, ref.PLAUSIBLE_MAG) == (
         core.PLAUSIBLE_GYRO, core.PLAUSIBLE_ACCEL, core.PLAUSIBLE_MAG)
-    assert (ref.SMALL_ANGLE, ref.MIN_HORIZONTAL_FRACTION, ref.EXTERNAL_ACCEL_WINDOW) == (
-        ekf._SMALL_ANGLE, ekf._MIN_HORIZONTAL_FRACTION, ekf._EXTERNAL_ACCEL_WINDOW)
+    assert ref.SMALL_ANGLE > 2.0 * ref.SMALL_HALF_ANGLE > 0.0
+    assert ref.EXTERNAL_ACCEL_WINDOW == layout.STATE_F.by_name['innovations'].shape[0]

@@ -45,7 +45,7 @@ def test_kernel_equals_the_reference_after_every_event(name):
 
 
 def test_kernel_comparison_reaches_every_reason_and_both_sides_of_every_threshold():
-    check_coverage('kernel', available_cases())
+    check_coverage(available_cases())
 
 
 def test_reference_then_kernel_then_reference_equals_one_run():
