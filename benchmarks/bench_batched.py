@@ -1,10 +1,12 @@
-"""Per set-step cost of the batched filter (the tuner's) against the single filter's step.
+"""Per set-step cost of M parameter sets in one kernel run (the tuner's) against one set's.
 
-One "step" is what a BROAD sample costs: ``predict`` + ``update_accel`` + ``update_mag``.
-Prints the time per step and per set-step at 1, 64, 256 and 1024 parameter sets, and the
-single ``AttitudeEKF`` step measured in the same run. Target (performance issue): 0.3 us per
-set-step at 1024 sets. Beside each ``BatchedEKF`` line, the compiled kernel
-(``estimator.filter``, what ``estimator tune`` now runs) on the same steps and sets.
+One "step" is what a BROAD sample costs: predict + accelerometer update + magnetometer update,
+with ``EstimatorCore``'s input rules. Prints the time per step and per set-step of the compiled
+kernel (``KernelFilter``, what ``estimator tune`` runs) at 1, 64, 256 and 1024 parameter sets,
+against two baselines measured in the same run: the numpy reference
+(``KernelFilter(backend='reference')``, the specification) per set-step on the first
+``--reference-steps`` steps of 4 sets, and the kernel with one set. Target (issue 12): 0.3 us
+per set-step at 1024 sets.
 
 The default settings are the plain filter's; ``--params-file config/broad.yaml`` times the
 configuration ``estimator tune`` runs on BROAD (rest detector, low-pass, learned and gated
@@ -31,8 +33,6 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from bench_filter import kernel_events  # noqa: E402 (benchmarks/ is the script's folder)
-from estimator.batched import BatchedEKF  # noqa: E402
-from estimator.ekf import AttitudeEKF  # noqa: E402
 from estimator.filter.kernel import KernelFilter  # noqa: E402
 from estimator.params import load_settings  # noqa: E402
 from estimator.settings import FilterSettings  # noqa: E402
@@ -46,29 +46,15 @@ def _inputs(n, seed=0):
     return gyro, accel, mag
 
 
-def _run(make, gyro, accel, mag, dt, clock, repeat):
-    best = math.inf
-    for _ in range(repeat):
-        f = make()
-        f.initialize(accel[0], mag[0])
-        t0 = clock()
-        for k in range(1, len(gyro)):
-            f.predict(gyro[k], dt)
-            f.update_accel(accel[k])
-            f.update_mag(mag[k])
-        best = min(best, (clock() - t0) / (len(gyro) - 1))
-    return best
+def _run_kernel(sets, events, n, clock, repeat, backend='kernel'):
+    """Return the best time per step of ``backend`` running ``sets`` over ``events``.
 
-
-def _run_kernel(sets, events, n, clock, repeat):
-    """Return the best time per step of the compiled kernel running ``sets`` over ``events``.
-
-    The events are the same steps (mag 0 and IMU 0 initialise, then IMU k, mag k), run by one
+    The events are the steps (mag 0 and IMU 0 initialise, then IMU k, mag k), run by one
     ``KernelFilter.run`` call with ``EstimatorCore``'s input rules.
     """
     best = math.inf
     for _ in range(repeat):
-        kf = KernelFilter(sets)
+        kf = KernelFilter(sets, backend=backend)
         t0 = clock()
         kf.run(events)
         best = min(best, (clock() - t0) / (n - 1))
@@ -84,6 +70,8 @@ def main(argv=None):
                     help='start from these settings (e.g. config/broad.yaml)')
     ap.add_argument('--cpu', action='store_true', help='thread CPU time, not wall clock')
     ap.add_argument('--repeat', type=int, default=1, help='best of this many runs')
+    ap.add_argument('--reference-steps', type=int, default=100,
+                    help="the reference baseline's steps (4 sets; it is slow)")
     args = ap.parse_args(argv)
     gyro, accel, mag = _inputs(args.steps)
     dt = 1.0 / 285.714
@@ -97,20 +85,25 @@ def main(argv=None):
                               magnetic_field_strength=4.4e-5, magnetic_dip=1.21)
     clock = time.thread_time if args.cpu else time.perf_counter
     events = kernel_events(gyro, accel, mag, dt)
-    single = _run(lambda: AttitudeEKF(base), gyro, accel, mag, dt, clock, args.repeat)
-    print(f'single AttitudeEKF: {single * 1e6:8.1f} us per step')
     rng = np.random.default_rng(1)
+
+    def sets_of(m):
+        return [base.replaced(gyro_noise=float(10 ** rng.uniform(-4, -2)),
+                              accel_noise=float(10 ** rng.uniform(-1, 1))) for _ in range(m)]
+
+    nr = min(args.reference_steps, args.steps)
+    ref = _run_kernel(sets_of(4), kernel_events(gyro[:nr], accel[:nr], mag[:nr], dt), nr, clock,
+                      1, 'reference') / 4
+    print(f'reference M=    4: {ref * 1e6:8.1f} us per set-step (numpy, {nr} steps) '
+          '[baseline]')
+    single = None
     for m in args.sets:
-        sets = [base.replaced(gyro_noise=float(10 ** rng.uniform(-4, -2)),
-                              accel_noise=float(10 ** rng.uniform(-1, 1)))
-                for _ in range(m)]
-        t = _run(lambda: BatchedEKF(sets), gyro, accel, mag, dt, clock, args.repeat)
-        print(f'batched M={m:5d}: {t * 1e6:8.1f} us per step, {t / m * 1e6:8.3f} us per '
-              f'set-step ({single / (t / m):6.1f}x the single filter per set)')
-        tk = _run_kernel(sets, events, len(gyro), clock, args.repeat)
-        print(f'kernel  M={m:5d}: {tk * 1e6:8.1f} us per step, {tk / m * 1e6:8.3f} us per '
-              f'set-step ({single / (tk / m):6.1f}x the single filter per set, '
-              f'{t / tk:5.1f}x BatchedEKF)')
+        tk = _run_kernel(sets_of(m), events, len(gyro), clock, args.repeat)
+        per = tk / m
+        single = per if single is None else single
+        print(f'kernel    M={m:5d}: {tk * 1e6:8.1f} us per step, {per * 1e6:8.3f} us per '
+              f'set-step ({ref / per:8.0f}x the reference, {single / per:5.2f}x the '
+              f'first M per set)')
 
 
 if __name__ == '__main__':

@@ -1,31 +1,31 @@
-"""One filter step of AttitudeEKF against a straightforward numpy implementation of it.
+"""One filter step of the compiled kernel against the numpy reference and VQF, in one run.
 
-One step is ``predict`` + ``update_accel`` + ``update_mag``, as a BROAD sample or an IMU
-message with a magnetometer sample costs. ``ReferenceEKF`` below is the same filter (the
-default settings: ``exact`` integrator with the mean rate, ``skew`` block, continuous process
-noise, robustness features off) written the plain way: dense ``F`` (9, 9) from the closed
-form of ``expm(A dt)``, dense ``Q``, dense ``H`` (3, 9), ``np.linalg.inv(S)`` and Joseph's form
-with ``np.eye(9)`` built in every update. Both run the same steps in the same process; the
-benchmark prints the median time per step of each (``perf_counter`` around every step), the
-ratio, and the largest difference of ``q`` and ``P`` between the two (they must agree to
-1e-12). Target (performance issue): at least 7x.
+One step is predict + accelerometer update + magnetometer update, as a BROAD sample or an IMU
+message with a magnetometer sample costs, with ``EstimatorCore``'s input rules (default
+settings, a slowly turning, shaking body at 100 Hz). Measured in the same process, on the
+same steps:
 
-Beside them, in the same run, the compiled kernel (``estimator.filter``) on the same steps:
-one step called from Python (``KernelEKF.imu`` + ``.mag``: two kernel calls with
-``EstimatorCore``'s input rules) and the kernel's own loop over the steps' arrays (one
-``run_events`` call, per sample), with their ratios to AttitudeEKF's step and the largest
-difference of the final ``q`` from AttitudeEKF's (issue 12 targets: <= 3 us per call,
-<= 0.7 us per sample in the loop).
+* the baseline: the numpy reference (``estimator.filter.reference``, the specification the
+  kernel is tested against), one step called from Python (``KernelEKF(backend='reference')``:
+  ``.imu`` + ``.mag``), median of ``perf_counter`` around each step, on the first
+  ``--reference-steps`` steps (it is slow);
+* the kernel, one step called from Python (``KernelEKF.imu`` + ``.mag``: two kernel calls),
+  median as above, and the kernel's own loop over the steps' arrays (one
+  ``KernelFilter.run`` call), the thread's CPU time per sample (one long call: its wall time
+  would include every preemption on a shared machine, which the medians leave out);
+* VQF 2.1.2 (``pip install -r benchmarks/requirements.txt``; skipped when not installed) on
+  the same samples: its per-sample Python loop (``VQF.update``, median) and ``updateBatch``
+  (CPU time per sample).
 
-The reference multiplies quaternions with the textbook formula and ``np.cross``, as
-``quaternion.multiply`` does; ``np.cross`` on 3-vectors is slow (three calls are about a third
-of the reference step). ``--explicit-product`` writes the product out component by component
-instead, for a ratio that does not rest on that.
+Printed: each figure, the ratios to the reference and to VQF, and the largest difference of
+the kernel's final ``q`` from the reference's on the reference's steps (they must agree to
+1e-12: exit code 1 otherwise). Issue 12 targets: <= 3 us per call, <= 0.7 us per sample in the
+loop, faster than VQF in both.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_filter.py [--steps 100000] [--rounds 3]
-        [--explicit-product]
+    .venv/bin/python benchmarks/bench_filter.py [--steps 100000] [--reference-steps 3000]
+        [--rounds 1] [--frame enu]
 """
 
 import argparse
@@ -40,160 +40,14 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from estimator.ekf import AttitudeEKF  # noqa: E402
 from estimator.filter import layout  # noqa: E402
 from estimator.filter.kernel import Events, KernelEKF, KernelFilter  # noqa: E402
 from estimator.settings import FilterSettings  # noqa: E402
 
-
-def skew(p):
-    """Return ``[p x]`` (3, 3)."""
-    return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
-
-
-def dcm(q):
-    """Return ``C(q) = (eta^2 - e.e) I + 2 e e^T - 2 eta [e x]`` (world to body)."""
-    e, eta = q[:3], q[3]
-    return (eta * eta - e @ e) * np.eye(3) + 2.0 * np.outer(e, e) - 2.0 * eta * skew(e)
-
-
-def qmul(a, b):
-    """Return Hamilton's product ``a (x) b`` in ``[e, eta]`` order."""
-    return np.concatenate([a[3] * b[:3] + b[3] * a[:3] + np.cross(a[:3], b[:3]),
-                           [a[3] * b[3] - a[:3] @ b[:3]]])
-
-
-def qmul_explicit(a, b):
-    """Return Hamilton's product ``a (x) b`` in ``[e, eta]`` order, written out."""
-    a1, a2, a3, a0 = a
-    b1, b2, b3, b0 = b
-    return np.array([a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2, a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3,
-                     a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1, a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3])
-
-
-def transition(w, dt, skew_block=True):
-    """Return ``F = expm(A dt)`` (9, 9) for ``A = [[-[w x], -0.5 I, 0], 0, 0]`` (closed form).
-
-    :param w: bias-corrected rate held over the step, rad/s, body axes, shape (3,).
-    :param dt: step in s.
-    """
-    f = np.eye(9)
-    if not skew_block:
-        f[0:3, 3:6] = -0.5 * dt * np.eye(3)
-        return f
-    rate2 = w @ w
-    theta2 = rate2 * dt * dt
-    if theta2 < 1e-4:
-        s1 = dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0))
-        c1 = dt * dt * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0))
-        s2 = dt ** 3 * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0))
-    else:
-        rate = np.sqrt(rate2)
-        s1 = np.sin(rate * dt) / rate
-        c1 = (1.0 - np.cos(rate * dt)) / rate2
-        s2 = (dt - np.sin(rate * dt) / rate) / rate2
-    wx = skew(w)
-    wx2 = wx @ wx
-    f[0:3, 0:3] = np.eye(3) - s1 * wx + c1 * wx2
-    f[0:3, 3:6] = -0.5 * (dt * np.eye(3) - c1 * wx + s2 * wx2)
-    return f
-
-
-def process_noise(s, dt):
-    """Return the discretised ``Q`` (9, 9) of ``FilterSettings`` ``s`` (continuous model)."""
-    qg, qbg, qba = 0.25 * s.gyro_noise ** 2, s.gyro_bias_noise ** 2, s.accel_bias_noise ** 2
-    q = np.zeros((9, 9))
-    q[0:3, 0:3] = (qg * dt + qbg * dt ** 3 / 12.0) * np.eye(3)
-    q[0:3, 3:6] = q[3:6, 0:3] = -0.25 * qbg * dt * dt * np.eye(3)
-    q[3:6, 3:6] = qbg * dt * np.eye(3)
-    q[6:9, 6:9] = qba * dt * np.eye(3)
-    return q
-
-
-def joseph(p, k, h, r):
-    """Return ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised."""
-    ikh = np.eye(9) - k @ h
-    p = ikh @ p @ ikh.T + k @ r @ k.T
-    return 0.5 * (p + p.T)
-
-
-class ReferenceEKF:
-    """The filter step written the straightforward way, started from an AttitudeEKF's state.
-
-    Default-like settings only (``exact`` integrator, continuous process noise, no robustness
-    feature); ``gyro_step_rate`` and ``a_matrix_block`` are followed.
-
-    :param ekf: an initialised, heading-aligned ``AttitudeEKF``; its state is copied.
-    :param product: the quaternion product, ``qmul`` or ``qmul_explicit``.
-    """
-
-    def __init__(self, ekf, product=qmul):
-        s = ekf.settings
-        if s.integrator != 'exact' or s.process_noise != 'continuous':
-            raise ValueError('ReferenceEKF implements the exact integrator, continuous noise')
-        if not (ekf.initialized and ekf.heading_aligned):
-            raise ValueError('ekf must be initialised with its heading aligned')
-        self.settings = s
-        self.qmul = product
-        self.q = ekf.q
-        self.P = ekf.P
-        self.bg = ekf.gyro_bias
-        self.ba = ekf.accel_bias
-        up = {'enu': [0, 0, 1.0], 'ned': [0, 0, -1.0], 'nwu': [0, 0, 1.0]}[s.world_frame]
-        self.up = np.array(up)
-        self.g = s.gravity * self.up
-        self.m = ekf.magnetic_reference
-        self.gyro_prev = None
-        self.r_accel = s.accel_noise ** 2 * np.eye(3)
-        self.r_mag = s.mag_noise ** 2 * np.eye(3)
-
-    def predict(self, gyro, dt):
-        """Propagate ``q`` (exponential map) and ``P = F P F^T + Q``."""
-        y = np.asarray(gyro, dtype=float)
-        if self.settings.gyro_step_rate == 'mean' and self.gyro_prev is not None:
-            w = 0.5 * (y + self.gyro_prev) - self.bg
-        else:
-            w = y - self.bg
-        self.gyro_prev = y
-        rate = np.linalg.norm(w)
-        half = 0.5 * rate * dt
-        sinc = 0.5 * dt * (1.0 - half * half / 6.0) if half < 1e-4 else np.sin(half) / rate
-        q = self.qmul(self.q, np.append(w * sinc, np.cos(half)))
-        self.q = q / np.linalg.norm(q)
-        f = transition(w, dt, self.settings.a_matrix_block == 'skew')
-        self.P = f @ self.P @ f.T + process_noise(self.settings, dt)
-
-    def _update(self, z, h, r, r3=None):
-        s = h @ self.P @ h.T + r
-        s = 0.5 * (s + s.T)
-        s_inv = np.linalg.inv(s)
-        k = self.P @ h.T @ s_inv
-        if r3 is not None:
-            k[0:3] = np.outer(r3, r3) @ k[0:3]
-            k[3:9] = 0.0
-        self.P = joseph(self.P, k, h, r)
-        dx = k @ z
-        q = self.qmul(self.q, np.append(dx[0:3], 1.0))
-        self.q = q / np.linalg.norm(q)
-        self.bg = self.bg + dx[3:6]
-        self.ba = self.ba + dx[6:9]
-        return z, s, float(z @ s_inv @ z)
-
-    def update_accel(self, accel):
-        """Accelerometer update: ``H = [2 [(C g) x], 0, I]``."""
-        c = dcm(self.q) @ self.g
-        h = np.zeros((3, 9))
-        h[:, 0:3] = 2.0 * skew(c)
-        h[:, 6:9] = np.eye(3)
-        return self._update(np.asarray(accel) - (c + self.ba), h, self.r_accel)
-
-    def update_mag(self, mag):
-        """Magnetometer update: ``H = [2 [(C m) x], 0, 0]``, gain projected on the vertical."""
-        cq = dcm(self.q)
-        c = cq @ self.m
-        h = np.zeros((3, 9))
-        h[:, 0:3] = 2.0 * skew(c)
-        return self._update(np.asarray(mag) - c, h, self.r_mag, r3=cq @ self.up)
+try:
+    from vqf import VQF
+except ImportError:  # a benchmark-only dependency (benchmarks/requirements.txt)
+    VQF = None
 
 
 def inputs(n, seed=0, frame='enu', dt=0.01):
@@ -218,49 +72,6 @@ def inputs(n, seed=0, frame='enu', dt=0.01):
     return gyro, accel, mag
 
 
-def _time_steps(f, gyro, accel, mag, dt):
-    clock = time.perf_counter
-    times = np.empty(len(gyro))
-    predict, update_accel, update_mag = f.predict, f.update_accel, f.update_mag
-    for k in range(len(gyro)):
-        t0 = clock()
-        predict(gyro[k], dt)
-        update_accel(accel[k])
-        update_mag(mag[k])
-        times[k] = clock() - t0
-    return times
-
-
-def compare(settings, gyro, accel, mag, dt, product=qmul):
-    """Run AttitudeEKF and ReferenceEKF on the same steps; return (times_fast, times_ref, dq, dP).
-
-    ``dq`` and ``dP`` are the largest absolute differences of ``q`` and ``P`` over all steps;
-    ``product`` is the reference's quaternion product.
-    """
-    fast = AttitudeEKF(settings)
-    fast.initialize(accel[0], mag[0])
-    ref = ReferenceEKF(fast, product)
-    clock = time.perf_counter
-    n = len(gyro)
-    t_fast, t_ref = np.empty(n - 1), np.empty(n - 1)
-    dq = dp = 0.0
-    for k in range(1, n):
-        t0 = clock()
-        fast.predict(gyro[k], dt)
-        fast.update_accel(accel[k])
-        fast.update_mag(mag[k])
-        t1 = clock()
-        ref.predict(gyro[k], dt)
-        ref.update_accel(accel[k])
-        ref.update_mag(mag[k])
-        t2 = clock()
-        t_fast[k - 1], t_ref[k - 1] = t1 - t0, t2 - t1
-        if k % 16 == 0 or k == n - 1:
-            dq = max(dq, float(np.abs(fast.q - ref.q).max()))
-            dp = max(dp, float(np.abs(fast.P - ref.P).max()))
-    return t_fast, t_ref, dq, dp
-
-
 def kernel_events(gyro, accel, mag, dt):
     """Return the steps as kernel ``Events``: mag 0, IMU 0 (initialises), then IMU k, mag k."""
     n = len(gyro)
@@ -275,81 +86,103 @@ def kernel_events(gyro, accel, mag, dt):
     return Events.from_arrays(kinds, stamps, values)
 
 
-def kernel_timings(settings, gyro, accel, mag, dt):
-    """Time the compiled kernel on the same steps; return (per-call times, loop us, dq).
+def per_call(settings, gyro, accel, mag, dt, backend):
+    """Time one step called from Python with ``backend``; return (times (n - 1,), final q).
 
-    Per call: one step = ``KernelEKF.imu`` + ``KernelEKF.mag`` (two kernel calls from Python,
-    with ``EstimatorCore``'s rules), timed as ``compare`` times AttitudeEKF (median of the
-    steps). Loop: one ``run_events`` over all the steps' arrays, the thread's CPU time per
-    sample (one long call: its wall time would include every preemption on a shared machine,
-    which the medians leave out). ``dq``: the largest difference of the
-    final ``q`` from AttitudeEKF's (both paths).
+    A step is ``KernelEKF.imu`` + ``KernelEKF.mag`` (the node's per-message path) after the
+    first sample's field and IMU message initialised the filter.
     """
-    ev = kernel_events(gyro, accel, mag, dt)
-    ref = AttitudeEKF(settings)
-    ref.initialize(accel[0], mag[0])
-    for k in range(1, len(gyro)):
-        ref.predict(gyro[k], dt)
-        ref.update_accel(accel[k])
-        ref.update_mag(mag[k])
-    one = KernelEKF(settings)
-    one.mag(int(ev.stamps[0]), mag[0])
-    one.imu(int(ev.stamps[1]), gyro[0], accel[0])
+    one = KernelEKF(settings, backend=backend)
+    t_ns = int(round(dt * 1e9))
+    stamps = (1_000_000_000 + np.arange(len(gyro), dtype=np.int64) * t_ns).tolist()
+    one.mag(stamps[0], mag[0])
+    one.imu(stamps[0], gyro[0], accel[0])
     clock = time.perf_counter
     n = len(gyro)
     times = np.empty(n - 1)
     g, a, m = gyro.tolist(), accel.tolist(), mag.tolist()
-    st = ev.stamps[0::2].tolist()
     imu, upd = one.imu, one.mag
     for k in range(1, n):
         t0 = clock()
-        imu(st[k], g[k], a[k])
-        upd(st[k], m[k])
+        imu(stamps[k], g[k], a[k])
+        upd(stamps[k], m[k])
         times[k - 1] = clock() - t0
-    dq = float(np.abs(one.q - ref.q).max())
-    batch = KernelFilter([settings])
-    t0 = time.thread_time()  # CPU time: one long call, so preemption would count in wall time
-    batch.run(ev)
-    loop_us = (time.thread_time() - t0) / n * 1e6
-    dq = max(dq, float(np.abs(batch.state.q[0] - ref.q).max()))
-    return times, loop_us, dq
+    return times, one.q
+
+
+def kernel_loop(settings, gyro, accel, mag, dt):
+    """Return (CPU us per sample, final q) of one ``KernelFilter.run`` over all the steps."""
+    ev = kernel_events(gyro, accel, mag, dt)
+    kf = KernelFilter([settings])
+    t0 = time.thread_time()
+    kf.run(ev)
+    return (time.thread_time() - t0) / len(gyro) * 1e6, kf.state.q[0].copy()
+
+
+def vqf_timings(gyro, accel, mag, dt):
+    """Return VQF's (per-sample Python loop times, updateBatch CPU us per sample), or None."""
+    if VQF is None:
+        return None
+    f = VQF(dt)
+    clock = time.perf_counter
+    n = len(gyro)
+    times = np.empty(n)
+    g, a, m = (np.ascontiguousarray(x) for x in (gyro, accel, mag))
+    update = f.update
+    for k in range(n):
+        t0 = clock()
+        update(g[k], a[k], m[k])
+        times[k] = clock() - t0
+    batch = VQF(dt)
+    t0 = time.thread_time()
+    batch.updateBatch(g, a, m)
+    return times, (time.thread_time() - t0) / n * 1e6
 
 
 def main(argv=None):
     """Run the benchmark and print the figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--steps', type=int, default=100_000, help='filter steps per round')
+    ap.add_argument('--reference-steps', type=int, default=3000,
+                    help="the reference's steps (the first of them; it is slow)")
     ap.add_argument('--rounds', type=int, default=1, help='repeat and report each round')
     ap.add_argument('--frame', default='enu', choices=['enu', 'ned', 'nwu'])
-    ap.add_argument('--explicit-product', action='store_true',
-                    help='the reference writes the quaternion product out (no np.cross)')
     args = ap.parse_args(argv)
     dt = 0.01
     gyro, accel, mag = inputs(args.steps + 1, frame=args.frame, dt=dt)
     settings = FilterSettings(world_frame=args.frame)
-    product = 'written out' if args.explicit_product else 'with np.cross'
-    print(f'{args.steps} steps (predict + accel + mag update), world frame {args.frame}, '
-          f'default settings, reference quaternion product {product}; median of '
-          'perf_counter around each step')
+    nr = min(args.reference_steps, args.steps) + 1
+    print(f'{args.steps} steps (predict + accel + mag update, EstimatorCore\'s rules), world '
+          f'frame {args.frame}, default settings; per call: median of perf_counter around each '
+          f'step; loop: thread CPU time per sample; the reference on the first {nr - 1} steps')
+    if VQF is None:
+        print('VQF not installed (pip install -r benchmarks/requirements.txt): its lines are '
+              'skipped')
     worst = 0.0
     for r in range(args.rounds):
-        t_fast, t_ref, dq, dp = compare(settings, gyro, accel, mag, dt,
-                                        qmul_explicit if args.explicit_product else qmul)
-        mf, mr = np.median(t_fast) * 1e6, np.median(t_ref) * 1e6
-        pf, pr = np.percentile(t_fast, 90) * 1e6, np.percentile(t_ref, 90) * 1e6
-        print(f'round {r + 1}: AttitudeEKF {mf:6.1f} us (p90 {pf:6.1f})'
-              f'  reference numpy {mr:6.1f} us (p90 {pr:6.1f})'
-              f'  ratio {mr / mf:5.2f}x  max |dq| {dq:.1e}  max |dP| {dp:.1e}')
-        worst = max(worst, dq, dp)
-        t_kernel, loop_us, dqk = kernel_timings(settings, gyro, accel, mag, dt)
-        mk, pk = np.median(t_kernel) * 1e6, np.percentile(t_kernel, 90) * 1e6
-        print(f'round {r + 1}: kernel per call {mk:6.2f} us (p90 {pk:6.2f})'
-              f'  kernel loop {loop_us:6.3f} us CPU per sample'
-              f'  AttitudeEKF / kernel per call {mf / mk:6.1f}x, / kernel loop '
-              f'{mf / loop_us:6.1f}x  max |dq| vs AttitudeEKF {dqk:.1e}')
-        worst = max(worst, dqk)
-    if worst > 1e-12:
-        print(f'FAIL: the two differ by {worst:.1e} > 1e-12')
+        t_ref, q_ref = per_call(settings, gyro[:nr], accel[:nr], mag[:nr], dt, 'reference')
+        t_k, q_k = per_call(settings, gyro, accel, mag, dt, 'kernel')
+        _, q_k_ref = per_call(settings, gyro[:nr], accel[:nr], mag[:nr], dt, 'kernel')
+        loop_us, q_loop = kernel_loop(settings, gyro, accel, mag, dt)
+        dq = max(float(np.abs(q_k_ref - q_ref).max()), float(np.abs(q_loop - q_k).max()))
+        worst = max(worst, dq)
+        mr, mk = np.median(t_ref) * 1e6, np.median(t_k) * 1e6
+        pr, pk = np.percentile(t_ref, 90) * 1e6, np.percentile(t_k, 90) * 1e6
+        print(f'round {r + 1}: reference per call {mr:8.1f} us (p90 {pr:8.1f})  [baseline]')
+        print(f'round {r + 1}: kernel per call    {mk:8.2f} us (p90 {pk:8.2f})  '
+              f'{mr / mk:7.1f}x the reference')
+        print(f'round {r + 1}: kernel loop        {loop_us:8.3f} us CPU per sample  '
+              f'{mr / loop_us:7.1f}x the reference per call  '
+              f'max |dq| kernel vs reference {dq:.1e}')
+        v = vqf_timings(gyro, accel, mag, dt)
+        if v is not None:
+            mv, loop_v = np.median(v[0]) * 1e6, v[1]
+            print(f'round {r + 1}: VQF per call       {mv:8.2f} us  '
+                  f'(kernel / VQF time per call {mk / mv:5.2f}; < 1: the kernel is faster)')
+            print(f'round {r + 1}: VQF updateBatch    {loop_v:8.3f} us CPU per sample  '
+                  f'(kernel loop / VQF updateBatch {loop_us / loop_v:5.2f})')
+    if not worst <= 1e-12 or math.isnan(worst):
+        print(f'FAIL: the kernel and the reference differ by {worst:.1e} > 1e-12')
         return 1
     return 0
 

@@ -2,8 +2,8 @@
 
 ``EstimatorCore`` takes duck-typed ``sensor_msgs/Imu`` and ``sensor_msgs/MagneticField``
 messages (rclpy or rosbags classes: same field names) and runs each through the compiled
-filter kernel (``estimator.filter``: the rules below and ``AttitudeEKF``'s filter, in C, on the
-state arrays of ``estimator.filter.layout``; ``self.filter`` is its ``AttitudeEKF``-like view):
+filter kernel (``estimator.filter``: the rules below and the filter, in C, on the state arrays
+of ``estimator.filter.layout``; ``self.filter`` is its ``KernelEKF`` view):
 
 1. The first valid IMU message initialises the filter from its accelerometer (and from the
    latest magnetometer message when one has arrived and ``use_mag`` is on) and already yields
@@ -424,7 +424,7 @@ class EstimatorCore:
     def set_parameters(self, changes):
         """Validate all ``{name: value}`` changes, then apply them all, or none.
 
-        Filter settings are applied as ``AttitudeEKF.set_settings`` does (state kept). Read-only
+        Filter settings are applied as ``KernelEKF.set_settings`` does (state kept). Read-only
         parameters (frames, QoS) cannot change once the core exists.
 
         :returns: ``(ok, reason)``; ``reason`` is '' on success.

@@ -1008,7 +1008,7 @@ def format_report(result):
         lines.append(f'attitude error RMSE {m["angle_rmse_deg"]:.3f} deg (inclination '
                      f'{m["inclination_rmse_deg"]:.3f}, heading {m["heading_rmse_deg"]:.3f}), '
                      f'max {m["max_error_deg"]:.3f} deg')
-        lines.append(metrics.format_note_line('AttitudeEKF', m['note_mse'], m['note_rmse']))
+        lines.append(metrics.format_note_line('estimator', m['note_mse'], m['note_rmse']))
         conv = m['convergence_time_s']
         thr = m['convergence_threshold_deg']
         lines.append(f'convergence time (error stays below {thr:g} deg): '

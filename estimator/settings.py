@@ -106,7 +106,7 @@ class _Validated:
 
 @dataclass(frozen=True)
 class FilterSettings(_Validated):
-    """Settings of the quaternion indirect Kalman filter (``estimator.ekf``).
+    """Settings of the quaternion indirect Kalman filter (``estimator.filter``).
 
     Noise values are standard deviations. With ``process_noise: continuous`` (the default)
     the process-noise values are densities and ``Q`` is discretised with each step's ``dt``;

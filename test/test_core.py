@@ -4,11 +4,11 @@ import math
 
 import numpy as np
 import pytest
+from reference_steps import ReferenceSteps
 
 from estimator import bag
 from estimator import quaternion as quat
 from estimator.core import ERROR, EstimatorCore, OK, WARN
-from estimator.ekf import AttitudeEKF
 from estimator.settings import FilterSettings, NodeSettings
 
 G = 9.80665
@@ -37,7 +37,7 @@ def _scenario(n=300, seed=3):
 def test_first_imu_initialises_and_gives_an_estimate_then_matches_the_filter():
     fs = FilterSettings(accel_noise=0.05)
     core = EstimatorCore(fs, NodeSettings())
-    ekf = AttitudeEKF(fs)
+    ekf = ReferenceSteps(fs)
     data = _scenario()
     for k, (t, gyro, accel, mag, _) in enumerate(data):
         core.on_mag(bag.mag_msg(t, 'imu', mag))
@@ -51,11 +51,11 @@ def test_first_imu_initialises_and_gives_an_estimate_then_matches_the_filter():
             ekf.update_accel(accel)
         assert est is not None
         assert est.stamp_ns == t and est.frame_id == 'imu'
-        # the core runs the compiled kernel: the Python filter's results to round-off
+        # the core runs the compiled kernel: the reference's steps to round-off
         np.testing.assert_allclose(est.orientation, ekf.q, rtol=0, atol=1e-12)
         np.testing.assert_allclose(est.orientation_covariance,
-                                   ekf.orientation_covariance_world().ravel(), rtol=1e-10,
-                                   atol=1e-18)
+                                   ekf.record()['orientation_covariance'].ravel(), rtol=1e-10,
+                                   atol=1e-14)
         np.testing.assert_array_equal(est.angular_velocity, gyro)
         np.testing.assert_array_equal(est.angular_velocity_covariance, np.eye(3).ravel())
     err = quat.angle_between(est.orientation, data[-1][4])

@@ -1,11 +1,11 @@
-"""Long-run numerical health of AttitudeEKF: 10^6 steps of mixed motion.
+"""Long-run numerical health of the filter (the compiled kernel): 10^6 steps of mixed motion.
 
 ``P`` stays symmetric positive definite (eigenvalues checked), ``||q|| = 1`` to 1e-12,
 ``trace(P)`` stays bounded and the estimate stays close to the true attitude (checked every
 ``CHECK_EVERY`` steps, sign invariant, with a bound on the worst and on the mean error).
-The loop calls the filter directly on precomputed arrays (no message objects): one
-``predict`` per step, an accelerometer update every second step and a magnetometer update
-every tenth.
+The motion is precomputed per block and run as one batch of events (``KernelFilter.run``):
+an IMU message per step (its accelerometer marked as not provided every second step: predict
+only) and a magnetometer message every tenth.
 """
 
 import math
@@ -16,7 +16,8 @@ import pytest
 
 from estimator import metrics
 from estimator import quaternion as quat
-from estimator.ekf import AttitudeEKF
+from estimator.filter import layout
+from estimator.filter.kernel import Events, KernelFilter
 from estimator.settings import FilterSettings
 
 pytestmark = pytest.mark.slow
@@ -24,7 +25,9 @@ pytestmark = pytest.mark.slow
 STEPS = 1_000_000
 DT = 0.01
 CHECK_EVERY = 10_000
-BLOCK = 10_000  # motion is precomputed per block of steps
+BLOCK = CHECK_EVERY  # motion is precomputed and run per block of steps
+T0 = 1_000_000_000
+DT_NS = 10_000_000
 G = 9.80665
 MAG_WORLD = np.array([0.0, 2.0e-5, -4.0e-5])  # ENU, T
 # Bounds on the error to the true attitude at the check points (deg). Measured (seed 2024):
@@ -83,7 +86,39 @@ def _block(rng, k0, q):
     return gyro, accel, mag, qs
 
 
+def _events(k0, i0, gyro, accel, mag):
+    """Return the events of steps ``k0 + i0 .. k0 + BLOCK - 1`` of a block (step ``i``).
+
+    Step ``i``: an IMU message (accelerometer marked as not provided when ``i`` is odd), then
+    a magnetometer message when ``i % 10 == 0``.
+    """
+    i = np.arange(i0, BLOCK)
+    with_mag = i % 10 == 0
+    n = len(i) + int(np.sum(with_mag))
+    pos = np.arange(len(i)) + np.concatenate([[0], np.cumsum(with_mag)[:-1]])
+    kinds = np.full(n, layout.MAG, dtype=np.int8)
+    stamps = np.empty(n, dtype=np.int64)
+    values = np.zeros((n, 6))
+    flags = np.zeros(n, dtype=np.int32)
+    kinds[pos] = layout.IMU
+    stamps[pos] = T0 + (k0 + i) * DT_NS
+    values[pos, 0:3], values[pos, 3:6] = gyro[i], accel[i]
+    flags[pos] = np.where(i % 2 == 1, layout.FLAG_NO_ACCEL, 0)
+    mpos = pos[with_mag] + 1
+    stamps[mpos] = stamps[pos[with_mag]]
+    values[mpos, 0:3] = mag[i[with_mag]]
+    return Events.from_arrays(kinds, stamps, values, flags)
+
+
+class _View:
+    """The q and P of set 0 of a ``KernelFilter``."""
+
+    def __init__(self, kf):
+        self.q, self.P = kf.state.q[0].copy(), kf.state.P[0].copy()
+
+
 def _check(f, where, trace_max):
+    f = _View(f)
     q = f.q
     assert abs(math.sqrt(float(q @ q)) - 1.0) <= 1e-12, where
     p = f.P
@@ -100,35 +135,32 @@ def _check(f, where, trace_max):
 def test_a_million_steps_keep_p_spd_q_unit_and_trace_bounded():
     rng = np.random.default_rng(2024)
     fs = FilterSettings()
-    f = AttitudeEKF(fs)
+    f = KernelFilter([fs])
     q0 = quat.from_euler(0.2, -0.1, 0.7)
     gyro, accel, mag, q_true = _block(rng, 0, q0)
     errors = []  # (step, total and inclination error to the true attitude, deg)
-    f.initialize(accel[0], mag[0])
-    trace_max = float(np.trace(f.P)) * 1.5  # never above the initial uncertainty (+ margin)
+    first = Events.from_arrays([layout.MAG, layout.IMU], [T0, T0],
+                               [np.r_[mag[0], 0, 0, 0], np.r_[gyro[0], accel[0]]])
+    assert layout.REASONS[f.run(first, reasons=True).reasons[1, 0]] == 'initialized'
+    trace_max = float(np.trace(f.state.P[0])) * 1.5  # never above the initial uncertainty
     min_eig, traces = math.inf, []
     start = time.perf_counter()
-    predict, upd_a, upd_m = f.predict, f.update_accel, f.update_mag
     k = 1
     while k < STEPS:
         i0 = k % BLOCK
         if i0 == 0:
             gyro, accel, mag, q_true = _block(rng, k, q_true[-1])
-        for i in range(i0, BLOCK):
-            predict(gyro[i], DT)
-            if i % 2 == 0:
-                upd_a(accel[i])
-            if i % 10 == 0:
-                upd_m(mag[i])
-            k += 1
-            if k % CHECK_EVERY == 0 or k == STEPS:
-                e, tr = _check(f, k, trace_max)
-                min_eig, traces = min(min_eig, e), traces + [tr]
-                err = metrics.angle_errors(f.q, q_true[i])
-                errors.append((k, math.degrees(err.total[0]),
-                               math.degrees(err.inclination[0])))
-            if k == STEPS:
-                break
+        f.run(_events(k - i0, i0, gyro, accel, mag))  # the rest of the block
+        k += BLOCK - i0
+        e, tr = _check(f, k, trace_max)  # CHECK_EVERY == BLOCK: a check per block
+        min_eig, traces = min(min_eig, e), traces + [tr]
+        err = metrics.angle_errors(f.state.q[0], q_true[-1])
+        errors.append((k, math.degrees(err.total[0]), math.degrees(err.inclination[0])))
+    counters = f.counters()
+    assert f.state.imu_count[0] == STEPS
+    assert counters.pop('accel_not_provided') == STEPS // 2
+    # the core's rule skips an accelerometer sample of an external burst near free fall
+    assert set(counters) <= {'accel_free_fall'} and counters.get('accel_free_fall', 0) < 10
     elapsed = time.perf_counter() - start
     assert k == STEPS
     # Bounded and settled: the trace of the last 10 % stays within a factor of 3 of itself.

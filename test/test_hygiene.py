@@ -22,12 +22,12 @@ import sys
 from conftest import BROAD_DIR
 import numpy as np
 import pytest
+from reference_steps import ReferenceSteps
 
 from estimator import bag as bagio
 from estimator import quaternion as quat
 from estimator.cli import main as cli_main
 from estimator.core import ERROR, EstimatorCore, message_covariance, OK, REASON_LEVELS, WARN
-from estimator.ekf import AttitudeEKF
 from estimator.replay import replay_bag
 from estimator.settings import FilterSettings, NodeSettings
 # The node fixtures (colcon install, loopback domain, own namespace, lock-step harness).
@@ -148,8 +148,8 @@ def test_rejections_before_initialisation_do_not_initialise():
 # --- skipped accelerometer updates: the prediction continues --------------------------------
 
 def _by_hand(fs, steps):
-    """Run AttitudeEKF on ``[(gyro, accel, do_update)]`` at 100 Hz; return q."""
-    ekf = AttitudeEKF(fs)
+    """Run the reference's filter steps on ``[(gyro, accel, do_update)]`` at 100 Hz; return q."""
+    ekf = ReferenceSteps(fs)
     for i, (g, a, upd) in enumerate(steps):
         if i == 0:
             ekf.initialize(np.array(a))
@@ -280,7 +280,7 @@ def test_message_covariance_parsing():
 def test_message_covariance_is_r_when_enabled(use):
     fs = FilterSettings()
     core = EstimatorCore(fs, NodeSettings(use_message_covariance=use))
-    ekf = AttitudeEKF(fs)
+    ekf = ReferenceSteps(fs)
     ra, rm = np.diag([0.04, 0.09, 0.01]), np.eye(3) * 1e-12
     core.on_mag(mag(T0))
     core.on_imu(imu(T0))

@@ -12,6 +12,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 import numpy as np
 import pytest
+from reference_steps import ReferenceSteps
 from scoring_reference import assert_scores_close, reference_broad, reference_score, \
     reference_scores
 
@@ -21,7 +22,7 @@ from estimator import replay
 from estimator import simulate
 from estimator import spill
 from estimator.cli import main
-from estimator.ekf import AttitudeEKF
+from estimator.filter.kernel import Events, KernelFilter
 from estimator.mounting import world_frame_id
 from estimator.params import load_settings
 from estimator.replay import replay_bag
@@ -57,14 +58,20 @@ def _settings_for(sc, **extra):
                           **extra)
 
 
-def _direct_filter(sc, fs):
-    """Run AttitudeEKF by hand on a scenario's arrays: the sequence the core documents."""
-    ekf = AttitudeEKF(fs)
+def _direct_filter(sc, fs, limit=None):
+    """Run the filter by hand on a scenario's arrays: the sequence the core documents.
+
+    The first ``limit`` IMU samples (default all) with the numpy reference's filter steps
+    (``reference_steps``, no input rules), then the rest with the kernel from that state.
+    """
+    ekf = ReferenceSteps(fs)
     events = [(int(t), 0, k) for k, t in enumerate(sc.stamps_ns)]
     events += [(int(t), 1, k) for k, t in enumerate(sc.mag_stamps_ns)]
     events.sort()
     qs, last, pending = [], None, None
-    for t, kind, k in events:
+    for e, (t, kind, k) in enumerate(events):
+        if limit is not None and len(qs) == limit:
+            return np.concatenate([np.array(qs), _kernel_from(ekf, last, sc, events[e:])])
         if kind == 1:
             if ekf.initialized:
                 ekf.update_mag(sc.mag[k])
@@ -79,6 +86,21 @@ def _direct_filter(sc, fs):
         last = t
         qs.append(ekf.q)
     return np.array(qs)
+
+
+def _kernel_from(steps, last, sc, events):
+    """Run ``events`` (``(t, kind, k)``) through the kernel from the filter state of ``steps``.
+
+    :param last: the stamp of the last IMU sample ``steps`` was given, ns.
+    """
+    kf = KernelFilter([steps.settings])
+    kf.state.f[0], kf.state.i[0] = steps.state.f[0], steps.state.i[0]
+    kf.state.last_imu_ns, kf.state.has_last_imu = last, 1
+    values = np.zeros((len(events), 6))
+    for j, (t, kind, k) in enumerate(events):
+        values[j] = np.r_[sc.gyro[k], sc.accel[k]] if kind == 0 else np.r_[sc.mag[k], 0, 0, 0]
+    ev = Events.from_arrays([kind for _, kind, _ in events], [t for t, _, _ in events], values)
+    return kf.run(ev, record='imu', record_mode='q').record[:, 0]
 
 
 def _params_file(tmp_path, fs):
@@ -112,18 +134,18 @@ def test_cli_replay_reproduces_the_filter_and_writes_a_readable_bag(bags, tmp_pa
     assert summary['estimates'] == n and summary['imu_messages'] == n
     assert summary['settings']['world_frame'] == sc.world_frame
     assert summary['settings']['diagnostics_period'] == 0.5
-    assert 'state MSE of AttitudeEKF: [' in stdout
+    assert 'state MSE of estimator: [' in stdout
     # The input bag is untouched.
     after = sorted((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in path.iterdir())
     assert before == after
 
-    expected = _direct_filter(sc, fs)
+    expected = _direct_filter(sc, fs, limit=300)
     msgs = _read_rosbags(out)
     assert set(msgs) == {'/attitude/pose', '/imu/data', '/diagnostics', '/tf'}
     pose = msgs['/attitude/pose']
     q = np.array([[m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
                    m.pose.orientation.w] for _, m in pose])
-    # the hand-run Python filter to round-off (the replay runs the compiled kernel)
+    # the filter run by hand to round-off (the reference's steps, then the kernel)
     np.testing.assert_allclose(q, expected, rtol=0, atol=1e-12)
     assert [bagio.stamp_to_ns(m.header.stamp) for _, m in pose] == list(sc.stamps_ns)
     assert [t for t, _ in pose] == list(sc.stamps_ns)
@@ -162,7 +184,7 @@ def test_python_api_matches_the_cli_and_writes_nothing_without_output(bags):
     path, sc = bags['seed']
     fs = _settings_for(sc)
     r = replay_bag(path, None, fs)
-    np.testing.assert_allclose(r.q, _direct_filter(sc, fs), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(r.q, _direct_filter(sc, fs, limit=300), rtol=0, atol=1e-12)
     assert r.sigma.shape == (len(sc.stamps_ns), 3) and np.all(r.sigma > 0)
     assert r.cpu_per_step_s > 0
     assert r.metrics['note_rmse'] > 0 and r.broad is None

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import BAGS_DIR, CONFIG_DIR
-from estimator import batched, cli, metrics, replay, simulate, tune
+from estimator import cli, metrics, replay, simulate, tune
+from estimator.filter.kernel import KernelFilter
 from estimator.params import load_settings
 
 
@@ -22,9 +23,15 @@ def test_score_equals_broad_rmse(auv, mode):
     fs, _ = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
     sets = [fs, fs.replaced(accel_noise=0.05)]
     sets = [tune._mode_settings(s, mode) for s in sets]
-    q_all = batched.run_arrays(auv.arrays, sets)
+    # every estimate of every set (the kernel with the core's rules), scored by BROAD's rule
+    res = KernelFilter(sets).run(auv.events, record='imu', record_mode='q')
+    ok = ~np.isnan(res.record[:, 0, 0])
+    q_all = res.record[ok].transpose(0, 2, 1)  # (E, 4, M)
+    stamps = auv.events.stamps[res.record_events[ok]]
+    est = tune.estimate_events(auv.events)
+    assert np.array_equal(res.record_events[ok], est)
     got = tune.score_estimates(q_all[auv.record], auv, mode)
-    stamps = auv.arrays.stamps_ns[batched.estimate_events(auv.arrays)]
+    assert np.array_equal(got, tune.score_sets(auv, sets, mode))
     a = auv.arrays
     start = int(stamps[0]) + tune.SKIP_NO_SIDECAR_NS
     for k in range(len(sets)):

@@ -1,13 +1,16 @@
 /*
- * The filter as a compiled kernel: EstimatorCore's input rules driving AttitudeEKF's
- * quaternion indirect Kalman filter (estimator/core.py, estimator/ekf.py), on the arrays of
+ * The filter as a compiled kernel: EstimatorCore's input rules driving the quaternion
+ * indirect Kalman filter (estimator/filter/reference.py is its specification, doc/
+ * architecture.md "The filter" its description), on the arrays of
  * estimator/filter/layout.py (offsets in the generated layout.h), in place.
  *
  * Conventions (seed note, Suh 2010): q = [e1, e2, e3, eta], C(q) maps world to body (eq.
  * 6.15); error state x = [q_e, b_g, b_a], P (9, 9) row-major; the attitude error is on the
- * body side, dtheta_body = 2 q_e. Every routine mirrors the method of AttitudeEKF of the same
- * name (same branches, same order of operations where it matters), so the kernel equals the
- * Python filter to round-off. Nothing is allocated per step; the GIL is released in the loop.
+ * body side, dtheta_body = 2 q_e. Every routine mirrors the reference's function of the same
+ * step (same branches, same order of operations where it matters), so the kernel equals the
+ * reference to round-off (the names ekf.* below are of the former Python filter, removed;
+ * reference.py has each routine). Nothing is allocated per step; the GIL is released in the
+ * loop.
  */
 
 #define PY_SSIZE_T_CLEAN

@@ -262,7 +262,7 @@ def _int_field(name, kind, doc):
 class KernelEKF:
     """One filter with ``EstimatorCore``'s rules, driven message by message (the core's filter).
 
-    The read-only view of ``AttitudeEKF`` that ``EstimatorCore`` and its users read (``q``,
+    The read-only view of the filter that ``EstimatorCore`` and its users read (``q``,
     ``P``, biases, flags, counters of the robustness features), over the kernel's state of one
     set, and the per-message entry points ``imu``/``mag`` that run one event through the
     kernel without allocating arrays.
@@ -376,7 +376,7 @@ class KernelEKF:
         return self._kf.node_settings
 
     def set_settings(self, settings=None, node_settings=None):
-        """Apply new settings, keeping the attitude, covariance and biases (as AttitudeEKF).
+        """Apply new settings, keeping the attitude, covariance and biases.
 
         :raises ValueError: when ``world_frame`` changes while the filter is initialised.
         """
@@ -413,7 +413,7 @@ class KernelEKF:
         if new.sign_flip and st.q[0, 3] < 0.0:
             st.q = -st.q[0]
 
-    # --- the AttitudeEKF view -----------------------------------------------------------
+    # --- the filter's view -------------------------------------------------------------
 
     def _fv(self, name):
         return self._f[self._sl[name]].copy()

@@ -1,6 +1,6 @@
 """The filter's state, settings and events as arrays: the one layout both backends share.
 
-Everything the filter (``AttitudeEKF`` driven by ``EstimatorCore``'s input rules) knows lives
+Everything the filter (driven by ``EstimatorCore``'s input rules) knows lives
 in the arrays described here, with a set axis first so that ``M`` filters with different
 numeric settings run at once. Neither backend (the numpy reference, the C kernel) keeps
 anything outside them.
@@ -143,7 +143,7 @@ COEFFS = Block('CO', np.float64, [
     Field('mag_gating', (), 'bool', '1.0 when a norm/dip gate or reference learning is on'),
 ])
 
-# The world frames' (up, true north, east) unit vectors (as estimator.ekf).
+# The world frames' (up, true north, east) unit vectors.
 FRAME_AXES = {
     'enu': ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)),
     'ned': ((0.0, 0.0, -1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
@@ -412,7 +412,7 @@ def switch(switches, name):
 def coefficients(params, switches):
     """Return the (M, NC) float64 coefficients derived from params and switches.
 
-    The same expressions as ``AttitudeEKF._configure`` (so both backends agree bit for bit).
+    Computed once here for both backends (so that they agree bit for bit).
 
     :param params: (M, NP) float64 (``PARAMS``).
     :param switches: (NS,) int64 (``SWITCHES``).

@@ -2,7 +2,7 @@
 
 This module is the specification of the filter (``estimator.filter.kernel`` is its compiled
 twin and is tested equal to it). It is written for reading against the seed note
-(``seed-notes.md`` section 2, after Suh 2010) and the docstring of ``estimator.ekf``, not for
+(``seed-notes.md`` section 2, after Suh 2010) and ``doc/architecture.md`` ("The filter"), not for
 speed; equation numbers (6.x) are those of the design note, which numbers its quaternion
 algebra only: the filter's equations are named after section 2 of ``seed-notes.md``.
 
@@ -16,7 +16,7 @@ algebra only: the filter's equations are named after section 2 of ``seed-notes.m
   Accelerometer ``H_a = [2 [(C g) x], 0, I]``; magnetometer (heading only)
   ``H_m = [2 [(C m) x], 0, 0]`` with the gain's attitude rows projected by ``r3 r3^T``
   (``r3 = C(q) up``) and its bias rows zeroed; zero-rate update at rest ``H = [0, I, 0]``.
-* Robustness (``AttitudeEKF``): rest detection, world-frame accelerometer low-pass, Suh's
+* Robustness: rest detection, world-frame accelerometer low-pass, Suh's
   adaptive external acceleration, NIS gate, magnetic reference learning, norm/dip gate and
   disturbance timeout, TRIAD heading alignment, initial heading sigma, sign flip.
 * Input rules (``EstimatorCore``, README "Robustness"): the same checks in the same order
@@ -32,7 +32,7 @@ Threshold decisions (rest, gates, free fall, ...) use sums written out left to r
 (``_dot3``) so that every backend decides them on the same bits. ``S^-1`` comes from the
 Cholesky factor ``S = L L^T`` (accelerometer, zero rate: singular when a pivot is not
 positive) or from the cofactors (magnetometer: singular when ``det S`` is not positive), as
-``AttitudeEKF`` decides it. Rounding differs from the kernel's unrolled arithmetic: the tests
+the kernel decides it. Rounding differs from the kernel's unrolled arithmetic: the tests
 hold q, P and the biases to 1e-12 after every event; with a stiff tuning (``accel_noise``
 0.01, where the first update shrinks the attitude variance ~4000 times) q differs by up to
 ~7e-12 and the NIS by ~2e-10 relative.
@@ -51,13 +51,13 @@ PLAUSIBLE_GYRO, PLAUSIBLE_ACCEL, PLAUSIBLE_MAG = (layout.PLAUSIBLE_GYRO, layout.
                                                   layout.PLAUSIBLE_MAG)
 # A field used for heading needs a horizontal part of at least this fraction of its norm.
 MIN_HORIZONTAL_FRACTION = 1e-3
-# Below this |w| dt the closed form of F uses its Taylor series (``ekf._SMALL_ANGLE``).
+# Below this |w| dt the closed form of F uses its Taylor series (relative truncation < 1e-18).
 SMALL_ANGLE = 1e-2
-# Below this half angle |w| dt / 2 the increment's sin(x)/x uses its series (``ekf``).
+# Below this half angle |w| dt / 2 the increment's sin(x)/x uses its series.
 SMALL_HALF_ANGLE = 1e-4
 # Suh's M: number of accelerometer innovations of the adaptive estimate.
 EXTERNAL_ACCEL_WINDOW = 3
-# An accelerometer reading below this norm gives no tilt (``AttitudeEKF.initialize``).
+# An accelerometer reading below this norm gives no tilt (``filter_initialize``).
 MIN_TILT_NORM = 1e-9
 
 R = layout.REASON
@@ -264,7 +264,7 @@ def exp_increment(w, dt):
 
 
 def suh3_increment(w, w_prev, dt):
-    """Return ``p`` with Suh's third-order step ``M q = q (x) p`` (``ekf._suh3_step``).
+    """Return ``p`` with Suh's third-order step ``M q = q (x) p`` (``quaternion``'s).
 
     ``p = [(3/4 T - |w|^2 T^3 / 48) w - T/4 w_prev - T^2 / 24 (w x w_prev),
     1 - |w|^2 T^2 / 6 + T^2 / 24 (w . w_prev)]`` (from ``Omega(w) q = q (x) [w, 0]``).
@@ -314,7 +314,7 @@ def transition(w, dt, skew_block):
 
 
 def process_noise(dt, c, continuous):
-    """Return ``Q_d`` (9, 9) of one step ``dt`` (``ekf`` module docstring).
+    """Return ``Q_d`` (9, 9) of one step ``dt`` (``doc/architecture.md``, "Process noise").
 
     ``continuous``: ``Q_d = int_0^dt F G Q_c G^T F^T`` with the rotation neglected in the bias
     terms: ``Q11 = (qg dt + qbg dt^3 / 12) I``, ``Q12 = -qbg dt^2 / 4 I``, ``Q22 = qbg dt I``,
@@ -366,7 +366,7 @@ def inverse_by_cholesky(s):
 def inverse_by_cofactors(s):
     """Return ``S^-1 = adj(S) / det(S)``, or None when ``det S`` is not positive and finite.
 
-    ``det S`` by cofactors of the first row (``ekf._inv_sym3``).
+    ``det S`` by cofactors of the first row.
 
     :param s: symmetric (3, 3); its upper triangle is read.
     """
@@ -391,7 +391,7 @@ def _mag_reference_update(st):
     x.mag_ref = x.mag_strength * (math.cos(x.mag_dip) * c.mag_north - math.sin(x.mag_dip) * c.up)
 
 
-# The fields ``AttitudeEKF.reset`` (with ``_reset_robust_state``) sets, and their values
+# The fields the filter's reset sets, and their values
 # (NaN: None). P and the magnetic reference follow the settings (``filter_reset``).
 FILTER_RESET = {
     'initialized': 0, 'q': (0.0, 0.0, 0.0, 1.0), 'gyro_bias': 0.0, 'accel_bias': 0.0,
@@ -406,7 +406,7 @@ FILTER_RESET = {
 
 
 def filter_reset(st):
-    """``AttitudeEKF.reset``: uninitialised, identity attitude, zero biases, ``P = P0``.
+    """Reset the filter: uninitialised, identity attitude, zero biases, ``P = P0``.
 
     Fields whose validity flag is cleared (``gyro_prev``, ``lp_gyro``, ...) keep their values.
     """
@@ -474,7 +474,7 @@ def set_heading_sigma(st, sigma):
 
 
 def filter_initialize(st, accel, mag):
-    """``AttitudeEKF.initialize``: tilt from ``accel``, heading from ``mag`` (TRIAD) or zero.
+    """Initialise: tilt from ``accel``, heading from ``mag`` (TRIAD) or zero.
 
     :param accel: specific force, m/s^2, body (3,).
     :param mag: field, T, body (3,), or None.
@@ -513,7 +513,7 @@ def filter_initialize(st, accel, mag):
 
 
 def filter_predict(st, gyro, dt):
-    """``AttitudeEKF.predict``: propagate ``q`` and ``P`` over a step ``dt`` ending at ``gyro``.
+    """Predict: propagate ``q`` and ``P`` over a step ``dt`` ending at ``gyro``.
 
     ``exact``: the rate ``w = y_g - b_g`` (``y_g`` the mean of the previous and this sample,
     or this one) held over the step; ``suh3``: Suh's step of this and the previous sample.
@@ -697,13 +697,13 @@ def _adapt_external_accel(st, z, h, r):
 
 
 def filter_update_accel(st, y, r):
-    """``AttitudeEKF.update_accel``: tilt and accelerometer bias from one sample.
+    """Update tilt and accelerometer bias from one accelerometer sample.
 
     ``z = y - (C(q) g + b_a)``, ``H_a = [2 [(C g) x], 0, I]`` with ``g = g_z e_z`` (world).
 
     :param y: specific force, m/s^2, body (3,).
     :param r: its covariance R (3, 3), (m/s^2)^2.
-    :returns: ``(accepted, reason, nis)`` (``ekf.UpdateResult``'s).
+    :returns: ``(accepted, reason, nis)``.
     """
     x, p, sw = st.x, st.p, st.sw
     if not x.initialized:
@@ -802,7 +802,7 @@ def _correct_heading(st, z, c_m, r, r3):
 
 
 def filter_update_mag(st, y, r):
-    """``AttitudeEKF.update_mag``: the heading from one magnetometer sample.
+    """Update the heading from one magnetometer sample.
 
     The first sample after an initialisation without one sets the heading (TRIAD, tilt
     kept, ``heading_aligned``); later samples pass the norm/dip gate, then correct the heading.
