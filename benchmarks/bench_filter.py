@@ -152,9 +152,10 @@ def main(argv=None):
     gyro, accel, mag = inputs(args.steps + 1, frame=args.frame, dt=dt)
     settings = FilterSettings(world_frame=args.frame)
     nr = min(args.reference_steps, args.steps) + 1
-    print(f'{args.steps} steps (predict + accel + mag update, EstimatorCore\'s rules), world '
-          f'frame {args.frame}, default settings; per call: median of perf_counter around each '
-          f'step; loop: thread CPU time per sample; the reference on the first {nr - 1} steps')
+    print(f'{args.steps} steps (predict + accel + mag update, the input rules of '
+          f'EstimatorCore), world frame {args.frame}, default settings; per call: median of '
+          'perf_counter around each step; loop: thread CPU time per sample; the reference on '
+          f'the first {nr - 1} steps')
     if VQF is None:
         print('VQF not installed (pip install -r benchmarks/requirements.txt): its lines are '
               'skipped')

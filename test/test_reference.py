@@ -15,6 +15,7 @@ from reference_compare import arrays, BROAD_CASES, BROAD_TRIAL, CASES, MIXED
 from estimator.filter import layout, reference as ref
 from estimator.settings import FilterSettings, NodeSettings
 
+
 def skip_without_broad(name):
     """Skip a case of the BROAD data when it is not there."""
     if name in BROAD_CASES and not BROAD_TRIAL.exists():
