@@ -82,6 +82,16 @@ def error_state(q_hat, q):
 # --------------------------------------------------------------------------- Jacobians
 
 
+def jacobian(func, rows, eps=1e-6):
+    """Return the central-difference Jacobian (rows, 9) of ``func`` at the zero error state."""
+    jac = np.empty((rows, 9))
+    for i in range(9):
+        dx = np.zeros(9)
+        dx[i] = eps
+        jac[:, i] = (func(dx) - func(-dx)) / (2 * eps)
+    return jac
+
+
 @pytest.mark.parametrize('rate,dt', [(0.3, 0.02), (12.0, 0.02), (3.0, 0.2), (0.0, 0.05),
                                      (0.1, 0.05)])
 def test_transition_matches_finite_differences(rate, dt):
@@ -99,12 +109,7 @@ def test_transition_matches_finite_differences(rate, dt):
         q_hat1 = quat.multiply(q_hat, quat.exp_increment(y - bg_hat, dt))
         return np.concatenate([error_state(q_hat1, q1), x[3:6], x[6:9]])
 
-    eps = 1e-6
-    jac = np.empty((9, 9))
-    for i in range(9):
-        dx = np.zeros(9)
-        dx[i] = eps
-        jac[:, i] = (propagate(dx) - propagate(-dx)) / (2 * eps)
+    jac = jacobian(propagate, 9)
     branches = {}
     ref.trace_branches(branches)
     try:
@@ -156,14 +161,19 @@ def test_reference_algebra_matches_quaternion_module():
     assert ref.inverse_by_cholesky(np.diag([1.0, 1.0, np.nan])) is None
 
 
-@pytest.mark.parametrize('frame', WORLD_FRAMES)
-def test_measurement_jacobians_match_finite_differences(frame):
-    """The H and the prediction each update builds (captured in the reference's calls)."""
-    rng = np.random.default_rng(2)
+def aligned(frame, rng):
+    """Return ``(ReferenceSteps, q_true, m_w)`` initialised at a random attitude, heading set."""
     f = ReferenceSteps(FilterSettings(world_frame=frame))
     q_true = random_quaternion(rng)
     m_w = world_field(frame)
     f.initialize(quat.rotate_to_body(q_true, G * UP[frame]), quat.rotate_to_body(q_true, m_w))
+    return f, q_true, m_w
+
+
+@pytest.mark.parametrize('frame', WORLD_FRAMES)
+def test_measurement_jacobians_match_finite_differences(frame):
+    """The H and the prediction each update builds (captured in the reference's calls)."""
+    f, q_true, m_w = aligned(frame, np.random.default_rng(2))
     f.x.accel_bias = np.array([0.03, -0.01, 0.02])
     q_hat, ba = f.q, f.accel_bias
     g_w = G * UP[frame]
@@ -187,12 +197,7 @@ def test_measurement_jacobians_match_finite_differences(frame):
         assert res.accepted and res.reason == 'ok'
         h = calls[-1][1]
         prediction = func(np.zeros(9))
-        eps = 1e-6
-        jac = np.empty((3, 9))
-        for i in range(9):
-            dx = np.zeros(9)
-            dx[i] = eps
-            jac[:, i] = (func(dx) - func(-dx)) / (2 * eps)
+        jac = jacobian(func, 3)
         assert np.abs(h - jac).max() < 1e-7 * max(scale * 1e4, 1.0) * G
         # the innovation z = y - prediction: its NIS with the S of the same P
         p = calls[-1][0]
@@ -324,10 +329,7 @@ def test_update_outcomes():
 @pytest.mark.parametrize('frame', WORLD_FRAMES)
 def test_mag_update_changes_heading_only(frame):
     rng = np.random.default_rng(7)
-    f = ReferenceSteps(FilterSettings(world_frame=frame))
-    q_true = random_quaternion(rng)
-    m_w = world_field(frame)
-    f.initialize(quat.rotate_to_body(q_true, G * UP[frame]), quat.rotate_to_body(q_true, m_w))
+    f, q_true, _ = aligned(frame, rng)
     # correlate heading with the biases and tilt, then give a magnetometer sample that
     # disagrees in heading and in dip
     for _ in range(50):
