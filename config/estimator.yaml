@@ -186,3 +186,9 @@
     # Publish at most this many estimates per second of IMU header-stamp time (every sample is
     #   filtered); 0 = no limit [Hz]
     publish_max_rate: 0.0
+    # Magnetometer calibration: hard-iron offset b (x y z, sensor axes), subtracted from every
+    #   sample before the filter: m = S (m_raw - b); `estimator calibrate-mag` fits it [T]
+    mag_hard_iron: [0.0, 0.0, 0.0]
+    # Magnetometer calibration: soft-iron matrix S (3x3, row-major, 9 values, non-singular)
+    #   applied after the offset; a message covariance C becomes S C S^T; identity = none
+    mag_soft_iron: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]

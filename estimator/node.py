@@ -42,10 +42,13 @@ _OUR_NAMES = _FILTER_NAMES | _NODE_NAMES
 
 
 def _default(f):
-    """Return the default value of settings field ``f`` (lists via their factory)."""
+    """Return the default value of settings field ``f`` (lists via their factory).
+
+    A tuple default (an array parameter such as ``mag_soft_iron``) is returned as a list.
+    """
     if f.default is MISSING and f.default_factory is not MISSING:
         return f.default_factory()
-    return f.default
+    return list(f.default) if isinstance(f.default, tuple) else f.default
 
 
 def field_description(f):
@@ -92,6 +95,8 @@ def parameter_descriptor(f):
                 to_value=float(hi) if hi is not None else sys.float_info.max, step=0.0)]
     elif isinstance(default, str):
         d.type = ParameterType.PARAMETER_STRING
+    elif isinstance(f.default, tuple):  # checked (length, finite, range) in the on-set callback
+        d.type = ParameterType.PARAMETER_DOUBLE_ARRAY
     if meta['choices']:
         d.additional_constraints = 'one of: ' + ', '.join(meta['choices'])
     elif meta['unit']:
@@ -155,6 +160,8 @@ def parameter_table():
             val = str(default).lower()
         elif isinstance(default, float):
             val = f'{default:g}'
+        elif isinstance(default, list):
+            val = '[' + ', '.join(f'{v:g}' for v in default) + ']'
         else:
             val = str(default)
         if meta['choices']:
@@ -286,7 +293,10 @@ def _make_node_class():
             return self._core
 
         def _coerce_integer_overrides(self):
-            """Turn integer overrides of float parameters (``gravity: 10``) into floats."""
+            """Turn integer overrides of float parameters (``gravity: 10``) into floats.
+
+            Integer arrays of double-array parameters (``mag_hard_iron: [0, 0, 0]``) too.
+            """
             overrides = getattr(self, '_parameter_overrides', None)
             if not isinstance(overrides, dict):
                 return
@@ -296,6 +306,10 @@ def _make_node_class():
                 if p is not None and isinstance(default, float) and \
                         p.type_ == rclpy.Parameter.Type.INTEGER:
                     overrides[f.name] = rclpy.Parameter(f.name, value=float(p.value))
+                elif p is not None and isinstance(default, list) and \
+                        p.type_ == rclpy.Parameter.Type.INTEGER_ARRAY:
+                    overrides[f.name] = rclpy.Parameter(f.name,
+                                                        value=[float(v) for v in p.value])
 
         # -- parameters ------------------------------------------------------------------
 

@@ -291,7 +291,7 @@ def _yaml_scalar(value):
         return text
     if isinstance(value, int):
         return str(value)
-    if isinstance(value, list):
+    if isinstance(value, (list, tuple)):
         return '[' + ', '.join(_yaml_scalar(v) for v in value) + ']'
     return repr(str(value)) if value == '' else str(value)
 

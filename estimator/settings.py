@@ -7,6 +7,7 @@ it is read-only at run time) is the single source the node declares its paramete
 
 from dataclasses import dataclass, field, fields, replace
 import math
+import numbers
 
 WORLD_FRAMES = ('enu', 'ned', 'nwu')
 A_MATRIX_BLOCKS = ('skew', 'zero')
@@ -16,6 +17,14 @@ PROCESS_NOISE_MODELS = ('continuous', 'per_step')
 QOS_RELIABILITIES = ('best_effort', 'reliable')
 MESSAGE_PATHS = ('raw', 'objects')
 EXECUTORS = ('events', 'single_threaded')
+# The magnetometer calibration (``mag_hard_iron``, ``mag_soft_iron``): the offset is at most
+# the plausible field (``estimator.filter.layout.PLAUSIBLE_MAG``) and the matrix's entries at
+# most MAX_SOFT_IRON; its condition number (2-norm) must stay below MAX_SOFT_IRON_CONDITION
+# (a near-singular matrix would amplify noise along its short axis beyond use).
+PLAUSIBLE_MAG_T = 1.0
+IDENTITY_3X3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+MAX_SOFT_IRON = 100.0
+MAX_SOFT_IRON_CONDITION = 1.0e3
 
 
 def setting(default, description, *, unit='', low=None, high=None, choices=None,
@@ -53,6 +62,8 @@ def _check_field(f, value):
         if meta['choices'] is not None and value not in meta['choices']:
             return f'{name} must be one of {", ".join(meta["choices"])}; got {value!r}'
         return None
+    if isinstance(default, tuple):
+        return _check_array(f, value)
     if isinstance(default, (int, float)):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             return f'{name} must be a number, got {value!r}'
@@ -69,6 +80,36 @@ def _check_field(f, value):
     return None
 
 
+def _check_array(f, value):
+    """Return an error message for the array ``value`` of tuple field ``f``, or None."""
+    n = len(f.default)
+    if not isinstance(value, tuple) or len(value) != n:
+        got = len(value) if isinstance(value, (tuple, list)) else repr(value)
+        return f'{f.name} must be a list of {n} numbers, got {got}' + (
+            ' values' if isinstance(value, (tuple, list)) else '')
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return f'{f.name} must be a list of {n} numbers, got {v!r} in it'
+        if not math.isfinite(v):
+            return f'{f.name} must be finite, got {v!r} in it'
+    lo, hi = f.metadata['low'], f.metadata['high']
+    if any((lo is not None and v < lo) or (hi is not None and v > hi) for v in value):
+        unit = f' {f.metadata["unit"]}' if f.metadata['unit'] else ''
+        return f'{f.name}: every value must be in [{lo}, {hi}]{unit}, got {list(value)!r}'
+    return None
+
+
+def _as_float_tuple(value):
+    """Return a sequence of numbers (list, tuple, array.array) as a tuple of floats."""
+    try:
+        items = list(value)
+    except TypeError:
+        return value
+    if all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in items):
+        return tuple(float(v) for v in items)
+    return tuple(items)
+
+
 class _Validated:
     """Mixin: validation on construction and validated copies."""
 
@@ -79,6 +120,9 @@ class _Validated:
                     and not isinstance(value, bool):
                 object.__setattr__(self, f.name, float(value))
                 value = float(value)
+            if isinstance(f.default, tuple) and not isinstance(value, (str, bytes)):
+                value = _as_float_tuple(value)
+                object.__setattr__(self, f.name, value)
 
             msg = _check_field(f, value)
             if msg is not None:
@@ -329,6 +373,15 @@ class NodeSettings(_Validated):
     publish_max_rate: float = setting(
         0.0, 'Publish at most this many estimates per second of IMU header-stamp time (every '
         'sample is filtered); 0 = no limit', unit='Hz', low=0.0, high=1e6)
+    mag_hard_iron: tuple = setting(
+        (0.0, 0.0, 0.0), 'Magnetometer calibration: hard-iron offset b (x y z, sensor axes), '
+        'subtracted from every sample before the filter: m = S (m_raw - b); '
+        '`estimator calibrate-mag` fits it', unit='T', low=-PLAUSIBLE_MAG_T,
+        high=PLAUSIBLE_MAG_T)
+    mag_soft_iron: tuple = setting(
+        IDENTITY_3X3, 'Magnetometer calibration: soft-iron matrix S (3x3, row-major, 9 '
+        'values, non-singular) applied after the offset; a message covariance C becomes '
+        'S C S^T; identity = none', low=-MAX_SOFT_IRON, high=MAX_SOFT_IRON)
 
     def _check_consistency(self):
         """Check the mounting (a usable rotation, one form only) and the IMU rate bounds."""
@@ -340,6 +393,26 @@ class NodeSettings(_Validated):
         if 0.0 < self.max_imu_rate < self.min_imu_rate:
             raise ValueError(f'max_imu_rate {self.max_imu_rate:g} Hz is below min_imu_rate '
                              f'{self.min_imu_rate:g} Hz')
+        msg = soft_iron_problem(self.mag_soft_iron)
+        if msg is not None:
+            raise ValueError(msg)
+
+
+def soft_iron_problem(values):
+    """Return why a soft-iron matrix is unusable (singular or ill-conditioned), or None.
+
+    :param values: the 9 finite row-major values of ``mag_soft_iron``.
+    """
+    import numpy as np
+
+    s = np.asarray(values, dtype=float).reshape(3, 3)
+    sv = np.linalg.svd(s, compute_uv=False)
+    if not sv[-1] > 0.0 or sv[0] / sv[-1] > MAX_SOFT_IRON_CONDITION:
+        cond = 'inf' if not sv[-1] > 0.0 else f'{sv[0] / sv[-1]:.3g}'
+        return (f'mag_soft_iron must be non-singular with a condition number below '
+                f'{MAX_SOFT_IRON_CONDITION:g}, got condition {cond} (singular values '
+                + ', '.join(f'{v:.3g}' for v in sv) + ')')
+    return None
 
 
 def settings_from_parameters(params):

@@ -111,6 +111,8 @@ def test_default_config_lists_every_parameter_at_its_default():
     assert list(loaded) == names
     for f in parameter_fields():
         default = f.default_factory() if f.default is MISSING else f.default
+        if isinstance(default, tuple):  # an array parameter: a YAML list of the same floats
+            default = list(default)
         assert loaded[f.name] == default and type(loaded[f.name]) is type(default), f.name
     assert set(values) == set(names)
     fs, ns = params.load_settings(path)

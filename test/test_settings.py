@@ -53,14 +53,16 @@ def test_field_metadata(item):
     assert isinstance(meta['description'], str) and len(meta['description']) > 10
     assert isinstance(meta['read_only'], bool)
     kind = _kind(f)
-    assert kind in (bool, int, float, str), f'{f.name}: unsupported parameter type {kind}'
+    assert kind in (bool, int, float, str, tuple), f'{f.name}: unsupported parameter type {kind}'
     # The annotation says the same type as the default.
     hints = typing.get_type_hints(cls)
     assert hints[f.name] is kind, f'{f.name}: annotated {hints[f.name]}, default {kind}'
     if meta['choices'] is not None:
         assert kind is str and f.default in meta['choices']
     lo, hi = meta['low'], meta['high']
-    if kind in (int, float):
+    if kind is tuple:  # an array parameter (double array): every element in the range
+        assert all(type(v) is float and lo <= v <= hi for v in f.default), f.name
+    elif kind in (int, float):
         assert lo is None or lo <= f.default
         assert hi is None or f.default <= hi
         assert lo is None or hi is None or lo < hi
@@ -129,6 +131,7 @@ WRONG_TYPES = {
     int: ['1', 1.5, True, None],
     bool: [1, 0, 'true', None],
     str: [1, 1.0, True, None],
+    tuple: ['1.0', 1.0, True, None, [1.0], ['a', 'b', 'c']],  # array parameters
 }
 
 

@@ -1183,11 +1183,46 @@ static int core_on_imu(Set *s, int64_t t, const double *v, int32_t flags, const 
     return last >= 0 ? last : outcome;
 }
 
+/* 1 unless the magnetometer calibration is the default (b = 0, S = I: skipped, so that the
+ * default path is unchanged bit for bit). */
+static int mag_calibration_on(const double *ru)
+{
+    int k;
+    for (k = 0; k < 3; k++) if (ru[RU_MAG_HARD_IRON + k] != 0.0) return 1;
+    for (k = 0; k < 9; k++)
+        if (ru[RU_MAG_SOFT_IRON + k] != ((k % 4 == 0) ? 1.0 : 0.0)) return 1;
+    return 0;
+}
+
+/* reference.calibrate_mag: out = S (m - b); cov_out = S C S^T when cov is not NULL. */
+static void mag_calibrate(const double *ru, const double *m, const double *cov, double *out,
+                          double *cov_out)
+{
+    const double *b = ru + RU_MAG_HARD_IRON, *sm = ru + RU_MAG_SOFT_IRON;
+    double d[3], sc[9], col[3];
+    int i, j;
+    d[0] = m[0] - b[0];
+    d[1] = m[1] - b[1];
+    d[2] = m[2] - b[2];
+    for (i = 0; i < 3; i++) out[i] = dot3(sm + 3 * i, d);
+    if (cov == NULL) return;
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) {
+            col[0] = cov[j];
+            col[1] = cov[3 + j];
+            col[2] = cov[6 + j];
+            sc[3 * i + j] = dot3(sm + 3 * i, col);
+        }
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) cov_out[3 * i + j] = dot3(sc + 3 * i, sm + 3 * j);
+}
+
 /* EstimatorCore.on_mag: returns the event's outcome. */
 static int core_on_mag(Set *s, int64_t t, const double *m, int32_t flags, const double *cov)
 {
     int last = -1, k;
     const double *r = NULL;
+    double m_cal[3], cov_cal[9];
     Update res;
     if (!finite3(m)) { count(s, RS_MAG_NONFINITE, &last); return last; }
     if (max_abs3(m) > PLAUSIBLE_MAG) { count(s, RS_MAG_IMPLAUSIBLE, &last); return last; }
@@ -1198,6 +1233,12 @@ static int core_on_mag(Set *s, int64_t t, const double *m, int32_t flags, const 
         return last;
     }
     I_(s, MAG_COUNT) += 1;
+    if (mag_calibration_on(s->ru)) {
+        const double *c = ((flags & FLAG_COV_GIVEN) && cov != NULL) ? cov : NULL;
+        mag_calibrate(s->ru, m, c, m_cal, cov_cal);
+        m = m_cal;
+        if (c != NULL) cov = cov_cal;
+    }
     if (!I_(s, INITIALIZED)) {
         for (k = 0; k < 3; k++) s->f[SF_PENDING_MAG + k] = m[k];
         I_(s, HAS_PENDING_MAG) = 1;

@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "fa04c96eb8fec0d6"
+#define LAYOUT_HASH "bc9fc222ddc738aa"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -26,7 +26,9 @@
 #define RU_TIME_JUMP_THRESHOLD 4  /* () NodeSettings input rule [s] */
 #define RU_MAX_DT 5  /* () NodeSettings input rule [s] */
 #define RU_MAG_MAX_LAG 6  /* () NodeSettings input rule [s] */
-#define RU_SIZE 7
+#define RU_MAG_HARD_IRON 7  /* (3,) NodeSettings magnetometer calibration m = S (m_raw - b), row-major [T] */
+#define RU_MAG_SOFT_IRON 10  /* (3, 3) NodeSettings magnetometer calibration m = S (m_raw - b), row-major */
+#define RU_SIZE 19
 
 /* PA: float64 */
 #define PA_GRAVITY 0  /* () FilterSettings [m/s^2] */

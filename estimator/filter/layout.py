@@ -7,7 +7,8 @@ anything outside them.
 
 * ``SWITCHES``: what a run shares: the bool and str ``FilterSettings`` plus the rule
   ``use_message_covariance``, encoded as small ints, (NS,) int64.
-* ``RULES``: the run-wide numeric input rules of ``NodeSettings``, (NR,) float64.
+* ``RULES``: the run-wide numeric input rules of ``NodeSettings``, (NR,) float64, the
+  magnetometer calibration (``mag_hard_iron`` b, T, and ``mag_soft_iron`` S) included.
 * ``PARAMS``: every numeric ``FilterSettings`` field per set, (M, NP) float64.
 * ``COEFFS``: coefficients derived from params and switches by ``coefficients`` (in Python,
   so both backends use bit-identical values), (M, NC) float64.
@@ -115,10 +116,19 @@ SWITCHES = Block('SW', np.int64, [
 
 RULE_NAMES = ('max_gyro_rate', 'max_accel', 'free_fall_threshold', 'accel_rejection_threshold',
               'time_jump_threshold', 'max_dt', 'mag_max_lag')
+# The static magnetometer calibration m = S (m_raw - b) is a run-wide input rule (a property
+# of the sensor on its hull, not a tuning): applied to every magnetometer sample after the
+# finite / plausible / stamp checks (which judge the raw message) and before the filter (the
+# pending sample of the initialisation included); a message covariance C becomes S C S^T.
+# The identity and zero defaults skip it (the default path is bit for bit unchanged).
+MAG_CALIBRATION_RULES = {'mag_hard_iron': (3,), 'mag_soft_iron': (3, 3)}
 _NODE_FIELDS = {f.name: f for f in fields(NodeSettings)}
 RULES = Block('RU', np.float64, [
     Field(name, (), _NODE_FIELDS[name].metadata['unit'], 'NodeSettings input rule')
-    for name in RULE_NAMES])
+    for name in RULE_NAMES] + [
+    Field(name, shape, _NODE_FIELDS[name].metadata['unit'],
+          'NodeSettings magnetometer calibration m = S (m_raw - b), row-major')
+    for name, shape in MAG_CALIBRATION_RULES.items()])
 
 # --------------------------------------------------------------------- params
 
@@ -393,7 +403,10 @@ def encode_switches(settings, node_settings=None):
 def encode_rules(node_settings=None):
     """Return the (NR,) float64 input rules of ``NodeSettings`` (default defaults)."""
     ns = node_settings if node_settings is not None else NodeSettings()
-    return np.array([float(getattr(ns, name)) for name in RULE_NAMES])
+    out = np.zeros(RULES.size)
+    for name in RULES.names():
+        out[RULES.slice(name)] = getattr(ns, name)
+    return out
 
 
 def encode_params(settings_list):

@@ -168,7 +168,10 @@ class _Run:
             setattr(self, name, layout.switch(sw, name))
         ru = np.asarray(rules, dtype=np.float64)
         for name in layout.RULES.names():
-            setattr(self, name, float(ru[layout.RULES.offset[name]]))
+            f = layout.RULES.by_name[name]
+            v = ru[layout.RULES.slice(name)]
+            setattr(self, name, float(v[0]) if not f.shape else v.reshape(f.shape).copy())
+        self.mag_calibrated = mag_calibration_on(self.mag_hard_iron, self.mag_soft_iron)
 
 
 @functools.lru_cache(maxsize=64)
@@ -983,11 +986,36 @@ def core_on_imu(st, t, v, flags, cov):
     return (ev.last if ev.last >= 0 else outcome), True
 
 
+def mag_calibration_on(b, s):
+    """Return True unless the calibration is the default (``b`` zero and ``s`` identity)."""
+    return bool(np.any(b != 0.0) or np.any(s != EYE3))
+
+
+def calibrate_mag(sw, m, cov):
+    """Return the calibrated field ``S (m - b)`` and covariance ``S C S^T`` (``cov`` or None).
+
+    Sums are written out left to right, as the kernel's (``mag_calibrate``).
+
+    :param sw: the run (``mag_hard_iron`` b (3,) T, ``mag_soft_iron`` S (3, 3)).
+    :param m: raw field, T, sensor axes (3,).
+    :param cov: (9,) row-major message covariance, T^2, or None.
+    """
+    b, s = sw.mag_hard_iron, sw.mag_soft_iron
+    d = [float(m[0]) - b[0], float(m[1]) - b[1], float(m[2]) - b[2]]
+    out = np.array([_dot3(s[i], d) for i in range(3)])
+    if cov is None:
+        return out, None
+    c = np.asarray(cov, dtype=np.float64).reshape(3, 3)
+    sc = [[_dot3(s[i], c[:, j]) for j in range(3)] for i in range(3)]
+    return out, np.array([[_dot3(sc[i], s[j]) for j in range(3)] for i in range(3)]).reshape(9)
+
+
 def core_on_mag(st, t, v, flags, cov):
     """``EstimatorCore.on_mag`` for one set; return the outcome (as ``core_on_imu``).
 
     :param t: header stamp, int ns.
-    :param v: field in T, body, in ``v[0:3]``.
+    :param v: raw field in T, sensor (body) axes, in ``v[0:3]``; calibrated by the run's
+        ``mag_hard_iron`` / ``mag_soft_iron`` after the rules that judge the raw message.
     """
     x, sw = st.x, st.sw
     ev = _Event()
@@ -1005,6 +1033,8 @@ def core_on_mag(st, t, v, flags, cov):
         x.count('mag_stale', ev)
         return ev.last
     x.mag_count += 1
+    if sw.mag_calibrated:
+        m, cov = calibrate_mag(sw, m, cov if flags & layout.FLAG_COV_GIVEN else None)
     if not x.initialized:
         x.pending_mag, x.has_pending_mag = m, 1  # kept for the initialisation
         return R['mag_pending']
