@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     'compare': 'estimator.compare',
     'tune': 'estimator.tune',
     'evaluate': 'estimator.evaluate',
+    'calibrate-mag': 'estimator.calibrate_mag',
 }
 
 
