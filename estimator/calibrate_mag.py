@@ -12,10 +12,12 @@ The report gives the residual (RMS of the calibrated norm minus the field streng
 of it), the condition number of the fit (of the normalised design matrix: large when the
 samples do not pin the quadric down) and of S (the ellipsoid's longest / shortest axis), and
 the coverage: the fraction of ``COVERAGE_BINS`` directions (a Fibonacci sphere) that hold at
-least ``COVERAGE_MIN_SAMPLES`` calibrated samples. A recording whose coverage is below
-``MIN_COVERAGE`` (it has not turned the sensor through enough of the sphere), with too few
-samples, or whose fit is ill-conditioned (above ``MAX_FIT_CONDITION``) or not an ellipsoid is
-refused. Samples whose calibrated norm is off by more than ``OUTLIER_MADS`` median absolute
+least ``COVERAGE_MIN_SAMPLES`` samples, seen from the centre of a sphere fitted to them. A recording is refused when it has too few
+samples, when the fit is ill-conditioned (above ``MAX_FIT_CONDITION``) or not an ellipsoid,
+when the calibrated norm scatters by more than ``MAX_RESIDUAL`` of the field or the offset
+exceeds ``MAX_OFFSET_RATIO`` fields (a small ellipsoid fitted inside the cloud of a recording
+with too little rotation), or when the coverage is below ``MIN_COVERAGE`` (it has not turned
+the sensor through enough of the sphere). Samples whose calibrated norm is off by more than ``OUTLIER_MADS`` median absolute
 deviations (a magnet passing by) are dropped once and the fit repeated.
 
 An ellipsoid fit finds S only up to a rotation: a non-symmetric distortion (the sensor's axes
@@ -42,12 +44,19 @@ MAG_TOPIC = '/imu/mag'
 # apart); a bin counts as covered with at least COVERAGE_MIN_SAMPLES samples.
 COVERAGE_BINS = 100
 COVERAGE_MIN_SAMPLES = 3
-# The least coverage accepted: a full turn about one axis with tilts of +-30 deg covers about
-# half; a turn about one axis alone (a band ~20 deg wide) about a fifth, which cannot
-# separate the offset along that axis from the field.
-MIN_COVERAGE = 0.3
+# The least coverage accepted. Measured on the simulated seed scenario (turns about x, then y,
+# then z; a hard and soft iron): turns about one axis cover 27 %, about two 32 % (two conics:
+# a one-parameter family of quadrics passes through them, and the fit's offset was 8 uT off),
+# about all three 52 % (offset within 0.2 uT); BROAD trial 02 covers 88 %.
+MIN_COVERAGE = 0.4
 # The largest condition number of the (normalised) design matrix accepted.
 MAX_FIT_CONDITION = 1.0e4
+# A fit whose calibrated norm scatters by more than this fraction of the field strength (RMS),
+# or whose offset exceeds MAX_OFFSET_RATIO times the field strength, found no ellipsoid:
+# samples from too small a part of the sphere fit a small ellipsoid inside the data cloud,
+# which a healthy sensor's noise (~1 %) and a real hull's iron do not give.
+MAX_RESIDUAL = 0.1
+MAX_OFFSET_RATIO = 3.0
 # The least number of samples (after dropping outliers).
 MIN_SAMPLES = 50
 # Samples with a calibrated norm this many median absolute deviations off are outliers.
@@ -84,6 +93,18 @@ def coverage(directions, bins=COVERAGE_BINS, min_samples=COVERAGE_MIN_SAMPLES):
     return float(np.mean(counts >= min_samples))
 
 
+def sphere_centre(mag):
+    """Return the centre of the sphere fitted to (N, 3) samples (linear least squares), T.
+
+    ``|m|^2 = 2 c . m + (r^2 - |c|^2)``: the coverage is measured around it, so that it does
+    not depend on the soft iron's fit (which can spread the directions of a recording with
+    too little rotation over the sphere).
+    """
+    a = np.column_stack([2.0 * mag, np.ones(mag.shape[0])])
+    v, *_ = np.linalg.lstsq(a, np.sum(mag * mag, axis=1), rcond=None)
+    return v[:3]
+
+
 def _sqrtm_spd(a):
     """Return the symmetric positive definite square root of an SPD matrix."""
     w, v = np.linalg.eigh(a)
@@ -112,7 +133,8 @@ class Fit:
     :param raw_norm_std: std of the raw sample norms, T (what the fit improves on).
     :param fit_condition: condition number of the normalised design matrix.
     :param soft_iron_condition: condition number of S (longest / shortest semi-axis).
-    :param coverage: fraction of the direction bins covered by the calibrated samples.
+    :param coverage: fraction of the direction bins covered (``coverage``, around
+        ``sphere_centre``).
     :param samples: samples read; ``used``: samples the fit kept (outliers dropped).
     """
 
@@ -148,8 +170,6 @@ def _solve(mag):
     """Fit the ellipsoid to (N, 3) samples; return ``(b, S, strength, fit condition)``."""
     centre = np.mean(mag, axis=0)
     scale = float(np.sqrt(np.mean(np.sum((mag - centre) ** 2, axis=1))))
-    if not scale > 0.0:
-        raise CalibrationError('the magnetometer samples are all equal: no rotation')
     a, g, cond = _quadric_fit((mag - centre) / scale)
     if not math.isfinite(cond) or cond > MAX_FIT_CONDITION:
         raise CalibrationError(f'the ellipsoid fit is ill-conditioned (condition {cond:.3g} '
@@ -186,6 +206,8 @@ def fit_ellipsoid(mag):
     if mag.shape[0] < MIN_SAMPLES:
         raise CalibrationError(f'{mag.shape[0]} finite magnetometer samples; at least '
                                f'{MIN_SAMPLES} are needed')
+    if not np.ptp(mag, axis=0).max() > 0.0:
+        raise CalibrationError('the magnetometer samples are all equal: no rotation')
     b, s, strength, cond = _solve(mag)
     norm = np.linalg.norm((mag - b) @ s.T, axis=1)
     dev = np.abs(norm - np.median(norm))
@@ -195,16 +217,23 @@ def fit_ellipsoid(mag):
         mag = mag[keep]
         b, s, strength, cond = _solve(mag)
     cal = (mag - b) @ s.T
-    cov = coverage(cal)
+    residual = float(np.sqrt(np.mean((np.linalg.norm(cal, axis=1) - strength) ** 2)))
+    if residual > MAX_RESIDUAL * strength or np.linalg.norm(b) > MAX_OFFSET_RATIO * strength:
+        raise CalibrationError(
+            f'no consistent ellipsoid: the fit (field {strength * 1e6:.3g} uT, offset '
+            f'{np.linalg.norm(b) * 1e6:.3g} uT) leaves {residual / strength * 100:.0f} % of '
+            f'the field as residual (at most {MAX_RESIDUAL * 100:.0f} %, offset at most '
+            f'{MAX_OFFSET_RATIO:g} x the field): the recording has too little rotation or a '
+            'field that changes; rotate the sensor about all its axes away from magnets')
+    cov = coverage(mag - sphere_centre(mag))
     if cov < MIN_COVERAGE:
         raise CalibrationError(
             f'the recording covers {cov * 100:.0f} % of the directions (at least '
             f'{MIN_COVERAGE * 100:.0f} % are needed): rotate the sensor about all its axes '
-            '(a full turn about the vertical with rolls and pitches)')
+            '(full turns about the vertical, on its side and upside down)')
     sv = np.linalg.svd(s, compute_uv=False)
     return Fit(hard_iron=b, soft_iron=s, field_strength=strength,
-               residual_rms=float(np.sqrt(np.mean((np.linalg.norm(cal, axis=1) - strength)
-                                                  ** 2))),
+               residual_rms=residual,
                raw_norm_std=float(np.std(np.linalg.norm(mag, axis=1))),
                fit_condition=cond, soft_iron_condition=float(sv[0] / sv[-1]),
                coverage=cov, samples=n_read, used=mag.shape[0])

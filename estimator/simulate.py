@@ -22,7 +22,7 @@ Usage: ``estimator simulate {seed,auv} --output BAG [--seed N] [--truth substeps
 [--substeps N] [--duration S] [--storage mcap|sqlite3] [--overwrite]``.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import json
 import math
 import sys
@@ -599,6 +599,61 @@ def messy_copy(scenario, seed=0, dropout_start_s=None, dropout_s=2.0, count=MESS
                           mag_source=mag_keep, faults=faults)
 
 
+# --- static hard and soft iron ---------------------------------------------------------------
+
+def static_iron(scenario, hard_iron=(0.0, 0.0, 0.0), soft_iron=None):
+    """Return a copy of ``scenario`` whose magnetometer sees a static hard and soft iron.
+
+    Every sample becomes ``m_raw = W m + h`` (noise included): a distortion fixed to the
+    sensor, as iron and magnets mounted on the hull are; the calibration that undoes it
+    (``mag_hard_iron`` = h, ``mag_soft_iron`` = W^-1) is what ``estimator calibrate-mag``
+    fits, up to a rotation when W is not symmetric. The distortion is written to the
+    scenario's ``params`` (``mag_hard_iron_t``, ``mag_soft_iron``).
+
+    :param scenario: a ``Scenario``.
+    :param hard_iron: h, (3,) T, sensor axes.
+    :param soft_iron: W, 9 row-major values or (3, 3), non-singular; None = identity.
+    :raises ValueError: on a wrong shape, non-finite values or a singular W.
+    """
+    h = np.asarray(hard_iron, dtype=float)
+    w = np.eye(3) if soft_iron is None else np.asarray(soft_iron, dtype=float)
+    if h.shape != (3,) or w.size != 9:
+        raise ValueError(f'the hard iron needs 3 values and the soft iron 9, got {h.size} '
+                         f'and {w.size}')
+    w = w.reshape(3, 3)
+    if not (np.all(np.isfinite(h)) and np.all(np.isfinite(w))):
+        raise ValueError('the hard and soft iron must be finite')
+    if not abs(np.linalg.det(w)) > 1e-9:
+        raise ValueError(f'the soft iron must be non-singular, got det {np.linalg.det(w):g}')
+    params = dict(scenario.params, mag_hard_iron_t=h.tolist(),
+                  mag_soft_iron=w.reshape(9).tolist())
+    return replace(scenario, mag=scenario.mag @ w.T + h, params=params,
+                   description=scenario.description + ' Magnetometer with a static hard iron '
+                   f'{h.tolist()} T and soft iron {w.reshape(9).tolist()} (m_raw = W m + h).')
+
+
+def add_iron_arguments(parser):
+    """Add ``--hard-iron X Y Z`` (uT) and ``--soft-iron`` (9 values) to ``parser``.
+
+    The offset is in microtesla so that negative values read as numbers (``-10``; argparse
+    takes ``-1e-5`` for an option).
+    """
+    parser.add_argument('--hard-iron', type=float, nargs=3, metavar=('X', 'Y', 'Z'),
+                        default=None, help='add a static hard-iron offset h (uT, sensor axes) '
+                        'to the magnetometer: m_raw = W m + h')
+    parser.add_argument('--soft-iron', type=float, nargs=9, metavar='W', default=None,
+                        help='distort the magnetometer by the soft-iron matrix W (9 values, '
+                             'row-major, non-singular)')
+
+
+def apply_iron_arguments(scenario, args):
+    """Return ``scenario`` with the static iron of ``--hard-iron`` / ``--soft-iron`` (if any)."""
+    if args.hard_iron is None and args.soft_iron is None:
+        return scenario
+    h = (0.0, 0.0, 0.0) if args.hard_iron is None else [v * 1e-6 for v in args.hard_iron]
+    return static_iron(scenario, h, args.soft_iron)
+
+
 # --- bag --------------------------------------------------------------------------------------
 
 def scenario_custom_data(scenario):
@@ -671,6 +726,7 @@ def add_arguments(parser):
     parser.add_argument('--storage', choices=sorted(bagio.STORAGES), default='mcap',
                         help='rosbag2 storage (default mcap)')
     parser.add_argument('--overwrite', action='store_true', help='replace an existing bag')
+    add_iron_arguments(parser)
 
 
 def run(args):
@@ -685,6 +741,7 @@ def run(args):
                                  'analytic)')
             sc = auv_scenario(seed=args.seed,
                               duration=120.0 if args.duration is None else args.duration)
+        sc = apply_iron_arguments(sc, args)
         write_scenario_bag(sc, args.output, storage=args.storage, overwrite=args.overwrite)
     except ValueError as err:
         print(f'estimator simulate: {err}', file=sys.stderr)
