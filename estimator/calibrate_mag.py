@@ -8,17 +8,18 @@ calibrate every sample as ``m = S (m_raw - b)``: the calibrated samples then lie
 whose radius is the fitted field strength (the ellipsoid's mean radius, (product of its
 semi-axes)^(1/3)).
 
-The report gives the residual (RMS of the calibrated norm minus the field strength, T and %
-of it), the condition number of the fit (of the normalised design matrix: large when the
-samples do not pin the quadric down) and of S (the ellipsoid's longest / shortest axis), and
-the coverage: the fraction of ``COVERAGE_BINS`` directions (a Fibonacci sphere) that hold at
-least ``COVERAGE_MIN_SAMPLES`` samples, seen from the centre of a sphere fitted to them. A recording is refused when it has too few
-samples, when the fit is ill-conditioned (above ``MAX_FIT_CONDITION``) or not an ellipsoid,
-when the calibrated norm scatters by more than ``MAX_RESIDUAL`` of the field or the offset
-exceeds ``MAX_OFFSET_RATIO`` fields (a small ellipsoid fitted inside the cloud of a recording
-with too little rotation), or when the coverage is below ``MIN_COVERAGE`` (it has not turned
-the sensor through enough of the sphere). Samples whose calibrated norm is off by more than ``OUTLIER_MADS`` median absolute
-deviations (a magnet passing by) are dropped once and the fit repeated.
+The report gives the residual (RMS of the calibrated norm minus the field strength, T and % of
+it), the condition number of the fit (of the normalised design matrix: large when the samples
+do not pin the quadric down) and of S (the ellipsoid's longest / shortest axis), and the
+coverage: the fraction of ``COVERAGE_BINS`` directions (a Fibonacci sphere) that hold at least
+``COVERAGE_MIN_SAMPLES`` samples, seen from the centre of a sphere fitted to them. A recording
+is refused when it has too few samples, when the fit is ill-conditioned (above
+``MAX_FIT_CONDITION``) or not an ellipsoid, when the calibrated norm scatters by more than
+``MAX_RESIDUAL`` of the field or the offset exceeds ``MAX_OFFSET_RATIO`` fields (a small
+ellipsoid fitted inside the cloud of a recording with too little rotation), or when the
+coverage is below ``MIN_COVERAGE`` (it has not turned the sensor through enough of the sphere).
+Samples whose calibrated norm is off by more than ``OUTLIER_MADS`` median absolute deviations
+(a magnet passing by) are dropped once and the fit repeated.
 
 An ellipsoid fit finds S only up to a rotation: a non-symmetric distortion (the sensor's axes
 sheared against each other) leaves a fixed rotation of the field in the calibrated samples,

@@ -19,6 +19,7 @@ from estimator.core import EstimatorCore
 from estimator.filter import _kernel as KERNEL, layout, reference as ref
 from estimator.filter.kernel import KernelFilter
 from estimator.params import load_settings
+from estimator.quaternion import rotation_matrix
 from estimator.settings import FilterSettings, NodeSettings
 
 # The distortion of the simulated sensor: m_raw = W m + h (W symmetric, so that an ellipsoid
@@ -213,7 +214,6 @@ def test_fit_recovers_a_hard_and_soft_iron_from_random_orientations():
     rng = np.random.default_rng(1)
     field = np.array([20e-6, 0.0, -45e-6])
     q = rng.normal(size=(3000, 4))
-    from estimator.quaternion import rotation_matrix
     m = rotation_matrix(q / np.linalg.norm(q, axis=1, keepdims=True)) @ field
     m += rng.normal(0.0, 0.3e-6, size=m.shape)
     w = np.array(SOFT_IRON).reshape(3, 3)
@@ -309,7 +309,8 @@ def test_fit_refuses_samples_in_a_plane():
     t = np.linspace(0.0, 20.0 * np.pi, 2000)
     m = 45e-6 * np.stack([np.cos(t), np.sin(t), np.zeros_like(t)], axis=1)
     m += np.random.default_rng(0).normal(0.0, 1e-9, size=m.shape)
-    with pytest.raises(calibrate_mag.CalibrationError, match='ill-conditioned|not an ellipsoid|covers'):
+    with pytest.raises(calibrate_mag.CalibrationError,
+                       match='ill-conditioned|not an ellipsoid|covers'):
         calibrate_mag.fit_ellipsoid(m)
 
 
