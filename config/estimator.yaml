@@ -161,8 +161,8 @@
     #   more, the time jumped back (bag loop, clock reset) and the filter is re-initialised
     #   from it [s]
     time_jump_threshold: 1.0
-    # Longest IMU step that is integrated; after a longer gap the filter is re-initialised from
-    #   the message that ends it [s]
+    # Longest IMU step that is integrated as usual; a longer gap is bridged (up to max_gap) or
+    #   re-initialises the filter from the message that ends it [s]
     max_dt: 1.0
     # A magnetometer sample stamped more than this before the last IMU stamp (the filter time)
     #   is dropped as stale [s]
@@ -186,3 +186,17 @@
     # Publish at most this many estimates per second of IMU header-stamp time (every sample is
     #   filtered); 0 = no limit [Hz]
     publish_max_rate: 0.0
+    # Longest IMU gap (longer than max_dt) that is bridged: the attitude and biases are kept as
+    #   the prior, propagated across the gap with the rate interpolated between its two end
+    #   samples, the attitude covariance grown by gap_rate_uncertainty times the gap, and the
+    #   next measurements correct it; a longer gap re-initialises the filter (imu_gap); 0 (or
+    #   at most max_dt) = every gap re-initialises [s]
+    max_gap: 10.0
+    # After a bridged gap, re-initialise the filter from the message that ends it when its
+    #   accelerometer NIS against the bridged prior exceeds this (chi-square, 3 dof: 16.27 =
+    #   0.1 %; imu_gap_inconsistent); 0 = never
+    gap_nis_threshold: 16.27
+    # Bridged gap: assumed bound of the body rate's departure from the rate interpolated across
+    #   the gap; the attitude error std grows by it times the gap (at most 1 rad), on top of
+    #   the gyro noise [rad/s]
+    gap_rate_uncertainty: 0.1

@@ -25,8 +25,13 @@ Input hygiene (README "Robustness: bad input and time hygiene"; every case has a
   last IMU message is a duplicate, rejected (``imu_duplicate_stamp``); an older one is dropped
   (``imu_out_of_order``) unless it is more than ``time_jump_threshold`` older: then the time
   jumped back (a looping bag, a clock reset) and the filter is re-initialised from this
-  message (``time_jump_back``); a step longer than ``max_dt`` is not integrated: the filter is
-  re-initialised from this message (``imu_gap``); a magnetometer sample more than
+  message (``time_jump_back``); a step longer than ``max_dt`` (a dropout) is bridged when it
+  is at most ``max_gap``: the attitude and biases are kept as the prior, propagated across the
+  gap with the rate interpolated between its end samples, the attitude covariance grown by
+  ``gap_rate_uncertainty`` times the gap (``imu_gap_bridged``), and the filter is
+  re-initialised from this message only when its accelerometer NIS against that prior exceeds
+  ``gap_nis_threshold`` (``imu_gap_inconsistent``); a longer gap re-initialises the filter
+  from this message (``imu_gap``); a magnetometer sample more than
   ``mag_max_lag`` older than the last IMU stamp is dropped (``mag_stale``);
 - the accelerometer update is skipped (prediction continues) when the accelerometer is not
   provided (``linear_acceleration_covariance[0] == -1``: ``accel_not_provided``), saturated
@@ -76,7 +81,8 @@ MAX_COVARIANCE = 1e12
 REASON_LEVELS = {
     'imu_nonfinite': WARN, 'imu_implausible': WARN, 'imu_no_gyro': WARN,
     'imu_zero_stamp': WARN, 'imu_duplicate_stamp': WARN, 'imu_out_of_order': WARN,
-    'time_jump_back': WARN, 'imu_gap': WARN, 'imu_no_tilt': WARN,
+    'time_jump_back': WARN, 'imu_gap': WARN, 'imu_gap_bridged': WARN,
+    'imu_gap_inconsistent': WARN, 'imu_no_tilt': WARN,
     'mag_nonfinite': WARN, 'mag_implausible': WARN, 'mag_zero_stamp': WARN, 'mag_stale': WARN,
     'accel_not_provided': WARN, 'accel_saturated': WARN, 'gyro_saturated': WARN,
     'accel_free_fall': OK, 'accel_off_gravity': OK,
@@ -93,7 +99,11 @@ REASON_TEXT = {
     'imu_duplicate_stamp': 'IMU message with the same stamp as the previous one rejected',
     'imu_out_of_order': 'IMU message older than the previous one dropped',
     'time_jump_back': 'time jumped back (bag loop or clock reset): filter re-initialised',
-    'imu_gap': 'gap between IMU messages longer than max_dt: filter re-initialised',
+    'imu_gap': 'gap between IMU messages longer than max_gap: filter re-initialised',
+    'imu_gap_bridged': 'gap between IMU messages longer than max_dt bridged: attitude and '
+                       'biases kept, covariance grown',
+    'imu_gap_inconsistent': 'after a bridged IMU gap the accelerometer disagreed with the '
+                            'prior (NIS above gap_nis_threshold): filter re-initialised',
     'imu_no_tilt': 'no usable accelerometer reading to initialise from',
     'mag_nonfinite': 'magnetometer message with a NaN/Inf value rejected',
     'mag_implausible': 'magnetometer message with an implausibly large value rejected',
@@ -359,7 +369,10 @@ class EstimatorCore:
             return {}
         d = (t - last) * 1e-9
         return {'imu_out_of_order': f'{-d:.6g} s older', 'time_jump_back': f'by {-d:.6g} s',
-                'imu_gap': f'{d:.6g} s > max_dt {self.node_settings.max_dt:g} s'}
+                'imu_gap': f'{d:.6g} s > max_gap {self.node_settings.max_gap:g} s',
+                'imu_gap_bridged': f'{d:.6g} s > max_dt {self.node_settings.max_dt:g} s',
+                'imu_gap_inconsistent': f'{d:.6g} s gap, NIS {self.last_nis_accel:.4g} > '
+                                        f'{self.node_settings.gap_nis_threshold:g}'}
 
     def on_mag(self, msg, now_ns=None):
         """Process one ``sensor_msgs/MagneticField`` (tesla, body axes).
@@ -563,6 +576,9 @@ class EstimatorCore:
             ('time_since_last_imu_s', _fmt(since)),
             ('time_since_last_mag_s', _fmt((now_ns - self._mag_rx[-1]) * 1e-9
                                            if self._mag_rx else float('nan'))),
+            ('imu_gaps_bridged', str(self.counters.get('imu_gap_bridged', 0))),
+            ('imu_gaps_reinitialized', str(self.counters.get('imu_gap', 0) +
+                                           self.counters.get('imu_gap_inconsistent', 0))),
             ('imu_messages', str(self.imu_count)),
             ('mag_messages', str(self.mag_count)),
             ('use_mag', str(bool(f.settings.use_mag))),

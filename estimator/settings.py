@@ -304,8 +304,9 @@ class NodeSettings(_Validated):
         'order; by more, the time jumped back (bag loop, clock reset) and the filter is '
         're-initialised from it', unit='s', low=0.0, high=1e6)
     max_dt: float = setting(
-        1.0, 'Longest IMU step that is integrated; after a longer gap the filter is '
-        're-initialised from the message that ends it', unit='s', low=1e-6, high=1e6)
+        1.0, 'Longest IMU step that is integrated as usual; a longer gap is bridged (up to '
+        'max_gap) or re-initialises the filter from the message that ends it', unit='s',
+        low=1e-6, high=1e6)
     mag_max_lag: float = setting(
         0.05, 'A magnetometer sample stamped more than this before the last IMU stamp (the '
         'filter time) is dropped as stale', unit='s', low=0.0, high=1e6)
@@ -329,6 +330,21 @@ class NodeSettings(_Validated):
     publish_max_rate: float = setting(
         0.0, 'Publish at most this many estimates per second of IMU header-stamp time (every '
         'sample is filtered); 0 = no limit', unit='Hz', low=0.0, high=1e6)
+    max_gap: float = setting(
+        10.0, 'Longest IMU gap (longer than max_dt) that is bridged: the attitude and biases '
+        'are kept as the prior, propagated across the gap with the rate interpolated between '
+        'its two end samples, the attitude covariance grown by gap_rate_uncertainty times the '
+        'gap, and the next measurements correct it; a longer gap re-initialises the filter '
+        '(imu_gap); 0 (or at most max_dt) = every gap re-initialises', unit='s', low=0.0,
+        high=1e6)
+    gap_nis_threshold: float = setting(
+        16.27, 'After a bridged gap, re-initialise the filter from the message that ends it '
+        'when its accelerometer NIS against the bridged prior exceeds this (chi-square, 3 '
+        'dof: 16.27 = 0.1 %; imu_gap_inconsistent); 0 = never', low=0.0, high=1e6)
+    gap_rate_uncertainty: float = setting(
+        0.1, "Bridged gap: assumed bound of the body rate's departure from the rate "
+        'interpolated across the gap; the attitude error std grows by it times the gap (at '
+        'most 1 rad), on top of the gyro noise', unit='rad/s', low=0.0, high=100.0)
 
     def _check_consistency(self):
         """Check the mounting (a usable rotation, one form only) and the IMU rate bounds."""

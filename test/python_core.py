@@ -11,7 +11,8 @@ import numpy as np
 
 from estimator.core import _cov9, _first, _vec, ImuEstimate, message_covariance, stamp_ns
 from estimator.ekf import AttitudeEKF
-from estimator.filter.layout import PLAUSIBLE_ACCEL, PLAUSIBLE_GYRO, PLAUSIBLE_MAG
+from estimator.filter.layout import GAP_MAX_SIGMA, PLAUSIBLE_ACCEL, PLAUSIBLE_GYRO, \
+    PLAUSIBLE_MAG
 from estimator.settings import FilterSettings, NodeSettings
 
 
@@ -79,6 +80,7 @@ class PythonCore:
         ns = self.node_settings
         f = self.filter
         last = self._last_imu_ns
+        bridged = False
         if last is not None and f.initialized:
             dt_ns = t - last
             if dt_ns == 0:
@@ -91,27 +93,24 @@ class PythonCore:
                 self._count('time_jump_back', rx, f'by {-dt_ns * 1e-9:.6g} s')
                 self._restart()
             elif dt_ns > ns.max_dt * 1e9:
-                self._count('imu_gap', rx, f'{dt_ns * 1e-9:.6g} s > max_dt {ns.max_dt:g} s')
-                self._restart()
+                if dt_ns > ns.max_gap * 1e9:
+                    self._count('imu_gap', rx)
+                    self._restart()
+                else:
+                    bridged = True
         accel_cov = getattr(msg, 'linear_acceleration_covariance', None)
         accel_given = _first(accel_cov) != -1.0
         try:
             if not f.initialized:
-                unusable = self._accel_skip_reason(gyro, accel, accel_given)
-                if unusable is not None:  # no tilt from it: wait for a usable sample
-                    self._count('imu_no_tilt', rx, unusable)
+                if not self._initialize(t, gyro, accel, accel_given, rx):
                     return None
-                try:
-                    f.initialize(np.array(accel), self._pending_mag
-                                 if f.settings.use_mag else None)
-                except ValueError:  # a zero accelerometer reading gives no tilt
-                    self._count('imu_no_tilt', rx)
-                    return None
-                self._last_imu_ns = t
             else:
                 dt = (t - self._last_imu_ns) * 1e-9
                 self.last_dt = dt
                 f.predict(np.array(gyro), dt)
+                if bridged:  # reference.gap_covariance
+                    sigma = min(ns.gap_rate_uncertainty * dt, GAP_MAX_SIGMA)
+                    f._P[0:3, 0:3] += 0.25 * sigma * sigma * np.eye(3)
                 self._last_imu_ns = t
                 skip = self._accel_skip_reason(gyro, accel, accel_given)
                 if skip is not None:
@@ -128,6 +127,15 @@ class PythonCore:
                     self.last_nis_accel = res.nis
                     if not res.accepted:
                         self._count(_reason('accel', res.reason), rx)
+                if bridged:
+                    nis = self.last_nis_accel
+                    if ns.gap_nis_threshold > 0.0 and nis > ns.gap_nis_threshold:
+                        self._count('imu_gap_inconsistent', rx)
+                        self._restart()
+                        if not self._initialize(t, gyro, accel, accel_given, rx):
+                            return None
+                    else:
+                        self._count('imu_gap_bridged', rx)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
             self._count('filter_nonfinite', rx, str(err))
             self._restart()
@@ -151,6 +159,21 @@ class PythonCore:
                                                       None)),
             linear_acceleration=np.array(accel),
             linear_acceleration_covariance=_cov9(accel_cov))
+
+    def _initialize(self, t, gyro, accel, accel_given, rx):
+        """Initialise the filter from an IMU message; False (counted) when it has no tilt."""
+        f = self.filter
+        unusable = self._accel_skip_reason(gyro, accel, accel_given)
+        if unusable is not None:  # no tilt from it: wait for a usable sample
+            self._count('imu_no_tilt', rx, unusable)
+            return False
+        try:
+            f.initialize(np.array(accel), self._pending_mag if f.settings.use_mag else None)
+        except ValueError:  # a zero accelerometer reading gives no tilt
+            self._count('imu_no_tilt', rx)
+            return False
+        self._last_imu_ns = t
+        return True
 
     def _accel_skip_reason(self, gyro, accel, accel_given):
         """Return why the accelerometer update of a message is skipped, or None."""

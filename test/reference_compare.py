@@ -59,11 +59,29 @@ def _no_tilt_then_degenerate():
     return [Msg(layout.IMU, msgs[0].t - 1_000_000, zero)] + msgs
 
 
+def _gaps():
+    """Return a recording with IMU gaps: bridged (at rest), inconsistent, too long.
+
+    With ``max_dt`` 0.1 s and ``max_gap`` 2 s: 0.16 s dropped at rest (bridged), the 0.5-s
+    spin dropped (the prior is off by ~2.7 rad: its accelerometer NIS re-initialises), and
+    the last 50 samples 3 s later (re-initialised: longer than ``max_gap``).
+    """
+    msgs = motion(400, seed=6)
+    imu = [k for k, m in enumerate(msgs) if m.kind == layout.IMU]
+    drop = set(range(imu[100], imu[116])) | set(range(imu[150], imu[200]))
+    out = [m for k, m in enumerate(msgs) if k not in drop]
+    k = [j for j, m in enumerate(out) if m.kind == layout.IMU][-50]
+    return out[:k] + [Msg(m.kind, m.t + 3_000_000_000, m.v) for m in out[k:]]
+
+
 def _cases():
     """Return ``{name: (case factory)}``; factories make the recordings on demand."""
     d = FilterSettings()
+    # max_gap 0: its 2-s gap re-initialises (as before the gap policy; 'messy' bridges it):
+    # bridged, Suh's R_external reaches ~60 (m/s^2)^2 and its eigen-decomposition's rounding
+    # passes the absolute 1e-12 of the oracle comparison.
     rules = NodeSettings(max_accel=50.0, max_gyro_rate=30.0, accel_rejection_threshold=3.0,
-                         use_message_covariance=True)
+                         use_message_covariance=True, max_gap=0.0)
     gate = dict(mag_norm_tolerance=0.05, mag_dip_tolerance=0.1, mag_reference_time_constant=2.0,
                 mag_disturbance_timeout=0.3)
     broad = CONFIG_DIR / 'broad.yaml'
@@ -93,6 +111,7 @@ def _cases():
         'no_tilt_degenerate': lambda: Case('no_tilt_degenerate', _no_tilt_then_degenerate(),
                                            ns=NodeSettings(free_fall_threshold=0.0)),
         'messy': lambda: Case('messy', messy(motion()), ns=NodeSettings()),
+        'gaps': lambda: Case('gaps', _gaps(), ns=NodeSettings(max_dt=0.1, max_gap=2.0)),
         'messy_rules': lambda: Case('messy_rules', messy(motion()), d.replaced(
             rest_detection=True, accel_nis_gate=30.0, adaptive_external_accel=True, **gate),
             rules),

@@ -214,7 +214,10 @@ def test_jump_back_and_gap_reinitialise_from_the_message(case):
         # The bag loops: the same messages again (time back by 3 s > time_jump_threshold).
         again, reason = scenario(300), 'time_jump_back'
     else:
-        again, reason = scenario(300, t0=T0 + 300 * DT_NS + 2_000_000_000), 'imu_gap'
+        # A 2-s gap after which the vehicle is back at the scenario's start: the accelerometer
+        # disagrees with the bridged prior (gap_nis_threshold), so the filter re-initialises.
+        again, reason = scenario(300, t0=T0 + 300 * DT_NS + 2_000_000_000), \
+            'imu_gap_inconsistent'
     second = run(core, again)
     # The loop's first magnetometer sample comes before its first IMU sample: 3 s older than
     # the filter time, it is dropped as stale.
@@ -240,8 +243,9 @@ def test_gap_shorter_than_max_dt_is_integrated():
     core.on_imu(imu(T0 + 400_000_000, gyro=(0, 0, 0.2)))
     assert core.counters == {}
     assert quat.angle_between(core.filter.q, q0) == pytest.approx(0.08, rel=0.02)
-    core.on_imu(imu(T0 + 1_000_000_000, gyro=(0, 0, 0.2)))
-    assert core.counters == {'imu_gap': 1}
+    core.on_imu(imu(T0 + 1_000_000_000, gyro=(0, 0, 0.2)))  # longer: bridged (max_gap)
+    assert core.counters == {'imu_gap_bridged': 1}
+    assert quat.angle_between(core.filter.q, q0) == pytest.approx(0.2, rel=0.02)
 
 
 def test_small_jump_back_is_out_of_order_and_threshold_is_a_setting():
@@ -447,7 +451,9 @@ def test_replay_counts_bad_content_and_every_estimate_is_healthy(tmp_path):
            (MAG, mag(t_mid + 3, (math.nan, 0, 0))),
            (IMU, imu(t_mid + 4, accel=(0.0, 0.0, 0.1)))]
     dup = [(IMU, m) for k, m in good[400:420] if k == IMU]  # the same stamps again
-    late = scenario(300, t0=stamp(good[-1][1]) + 5_000_000_000)  # 5 s gap
+    # A 5-s gap, after which the vehicle is back at the start: re-initialised (the
+    # accelerometer disagrees with the bridged prior).
+    late = scenario(300, t0=stamp(good[-1][1]) + 5_000_000_000)
     events = good[:300] + bad + good[300:] + dup + late
     bag = _write_bag(tmp_path / 'bad', events)
     before = _tree_digest(bag)
@@ -455,7 +461,7 @@ def test_replay_counts_bad_content_and_every_estimate_is_healthy(tmp_path):
     n_dup = len(dup)
     assert result.counters == {'imu_nonfinite': 2, 'imu_zero_stamp': 1, 'mag_zero_stamp': 1,
                                'mag_nonfinite': 1, 'accel_free_fall': 1,
-                               'imu_duplicate_stamp': n_dup, 'imu_gap': 1}
+                               'imu_duplicate_stamp': n_dup, 'imu_gap_inconsistent': 1}
     assert len(result.stamps_ns) == 900 + 1  # every good IMU message and the free-fall one
     assert np.all(np.isfinite(result.q))
     np.testing.assert_allclose(np.linalg.norm(result.q, axis=1), 1.0, atol=1e-12)

@@ -377,7 +377,8 @@ def test_mag_gates_learning_and_timeout():
 
 
 def test_messy_input_with_every_rule_on():
-    ns = NodeSettings(max_accel=150.0, max_gyro_rate=30.0, accel_rejection_threshold=5.0)
+    ns = NodeSettings(max_accel=150.0, max_gyro_rate=30.0, accel_rejection_threshold=5.0,
+                      max_gap=2.0)  # its 3-s gap re-initialises
     seen = check_events(messy_events(), FilterSettings(), ns)
     for reason in ('imu_no_tilt', 'imu_nonfinite', 'imu_implausible', 'imu_duplicate_stamp',
                    'imu_out_of_order', 'imu_zero_stamp', 'imu_no_gyro', 'accel_not_provided',
@@ -573,9 +574,13 @@ def test_coverage_guard_every_outcome_and_both_sides_of_the_thresholds():
         seen.update(layout.REASONS[c] for c in np.unique(kf.run(ev, reasons=True).reasons))
         return kf
 
-    ns = NodeSettings(max_accel=150.0, max_gyro_rate=30.0, accel_rejection_threshold=5.0)
+    ns = NodeSettings(max_accel=150.0, max_gyro_rate=30.0, accel_rejection_threshold=5.0,
+                      max_gap=2.0)
     run(messy_events(), FilterSettings(), ns)
     run(messy_events(), FilterSettings(use_mag=False), ns)
+    # The 3-s gap bridged: the shifted samples did not turn with the prior (inconsistent).
+    run(messy_events(), FilterSettings(), NodeSettings())
+    run(synthetic_events(n_imu=60), FilterSettings(), NodeSettings(max_dt=0.001))  # bridged
     run(synthetic_events(n_imu=60), FilterSettings(use_mag=False), None, 30, _negative_p)
     run(synthetic_events(n_imu=60), FilterSettings(), None, 30, _indefinite_p)
     run(synthetic_events(n_imu=100), FilterSettings(), None, 40, _nan_p)

@@ -219,9 +219,10 @@ def test_imu_publisher_recreated_node_resumes(live):
     assert int(values['imu_messages']) > n_before + 0.5 * sent, (values, n_before, sent)
     assert values['initialized'] == 'True'
     # The gap (the time ERROR took to show, plus the re-discovery) decides: integrated when
-    # shorter than max_dt (1 s), re-initialised from the next message (imu_gap) when longer.
+    # shorter than max_dt (1 s); when longer, bridged (up to max_gap, 10 s) or, when the
+    # accelerometer disagrees with the prior or it is longer, re-initialised.
     gap_s = (lv.poses[n_before][0] - lv.poses[n_before - 1][0]) * 1e-9
-    gaps = int(values.get('rejected_imu_gap', '0'))
+    gaps = int(values['imu_gaps_bridged']) + int(values['imu_gaps_reinitialized'])
     assert gaps == (1 if gap_s > 1.0 else 0), (gap_s, values)
 
 

@@ -1,4 +1,4 @@
-"""A messy recording with the package defaults: today's behaviour, and the issue's goals.
+"""A messy recording with the package defaults: every fault counted, the issue's goals met.
 
 ``estimator.simulate.messy_copy`` puts the faults of a real recording into the seed
 scenario (fixed seeds): NaN/Inf fields, zero accelerometer, zero, repeated and backward
@@ -6,10 +6,11 @@ stamps, a magnetometer spike, and a 2-s dropout of both sensors during motion (a
 the turn about z at 0.4-0.6 rad/s). The core is fed in arrival order, as the node would be
 (a replay sorts by stamp), with the package defaults but for the scenario's world frame.
 
-What holds today is asserted; the goals of the reliability issue that fail today (no jump
-after the dropout, the messy RMSE within 25 % of the clean one) are ``xfail(strict=True)``
-with the numbers measured when they were written, so the dropout-policy work sees them
-turn green (and must then drop the marks).
+The dropout is measured with the gap policy of the defaults (bridged: the prior kept and
+propagated across the gap, the covariance grown) and side by side with the policy before it
+(``max_gap`` 0: every gap re-initialises the filter from the first sample after it). The
+reliability issue's goals: after the dropout the error never exceeds 10 deg and is back under
+2 deg within 5 s; the messy RMSE after the first 20 s within 25 % of the clean one.
 """
 
 import math
@@ -25,9 +26,10 @@ DROPOUT_AT_S = 118.0
 SKIP_S = 20.0
 
 
-def _run(events, world_frame):
+def _run(events, world_frame, node_settings=None):
     """Feed ``events`` to a core with the defaults; return ({stamp: q}, core)."""
-    core = EstimatorCore(FilterSettings(world_frame=world_frame), NodeSettings())
+    core = EstimatorCore(FilterSettings(world_frame=world_frame),
+                         node_settings if node_settings is not None else NodeSettings())
     out = {}
     for _, kind, msg in events:
         if kind == 1:
@@ -56,17 +58,19 @@ def runs():
     messy = simulate.messy_copy(clean, seed=0, dropout_start_s=DROPOUT_AT_S)
     c_out, c_core = _run(simulate.arrival_events(clean), clean.world_frame)
     m_out, m_core = _run(messy.events(), clean.world_frame)
+    o_out, o_core = _run(messy.events(), clean.world_frame, NodeSettings(max_gap=0.0))
     return {'clean': clean, 'messy': messy, 'c_out': c_out, 'm_out': m_out,
             'c_core': c_core, 'm_core': m_core, 'c_err': _errors(c_out, clean),
-            'm_err': _errors(m_out, clean)}
+            'm_err': _errors(m_out, clean), 'o_core': o_core, 'o_err': _errors(o_out, clean)}
 
 
 def _rmse_after(t, err, skip_s=SKIP_S):
     return math.sqrt(float(np.mean(np.square(err[t >= skip_s]))))
 
 
-def _after_dropout(runs):
-    t, err = runs['m_err']
+def _after_dropout(runs, which='m_err'):
+    """Return (max error in the 5 s after the dropout, deg; s until it stays under 2 deg)."""
+    t, err = runs[which]
     d1 = runs['messy'].faults['dropout'][1]
     post = t >= d1
     over = np.flatnonzero(post & (err >= 2.0))
@@ -99,12 +103,13 @@ def test_messy_copy_is_reproducible_and_has_its_faults():
         simulate.messy_copy(clean, dropout_start_s=59.0)
 
 
-def test_messy_recording_today_every_fault_counted_every_estimate_sane(runs):
+def test_messy_recording_every_fault_counted_every_estimate_sane(runs):
     counters = runs['m_core'].counters
     n = simulate.MESSY_COUNT
-    assert counters == {'imu_nonfinite': 2 * n, 'imu_zero_stamp': n,
-                        'imu_duplicate_stamp': n, 'imu_out_of_order': n,
-                        'accel_free_fall': n, 'imu_gap': 1, 'mag_nonfinite': n}, counters
+    common = {'imu_nonfinite': 2 * n, 'imu_zero_stamp': n, 'imu_duplicate_stamp': n,
+              'imu_out_of_order': n, 'accel_free_fall': n, 'mag_nonfinite': n}
+    assert counters == dict(common, imu_gap_bridged=1), counters
+    assert runs['o_core'].counters == dict(common, imu_gap=1), runs['o_core'].counters
     assert runs['c_core'].counters == {}
     for q in runs['m_out'].values():
         assert np.all(np.isfinite(q)) and abs(float(np.linalg.norm(q)) - 1.0) < 1e-9
@@ -116,26 +121,33 @@ def test_messy_recording_today_every_fault_counted_every_estimate_sane(runs):
     clean_before = tc < DROPOUT_AT_S
     assert _rmse_after(t[before], err[before]) < \
         1.5 * _rmse_after(tc[clean_before], errc[clean_before])
-    # Today after the dropout: re-initialised from one sample taken in motion (no
+
+
+def test_dropout_old_and_new_policy_side_by_side(runs):
+    # The policy before (max_gap 0): re-initialised from one sample taken in motion (no
     # magnetometer sample yet), the error jumps (measured: 61.5 deg; the issue's own messy
     # copy gave 111 deg) and is back under 2 deg within 0.32 s, when the magnetometer's first
-    # samples correct the heading. The bounds are kept here to see a change.
+    # samples correct the heading. Bridged (the defaults): measured 3.0 deg at most, under
+    # 2 deg after 0.12 s.
+    old_worst, old_settle = _after_dropout(runs, 'o_err')
     worst, settle_s = _after_dropout(runs)
-    assert 30.0 < worst < 90.0 and settle_s < 1.0, (worst, settle_s)
+    assert 30.0 < old_worst < 90.0 and old_settle < 1.0, (old_worst, old_settle)
+    assert worst <= 10.0 and settle_s <= 5.0, (worst, settle_s)
+    assert worst < old_worst / 5.0
     rm, rc = _rmse_after(*runs['m_err']), _rmse_after(*runs['c_err'])
-    print(f'clean RMSE after {SKIP_S:g} s {rc:.3f} deg, messy {rm:.3f} deg ({rm / rc:.2f}x); '
-          f'after the dropout: max {worst:.1f} deg, under 2 deg after {settle_s:.2f} s')
+    ro = _rmse_after(*runs['o_err'])
+    print(f'clean RMSE after {SKIP_S:g} s {rc:.3f} deg, messy {rm:.3f} deg ({rm / rc:.2f}x; '
+          f'policy before: {ro:.3f} deg, {ro / rc:.2f}x); after the dropout: max {worst:.1f} '
+          f'deg (before: {old_worst:.1f}), under 2 deg after {settle_s:.2f} s '
+          f'(before: {old_settle:.2f} s)')
 
 
-@pytest.mark.xfail(strict=True, reason='dropout policy not built yet: the filter is '
-                   're-initialised from one sample in motion (max 61.5 deg measured)')
 def test_goal_no_jump_after_a_dropout_during_motion(runs):
     worst, settle_s = _after_dropout(runs)
     assert worst <= 10.0 and settle_s <= 5.0, (worst, settle_s)
 
 
-@pytest.mark.xfail(strict=True, reason='messy RMSE after 20 s 0.744 deg vs clean 0.326 deg '
-                   '(2.28x) measured; goal: within 25 %')
 def test_goal_messy_rmse_within_25_percent_of_clean(runs):
+    # Measured: 0.337 deg vs clean 0.326 deg (1.03x; 0.744 deg, 2.28x, before the gap policy).
     rm, rc = _rmse_after(*runs['m_err']), _rmse_after(*runs['c_err'])
     assert rm <= 1.25 * rc, (rm, rc)

@@ -1111,13 +1111,42 @@ static const double *message_r(Set *s, int32_t flags, const double *cov, int inv
     return ((flags & FLAG_COV_GIVEN) && cov != NULL) ? cov : NULL;
 }
 
+/* reference.gap_covariance: a bridged gap of dt s grows the attitude error std by
+ * sigma = min(gap_rate_uncertainty dt, GAP_MAX_SIGMA) about each body axis. */
+static void gap_covariance(Set *s, double dt)
+{
+    double sigma = fmin(s->ru[RU_GAP_RATE_UNCERTAINTY] * dt, GAP_MAX_SIGMA), *p = P_(s);
+    double add = 0.25 * sigma * sigma;
+    p[0] += add; p[10] += add; p[20] += add;
+}
+
+/* reference._core_initialize: initialise from an IMU message; RS_INITIALIZED, or -1 with
+ * RS_IMU_NO_TILT counted when it gives no tilt. */
+static int core_initialize(Set *s, int64_t t, const double *gyro, const double *accel,
+                           int given, int *last)
+{
+    if (accel_skip_reason(s, gyro, accel, given) >= 0) {
+        count(s, RS_IMU_NO_TILT, last);
+        return -1;
+    }
+    if (!filter_initialize(s, accel, (I_(s, HAS_PENDING_MAG) && s->sw[SW_USE_MAG])
+                                     ? s->f + SF_PENDING_MAG : NULL)) {
+        count(s, RS_IMU_NO_TILT, last);
+        return -1;
+    }
+    I_(s, LAST_IMU_NS) = t;
+    I_(s, HAS_LAST_IMU) = 1;
+    return RS_INITIALIZED;
+}
+
 /* EstimatorCore.on_imu: returns the event's outcome (the last counted reason, or RS_OK /
- * RS_INITIALIZED); *estimate is set to 1 when the message yields an estimate. */
+ * RS_INITIALIZED); *estimate is set to 1 when the message yields an estimate. A step longer
+ * than max_dt and at most max_gap is bridged (reference.core_on_imu). */
 static int core_on_imu(Set *s, int64_t t, const double *v, int32_t flags, const double *cov,
                        int *estimate)
 {
     const double *gyro = v, *accel = v + 3;
-    int last = -1, outcome, given, skip;
+    int last = -1, outcome, given, skip, bridged = 0;
     *estimate = 0;
     if (!(finite3(gyro) && finite3(accel))) { count(s, RS_IMU_NONFINITE, &last); return last; }
     if (max_abs3(gyro) > PLAUSIBLE_GYRO || max_abs3(accel) > PLAUSIBLE_ACCEL) {
@@ -1137,28 +1166,23 @@ static int core_on_imu(Set *s, int64_t t, const double *v, int32_t flags, const 
             count(s, RS_TIME_JUMP_BACK, &last);
             core_restart(s);
         } else if ((double)dt_ns > s->ru[RU_MAX_DT] * 1e9) {
-            count(s, RS_IMU_GAP, &last);
-            core_restart(s);
+            if ((double)dt_ns > s->ru[RU_MAX_GAP] * 1e9) {
+                count(s, RS_IMU_GAP, &last);
+                core_restart(s);
+            } else {
+                bridged = 1;
+            }
         }
     }
     given = !(flags & FLAG_NO_ACCEL);
     if (!I_(s, INITIALIZED)) {
-        if (accel_skip_reason(s, gyro, accel, given) >= 0) {
-            count(s, RS_IMU_NO_TILT, &last);
-            return last;
-        }
-        if (!filter_initialize(s, accel, (I_(s, HAS_PENDING_MAG) && s->sw[SW_USE_MAG])
-                                         ? s->f + SF_PENDING_MAG : NULL)) {
-            count(s, RS_IMU_NO_TILT, &last);
-            return last;
-        }
-        I_(s, LAST_IMU_NS) = t;
-        I_(s, HAS_LAST_IMU) = 1;
-        outcome = RS_INITIALIZED;
+        outcome = core_initialize(s, t, gyro, accel, given, &last);
+        if (outcome < 0) return last;
     } else {
         double dt = (double)(t - I_(s, LAST_IMU_NS)) * 1e-9;
         F_(s, LAST_DT) = dt;
         filter_predict(s, gyro, dt);
+        if (bridged) gap_covariance(s, dt);
         I_(s, LAST_IMU_NS) = t;
         skip = accel_skip_reason(s, gyro, accel, given);
         if (skip >= 0) {
@@ -1172,6 +1196,17 @@ static int core_on_imu(Set *s, int64_t t, const double *v, int32_t flags, const 
             if (!res.accepted) count(s, res.reason, &last);
         }
         outcome = RS_OK;
+        if (bridged) {
+            double nis = F_(s, LAST_NIS_ACCEL);       /* NaN: nothing checked the prior */
+            if (s->ru[RU_GAP_NIS_THRESHOLD] > 0.0 && nis > s->ru[RU_GAP_NIS_THRESHOLD]) {
+                count(s, RS_IMU_GAP_INCONSISTENT, &last);
+                core_restart(s);
+                outcome = core_initialize(s, t, gyro, accel, given, &last);
+                if (outcome < 0) return last;
+            } else {
+                count(s, RS_IMU_GAP_BRIDGED, &last);
+            }
+        }
     }
     if (!state_finite(s)) {
         count(s, RS_FILTER_NONFINITE, &last);

@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "fa04c96eb8fec0d6"
+#define LAYOUT_HASH "ba766022836019d3"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -26,7 +26,10 @@
 #define RU_TIME_JUMP_THRESHOLD 4  /* () NodeSettings input rule [s] */
 #define RU_MAX_DT 5  /* () NodeSettings input rule [s] */
 #define RU_MAG_MAX_LAG 6  /* () NodeSettings input rule [s] */
-#define RU_SIZE 7
+#define RU_MAX_GAP 7  /* () NodeSettings input rule [s] */
+#define RU_GAP_NIS_THRESHOLD 8  /* () NodeSettings input rule */
+#define RU_GAP_RATE_UNCERTAINTY 9  /* () NodeSettings input rule [rad/s] */
+#define RU_SIZE 10
 
 /* PA: float64 */
 #define PA_GRAVITY 0  /* () FilterSettings [m/s^2] */
@@ -119,8 +122,8 @@
 #define SI_MAG_COUNT 19  /* () core: magnetometer messages accepted by the rules [count] */
 #define SI_LAST_ACCEL_REASON 20  /* () REASON of the last accelerometer update (-1) [code] */
 #define SI_LAST_MAG_REASON 21  /* () REASON of the last magnetometer update (-1) [code] */
-#define SI_COUNTERS 22  /* (34,) core counters, indexed by REASON [count] */
-#define SI_SIZE 56
+#define SI_COUNTERS 22  /* (36,) core counters, indexed by REASON [count] */
+#define SI_SIZE 58
 
 /* RE: float64 */
 #define RE_Q 0  /* (4,) attitude [x, y, z, w] */
@@ -171,7 +174,9 @@
 #define RS_MAG_NON_FINITE 31
 #define RS_FILTER_NONFINITE 32
 #define RS_RESET 33
-#define N_REASONS 34
+#define RS_IMU_GAP_BRIDGED 34
+#define RS_IMU_GAP_INCONSISTENT 35
+#define N_REASONS 36
 
 /* switch codes */
 #define WORLD_FRAME_ENU 0
@@ -189,6 +194,7 @@
 #define PLAUSIBLE_GYRO 1000.0
 #define PLAUSIBLE_ACCEL 10000.0
 #define PLAUSIBLE_MAG 1.0
+#define GAP_MAX_SIGMA 1.0
 #define EV_IMU 0
 #define EV_MAG 1
 #define FLAG_NO_GYRO 1

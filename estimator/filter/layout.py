@@ -114,7 +114,8 @@ SWITCHES = Block('SW', np.int64, [
 # ---------------------------------------------------------------------- rules
 
 RULE_NAMES = ('max_gyro_rate', 'max_accel', 'free_fall_threshold', 'accel_rejection_threshold',
-              'time_jump_threshold', 'max_dt', 'mag_max_lag')
+              'time_jump_threshold', 'max_dt', 'mag_max_lag', 'max_gap', 'gap_nis_threshold',
+              'gap_rate_uncertainty')
 _NODE_FIELDS = {f.name: f for f in fields(NodeSettings)}
 RULES = Block('RU', np.float64, [
     Field(name, (), _NODE_FIELDS[name].metadata['unit'], 'NodeSettings input rule')
@@ -167,6 +168,9 @@ REASONS = (
     'mag_disturbed', 'mag_singular_innovation_covariance', 'mag_degenerate', 'mag_non_finite',
     'filter_nonfinite',
     'reset',                    # EstimatorCore.reset() (counted by the facade)
+    'imu_gap_bridged',          # IMU: a gap > max_dt bridged (prior kept, covariance grown)
+    'imu_gap_inconsistent',     # IMU: after a bridged gap the accelerometer NIS exceeded
+                                # gap_nis_threshold: re-initialised from it
 )
 REASON = {name: i for i, name in enumerate(REASONS)}
 # Outcomes that are not counted in EstimatorCore.counters.
@@ -177,6 +181,9 @@ UNCOUNTED = ('ok', 'initialized', 'heading_aligned', 'mag_pending', 'mag_disable
 PLAUSIBLE_GYRO = 1.0e3   # rad/s
 PLAUSIBLE_ACCEL = 1.0e4  # m/s^2
 PLAUSIBLE_MAG = 1.0      # T
+# A bridged IMU gap grows the attitude error std by at most this (rad): beyond, the prior
+# says no more than a fresh initialisation would.
+GAP_MAX_SIGMA = 1.0
 
 # ---------------------------------------------------------------------- events
 
@@ -263,7 +270,8 @@ def layout_hash():
         for f in b.fields:
             h.update(f'{f.name}{f.shape}'.encode())
     h.update(repr((REASONS, sorted(FLAGS.items()), sorted(_SWITCH_CHOICES.items()),
-                   IMU, MAG, PLAUSIBLE_GYRO, PLAUSIBLE_ACCEL, PLAUSIBLE_MAG)).encode())
+                   IMU, MAG, PLAUSIBLE_GYRO, PLAUSIBLE_ACCEL, PLAUSIBLE_MAG,
+                   GAP_MAX_SIGMA)).encode())
     return h.hexdigest()[:16]
 
 
@@ -480,6 +488,7 @@ def header():
     lines.append(f'#define PLAUSIBLE_GYRO {PLAUSIBLE_GYRO!r}')
     lines.append(f'#define PLAUSIBLE_ACCEL {PLAUSIBLE_ACCEL!r}')
     lines.append(f'#define PLAUSIBLE_MAG {PLAUSIBLE_MAG!r}')
+    lines.append(f'#define GAP_MAX_SIGMA {GAP_MAX_SIGMA!r}')
     lines.append(f'#define EV_IMU {IMU}')
     lines.append(f'#define EV_MAG {MAG}')
     for name, bit in FLAGS.items():

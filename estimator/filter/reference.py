@@ -87,6 +87,7 @@ BRANCHES = (
     'heading: aligned', 'heading: degenerate',         # TRIAD at the first field
     'init: TRIAD', 'init: zero heading',               # TRIAD at the initialisation
     'adaptive: none', 'adaptive: external',            # Suh's external acceleration
+    'gap: bridged', 'gap: inconsistent',               # NIS after a gap > gap_nis_threshold
 )
 _trace = None
 
@@ -909,8 +910,45 @@ def _measurement_r(st, flags, cov, configured, invalid_reason, event):
     return configured * EYE3
 
 
+def gap_covariance(st, dt):
+    """Grow the attitude covariance for a bridged IMU gap of ``dt`` s (after its prediction).
+
+    The step across the gap is predicted as any step (the rate interpolated between the
+    samples at its two ends, ``gyro_step_rate``; the gyro and bias noises for ``dt``); the
+    body rate's unmeasured departure from that rate, at most ``gap_rate_uncertainty``, adds
+    an attitude error of std ``sigma = min(gap_rate_uncertainty dt, GAP_MAX_SIGMA)`` about
+    each body axis: ``P_qq += (sigma / 2)^2 I`` (``q_e`` is half the rotation angle).
+    """
+    sigma = min(st.sw.gap_rate_uncertainty * dt, layout.GAP_MAX_SIGMA)
+    pm = st.x.P.copy()
+    pm[0:3, 0:3] += 0.25 * sigma * sigma * EYE3
+    st.x.P = pm
+
+
+def _core_initialize(st, t, gyro, accel, given, ev):
+    """Initialise the filter from an IMU message (rule 1); return the outcome or None.
+
+    None (``imu_no_tilt`` counted) when the message gives no tilt.
+    """
+    x, sw = st.x, st.sw
+    if accel_skip_reason(st, gyro, accel, given) is not None:
+        x.count('imu_no_tilt', ev)  # no tilt from it: wait for a usable sample
+        return None
+    mag = x.pending_mag.copy() if x.has_pending_mag and sw.use_mag else None
+    if not filter_initialize(st, accel, mag):
+        x.count('imu_no_tilt', ev)
+        return None
+    x.last_imu_ns, x.has_last_imu = t, 1
+    return R['initialized']
+
+
 def core_on_imu(st, t, v, flags, cov):
     """``EstimatorCore.on_imu`` for one set.
+
+    A step longer than ``max_dt`` and at most ``max_gap`` is bridged (``gap_covariance``)
+    and counted ``imu_gap_bridged``, unless the message's accelerometer NIS against the
+    bridged prior exceeds ``gap_nis_threshold``: then the filter is re-initialised from it
+    (``imu_gap_inconsistent``). A longer step re-initialises it (``imu_gap``).
 
     :param t: header stamp, int ns.
     :param v: gyro rad/s then specific force m/s^2, body (6,).
@@ -933,6 +971,7 @@ def core_on_imu(st, t, v, flags, cov):
     if t == 0:
         x.count('imu_zero_stamp', ev)
         return ev.last, False
+    bridged = False
     if x.has_last_imu and x.initialized:
         dt_ns = t - x.last_imu_ns
         if dt_ns == 0:
@@ -945,23 +984,22 @@ def core_on_imu(st, t, v, flags, cov):
             x.count('time_jump_back', ev)
             core_restart(st)
         elif float(dt_ns) > sw.max_dt * 1e9:
-            x.count('imu_gap', ev)
-            core_restart(st)
+            if float(dt_ns) > sw.max_gap * 1e9:
+                x.count('imu_gap', ev)
+                core_restart(st)
+            else:
+                bridged = True
     given = not flags & layout.FLAG_NO_ACCEL
     if not x.initialized:
-        if accel_skip_reason(st, gyro, accel, given) is not None:
-            x.count('imu_no_tilt', ev)  # no tilt from it: wait for a usable sample
+        outcome = _core_initialize(st, t, gyro, accel, given, ev)
+        if outcome is None:
             return ev.last, False
-        mag = x.pending_mag.copy() if x.has_pending_mag and sw.use_mag else None
-        if not filter_initialize(st, accel, mag):
-            x.count('imu_no_tilt', ev)
-            return ev.last, False
-        x.last_imu_ns, x.has_last_imu = t, 1
-        outcome = R['initialized']
     else:
         dt = float(t - x.last_imu_ns) * 1e-9
         x.last_dt = dt
         filter_predict(st, gyro, dt)
+        if bridged:
+            gap_covariance(st, dt)
         x.last_imu_ns = t
         skip = accel_skip_reason(st, gyro, accel, given)
         if skip is not None:
@@ -975,6 +1013,18 @@ def core_on_imu(st, t, v, flags, cov):
             if not accepted:
                 x.count(layout.REASONS[_ACCEL_REASON[reason]], ev)
         outcome = R['ok']
+        if bridged:
+            nis = x.last_nis_accel  # NaN: no accelerometer update to check the prior with
+            if sw.gap_nis_threshold > 0.0 and nis > sw.gap_nis_threshold:
+                _reached('gap: inconsistent')
+                x.count('imu_gap_inconsistent', ev)
+                core_restart(st)
+                outcome = _core_initialize(st, t, gyro, accel, given, ev)
+                if outcome is None:
+                    return ev.last, False
+            else:
+                _reached('gap: bridged')
+                x.count('imu_gap_bridged', ev)
     if not _state_finite(x):
         x.count('filter_nonfinite', ev)
         core_restart(st)
