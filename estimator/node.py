@@ -184,7 +184,7 @@ def _make_node_class():
     from std_srvs.srv import Trigger
 
     from estimator.core import EstimatorCore
-    from estimator.node_io import PublishGate, RawCodec
+    from estimator.node_io import ObjectCodec, PublishGate, RawCodec
     from estimator.settings import settings_from_parameters
 
     class AttitudeEstimatorNode(Node):
@@ -226,13 +226,18 @@ def _make_node_class():
             self._qos = qos
             self._gate = PublishGate()
             self._clock_handle = self.get_clock().handle
+            # Both paths subscribe raw: rclpy deserialising in the executor would raise out of
+            # spin on bytes that do not decode; the codecs count and drop them instead.
+            from rclpy.serialization import deserialize_message
+
             self._raw = None
             if node_settings.message_path == 'raw':
-                from rclpy.serialization import deserialize_message
-
                 self._raw = RawCodec(world_frame_id(filter_settings.world_frame,
                                                     node_settings.world_frame_id),
                                      deserialize_message, Imu, MagneticField)
+                self._codec = self._raw
+            else:
+                self._codec = ObjectCodec(deserialize_message, Imu, MagneticField)
             self._raw_logged = (None, 0)  # (node time, undecodable count) of the last line
             # The magnetometer subscription is created first: when an IMU and a magnetometer
             # message are ready in the same wait, the executor takes them in creation order,
@@ -242,7 +247,8 @@ def _make_node_class():
                 self._mag_sub = self._subscribe_mag()
             raw = self._raw is not None
             self._imu_sub = self.create_subscription(
-                Imu, IMU_TOPIC, self._on_imu_raw if raw else self._on_imu, qos, raw=raw)
+                Imu, IMU_TOPIC, self._on_imu_raw if raw else self._on_imu_object, qos,
+                raw=True)
             self._reset_srv = self.create_service(Trigger, RESET_SERVICE, self._on_reset)
             self._diag_timer = self.create_timer(node_settings.diagnostics_period,
                                                  self._publish_diagnostics)
@@ -354,10 +360,8 @@ def _make_node_class():
 
         def _subscribe_mag(self):
             """Create the magnetometer subscription of the node's message path."""
-            raw = self._raw is not None
             return self.create_subscription(
-                self._mag_msg_class, MAG_TOPIC, self._on_mag_raw if raw else self._on_mag,
-                self._qos, raw=raw)
+                self._mag_msg_class, MAG_TOPIC, self._on_mag_raw, self._qos, raw=True)
 
         def _now_ns(self):
             """Return the node clock's time in int ns (``get_clock().now()`` without a Time)."""
@@ -368,7 +372,7 @@ def _make_node_class():
             self._log_core()
 
         def _on_mag_raw(self, data):
-            msg = self._raw.mag(data)
+            msg = self._codec.mag(data)
             if msg is None:
                 self._log_raw()
                 return
@@ -407,7 +411,7 @@ def _make_node_class():
 
         def _log_raw(self):
             """Log undecodable raw messages: at most one line per log_throttle_period."""
-            counts = self._raw.counts
+            counts = self._codec.counts
             total = counts['imu_undecodable'] + counts['mag_undecodable']
             at, logged = self._raw_logged
             now = self._now_ns()
@@ -418,7 +422,14 @@ def _make_node_class():
             self.get_logger().warning(
                 f'{total - logged} undecodable message(s) dropped since the last such line '
                 f'({counts["imu_undecodable"]} Imu, {counts["mag_undecodable"]} MagneticField '
-                f'in all); the last: {self._raw.last_error}')
+                f'in all); the last: {self._codec.last_error}')
+
+        def _on_imu_object(self, data):
+            msg = self._codec.imu(data)
+            if msg is None:
+                self._log_raw()
+                return
+            self._on_imu(msg)
 
         def _on_imu(self, msg):
             est = self._estimate(msg)
@@ -496,8 +507,7 @@ def _make_node_class():
             values = [('publish_rate', 'nan' if math.isnan(rate) else f'{rate:.6g}'),
                       ('published', self._gate.published),
                       ('message_path', self._core.node_settings.message_path)]
-            if self._raw is not None:
-                values += sorted(self._raw.counts.items())
+            values += sorted(self._codec.counts.items())
             return values
 
     return AttitudeEstimatorNode

@@ -6,6 +6,10 @@
   counted drop for bytes nothing decodes; ``attitude/pose`` and ``imu/data`` built as CDR bytes
   (the pose from a template made by ``cdr.encode_stamped``, the output Imu from the input's
   bytes with orientation and its covariance written in).
+- ``ObjectCodec``: the ``objects`` path's input: the same raw subscription, each message
+  deserialised by rclpy into its message object inside a ``try`` (rclpy's own deserialisation
+  in the executor would raise out of ``spin`` on bytes that do not decode), with the same
+  counted drop for bytes nothing decodes.
 - ``PublishGate``: output decimation (every n-th estimate, at most a rate in header-stamp
   time) while every sample is filtered; it also measures the publish rate.
 - ``make_executor`` / ``spin``: the executor of ``main`` (``events``:
@@ -98,13 +102,9 @@ class RawCodec:
         return v
 
     def _fallback(self, data, msg_class, kind):
-        try:
-            msg = self._deserialize(bytes(data), msg_class)
-        except Exception as err:  # noqa: B902 - rclpy raises RMWError (and others) on garbage
-            self.counts[f'{kind}_undecodable'] += 1
-            self.last_error = f'{len(data)} bytes: {" ".join(str(err).split())[:200]}'
-            return None
-        self.counts[f'{kind}_fallback'] += 1
+        msg = _deserialize_counted(self, data, msg_class, kind)
+        if msg is not None:
+            self.counts[f'{kind}_fallback'] += 1
         return msg
 
     def pose_bytes(self, est):
@@ -126,6 +126,52 @@ class RawCodec:
         return b''.join((data[:d], _IMU_OUT.pack(*_floats(est.orientation),
                                                  *_floats(est.orientation_covariance)),
                          data[d + 8 * 13:]))
+
+
+def _deserialize_counted(codec, data, msg_class, kind):
+    """Return ``codec._deserialize(data, msg_class)``, or None counted as undecodable.
+
+    :param codec: a ``RawCodec`` or ``ObjectCodec`` (its ``counts`` and ``last_error``).
+    :param kind: ``imu`` or ``mag`` (the count ``<kind>_undecodable``).
+    """
+    try:
+        return codec._deserialize(bytes(data), msg_class)
+    except Exception as err:  # noqa: B902 - rclpy raises RMWError (and others) on garbage
+        codec.counts[f'{kind}_undecodable'] += 1
+        codec.last_error = f'{len(data)} bytes: {" ".join(str(err).split())[:200]}'
+        return None
+
+
+class ObjectCodec:
+    """The ``objects`` path's input: rclpy message objects of CDR bytes, never raising.
+
+    :param deserialize: ``f(bytes, msg_class) -> message`` (rclpy's
+        ``rclpy.serialization.deserialize_message``); it raises on bytes that do not decode.
+    :param imu_class: the Imu message class.
+    :param mag_class: the MagneticField message class.
+    """
+
+    def __init__(self, deserialize, imu_class, mag_class):
+        self._deserialize = deserialize
+        self._imu_class = imu_class
+        self._mag_class = mag_class
+        # Counts of the messages nothing decoded (dropped).
+        self.counts = {'imu_undecodable': 0, 'mag_undecodable': 0}
+        self.last_error = ''
+
+    def imu(self, data):
+        """Return the rclpy ``Imu`` of CDR bytes, or None (``imu_undecodable`` counted).
+
+        :param data: the CDR bytes of a ``sensor_msgs/Imu``.
+        """
+        return _deserialize_counted(self, data, self._imu_class, 'imu')
+
+    def mag(self, data):
+        """Return the rclpy ``MagneticField`` of CDR bytes, or None (``mag_undecodable``).
+
+        :param data: the CDR bytes of a ``sensor_msgs/MagneticField``.
+        """
+        return _deserialize_counted(self, data, self._mag_class, 'mag')
 
 
 def _decode_into(view, data, msgtype):
