@@ -88,7 +88,7 @@ def _send_good(lv, ks):
 
 
 @pytest.mark.parametrize('path', ['raw', 'objects'])
-def test_fuzzed_payloads_on_both_topics_are_counted_and_change_nothing(live, path):
+def test_fuzzed_payloads_on_both_topics_are_counted_and_change_nothing(live, path):  # noqa: F811
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import MagneticField
 
