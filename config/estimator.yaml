@@ -187,10 +187,10 @@
     #   filtered); 0 = no limit [Hz]
     publish_max_rate: 0.0
     # Longest IMU gap (longer than max_dt) that is bridged: the attitude and biases are kept as
-    #   the prior, propagated across the gap with the rate interpolated between its two end
-    #   samples, the attitude covariance grown by gap_rate_uncertainty times the gap, and the
-    #   next measurements correct it; a longer gap re-initialises the filter (imu_gap); 0 (or
-    #   at most max_dt) = every gap re-initialises [s]
+    #   the prior, propagated across the gap with the mean of its two end samples (whatever the
+    #   integrator), the attitude covariance grown by gap_rate_uncertainty times the gap, and
+    #   the next measurements correct it; a longer gap re-initialises the filter (imu_gap); 0
+    #   (or at most max_dt) = every gap re-initialises [s]
     max_gap: 10.0
     # After a bridged gap, re-initialise the filter from the message that ends it when its
     #   accelerometer NIS against the bridged prior exceeds this (chi-square, 3 dof: 16.27 =

@@ -332,8 +332,9 @@ class NodeSettings(_Validated):
         'sample is filtered); 0 = no limit', unit='Hz', low=0.0, high=1e6)
     max_gap: float = setting(
         10.0, 'Longest IMU gap (longer than max_dt) that is bridged: the attitude and biases '
-        'are kept as the prior, propagated across the gap with the rate interpolated between '
-        'its two end samples, the attitude covariance grown by gap_rate_uncertainty times the '
+        'are kept as the prior, propagated across the gap with the mean of its two end '
+        'samples (whatever the integrator), the attitude covariance grown by '
+        'gap_rate_uncertainty times the '
         'gap, and the next measurements correct it; a longer gap re-initialises the filter '
         '(imu_gap); 0 (or at most max_dt) = every gap re-initialises', unit='s', low=0.0,
         high=1e6)

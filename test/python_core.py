@@ -107,7 +107,13 @@ class PythonCore:
             else:
                 dt = (t - self._last_imu_ns) * 1e-9
                 self.last_dt = dt
-                f.predict(np.array(gyro), dt)
+                if bridged:  # reference.filter_predict's bridge: exact, mean rate
+                    kept = f._exact, f._mean_rate
+                    f._exact = f._mean_rate = True
+                    f.predict(np.array(gyro), dt)
+                    f._exact, f._mean_rate = kept
+                else:
+                    f.predict(np.array(gyro), dt)
                 if bridged:  # reference.gap_covariance
                     sigma = min(ns.gap_rate_uncertainty * dt, GAP_MAX_SIGMA)
                     f._P[0:3, 0:3] += 0.25 * sigma * sigma * np.eye(3)

@@ -112,6 +112,8 @@ def _cases():
                                            ns=NodeSettings(free_fall_threshold=0.0)),
         'messy': lambda: Case('messy', messy(motion()), ns=NodeSettings()),
         'gaps': lambda: Case('gaps', _gaps(), ns=NodeSettings(max_dt=0.1, max_gap=2.0)),
+        'gaps_suh3': lambda: Case('gaps_suh3', _gaps(), d.replaced(integrator='suh3'),
+                                  NodeSettings(max_dt=0.1, max_gap=2.0)),
         'messy_rules': lambda: Case('messy_rules', messy(motion()), d.replaced(
             rest_detection=True, accel_nis_gate=30.0, adaptive_external_accel=True, **gate),
             rules),

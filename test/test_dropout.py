@@ -157,3 +157,17 @@ def test_gap_parameters_can_change_at_run_time():
     assert ok, reason
     core.on_imu(_msg(400))
     assert core.counters == {'imu_gap': 1}
+
+
+@pytest.mark.parametrize('changes', [{}, {'gyro_step_rate': 'latest'}, {'integrator': 'suh3'}])
+def test_the_gap_is_integrated_with_the_mean_rate_whatever_the_integrator(changes):
+    # A turn speeding up from 0.4 to 0.6 rad/s during a 2-s gap turns by 1.0 rad; Suh's step
+    # or the latest sample alone over the gap would give 1.4 and 1.2 rad.
+    core = EstimatorCore(FilterSettings(use_mag=False, **changes), NodeSettings())
+    for k in range(100):
+        core.on_imu(bagio.imu_msg(T0 + k * DT_NS, 'imu_link', (0.0, 0.0, 0.4), _level_accel()))
+    yaw0 = quat.to_euler(core.filter.q)[2]
+    est = core.on_imu(bagio.imu_msg(T0 + 299 * DT_NS, 'imu_link', (0.0, 0.0, 0.6),
+                                    _level_accel()))
+    assert core.counters == {'imu_gap_bridged': 1}
+    assert quat.to_euler(est.orientation)[2] - yaw0 == pytest.approx(1.0, abs=1e-6)

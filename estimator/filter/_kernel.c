@@ -566,8 +566,10 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
 }
 
 /* AttitudeEKF.predict(gyro, dt): propagate the attitude and the covariance over one step
- * ending at this sample (dt > 0 and the gyro finite: the caller's rules ensure both). */
-static void filter_predict(Set *s, const double *y, double dt)
+ * ending at this sample (dt > 0 and the gyro finite: the caller's rules ensure both).
+ * bridge (a bridged IMU gap): exact with the mean of the two samples, whatever the
+ * integrator and gyro_step_rate (reference.filter_predict). */
+static void filter_predict(Set *s, const double *y, double dt, int bridge)
 {
     double *prev = s->f + SF_GYRO_PREV, *q = Q_(s);
     const double *bg = s->f + SF_GYRO_BIAS;
@@ -576,8 +578,8 @@ static void filter_predict(Set *s, const double *y, double dt)
     prev[0] = y[0]; prev[1] = y[1]; prev[2] = y[2];
     I_(s, HAS_GYRO_PREV) = 1;
     if (!I_(s, INITIALIZED)) return;
-    if (s->sw[SW_INTEGRATOR] == INTEGRATOR_EXACT) {
-        if (s->sw[SW_GYRO_STEP_RATE] == GYRO_STEP_RATE_MEAN && has_prev) {
+    if (s->sw[SW_INTEGRATOR] == INTEGRATOR_EXACT || bridge) {
+        if ((s->sw[SW_GYRO_STEP_RATE] == GYRO_STEP_RATE_MEAN || bridge) && has_prev) {
             w0 = 0.5 * (y[0] + pv[0]) - bg[0];       /* mean of the two samples - b_g */
             w1 = 0.5 * (y[1] + pv[1]) - bg[1];
             w2 = 0.5 * (y[2] + pv[2]) - bg[2];
@@ -1181,7 +1183,7 @@ static int core_on_imu(Set *s, int64_t t, const double *v, int32_t flags, const 
     } else {
         double dt = (double)(t - I_(s, LAST_IMU_NS)) * 1e-9;
         F_(s, LAST_DT) = dt;
-        filter_predict(s, gyro, dt);
+        filter_predict(s, gyro, dt, bridged);
         if (bridged) gap_covariance(s, dt);
         I_(s, LAST_IMU_NS) = t;
         skip = accel_skip_reason(s, gyro, accel, given);

@@ -513,14 +513,18 @@ def filter_initialize(st, accel, mag):
     return True
 
 
-def filter_predict(st, gyro, dt):
+def filter_predict(st, gyro, dt, bridge=False):
     """``AttitudeEKF.predict``: propagate ``q`` and ``P`` over a step ``dt`` ending at ``gyro``.
 
     ``exact``: the rate ``w = y_g - b_g`` (``y_g`` the mean of the previous and this sample,
     or this one) held over the step; ``suh3``: Suh's step of this and the previous sample.
+    ``bridge`` (a bridged IMU gap): ``exact`` with the mean of the gap's two end samples,
+    whatever ``integrator`` and ``gyro_step_rate`` say (Suh's step and a single sample are
+    accurate over a sample period only, not over a gap).
 
     :param gyro: raw gyro, rad/s, body (3,).
     :param dt: step, s, > 0.
+    :param bridge: True for the step across a bridged gap.
     """
     x, sw = st.x, st.sw
     prev = x.gyro_prev.copy() if x.has_gyro_prev else None
@@ -528,8 +532,9 @@ def filter_predict(st, gyro, dt):
     if not x.initialized:
         return
     bg = x.gyro_bias.copy()
-    if sw.integrator == 'exact':
-        y = 0.5 * (gyro + prev) if sw.gyro_step_rate == 'mean' and prev is not None else gyro
+    if sw.integrator == 'exact' or bridge:
+        mean = sw.gyro_step_rate == 'mean' or bridge
+        y = 0.5 * (gyro + prev) if mean and prev is not None else gyro
         w = y - bg
         q = _normalise(qmul(x.q, exp_increment(w, dt)))
     else:
@@ -913,8 +918,9 @@ def _measurement_r(st, flags, cov, configured, invalid_reason, event):
 def gap_covariance(st, dt):
     """Grow the attitude covariance for a bridged IMU gap of ``dt`` s (after its prediction).
 
-    The step across the gap is predicted as any step (the rate interpolated between the
-    samples at its two ends, ``gyro_step_rate``; the gyro and bias noises for ``dt``); the
+    The step across the gap is predicted with the rate interpolated between the samples at
+    its two ends (their mean, ``filter_predict``'s ``bridge``; the gyro and bias noises for
+    ``dt``); the
     body rate's unmeasured departure from that rate, at most ``gap_rate_uncertainty``, adds
     an attitude error of std ``sigma = min(gap_rate_uncertainty dt, GAP_MAX_SIGMA)`` about
     each body axis: ``P_qq += (sigma / 2)^2 I`` (``q_e`` is half the rotation angle).
@@ -997,7 +1003,7 @@ def core_on_imu(st, t, v, flags, cov):
     else:
         dt = float(t - x.last_imu_ns) * 1e-9
         x.last_dt = dt
-        filter_predict(st, gyro, dt)
+        filter_predict(st, gyro, dt, bridged)
         if bridged:
             gap_covariance(st, dt)
         x.last_imu_ns = t
