@@ -7,11 +7,12 @@ north and dipping below the horizon) projected onto them. The bag goes through t
 (``replay_bag``, what ``estimator replay`` runs) and every estimate must equal the
 quaternion written beside the case (x, y, z, w, the body's orientation in the world).
 
-The differential tests (batched against single, fast step against reference) share the
+The differential tests (kernel against reference, M sets against each set alone) share the
 frames and the magnetic reference with the code they check; these cases do not, so a swapped
 axis (north and east of NED), a wrong sign of the declination or an inverted quaternion fails
 here whatever the other tests say. The same bags go through the tuner's scoring too (the
-batched filter, ``estimator tune``), scored against the expected attitude as ground truth.
+kernel's batch of sets, ``estimator tune``), scored against the expected attitude as ground
+truth.
 """
 
 import json
@@ -158,7 +159,7 @@ def test_known_attitude_through_replay(tmp_path, frame, name, x, y, z, declinati
                          ids=[f'{c[0]}-{c[1]}' for c in CASES])
 def test_known_attitude_through_the_tuner(tmp_path, frame, name, x, y, z, declination,
                                           expected):
-    """Score the same bags with ``estimator tune``'s scoring (the batched filter): zero error."""
+    """Score the same bags with ``estimator tune``'s scoring (a kernel batch): zero error."""
     accel, mag = _readings(frame, (x, y, z), declination)
     path = tmp_path / 'bag'
     _write_bag(path, accel, mag, expected)
