@@ -9,9 +9,15 @@
 #   of tilting the estimate;
 # - the accelerometer bias frozen (it absorbs external acceleration on fast translation);
 # - the magnetic reference learned as a running mean of undisturbed samples, and updates that
-#   disagree with it in norm (5 %) or dip (0.1 rad) skipped (a magnet near the sensor);
-#   after 20 s of continuous disturbance the current field becomes the reference (never
-#   needed on these five trials: same scores with and without it).
+#   disagree with it in norm (5 %) or dip (0.175 rad = VQF's 10 deg; 0.1 before) skipped (a
+#   magnet near the sensor);
+# - a new reference only from a field that kept its norm and dip for 20 s while the body
+#   turned at 20 deg/s or more (VQF's rule, mag_new_field_time: the package default; never
+#   triggers on the ten trials). The deprecated mag_disturbance_timeout (20 s before) is off:
+#   it adopted the magnet attached to the sensor on trial 32 three times (14.6 deg, 1.8 now);
+# - while samples are rejected the heading variance grows by 0.005^2 rad^2 per second
+#   (mag_rejected_heading_noise), so that the magnetometer pulls the heading back after a
+#   disturbance (trial 08: 4.4 -> 4.0 deg) and the published covariance stays honest.
 /**:
   ros__parameters:
     world_frame: enu
@@ -38,6 +44,9 @@
     adaptive_external_accel: false
     accel_nis_gate: 0.0
     mag_norm_tolerance: 0.05
-    mag_dip_tolerance: 0.1
+    mag_dip_tolerance: 0.175
     mag_reference_time_constant: 30.0
-    mag_disturbance_timeout: 20.0
+    mag_disturbance_timeout: 0.0
+    mag_new_field_time: 20.0
+    mag_max_rejection_time: 0.0
+    mag_rejected_heading_noise: 0.005

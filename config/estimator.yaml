@@ -85,18 +85,43 @@
     #   (chi-square, 3 dof: 16.3 = 0.1 %); 0 = off
     accel_nis_gate: 0.0
     # Magnetic disturbance: skip a magnetometer sample whose norm differs from the reference
-    #   strength by more than this fraction of it; 0 = off
-    mag_norm_tolerance: 0.0
+    #   strength by more than this fraction of it (the default is far outside a healthy
+    #   sensor's noise: a spike or a magnet nearby); 0 = off
+    mag_norm_tolerance: 0.25
     # Magnetic disturbance: skip a magnetometer sample whose dip (from the current tilt)
-    #   differs from the reference dip by more than this; 0 = off [rad]
-    mag_dip_tolerance: 0.0
+    #   differs from the reference dip by more than this (the default, 20 deg, is outside the
+    #   tilt error in waves); 0 = off [rad]
+    mag_dip_tolerance: 0.35
     # With learn_magnetic_reference: keep learning the strength and dip from the undisturbed
     #   samples, as their running mean (first samples) and then a low-pass with this time
     #   constant; 0 = from the first sample only [s]
     mag_reference_time_constant: 0.0
-    # After this long of continuously disturbed samples take the current field as the new
-    #   reference (strength and dip) and use it again; 0 = never [s]
+    # Deprecated (adopts any field, also a magnet turning with the body; use
+    #   mag_new_field_time): after this long of continuously disturbed samples take the current
+    #   field as the new reference (strength and dip) and use it again; 0 = never [s]
     mag_disturbance_timeout: 0.0
+    # Magnetic disturbance: adopt a new reference field (strength and dip) once a disturbing
+    #   field has kept its strength and dip (within mag_norm_tolerance and mag_dip_tolerance of
+    #   their running mean) for this long while the body rotated at mag_new_field_min_rate or
+    #   more (a field that turns with the body is never adopted); 0 = never [s]
+    mag_new_field_time: 20.0
+    # Magnetic new field: the rotation rate (low-passed raw gyro, time constant
+    #   rest_filter_time_constant) at or above which the time of a consistent field counts
+    #   [rad/s]
+    mag_new_field_min_rate: 0.3490658503988659
+    # Magnetic new field: time constant of the running mean of the candidate field strength and
+    #   dip [s]
+    mag_new_field_time_constant: 20.0
+    # Magnetic disturbance: after this much rejection time the disturbed samples are used again
+    #   with R times mag_rejection_factor^2; the budget refills at mag_rejection_factor s per
+    #   undisturbed s; 0 = reject as long as disturbed [s]
+    mag_max_rejection_time: 0.0
+    # Magnetic disturbance: the factor of mag_max_rejection_time (gain divisor and refill rate)
+    mag_rejection_factor: 2.0
+    # Heading random walk added to the covariance (about the world vertical) for every second
+    #   of rejected magnetometer samples, so that the published heading variance grows while
+    #   the magnetometer is not used; 0 = off [rad/sqrt(s)]
+    mag_rejected_heading_noise: 0.0
     # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
     #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
     world_frame_id: ''

@@ -206,20 +206,48 @@ class FilterSettings(_Validated):
         0.0, 'Skip an accelerometer update whose normalised innovation squared exceeds this '
         '(chi-square, 3 dof: 16.3 = 0.1 %); 0 = off', low=0.0, high=1e6)
     mag_norm_tolerance: float = setting(
-        0.0, 'Magnetic disturbance: skip a magnetometer sample whose norm differs from the '
-        'reference strength by more than this fraction of it; 0 = off', low=0.0, high=10.0)
+        0.25, 'Magnetic disturbance: skip a magnetometer sample whose norm differs from the '
+        'reference strength by more than this fraction of it (the default is far outside a '
+        "healthy sensor's noise: a spike or a magnet nearby); 0 = off", low=0.0, high=10.0)
     mag_dip_tolerance: float = setting(
-        0.0, 'Magnetic disturbance: skip a magnetometer sample whose dip (from the current '
-        'tilt) differs from the reference dip by more than this; 0 = off', unit='rad',
-        low=0.0, high=math.pi)
+        0.35, 'Magnetic disturbance: skip a magnetometer sample whose dip (from the current '
+        'tilt) differs from the reference dip by more than this (the default, 20 deg, is '
+        'outside the tilt error in waves); 0 = off', unit='rad', low=0.0, high=math.pi)
     mag_reference_time_constant: float = setting(
         0.0, 'With learn_magnetic_reference: keep learning the strength and dip from the '
         'undisturbed samples, as their running mean (first samples) and then a low-pass with '
         'this time constant; 0 = from the first sample only', unit='s', low=0.0, high=1e5)
     mag_disturbance_timeout: float = setting(
-        0.0, 'After this long of continuously disturbed samples take the current field as the '
-        'new reference (strength and dip) and use it again; 0 = never', unit='s',
+        0.0, 'Deprecated (adopts any field, also a magnet turning with the body; use '
+        'mag_new_field_time): after this long of continuously disturbed samples take the '
+        'current field as the new reference (strength and dip) and use it again; 0 = never',
+        unit='s', low=0.0, high=3600.0)
+    mag_new_field_time: float = setting(
+        20.0, 'Magnetic disturbance: adopt a new reference field (strength and dip) once a '
+        'disturbing field has kept its strength and dip (within mag_norm_tolerance and '
+        'mag_dip_tolerance of their running mean) for this long while the body rotated at '
+        'mag_new_field_min_rate or more (a field that turns with the body is never adopted); '
+        '0 = never', unit='s', low=0.0, high=3600.0)
+    mag_new_field_min_rate: float = setting(
+        0.3490658503988659, 'Magnetic new field: the rotation rate (low-passed raw gyro, time '
+        'constant rest_filter_time_constant) at or above which the time of a consistent field '
+        'counts', unit='rad/s', low=0.0, high=100.0)
+    mag_new_field_time_constant: float = setting(
+        20.0, 'Magnetic new field: time constant of the running mean of the candidate field '
+        'strength and dip', unit='s', low=1e-3, high=1e5)
+    mag_max_rejection_time: float = setting(
+        0.0, 'Magnetic disturbance: after this much rejection time the disturbed samples are '
+        'used again with R times mag_rejection_factor^2; the budget refills at '
+        'mag_rejection_factor s per undisturbed s; 0 = reject as long as disturbed', unit='s',
         low=0.0, high=3600.0)
+    mag_rejection_factor: float = setting(
+        2.0, 'Magnetic disturbance: the factor of mag_max_rejection_time (gain divisor and '
+        'refill rate)', low=1.0, high=1e3)
+    mag_rejected_heading_noise: float = setting(
+        0.0, 'Heading random walk added to the covariance (about the world vertical) for every '
+        'second of rejected magnetometer samples, so that the published heading variance '
+        'grows while the magnetometer is not used; 0 = off', unit='rad/sqrt(s)',
+        low=0.0, high=10.0)
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Simulate IMU and magnetometer data with ground truth and write it as a rosbag2 bag.
 
-Two scenarios:
+Three scenarios, and magnetic hull disturbances to add to any of them:
 
 ``seed``
     The seed note's reference scenario (seed-notes section 4): 50 Hz for 200 s in a
@@ -11,6 +11,15 @@ Two scenarios:
     wave-induced roll and pitch, slow turns, surge accelerations and heave, MEMS-grade noise
     with biases (gyro bias with a slow random walk).
 
+``turntable``
+    A body that keeps turning (40 deg/s about z, wobbling about x and y) in an ENU world and
+    moves along x: the base of the hull disturbances' tests.
+
+Hull disturbances (``--disturbance``, ``hull_disturbance``): a magnet attached to the body
+for part of the run (hard and soft iron turning with it), thruster currents (a body-fixed
+offset proportional to the thrust), a stationary magnet passed by (a dipole in the world), a
+permanent change of the ambient field, a 20x spike on one axis.
+
 Bag topics: ``/imu/data_raw`` (sensor_msgs/Imu, frame ``imu_link``, no orientation:
 ``orientation_covariance[0] = -1``), ``/imu/mag`` (sensor_msgs/MagneticField, tesla,
 ``imu_link``) and ``/ground_truth/pose`` (geometry_msgs/PoseStamped, frame ``world``, the
@@ -18,11 +27,12 @@ true orientation of ``imu_link`` in the world at every IMU stamp). Log time = he
 metadata.yaml ``custom_data`` records how the data and its truth were made (keys
 ``scenario.*``, JSON values).
 
-Usage: ``estimator simulate {seed,auv} --output BAG [--seed N] [--truth substeps|suh3]
-[--substeps N] [--duration S] [--storage mcap|sqlite3] [--overwrite]``.
+Usage: ``estimator simulate {seed,auv,turntable} --output BAG [--seed N]
+[--truth substeps|suh3] [--substeps N] [--duration S] [--storage mcap|sqlite3] [--overwrite]
+[--disturbance KIND ...]``.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import json
 import math
 import sys
@@ -68,10 +78,10 @@ class Scenario:
     Frames: the body is ``imu_link``; ``q_true`` is its orientation in the world frame
     (x, y, z, w; ``C(q_true)`` maps world coordinates to body coordinates).
 
-    :param name: ``seed`` or ``auv``.
+    :param name: ``seed``, ``auv`` or ``turntable``.
     :param seed: the random seed of the noise.
     :param truth_mode: how ``q_true`` was made: ``substeps``, ``suh3`` or ``analytic``.
-    :param world_frame: ``nwu`` or ``ned``.
+    :param world_frame: ``nwu``, ``ned`` or ``enu``.
     :param description: one paragraph for people (also written to the bag).
     :param dt: IMU sample period in s.
     :param stamps_ns: (N,) int64 IMU stamps.
@@ -450,7 +460,243 @@ def auv_scenario(seed=0, duration=120.0):
                 'accel_bias': AUV_ACCEL_BIAS.tolist(), 'gyro_bias0': AUV_GYRO_BIAS0.tolist()})
 
 
-SCENARIOS = {'seed': seed_scenario, 'auv': auv_scenario}
+# --- hull scenarios: a rotating body and magnetic disturbances of a hull ----------------------
+
+TURNTABLE_RATE = 100.0  # Hz, IMU and magnetometer on the same stamps
+TURNTABLE_DIP = math.radians(60.0)
+TURNTABLE_FIELD = 48e-6  # T
+TURNTABLE_SPIN = math.radians(40.0)  # rad/s about body z on the plateau
+TURNTABLE_WOBBLE = ((math.radians(15.0), 0.13), (math.radians(12.0), 0.07))  # x, y: rad/s, Hz
+TURNTABLE_SPEED = 0.5  # m/s along world x (for a magnet passed by)
+TURNTABLE_GYRO_STD = 1.0e-3  # rad/s
+TURNTABLE_ACCEL_STD = 0.02  # m/s^2
+TURNTABLE_MAG_STD = 0.2e-6  # T
+TURNTABLE_GYRO_BIAS = np.array([2.0e-3, -1.5e-3, 1.0e-3])  # rad/s
+HULL_DISTURBANCES = ('attached_magnet', 'thruster', 'passing_magnet', 'field_change', 'spike')
+MU0_4PI = 1e-7  # mu_0 / (4 pi), T m / A
+
+
+def turntable_rate(t):
+    """Return the body rate of the turntable scenario at times ``t`` (rad/s, body axes).
+
+    Still for 5 s, then (smoothstep over 5-7 s) a spin of 40 deg/s about body z with a wobble
+    about x and y (15 deg/s at 0.13 Hz and 12 deg/s at 0.07 Hz): always above VQF's 20 deg/s
+    of rotation for a new field.
+    """
+    t = np.asarray(t, dtype=float)
+    env, _ = _smoothstep((t - 5.0) / 2.0)
+    w = np.zeros(t.shape + (3,))
+    for axis, (amp, freq) in enumerate(TURNTABLE_WOBBLE):
+        w[..., axis] = amp * np.sin(2.0 * math.pi * freq * (t - 5.0))
+    w[..., 2] = TURNTABLE_SPIN
+    return env[..., None] * w
+
+
+def turntable_speed(t, duration):
+    """Return the turntable's speed along world x at times ``t`` (m/s) in a run of ``duration``.
+
+    0 for 5 s, 0.5 m/s from 7 s (smoothstep), 0.25 m/s from 55 % of the run (over 5 % of
+    it), 0 from 85 % (over 5 %): the steady thrust of a quadratic drag is then 1, 1/4 and 0.
+    """
+    t = np.asarray(t, dtype=float)
+    start, _ = _smoothstep((t - 5.0) / 2.0)
+    slow, _ = _smoothstep((t - 0.5 * duration) / (0.05 * duration))
+    stop, _ = _smoothstep((t - 0.8 * duration) / (0.05 * duration))
+    return TURNTABLE_SPEED * (start - 0.5 * slow - 0.5 * stop)
+
+
+def turntable_scenario(seed=0, duration=90.0):
+    """Return a body that keeps turning (ENU world): the base of the hull disturbances.
+
+    100 Hz IMU and magnetometer on the same stamps; rate ``turntable_rate``; no linear
+    acceleration; moves along world x from the origin as ``turntable_speed`` (so that a magnet
+    fixed in the world is passed by, and a thrust follows the speed); field 48 uT, dip 60 deg (ENU ``m = 48 [0, cos 60, -sin 60]``
+    uT); white noise gyro 1e-3 rad/s, accelerometer 0.02 m/s^2, magnetometer 0.2 uT; gyro bias
+    ``[2, -1.5, 1] mrad/s``. Truth by fine integration (``integrate_substeps``).
+
+    :param seed: seed of ``numpy.random.default_rng`` for the noise.
+    :param duration: length in s (>= 10).
+    """
+    duration = float(duration)
+    if not duration >= 10.0:
+        raise ValueError(f'duration must be >= 10 s, got {duration!r}')
+    dt = 1.0 / TURNTABLE_RATE
+    n = int(round(duration * TURNTABLE_RATE))
+    stamps = T0_NS + np.arange(n, dtype=np.int64) * int(round(1e9 * dt))
+    t = np.arange(n) * dt
+    omega = turntable_rate(t)
+    q_true = integrate_substeps(turntable_rate, t, substeps=10)
+    g = np.array([0.0, 0.0, AUV_GRAVITY])
+    m = TURNTABLE_FIELD * np.array([0.0, math.cos(TURNTABLE_DIP), -math.sin(TURNTABLE_DIP)])
+    rng = np.random.default_rng(seed)
+    c = qm.rotation_matrix(q_true)
+    bias = np.broadcast_to(TURNTABLE_GYRO_BIAS, (n, 3)).copy()
+    gyro = omega + bias + rng.normal(0.0, TURNTABLE_GYRO_STD, size=(n, 3))
+    accel = c @ g + rng.normal(0.0, TURNTABLE_ACCEL_STD, size=(n, 3))
+    mag = c @ m + rng.normal(0.0, TURNTABLE_MAG_STD, size=(n, 3))
+    speed = turntable_speed(t, duration)
+    position = np.zeros((n, 3))
+    position[1:, 0] = np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt)
+    return Scenario(
+        name='turntable', seed=int(seed), truth_mode='substeps', world_frame='enu',
+        description=('A body that keeps turning, ENU world: 100 Hz IMU and magnetometer, still '
+                     '0-5 s, then 40 deg/s about body z with a wobble of 12-15 deg/s about x '
+                     'and y, moving along x at up to 0.5 m/s; field 48 uT, dip 60 deg.'),
+        dt=dt, stamps_ns=stamps, gyro=gyro, accel=accel, mag_stamps_ns=stamps.copy(),
+        mag=mag, q_true=q_true, omega_true=omega, gyro_bias=bias,
+        accel_bias=np.zeros((n, 3)), g=g, m=m,
+        noise={'gyro': TURNTABLE_GYRO_STD, 'accel': TURNTABLE_ACCEL_STD,
+               'mag': TURNTABLE_MAG_STD},
+        position=position, params={'duration_s': duration, 'rate_hz': TURNTABLE_RATE,
+                                   'dip_deg': 60.0, 'field_t': TURNTABLE_FIELD})
+
+
+def _mag_rows(scenario, start_s, end_s):
+    """Return the bool (M,) of the magnetometer samples with ``start_s <= t < end_s``."""
+    t = (scenario.mag_stamps_ns - scenario.stamps_ns[0]) * 1e-9
+    if not end_s > start_s:
+        raise ValueError(f'the disturbance must end after it starts, got {start_s}..{end_s} s')
+    return (t >= start_s) & (t < end_s)
+
+
+def _mag_attitudes(scenario):
+    """Return ``C(q)`` (M, 3, 3) and the row of the IMU sample nearest each magnetometer one."""
+    k = np.clip(np.searchsorted(scenario.stamps_ns, scenario.mag_stamps_ns), 0,
+                len(scenario.stamps_ns) - 1)
+    return qm.rotation_matrix(scenario.q_true[k]), k
+
+
+def _disturbed(scenario, mag, what, params):
+    """Return a copy of ``scenario`` with the field ``mag`` and ``what`` noted."""
+    p = dict(scenario.params)
+    p.setdefault('hull', []).append(params)
+    return replace(scenario, mag=mag, description=f'{scenario.description} Hull: {what}.',
+                   params=p)
+
+
+def attached_magnet(scenario, start_s, end_s, offset_t=(60e-6, -40e-6, 30e-6),
+                    soft_iron=((0.15, 0.05, 0.0), (0.05, -0.1, 0.02), (0.0, 0.02, 0.1))):
+    """Return a copy with a magnet attached to the body from ``start_s`` to ``end_s``.
+
+    Hard and soft iron that turn with the body: ``y <- (I + S) y + h`` on those samples (body
+    axes), so the strength and dip of the field change with the orientation.
+
+    :param offset_t: ``h`` (3,), T, body; ``soft_iron``: ``S`` (3, 3).
+    """
+    rows = _mag_rows(scenario, start_s, end_s)
+    a = np.eye(3) + np.asarray(soft_iron, dtype=float)
+    mag = scenario.mag.copy()
+    mag[rows] = mag[rows] @ a.T + np.asarray(offset_t, dtype=float)
+    return _disturbed(scenario, mag, f'magnet attached {start_s:g}-{end_s:g} s',
+                      {'kind': 'attached_magnet', 'start_s': start_s, 'end_s': end_s,
+                       'offset_t': list(offset_t), 'soft_iron': np.asarray(soft_iron).tolist()})
+
+
+def thruster_currents(scenario, gain_t=(8e-6, 15e-6, -25e-6), thrust=None):
+    """Return a copy with a body-fixed offset proportional to the thrust (motor currents).
+
+    ``y <- y + thrust(t) h`` with ``thrust`` in [0, 1]: given per magnetometer sample, or the
+    steady thrust that balances a quadratic drag, ``(v / v_max)^2`` of the horizontal speed
+    from ``scenario.position``.
+
+    :param gain_t: ``h`` (3,), T at full thrust, body.
+    :param thrust: (M,) or None.
+    """
+    if thrust is None:
+        v = np.linalg.norm(np.gradient(scenario.position[:, :2], scenario.dt, axis=0), axis=1)
+        _, k = _mag_attitudes(scenario)
+        vmax = float(np.max(v))
+        thrust = (v[k] / vmax) ** 2 if vmax > 0.0 else np.zeros(len(k))
+    thrust = np.asarray(thrust, dtype=float)
+    if thrust.shape != (len(scenario.mag),):
+        raise ValueError(f'thrust must have shape ({len(scenario.mag)},), got {thrust.shape}')
+    mag = scenario.mag + thrust[:, None] * np.asarray(gain_t, dtype=float)
+    return _disturbed(scenario, mag, 'thruster currents',
+                      {'kind': 'thruster', 'gain_t': list(gain_t)})
+
+
+def passing_magnet(scenario, where_m, moment_am2=(0.0, 0.0, 20.0)):
+    """Return a copy with the field of a magnet fixed in the world added (a dipole).
+
+    ``B = mu0 / (4 pi) (3 (mu . u) u - mu) / r^3`` with ``r`` from the magnet to the body
+    (``scenario.position``), rotated into the body axes.
+
+    :param where_m: the magnet's position (3,), m, world; ``moment_am2``: ``mu`` (3,), A m^2.
+    """
+    c, k = _mag_attitudes(scenario)
+    r = scenario.position[k] - np.asarray(where_m, dtype=float)
+    dist = np.linalg.norm(r, axis=1)[:, None]
+    u = r / dist
+    mu = np.asarray(moment_am2, dtype=float)
+    b = MU0_4PI * (3.0 * (u @ mu)[:, None] * u - mu) / dist ** 3
+    mag = scenario.mag + np.einsum('nij,nj->ni', c, b)
+    return _disturbed(scenario, mag, f'magnet passed by at {list(where_m)} m',
+                      {'kind': 'passing_magnet', 'where_m': list(where_m),
+                       'moment_am2': list(moment_am2)})
+
+
+def field_change(scenario, at_s, new_field_t):
+    """Return a copy whose ambient field (fixed in the world) is ``new_field_t`` from ``at_s``.
+
+    The samples keep their noise: ``y <- y + C(q) (m_new - m)``.
+
+    :param new_field_t: the new field (3,), T, world.
+    """
+    rows = _mag_rows(scenario, at_s, math.inf)
+    c, _ = _mag_attitudes(scenario)
+    d = np.asarray(new_field_t, dtype=float) - scenario.m
+    mag = scenario.mag.copy()
+    mag[rows] += np.einsum('nij,j->ni', c[rows], d)
+    return _disturbed(scenario, mag, f'ambient field changed at {at_s:g} s',
+                      {'kind': 'field_change', 'at_s': at_s,
+                       'new_field_t': list(new_field_t)})
+
+
+def mag_spike(scenario, at_s, duration_s=0.5, factor=20.0, axis=0):
+    """Return a copy with ``factor`` times the field strength on one axis for ``duration_s``.
+
+    :param axis: 0, 1 or 2 (body axis).
+    """
+    rows = _mag_rows(scenario, at_s, at_s + duration_s)
+    mag = scenario.mag.copy()
+    mag[rows, axis] = factor * float(np.linalg.norm(scenario.m))
+    return _disturbed(scenario, mag, f'{factor:g}x spike on axis {axis} at {at_s:g} s',
+                      {'kind': 'spike', 'at_s': at_s, 'duration_s': duration_s,
+                       'factor': factor, 'axis': axis})
+
+
+def hull_disturbance(scenario, kind):
+    """Return ``scenario`` with one hull disturbance at times relative to its length.
+
+    ``attached_magnet`` over 30-60 % of the run, ``thruster`` (the whole run),
+    ``passing_magnet`` 0.6 m beside the track at 40 % of it (a 20 A m^2 dipole: up to
+    about 20 uT), ``field_change`` from 30 % of it
+    (to 30 uT with a dip of 45 deg), ``spike`` (20x, 0.5 s) at 50 %.
+
+    :param kind: one of ``HULL_DISTURBANCES``.
+    """
+    span = (scenario.stamps_ns[-1] - scenario.stamps_ns[0]) * 1e-9
+    if kind == 'attached_magnet':
+        return attached_magnet(scenario, 0.3 * span, 0.6 * span)
+    if kind == 'thruster':
+        return thruster_currents(scenario)
+    if kind == 'passing_magnet':
+        k = int(0.4 * (len(scenario.position) - 1))
+        return passing_magnet(scenario, scenario.position[k] + np.array([0.0, 0.6, 0.0]))
+    if kind == 'field_change':
+        up = scenario.g / np.linalg.norm(scenario.g)
+        horizontal = scenario.m - (scenario.m @ up) * up
+        north = horizontal / np.linalg.norm(horizontal)
+        dip = math.radians(45.0)
+        return field_change(scenario, 0.3 * span,
+                            30e-6 * (math.cos(dip) * north - math.sin(dip) * up))
+    if kind == 'spike':
+        return mag_spike(scenario, 0.5 * span)
+    raise ValueError(f'hull disturbance must be one of {", ".join(HULL_DISTURBANCES)}, '
+                     f'got {kind!r}')
+
+
+SCENARIOS = {'seed': seed_scenario, 'auv': auv_scenario, 'turntable': turntable_scenario}
 
 
 # --- a messy copy: the faults of a real recording ---------------------------------------------
@@ -671,6 +917,11 @@ def add_arguments(parser):
     parser.add_argument('--storage', choices=sorted(bagio.STORAGES), default='mcap',
                         help='rosbag2 storage (default mcap)')
     parser.add_argument('--overwrite', action='store_true', help='replace an existing bag')
+    parser.add_argument('--disturbance', action='append', choices=HULL_DISTURBANCES,
+                        default=[], help='add a magnetic hull disturbance (may be repeated): '
+                        'attached_magnet (30-60 %% of the run), thruster (offset proportional '
+                        'to the thrust), passing_magnet (at 40 %%), field_change (ambient field '
+                        'from 30 %%), spike (20x for 0.5 s at 50 %%)')
 
 
 def run(args):
@@ -682,9 +933,12 @@ def run(args):
         else:
             if args.truth is not None:
                 raise ValueError('--truth applies to the seed scenario only (auv truth is '
-                                 'analytic)')
-            sc = auv_scenario(seed=args.seed,
-                              duration=120.0 if args.duration is None else args.duration)
+                                 'analytic, turntable truth is integrated finely)')
+            default = 120.0 if args.scenario == 'auv' else 90.0
+            sc = SCENARIOS[args.scenario](
+                seed=args.seed, duration=default if args.duration is None else args.duration)
+        for kind in args.disturbance:
+            sc = hull_disturbance(sc, kind)
         write_scenario_bag(sc, args.output, storage=args.storage, overwrite=args.overwrite)
     except ValueError as err:
         print(f'estimator simulate: {err}', file=sys.stderr)

@@ -38,6 +38,11 @@ BROAD_CASES = ('broad_rest', 'broad_fast')
 # (python_core.PythonCore). Without it the comparison with it is not run (never against
 # another backend by mistake); the kernel is compared with the reference either way.
 PYTHON_ORACLE = python_core_class() is not None
+# The magnetometer rules the oracle (AttitudeEKF) does not have, switched off in every case
+# (their defaults are on): the new-field renewal, the rejection budget, the heading variance
+# grown while rejected. test_mag_disturbance compares them between the reference and kernel.
+ORACLE_LACKS = {'mag_new_field_time': 0.0, 'mag_max_rejection_time': 0.0,
+                'mag_rejected_heading_noise': 0.0}
 
 
 def _settings(path, **changes):
@@ -297,6 +302,7 @@ def run_case(name):
     other side carries on.
     """
     case = CASES[name]()
+    case.fs = case.fs.replaced(**ORACLE_LACKS)
     inject = INJECT[name](case) if name in INJECT else ()
     out = Run()
     sw, ru, pa, co, st = arrays([case.fs], case.ns)

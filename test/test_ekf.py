@@ -237,7 +237,8 @@ def test_joseph_form_keeps_p_symmetric_positive_definite():
     for s in (FilterSettings(), FilterSettings(process_noise='per_step', integrator='suh3',
                                                accel_noise=1e-6, mag_noise=1e-12,
                                                gyro_noise=6e-3)):
-        ekf = AttitudeEKF(s)
+        # random fields: the default norm/dip gate (issue 13) would skip them
+        ekf = AttitudeEKF(s.replaced(mag_norm_tolerance=0.0, mag_dip_tolerance=0.0))
         ekf.initialize([0.1, 0.2, 9.8], [2e-5, 0.0, -4e-5])
         for k in range(1500):
             ekf.predict(rng.normal(scale=2.0, size=3), 0.02)
@@ -281,7 +282,9 @@ def test_update_result_fields_and_last_results():
 @pytest.mark.parametrize('frame', WORLD_FRAMES)
 def test_mag_update_changes_heading_only(frame):
     rng = np.random.default_rng(7)
-    ekf = AttitudeEKF(FilterSettings(world_frame=frame))
+    # a sample off in dip on purpose: the default norm/dip gate (issue 13) off
+    ekf = AttitudeEKF(FilterSettings(world_frame=frame, mag_norm_tolerance=0.0,
+                                     mag_dip_tolerance=0.0))
     q_true = random_quaternion(rng)
     m_w = world_field(frame)
     ekf.initialize(quat.rotate_to_body(q_true, G * UP[frame]),

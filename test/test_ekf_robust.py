@@ -152,7 +152,9 @@ def test_mag_disturbance_is_skipped_then_recovered():
     flags = []
     q_gate, ekf = run(base.replaced(mag_norm_tolerance=0.1, mag_dip_tolerance=0.1), truth,
                       *sensors, observe=lambda k, f: flags.append(f.mag_disturbed))
-    q_plain, _ = run(base, truth, *sensors)
+    # plain: without the norm/dip gate (on by default since issue 13)
+    q_plain, _ = run(base.replaced(mag_norm_tolerance=0.0, mag_dip_tolerance=0.0), truth,
+                     *sensors)
     heading_gate = np.abs(metrics.angle_errors(q_gate, truth).heading)
     heading_plain = np.abs(metrics.angle_errors(q_plain, truth).heading)
     assert math.degrees(heading_plain[2000:4000].max()) > 20.0

@@ -170,7 +170,9 @@ class _RefAdapter:
 @pytest.mark.parametrize('variant', [{}, {'gyro_step_rate': 'latest'},
                                      {'a_matrix_block': 'zero', 'magnetic_declination': 0.2}])
 def test_fast_step_equals_reference(frame, variant):
-    settings = FilterSettings(world_frame=frame, **variant)
+    # the fast step has no magnetometer gate: compared with the default gate (issue 13) off
+    settings = FilterSettings(world_frame=frame, mag_norm_tolerance=0.0, mag_dip_tolerance=0.0,
+                              **variant)
     dt, gyro, accel, mag = steps(1, frame, n=1500)
     worst = _run_pair(AttitudeEKF(settings), _RefAdapter(settings, dt), dt, gyro, accel, mag)
     assert worst.max() < 1e-12, worst

@@ -208,7 +208,9 @@ def test_defaults_skip_only_free_fall():
 @pytest.mark.parametrize('case', ['jump_back', 'gap'])
 def test_jump_back_and_gap_reinitialise_from_the_message(case):
     good = scenario(300)
-    core = EstimatorCore()
+    # the re-initialisation from one sample in motion may tilt the first estimates enough
+    # for the default dip gate (issue 13) to skip a magnetometer sample: off here
+    core = EstimatorCore(FilterSettings(mag_norm_tolerance=0.0, mag_dip_tolerance=0.0))
     first = run(core, good)
     if case == 'jump_back':
         # The bag loops: the same messages again (time back by 3 s > time_jump_threshold).
@@ -451,7 +453,9 @@ def test_replay_counts_bad_content_and_every_estimate_is_healthy(tmp_path):
     events = good[:300] + bad + good[300:] + dup + late
     bag = _write_bag(tmp_path / 'bad', events)
     before = _tree_digest(bag)
-    result = replay_bag(bag)
+    # the default dip gate (issue 13) may skip a sample after the re-initialisation: off here
+    result = replay_bag(bag, None, FilterSettings(mag_norm_tolerance=0.0,
+                                                  mag_dip_tolerance=0.0))
     n_dup = len(dup)
     assert result.counters == {'imu_nonfinite': 2, 'imu_zero_stamp': 1, 'mag_zero_stamp': 1,
                                'mag_nonfinite': 1, 'accel_free_fall': 1,
@@ -462,7 +466,8 @@ def test_replay_counts_bad_content_and_every_estimate_is_healthy(tmp_path):
     assert np.all(np.diff(result.stamps_ns) > 0)
     levels = [r.level for _, r in result.diagnostics]
     assert WARN in levels and levels[-1] == OK
-    code, stdout, stderr = _cli(['replay', bag, '--json', '--output', tmp_path / 'out'])
+    code, stdout, stderr = _cli(['replay', bag, '--json', '--output', tmp_path / 'out',
+                                 '-p', 'mag_norm_tolerance:=0.0', '-p', 'mag_dip_tolerance:=0.0'])
     assert code == 0, stderr
     assert json.loads(stdout.strip().splitlines()[-1])['rejected'] == result.counters
     assert _tree_digest(bag) == before

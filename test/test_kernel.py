@@ -21,6 +21,7 @@ from estimator.filter.kernel import covariance_flags, Events, KernelFilter
 from estimator.params import load_settings
 from estimator.settings import FilterSettings, NodeSettings
 from python_core import PythonCore
+from reference_compare import ORACLE_LACKS
 
 TOL = 1e-12          # q, P, biases
 STATE_TOL = 1e-10    # the other state fields (timers, low-passes, reference), relative
@@ -431,6 +432,7 @@ def _check_pair(oracle_events, kernel_events, fs, ns):
 
 def test_broad_yaml_settings():
     fs, ns = load_settings([CONFIG_DIR / 'broad.yaml'])
+    fs = fs.replaced(**ORACLE_LACKS)  # rules the oracle has not (test_mag_disturbance)
     check_events(synthetic_events(n_imu=400, seed=7), fs, ns)
 
 
@@ -450,6 +452,7 @@ def test_broad_trial_slice():
         pytest.skip('no BROAD data')
     a = batched.load_arrays(bags[0].parent)
     fs, ns = load_settings([CONFIG_DIR / 'broad.yaml'])
+    fs = fs.replaced(**ORACLE_LACKS)  # rules the oracle has not (test_mag_disturbance)
     check_events(Events.from_arrays(a.kinds[:1500], a.stamps_ns[:1500], a.values[:1500]),
                  fs, ns)
 

@@ -104,7 +104,8 @@ def test_messy_recording_today_every_fault_counted_every_estimate_sane(runs):
     n = simulate.MESSY_COUNT
     assert counters == {'imu_nonfinite': 2 * n, 'imu_zero_stamp': n,
                         'imu_duplicate_stamp': n, 'imu_out_of_order': n,
-                        'accel_free_fall': n, 'imu_gap': 1, 'mag_nonfinite': n}, counters
+                        'accel_free_fall': n, 'imu_gap': 1, 'mag_nonfinite': n,
+                        'mag_disturbed': 1}, counters  # the 5x spike: the default gate
     assert runs['c_core'].counters == {}
     for q in runs['m_out'].values():
         assert np.all(np.isfinite(q)) and abs(float(np.linalg.norm(q)) - 1.0) < 1e-9

@@ -276,9 +276,11 @@ static const int reset_zero_i[] = {
     SI_INITIALIZED, SI_HAS_GYRO_PREV, SI_HEADING_ALIGNED, SI_HAS_LP_GYRO, SI_REST_GYRO_OK,
     SI_AT_REST, SI_N_INNOVATIONS, SI_EXTERNAL_ACCEL, SI_MAG_DISTURBED, SI_SKIPPED_NIS,
     SI_SKIPPED_MAG_DISTURBED, SI_ZERO_RATE_UPDATES, SI_EXTERNAL_ACCEL_UPDATES,
-    SI_MAG_REFERENCE_RENEWALS};
+    SI_MAG_REFERENCE_RENEWALS, SI_HAS_MAG_LP_GYRO, SI_MAG_NEW_FIELD_RENEWALS,
+    SI_MAG_REDUCED_GAIN_UPDATES};
 static const int reset_minus_one_i[] = {SI_LAST_ACCEL_REASON, SI_LAST_MAG_REASON};
-static const int reset_nan_f[] = {SF_LAST_ACCEL_TIME, SF_MAG_DISTURBED_SINCE, SF_LAST_MAG_TIME};
+static const int reset_nan_f[] = {SF_LAST_ACCEL_TIME, SF_MAG_DISTURBED_SINCE, SF_LAST_MAG_TIME,
+                                   SF_MAG_CANDIDATE_STRENGTH, SF_MAG_CANDIDATE_DIP};
 
 #define COUNT_OF(a) ((int)(sizeof(a) / sizeof((a)[0])))
 
@@ -300,6 +302,8 @@ static void filter_reset(Set *s)
     for (k = 0; k < 9; k++) p[10 * k] = s->co[CO_P0 + k / 3];
     F_(s, TIME) = 0.0;
     F_(s, REST_TIME) = 0.0;
+    F_(s, MAG_CANDIDATE_TIME) = 0.0;
+    F_(s, MAG_REJECTION_TIME) = 0.0;
     for (k = 0; k < 9; k++) {
         s->f[SF_INNOVATIONS + k] = 0.0;
         s->f[SF_R_EXTERNAL + k] = 0.0;
@@ -483,6 +487,19 @@ static void rest_gyro_window(Set *s, const double *y, double dt)
                            d0 * d0 + d1 * d1 + d2 * d2 < thr2);
 }
 
+/* Low-pass the raw gyro for the new-field rule (reference._mag_rotation_window). */
+static void mag_rotation_window(Set *s, const double *y, double dt)
+{
+    double *lp = s->f + SF_MAG_LP_GYRO;
+    if (!I_(s, HAS_MAG_LP_GYRO)) {
+        lp[0] = y[0]; lp[1] = y[1]; lp[2] = y[2];
+    } else {
+        double a = exp(-dt / PA_(s, REST_FILTER_TIME_CONSTANT)), b = 1.0 - a;
+        lp[0] = a * lp[0] + b * y[0]; lp[1] = a * lp[1] + b * y[1]; lp[2] = a * lp[2] + b * y[2];
+    }
+    I_(s, HAS_MAG_LP_GYRO) = 1;
+}
+
 /* The upper 3x6 block [F11, F12] of F = expm(A dt), row-major (ekf._transition_top). */
 static void transition_top(const Set *s, double w0, double w1, double w2, double dt, double *t)
 {
@@ -601,6 +618,7 @@ static void filter_predict(Set *s, const double *y, double dt)
     }
     F_(s, TIME) += dt;
     if (s->sw[SW_REST_DETECTION]) rest_gyro_window(s, y, dt);
+    if (s->sw[SW_USE_MAG] && PA_(s, MAG_NEW_FIELD_TIME) > 0.0) mag_rotation_window(s, y, dt);
     propagate_covariance(s, w0, w1, w2, dt);
 }
 
@@ -866,26 +884,70 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
     return out;
 }
 
-/* The magnetic disturbance gate and the reference's learning (ekf._mag_disturbance):
- * 1 when the sample disagrees with the reference's strength or dip (skip it). */
-static int mag_disturbance(Set *s, const double *y, const double *r3)
+/* VQF's rule for a new field (reference._mag_new_field), for a disturbed sample: 1 when the
+ * candidate (a running mean of the disturbed samples' strength and dip that stayed within
+ * the tolerances while the body rotated for mag_new_field_time) became the reference. */
+static int mag_new_field(Set *s, double yn, double dip, double dt)
 {
-    double yn = norm3(y), dot, dip, tau, timeout;
-    double strength = F_(s, MAG_STRENGTH), mdip = F_(s, MAG_DIP);
+    double cn = F_(s, MAG_CANDIDATE_STRENGTH), cd = F_(s, MAG_CANDIDATE_DIP), k, rate;
     double ntol = PA_(s, MAG_NORM_TOLERANCE), dtol = PA_(s, MAG_DIP_TOLERANCE);
+    const double *lp = s->f + SF_MAG_LP_GYRO;
+    if (isnan(cn) || (ntol > 0.0 && fabs(yn - cn) > ntol * cn) ||
+            (dtol > 0.0 && fabs(dip - cd) > dtol)) {
+        F_(s, MAG_CANDIDATE_STRENGTH) = yn;
+        F_(s, MAG_CANDIDATE_DIP) = dip;
+        F_(s, MAG_CANDIDATE_TIME) = 0.0;
+        return 0;
+    }
+    rate = PA_(s, MAG_NEW_FIELD_MIN_RATE);
+    if (I_(s, HAS_MAG_LP_GYRO) && lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2] >= rate * rate)
+        F_(s, MAG_CANDIDATE_TIME) += dt;
+    k = 1.0 - exp(-dt / PA_(s, MAG_NEW_FIELD_TIME_CONSTANT));
+    F_(s, MAG_CANDIDATE_STRENGTH) = cn + k * (yn - cn);
+    F_(s, MAG_CANDIDATE_DIP) = cd + k * (dip - cd);
+    if (F_(s, MAG_CANDIDATE_TIME) < PA_(s, MAG_NEW_FIELD_TIME)) return 0;
+    F_(s, MAG_STRENGTH) = F_(s, MAG_CANDIDATE_STRENGTH);
+    F_(s, MAG_DIP) = F_(s, MAG_CANDIDATE_DIP);
+    update_mag_reference(s);
+    I_(s, MAG_NEW_FIELD_RENEWALS) += 1;
+    return 1;
+}
+
+/* The magnetic disturbance gate and the reference's learning (reference._mag_disturbance):
+ * the factor of R of the sample, 0 when it disagrees with the reference's strength or dip
+ * (skip it), mag_rejection_factor^2 when the rejection budget is spent. */
+static double mag_disturbance(Set *s, const double *y, const double *r3)
+{
+    double yn = norm3(y), dot, dip, tau, timeout, dt, rej, noise;
+    double ntol = PA_(s, MAG_NORM_TOLERANCE), dtol = PA_(s, MAG_DIP_TOLERANCE);
+    double strength, mdip;
     int disturbed;
-    if (yn == 0.0) return 0;
+    if (yn == 0.0) return 1.0;
     dot = y[0] * r3[0] + y[1] * r3[1] + y[2] * r3[2];
     dip = asin(clip1(-dot / yn));
+    dt = isnan(F_(s, LAST_MAG_TIME)) ? 0.0 : F_(s, TIME) - F_(s, LAST_MAG_TIME);
+    strength = F_(s, MAG_STRENGTH);
+    mdip = F_(s, MAG_DIP);
     disturbed = (ntol > 0.0 && fabs(yn - strength) > ntol * strength) ||
                 (dtol > 0.0 && fabs(dip - mdip) > dtol);
+    if (PA_(s, MAG_NEW_FIELD_TIME) > 0.0 && !disturbed) {
+        F_(s, MAG_CANDIDATE_STRENGTH) = yn;        /* a candidate is the disturbing field */
+        F_(s, MAG_CANDIDATE_DIP) = dip;
+        F_(s, MAG_CANDIDATE_TIME) = 0.0;
+    } else if (PA_(s, MAG_NEW_FIELD_TIME) > 0.0 && mag_new_field(s, yn, dip, dt)) {
+        I_(s, MAG_DISTURBED) = 0;
+        F_(s, MAG_DISTURBED_SINCE) = NAN;
+        F_(s, LAST_MAG_TIME) = F_(s, TIME);
+        return 1.0;
+    }
     if (!disturbed) {
         I_(s, MAG_DISTURBED) = 0;
         F_(s, MAG_DISTURBED_SINCE) = NAN;
+        rej = F_(s, MAG_REJECTION_TIME) - PA_(s, MAG_REJECTION_FACTOR) * dt;
+        F_(s, MAG_REJECTION_TIME) = rej > 0.0 ? rej : 0.0;
         tau = PA_(s, MAG_REFERENCE_TIME_CONSTANT);
         if (tau > 0.0 && s->sw[SW_LEARN_MAGNETIC_REFERENCE]) {
             int64_t n = I_(s, MAG_REFERENCE_SAMPLES) + 1;
-            double dt = isnan(F_(s, LAST_MAG_TIME)) ? 0.0 : F_(s, TIME) - F_(s, LAST_MAG_TIME);
             double a = 1.0 / (double)n, b = 1.0 - exp(-dt / tau);
             I_(s, MAG_REFERENCE_SAMPLES) = n;
             if (b > a) a = b;                              /* max(1 / n, 1 - exp(-dt / tau)) */
@@ -894,7 +956,7 @@ static int mag_disturbance(Set *s, const double *y, const double *r3)
             update_mag_reference(s);
         }
         F_(s, LAST_MAG_TIME) = F_(s, TIME);
-        return 0;
+        return 1.0;
     }
     if (isnan(F_(s, MAG_DISTURBED_SINCE))) F_(s, MAG_DISTURBED_SINCE) = F_(s, TIME);
     timeout = PA_(s, MAG_DISTURBANCE_TIMEOUT);
@@ -906,12 +968,26 @@ static int mag_disturbance(Set *s, const double *y, const double *r3)
         I_(s, MAG_REFERENCE_SAMPLES) = 1;
         I_(s, MAG_DISTURBED) = 0;
         F_(s, MAG_DISTURBED_SINCE) = NAN;
-        return 0;
+        return 1.0;
     }
     I_(s, MAG_DISTURBED) = 1;
-    I_(s, SKIPPED_MAG_DISTURBED) += 1;
     F_(s, LAST_MAG_TIME) = F_(s, TIME);
-    return 1;
+    if (PA_(s, MAG_MAX_REJECTION_TIME) > 0.0 &&
+            F_(s, MAG_REJECTION_TIME) > PA_(s, MAG_MAX_REJECTION_TIME)) {
+        I_(s, MAG_REDUCED_GAIN_UPDATES) += 1;
+        return PA_(s, MAG_REJECTION_FACTOR) * PA_(s, MAG_REJECTION_FACTOR);
+    }
+    F_(s, MAG_REJECTION_TIME) += dt;
+    I_(s, SKIPPED_MAG_DISTURBED) += 1;
+    noise = PA_(s, MAG_REJECTED_HEADING_NOISE);
+    if (noise > 0.0) {
+        /* heading variance noise^2 dt about the vertical: P_qq += (var / 4) r3 r3^T */
+        double c = 0.25 * (noise * noise * dt), *p = P_(s);
+        int i, j;
+        for (i = 0; i < 3; i++)
+            for (j = 0; j < 3; j++) p[9 * i + j] += c * (r3[i] * r3[j]);
+    }
+    return 0.0;
 }
 
 /* The heading-only magnetometer correction (ekf._correct_heading): H = [2 [c x], 0, 0],
@@ -996,7 +1072,8 @@ static Update filter_update_mag(Set *s, const double *y, const double *cov)
     Update out = {0, RS_OK, NAN};
     double r[9], r3[3], c[3], z[3];
     const double *q = Q_(s), *mw = s->f + SF_MAG_REF;
-    int k, disturbed;
+    double scale;
+    int k;
     if (!I_(s, INITIALIZED) || !s->sw[SW_USE_MAG]) {
         out.reason = I_(s, INITIALIZED) ? RS_MAG_DISABLED : RS_OK;
         return out;
@@ -1032,7 +1109,7 @@ static Update filter_update_mag(Set *s, const double *y, const double *cov)
         }
         learn_mag_reference(s, r3, y);
     }
-    disturbed = CO_(s, MAG_GATING) != 0.0 && mag_disturbance(s, y, r3);
+    scale = CO_(s, MAG_GATING) != 0.0 ? mag_disturbance(s, y, r3) : 1.0;
     {
         double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3], m0 = mw[0], m1 = mw[1], m2 = mw[2];
         double e11 = e1 * e1, e22 = e2 * e2, e33 = e3 * e3;
@@ -1044,10 +1121,12 @@ static Update filter_update_mag(Set *s, const double *y, const double *cov)
         c[2] = 2.0 * (e13 + n2) * m0 + 2.0 * (e23 - n1) * m1 + (1.0 - 2.0 * (e11 + e22)) * m2;
     }
     z[0] = y[0] - c[0]; z[1] = y[1] - c[1]; z[2] = y[2] - c[2];
-    if (disturbed) {
+    if (scale == 0.0) {
         out.reason = RS_MAG_DISTURBED;
         return out;
     }
+    if (scale != 1.0)
+        for (k = 0; k < 9; k++) r[k] *= scale;   /* rejection budget spent: reduced gain */
     return correct_heading(s, z, c, r, r3);
 }
 

@@ -401,6 +401,11 @@ class KernelEKF:
         'Accelerometer updates with inflated R since the initialisation.')
     mag_reference_renewals = _int_field('mag_reference_renewals', int,
                                         'References renewed by the disturbance timeout.')
+    mag_new_field_renewals = _int_field('mag_new_field_renewals', int,
+                                        'References renewed by a new field (rotating).')
+    mag_reduced_gain_updates = _int_field(
+        'mag_reduced_gain_updates', int,
+        'Disturbed samples used with an inflated R (mag_max_rejection_time spent).')
     rest_duration = property(lambda self: float(self._f[self._fo['rest_time']]),
                              doc='How long both rest conditions have held, s.')
 

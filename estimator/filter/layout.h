@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "fa04c96eb8fec0d6"
+#define LAYOUT_HASH "3ccddb9ff12fa608"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -54,7 +54,13 @@
 #define PA_MAG_DIP_TOLERANCE 22  /* () FilterSettings [rad] */
 #define PA_MAG_REFERENCE_TIME_CONSTANT 23  /* () FilterSettings [s] */
 #define PA_MAG_DISTURBANCE_TIMEOUT 24  /* () FilterSettings [s] */
-#define PA_SIZE 25
+#define PA_MAG_NEW_FIELD_TIME 25  /* () FilterSettings [s] */
+#define PA_MAG_NEW_FIELD_MIN_RATE 26  /* () FilterSettings [rad/s] */
+#define PA_MAG_NEW_FIELD_TIME_CONSTANT 27  /* () FilterSettings [s] */
+#define PA_MAG_MAX_REJECTION_TIME 28  /* () FilterSettings [s] */
+#define PA_MAG_REJECTION_FACTOR 29  /* () FilterSettings */
+#define PA_MAG_REJECTED_HEADING_NOISE 30  /* () FilterSettings [rad/sqrt(s)] */
+#define PA_SIZE 31
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */
@@ -94,7 +100,12 @@
 #define SF_LAST_DT 134  /* () core: dt of the last predicted step (NaN: none) [s] */
 #define SF_LAST_NIS_ACCEL 135  /* () core: NIS of the last accelerometer update (NaN) */
 #define SF_LAST_NIS_MAG 136  /* () core: NIS of the last magnetometer update (NaN) */
-#define SF_SIZE 137
+#define SF_MAG_CANDIDATE_STRENGTH 137  /* () new field: candidate strength (NaN: none) [T] */
+#define SF_MAG_CANDIDATE_DIP 138  /* () new field: candidate dip (NaN: none) [rad] */
+#define SF_MAG_CANDIDATE_TIME 139  /* () new field: rotating time the candidate held [s] */
+#define SF_MAG_LP_GYRO 140  /* (3,) new field: low-passed raw gyro (has_mag_lp_gyro) [rad/s] */
+#define SF_MAG_REJECTION_TIME 143  /* () rejection time spent of mag_max_rejection_time [s] */
+#define SF_SIZE 144
 
 /* SI: int64 */
 #define SI_INITIALIZED 0  /* () the filter has been initialised [bool] */
@@ -120,7 +131,10 @@
 #define SI_LAST_ACCEL_REASON 20  /* () REASON of the last accelerometer update (-1) [code] */
 #define SI_LAST_MAG_REASON 21  /* () REASON of the last magnetometer update (-1) [code] */
 #define SI_COUNTERS 22  /* (34,) core counters, indexed by REASON [count] */
-#define SI_SIZE 56
+#define SI_HAS_MAG_LP_GYRO 56  /* () mag_lp_gyro is valid [bool] */
+#define SI_MAG_NEW_FIELD_RENEWALS 57  /* () filter: references renewed by a new field [count] */
+#define SI_MAG_REDUCED_GAIN_UPDATES 58  /* () filter: disturbed samples used with R inflated (mag_max_rejection_time) [count] */
+#define SI_SIZE 59
 
 /* RE: float64 */
 #define RE_Q 0  /* (4,) attitude [x, y, z, w] */

@@ -213,6 +213,11 @@ STATE_F = Block('SF', np.float64, [
     Field('last_dt', (), 's', 'core: dt of the last predicted step (NaN: none)'),
     Field('last_nis_accel', (), '', 'core: NIS of the last accelerometer update (NaN)'),
     Field('last_nis_mag', (), '', 'core: NIS of the last magnetometer update (NaN)'),
+    Field('mag_candidate_strength', (), 'T', 'new field: candidate strength (NaN: none)'),
+    Field('mag_candidate_dip', (), 'rad', 'new field: candidate dip (NaN: none)'),
+    Field('mag_candidate_time', (), 's', 'new field: rotating time the candidate held'),
+    Field('mag_lp_gyro', (3,), 'rad/s', 'new field: low-passed raw gyro (has_mag_lp_gyro)'),
+    Field('mag_rejection_time', (), 's', 'rejection time spent of mag_max_rejection_time'),
 ])
 
 STATE_I = Block('SI', np.int64, [
@@ -239,6 +244,10 @@ STATE_I = Block('SI', np.int64, [
     Field('last_accel_reason', (), 'code', 'REASON of the last accelerometer update (-1)'),
     Field('last_mag_reason', (), 'code', 'REASON of the last magnetometer update (-1)'),
     Field('counters', (len(REASONS),), 'count', 'core counters, indexed by REASON'),
+    Field('has_mag_lp_gyro', (), 'bool', 'mag_lp_gyro is valid'),
+    Field('mag_new_field_renewals', (), 'count', 'filter: references renewed by a new field'),
+    Field('mag_reduced_gain_updates', (), 'count', 'filter: disturbed samples used with R '
+          'inflated (mag_max_rejection_time)'),
 ])
 
 # ---------------------------------------------------------------------- record

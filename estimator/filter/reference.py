@@ -89,6 +89,15 @@ BRANCHES = (
     'adaptive: none', 'adaptive: external',            # Suh's external acceleration
 )
 _trace = None
+# The branches of the magnetic disturbance rules added after ``BRANCHES`` (new field, rejection
+# budget, heading variance while rejected), traced apart (``trace_mag_branches``) so that their
+# own tests check them (``test/test_mag_disturbance.py``).
+MAG_BRANCHES = (
+    'new field: candidate restarted', 'new field: rotating', 'new field: not rotating',
+    'new field: adopted', 'rejection: rejected', 'rejection: reduced gain',
+    'rejection: heading variance grown',
+)
+_mag_trace = None
 
 
 def trace_branches(counter):
@@ -97,9 +106,20 @@ def trace_branches(counter):
     _trace = counter
 
 
+def trace_mag_branches(counter):
+    """Count every ``MAG_BRANCHES`` branch reached into ``counter`` (a dict), or stop (None)."""
+    global _mag_trace
+    _mag_trace = counter
+
+
 def _reached(branch):
     if _trace is not None:
         _trace[branch] = _trace.get(branch, 0) + 1
+
+
+def _reached_mag(branch):
+    if _mag_trace is not None:
+        _mag_trace[branch] = _mag_trace.get(branch, 0) + 1
 
 
 # ----------------------------------------------------------------------------- access
@@ -402,6 +422,9 @@ FILTER_RESET = {
     'mag_reference_samples': 1, 'last_mag_time': np.nan, 'skipped_nis': 0,
     'skipped_mag_disturbed': 0, 'zero_rate_updates': 0, 'external_accel_updates': 0,
     'mag_reference_renewals': 0,
+    'mag_candidate_strength': np.nan, 'mag_candidate_dip': np.nan, 'mag_candidate_time': 0.0,
+    'has_mag_lp_gyro': 0, 'mag_rejection_time': 0.0, 'mag_new_field_renewals': 0,
+    'mag_reduced_gain_updates': 0,
 }
 
 
@@ -541,6 +564,8 @@ def filter_predict(st, gyro, dt):
     x.time += dt
     if sw.rest_detection:
         _rest_gyro_window(st, gyro, dt)
+    if sw.use_mag and st.p.mag_new_field_time > 0.0:
+        _mag_rotation_window(st, gyro, dt)
     f = transition(w, dt, sw.a_matrix_block == 'skew')
     x.P = _symmetric(f @ x.P @ f.T + process_noise(dt, st.c, sw.process_noise == 'continuous'))
 
@@ -560,6 +585,21 @@ def _rest_gyro_window(st, y, dt):
     thr2 = p.rest_gyro_threshold ** 2
     d = y - lp
     x.rest_gyro_ok = int(_dot3(lp, lp) < thr2 and _dot3(d, d) < thr2)
+
+
+def _mag_rotation_window(st, y, dt):
+    """Low-pass the raw gyro for the new-field rule: ``lp <- a lp + (1 - a) y``.
+
+    ``a = exp(-dt / rest_filter_time_constant)`` (VQF's rest low-pass); the first sample
+    initialises it.
+    """
+    x = st.x
+    if x.has_mag_lp_gyro:
+        a = math.exp(-dt / st.p.rest_filter_time_constant)
+        x.mag_lp_gyro = a * x.mag_lp_gyro + (1.0 - a) * y
+    else:
+        x.mag_lp_gyro = y
+    x.has_mag_lp_gyro = 1
 
 
 def _rest_accel_window(st, y, dt):
@@ -729,36 +769,100 @@ def filter_update_accel(st, y, r):
     return accepted, reason, nis
 
 
-def _mag_disturbance(st, y, r3):
-    """Return True when ``y`` disagrees with the reference's strength or dip (skip it).
+def _mag_new_field(st, yn, dip, dt):
+    """VQF's rule for a new field: return True when the candidate became the reference.
 
-    After ``mag_disturbance_timeout`` of continuous disagreement the sample becomes the new
-    reference and is used. An undisturbed sample is learned into a learned reference when
-    ``mag_reference_time_constant > 0`` (running mean, then low-pass).
+    Called for a disturbed sample (an undisturbed one restarts the candidate: a candidate is
+    the disturbing field, ``_mag_disturbance``). The candidate is a running mean of the
+    strength and dip of the disturbed samples (``k = 1 - exp(-dt /
+    mag_new_field_time_constant)``); a sample off it by more than ``mag_norm_tolerance`` (of
+    the candidate's strength) or ``mag_dip_tolerance`` starts a new candidate. Its time grows
+    by ``dt`` while ``|lp(gyro)| >= mag_new_field_min_rate``: a field fixed in the world keeps
+    its strength and dip while the body turns, one that turns with the body (hard or soft
+    iron on it) does not. The candidate is adopted once its time reaches
+    ``mag_new_field_time``.
+
+    :param yn: the sample's norm, T; ``dip``: its dip from the current tilt, rad.
+    :param dt: s since the last gated sample.
+    """
+    x, p = st.x, st.p
+    cn, cd = x.mag_candidate_strength, x.mag_candidate_dip
+    if math.isnan(cn) or (p.mag_norm_tolerance > 0.0 and
+                          abs(yn - cn) > p.mag_norm_tolerance * cn) or (
+            p.mag_dip_tolerance > 0.0 and abs(dip - cd) > p.mag_dip_tolerance):
+        _reached_mag('new field: candidate restarted')
+        x.mag_candidate_strength, x.mag_candidate_dip, x.mag_candidate_time = yn, dip, 0.0
+        return False
+    lp = x.mag_lp_gyro
+    if x.has_mag_lp_gyro and _dot3(lp, lp) >= p.mag_new_field_min_rate ** 2:
+        _reached_mag('new field: rotating')
+        x.mag_candidate_time += dt
+    else:
+        _reached_mag('new field: not rotating')
+    k = 1.0 - math.exp(-dt / p.mag_new_field_time_constant)
+    x.mag_candidate_strength = cn + k * (yn - cn)
+    x.mag_candidate_dip = cd + k * (dip - cd)
+    if x.mag_candidate_time < p.mag_new_field_time:
+        return False
+    _reached_mag('new field: adopted')
+    x.mag_strength, x.mag_dip = x.mag_candidate_strength, x.mag_candidate_dip
+    _mag_reference_update(st)
+    x.mag_new_field_renewals += 1
+    return True
+
+
+def _grow_heading_variance(st, r3, var):
+    """Add ``var / 4 v v^T`` to ``P_qq``: heading variance ``var`` about ``v = r3`` (rad^2)."""
+    pm = st.x.P.copy()
+    pm[0:3, 0:3] += (0.25 * var) * np.outer(r3, r3)
+    st.x.P = pm
+
+
+def _mag_disturbance(st, y, r3):
+    """Return the factor of R for ``y``: 0 when it disagrees with the reference (skip it).
+
+    Disturbed: its norm off the reference strength by more than ``mag_norm_tolerance`` of it,
+    or its dip (from the tilt) off the reference dip by more than ``mag_dip_tolerance``. The
+    new-field rule (``_mag_new_field``) may first renew the reference; the deprecated
+    ``mag_disturbance_timeout`` adopts the sample after that long of disturbance. A rejected
+    sample spends ``dt`` of the ``mag_max_rejection_time`` budget (an undisturbed one refills
+    ``mag_rejection_factor dt``); with the budget spent a disturbed sample is used with R
+    times ``mag_rejection_factor^2`` (VQF's reduced gain). A rejected sample adds
+    ``mag_rejected_heading_noise^2 dt`` to the heading variance. An undisturbed sample is
+    learned into a learned reference when ``mag_reference_time_constant > 0`` (running mean,
+    then low-pass).
     """
     x, p = st.x, st.p
     yn = _norm3(y)
     if yn == 0.0:
-        return False
+        return 1.0
     dip = math.asin(min(1.0, max(-1.0, -_dot3(y, r3) / yn)))
+    dt = 0.0 if math.isnan(x.last_mag_time) else x.time - x.last_mag_time
     disturbed = (p.mag_norm_tolerance > 0.0 and
                  abs(yn - x.mag_strength) > p.mag_norm_tolerance * x.mag_strength) or (
         p.mag_dip_tolerance > 0.0 and abs(dip - x.mag_dip) > p.mag_dip_tolerance)
+    if p.mag_new_field_time > 0.0 and not disturbed:
+        x.mag_candidate_strength, x.mag_candidate_dip, x.mag_candidate_time = yn, dip, 0.0
+    elif p.mag_new_field_time > 0.0 and _mag_new_field(st, yn, dip, dt):
+        x.mag_disturbed = 0
+        x.mag_disturbed_since = np.nan
+        x.last_mag_time = x.time
+        return 1.0
     if not disturbed:
         _reached('mag: undisturbed')
         x.mag_disturbed = 0
         x.mag_disturbed_since = np.nan
+        x.mag_rejection_time = max(0.0, x.mag_rejection_time - p.mag_rejection_factor * dt)
         tau = p.mag_reference_time_constant
         if tau > 0.0 and st.sw.learn_magnetic_reference:
             x.mag_reference_samples += 1
             n = x.mag_reference_samples
-            dt = 0.0 if math.isnan(x.last_mag_time) else x.time - x.last_mag_time
             a = max(1.0 / n, 1.0 - math.exp(-dt / tau))
             x.mag_strength += a * (yn - x.mag_strength)
             x.mag_dip += a * (dip - x.mag_dip)
             _mag_reference_update(st)
         x.last_mag_time = x.time
-        return False
+        return 1.0
     if math.isnan(x.mag_disturbed_since):
         x.mag_disturbed_since = x.time
     timeout = p.mag_disturbance_timeout
@@ -770,12 +874,21 @@ def _mag_disturbance(st, y, r3):
         x.mag_reference_samples = 1
         x.mag_disturbed = 0
         x.mag_disturbed_since = np.nan
-        return False
-    _reached('mag: disturbed')
+        return 1.0
     x.mag_disturbed = 1
-    x.skipped_mag_disturbed += 1
     x.last_mag_time = x.time
-    return True
+    if p.mag_max_rejection_time > 0.0 and x.mag_rejection_time > p.mag_max_rejection_time:
+        _reached_mag('rejection: reduced gain')
+        x.mag_reduced_gain_updates += 1
+        return p.mag_rejection_factor * p.mag_rejection_factor
+    _reached('mag: disturbed')
+    _reached_mag('rejection: rejected')
+    x.mag_rejection_time += dt
+    x.skipped_mag_disturbed += 1
+    if p.mag_rejected_heading_noise > 0.0:
+        _reached_mag('rejection: heading variance grown')
+        _grow_heading_variance(st, r3, p.mag_rejected_heading_noise ** 2 * dt)
+    return 0.0
 
 
 def _correct_heading(st, z, c_m, r, r3):
@@ -841,10 +954,12 @@ def filter_update_mag(st, y, r):
         if _norm3(y) == 0.0:
             return False, 'degenerate', math.nan
         _learn_mag_reference(st, r3, y)
-    disturbed = st.c.mag_gating > 0.0 and _mag_disturbance(st, y, r3)
+    scale = _mag_disturbance(st, y, r3) if st.c.mag_gating > 0.0 else 1.0
     c_m = dcm(x.q) @ x.mag_ref  # after the gate: it may have renewed the reference
-    if disturbed:
+    if scale == 0.0:
         return False, 'mag_disturbed', math.nan
+    if scale != 1.0:
+        r = r * scale  # the rejection budget is spent: used with a reduced gain
     return _correct_heading(st, y - c_m, c_m, r, r3)
 
 
