@@ -326,7 +326,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     dt = 0.01
     gyro, accel, mag = inputs(args.steps + 1, frame=args.frame, dt=dt)
-    settings = FilterSettings(world_frame=args.frame)
+    # the reference has no robustness rules: the magnetometer gate (on by default since
+    # issue 13) off, as the defaults were before
+    settings = FilterSettings(world_frame=args.frame, mag_norm_tolerance=0.0,
+                              mag_dip_tolerance=0.0)
     product = 'written out' if args.explicit_product else 'with np.cross'
     print(f'{args.steps} steps (predict + accel + mag update), world frame {args.frame}, '
           f'default settings, reference quaternion product {product}; median of '

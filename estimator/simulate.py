@@ -670,7 +670,7 @@ def hull_disturbance(scenario, kind):
 
     ``attached_magnet`` over 30-60 % of the run, ``thruster`` (the whole run),
     ``passing_magnet`` 0.6 m beside the track at 40 % of it (a 20 A m^2 dipole: up to
-    about 20 uT), ``field_change`` from 30 % of it
+    about 9 uT), ``field_change`` from 30 % of it
     (to 30 uT with a dip of 45 deg), ``spike`` (20x, 0.5 s) at 50 %.
 
     :param kind: one of ``HULL_DISTURBANCES``.

@@ -20,19 +20,20 @@ pytestmark = pytest.mark.slow
 
 # Measured with config/broad.yaml through the replay path (deg) on the ten trials of
 # ../shared/data/broad (2026-12-17); the bound is this plus max(MARGIN_DEG, 3 %).
-# Means over the ten: 9D 2.964 (VQF 2.52), 6D 2.587 (VQF 2.58). The first five (02, 07, 15,
+# Means over the ten: 9D 1.672 (VQF 2.52; 2.964 before the new-field rule replaced the 20-s
+# disturbance timeout, issue 13), 6D 2.587 (VQF 2.58). The first five (02, 07, 15,
 # 24, 30) are unchanged from the five-trial folder (means then: 9D 1.406, 6D 1.933).
 MEASURED_DEG = {
-    '02_undisturbed_slow_rotation_B': {'9D': 1.293, '6D': 0.688},
-    '04_undisturbed_slow_rotation_with_breaks_A': {'9D': 1.330, '6D': 4.022},
-    '07_undisturbed_fast_rotation_B': {'9D': 1.747, '6D': 1.562},
-    '08_undisturbed_fast_rotation_with_breaks_A': {'9D': 4.434, '6D': 8.266},
-    '10_undisturbed_slow_translation_A': {'9D': 0.674, '6D': 0.796},
-    '15_undisturbed_fast_translation_A': {'9D': 0.853, '6D': 1.141},
-    '24_disturbed_tapping_A': {'9D': 1.137, '6D': 0.897},
-    '26_disturbed_phone_vibration_A': {'9D': 1.604, '6D': 1.109},
-    '30_disturbed_stationary_magnet_C': {'9D': 2.002, '6D': 5.376},
-    '32_disturbed_attached_magnet_1cm': {'9D': 14.565, '6D': 2.015},
+    '02_undisturbed_slow_rotation_B': {'9D': 1.295, '6D': 0.688},
+    '04_undisturbed_slow_rotation_with_breaks_A': {'9D': 1.296, '6D': 4.022},
+    '07_undisturbed_fast_rotation_B': {'9D': 1.774, '6D': 1.562},
+    '08_undisturbed_fast_rotation_with_breaks_A': {'9D': 3.967, '6D': 8.266},
+    '10_undisturbed_slow_translation_A': {'9D': 0.905, '6D': 0.796},
+    '15_undisturbed_fast_translation_A': {'9D': 0.847, '6D': 1.141},
+    '24_disturbed_tapping_A': {'9D': 1.179, '6D': 0.897},
+    '26_disturbed_phone_vibration_A': {'9D': 1.676, '6D': 1.109},
+    '30_disturbed_stationary_magnet_C': {'9D': 2.017, '6D': 5.376},
+    '32_disturbed_attached_magnet_1cm': {'9D': 1.759, '6D': 2.015},
 }
 MARGIN_DEG = 0.1
 
@@ -131,15 +132,23 @@ VQF_DEG = {
 
 
 # The goal (issue 13): a mean below VQF's over the trials, in 9D and in 6D, with one settings
-# file. It does not hold on the ten today: 9D 2.964 against 2.52 (trial 32, a magnet attached
-# to the sensor, 14.6 against 7.7), 6D 2.587 against 2.58. strict: the day it passes, the
-# xfail turns into a failure to notice, and this mark goes.
-@pytest.mark.xfail(strict=True, reason='mean over the ten BROAD trials not yet below VQF '
-                   '(measured 9D 2.964 vs 2.52, 6D 2.587 vs 2.58)')
-@pytest.mark.parametrize('mode', ['9D', '6D'])
+# file. 9D holds since the new-field rule (1.672 against 2.52); 6D does not yet (2.587 against
+# 2.58; the tilt issue). strict: the day it passes, the xfail turns into a failure to notice,
+# and this mark goes.
+@pytest.mark.parametrize('mode', ['9D', pytest.param('6D', marks=pytest.mark.xfail(
+    strict=True, reason='6D mean over the ten BROAD trials not yet below VQF (measured '
+    '2.587 vs 2.58)'))])
 def test_broad_mean_below_vqf(broad_results, mode):
     trials = sorted(broad_results)
     assert set(trials) <= set(VQF_DEG), "a trial without VQF's result"
     mean = sum(broad_results[t][mode][0] for t in trials) / len(trials)
     vqf = sum(VQF_DEG[t][mode] for t in trials) / len(trials)
     assert mean < vqf, f'{mode} mean {mean:.3f} deg is not below VQF ({vqf:.3f} deg)'
+
+
+# Issue 13's second goal in 9D: no trial worse than VQF's by more than 25 % (6D: the tilt
+# issue's; 08 there is 8.27 against 7.92, within it as well).
+def test_broad_no_trial_worse_than_vqf_by_more_than_25_percent_9d(broad_results):
+    worse = {t: round(broad_results[t]['9D'][0], 3) for t in broad_results
+             if broad_results[t]['9D'][0] > 1.25 * VQF_DEG[t]['9D']}
+    assert not worse, f'worse than 1.25 x VQF in 9D: {worse}'

@@ -173,11 +173,11 @@ def _lockstep(sc, settings):
 
 
 def test_reference_equals_kernel_on_every_new_branch():
-    base = sim.turntable_scenario(seed=5, duration=30.0)
-    sc = sim.attached_magnet(sim.field_change(base, 8.0, 0.6 * base.m), 20.0, 26.0)
-    settings = [ENU.replaced(mag_new_field_time=6.0, mag_max_rejection_time=2.0,
+    base = sim.turntable_scenario(seed=5, duration=20.0)
+    sc = sim.attached_magnet(sim.field_change(base, 7.5, 0.6 * base.m), 14.0, 19.0)
+    settings = [ENU.replaced(mag_new_field_time=4.0, mag_max_rejection_time=2.0,
                              mag_rejected_heading_noise=0.01),
-                TIGHT.replaced(mag_new_field_time=6.0, mag_new_field_min_rate=0.5,
+                TIGHT.replaced(mag_new_field_time=4.0, mag_new_field_min_rate=0.5,
                                mag_rejection_factor=3.0, mag_new_field_time_constant=5.0)]
     branches = {}
     ref.trace_mag_branches(branches)
@@ -188,7 +188,7 @@ def test_reference_equals_kernel_on_every_new_branch():
     assert st.mag_new_field_renewals.tolist() == [1, 1]
     assert st.mag_reduced_gain_updates[0] > 0
     # before the body turns (0-5 s) the candidate time does not grow
-    slow = sim.field_change(sim.turntable_scenario(seed=6, duration=12.0), 1.0, 0.6 * base.m)
+    slow = sim.field_change(sim.turntable_scenario(seed=6, duration=10.0), 1.0, 0.6 * base.m)
     ref.trace_mag_branches(branches)
     try:
         _lockstep(slow, [ENU.replaced(mag_new_field_time=3.0)])
@@ -196,3 +196,64 @@ def test_reference_equals_kernel_on_every_new_branch():
         ref.trace_mag_branches(None)
     missing = [b for b in ref.MAG_BRANCHES if b not in branches]
     assert not missing, f'branches never reached: {missing}'
+
+
+# --- the simulator's hull scenarios ---------------------------------------------------------
+
+
+def test_hull_scenarios_are_what_they_say(turntable):
+    sc = turntable
+    norm = np.linalg.norm(sc.mag, axis=1)
+    strength = np.linalg.norm(sc.m)
+    magnet = sim.hull_disturbance(sc, 'attached_magnet')
+    on = sim._mag_rows(sc, 18.0, 36.0)
+    assert np.array_equal(magnet.mag[~on], sc.mag[~on])
+    assert np.ptp(np.linalg.norm(magnet.mag[on], axis=1)) > 0.5 * strength
+    # thruster: a body-fixed offset proportional to the thrust (1, 1/4, 0 by the speed)
+    thr = sim.hull_disturbance(sc, 'thruster')
+    offset = thr.mag - sc.mag
+    gain = np.array([8e-6, 15e-6, -25e-6])
+    thrust = offset @ gain / (gain @ gain)
+    np.testing.assert_allclose(offset, thrust[:, None] * gain, atol=1e-18)
+    t = (sc.mag_stamps_ns - sc.stamps_ns[0]) * 1e-9
+    assert thrust[t < 5.0].max() < 1e-9 and thrust[(t > 10) & (t < 29)].min() > 0.99
+    assert abs(thrust[(t > 35) & (t < 47)] - 0.25).max() < 0.01 and thrust[t > 52].max() < 1e-3
+    # a magnet fixed beside the track: strongest when passed (40 % of the run), then gone
+    passing = sim.hull_disturbance(sc, 'passing_magnet')
+    extra = np.linalg.norm(passing.mag - sc.mag, axis=1)
+    assert 8e-6 < extra.max() < 12e-6  # mu0/4pi 20 A m^2 / (0.6 m)^3: 9.3 uT and abs(t[np.argmax(extra)] - 24.0) < 1.0
+    assert extra[t > 50.0].max() < 0.5e-6
+    changed = sim.hull_disturbance(sc, 'field_change')
+    assert np.abs(np.linalg.norm(changed.mag[t > 18.0], axis=1) - 30e-6).max() < 1.5e-6
+    assert np.array_equal(changed.mag[t < 18.0], sc.mag[t < 18.0])
+    spike = sim.hull_disturbance(sc, 'spike')
+    rows = sim._mag_rows(sc, 30.0, 30.5)
+    assert rows.sum() == 50 and np.all(spike.mag[rows, 0] == 20.0 * strength)
+    assert norm[~rows].max() < 1.1 * strength  # the base scenario is clean
+    assert magnet.params['hull'][0]['kind'] == 'attached_magnet'
+
+
+def test_hull_disturbance_bad_arguments_are_clear_errors(turntable):
+    with pytest.raises(ValueError, match='must be one of'):
+        sim.hull_disturbance(turntable, 'kraken')
+    with pytest.raises(ValueError, match='end after it starts'):
+        sim.attached_magnet(turntable, 30.0, 20.0)
+    with pytest.raises(ValueError, match='thrust must have shape'):
+        sim.thruster_currents(turntable, thrust=np.ones(3))
+    with pytest.raises(ValueError, match='>= 10 s'):
+        sim.turntable_scenario(duration=5.0)
+
+
+def test_cli_writes_a_hull_scenario(tmp_path):
+    from estimator import bag as bagio
+    from estimator.cli import main as cli_main
+    out = tmp_path / 'hull'
+    assert cli_main(['simulate', 'turntable', '--output', str(out), '--duration', '12',
+                     '--disturbance', 'attached_magnet', '--disturbance', 'spike']) == 0
+    arrays = bagio.read_topic_arrays(out, ['/imu/mag'])['/imu/mag']
+    want = sim.hull_disturbance(sim.hull_disturbance(sim.turntable_scenario(duration=12.0),
+                                                     'attached_magnet'), 'spike')
+    np.testing.assert_array_equal(arrays['mag'], want.mag)
+    with pytest.raises(SystemExit) as exc:  # argparse: an unknown choice
+        cli_main(['simulate', 'seed', '--output', str(tmp_path / 'x'), '--disturbance', 'kraken'])
+    assert exc.value.code == 2
