@@ -1,4 +1,4 @@
-"""BROAD scores and heading honesty of magnetometer-disturbance variants, through the kernel.
+r"""BROAD scores and heading honesty of magnetometer-disturbance variants, through the kernel.
 
 Every variant is one set of one ``KernelFilter`` run per trial and mode (the sets share the
 events; their bool/str settings must agree), in the order ``EstimatorCore`` gets a BROAD bag
@@ -11,7 +11,7 @@ fraction of heading errors inside +-1.96 published sigma (world vertical) and
 
 Usage::
 
-    .venv/bin/python benchmarks/mag_disturbance_eval.py --params-file config/broad.yaml \\
+    .venv/bin/python benchmarks/mag_disturbance_eval.py --params-file config/broad.yaml \
         --variant shipped --variant no_new_field -p mag_new_field_time:=0.0
 
 ``--variant NAME`` starts a new group of ``-p NAME:=VALUE`` overrides on top of the files.
@@ -92,23 +92,18 @@ def run_trial(folder, variants, mode):
     return rows
 
 
-def _split_variants(argv):
-    """Return ``([(name, [override, ...])], rest of argv)``."""
-    groups, current, name, rest, i = [], [], 'given', [], 0
-    while i < len(argv):
-        if argv[i] == '--variant':
-            if current or groups or name != 'given':
-                groups.append((name, current))
-            name, current = argv[i + 1], []
-            i += 2
-        elif argv[i] == '-p':
-            current.append(argv[i + 1])
-            i += 2
+class _Variant(argparse.Action):
+    """``--variant NAME`` opens a group; ``-p`` appends to the group opened last."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        groups = getattr(namespace, 'groups', None) or [('given', [])]
+        if self.dest == 'variant':
+            if groups == [('given', [])]:
+                groups = []
+            groups.append((values, []))
         else:
-            rest.append(argv[i])
-            i += 1
-    groups.append((name, current))
-    return groups, rest
+            groups[-1][1].append(values)
+        namespace.groups = groups
 
 
 def main(argv=None):
@@ -119,8 +114,11 @@ def main(argv=None):
     ap.add_argument('--broad-dir', default=str(BROAD_DIR))
     ap.add_argument('--trials', nargs='*', default=None, help='trial name prefixes')
     ap.add_argument('--json', default=None, help='also write the results to this file')
-    groups, rest = _split_variants(sys.argv[1:] if argv is None else list(argv))
-    args = ap.parse_args(rest)
+    ap.add_argument('--variant', action=_Variant, help='start a new variant NAME')
+    ap.add_argument('-p', dest='override', action=_Variant,
+                    help='NAME:=VALUE override of the current variant')
+    args = ap.parse_args(argv)
+    groups = getattr(args, 'groups', None) or [('given', [])]
     base = params.merge_parameters(args.params_file, ())
     variants = {n: dict(base, **params.merge_parameters((), ov)) for n, ov in groups}
     index = json.loads((Path(args.broad_dir) / 'index.json').read_text())

@@ -510,9 +510,10 @@ def turntable_scenario(seed=0, duration=90.0):
 
     100 Hz IMU and magnetometer on the same stamps; rate ``turntable_rate``; no linear
     acceleration; moves along world x from the origin as ``turntable_speed`` (so that a magnet
-    fixed in the world is passed by, and a thrust follows the speed); field 48 uT, dip 60 deg (ENU ``m = 48 [0, cos 60, -sin 60]``
-    uT); white noise gyro 1e-3 rad/s, accelerometer 0.02 m/s^2, magnetometer 0.2 uT; gyro bias
-    ``[2, -1.5, 1] mrad/s``. Truth by fine integration (``integrate_substeps``).
+    fixed in the world is passed by, and a thrust follows the speed); field 48 uT, dip 60 deg
+    (ENU ``m = 48 [0, cos 60, -sin 60]`` uT); white noise gyro 1e-3 rad/s, accelerometer
+    0.02 m/s^2, magnetometer 0.2 uT; gyro bias ``[2, -1.5, 1] mrad/s``. Truth by fine
+    integration (``integrate_substeps``).
 
     :param seed: seed of ``numpy.random.default_rng`` for the noise.
     :param duration: length in s (>= 10).

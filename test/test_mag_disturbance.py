@@ -221,7 +221,8 @@ def test_hull_scenarios_are_what_they_say(turntable):
     # a magnet fixed beside the track: strongest when passed (40 % of the run), then gone
     passing = sim.hull_disturbance(sc, 'passing_magnet')
     extra = np.linalg.norm(passing.mag - sc.mag, axis=1)
-    assert 8e-6 < extra.max() < 12e-6  # mu0/4pi 20 A m^2 / (0.6 m)^3: 9.3 uT and abs(t[np.argmax(extra)] - 24.0) < 1.0
+    assert 8e-6 < extra.max() < 12e-6  # mu0/4pi 20 A m^2 / (0.6 m)^3: 9.3 uT
+    assert abs(t[np.argmax(extra)] - 24.0) < 1.0
     assert extra[t > 50.0].max() < 0.5e-6
     changed = sim.hull_disturbance(sc, 'field_change')
     assert np.abs(np.linalg.norm(changed.mag[t > 18.0], axis=1) - 30e-6).max() < 1.5e-6

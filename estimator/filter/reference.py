@@ -770,7 +770,7 @@ def filter_update_accel(st, y, r):
 
 
 def _mag_new_field(st, yn, dip, dt):
-    """VQF's rule for a new field: return True when the candidate became the reference.
+    """Apply VQF's rule for a new field: return True when the candidate became the reference.
 
     Called for a disturbed sample (an undisturbed one restarts the candidate: a candidate is
     the disturbing field, ``_mag_disturbance``). The candidate is a running mean of the
