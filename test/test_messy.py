@@ -110,7 +110,7 @@ def test_messy_recording_today_every_fault_counted_every_estimate_sane(runs):
     for q in runs['m_out'].values():
         assert np.all(np.isfinite(q)) and abs(float(np.linalg.norm(q)) - 1.0) < 1e-9
     # Before the dropout the messy run stays with the clean one (the faults are rejected
-    # or skipped; the spike is taken with the defaults: no disturbance detection).
+    # or skipped; the spike is skipped by the default norm gate, issue 13).
     t, err = runs['m_err']
     tc, errc = runs['c_err']
     before = (t >= SKIP_S) & (t < DROPOUT_AT_S)
