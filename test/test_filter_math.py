@@ -161,9 +161,12 @@ def test_reference_algebra_matches_quaternion_module():
     assert ref.inverse_by_cholesky(np.diag([1.0, 1.0, np.nan])) is None
 
 
-def aligned(frame, rng):
-    """Return ``(ReferenceSteps, q_true, m_w)`` initialised at a random attitude, heading set."""
-    f = ReferenceSteps(FilterSettings(world_frame=frame))
+def aligned(frame, rng, **settings):
+    """Return ``(ReferenceSteps, q_true, m_w)`` initialised at a random attitude, heading set.
+
+    :param settings: further ``FilterSettings`` fields.
+    """
+    f = ReferenceSteps(FilterSettings(world_frame=frame, **settings))
     q_true = random_quaternion(rng)
     m_w = world_field(frame)
     f.initialize(quat.rotate_to_body(q_true, G * UP[frame]), quat.rotate_to_body(q_true, m_w))
@@ -292,7 +295,8 @@ def test_joseph_form_keeps_p_symmetric_positive_definite():
     for s in (FilterSettings(), FilterSettings(process_noise='per_step', integrator='suh3',
                                                accel_noise=1e-6, mag_noise=1e-12,
                                                gyro_noise=6e-3)):
-        f = ReferenceSteps(s)
+        # random fields: the default norm/dip gate (issue 13) would skip them
+        f = ReferenceSteps(s.replaced(mag_norm_tolerance=0.0, mag_dip_tolerance=0.0))
         f.initialize([0.1, 0.2, 9.8], [2e-5, 0.0, -4e-5])
         for k in range(300):
             f.predict(rng.normal(scale=2.0, size=3), 0.02)
@@ -329,7 +333,8 @@ def test_update_outcomes():
 @pytest.mark.parametrize('frame', WORLD_FRAMES)
 def test_mag_update_changes_heading_only(frame):
     rng = np.random.default_rng(7)
-    f, q_true, _ = aligned(frame, rng)
+    # a sample off in dip on purpose: the default norm/dip gate (issue 13) off
+    f, q_true, _ = aligned(frame, rng, mag_norm_tolerance=0.0, mag_dip_tolerance=0.0)
     # correlate heading with the biases and tilt, then give a magnetometer sample that
     # disagrees in heading and in dip
     for _ in range(50):

@@ -107,14 +107,15 @@ def test_messy_recording_every_fault_counted_every_estimate_sane(runs):
     counters = runs['m_core'].counters
     n = simulate.MESSY_COUNT
     common = {'imu_nonfinite': 2 * n, 'imu_zero_stamp': n, 'imu_duplicate_stamp': n,
-              'imu_out_of_order': n, 'accel_free_fall': n, 'mag_nonfinite': n}
+              'imu_out_of_order': n, 'accel_free_fall': n, 'mag_nonfinite': n,
+              'mag_disturbed': 1}  # the 5x spike: the default gate
     assert counters == dict(common, imu_gap_bridged=1), counters
     assert runs['o_core'].counters == dict(common, imu_gap=1), runs['o_core'].counters
     assert runs['c_core'].counters == {}
     for q in runs['m_out'].values():
         assert np.all(np.isfinite(q)) and abs(float(np.linalg.norm(q)) - 1.0) < 1e-9
     # Before the dropout the messy run stays with the clean one (the faults are rejected
-    # or skipped; the spike is taken with the defaults: no disturbance detection).
+    # or skipped; the spike is skipped by the default norm gate, issue 13).
     t, err = runs['m_err']
     tc, errc = runs['c_err']
     before = (t >= SKIP_S) & (t < DROPOUT_AT_S)
