@@ -3,9 +3,13 @@
 Replays every bag through ``estimator.replay.replay_bag`` (the node's code path, one
 ``EstimatorCore`` per bag) with the settings of ``--params-file`` / ``-p`` and prints, per bag:
 the scored samples (ground-truth samples matched by an estimate of their stamp), the
-sign-invariant attitude error RMSE (total, inclination, heading; degrees), BROAD's score over
-the movement intervals where a sidecar ``<bag>.broad.json`` lies beside the bag (9D with
-``use_mag``, heading-aligned 6D without), and the number of counted rejections (every counter
+sign-invariant attitude error RMSE over the whole recording (total, inclination, heading;
+degrees), BROAD's score over the movement intervals where a sidecar ``<bag>.broad.json`` lies
+beside the bag (9D with ``use_mag``, heading-aligned 6D without) and BROAD's inclination
+(``B-incl``: the heading part removed, movement intervals only), the covariance honesty of
+the full attitude after ``replay.NEES_WARMUP_S`` (``NEES`` the mean NEES, consistent: 3;
+``in95`` the fraction inside the 95 % chi-square band; ``trace`` the empirical over the
+published trace; per part in ``--json``), and the number of counted rejections (every counter
 of the core: rejected or dropped messages, skipped updates, re-initialisations). The last row
 is the mean over the bags (BROAD's over the bags with a sidecar). ``--json`` prints one JSON
 object instead, ``--csv`` CSV rows. The bags run in parallel on the executor
@@ -32,9 +36,12 @@ PROG = 'estimator evaluate'
 COLUMNS = (('bag', 'bag', '{}'), ('samples', 'samples', '{:d}'),
            ('rmse_deg', 'RMSE', '{:.3f}'), ('inclination_rmse_deg', 'incl', '{:.3f}'),
            ('heading_rmse_deg', 'heading', '{:.3f}'), ('broad_rmse_deg', 'BROAD', '{:.3f}'),
+           ('broad_inclination_deg', 'B-incl', '{:.3f}'), ('nees_mean', 'NEES', '{:.2f}'),
+           ('nees_inside', 'in95', '{:.3f}'), ('nees_trace_ratio', 'trace', '{:.2f}'),
            ('rejected', 'rejected', '{:d}'))
 MEAN_KEYS = ('samples', 'rmse_deg', 'inclination_rmse_deg', 'heading_rmse_deg',
-             'broad_rmse_deg', 'rejected')
+             'broad_rmse_deg', 'broad_inclination_deg', 'nees_mean', 'nees_inside',
+             'nees_trace_ratio', 'rejected')
 
 
 def evaluate_bag(path, filter_settings, node_settings):
@@ -44,14 +51,17 @@ def evaluate_bag(path, filter_settings, node_settings):
     :param filter_settings: ``FilterSettings``; ``node_settings``: ``NodeSettings``.
     :returns: ``{'bag', 'path', 'samples', 'missing', 'rmse_deg', 'inclination_rmse_deg',
         'heading_rmse_deg', 'max_error_deg', 'broad_mode', 'broad_rmse_deg',
-        'broad_scored', 'rejected', 'counters', 'error'}``; ``error`` is None or why the bag
-        could not be scored (then the scores are None).
+        'broad_inclination_deg', 'broad_scored', 'nees_mean', 'nees_inside',
+        'nees_trace_ratio', 'nees', 'rejected', 'counters', 'error'}``; ``error`` is None or
+        why the bag could not be scored (then the scores are None). ``nees_*`` are the full
+        attitude's honesty scores (``replay.score``), ``nees`` has them per part.
     """
     path = Path(path)
     row = {'bag': path.name, 'path': str(path), 'samples': 0, 'missing': 0, 'rmse_deg': None,
            'inclination_rmse_deg': None, 'heading_rmse_deg': None, 'max_error_deg': None,
-           'broad_mode': None, 'broad_rmse_deg': None, 'broad_scored': 0, 'rejected': 0,
-           'counters': {}, 'error': None}
+           'broad_mode': None, 'broad_rmse_deg': None, 'broad_inclination_deg': None,
+           'broad_scored': 0, 'nees_mean': None, 'nees_inside': None, 'nees_trace_ratio': None,
+           'nees': None, 'rejected': 0, 'counters': {}, 'error': None}
     try:
         result = replay.replay_bag(path, None, filter_settings, node_settings,
                                    sidecar='auto', progress=False)
@@ -75,9 +85,16 @@ def evaluate_bag(path, filter_settings, node_settings):
                        ('heading_rmse_deg', 'heading_rmse_deg'),
                        ('max_error_deg', 'max_error_deg')):
             row[k] = replay._finite_or_none(m[src])
+        row['nees'] = m.get('nees')
+        full = (m.get('nees') or {}).get('attitude') or {}
+        row['nees_mean'] = replay._finite_or_none(full.get('mean_nees'))
+        row['nees_inside'] = replay._finite_or_none(full.get('inside_band'))
+        row['nees_trace_ratio'] = replay._finite_or_none(full.get('trace_ratio'))
         if result.broad:
             row['broad_mode'] = result.broad['mode']
             row['broad_rmse_deg'] = replay._finite_or_none(result.broad['rmse_deg'])
+            row['broad_inclination_deg'] = replay._finite_or_none(
+                result.broad['inclination_rmse_deg'])
             row['broad_scored'] = int(result.broad['scored'])
     finally:
         result.close()

@@ -323,3 +323,99 @@ def convergence_time(t, err, threshold):
     if i >= t.size:
         return math.nan
     return float(t[i] - t[0])
+
+
+# Two-sided 95 % bands of a chi-square variable with 1, 2 and 3 degrees of freedom (the 2.5 %
+# and 97.5 % quantiles): a consistent filter's per-sample NEES lies inside 95 % of the time.
+CHI2_BAND_95 = {1: (9.821e-4, 5.0239), 2: (5.0636e-2, 7.3778), 3: (0.21580, 9.3484)}
+# The parts of the attitude error that ``nees_sums`` scores: (name, world axes, dof).
+NEES_PARTS = (('attitude', (0, 1, 2), 3), ('inclination', (0, 1), 2), ('heading', (2,), 1))
+
+
+def rotation_error_world(q_est, q_true):
+    """Return the rotation vectors of ``q_est (x) q_true^-1``, world axes, rad, shape (N, 3).
+
+    The vector ``angle * axis`` of the error rotation (its world-frame axis: the frame of the
+    published ``orientation_covariance``), the shorter way round (sign-invariant).
+
+    :param q_est: estimates x, y, z, w, shape (N, 4).
+    :param q_true: truth, shape (N, 4).
+    """
+    e = error_quaternion(q_est, q_true)
+    e = np.where(e[:, 3:] < 0.0, -e, e)
+    vec = np.linalg.norm(e[:, :3], axis=1)
+    angle = 2.0 * np.arctan2(vec, e[:, 3])
+    scale = np.where(vec > 1e-12, angle / np.maximum(vec, 1e-300), 2.0)
+    return e[:, :3] * scale[:, None]
+
+
+def nees_sums(err, cov):
+    """Return the sums of the NEES of world-frame attitude errors, per part (``NEES_PARTS``).
+
+    The NEES of a part is ``e_p^T S_p^-1 e_p`` with ``e_p`` the part's components of the error
+    and ``S_p`` the matching block of the covariance: ``attitude`` all three, ``inclination``
+    the horizontal two (x, y: the world z axis is vertical in ENU, NWU and NED), ``heading``
+    the vertical one. Samples whose block is not positive definite or not finite count as
+    ``bad`` (never in the band).
+
+    :param err: world-frame rotation errors, rad, shape (N, 3) (``rotation_error_world``).
+    :param cov: published orientation covariances, rad^2, world axes, shape (N, 3, 3).
+    :returns: ``{part: {'n', 'nees', 'inside', 'bad', 'err2', 'trace'}}`` sums over the
+        samples: NEES, samples inside ``CHI2_BAND_95``, squared error norm and covariance
+        trace (both rad^2).
+    """
+    err = np.asarray(err, dtype=float).reshape(-1, 3)
+    cov = np.asarray(cov, dtype=float).reshape(-1, 3, 3)
+    if err.shape[0] != cov.shape[0]:
+        raise ValueError(f'err (N, 3) and cov (N, 3, 3) must be equally long, got '
+                         f'{err.shape}, {cov.shape}')
+    out = {}
+    for name, axes, dof in NEES_PARTS:
+        ix = np.array(axes)
+        e = err[:, ix]
+        s = cov[:, ix[:, None], ix[None, :]]
+        ok = np.all(np.isfinite(s.reshape(len(s), dof * dof)), axis=1) & \
+            np.all(np.isfinite(e), axis=1)
+        if dof > 1:
+            ok &= np.linalg.eigvalsh(np.where(ok[:, None, None], s, np.eye(dof)))[:, 0] > 0.0
+        else:
+            ok &= s[:, 0, 0] > 0.0
+        s_ok = np.where(ok[:, None, None], s, np.eye(dof))
+        nees = np.einsum('ni,ni->n', e, np.linalg.solve(s_ok, e[:, :, None])[:, :, 0])
+        lo, hi = CHI2_BAND_95[dof]
+        good = ok & (nees >= lo) & (nees <= hi)
+        out[name] = {'n': len(e), 'nees': float(np.sum(nees[ok])),
+                     'inside': int(np.count_nonzero(good)), 'bad': int(np.count_nonzero(~ok)),
+                     'err2': float(np.sum(np.square(e[ok]))),
+                     'trace': float(np.sum(np.trace(s_ok, axis1=1, axis2=2)[ok]))}
+    return out
+
+
+def add_nees_sums(total, part):
+    """Add the ``nees_sums`` result ``part`` into ``total`` (same layout; empty dict at first)."""
+    for name, sums in part.items():
+        acc = total.setdefault(name, dict.fromkeys(sums, 0))
+        for k, v in sums.items():
+            acc[k] += v
+    return total
+
+
+def nees_summary(sums):
+    """Return the honesty scores of ``nees_sums`` totals per part.
+
+    ``mean_nees`` (consistent: the part's degrees of freedom), ``inside_band`` the fraction of
+    the samples inside the two-sided 95 % band (consistent: 0.95), ``trace_ratio`` the mean
+    squared error over the mean published variance (``sum |e|^2 / sum trace S``; 1: honest,
+    below: the covariance is too large, above: too small), ``samples``. None where no sample.
+    """
+    out = {}
+    for name, _, dof in NEES_PARTS:
+        s = sums.get(name)
+        n = 0 if s is None else s['n']
+        good = 0 if s is None else s['n'] - s['bad']
+        out[name] = {
+            'dof': dof, 'samples': n,
+            'mean_nees': s['nees'] / good if good else None,
+            'inside_band': s['inside'] / n if n else None,
+            'trace_ratio': s['err2'] / s['trace'] if good and s['trace'] > 0.0 else None}
+    return out

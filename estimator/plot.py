@@ -25,12 +25,42 @@ def require_matplotlib():
     matplotlib.use('Agg')
 
 
+def _plot_nees(ax, result, t, idx, q_true):
+    """Plot the per-sample NEES of the attitude error with its 95 % band (truth needed)."""
+    ax.set_ylabel('NEES')
+    ax.grid(alpha=0.3, which='both')
+    if idx is None:
+        ax.set_title('no ground truth: no NEES', fontsize=9, loc='left')
+        return
+    err = metrics.rotation_error_world(result.q[idx], q_true)
+    cov = result.orientation_covariance[idx].reshape(-1, 3, 3)
+    ok = np.all(np.isfinite(cov.reshape(len(cov), 9)), axis=1) & \
+        (np.linalg.eigvalsh(np.where(np.isfinite(cov), cov, 1.0))[:, 0] > 0.0)
+    s = np.where(ok[:, None, None], cov, np.eye(3))
+    nees = np.einsum('ni,ni->n', err, np.linalg.solve(s, err[:, :, None])[:, :, 0])
+    ax.semilogy(t[idx][ok], np.maximum(nees[ok], 1e-6), color='C5', lw=0.6,
+                label='NEES (attitude, dof 3)')
+    lo, hi = metrics.CHI2_BAND_95[3]
+    ax.axhline(lo, color='k', lw=0.8, ls=':')
+    ax.axhline(hi, color='k', lw=0.8, ls=':', label='95 % band')
+    warm = result.metrics.get('nees_warmup_s')
+    if warm is not None:
+        ax.axvline(warm, color='0.4', lw=0.8, ls='--', label='end of warm-up')
+    part = (result.metrics.get('nees') or {}).get('attitude') or {}
+    if part.get('mean_nees') is not None:
+        ax.set_title(f'NEES after the warm-up: mean {part["mean_nees"]:.2f}, '
+                     f'{100.0 * part["inside_band"]:.1f} % in the 95 % band, trace ratio '
+                     f'{part["trace_ratio"]:.2f}', fontsize=9, loc='left')
+    ax.legend(loc='upper right', fontsize=8, ncol=3)
+
+
 def plot_replay(result, path, title=''):
     """Save a figure of a ``ReplayResult`` to ``path`` (PNG).
 
     Panels: roll, pitch and yaw of the estimate (and of the truth when there is one); the
     attitude error with the 3-sigma bound from ``P``; the covariance trace; the gyro and
-    accelerometer bias estimates.
+    accelerometer bias estimates; the NEES of the attitude error against the published
+    covariance with its 95 % band (with truth).
 
     :param result: ``estimator.replay.ReplayResult``.
     :param path: the PNG file to write.
@@ -46,8 +76,8 @@ def plot_replay(result, path, title=''):
     t = (result.stamps_ns - t0) * 1e-9
     est = _euler_deg(result.q)
     has_truth = result.gt_q is not None and result.metrics.get('matched', 0) > 0
-    fig, axes = plt.subplots(6, 1, figsize=(11, 15), sharex=True,
-                             gridspec_kw={'height_ratios': [1, 1, 1, 1.3, 0.8, 1]})
+    fig, axes = plt.subplots(7, 1, figsize=(11, 17), sharex=True,
+                             gridspec_kw={'height_ratios': [1, 1, 1, 1.3, 0.8, 1, 0.9]})
     names = ('roll', 'pitch', 'yaw')
     if has_truth:
         from estimator.replay import matched_truth
@@ -108,7 +138,9 @@ def plot_replay(result, path, title=''):
     lines2 = ax2.get_legend_handles_labels()
     ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc='upper right', fontsize=8,
               ncol=6)
-    ax.set_xlabel('time from the first IMU message [s]')
+    _plot_nees(axes[6], result, t, idx if has_truth else None,
+               q_true if has_truth else None)
+    axes[6].set_xlabel('time from the first IMU message [s]')
 
     fs = result.filter_settings
     sub = f'use_mag={fs.use_mag}, sign_flip={fs.sign_flip}, A block={fs.a_matrix_block}, ' \

@@ -61,9 +61,14 @@ _IMU, _MAG = 0, 1
 
 # The convergence time is when the attitude error last rises above this.
 CONVERGENCE_THRESHOLD_DEG = 2.0
+# The honesty scores (NEES of the attitude error against the published covariance) leave out
+# the first NEES_WARMUP_S seconds from the first estimate: the initial transient, while the
+# attitude converges from one accelerometer sample and the biases from their priors, is not
+# what a downstream fusion weights (BROAD's trials start with 26-45 s of rest).
+NEES_WARMUP_S = 30.0
 
 # A streamed replay keeps its per-estimate and ground-truth rows in chunks of RECORD_ROWS
-# rows (128 and 40 bytes a row) in an anonymous temporary file, and its diagnostics (a few KB
+# rows (200 and 40 bytes a row) in an anonymous temporary file, and its diagnostics (a few KB
 # each) in blocks of DIAGNOSTICS_ITEMS; the scores are computed over blocks of SCORE_ROWS
 # matched samples (their temporaries take a few hundred bytes a sample).
 RECORD_ROWS = 8192
@@ -73,7 +78,8 @@ SCORE_ROWS = 4096
 # The columns of ReplayResult.estimates and ReplayResult.truth.
 ESTIMATE_COLUMNS = (('stamps_ns', np.int64, ()), ('q', float, (4,)), ('sigma', float, (3,)),
                     ('trace', float, ()), ('gyro_bias', float, (3,)),
-                    ('accel_bias', float, (3,)), ('nis_accel', float, ()))
+                    ('accel_bias', float, (3,)), ('nis_accel', float, ()),
+                    ('orientation_covariance', float, (9,)))
 TRUTH_COLUMNS = (('gt_stamps_ns', np.int64, ()), ('gt_q', float, (4,)))
 
 
@@ -113,7 +119,8 @@ class ReplayResult:
     estimated body orientation in the world frame; ``sigma`` (N, 3) attitude error std about
     the body axes, rad; ``trace`` (N,) trace of P; ``gyro_bias`` (N, 3) rad/s;
     ``accel_bias`` (N, 3) m/s^2; ``nis_accel`` (N,) NIS of the accelerometer update (nan when
-    none); ``gt_stamps_ns`` (M,) int64 and ``gt_q`` (M, 4) the ground truth (None without);
+    none); ``orientation_covariance`` (N, 9) the published attitude error covariance, rad^2,
+    world axes, row-major; ``gt_stamps_ns`` (M,) int64 and ``gt_q`` (M, 4) the ground truth (None without);
     ``diagnostics`` ``[(stamp_ns, DiagnosticReport)]``.
 
     :param n_estimates: N.
@@ -155,6 +162,8 @@ class ReplayResult:
     gyro_bias = property(lambda self: self.estimates.arrays()['gyro_bias'])
     accel_bias = property(lambda self: self.estimates.arrays()['accel_bias'])
     nis_accel = property(lambda self: self.estimates.arrays()['nis_accel'])
+    orientation_covariance = property(
+        lambda self: self.estimates.arrays()['orientation_covariance'])
     gt_stamps_ns = property(lambda self: self._truth('gt_stamps_ns'))
     gt_q = property(lambda self: self._truth('gt_q'))
     diagnostics = property(lambda self: self.diagnostic_log.items())
@@ -307,7 +316,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
     fs, ns = core.filter.settings, core.node_settings
     rate = RateCheck.from_settings(ns)
     estimates = Table(ESTIMATE_COLUMNS, None, RECORD_ROWS)
-    (stamps, qs, sig, trace, bg, ba, nis), _ = estimates.reserve(inputs.imu_count)
+    (stamps, qs, sig, trace, bg, ba, nis, ocov), _ = estimates.reserve(inputs.imu_count)
     period_ns = int(round(ns.diagnostics_period * 1e9))
     hw = hardware_id if hardware_id is not None else (inputs.imu_frame_id or 'imu')
     diags = []
@@ -343,6 +352,7 @@ def run_inputs(inputs, filter_settings=None, node_settings=None, output=None,
                 bg[k] = f.gyro_bias
                 ba[k] = f.accel_bias
                 nis[k] = core.last_nis_accel
+                ocov[k] = est.orientation_covariance
                 k += 1
                 if out is not None:
                     out.estimate(est)
@@ -710,7 +720,7 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
                 i = j
             rec = np.concatenate(recs) if recs else np.empty((0, RECORD.size))
             rows = np.concatenate(rec_events) if rec_events else np.empty(0, dtype=np.int64)
-            (stamps, qs, sig, trace, bg, ba, nis), k0 = estimates.reserve(len(rows))
+            (stamps, qs, sig, trace, bg, ba, nis, ocov), k0 = estimates.reserve(len(rows))
             k = k0 + len(rows)
             stamps[k0:k] = bt[rows]
             qs[k0:k] = rec[:, RECORD.slice('q')]
@@ -719,10 +729,11 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
             bg[k0:k] = rec[:, RECORD.slice('gyro_bias')]
             ba[k0:k] = rec[:, RECORD.slice('accel_bias')]
             nis[k0:k] = rec[:, RECORD.offset['nis_accel']]
+            ocov[k0:k] = rec[:, RECORD.slice('orientation_covariance')]
             if out is not None:
                 vals = bv[rows]
                 vals[:, 0:4] = qs[k0:k]
-                vals[:, 4:13] = rec[:, RECORD.slice('orientation_covariance')]
+                vals[:, 4:13] = ocov[k0:k]
                 out.write_batch(stamps[k0:k], [frame_ids[c] for c in bc[rows].tolist()],
                                 vals, dbefore)
             estimates.commit(k - k0)
@@ -786,7 +797,7 @@ def _match(stamps, q, e_st, e_q, last):
     return stamps, q, ok, e_st[sel], e_q[sel]
 
 
-def _truth_matches(result, last=False):
+def _truth_matches(result, last=False, with_cov=False):
     """Yield the ground truth in stamp order, batch by batch, with the estimate of each stamp.
 
     A batch is ``(stamps (m,) int64, true q (m, 4), matched (m,) bool, estimate stamps (j,),
@@ -794,11 +805,16 @@ def _truth_matches(result, last=False):
     with one stamp the first is taken (``last``: the last one), as ``matched_truth`` (and
     ``metrics.broad_rmse``) do. A merge over the chunks of both tables, one chunk of each in
     memory: a replay's estimates are in stamp order (it feeds the core in stamp order).
+    ``with_cov``: the estimate rows are (j, 13), q then the orientation covariance (9).
 
     :raises ValueError: when the estimate stamps decrease.
     """
-    chunks = result.estimates.chunks(('stamps_ns', 'q'))
-    e_st, e_q = np.empty(0, dtype=np.int64), np.empty((0, 4))
+    if with_cov:
+        chunks = ((st, np.column_stack((q, c))) for st, q, c in
+                  result.estimates.chunks(('stamps_ns', 'q', 'orientation_covariance')))
+    else:
+        chunks = (tuple(c) for c in result.estimates.chunks(('stamps_ns', 'q')))
+    e_st, e_q = np.empty(0, dtype=np.int64), np.empty((0, 13 if with_cov else 4))
     more = True
     for g_st, g_q in result.truth.chunks():
         s = 0
@@ -835,7 +851,7 @@ def score(result):
     thr = CONVERGENCE_THRESHOLD_DEG
 
     def pairs():
-        for _, q_true, ok, e_st, e_q in _truth_matches(result):
+        for _, q_true, ok, e_st, e_q in _truth_matches(result, with_cov=True):
             out['missing'] += int(np.count_nonzero(~ok))
             yield e_st, e_q, q_true[ok]
 
@@ -845,8 +861,15 @@ def score(result):
     worst = -math.inf
     t_first = t_after = None
     above_seen = False
-    for e_st, q_est, q_true in reblock(pairs(), SCORE_ROWS):
+    nees = {}
+    for e_st, e_q, q_true in reblock(pairs(), SCORE_ROWS):
+        q_est = e_q[:, :4]
         t_s = (e_st - t_origin) * 1e-9
+        warm = t_s >= NEES_WARMUP_S
+        if np.any(warm):
+            metrics.add_nees_sums(nees, metrics.nees_sums(
+                metrics.rotation_error_world(q_est[warm], q_true[warm]),
+                e_q[warm, 4:].reshape(-1, 3, 3)))
         err = metrics.angle_errors(q_est, q_true)
         ang = np.degrees(err.total)
         sq += [np.sum(np.square(ang)), np.sum(np.square(np.degrees(err.inclination))),
@@ -879,6 +902,8 @@ def score(result):
         'note_rmse': float(np.sqrt(np.mean(note))),
         'convergence_threshold_deg': thr,
         'convergence_time_s': _finite_or_none(conv),
+        'nees_warmup_s': NEES_WARMUP_S,
+        'nees': metrics.nees_summary(nees),
     })
     return out
 
@@ -1013,6 +1038,7 @@ def format_report(result):
         thr = m['convergence_threshold_deg']
         lines.append(f'convergence time (error stays below {thr:g} deg): '
                      + ('not converged' if conv is None else f'{conv:.2f} s'))
+        lines.extend(format_nees(m))
     elif result.truth is None:
         lines.append('no ground truth in the bag: no scores')
     b = result.broad
@@ -1021,6 +1047,25 @@ def format_report(result):
                      f'{b["inclination_rmse_deg"]:.3f}) over {b["scored"]} scored samples, '
                      f'{b["missing"]} missing')
     lines.append(f'cpu per step: {result.cpu_per_step_s * 1e3:.4f} ms')
+    return lines
+
+
+def _fmt(value, spec):
+    return '-' if value is None else format(value, spec)
+
+
+def format_nees(m):
+    """Return the report lines of the honesty scores in ``metrics`` dict ``m`` (none: [])."""
+    parts = m.get('nees') or {}
+    if not any(v['samples'] for v in parts.values()):
+        return []
+    lines = [f'covariance honesty after {m["nees_warmup_s"]:g} s (NEES against the published '
+             'orientation covariance; consistent: mean = dof, 95 % in the band, trace ratio 1):']
+    for name, v in parts.items():
+        band = None if v['inside_band'] is None else 100.0 * v['inside_band']
+        lines.append(f'  {name}: mean NEES {_fmt(v["mean_nees"], ".2f")} (dof {v["dof"]}), '
+                     f'{_fmt(band, ".1f")} % inside the 95 % band, trace ratio '
+                     f'(empirical / published) {_fmt(v["trace_ratio"], ".2f")}')
     return lines
 
 

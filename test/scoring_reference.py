@@ -17,8 +17,13 @@ def _rms(x):
     return float(np.sqrt(np.mean(np.square(x))))
 
 
-def reference_score(stamps, q, gt_stamps, gt_q):
-    """Return ``replay.score``'s dict from the whole arrays of a replay."""
+def reference_score(stamps, q, gt_stamps, gt_q, cov=None, warmup_s=30.0):
+    """Return ``replay.score``'s dict from the whole arrays of a replay.
+
+    :param cov: (N, 9) the estimates' orientation covariances (None: zeros).
+    :param warmup_s: the NEES warm-up (``replay.NEES_WARMUP_S``).
+    """
+    cov = np.zeros((len(stamps), 9)) if cov is None else np.asarray(cov)
     idx = np.searchsorted(stamps, gt_stamps)
     idx_c = np.minimum(idx, max(len(stamps) - 1, 0))
     ok = (idx < len(stamps)) & (stamps[idx_c] == gt_stamps) if len(stamps) else \
@@ -43,7 +48,12 @@ def reference_score(stamps, q, gt_stamps, gt_q):
         'note_rmse': float(rmse),
         'convergence_threshold_deg': THRESHOLD_DEG,
         'convergence_time_s': conv if math.isfinite(conv) else None,
+        'nees_warmup_s': warmup_s,
     })
+    warm = t_s >= warmup_s
+    out['nees'] = metrics.nees_summary(metrics.nees_sums(
+        metrics.rotation_error_world(q_est[warm], q_true[warm]),
+        cov[idx][warm].reshape(-1, 3, 3)))
     return out
 
 
@@ -62,11 +72,12 @@ def reference_broad(stamps, q, gt_stamps, gt_q, intervals, use_mag, sidecar):
 def reference_scores(result, sidecar=None):
     """Return ``(metrics, broad)`` of a ``ReplayResult`` recomputed from its whole arrays."""
     args = (result.stamps_ns, result.q, result.gt_stamps_ns, result.gt_q)
+    cov = result.orientation_covariance
     broad = None
     if sidecar is not None:
         broad = reference_broad(*args, metrics.load_broad_intervals(sidecar),
                                 result.filter_settings.use_mag, sidecar)
-    return reference_score(*args), broad
+    return reference_score(*args, cov), broad
 
 
 def assert_scores_close(got, want, rel=1e-9, path='scores'):
