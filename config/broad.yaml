@@ -4,9 +4,15 @@
 # 6D = this file with -p use_mag:=false (heading-aligned score).
 # What carries the accuracy (before/after table in benchmarks/broad_results.md):
 # - rest detection + zero-rate update on the gyro bias (the trials start with 26-45 s of rest);
-# - a 1 s low-pass of the specific force in the world frame with a large accel_noise (5 m/s^2:
-#   a tilt time constant of about 6 s), so that external accelerations average out instead
-#   of tilting the estimate;
+# - a 1 s low-pass of the specific force in the world frame with a large accel_noise, so that
+#   external accelerations average out instead of tilting the estimate; the noise follows the
+#   conditions: 3 m/s^2 when the accelerometer is quiet, plus 0.5^2 times the (1-s low-passed)
+#   power of the specific force about its world-frame low-pass (accel_external_gain), so the
+#   rotation trials trust it more and the translation trials less than one constant would.
+#   Measured on the ten against accel_noise 5 alone (benchmarks/broad_results.md, issue 17):
+#   9D 2.96 -> 2.86, 6D 2.59 -> 2.57, BROAD inclination 0.905 -> 0.859; accel_noise 3 without
+#   the gain: 9D 2.87 but 6D 2.68 (the translation trials 10, 15 tilt);
+# - the NIS gate off (accel_nis_gate 0; the default 30 gave the same scores at accel_noise 5);
 # - the accelerometer bias frozen (it absorbs external acceleration on fast translation);
 # - the magnetic reference learned as a running mean of undisturbed samples, and updates that
 #   disagree with it in norm (5 %) or dip (0.1 rad) skipped (a magnet near the sensor);
@@ -20,7 +26,7 @@
     gyro_noise: 5.0e-3
     gyro_bias_noise: 1.0e-5
     accel_bias_noise: 0.0
-    accel_noise: 5.0
+    accel_noise: 3.0
     mag_noise: 2.0e-5
     initial_attitude_sigma: 0.1
     initial_heading_sigma: 0.02
@@ -41,3 +47,4 @@
     mag_dip_tolerance: 0.1
     mag_reference_time_constant: 30.0
     mag_disturbance_timeout: 20.0
+    accel_external_gain: 0.5

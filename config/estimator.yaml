@@ -82,8 +82,9 @@
     #   - mu_i stays below this [(m/s^2)^2]
     external_accel_gamma: 0.1
     # Skip an accelerometer update whose normalised innovation squared exceeds this
-    #   (chi-square, 3 dof: 16.3 = 0.1 %); 0 = off
-    accel_nis_gate: 0.0
+    #   (chi-square, 3 dof: 16.3 = 0.1 %, 30 = 1e-6: a knock on the hull, not noise; see
+    #   accel_gate_timeout); 0 = off
+    accel_nis_gate: 30.0
     # Magnetic disturbance: skip a magnetometer sample whose norm differs from the reference
     #   strength by more than this fraction of it; 0 = off
     mag_norm_tolerance: 0.0
@@ -97,6 +98,19 @@
     # After this long of continuously disturbed samples take the current field as the new
     #   reference (strength and dip) and use it again; 0 = never [s]
     mag_disturbance_timeout: 0.0
+    # Accelerometer noise std used while the rest detector reports rest (no external
+    #   acceleration then: the tilt follows the accelerometer quickly); 0 = accel_noise as in
+    #   motion [m/s^2]
+    accel_rest_noise: 0.0
+    # After this long of accelerometer updates continuously above accel_nis_gate, accept them
+    #   again until one passes the gate (a knock lasts milliseconds; a lasting disagreement is
+    #   the attitude, not an outlier); 0 = never [s]
+    accel_gate_timeout: 1.0
+    # With accel_lowpass_time_constant: add gain^2 times the low-passed power of the specific
+    #   force about its world-frame low-pass (the external acceleration, same time constant) to
+    #   the accelerometer variance, so that a quiet accelerometer is trusted and a shaken one
+    #   is not; 0 = off
+    accel_external_gain: 0.0
     # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
     #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
     world_frame_id: ''

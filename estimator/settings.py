@@ -203,8 +203,9 @@ class FilterSettings(_Validated):
         0.1, 'Adaptive estimate: no external acceleration while the largest eigenvalue excess '
         'lambda_i - mu_i stays below this', unit='(m/s^2)^2', low=0.0, high=1e4)
     accel_nis_gate: float = setting(
-        0.0, 'Skip an accelerometer update whose normalised innovation squared exceeds this '
-        '(chi-square, 3 dof: 16.3 = 0.1 %); 0 = off', low=0.0, high=1e6)
+        30.0, 'Skip an accelerometer update whose normalised innovation squared exceeds this '
+        '(chi-square, 3 dof: 16.3 = 0.1 %, 30 = 1e-6: a knock on the hull, not noise; see '
+        'accel_gate_timeout); 0 = off', low=0.0, high=1e6)
     mag_norm_tolerance: float = setting(
         0.0, 'Magnetic disturbance: skip a magnetometer sample whose norm differs from the '
         'reference strength by more than this fraction of it; 0 = off', low=0.0, high=10.0)
@@ -220,6 +221,20 @@ class FilterSettings(_Validated):
         0.0, 'After this long of continuously disturbed samples take the current field as the '
         'new reference (strength and dip) and use it again; 0 = never', unit='s',
         low=0.0, high=3600.0)
+    accel_rest_noise: float = setting(
+        0.0, 'Accelerometer noise std used while the rest detector reports rest (no external '
+        'acceleration then: the tilt follows the accelerometer quickly); 0 = accel_noise as in '
+        'motion', unit='m/s^2', low=0.0, high=100.0)
+    accel_gate_timeout: float = setting(
+        1.0, 'After this long of accelerometer updates continuously above accel_nis_gate, '
+        'accept them again until one passes the gate (a knock lasts milliseconds; a lasting '
+        'disagreement is the attitude, not an outlier); 0 = never', unit='s',
+        low=0.0, high=3600.0)
+    accel_external_gain: float = setting(
+        0.0, 'With accel_lowpass_time_constant: add gain^2 times the low-passed power of the '
+        'specific force about its world-frame low-pass (the external acceleration, same time '
+        'constant) to the accelerometer variance, so that a quiet accelerometer is trusted '
+        'and a shaken one is not; 0 = off', low=0.0, high=100.0)
 
 
 @dataclass(frozen=True)

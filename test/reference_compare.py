@@ -42,7 +42,9 @@ PYTHON_ORACLE = python_core_class() is not None
 
 def _settings(path, **changes):
     fs, ns = load_settings([str(path)])
-    return fs.replaced(**changes), ns
+    # Without accel_external_gain, which the oracle (estimator.ekf) has not: test_accel_model
+    # checks the kernel against the reference on it.
+    return fs.replaced(**{'accel_external_gain': 0.0, **changes}), ns
 
 
 def _bag(path, start, stop):
@@ -61,14 +63,16 @@ def _no_tilt_then_degenerate():
 
 def _cases():
     """Return ``{name: (case factory)}``; factories make the recordings on demand."""
-    d = FilterSettings()
+    # The oracle (estimator.ekf) has the NIS gate but not its timeout (test_accel_model
+    # checks the kernel against the reference on that): the cases run without them.
+    d = FilterSettings(accel_nis_gate=0.0, accel_gate_timeout=0.0)
     rules = NodeSettings(max_accel=50.0, max_gyro_rate=30.0, accel_rejection_threshold=3.0,
                          use_message_covariance=True)
     gate = dict(mag_norm_tolerance=0.05, mag_dip_tolerance=0.1, mag_reference_time_constant=2.0,
                 mag_disturbance_timeout=0.3)
     broad = CONFIG_DIR / 'broad.yaml'
     c = {
-        'defaults': lambda: Case('defaults', motion()),
+        'defaults': lambda: Case('defaults', motion(), d),
         'ned': lambda: Case('ned', motion(frame='ned'), d.replaced(world_frame='ned')),
         'nwu': lambda: Case('nwu', motion(frame='nwu', dip=-0.6),
                             d.replaced(world_frame='nwu', magnetic_declination=0.4)),
@@ -91,8 +95,8 @@ def _cases():
         'start_with_mag': lambda: Case('start_with_mag', first_unusable(motion()),
                                        d.replaced(initial_heading_sigma=0.05)),
         'no_tilt_degenerate': lambda: Case('no_tilt_degenerate', _no_tilt_then_degenerate(),
-                                           ns=NodeSettings(free_fall_threshold=0.0)),
-        'messy': lambda: Case('messy', messy(motion()), ns=NodeSettings()),
+                                           d, NodeSettings(free_fall_threshold=0.0)),
+        'messy': lambda: Case('messy', messy(motion()), d, NodeSettings()),
         'messy_rules': lambda: Case('messy_rules', messy(motion()), d.replaced(
             rest_detection=True, accel_nis_gate=30.0, adaptive_external_accel=True, **gate),
             rules),

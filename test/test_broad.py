@@ -19,20 +19,20 @@ from estimator.replay import replay_bag, sidecar_path
 pytestmark = pytest.mark.slow
 
 # Measured with config/broad.yaml through the replay path (deg) on the ten trials of
-# ../shared/data/broad (2026-12-17); the bound is this plus max(MARGIN_DEG, 3 %).
-# Means over the ten: 9D 2.964 (VQF 2.52), 6D 2.587 (VQF 2.58). The first five (02, 07, 15,
-# 24, 30) are unchanged from the five-trial folder (means then: 9D 1.406, 6D 1.933).
+# ../shared/data/broad (2026-12-17, issue 17: accel_noise 3 + accel_external_gain 0.5); the
+# bound is this plus max(MARGIN_DEG, 3 %). Means over the ten: 9D 2.859 (VQF 2.52), 6D 2.568
+# (VQF 2.58); before (accel_noise 5): 9D 2.964, 6D 2.587.
 MEASURED_DEG = {
-    '02_undisturbed_slow_rotation_B': {'9D': 1.293, '6D': 0.688},
-    '04_undisturbed_slow_rotation_with_breaks_A': {'9D': 1.330, '6D': 4.022},
-    '07_undisturbed_fast_rotation_B': {'9D': 1.747, '6D': 1.562},
-    '08_undisturbed_fast_rotation_with_breaks_A': {'9D': 4.434, '6D': 8.266},
-    '10_undisturbed_slow_translation_A': {'9D': 0.674, '6D': 0.796},
-    '15_undisturbed_fast_translation_A': {'9D': 0.853, '6D': 1.141},
-    '24_disturbed_tapping_A': {'9D': 1.137, '6D': 0.897},
-    '26_disturbed_phone_vibration_A': {'9D': 1.604, '6D': 1.109},
-    '30_disturbed_stationary_magnet_C': {'9D': 2.002, '6D': 5.376},
-    '32_disturbed_attached_magnet_1cm': {'9D': 14.565, '6D': 2.015},
+    '02_undisturbed_slow_rotation_B': {'9D': 1.254, '6D': 0.632},
+    '04_undisturbed_slow_rotation_with_breaks_A': {'9D': 0.990, '6D': 4.019},
+    '07_undisturbed_fast_rotation_B': {'9D': 1.692, '6D': 1.550},
+    '08_undisturbed_fast_rotation_with_breaks_A': {'9D': 4.021, '6D': 8.346},
+    '10_undisturbed_slow_translation_A': {'9D': 0.819, '6D': 0.400},
+    '15_undisturbed_fast_translation_A': {'9D': 0.939, '6D': 1.450},
+    '24_disturbed_tapping_A': {'9D': 1.085, '6D': 0.875},
+    '26_disturbed_phone_vibration_A': {'9D': 1.617, '6D': 1.105},
+    '30_disturbed_stationary_magnet_C': {'9D': 2.014, '6D': 5.349},
+    '32_disturbed_attached_magnet_1cm': {'9D': 14.164, '6D': 1.952},
 }
 MARGIN_DEG = 0.1
 
@@ -131,12 +131,14 @@ VQF_DEG = {
 
 
 # The goal (issue 13): a mean below VQF's over the trials, in 9D and in 6D, with one settings
-# file. It does not hold on the ten today: 9D 2.964 against 2.52 (trial 32, a magnet attached
-# to the sensor, 14.6 against 7.7), 6D 2.587 against 2.58. strict: the day it passes, the
-# xfail turns into a failure to notice, and this mark goes.
-@pytest.mark.xfail(strict=True, reason='mean over the ten BROAD trials not yet below VQF '
-                   '(measured 9D 2.964 vs 2.52, 6D 2.587 vs 2.58)')
-@pytest.mark.parametrize('mode', ['9D', '6D'])
+# file. 6D holds since issue 17 (2.568 against 2.58, a thin margin); 9D does not hold on the
+# ten: 2.859 against 2.52 (trial 32, a magnet attached to the sensor, 14.2 against 7.7).
+# strict: the day 9D passes, the xfail turns into a failure to notice, and its mark goes.
+@pytest.mark.parametrize('mode', [
+    pytest.param('9D', marks=pytest.mark.xfail(
+        strict=True, reason='9D mean over the ten BROAD trials not yet below VQF (measured '
+        '2.859 vs 2.52)')),
+    '6D'])
 def test_broad_mean_below_vqf(broad_results, mode):
     trials = sorted(broad_results)
     assert set(trials) <= set(VQF_DEG), "a trial without VQF's result"

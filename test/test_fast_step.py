@@ -170,7 +170,8 @@ class _RefAdapter:
 @pytest.mark.parametrize('variant', [{}, {'gyro_step_rate': 'latest'},
                                      {'a_matrix_block': 'zero', 'magnetic_declination': 0.2}])
 def test_fast_step_equals_reference(frame, variant):
-    settings = FilterSettings(world_frame=frame, **variant)
+    # The benchmark's reference filter has no NIS gate: compared without the default one.
+    settings = FilterSettings(world_frame=frame, accel_nis_gate=0.0, **variant)
     dt, gyro, accel, mag = steps(1, frame, n=1500)
     worst = _run_pair(AttitudeEKF(settings), _RefAdapter(settings, dt), dt, gyro, accel, mag)
     assert worst.max() < 1e-12, worst

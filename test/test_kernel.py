@@ -206,6 +206,8 @@ def check_events(events, fs, ns=None, inject_at=None, inject=None):
     :returns: ``{reason: count}`` of the outcomes seen (for coverage assertions).
     """
     ns = ns if ns is not None else NodeSettings()
+    # The oracle has the NIS gate, not its timeout nor accel_external_gain (test_accel_model).
+    fs = fs.replaced(accel_gate_timeout=0.0, accel_external_gain=0.0)
     oracle = _Oracle(fs, ns)
     kf = KernelFilter([fs], ns)
     seen = {}
@@ -314,7 +316,9 @@ def messy_events():
 
 def test_defaults_on_a_synthetic_recording():
     assert set(_oracle_fields(PythonCore())) == set(_ORACLE_NAMES)
-    seen = check_events(synthetic_events(), FilterSettings())
+    # The recording's accelerometer ignores its rotation: the default NIS gate would reject
+    # a third of it (test_accel_model has the gate).
+    seen = check_events(synthetic_events(), FilterSettings(accel_nis_gate=0.0))
     assert seen['ok'] > 500 and seen['initialized'] == 1 and seen['heading_aligned'] == 1
 
 
@@ -414,6 +418,7 @@ def test_message_covariances():
 
 def _check_pair(oracle_events, kernel_events, fs, ns):
     """check_events with the oracle fed raw covariances and the kernel the pre-pass ones."""
+    fs = fs.replaced(accel_gate_timeout=0.0, accel_external_gain=0.0)  # as check_events
     oracle = _Oracle(fs, ns)
     kf = KernelFilter([fs], ns)
     seen = {}
@@ -606,7 +611,8 @@ def test_estimator_core_equals_the_python_core_on_messy_input():
     """The node's and the replay's EstimatorCore (kernel) equals the rules in Python."""
     from estimator.core import EstimatorCore
     ns = NodeSettings(max_accel=150.0, max_gyro_rate=30.0, accel_rejection_threshold=5.0)
-    fs = FilterSettings(rest_detection=True, mag_norm_tolerance=0.2)
+    # PythonCore drives estimator.ekf: the NIS gate without its timeout.
+    fs = FilterSettings(rest_detection=True, mag_norm_tolerance=0.2, accel_gate_timeout=0.0)
     ev = messy_events()
     core, ref = EstimatorCore(fs, ns), PythonCore(fs, ns)
     batch = EstimatorCore(fs, ns)

@@ -276,9 +276,11 @@ static const int reset_zero_i[] = {
     SI_INITIALIZED, SI_HAS_GYRO_PREV, SI_HEADING_ALIGNED, SI_HAS_LP_GYRO, SI_REST_GYRO_OK,
     SI_AT_REST, SI_N_INNOVATIONS, SI_EXTERNAL_ACCEL, SI_MAG_DISTURBED, SI_SKIPPED_NIS,
     SI_SKIPPED_MAG_DISTURBED, SI_ZERO_RATE_UPDATES, SI_EXTERNAL_ACCEL_UPDATES,
-    SI_MAG_REFERENCE_RENEWALS};
+    SI_MAG_REFERENCE_RENEWALS, SI_ACCEL_GATE_TIMEOUTS};
 static const int reset_minus_one_i[] = {SI_LAST_ACCEL_REASON, SI_LAST_MAG_REASON};
-static const int reset_nan_f[] = {SF_LAST_ACCEL_TIME, SF_MAG_DISTURBED_SINCE, SF_LAST_MAG_TIME};
+static const int reset_nan_f[] = {SF_LAST_ACCEL_TIME, SF_MAG_DISTURBED_SINCE, SF_LAST_MAG_TIME,
+                                  SF_ACCEL_GATED_SINCE};
+static const int reset_zero_f[] = {SF_ACCEL_EXTERNAL_POWER};
 
 #define COUNT_OF(a) ((int)(sizeof(a) / sizeof((a)[0])))
 
@@ -290,6 +292,7 @@ static void filter_reset(Set *s)
     for (k = 0; k < COUNT_OF(reset_zero_i); k++) s->i[reset_zero_i[k]] = 0;
     for (k = 0; k < COUNT_OF(reset_minus_one_i); k++) s->i[reset_minus_one_i[k]] = -1;
     for (k = 0; k < COUNT_OF(reset_nan_f); k++) s->f[reset_nan_f[k]] = NAN;
+    for (k = 0; k < COUNT_OF(reset_zero_f); k++) s->f[reset_zero_f[k]] = 0.0;
     I_(s, MAG_REFERENCE_SAMPLES) = 1;
     q[0] = q[1] = q[2] = 0.0; q[3] = 1.0;
     for (k = 0; k < 3; k++) {
@@ -349,18 +352,11 @@ static void learn_mag_reference(Set *s, const double *r3, const double *m)
     update_mag_reference(s);
 }
 
-/* Give the attitude error about the world vertical the std sigma (ekf._set_heading_sigma):
- * with proj = I - v v^T, P_qx <- proj P_qx, P_qq <- sym(proj P_qq proj) + sigma^2/4 v v^T. */
-static void set_heading_sigma(Set *s, double sigma)
+/* P_qx <- proj P_qx, P_qq <- proj P_qq proj + add (reference._project_attitude). */
+static void project_attitude(Set *s, const double *pr, const double *add)
 {
-    double c[9], v[3], pr[9], t[9], b[9], *p = P_(s);
-    const double *up = s->co + CO_UP;
+    double t[9], b[9], *p = P_(s);
     int i, j;
-    if (PA_(s, INITIAL_HEADING_SIGMA) == PA_(s, INITIAL_ATTITUDE_SIGMA)) return;
-    dcm(Q_(s), c);
-    for (i = 0; i < 3; i++) v[i] = (c[3 * i] * up[0] + c[3 * i + 1] * up[1]) + c[3 * i + 2] * up[2];
-    for (i = 0; i < 3; i++)
-        for (j = 0; j < 3; j++) pr[3 * i + j] = (i == j ? 1.0 : 0.0) - v[i] * v[j];
     for (j = 3; j < 9; j++) {                          /* P[0:3, 3:9] <- proj P[0:3, 3:9] */
         double x0 = p[j], x1 = p[9 + j], x2 = p[18 + j];
         for (i = 0; i < 3; i++) {
@@ -378,8 +374,44 @@ static void set_heading_sigma(Set *s, double sigma)
     for (i = 0; i < 3; i++)
         for (j = 0; j < 3; j++) {
             double sym = (b[3 * i + j] + b[3 * j + i]) * 0.5;
-            p[9 * i + j] = sym + (0.25 * sigma * sigma) * (v[i] * v[j]);
+            p[9 * i + j] = sym + add[3 * i + j];
         }
+}
+
+/* Give the attitude error about the world vertical the std sigma (ekf._set_heading_sigma):
+ * with proj = I - v v^T, P_qx <- proj P_qx, P_qq <- sym(proj P_qq proj) + sigma^2/4 v v^T. */
+static void set_heading_sigma(Set *s, double sigma)
+{
+    double c[9], v[3], pr[9], add[9];
+    const double *up = s->co + CO_UP;
+    int i, j;
+    if (PA_(s, INITIAL_HEADING_SIGMA) == PA_(s, INITIAL_ATTITUDE_SIGMA)) return;
+    dcm(Q_(s), c);
+    for (i = 0; i < 3; i++) v[i] = (c[3 * i] * up[0] + c[3 * i + 1] * up[1]) + c[3 * i + 2] * up[2];
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) {
+            pr[3 * i + j] = (i == j ? 1.0 : 0.0) - v[i] * v[j];
+            add[3 * i + j] = (0.25 * sigma * sigma) * (v[i] * v[j]);
+        }
+    project_attitude(s, pr, add);
+}
+
+/* Give the attitude error about the horizontal axes (the tilt) the std sigma, uncorrelated
+ * with the heading and the biases (reference.set_tilt_sigma): proj = v v^T, add =
+ * sigma^2 / 4 (I - v v^T) with v = C(q) up. */
+static void set_tilt_sigma(Set *s, double sigma)
+{
+    double c[9], v[3], pr[9], add[9];
+    const double *up = s->co + CO_UP;
+    int i, j;
+    dcm(Q_(s), c);
+    for (i = 0; i < 3; i++) v[i] = (c[3 * i] * up[0] + c[3 * i + 1] * up[1]) + c[3 * i + 2] * up[2];
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) {
+            pr[3 * i + j] = v[i] * v[j];
+            add[3 * i + j] = (0.25 * sigma * sigma) * ((i == j ? 1.0 : 0.0) - v[i] * v[j]);
+        }
+    project_attitude(s, pr, add);
 }
 
 /* AttitudeEKF.initialize(accel, mag): tilt from the accelerometer, heading from mag (TRIAD)
@@ -741,14 +773,19 @@ static void rest_accel_window(Set *s, const double *y, double dt)
  * lp <- a lp + (1 - a) C^T y, y <- C lp. */
 static void lowpass_world(Set *s, double *y, double dt)
 {
-    double c[9], a, b, *lp = s->f + SF_ACCEL_WORLD_LP, l0, l1, l2;
+    double c[9], a, b, *lp = s->f + SF_ACCEL_WORLD_LP, l0, l1, l2, w0, w1, w2, d0, d1, d2;
     dcm(Q_(s), c);
     a = exp(-dt / PA_(s, ACCEL_LOWPASS_TIME_CONSTANT));
     b = 1.0 - a;
-    l0 = a * lp[0] + b * (c[0] * y[0] + c[3] * y[1] + c[6] * y[2]);
-    l1 = a * lp[1] + b * (c[1] * y[0] + c[4] * y[1] + c[7] * y[2]);
-    l2 = a * lp[2] + b * (c[2] * y[0] + c[5] * y[1] + c[8] * y[2]);
+    w0 = c[0] * y[0] + c[3] * y[1] + c[6] * y[2];
+    w1 = c[1] * y[0] + c[4] * y[1] + c[7] * y[2];
+    w2 = c[2] * y[0] + c[5] * y[1] + c[8] * y[2];
+    l0 = a * lp[0] + b * w0;
+    l1 = a * lp[1] + b * w1;
+    l2 = a * lp[2] + b * w2;
     lp[0] = l0; lp[1] = l1; lp[2] = l2;
+    d0 = w0 - l0; d1 = w1 - l1; d2 = w2 - l2;   /* the power about the low-pass */
+    F_(s, ACCEL_EXTERNAL_POWER) = a * F_(s, ACCEL_EXTERNAL_POWER) + b * (d0 * d0 + d1 * d1 + d2 * d2);
     y[0] = c[0] * l0 + c[1] * l1 + c[2] * l2;
     y[1] = c[3] * l0 + c[4] * l1 + c[5] * l2;
     y[2] = c[6] * l0 + c[7] * l1 + c[8] * l2;
@@ -811,12 +848,41 @@ static int measurement_covariance(const double *y, const double *cov, double r_d
     return finite3(y) && (cov == NULL || (finite3(r) && finite3(r + 3) && finite3(r + 6)));
 }
 
+/* The NIS gate of this accelerometer update (reference._accel_gate): accel_nis_gate, or 0
+ * (open) once the NIS has stayed above it for accel_gate_timeout (> 0) of filter time; at the
+ * opening (the last update was gated) the tilt gets initial_attitude_sigma again. */
+static double accel_gate(Set *s)
+{
+    double gate = PA_(s, ACCEL_NIS_GATE), timeout = PA_(s, ACCEL_GATE_TIMEOUT);
+    double since = F_(s, ACCEL_GATED_SINCE);
+    if (gate > 0.0 && timeout > 0.0 && !isnan(since) && F_(s, TIME) - since >= timeout) {
+        /* opening: the tilt is lost, not the biases (they keep their estimates) */
+        if (I_(s, LAST_ACCEL_REASON) == RS_ACCEL_NIS_GATE)
+            set_tilt_sigma(s, PA_(s, INITIAL_ATTITUDE_SIGMA));
+        return 0.0;
+    }
+    return gate;
+}
+
+/* After an accelerometer update (reference._accel_gate_after): note when its NIS went above
+ * accel_nis_gate (NaN again once one passes it); count those accepted by the open gate. */
+static void accel_gate_after(Set *s, double gate, double nis)
+{
+    if (!(PA_(s, ACCEL_NIS_GATE) > 0.0) || isnan(nis)) return;
+    if (nis > PA_(s, ACCEL_NIS_GATE)) {
+        if (isnan(F_(s, ACCEL_GATED_SINCE))) F_(s, ACCEL_GATED_SINCE) = F_(s, TIME);
+        if (gate == 0.0) I_(s, ACCEL_GATE_TIMEOUTS) += 1;
+    } else {
+        F_(s, ACCEL_GATED_SINCE) = NAN;
+    }
+}
+
 /* AttitudeEKF.update_accel(y, cov): tilt and accelerometer bias. H = [2 [c x], 0, I] with
  * c = C(q) g, innovation y - c - b_a. cov: the message's R (3x3) or NULL (accel_noise^2 I). */
 static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
 {
     Update out = {0, RS_OK, NAN};
-    double y[3] = {y_in[0], y_in[1], y_in[2]}, r[9], dt, c0, c1, c2, z[3], h[3];
+    double y[3] = {y_in[0], y_in[1], y_in[2]}, r[9], dt, c0, c1, c2, z[3], h[3], gate;
     double hp[27], sf[9], *p = P_(s);
     const double *q = Q_(s), *ba = s->f + SF_ACCEL_BIAS;
     double gz = CO_(s, G_Z);
@@ -831,8 +897,21 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
     }
     dt = F_(s, TIME) - F_(s, LAST_ACCEL_TIME);
     F_(s, LAST_ACCEL_TIME) = F_(s, TIME);
-    if (s->sw[SW_REST_DETECTION]) rest_accel_window(s, y, dt);
-    if (PA_(s, ACCEL_LOWPASS_TIME_CONSTANT) > 0.0) lowpass_world(s, y, dt);
+    if (s->sw[SW_REST_DETECTION]) {
+        rest_accel_window(s, y, dt);
+        if (I_(s, AT_REST) && PA_(s, ACCEL_REST_NOISE) > 0.0) {  /* no external acceleration */
+            double rr = pow(PA_(s, ACCEL_REST_NOISE), 2.0);
+            for (k = 0; k < 9; k++) r[k] = (k % 4 == 0) ? rr : 0.0;
+        }
+    }
+    if (PA_(s, ACCEL_LOWPASS_TIME_CONSTANT) > 0.0) {
+        lowpass_world(s, y, dt);
+        if (PA_(s, ACCEL_EXTERNAL_GAIN) > 0.0) {  /* the accelerometer's shaking adds noise */
+            double re = pow(PA_(s, ACCEL_EXTERNAL_GAIN), 2.0) * F_(s, ACCEL_EXTERNAL_POWER);
+            r[0] += re; r[4] += re; r[8] += re;
+        }
+    }
+    gate = accel_gate(s);  /* before H P: an opening gate resets the tilt's covariance */
     /* C(q) g with g = g_z e_z: g_z times C's third column */
     c0 = 2.0 * (q[0] * q[2] - q[3] * q[1]) * gz;
     c1 = 2.0 * (q[1] * q[2] + q[3] * q[0]) * gz;
@@ -860,9 +939,10 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
         for (k = 0; k < 9; k++) s0[k] = sf[k] + r[k];
         adapt_external_accel(s, z, s0, r);
     }
-    out = correct(s, z, hp, sf, r, PA_(s, ACCEL_NIS_GATE),
-                  RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE, RS_ACCEL_NIS_GATE);
+    out = correct(s, z, hp, sf, r, gate, RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE,
+                  RS_ACCEL_NIS_GATE);
     if (out.reason == RS_ACCEL_NIS_GATE) I_(s, SKIPPED_NIS) += 1;
+    accel_gate_after(s, gate, out.nis);
     return out;
 }
 

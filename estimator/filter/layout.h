@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "fa04c96eb8fec0d6"
+#define LAYOUT_HASH "3b3a9ed1c6040d46"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -54,7 +54,10 @@
 #define PA_MAG_DIP_TOLERANCE 22  /* () FilterSettings [rad] */
 #define PA_MAG_REFERENCE_TIME_CONSTANT 23  /* () FilterSettings [s] */
 #define PA_MAG_DISTURBANCE_TIMEOUT 24  /* () FilterSettings [s] */
-#define PA_SIZE 25
+#define PA_ACCEL_REST_NOISE 25  /* () FilterSettings [m/s^2] */
+#define PA_ACCEL_GATE_TIMEOUT 26  /* () FilterSettings [s] */
+#define PA_ACCEL_EXTERNAL_GAIN 27  /* () FilterSettings */
+#define PA_SIZE 28
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */
@@ -94,7 +97,9 @@
 #define SF_LAST_DT 134  /* () core: dt of the last predicted step (NaN: none) [s] */
 #define SF_LAST_NIS_ACCEL 135  /* () core: NIS of the last accelerometer update (NaN) */
 #define SF_LAST_NIS_MAG 136  /* () core: NIS of the last magnetometer update (NaN) */
-#define SF_SIZE 137
+#define SF_ACCEL_GATED_SINCE 137  /* () filter time the accelerometer NIS went above the gate (NaN: below it) [s] */
+#define SF_ACCEL_EXTERNAL_POWER 138  /* () low-passed |C^T y - lp|^2: power of the specific force about its world low-pass [(m/s^2)^2] */
+#define SF_SIZE 139
 
 /* SI: int64 */
 #define SI_INITIALIZED 0  /* () the filter has been initialised [bool] */
@@ -120,7 +125,8 @@
 #define SI_LAST_ACCEL_REASON 20  /* () REASON of the last accelerometer update (-1) [code] */
 #define SI_LAST_MAG_REASON 21  /* () REASON of the last magnetometer update (-1) [code] */
 #define SI_COUNTERS 22  /* (34,) core counters, indexed by REASON [count] */
-#define SI_SIZE 56
+#define SI_ACCEL_GATE_TIMEOUTS 56  /* () filter: accelerometer updates above the gate accepted after accel_gate_timeout [count] */
+#define SI_SIZE 57
 
 /* RE: float64 */
 #define RE_Q 0  /* (4,) attitude [x, y, z, w] */

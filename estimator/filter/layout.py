@@ -213,6 +213,10 @@ STATE_F = Block('SF', np.float64, [
     Field('last_dt', (), 's', 'core: dt of the last predicted step (NaN: none)'),
     Field('last_nis_accel', (), '', 'core: NIS of the last accelerometer update (NaN)'),
     Field('last_nis_mag', (), '', 'core: NIS of the last magnetometer update (NaN)'),
+    Field('accel_gated_since', (), 's',
+          'filter time the accelerometer NIS went above the gate (NaN: below it)'),
+    Field('accel_external_power', (), '(m/s^2)^2',
+          'low-passed |C^T y - lp|^2: power of the specific force about its world low-pass'),
 ])
 
 STATE_I = Block('SI', np.int64, [
@@ -239,6 +243,8 @@ STATE_I = Block('SI', np.int64, [
     Field('last_accel_reason', (), 'code', 'REASON of the last accelerometer update (-1)'),
     Field('last_mag_reason', (), 'code', 'REASON of the last magnetometer update (-1)'),
     Field('counters', (len(REASONS),), 'count', 'core counters, indexed by REASON'),
+    Field('accel_gate_timeouts', (), 'count',
+          'filter: accelerometer updates above the gate accepted after accel_gate_timeout'),
 ])
 
 # ---------------------------------------------------------------------- record

@@ -401,7 +401,8 @@ FILTER_RESET = {
     'external_accel': 0, 'R_external': 0.0, 'mag_disturbed': 0, 'mag_disturbed_since': np.nan,
     'mag_reference_samples': 1, 'last_mag_time': np.nan, 'skipped_nis': 0,
     'skipped_mag_disturbed': 0, 'zero_rate_updates': 0, 'external_accel_updates': 0,
-    'mag_reference_renewals': 0,
+    'mag_reference_renewals': 0, 'accel_gated_since': np.nan, 'accel_gate_timeouts': 0,
+    'accel_external_power': 0.0,
 }
 
 
@@ -465,11 +466,26 @@ def set_heading_sigma(st, sigma):
     if p.initial_heading_sigma == p.initial_attitude_sigma:
         return
     v = dcm(x.q) @ st.c.up
-    proj = EYE3 - np.outer(v, v)
+    _project_attitude(x, EYE3 - np.outer(v, v), 0.25 * sigma * sigma * np.outer(v, v))
+
+
+def set_tilt_sigma(st, sigma):
+    """Give the attitude error about the horizontal axes (the tilt) the std ``sigma``.
+
+    The complement of ``set_heading_sigma``: ``proj = v v^T`` keeps the heading part and
+    its correlations, the tilt part becomes ``sigma^2 / 4 (I - v v^T)``, uncorrelated with the
+    heading and the biases.
+    """
+    v = dcm(st.x.q) @ st.c.up
+    _project_attitude(st.x, np.outer(v, v), 0.25 * sigma * sigma * (EYE3 - np.outer(v, v)))
+
+
+def _project_attitude(x, proj, add):
+    """Set ``P_qx <- proj P_qx``, ``P_qq <- proj P_qq proj + add`` (x: the biases)."""
     pm = x.P.copy()
     pm[0:3, 3:9] = proj @ pm[0:3, 3:9]
     pm[3:9, 0:3] = pm[0:3, 3:9].T
-    pm[0:3, 0:3] = _symmetric(proj @ pm[0:3, 0:3] @ proj) + 0.25 * sigma * sigma * np.outer(v, v)
+    pm[0:3, 0:3] = _symmetric(proj @ pm[0:3, 0:3] @ proj) + add
     x.P = pm
 
 
@@ -588,12 +604,19 @@ def _rest_accel_window(st, y, dt):
 
 
 def _lowpass_world(st, y, dt):
-    """Return ``C lp`` after ``lp <- a lp + (1 - a) C^T y`` (world frame, ``C = C(q)``)."""
+    """Return ``C lp`` after ``lp <- a lp + (1 - a) C^T y`` (world frame, ``C = C(q)``).
+
+    Also low-passes the power of the specific force about it, ``pow <- a pow + (1 - a)
+    |C^T y - lp|^2`` (``accel_external_power``).
+    """
     x = st.x
     cm = dcm(x.q)
     a = math.exp(-dt / st.p.accel_lowpass_time_constant)
-    lp = a * x.accel_world_lp + (1.0 - a) * (cm.T @ y)
+    yw = cm.T @ y
+    lp = a * x.accel_world_lp + (1.0 - a) * yw
     x.accel_world_lp = lp
+    d = yw - lp
+    x.accel_external_power = a * x.accel_external_power + (1.0 - a) * _dot3(d, d)
     return cm @ lp
 
 
@@ -714,8 +737,13 @@ def filter_update_accel(st, y, r):
     x.last_accel_time = x.time
     if sw.rest_detection:
         _rest_accel_window(st, y, dt)
+        if x.at_rest and p.accel_rest_noise > 0.0:
+            r = p.accel_rest_noise ** 2 * EYE3  # no external acceleration at rest
     if p.accel_lowpass_time_constant > 0.0:
         y = _lowpass_world(st, y, dt)
+        if p.accel_external_gain > 0.0:  # the accelerometer's shaking adds to its noise
+            r = r + (p.accel_external_gain ** 2 * x.accel_external_power) * EYE3
+    gate = _accel_gate(st)  # before P is read: an opening gate resets the tilt's covariance
     g_body = dcm(x.q) @ np.array((0.0, 0.0, st.c.g_z))
     z = y - (g_body + x.accel_bias)
     h = np.zeros((3, 9))
@@ -723,10 +751,48 @@ def filter_update_accel(st, y, r):
     h[:, 6:9] = EYE3
     if sw.adaptive_external_accel:
         r = _adapt_external_accel(st, z, h, r)
-    accepted, reason, nis = _correct(st, z, h, r, gate=p.accel_nis_gate)
+    accepted, reason, nis = _correct(st, z, h, r, gate=gate)
     if reason == 'nis_gate':
         x.skipped_nis += 1
+    _accel_gate_after(st, gate, nis)
     return accepted, reason, nis
+
+
+def _accel_gate(st):
+    """Return the NIS gate of this accelerometer update: ``accel_nis_gate``, or 0 (open).
+
+    Open when the NIS has stayed above the gate for ``accel_gate_timeout`` (> 0) of filter
+    time: a lasting disagreement is taken as the attitude's, not as an outlier's. At the
+    opening (the last update was gated) the tilt is taken as lost: it gets
+    ``initial_attitude_sigma`` again (``set_tilt_sigma``), so that the disagreement moves the
+    tilt and not the biases.
+    """
+    x, p = st.x, st.p
+    gate, timeout = p.accel_nis_gate, p.accel_gate_timeout
+    if gate > 0.0 and timeout > 0.0 and not math.isnan(x.accel_gated_since) and \
+            x.time - x.accel_gated_since >= timeout:
+        if x.last_accel_reason == R['accel_nis_gate']:
+            set_tilt_sigma(st, p.initial_attitude_sigma)
+        return 0.0
+    return gate
+
+
+def _accel_gate_after(st, gate, nis):
+    """Note when the NIS went above ``accel_nis_gate`` (NaN again once one passes it).
+
+    :param gate: the gate applied (0: open after the timeout; such an update is counted).
+    :param nis: the update's NIS (NaN when ``S`` was singular: nothing changes).
+    """
+    x, p = st.x, st.p
+    if not p.accel_nis_gate > 0.0 or math.isnan(nis):
+        return
+    if nis > p.accel_nis_gate:
+        if math.isnan(x.accel_gated_since):
+            x.accel_gated_since = x.time
+        if gate == 0.0:
+            x.accel_gate_timeouts += 1
+    else:
+        x.accel_gated_since = np.nan
 
 
 def _mag_disturbance(st, y, r3):
