@@ -120,8 +120,8 @@ class ReplayResult:
     the body axes, rad; ``trace`` (N,) trace of P; ``gyro_bias`` (N, 3) rad/s;
     ``accel_bias`` (N, 3) m/s^2; ``nis_accel`` (N,) NIS of the accelerometer update (nan when
     none); ``orientation_covariance`` (N, 9) the published attitude error covariance, rad^2,
-    world axes, row-major; ``gt_stamps_ns`` (M,) int64 and ``gt_q`` (M, 4) the ground truth (None without);
-    ``diagnostics`` ``[(stamp_ns, DiagnosticReport)]``.
+    world axes, row-major; ``gt_stamps_ns`` (M,) int64 and ``gt_q`` (M, 4) the ground truth
+    (None without); ``diagnostics`` ``[(stamp_ns, DiagnosticReport)]``.
 
     :param n_estimates: N.
     :param cpu_s: time spent in the core's calls (perf_counter), s.
