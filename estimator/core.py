@@ -109,6 +109,8 @@ REASON_TEXT = {
     'mag_cov_invalid': 'invalid magnetometer covariance in the message: configured noise used',
     'mag_disturbed': 'magnetic disturbance (norm or dip off the reference): update skipped',
     'filter_nonfinite': 'filter state not finite: filter reset',
+    'accel_nis_gate': 'accelerometer outlier (NIS above accel_nis_gate, e.g. a knock): update '
+                      'skipped',
 }
 
 

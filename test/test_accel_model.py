@@ -37,6 +37,7 @@ def _check_states(st, kst, where):
                     if layout.STATE_F.slice(f.name).start <= j < layout.STATE_F.slice(f.name).stop)
         raise AssertionError(f'{where} set {k}: {name} {st.f[k, j]!r} != {kst.f[k, j]!r}')
 
+
 SETTINGS = [  # the switches (rest_detection, ...) are common to the sets of a run
     FilterSettings(rest_detection=True, accel_rest_noise=0.02, rest_min_duration=0.2,
                    accel_nis_gate=0.0),
@@ -157,8 +158,11 @@ def test_one_knock_moves_no_bias_and_no_angle_with_the_defaults():
 
 
 def test_a_lasting_tilt_change_is_taken_after_the_gate_timeout():
-    """A driver stall (0.5 s, below max_dt) while the sensor tilted 20 deg: the filter comes
-    back 20 deg off, its updates are gated for ``accel_gate_timeout`` and then taken."""
+    """Take a lasting tilt change after the gate's timeout.
+
+    A driver stall (0.5 s, below max_dt) while the sensor tilted 20 deg: the filter comes back
+    20 deg off, its updates are gated for ``accel_gate_timeout`` and then taken.
+    """
     fs = FilterSettings()
     n = int(12.0 * RATE_HZ)
     rng = np.random.default_rng(5)

@@ -15,6 +15,11 @@ from estimator.params import load_settings
 from estimator.settings import FilterSettings
 
 
+# The batched filter (estimator.batched) has the NIS gate but neither its timeout nor the
+# external-acceleration gain (issue 17): the comparisons with the kernel run without them.
+WITHOUT_NEW = {'accel_gate_timeout': 0.0, 'accel_external_gain': 0.0}
+
+
 def _single(inputs, settings):
     return replay.run_inputs(inputs, settings).q
 
@@ -26,7 +31,7 @@ def _check_bag(bag, base, variants, n_events=None):
         inputs = dataclasses.replace(inputs, events=inputs.events[:n_events])
         arrays = batched.BagArrays(arrays.kinds[:n_events], arrays.stamps_ns[:n_events],
                                    arrays.values[:n_events])
-    sets = [base.replaced(**v) for v in variants]
+    sets = [base.replaced(**{**WITHOUT_NEW, **v}) for v in variants]
     q = batched.run_arrays(arrays, sets)
     for k, s in enumerate(sets):
         ref = _single(inputs, s)
@@ -119,6 +124,7 @@ def _arrays(events):
 
 def _check_events(events, sets, labels):
     """Assert the batched estimates equal EstimatorCore's per set; return the branch counts."""
+    sets = [s.replaced(**WITHOUT_NEW) for s in sets]
     q = batched.run_arrays(_arrays(events), sets)
     hits = {'zero_rate': [], 'gate': [], 'external': [], 'disturbed': [], 'renewed': []}
     for k, s in enumerate(sets):

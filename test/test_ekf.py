@@ -234,9 +234,9 @@ def test_declination_and_given_reference(frame):
 
 def test_joseph_form_keeps_p_symmetric_positive_definite():
     rng = np.random.default_rng(6)
-    for s in (FilterSettings(), FilterSettings(process_noise='per_step', integrator='suh3',
-                                               accel_noise=1e-6, mag_noise=1e-12,
-                                               gyro_noise=6e-3)):
+    for s in (FilterSettings(accel_nis_gate=0.0),  # every update applied, none gated
+              FilterSettings(process_noise='per_step', integrator='suh3', accel_noise=1e-6,
+                             mag_noise=1e-12, gyro_noise=6e-3, accel_nis_gate=0.0)):
         ekf = AttitudeEKF(s)
         ekf.initialize([0.1, 0.2, 9.8], [2e-5, 0.0, -4e-5])
         for k in range(1500):
@@ -310,7 +310,9 @@ def test_mag_update_changes_heading_only(frame):
 
 def run_stationary(frame, rng, steps=1500, dt=0.02, use_mag=True, start_error=0.5,
                    bias=(0.0, 0.0, 0.0)):
-    s = FilterSettings(world_frame=frame, use_mag=use_mag)
+    # accel_nis_gate 0: estimator.ekf has the default gate but not its timeout, and a start
+    # this far off is gated for good there (the kernel's timeout: test_accel_model).
+    s = FilterSettings(world_frame=frame, use_mag=use_mag, accel_nis_gate=0.0)
     ekf = AttitudeEKF(s)
     q_true = random_quaternion(rng)
     m_w = world_field(frame)

@@ -100,7 +100,7 @@ def test_adaptive_external_acceleration_bounds_the_tilt_error():
 
     truth, *sensors = simulate(rng, 800, rate=(0.0, 0.0, 0.2), ext=ext)
     detected = []
-    s = FilterSettings(use_mag=False)
+    s = FilterSettings(use_mag=False, accel_nis_gate=0.0)  # the plain filter: no gate
     q_plain, _ = run(s, truth, *sensors)
     q_adapt, ekf = run(s.replaced(adaptive_external_accel=True), truth, *sensors,
                        observe=lambda k, f: detected.append(f.external_accel_detected))

@@ -21,7 +21,7 @@ from estimator.params import load_settings
 
 PARAMS = ['--params-file', str(CONFIG_DIR / 'auv_waves.yaml')]
 # A deliberately poor start, so that the searches have something to find.
-BAD = ['-p', 'accel_noise:=0.01', '-p', 'gyro_noise:=0.01']
+BAD = ['-p', 'accel_noise:=0.01', '-p', 'gyro_noise:=0.01', '-p', 'accel_nis_gate:=0.0']
 
 
 @pytest.fixture(scope='module')
@@ -59,7 +59,7 @@ def test_evaluate_table_json_and_csv_agree_with_the_replay(fleet, capsys):
     assert code == 0
     lines = text.splitlines()
     assert lines[0].split() == ['bag', 'samples', 'RMSE', 'incl', 'heading', 'BROAD',
-                                'rejected']
+                                'B-incl', 'NEES', 'in95', 'trace', 'rejected']
     assert [ln.split()[0] for ln in lines[1:]] == ['auv1', 'auv2', 'mean']
     code, out, _ = _run(capsys, ['evaluate', *bags, *PARAMS, '--workers', '1', '--json'])
     assert code == 0

@@ -163,7 +163,9 @@ def _by_hand(fs, steps):
 @pytest.mark.parametrize('case', ['free_fall', 'off_gravity', 'accel_saturated',
                                   'gyro_saturated', 'accel_not_provided'])
 def test_accelerometer_update_skipped_prediction_continues(case):
-    fs = FilterSettings(use_mag=False)
+    # The NIS gate off: after 5 steps of 8 rad/s the level accelerometer disagrees (the gate's
+    # case, test_accel_model); here the input rules are counted.
+    fs = FilterSettings(use_mag=False, accel_nis_gate=0.0)
     ns = NodeSettings(max_accel=40.0, max_gyro_rate=8.0, accel_rejection_threshold=4.0)
     gyro, accel, kw = [0.5, -0.2, 0.3], [0.0, 0.0, G], {}
     if case == 'free_fall':
@@ -193,7 +195,8 @@ def test_accelerometer_update_skipped_prediction_continues(case):
 
 
 def test_defaults_skip_only_free_fall():
-    core = EstimatorCore(FilterSettings(use_mag=False))
+    # The input rules (the filter's NIS gate off here): only free fall is skipped.
+    core = EstimatorCore(FilterSettings(use_mag=False, accel_nis_gate=0.0))
     core.on_imu(imu(T0))
     core.on_imu(imu(T0 + DT_NS, accel=(0.0, 30.0, 20.0)))  # 3.6 g, not saturated by default
     core.on_imu(imu(T0 + 2 * DT_NS, gyro=(30.0, 0.0, 0.0)))
@@ -201,6 +204,11 @@ def test_defaults_skip_only_free_fall():
     core.on_imu(imu(T0 + 3 * DT_NS, accel=(0.0, 0.0, 0.3)))
     assert core.counters == {'accel_free_fall': 1}
     assert REASON_LEVELS['accel_free_fall'] == OK
+    # With the defaults the 3.6 g sample is the NIS gate's (a knock, issue 15).
+    core = EstimatorCore(FilterSettings(use_mag=False))
+    core.on_imu(imu(T0))
+    core.on_imu(imu(T0 + DT_NS, accel=(0.0, 30.0, 20.0)))
+    assert core.counters == {'accel_nis_gate': 1}
 
 
 # --- stamps ---------------------------------------------------------------------------------
