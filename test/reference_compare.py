@@ -37,7 +37,9 @@ BROAD_CASES = ('broad_rest', 'broad_fast')
 
 def _settings(path, **changes):
     fs, ns = load_settings([str(path)])
-    return fs.replaced(**changes), ns
+    # Without accel_external_gain, which the oracle (estimator.ekf) has not: test_accel_model
+    # checks the kernel against the reference on it.
+    return fs.replaced(**{'accel_external_gain': 0.0, **changes}), ns
 
 
 def _bag(path, start, stop):
@@ -81,7 +83,7 @@ def _cases():
                 mag_disturbance_timeout=0.3)
     broad = CONFIG_DIR / 'broad.yaml'
     c = {
-        'defaults': lambda: Case('defaults', motion()),
+        'defaults': lambda: Case('defaults', motion(), d),
         'ned': lambda: Case('ned', motion(frame='ned'), d.replaced(world_frame='ned')),
         'nwu': lambda: Case('nwu', motion(frame='nwu', dip=-0.6),
                             d.replaced(world_frame='nwu', magnetic_declination=0.4)),

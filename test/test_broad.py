@@ -20,20 +20,20 @@ pytestmark = pytest.mark.slow
 
 # Measured with config/broad.yaml through the replay path (deg) on the ten trials of
 # ../shared/data/broad (2026-12-17); the bound is this plus max(MARGIN_DEG, 3 %).
-# Means over the ten: 9D 1.672 (VQF 2.52; 2.964 before the new-field rule replaced the 20-s
-# disturbance timeout, issue 13), 6D 2.587 (VQF 2.58). The first five (02, 07, 15,
-# 24, 30) are unchanged from the five-trial folder (means then: 9D 1.406, 6D 1.933).
+# Means over the ten: 9D 1.603 (VQF 2.52; 2.964 before issue 13's new-field rule replaced the
+# 20-s disturbance timeout and issue 17's accelerometer model), 6D 2.568 (VQF 2.58; 2.587
+# before issue 17's accel_noise 3 + accel_external_gain 0.5).
 MEASURED_DEG = {
-    '02_undisturbed_slow_rotation_B': {'9D': 1.295, '6D': 0.688},
-    '04_undisturbed_slow_rotation_with_breaks_A': {'9D': 1.296, '6D': 4.022},
-    '07_undisturbed_fast_rotation_B': {'9D': 1.774, '6D': 1.562},
-    '08_undisturbed_fast_rotation_with_breaks_A': {'9D': 3.967, '6D': 8.266},
-    '10_undisturbed_slow_translation_A': {'9D': 0.905, '6D': 0.796},
-    '15_undisturbed_fast_translation_A': {'9D': 0.847, '6D': 1.141},
-    '24_disturbed_tapping_A': {'9D': 1.179, '6D': 0.897},
-    '26_disturbed_phone_vibration_A': {'9D': 1.676, '6D': 1.109},
-    '30_disturbed_stationary_magnet_C': {'9D': 2.017, '6D': 5.376},
-    '32_disturbed_attached_magnet_1cm': {'9D': 1.759, '6D': 2.015},
+    '02_undisturbed_slow_rotation_B': {'9D': 1.256, '6D': 0.632},
+    '04_undisturbed_slow_rotation_with_breaks_A': {'9D': 0.978, '6D': 4.019},
+    '07_undisturbed_fast_rotation_B': {'9D': 1.723, '6D': 1.550},
+    '08_undisturbed_fast_rotation_with_breaks_A': {'9D': 3.525, '6D': 8.346},
+    '10_undisturbed_slow_translation_A': {'9D': 1.108, '6D': 0.400},
+    '15_undisturbed_fast_translation_A': {'9D': 0.786, '6D': 1.450},
+    '24_disturbed_tapping_A': {'9D': 1.125, '6D': 0.875},
+    '26_disturbed_phone_vibration_A': {'9D': 1.696, '6D': 1.105},
+    '30_disturbed_stationary_magnet_C': {'9D': 2.005, '6D': 5.349},
+    '32_disturbed_attached_magnet_1cm': {'9D': 1.826, '6D': 1.952},
 }
 MARGIN_DEG = 0.1
 
@@ -132,12 +132,9 @@ VQF_DEG = {
 
 
 # The goal (issue 13): a mean below VQF's over the trials, in 9D and in 6D, with one settings
-# file. 9D holds since the new-field rule (1.672 against 2.52); 6D does not yet (2.587 against
-# 2.58; the tilt issue). strict: the day it passes, the xfail turns into a failure to notice,
-# and this mark goes.
-@pytest.mark.parametrize('mode', ['9D', pytest.param('6D', marks=pytest.mark.xfail(
-    strict=True, reason='6D mean over the ten BROAD trials not yet below VQF (measured '
-    '2.587 vs 2.58)'))])
+# file: 9D 1.603 against 2.52 (issue 13's new-field rule), 6D 2.568 against 2.58 (issue 17's
+# accelerometer model; a thin margin, guarded by the per-trial bounds above too).
+@pytest.mark.parametrize('mode', ['9D', '6D'])
 def test_broad_mean_below_vqf(broad_results, mode):
     trials = sorted(broad_results)
     assert set(trials) <= set(VQF_DEG), "a trial without VQF's result"
@@ -146,9 +143,10 @@ def test_broad_mean_below_vqf(broad_results, mode):
     assert mean < vqf, f'{mode} mean {mean:.3f} deg is not below VQF ({vqf:.3f} deg)'
 
 
-# Issue 13's second goal in 9D: no trial worse than VQF's by more than 25 % (6D: the tilt
-# issue's; 08 there is 8.27 against 7.92, within it as well).
-def test_broad_no_trial_worse_than_vqf_by_more_than_25_percent_9d(broad_results):
-    worse = {t: round(broad_results[t]['9D'][0], 3) for t in broad_results
-             if broad_results[t]['9D'][0] > 1.25 * VQF_DEG[t]['9D']}
-    assert not worse, f'worse than 1.25 x VQF in 9D: {worse}'
+# Issue 13's second goal: no trial worse than VQF's by more than 25 % (closest: 9D 08, 3.53
+# against 3.34; 6D 08, 8.35 against 7.92).
+@pytest.mark.parametrize('mode', ['9D', '6D'])
+def test_broad_no_trial_worse_than_vqf_by_more_than_25_percent(broad_results, mode):
+    worse = {t: round(broad_results[t][mode][0], 3) for t in broad_results
+             if broad_results[t][mode][0] > 1.25 * VQF_DEG[t][mode]}
+    assert not worse, f'worse than 1.25 x VQF in {mode}: {worse}'

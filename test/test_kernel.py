@@ -462,7 +462,8 @@ def test_estimator_core_per_message_equals_its_batch_and_the_reference(backend):
     """
     from estimator.core import EstimatorCore
     ns = NodeSettings(max_accel=150.0, max_gyro_rate=30.0, accel_rejection_threshold=5.0)
-    fs = FilterSettings(rest_detection=True, mag_norm_tolerance=0.2)
+    # PythonCore drives estimator.ekf: the NIS gate without its timeout.
+    fs = FilterSettings(rest_detection=True, mag_norm_tolerance=0.2, accel_gate_timeout=0.0)
     ev = messy_events()
     core, other = EstimatorCore(fs, ns), EstimatorCore(fs, ns, backend=backend)
     assert other.filter.backend == backend

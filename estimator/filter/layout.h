@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "4aa3579f95425855"
+#define LAYOUT_HASH "ecbbe00f6daa7171"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -65,7 +65,10 @@
 #define PA_MAG_MAX_REJECTION_TIME 28  /* () FilterSettings [s] */
 #define PA_MAG_REJECTION_FACTOR 29  /* () FilterSettings */
 #define PA_MAG_REJECTED_HEADING_NOISE 30  /* () FilterSettings [rad/sqrt(s)] */
-#define PA_SIZE 31
+#define PA_ACCEL_REST_NOISE 31  /* () FilterSettings [m/s^2] */
+#define PA_ACCEL_GATE_TIMEOUT 32  /* () FilterSettings [s] */
+#define PA_ACCEL_EXTERNAL_GAIN 33  /* () FilterSettings */
+#define PA_SIZE 34
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */
@@ -110,7 +113,9 @@
 #define SF_MAG_CANDIDATE_TIME 139  /* () new field: rotating time the candidate held [s] */
 #define SF_MAG_LP_GYRO 140  /* (3,) new field: low-passed raw gyro (has_mag_lp_gyro) [rad/s] */
 #define SF_MAG_REJECTION_TIME 143  /* () rejection time spent of mag_max_rejection_time [s] */
-#define SF_SIZE 144
+#define SF_ACCEL_GATED_SINCE 144  /* () filter time the accelerometer NIS went above the gate (NaN: below it) [s] */
+#define SF_ACCEL_EXTERNAL_POWER 145  /* () low-passed |C^T y - lp|^2: power of the specific force about its world low-pass [(m/s^2)^2] */
+#define SF_SIZE 146
 
 /* SI: int64 */
 #define SI_INITIALIZED 0  /* () the filter has been initialised [bool] */
@@ -139,7 +144,8 @@
 #define SI_HAS_MAG_LP_GYRO 58  /* () mag_lp_gyro is valid [bool] */
 #define SI_MAG_NEW_FIELD_RENEWALS 59  /* () filter: references renewed by a new field [count] */
 #define SI_MAG_REDUCED_GAIN_UPDATES 60  /* () filter: disturbed samples used with R inflated (mag_max_rejection_time) [count] */
-#define SI_SIZE 61
+#define SI_ACCEL_GATE_TIMEOUTS 61  /* () filter: accelerometer updates above the gate accepted after accel_gate_timeout [count] */
+#define SI_SIZE 62
 
 /* RE: float64 */
 #define RE_Q 0  /* (4,) attitude [x, y, z, w] */

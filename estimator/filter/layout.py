@@ -235,6 +235,10 @@ STATE_F = Block('SF', np.float64, [
     Field('mag_candidate_time', (), 's', 'new field: rotating time the candidate held'),
     Field('mag_lp_gyro', (3,), 'rad/s', 'new field: low-passed raw gyro (has_mag_lp_gyro)'),
     Field('mag_rejection_time', (), 's', 'rejection time spent of mag_max_rejection_time'),
+    Field('accel_gated_since', (), 's',
+          'filter time the accelerometer NIS went above the gate (NaN: below it)'),
+    Field('accel_external_power', (), '(m/s^2)^2',
+          'low-passed |C^T y - lp|^2: power of the specific force about its world low-pass'),
 ])
 
 STATE_I = Block('SI', np.int64, [
@@ -265,6 +269,8 @@ STATE_I = Block('SI', np.int64, [
     Field('mag_new_field_renewals', (), 'count', 'filter: references renewed by a new field'),
     Field('mag_reduced_gain_updates', (), 'count', 'filter: disturbed samples used with R '
           'inflated (mag_max_rejection_time)'),
+    Field('accel_gate_timeouts', (), 'count',
+          'filter: accelerometer updates above the gate accepted after accel_gate_timeout'),
 ])
 
 # ---------------------------------------------------------------------- record
