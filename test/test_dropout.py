@@ -103,15 +103,17 @@ def test_an_inconsistent_prior_is_reinitialised_from_the_message():
     _feed(core, range(200))
     tilted = quat.rotation_matrix(quat.from_euler(0.9, 0.0, 0.0)) @ np.array([0, 0, G])
     est = core.on_imu(_msg(300, accel=tilted))  # tilted 52 deg while unseen
-    assert core.counters == {'imu_gap_inconsistent': 1}
+    # the update whose NIS says so is skipped by the default NIS gate (30) as well
+    assert core.counters == {'imu_gap_inconsistent': 1, 'accel_nis_gate': 1}
     assert core.last_nis_accel > NodeSettings().gap_nis_threshold
     roll = quat.to_euler(est.orientation)[0]
     assert abs(roll - 0.9) < 1e-6  # the tilt of this message, as an initialisation gives
-    # With the check off the prior is kept (and corrected by the updates that follow).
+    # With the check off the prior is kept (and corrected by the updates that follow, once
+    # the default NIS gate, which skips this one, reopens after accel_gate_timeout).
     core = _core(gap_nis_threshold=0.0)
     _feed(core, range(200))
     core.on_imu(_msg(300, accel=tilted))
-    assert core.counters == {'imu_gap_bridged': 1}
+    assert core.counters == {'imu_gap_bridged': 1, 'accel_nis_gate': 1}
 
 
 def test_a_gap_longer_than_max_gap_reinitialises():

@@ -295,8 +295,10 @@ def test_joseph_form_keeps_p_symmetric_positive_definite():
     for s in (FilterSettings(), FilterSettings(process_noise='per_step', integrator='suh3',
                                                accel_noise=1e-6, mag_noise=1e-12,
                                                gyro_noise=6e-3)):
-        # random fields: the default norm/dip gate (issue 13) would skip them
-        f = ReferenceSteps(s.replaced(mag_norm_tolerance=0.0, mag_dip_tolerance=0.0))
+        # random fields and specific forces: the default norm/dip gate (issue 13) and NIS
+        # gate (issue 15) would skip them
+        f = ReferenceSteps(s.replaced(mag_norm_tolerance=0.0, mag_dip_tolerance=0.0,
+                                      accel_nis_gate=0.0))
         f.initialize([0.1, 0.2, 9.8], [2e-5, 0.0, -4e-5])
         for k in range(300):
             f.predict(rng.normal(scale=2.0, size=3), 0.02)

@@ -134,7 +134,9 @@ def _check(f, where, trace_max):
 
 def test_a_million_steps_keep_p_spd_q_unit_and_trace_bounded():
     rng = np.random.default_rng(2024)
-    fs = FilterSettings()
+    # the NIS gate off: its external bursts would be skipped (10 % of the samples with the
+    # default gate 30), and the test is about P under every update
+    fs = FilterSettings(accel_nis_gate=0.0)
     f = KernelFilter([fs])
     q0 = quat.from_euler(0.2, -0.1, 0.7)
     gyro, accel, mag, q_true = _block(rng, 0, q0)
