@@ -8,9 +8,8 @@
  * 6.15); error state x = [q_e, b_g, b_a], P (9, 9) row-major; the attitude error is on the
  * body side, dtheta_body = 2 q_e. Every routine mirrors the reference's function of the same
  * step (same branches, same order of operations where it matters), so the kernel equals the
- * reference to round-off (the names ekf.* below are of the former Python filter, removed;
- * reference.py has each routine). Nothing is allocated per step; the GIL is released in the
- * loop.
+ * reference to round-off (the reference.* names in the comments below are those functions).
+ * Nothing is allocated per step; the GIL is released in the loop.
  */
 
 #define PY_SSIZE_T_CLEAN
@@ -22,11 +21,12 @@
 
 #include "layout.h"
 
-/* Horizontal part of a heading vector: at least this fraction of its norm (ekf). */
+/* Horizontal part of a heading vector: at least this fraction of its norm
+ * (reference.MIN_HORIZONTAL_FRACTION). */
 #define MIN_HORIZONTAL_FRACTION 1e-3
-/* Below this |w| dt the closed-form F uses its Taylor series (ekf._SMALL_ANGLE). */
+/* Below this |w| dt the closed-form F uses its Taylor series (reference.SMALL_ANGLE). */
 #define SMALL_ANGLE 1e-2
-/* Suh's adaptive estimate: number of innovations (ekf._EXTERNAL_ACCEL_WINDOW). */
+/* Suh's adaptive estimate: number of innovations (reference.EXTERNAL_ACCEL_WINDOW). */
 #define WINDOW 3
 
 /* One filter set: its settings and its state (pointers into the batch's arrays). */
@@ -39,7 +39,7 @@ typedef struct {
     int64_t *i;          /* SI_SIZE int state */
 } Set;
 
-/* The outcome of one measurement update (ekf.UpdateResult without the arrays). */
+/* The outcome of one measurement update: the reference's (accepted, reason, nis). */
 typedef struct {
     int accepted;
     int reason;          /* RS_OK or an RS_ACCEL_* / RS_MAG_* code, or RS_HEADING_ALIGNED */
@@ -94,7 +94,7 @@ static void cross3(const double *a, const double *b, double *c)
     c[2] = a[0] * b[1] - a[1] * b[0];
 }
 
-/* C(q) (eq. 6.15), row-major 3x3 (ekf._dcm_floats). */
+/* C(q) (eq. 6.15), row-major 3x3 (reference.dcm). */
 static void dcm(const double *q, double *c)
 {
     double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3];
@@ -125,7 +125,8 @@ static void flip_sign(Set *s)
     }
 }
 
-/* The cofactor inverse of the symmetric [[a, b, c], [b, d, e], [c, e, f]] (ekf._inv_sym3):
+/* The cofactor inverse of the symmetric [[a, b, c], [b, d, e], [c, e, f]]
+ * (reference.inverse_by_cofactors):
  * its upper triangle in m; 0 when the determinant is not positive and finite. */
 static int inv_sym3(const double *s, double *m)
 {
@@ -141,7 +142,8 @@ static int inv_sym3(const double *s, double *m)
 }
 
 /* Cholesky factor L (L L^T = S) of the symmetric S given as its upper triangle
- * (ekf._cholesky3); l = (l00, l10, l11, l20, l21, l22); 0 when not positive definite. */
+ * (reference.inverse_by_cholesky); l = (l00, l10, l11, l20, l21, l22); 0 when not positive
+ * definite. */
 static int cholesky3(const double *s, double *l)
 {
     double a = s[0], b = s[1], c = s[2], d = s[3], e = s[4], f = s[5], r;
@@ -255,7 +257,8 @@ static void jacobi_eig3(const double *a_in, double *lam, double *v)
 
 /* ----------------------------------------------------------- settings and reset */
 
-/* m = strength (cos dip n - sin dip u): the magnetic reference, world (ekf._update_mag_reference);
+/* m = strength (cos dip n - sin dip u): the magnetic reference, world
+ * (reference._mag_reference_update);
  * NaN when the strength is not known yet. */
 static void update_mag_reference(Set *s)
 {
@@ -273,7 +276,7 @@ static void update_mag_reference(Set *s)
     m[2] = strength * (cd * n[2] - sd * u[2]);
 }
 
-/* The int and float state fields AttitudeEKF.reset (with _reset_robust_state) clears to 0,
+/* The int and float state fields reference.filter_reset (its FILTER_RESET) clears to 0,
  * to NaN ("None"), and the ones it sets to -1. */
 static const int reset_zero_i[] = {
     SI_INITIALIZED, SI_HAS_GYRO_PREV, SI_HEADING_ALIGNED, SI_HAS_LP_GYRO, SI_REST_GYRO_OK,
@@ -289,7 +292,7 @@ static const int reset_zero_f[] = {SF_ACCEL_EXTERNAL_POWER};
 
 #define COUNT_OF(a) ((int)(sizeof(a) / sizeof((a)[0])))
 
-/* AttitudeEKF.reset: uninitialised, identity attitude, zero biases, P = P0 (diagonal). */
+/* reference.filter_reset: uninitialised, identity attitude, zero biases, P = P0 (diagonal). */
 static void filter_reset(Set *s)
 {
     double *p = P_(s), *q = Q_(s);
@@ -327,7 +330,7 @@ static void filter_reset(Set *s)
 
 /* ------------------------------------------------------------------ initialisation */
 
-/* TRIAD (ekf._triad): the attitude mapping up to r3 exactly and magnetic north to m's
+/* TRIAD (reference.triad): the attitude mapping up to r3 exactly and magnetic north to m's
  * horizontal part; 0 when m has no usable horizontal part. */
 static int triad(const Set *s, const double *r3, const double *m, double *q)
 {
@@ -350,7 +353,8 @@ static int triad(const Set *s, const double *r3, const double *m, double *q)
     return 1;
 }
 
-/* The strength and dip of the field m seen with the body vertical r3 (ekf._learn_mag_reference). */
+/* The strength and dip of the field m seen with the body vertical r3
+ * (reference._learn_mag_reference). */
 static void learn_mag_reference(Set *s, const double *r3, const double *m)
 {
     double mn = norm3(m);
@@ -385,7 +389,7 @@ static void project_attitude(Set *s, const double *pr, const double *add)
         }
 }
 
-/* Give the attitude error about the world vertical the std sigma (ekf._set_heading_sigma):
+/* Give the attitude error about the world vertical the std sigma (reference.set_heading_sigma):
  * with proj = I - v v^T, P_qx <- proj P_qx, P_qq <- sym(proj P_qq proj) + sigma^2/4 v v^T. */
 static void set_heading_sigma(Set *s, double sigma)
 {
@@ -421,7 +425,7 @@ static void set_tilt_sigma(Set *s, double sigma)
     project_attitude(s, pr, add);
 }
 
-/* AttitudeEKF.initialize(accel, mag): tilt from the accelerometer, heading from mag (TRIAD)
+/* reference.filter_initialize(accel, mag): tilt from the accelerometer, heading from mag (TRIAD)
  * or zero; 0 when the accelerometer is (nearly) zero (no tilt). mag may be NULL. */
 static int filter_initialize(Set *s, const double *a, const double *mag)
 {
@@ -466,7 +470,7 @@ static int filter_initialize(Set *s, const double *a, const double *mag)
 
 /* ------------------------------------------------------------------ prediction */
 
-/* q <- normalise(q (x) exp_increment(w, dt)) (ekf._exact_step). */
+/* q <- normalise(q (x) exp_increment(w, dt)) (reference.exp_increment). */
 static void exact_step(double *q, double w0, double w1, double w2, double dt)
 {
     double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3];
@@ -483,7 +487,7 @@ static void exact_step(double *q, double w0, double w1, double w2, double dt)
     q[0] = x / n; q[1] = y / n; q[2] = z / n; q[3] = w / n;
 }
 
-/* Suh's third-order step as one product q (x) p (ekf._suh3_step). */
+/* Suh's third-order step as one product q (x) p (reference.suh3_increment). */
 static void suh3_step(double *q, const double *w, const double *wp, double dt)
 {
     double w2 = dot3(w, w), t2 = dt * dt;
@@ -496,7 +500,7 @@ static void suh3_step(double *q, const double *w, const double *wp, double dt)
     p[2] = a * w[2] - b * wp[2] - c * x[2];
     p[3] = 1.0 - w2 * t2 / 6.0 + c * dot3(w, wp);
     b1 = p[0]; b2 = p[1]; b3 = p[2]; b0 = p[3];
-    o[0] = a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2;     /* ekf._qmul */
+    o[0] = a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2;     /* reference.qmul */
     o[1] = a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3;
     o[2] = a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1;
     o[3] = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3;
@@ -504,7 +508,8 @@ static void suh3_step(double *q, const double *w, const double *wp, double dt)
     q[0] = o[0] / n; q[1] = o[1] / n; q[2] = o[2] / n; q[3] = o[3] / n;
 }
 
-/* Low-pass the raw gyro, decide the gyro half of the rest condition (ekf._rest_gyro_window). */
+/* Low-pass the raw gyro, decide the gyro half of the rest condition
+ * (reference._rest_gyro_window). */
 static void rest_gyro_window(Set *s, const double *y, double dt)
 {
     double *lp = s->f + SF_LP_GYRO, l0, l1, l2, thr2, d0, d1, d2;
@@ -535,7 +540,7 @@ static void mag_rotation_window(Set *s, const double *y, double dt)
     I_(s, HAS_MAG_LP_GYRO) = 1;
 }
 
-/* The upper 3x6 block [F11, F12] of F = expm(A dt), row-major (ekf._transition_top). */
+/* The upper 3x6 block [F11, F12] of F = expm(A dt), row-major (reference.transition). */
 static void transition_top(const Set *s, double w0, double w1, double w2, double dt, double *t)
 {
     double a, b, c, rate2, theta2, s1, c1, s2, d0, d1, d2, xy, xz, yz;
@@ -575,7 +580,7 @@ static void transition_top(const Set *s, double w0, double w1, double w2, double
     t[15] = -0.5 * (cy + txz); t[16] = -0.5 * (tyz - cx); t[17] = -0.5 * (dt + s2 * d2);
 }
 
-/* P <- F P F^T + Q_d (ekf._propagate_covariance, ekf._process_noise). F is the identity
+/* P <- F P F^T + Q_d (reference.filter_predict, reference.process_noise). F is the identity
  * outside its attitude rows [F11, F12, 0]: only P's attitude rows and columns change; the
  * attitude block's upper triangle is mirrored, so P stays exactly symmetric. */
 static void propagate_covariance(Set *s, double w0, double w1, double w2, double dt)
@@ -617,7 +622,7 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
     for (k = 6; k < 9; k++) p[10 * k] += q33;
 }
 
-/* AttitudeEKF.predict(gyro, dt): propagate the attitude and the covariance over one step
+/* reference.filter_predict(gyro, dt): propagate the attitude and the covariance over one step
  * ending at this sample (dt > 0 and the gyro finite: the caller's rules ensure both).
  * bridge (a bridged IMU gap): exact with the mean of the two samples, whatever the
  * integrator and gyro_step_rate (reference.filter_predict). */
@@ -661,7 +666,7 @@ static void filter_predict(Set *s, const double *y, double dt, int bridge)
 
 /* ------------------------------------------------------------------ updates */
 
-/* Fold dx = [q_e, d b_g, d b_a] into the nominal state (ekf._apply_error):
+/* Fold dx = [q_e, d b_g, d b_a] into the nominal state (reference._apply_error):
  * q <- normalise(q (x) [q_e, 1]), biases += d b (when biases). */
 static void apply_error(Set *s, const double *dx, int biases)
 {
@@ -680,7 +685,7 @@ static void apply_error(Set *s, const double *dx, int biases)
 }
 
 /* The Kalman correction for the innovation z with the Jacobian rows hp = H P (3, 9), the
- * innovation covariance sfull = H P H^T (3, 3) and R = r (ekf._correct): S = L L^T,
+ * innovation covariance sfull = H P H^T (3, 3) and R = r (reference._correct): S = L L^T,
  * M = S^-1 = L^-T L^-1, K = P H^T M; Joseph's form as P - B B^T + U U^T with
  * B = P H^T L^-T, U = P H^T (M L - L^-T); the correction K z = P H^T (M z).
  * gate > 0: an innovation with NIS above it is not applied. */
@@ -760,7 +765,7 @@ static Update correct(Set *s, const double *z, const double *hp, const double *s
 }
 
 /* Low-pass the accelerometer, update the rest state, apply the zero-rate update at rest
- * (ekf._rest_accel_window): z = lp(y_g) - b_g, H = [0, I, 0], R = zero_rate_noise^2 I. */
+ * (reference._rest_accel_window): z = lp(y_g) - b_g, H = [0, I, 0], R = zero_rate_noise^2 I. */
 static void rest_accel_window(Set *s, const double *y, double dt)
 {
     double *lp = s->f + SF_LP_ACCEL, a, b, l0, l1, l2, d0, d1, d2, thr = PA_(s, REST_ACCEL_THRESHOLD);
@@ -792,7 +797,8 @@ static void rest_accel_window(Set *s, const double *y, double dt)
     }
 }
 
-/* Low-pass the specific force in the world frame, return it in body axes (ekf._lowpass_world):
+/* Low-pass the specific force in the world frame, return it in body axes
+ * (reference._lowpass_world):
  * lp <- a lp + (1 - a) C^T y, y <- C lp. */
 static void lowpass_world(Set *s, double *y, double dt)
 {
@@ -814,7 +820,7 @@ static void lowpass_world(Set *s, double *y, double dt)
     y[2] = c[6] * l0 + c[7] * l1 + c[8] * l2;
 }
 
-/* Suh's adaptive external-acceleration covariance (ekf._adapt_external_accel): U = mean of
+/* Suh's adaptive external-acceleration covariance (reference._adapt_external_accel): U = mean of
  * r r^T over the last three innovations = sum lambda_i u_i u_i^T, mu_i = u_i^T S0 u_i with
  * S0 = H P H^T + R; R_ext = sum over lambda_i > mu_i of (lambda_i - mu_i) u_i u_i^T when
  * max(lambda_i - mu_i) >= gamma. Adds R_ext to r (3x3, in place). */
@@ -900,7 +906,7 @@ static void accel_gate_after(Set *s, double gate, double nis)
     }
 }
 
-/* AttitudeEKF.update_accel(y, cov): tilt and accelerometer bias. H = [2 [c x], 0, I] with
+/* reference.filter_update_accel(y, cov): tilt and accelerometer bias. H = [2 [c x], 0, I] with
  * c = C(q) g, innovation y - c - b_a. cov: the message's R (3x3) or NULL (accel_noise^2 I). */
 static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
 {
@@ -1075,7 +1081,7 @@ static double mag_disturbance(Set *s, const double *y, const double *r3)
     return 0.0;
 }
 
-/* The heading-only magnetometer correction (ekf._correct_heading): H = [2 [c x], 0, 0],
+/* The heading-only magnetometer correction (reference._correct_heading): H = [2 [c x], 0, 0],
  * gain K = e k^T with e = [u, 0, 0] and k = S^-1 (P H^T)^T e; Joseph's form for it is
  * P - e g^T - g e^T with g = P H^T k - (k^T S k / 2) e; the correction (k . z) u. */
 static Update correct_heading(Set *s, const double *z, const double *c, const double *r,
@@ -1150,7 +1156,7 @@ static Update correct_heading(Set *s, const double *z, const double *c, const do
     return out;
 }
 
-/* AttitudeEKF.update_mag(y, cov): heading only; the first sample after an initialisation
+/* reference.filter_update_mag(y, cov): heading only; the first sample after an initialisation
  * without one sets the heading (TRIAD). cov: the message's R or NULL (mag_noise^2 I). */
 static Update filter_update_mag(Set *s, const double *y, const double *cov)
 {
