@@ -31,7 +31,6 @@ import json
 import math
 import os
 from pathlib import Path
-import signal
 import struct
 import subprocess
 import sys
@@ -44,6 +43,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+from estimator.interrupt import stop_process  # noqa: E402
 
 WARMUP_S = 1.0  # published before the measured window (node start-up, discovery)
 TAIL_S = 1.0  # waited after the last message for the last poses
@@ -83,12 +84,7 @@ def stop_node(node):
     """Stop the node process (SIGINT; killed after 10 s) and rclpy; return its exit code."""
     import rclpy
 
-    node.send_signal(signal.SIGINT)
-    try:
-        rc = node.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        node.kill()
-        rc = node.wait()
+    rc, _ = stop_process(node)
     rclpy.try_shutdown()
     return rc
 
@@ -261,13 +257,9 @@ def _start_node(ns, env, message_path, executor):
 
 
 def _stop(proc):
-    proc.send_signal(signal.SIGINT)
-    try:
-        return proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        return None
+    """Stop ``proc`` as ``stop_node`` does; return its exit code, None when it was killed."""
+    rc, killed = stop_process(proc)
+    return None if killed else rc
 
 
 def callback_costs(n=2000):

@@ -24,7 +24,6 @@ import math
 import os
 from pathlib import Path
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -33,6 +32,7 @@ import time
 import numpy as np
 
 from estimator.bag import bag_world_frame
+from estimator.interrupt import stop_process
 
 NODE_EXECUTABLE = 'attitude_estimator'
 GROUND_TRUTH_TOPIC = '/ground_truth/pose'
@@ -332,13 +332,8 @@ def run(args):
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            rc = proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            rc = proc.wait()
+        rc, killed = stop_process(proc)
+        if killed:
             print('demo: the node did not stop within 10 s of SIGINT; killed',
                   file=sys.stderr)
         log.close()

@@ -20,6 +20,7 @@ import os
 from pathlib import Path
 import shutil
 import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -56,6 +57,21 @@ def restore_sigterm(previous):
     """Put back the SIGTERM handler ``handle_sigterm`` replaced (None: nothing to do)."""
     if previous is not None:
         signal.signal(signal.SIGTERM, previous)
+
+
+def stop_process(proc, timeout=10.0):
+    """Stop a child process with SIGINT, killing it when it has not exited ``timeout`` s later.
+
+    :param proc: a ``subprocess.Popen`` (one that has already exited is only waited for).
+    :param timeout: s to wait for the exit after SIGINT.
+    :returns: ``(exit code, killed)``: killed is True when SIGKILL was needed.
+    """
+    proc.send_signal(signal.SIGINT)  # Popen sends nothing once the process has exited
+    try:
+        return proc.wait(timeout=timeout), False
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait(), True
 
 
 def exit_code(exc):

@@ -159,3 +159,21 @@ def test_cli_sigterm_handler_is_for_the_command_only(tmp_path, capsys):
     assert cli.main(['replay', str(tmp_path / 'missing')]) == 2
     assert signal.getsignal(signal.SIGTERM) is before
     assert 'no such bag' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('ignores_sigint', [False, True])
+def test_stop_process_interrupts_then_kills(ignores_sigint):
+    """``stop_process``: SIGINT ends a child; one that ignores it is killed after the timeout."""
+    from estimator.interrupt import stop_process
+
+    ignore = 'signal.signal(signal.SIGINT, signal.SIG_IGN); ' if ignores_sigint else ''
+    proc = subprocess.Popen([sys.executable, '-c', f'import signal, sys, time; {ignore}'
+                             'print("ready", flush=True); time.sleep(60)'],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == 'ready'
+    rc, killed = stop_process(proc, timeout=1.0)
+    proc.stdout.close()
+    assert killed is ignores_sigint
+    # an uncaught KeyboardInterrupt ends Python by SIGINT itself (exit code -2)
+    assert rc == (-signal.SIGKILL if ignores_sigint else -signal.SIGINT)
+    assert stop_process(proc, timeout=1.0) == (rc, False)  # exited: only waited for
