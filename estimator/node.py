@@ -520,7 +520,11 @@ def _make_node_class():
             rate = self._gate.rate(now_ns)
             values = [('publish_rate', 'nan' if math.isnan(rate) else f'{rate:.6g}'),
                       ('published', self._gate.published),
-                      ('message_path', self._core.node_settings.message_path)]
+                      ('message_path', self._core.node_settings.message_path),
+                      # Matched on the node's side: a subscriber seen in the graph can still
+                      # miss the first estimates until these count it.
+                      ('pose_subscribers', self._pose_pub.get_subscription_count()),
+                      ('imu_subscribers', self._imu_pub.get_subscription_count())]
             values += sorted(self._codec.counts.items())
             return values
 

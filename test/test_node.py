@@ -594,7 +594,18 @@ def wait_matched(h, timeout_s=CEILING_S):
     subs = [s for s in h.node.subscriptions if not s.topic_name.endswith('diagnostics')]
     assert h.spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), timeout_s), \
         'the outputs of the node did not match'
-    h.spin_for(0.2)  # the node's writers match the harness's readers at about the same time
+    # The node's writers match the harness's readers on their own time (0.2 s was not always
+    # enough under load): wait for the node's diagnostics to count the harness's readers.
+    assert h.spin_until(lambda: _node_sees_outputs_matched(h), timeout_s), \
+        'the node did not see its outputs subscribed'
+
+
+def _node_sees_outputs_matched(h):
+    for _, s in reversed(h.diags):
+        values = {kv.key: kv.value for kv in s.values}
+        return (int(values.get('pose_subscribers', 0)) > 0
+                and int(values.get('imu_subscribers', 0)) > 0)
+    return False
 
 
 def _imu_indices(evs):
