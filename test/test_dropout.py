@@ -103,8 +103,8 @@ def test_an_inconsistent_prior_is_reinitialised_from_the_message():
     _feed(core, range(200))
     tilted = quat.rotation_matrix(quat.from_euler(0.9, 0.0, 0.0)) @ np.array([0, 0, G])
     est = core.on_imu(_msg(300, accel=tilted))  # tilted 52 deg while unseen
-    # the update whose NIS says so is skipped by the default NIS gate (30) as well
-    assert core.counters == {'imu_gap_inconsistent': 1, 'accel_nis_gate': 1}
+    # Counted once: the gap's check, not the default NIS gate (30), judges this update.
+    assert core.counters == {'imu_gap_inconsistent': 1}
     assert core.last_nis_accel > NodeSettings().gap_nis_threshold
     roll = quat.to_euler(est.orientation)[0]
     assert abs(roll - 0.9) < 1e-6  # the tilt of this message, as an initialisation gives

@@ -231,9 +231,9 @@ def test_jump_back_and_gap_reinitialise_from_the_message(case):
     second = run(core, again)
     # The loop's first magnetometer sample comes before its first IMU sample: 3 s older than
     # the filter time, it is dropped as stale.
-    # (gap: the update whose NIS says so is skipped by the default NIS gate as well)
+    # (gap: the gap's check, not the NIS gate, judges the update that ends it: counted once)
     assert core.counters == ({reason: 1, 'mag_stale': 1} if case == 'jump_back'
-                             else {reason: 1, 'accel_nis_gate': 1})
+                             else {reason: 1})
     # From the jump on, the core is a fresh core started at that message (no pending mag).
     drop = 1 if again[0][0] == MAG else 0
     fresh = run(EstimatorCore(), again[drop:])
@@ -474,8 +474,8 @@ def test_replay_counts_bad_content_and_every_estimate_is_healthy(tmp_path):
     n_dup = len(dup)
     assert result.counters == {'imu_nonfinite': 2, 'imu_zero_stamp': 1, 'mag_zero_stamp': 1,
                                'mag_nonfinite': 1, 'accel_free_fall': 1,
-                               'imu_duplicate_stamp': n_dup, 'imu_gap_inconsistent': 1,
-                               'accel_nis_gate': 1}  # the gap's end: gated, re-initialised
+                               'imu_duplicate_stamp': n_dup,
+                               'imu_gap_inconsistent': 1}  # the gap's end: re-initialised
     assert len(result.stamps_ns) == 900 + 1  # every good IMU message and the free-fall one
     assert np.all(np.isfinite(result.q))
     np.testing.assert_allclose(np.linalg.norm(result.q, axis=1), 1.0, atol=1e-12)

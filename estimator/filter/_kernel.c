@@ -906,9 +906,11 @@ static void accel_gate_after(Set *s, double gate, double nis)
     }
 }
 
-/* reference.filter_update_accel(y, cov): tilt and accelerometer bias. H = [2 [c x], 0, I] with
- * c = C(q) g, innovation y - c - b_a. cov: the message's R (3x3) or NULL (accel_noise^2 I). */
-static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
+/* reference.filter_update_accel(y, cov, gap_check): tilt and accelerometer bias. H = [2 [c x],
+ * 0, I] with c = C(q) g, innovation y - c - b_a. cov: the message's R (3x3) or NULL
+ * (accel_noise^2 I). gap_check: the sample ending a bridged gap, checked by core_on_imu
+ * instead of the NIS gate (gate and its timer untouched). */
+static Update filter_update_accel(Set *s, const double *y_in, const double *cov, int gap_check)
 {
     Update out = {0, RS_OK, NAN};
     double y[3] = {y_in[0], y_in[1], y_in[2]}, r[9], dt, c0, c1, c2, z[3], h[3], gate;
@@ -940,7 +942,7 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
             r[0] += re; r[4] += re; r[8] += re;
         }
     }
-    gate = accel_gate(s);  /* before H P: an opening gate resets the tilt's covariance */
+    gate = gap_check ? 0.0 : accel_gate(s);  /* before H P: an opening gate resets P_tilt */
     /* C(q) g with g = g_z e_z: g_z times C's third column */
     c0 = 2.0 * (q[0] * q[2] - q[3] * q[1]) * gz;
     c1 = 2.0 * (q[1] * q[2] + q[3] * q[0]) * gz;
@@ -971,7 +973,7 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov)
     out = correct(s, z, hp, sf, r, gate, RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE,
                   RS_ACCEL_NIS_GATE);
     if (out.reason == RS_ACCEL_NIS_GATE) I_(s, SKIPPED_NIS) += 1;
-    accel_gate_after(s, gate, out.nis);
+    if (!gap_check) accel_gate_after(s, gate, out.nis);
     return out;
 }
 
@@ -1360,7 +1362,8 @@ static int core_on_imu(Set *s, int64_t t, const double *v, int32_t flags, const 
             F_(s, LAST_NIS_ACCEL) = NAN;
         } else {
             const double *r = message_r(s, flags, cov, RS_ACCEL_COV_INVALID, &last);
-            Update res = filter_update_accel(s, accel, r);
+            int gap_check = bridged && s->ru[RU_GAP_NIS_THRESHOLD] > 0.0;
+            Update res = filter_update_accel(s, accel, r, gap_check);
             I_(s, LAST_ACCEL_REASON) = res.reason;
             F_(s, LAST_NIS_ACCEL) = res.nis;
             if (!res.accepted) count(s, res.reason, &last);

@@ -769,13 +769,16 @@ def _adapt_external_accel(st, z, h, r):
     return r + x.R_external
 
 
-def filter_update_accel(st, y, r):
+def filter_update_accel(st, y, r, gap_check=False):
     """Update tilt and accelerometer bias from one accelerometer sample.
 
     ``z = y - (C(q) g + b_a)``, ``H_a = [2 [(C g) x], 0, I]`` with ``g = g_z e_z`` (world).
 
     :param y: specific force, m/s^2, body (3,).
     :param r: its covariance R (3, 3), (m/s^2)^2.
+    :param gap_check: True for the sample ending a bridged gap while ``gap_nis_threshold``
+        is on: the NIS gate is not applied (nor its timer moved); the gap's consistency check
+        on this NIS decides instead (``core_on_imu``).
     :returns: ``(accepted, reason, nis)``.
     """
     x, p, sw = st.x, st.p, st.sw
@@ -793,7 +796,8 @@ def filter_update_accel(st, y, r):
         y = _lowpass_world(st, y, dt)
         if p.accel_external_gain > 0.0:  # the accelerometer's shaking adds to its noise
             r = r + (p.accel_external_gain ** 2 * x.accel_external_power) * EYE3
-    gate = _accel_gate(st)  # before P is read: an opening gate resets the tilt's covariance
+    # Before P is read: an opening gate resets the tilt's covariance.
+    gate = 0.0 if gap_check else _accel_gate(st)
     g_body = dcm(x.q) @ np.array((0.0, 0.0, st.c.g_z))
     z = y - (g_body + x.accel_bias)
     h = np.zeros((3, 9))
@@ -804,7 +808,8 @@ def filter_update_accel(st, y, r):
     accepted, reason, nis = _correct(st, z, h, r, gate=gate)
     if reason == 'nis_gate':
         x.skipped_nis += 1
-    _accel_gate_after(st, gate, nis)
+    if not gap_check:
+        _accel_gate_after(st, gate, nis)
     return accepted, reason, nis
 
 
@@ -1139,7 +1144,9 @@ def core_on_imu(st, t, v, flags, cov):
     A step longer than ``max_dt`` and at most ``max_gap`` is bridged (``gap_covariance``)
     and counted ``imu_gap_bridged``, unless the message's accelerometer NIS against the
     bridged prior exceeds ``gap_nis_threshold``: then the filter is re-initialised from it
-    (``imu_gap_inconsistent``). A longer step re-initialises it (``imu_gap``).
+    (``imu_gap_inconsistent``). That check takes the place of the NIS gate for this one
+    update (the gate would count a re-initialising message twice). A longer step
+    re-initialises it (``imu_gap``).
 
     :param t: header stamp, int ns.
     :param v: gyro rad/s then specific force m/s^2, body (6,).
@@ -1198,7 +1205,8 @@ def core_on_imu(st, t, v, flags, cov):
             x.last_nis_accel = np.nan
         else:
             r = _measurement_r(st, flags, cov, st.c.r_accel, 'accel_cov_invalid', ev)
-            accepted, reason, nis = filter_update_accel(st, accel, r)
+            gap_check = bridged and sw.gap_nis_threshold > 0.0
+            accepted, reason, nis = filter_update_accel(st, accel, r, gap_check)
             x.last_accel_reason = _ACCEL_REASON[reason]
             x.last_nis_accel = nis
             if not accepted:
