@@ -34,6 +34,7 @@ IMU_OUT_TOPIC = 'imu/data'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 RESET_SERVICE = '~/reset'
 SUBSCRIPTION_DEPTH = 50
+OUTPUT_DEPTH = 100  # history of attitude/pose and imu/data (reliable)
 TF_TOPIC = '/tf'
 
 _FILTER_NAMES = frozenset(f.name for f in fields(FilterSettings))
@@ -226,8 +227,10 @@ def _make_node_class():
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SUBSCRIPTION_DEPTH,
                              reliability=reliability,
                              durability=QoSDurabilityPolicy.VOLATILE)
-            self._pose_pub = self.create_publisher(PoseStamped, POSE_TOPIC, 10)
-            self._imu_pub = self.create_publisher(Imu, IMU_OUT_TOPIC, 10)
+            # 0.1 s of history at 1 kHz: a reliable subscriber (a recorder) that falls behind
+            # under load gets what DDS must send again (depth 10 lost estimates in tests).
+            self._pose_pub = self.create_publisher(PoseStamped, POSE_TOPIC, OUTPUT_DEPTH)
+            self._imu_pub = self.create_publisher(Imu, IMU_OUT_TOPIC, OUTPUT_DEPTH)
             self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
             self._mag_msg_class = MagneticField
             self._qos = qos

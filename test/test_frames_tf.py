@@ -135,6 +135,9 @@ class _Capture:
     def publish(self, msg):
         self.msgs.append(msg)
 
+    def get_subscription_count(self):
+        return 1  # the test itself (the node's diagnostics report it)
+
 
 @pytest.fixture()
 def rclpy_context():

@@ -600,6 +600,14 @@ def wait_matched(h, timeout_s=CEILING_S):
         'the node did not see its outputs subscribed'
 
 
+def _missing(expect, msgs):
+    """Describe how the stamps of ``msgs`` differ from ``expect`` (int ns), for a failure."""
+    got = [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in msgs]
+    gone = [i for i, t in enumerate(expect) if t not in set(got)]
+    extra = [t for t in got if t not in set(expect)]
+    return f'{len(got)} of {len(expect)}; missing indices {gone[:10]}; unexpected {extra[:5]}'
+
+
 def _node_sees_outputs_matched(h):
     for _, s in reversed(h.diags):
         values = {kv.key: kv.value for kv in s.values}
@@ -884,7 +892,8 @@ def test_publish_decimation(start_node, harness, events, bag_slice, tmp_path):
     assert [t for t, _ in harness.poses] == expect
     want = _offline(evs, fs, ns)
     assert all(_q_close(q, want[t]) for t, q in harness.poses)
-    assert harness.spin_until(lambda: len(harness.imu_out) == len(expect), CEILING_S)
+    assert harness.spin_until(lambda: len(harness.imu_out) == len(expect), CEILING_S), \
+        _missing(expect, harness.imu_out)
     assert harness.spin_until(
         lambda: last_values().get('published') == str(len(expect)), CEILING_S)
     # ... and once the input stops, a period with nothing published.
