@@ -136,6 +136,16 @@
     #   the accelerometer variance, so that a quiet accelerometer is trusted and a shaken one
     #   is not; 0 = off
     accel_external_gain: 0.0
+    # Online hard-iron estimate: learn a body-fixed offset b (on top of mag_hard_iron /
+    #   mag_soft_iron) by a sphere fit |m - b| = r of the magnetometer samples with this
+    #   forgetting time constant, and subtract it before the filter along the directions the
+    #   rotation has observed (mag_online_hard_iron_min_spread); 0 = off [s]
+    mag_online_hard_iron_time_constant: 0.0
+    # Online hard-iron estimate: a direction is observed when the std of the samples along it
+    #   is at least this fraction of the field strength (the body turned by about +-20 deg
+    #   across it); a systematic norm error e then moves the offset by at most e over this
+    #   fraction
+    mag_online_hard_iron_min_spread: 0.2
     # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
     #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
     world_frame_id: ''

@@ -307,6 +307,17 @@ class FilterSettings(_Validated):
         'specific force about its world-frame low-pass (the external acceleration, same time '
         'constant) to the accelerometer variance, so that a quiet accelerometer is trusted '
         'and a shaken one is not; 0 = off', low=0.0, high=100.0)
+    mag_online_hard_iron_time_constant: float = setting(
+        0.0, 'Online hard-iron estimate: learn a body-fixed offset b (on top of mag_hard_iron / '
+        'mag_soft_iron) by a sphere fit |m - b| = r of the magnetometer samples with this '
+        'forgetting time constant, and subtract it before the filter along the directions the '
+        'rotation has observed (mag_online_hard_iron_min_spread); 0 = off', unit='s',
+        low=0.0, high=1e5)
+    mag_online_hard_iron_min_spread: float = setting(
+        0.2, 'Online hard-iron estimate: a direction is observed when the std of the samples '
+        'along it is at least this fraction of the field strength (the body turned by about '
+        '+-20 deg across it); a systematic norm error e then moves the offset by at most e '
+        'over this fraction', low=1e-3, high=1.0)
 
 
 @dataclass(frozen=True)

@@ -1422,12 +1422,154 @@ static void mag_calibrate(const double *ru, const double *m, const double *cov, 
         for (j = 0; j < 3; j++) cov_out[3 * i + j] = dot3(sc + 3 * i, sm + 3 * j);
 }
 
+/* ------------------------------------------------------------ online hard iron */
+
+/* A sample farther than this times the fit's RMS radius from the applied offset is not
+ * learned (reference.IRON_OUTLIER_FACTOR). */
+#define IRON_OUTLIER_FACTOR 2.0
+
+/* reference._iron_radius_square: the weighted mean of |m - b|^2. */
+static double iron_radius_square(const Set *s, const double *b)
+{
+    return F_(s, MAG_IRON_MEAN_SQUARE) - 2.0 * dot3(s->f + SF_MAG_IRON_MEAN, b) + dot3(b, b);
+}
+
+/* reference._iron_learn: add m (y = |m|^2) to the exponentially weighted moments. */
+static void iron_learn(Set *s, const double *m, double y, double lam)
+{
+    double w = lam * F_(s, MAG_IRON_WEIGHT) + 1.0, a = 1.0 / w, d[3], e;
+    double *mean = s->f + SF_MAG_IRON_MEAN, *c = s->f + SF_MAG_IRON_COVARIANCE;
+    double *cr = s->f + SF_MAG_IRON_CROSS;
+    int i, j;
+    for (i = 0; i < 3; i++) d[i] = m[i] - mean[i];
+    e = y - F_(s, MAG_IRON_MEAN_SQUARE);
+    F_(s, MAG_IRON_WEIGHT) = w;
+    for (i = 0; i < 3; i++) mean[i] = mean[i] + a * d[i];
+    F_(s, MAG_IRON_MEAN_SQUARE) = F_(s, MAG_IRON_MEAN_SQUARE) + a * e;
+    for (i = 0; i < 3; i++)
+        for (j = i; j < 3; j++)
+            c[3 * i + j] = c[3 * j + i] = (1.0 - a) * (c[3 * i + j] + a * d[i] * d[j]);
+    for (i = 0; i < 3; i++) cr[i] = (1.0 - a) * (cr[i] + a * d[i] * e);
+    F_(s, MAG_IRON_SQUARE_VARIANCE) = (1.0 - a) * (F_(s, MAG_IRON_SQUARE_VARIANCE) + a * e * e);
+}
+
+/* reference._iron_solve: the offset the fit observes (b_old held along unobserved
+ * directions) into b; returns the number of observed directions (0: b = b_old). */
+static int iron_solve(const Set *s, double *b)
+{
+    const double *b_old = s->f + SF_MAG_IRON_OFFSET, *cr = s->f + SF_MAG_IRON_CROSS;
+    double r2 = iron_radius_square(s, b_old), lam[3], v[9], bound, explained = 0.0, tol;
+    double residual;
+    int i, k, observed = 0;
+    for (i = 0; i < 3; i++) b[i] = b_old[i];
+    if (!(r2 > 0.0)) return 0;
+    jacobi_eig3(s->f + SF_MAG_IRON_COVARIANCE, lam, v);
+    bound = PA_(s, MAG_ONLINE_HARD_IRON_MIN_SPREAD) * PA_(s, MAG_ONLINE_HARD_IRON_MIN_SPREAD) * r2;
+    for (k = 0; k < 3; k++) {
+        double vk[3], along, coef;
+        if (!(lam[k] >= bound && lam[k] > 0.0)) continue;
+        for (i = 0; i < 3; i++) vk[i] = v[3 * i + k];
+        along = dot3(vk, cr);
+        coef = along / (2.0 * lam[k]) - dot3(vk, b_old);
+        for (i = 0; i < 3; i++) b[i] = b[i] + coef * vk[i];
+        explained += along * along / lam[k];
+        observed += 1;
+    }
+    tol = PA_(s, MAG_NORM_TOLERANCE);
+    residual = F_(s, MAG_IRON_SQUARE_VARIANCE) - explained;
+    if (residual < 0.0) residual = 0.0;
+    if (observed == 0 || (tol > 0.0 && residual > 4.0 * tol * tol * r2 * r2)) {
+        for (i = 0; i < 3; i++) b[i] = b_old[i];
+        return 0;
+    }
+    return observed;
+}
+
+/* reference._iron_realign: realign the heading and relearn the reference after the offset
+ * moved to b. */
+static void iron_realign(Set *s, const double *b)
+{
+    int k;
+    for (k = 0; k < 3; k++) s->f[SF_MAG_IRON_REFERENCE_OFFSET + k] = b[k];
+    if (!(I_(s, INITIALIZED) && s->sw[SW_USE_MAG])) return;
+    I_(s, MAG_IRON_REALIGNMENTS) += 1;
+    I_(s, HEADING_ALIGNED) = 0;
+    if (s->sw[SW_LEARN_MAGNETIC_REFERENCE]) {
+        F_(s, MAG_STRENGTH) = NAN;
+        F_(s, MAG_DIP) = NAN;
+        update_mag_reference(s);
+    }
+    F_(s, MAG_CANDIDATE_STRENGTH) = NAN;
+    F_(s, MAG_CANDIDATE_DIP) = NAN;
+    F_(s, MAG_CANDIDATE_TIME) = 0.0;
+    I_(s, MAG_DISTURBED) = 0;
+    F_(s, MAG_DISTURBED_SINCE) = NAN;
+}
+
+/* reference._iron_heading_variance: grow the heading std by |step| / h (h the reference's
+ * horizontal strength): heading variance += 2 sigma delta + delta^2. */
+static void iron_heading_variance(Set *s, const double *step)
+{
+    double h, moved, delta, r3[3], pr[3], sigma2, var, *p = P_(s);
+    int i, j;
+    if (!(I_(s, INITIALIZED) && I_(s, HEADING_ALIGNED) && s->sw[SW_USE_MAG]) ||
+            isnan(F_(s, MAG_STRENGTH)))
+        return;
+    h = F_(s, MAG_STRENGTH) * cos(F_(s, MAG_DIP));
+    moved = dot3(step, step);
+    if (!(h > 0.0 && moved > 0.0)) return;
+    delta = sqrt(moved) / h;
+    vertical_in_body(s, r3);
+    for (i = 0; i < 3; i++) pr[i] = dot3(p + 9 * i, r3);
+    sigma2 = 4.0 * dot3(r3, pr);
+    var = 2.0 * sqrt(sigma2 > 0.0 ? sigma2 : 0.0) * delta + delta * delta;
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) p[9 * i + j] += (0.25 * var) * (r3[i] * r3[j]);
+}
+
+/* reference.online_hard_iron: learn m (stamp t) into the fit; out = m - b (applied). */
+static void online_hard_iron(Set *s, int64_t t, const double *m, double *out)
+{
+    double *b = s->f + SF_MAG_IRON_OFFSET, y = dot3(m, m), d[3], lam, r2, b_new[3], moved[3];
+    double tol;
+    int k;
+    for (k = 0; k < 3; k++) d[k] = m[k] - b[k];
+    if (F_(s, MAG_IRON_WEIGHT) > 0.0) {
+        double dt;
+        r2 = iron_radius_square(s, b);
+        if (dot3(d, d) > IRON_OUTLIER_FACTOR * IRON_OUTLIER_FACTOR * r2) {
+            I_(s, MAG_IRON_OUTLIERS) += 1;
+            for (k = 0; k < 3; k++) out[k] = d[k];
+            return;
+        }
+        dt = (double)(t - I_(s, MAG_IRON_LAST_NS)) * 1e-9;
+        if (dt < 0.0) dt = 0.0;
+        lam = exp(-dt / PA_(s, MAG_ONLINE_HARD_IRON_TIME_CONSTANT));
+    } else {
+        lam = 0.0;
+    }
+    iron_learn(s, m, y, lam);
+    I_(s, MAG_IRON_LAST_NS) = t;
+    I_(s, MAG_IRON_SAMPLES) += 1;
+    I_(s, MAG_IRON_OBSERVED) = iron_solve(s, b_new);
+    for (k = 0; k < 3; k++) {
+        moved[k] = b_new[k] - b[k];
+        b[k] = b_new[k];
+    }
+    iron_heading_variance(s, moved);
+    r2 = iron_radius_square(s, b_new);
+    tol = PA_(s, MAG_NORM_TOLERANCE);
+    for (k = 0; k < 3; k++) moved[k] = b_new[k] - s->f[SF_MAG_IRON_REFERENCE_OFFSET + k];
+    if (tol > 0.0 && dot3(moved, moved) > tol * tol * r2) iron_realign(s, b_new);
+    for (k = 0; k < 3; k++) out[k] = m[k] - b_new[k];
+}
+
 /* EstimatorCore.on_mag: returns the event's outcome. */
 static int core_on_mag(Set *s, int64_t t, const double *m, int32_t flags, const double *cov)
 {
     int last = -1, k;
     const double *r = NULL;
-    double m_cal[3], cov_cal[9];
+    double m_cal[3], cov_cal[9], m_iron[3];
     Update res;
     if (!finite3(m)) { count(s, RS_MAG_NONFINITE, &last); return last; }
     if (max_abs3(m) > PLAUSIBLE_MAG) { count(s, RS_MAG_IMPLAUSIBLE, &last); return last; }
@@ -1443,6 +1585,10 @@ static int core_on_mag(Set *s, int64_t t, const double *m, int32_t flags, const 
         mag_calibrate(s->ru, m, c, m_cal, cov_cal);
         m = m_cal;
         if (c != NULL) cov = cov_cal;
+    }
+    if (PA_(s, MAG_ONLINE_HARD_IRON_TIME_CONSTANT) > 0.0) {
+        online_hard_iron(s, t, m, m_iron);
+        m = m_iron;
     }
     if (!I_(s, INITIALIZED)) {
         for (k = 0; k < 3; k++) s->f[SF_PENDING_MAG + k] = m[k];

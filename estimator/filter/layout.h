@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "ecbbe00f6daa7171"
+#define LAYOUT_HASH "1aee84f9e8d768aa"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -68,7 +68,9 @@
 #define PA_ACCEL_REST_NOISE 31  /* () FilterSettings [m/s^2] */
 #define PA_ACCEL_GATE_TIMEOUT 32  /* () FilterSettings [s] */
 #define PA_ACCEL_EXTERNAL_GAIN 33  /* () FilterSettings */
-#define PA_SIZE 34
+#define PA_MAG_ONLINE_HARD_IRON_TIME_CONSTANT 34  /* () FilterSettings [s] */
+#define PA_MAG_ONLINE_HARD_IRON_MIN_SPREAD 35  /* () FilterSettings */
+#define PA_SIZE 36
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */
@@ -115,7 +117,15 @@
 #define SF_MAG_REJECTION_TIME 143  /* () rejection time spent of mag_max_rejection_time [s] */
 #define SF_ACCEL_GATED_SINCE 144  /* () filter time the accelerometer NIS went above the gate (NaN: below it) [s] */
 #define SF_ACCEL_EXTERNAL_POWER 145  /* () low-passed |C^T y - lp|^2: power of the specific force about its world low-pass [(m/s^2)^2] */
-#define SF_SIZE 146
+#define SF_MAG_IRON_WEIGHT 146  /* () online hard iron: weight W of the sphere fit (0: none) */
+#define SF_MAG_IRON_MEAN 147  /* (3,) online hard iron: weighted mean of the samples m [T] */
+#define SF_MAG_IRON_MEAN_SQUARE 150  /* () online hard iron: weighted mean of |m|^2 [T^2] */
+#define SF_MAG_IRON_COVARIANCE 151  /* (3, 3) online hard iron: weighted covariance of m [T^2] */
+#define SF_MAG_IRON_CROSS 160  /* (3,) online hard iron: weighted covariance of m, |m|^2 [T^3] */
+#define SF_MAG_IRON_SQUARE_VARIANCE 163  /* () online hard iron: weighted variance of |m|^2 [T^4] */
+#define SF_MAG_IRON_OFFSET 164  /* (3,) online hard iron: offset b applied (sensor axes) [T] */
+#define SF_MAG_IRON_REFERENCE_OFFSET 167  /* (3,) online hard iron: b when the heading and reference were last (re)aligned [T] */
+#define SF_SIZE 170
 
 /* SI: int64 */
 #define SI_INITIALIZED 0  /* () the filter has been initialised [bool] */
@@ -145,7 +155,12 @@
 #define SI_MAG_NEW_FIELD_RENEWALS 59  /* () filter: references renewed by a new field [count] */
 #define SI_MAG_REDUCED_GAIN_UPDATES 60  /* () filter: disturbed samples used with R inflated (mag_max_rejection_time) [count] */
 #define SI_ACCEL_GATE_TIMEOUTS 61  /* () filter: accelerometer updates above the gate accepted after accel_gate_timeout [count] */
-#define SI_SIZE 62
+#define SI_MAG_IRON_LAST_NS 62  /* () online hard iron: stamp of the last learned sample [ns] */
+#define SI_MAG_IRON_SAMPLES 63  /* () online hard iron: samples learned [count] */
+#define SI_MAG_IRON_OUTLIERS 64  /* () online hard iron: samples not learned (outliers) [count] */
+#define SI_MAG_IRON_OBSERVED 65  /* () online hard iron: directions observed at the last sample (0-3) [count] */
+#define SI_MAG_IRON_REALIGNMENTS 66  /* () online hard iron: heading and reference realigned after the offset moved [count] */
+#define SI_SIZE 67
 
 /* RE: float64 */
 #define RE_Q 0  /* (4,) attitude [x, y, z, w] */

@@ -239,6 +239,15 @@ STATE_F = Block('SF', np.float64, [
           'filter time the accelerometer NIS went above the gate (NaN: below it)'),
     Field('accel_external_power', (), '(m/s^2)^2',
           'low-passed |C^T y - lp|^2: power of the specific force about its world low-pass'),
+    Field('mag_iron_weight', (), '', 'online hard iron: weight W of the sphere fit (0: none)'),
+    Field('mag_iron_mean', (3,), 'T', 'online hard iron: weighted mean of the samples m'),
+    Field('mag_iron_mean_square', (), 'T^2', 'online hard iron: weighted mean of |m|^2'),
+    Field('mag_iron_covariance', (3, 3), 'T^2', 'online hard iron: weighted covariance of m'),
+    Field('mag_iron_cross', (3,), 'T^3', 'online hard iron: weighted covariance of m, |m|^2'),
+    Field('mag_iron_square_variance', (), 'T^4', 'online hard iron: weighted variance of |m|^2'),
+    Field('mag_iron_offset', (3,), 'T', 'online hard iron: offset b applied (sensor axes)'),
+    Field('mag_iron_reference_offset', (3,), 'T',
+          'online hard iron: b when the heading and reference were last (re)aligned'),
 ])
 
 STATE_I = Block('SI', np.int64, [
@@ -271,6 +280,13 @@ STATE_I = Block('SI', np.int64, [
           'inflated (mag_max_rejection_time)'),
     Field('accel_gate_timeouts', (), 'count',
           'filter: accelerometer updates above the gate accepted after accel_gate_timeout'),
+    Field('mag_iron_last_ns', (), 'ns', 'online hard iron: stamp of the last learned sample'),
+    Field('mag_iron_samples', (), 'count', 'online hard iron: samples learned'),
+    Field('mag_iron_outliers', (), 'count', 'online hard iron: samples not learned (outliers)'),
+    Field('mag_iron_observed', (), 'count', 'online hard iron: directions observed at the last '
+          'sample (0-3)'),
+    Field('mag_iron_realignments', (), 'count',
+          'online hard iron: heading and reference realigned after the offset moved'),
 ])
 
 # ---------------------------------------------------------------------- record

@@ -1248,6 +1248,167 @@ def calibrate_mag(sw, m, cov):
     return out, np.array([[_dot3(sc[i], s[j]) for j in range(3)] for i in range(3)]).reshape(9)
 
 
+# The online hard-iron estimate (``mag_online_hard_iron_time_constant`` > 0) learns only
+# samples within this factor of the fit's RMS radius about the applied offset: a sample of a
+# sphere of radius r about b lies within |b| + r <= sqrt(2 (|b|^2 + r^2)) of the origin, so no
+# sphere sample is refused even before any offset is applied; a spike of several fields is.
+IRON_OUTLIER_FACTOR = 2.0
+
+
+def _iron_learn(x, m, y, lam):
+    """Add the sample ``m`` (``y = |m|^2``) to the exponentially weighted moments.
+
+    With ``W <- lam W + 1``, ``a = 1 / W``, ``d = m - mean``, ``e = y - mean_square``
+    (West 1979, weighted incremental moments): ``mean += a d``, ``mean_square += a e``,
+    ``Cov <- (1 - a) (Cov + a d d^T)``, ``cross <- (1 - a) (cross + a d e)``,
+    ``var_y <- (1 - a) (var_y + a e^2)``.
+    """
+    w = lam * x.mag_iron_weight + 1.0
+    a = 1.0 / w
+    mean = x.mag_iron_mean
+    d = [float(m[0]) - mean[0], float(m[1]) - mean[1], float(m[2]) - mean[2]]
+    e = y - x.mag_iron_mean_square
+    x.mag_iron_weight = w
+    x.mag_iron_mean = [mean[i] + a * d[i] for i in range(3)]
+    x.mag_iron_mean_square = x.mag_iron_mean_square + a * e
+    c = x.mag_iron_covariance.copy()
+    for i in range(3):
+        for j in range(i, 3):
+            c[i, j] = c[j, i] = (1.0 - a) * (c[i, j] + a * d[i] * d[j])
+    x.mag_iron_covariance = c
+    cr = x.mag_iron_cross
+    x.mag_iron_cross = [(1.0 - a) * (cr[i] + a * d[i] * e) for i in range(3)]
+    x.mag_iron_square_variance = (1.0 - a) * (x.mag_iron_square_variance + a * e * e)
+
+
+def _iron_radius_square(x, b):
+    """Return the weighted mean of ``|m - b|^2``: ``mean_square - 2 mean . b + b . b``."""
+    return x.mag_iron_mean_square - 2.0 * _dot3(x.mag_iron_mean, b) + _dot3(b, b)
+
+
+def _iron_solve(st):
+    """Return the offset the fit observes: the old one held along unobserved directions.
+
+    The sphere ``|m - b|^2 = r^2`` is linear in ``b`` and ``c = r^2 - |b|^2``:
+    ``|m|^2 = 2 m . b + c``. Eliminating ``c`` (its least-squares value is
+    ``mean_square - 2 mean . b``) leaves ``2 Cov b = cross`` (Cov: the samples' covariance,
+    cross: their covariance with ``|m|^2``). Along an eigenvector ``v`` of ``Cov``
+    (eigenvalue ``l``, the samples' variance along ``v``) ``b . v = v . cross / (2 l)``,
+    independent of ``b``'s other components: ``v`` is observed when ``l >= (min_spread r)^2``
+    (``r^2`` the mean ``|m - b_old|^2``); there ``b`` takes the fit's value, elsewhere it keeps
+    ``b_old``. The fit is refused (``b_old`` kept) when its norm residual, ``sqrt(var_y -
+    sum (v . cross)^2 / l) / (2 r)``, exceeds ``mag_norm_tolerance r`` (gate on): the samples
+    then lie on no sphere (a field that changed during the window, not a hard iron).
+
+    :returns: ``(b, observed)``: the offset (3,) T and the number of observed directions.
+    """
+    x, p = st.x, st.p
+    b_old = x.mag_iron_offset.copy()
+    r2 = _iron_radius_square(x, b_old)
+    if not r2 > 0.0:
+        return b_old, 0
+    lam, vec = np.linalg.eigh(x.mag_iron_covariance)
+    bound = p.mag_online_hard_iron_min_spread * p.mag_online_hard_iron_min_spread * r2
+    cross_ = x.mag_iron_cross
+    b = b_old.copy()
+    explained = 0.0
+    observed = 0
+    for k in range(3):
+        if lam[k] >= bound and lam[k] > 0.0:
+            v = vec[:, k]
+            along = _dot3(v, cross_)
+            b = b + (along / (2.0 * lam[k]) - _dot3(v, b_old)) * v
+            explained += along * along / lam[k]
+            observed += 1
+    tol = p.mag_norm_tolerance
+    residual = max(0.0, x.mag_iron_square_variance - explained)
+    if observed == 0 or (tol > 0.0 and residual > 4.0 * tol * tol * r2 * r2):
+        return b_old, 0
+    return b, observed
+
+
+def _iron_realign(st, b):
+    """Realign the heading and relearn the reference after the offset moved to ``b``.
+
+    The heading set (TRIAD) and the reference learned from samples with another offset are
+    off by the change: the next sample sets the heading again (``heading_aligned`` cleared)
+    and, with ``learn_magnetic_reference``, the reference strength and dip again.
+    """
+    x = st.x
+    x.mag_iron_reference_offset = b
+    if not (x.initialized and st.sw.use_mag):
+        return
+    x.mag_iron_realignments += 1
+    x.heading_aligned = 0
+    if st.sw.learn_magnetic_reference:
+        x.mag_strength = x.mag_dip = np.nan
+        _mag_reference_update(st)
+    x.mag_candidate_strength = x.mag_candidate_dip = np.nan
+    x.mag_candidate_time = 0.0
+    x.mag_disturbed = 0
+    x.mag_disturbed_since = np.nan
+
+
+def _iron_heading_variance(st, step):
+    """Grow the heading std by what the offset's change ``step`` (3,) T can turn it.
+
+    A change ``step`` of the subtracted offset turns the field's horizontal part (the
+    reference's, ``h = strength cos(dip)``) by at most ``delta = |step| / h`` rad: the heading
+    std ``sigma`` (``sigma^2 = 4 r3^T P_qq r3``) becomes ``sigma + delta`` (errors add in the
+    worst case), i.e. the heading variance grows by ``2 sigma delta + delta^2``.
+    """
+    x = st.x
+    if not (x.initialized and x.heading_aligned and st.sw.use_mag) or \
+            math.isnan(x.mag_strength):
+        return
+    h = x.mag_strength * math.cos(x.mag_dip)
+    moved = _dot3(step, step)
+    if not (h > 0.0 and moved > 0.0):
+        return
+    delta = math.sqrt(moved) / h
+    r3 = dcm(x.q) @ st.c.up
+    sigma = math.sqrt(max(0.0, 4.0 * _dot3(r3, x.P[0:3, 0:3] @ r3)))
+    _grow_heading_variance(st, r3, 2.0 * sigma * delta + delta * delta)
+
+
+def online_hard_iron(st, t, m):
+    """Learn the sample into the online hard-iron fit; return ``m - b`` (the applied offset).
+
+    ``m`` (3,) T, sensor axes, after the static calibration; ``t`` its stamp, int ns. The
+    moments forget with ``exp(-dt / mag_online_hard_iron_time_constant)`` (``dt``: s since
+    the last learned sample). A sample farther than ``IRON_OUTLIER_FACTOR`` times the fit's RMS
+    radius from the applied offset is not learned (counted). After each learned sample the
+    offset is solved (``_iron_solve``); when it moved by more than ``mag_norm_tolerance`` of
+    the field from the one the heading was aligned with, the heading is realigned
+    (``_iron_realign``).
+    """
+    x, p = st.x, st.p
+    b = x.mag_iron_offset.copy()
+    y = _dot3(m, m)
+    d = np.array([float(m[0]) - b[0], float(m[1]) - b[1], float(m[2]) - b[2]])
+    if x.mag_iron_weight > 0.0:
+        r2 = _iron_radius_square(x, b)
+        if _dot3(d, d) > IRON_OUTLIER_FACTOR * IRON_OUTLIER_FACTOR * r2:
+            x.mag_iron_outliers += 1
+            return d
+        dt = max(0.0, float(t - x.mag_iron_last_ns) * 1e-9)
+        lam = math.exp(-dt / p.mag_online_hard_iron_time_constant)
+    else:
+        lam = 0.0
+    _iron_learn(x, m, y, lam)
+    x.mag_iron_last_ns = t
+    x.mag_iron_samples += 1
+    b_new, x.mag_iron_observed = _iron_solve(st)
+    x.mag_iron_offset = b_new
+    _iron_heading_variance(st, b_new - b)
+    r2 = _iron_radius_square(x, b_new)
+    tol = p.mag_norm_tolerance
+    moved = b_new - x.mag_iron_reference_offset
+    if tol > 0.0 and _dot3(moved, moved) > tol * tol * r2:
+        _iron_realign(st, b_new)
+    return np.array([float(m[0]) - b_new[0], float(m[1]) - b_new[1], float(m[2]) - b_new[2]])
+
+
 def core_on_mag(st, t, v, flags, cov):
     """``EstimatorCore.on_mag`` for one set; return the outcome (as ``core_on_imu``).
 
@@ -1273,6 +1434,8 @@ def core_on_mag(st, t, v, flags, cov):
     x.mag_count += 1
     if sw.mag_calibrated:
         m, cov = calibrate_mag(sw, m, cov if flags & layout.FLAG_COV_GIVEN else None)
+    if st.p.mag_online_hard_iron_time_constant > 0.0:
+        m = online_hard_iron(st, t, m)
     if not x.initialized:
         x.pending_mag, x.has_pending_mag = m, 1  # kept for the initialisation
         return R['mag_pending']
