@@ -66,29 +66,30 @@ def test_a_spike_is_not_learned_and_does_not_move_the_offset(iron):
 
 
 def test_the_kernel_equals_the_reference_with_the_online_estimate(iron):
-    """Event by event, on 5-11 s (learning, observing, realigning) and a spike at 9 s."""
-    sc = sim.mag_spike(iron, 9.0, duration_s=0.1)
+    """Event by event over 22-27 s (the third direction observed, the offset applied, the
+    heading realigned) and a spike at 24 s; the state at 22 s is the kernel's, given to both."""
+    sc = sim.mag_spike(iron, 24.0, duration_s=0.1)
     ev = scenario_events(sc)
     t0 = sc.stamps_ns[0]
-    keep = (ev.stamps >= t0 + 5 * 10 ** 9) & (ev.stamps < t0 + 11 * 10 ** 9)
-    kinds, stamps, values = ev.kinds[keep], ev.stamps[keep], ev.values[keep]
     settings = [ONLINE, ONLINE.replaced(mag_online_hard_iron_min_spread=0.1,
                                         mag_norm_tolerance=0.05, mag_dip_tolerance=0.1,
                                         mag_online_hard_iron_time_constant=2.0)]
     ns = NodeSettings(mag_hard_iron=(1e-6, -2e-6, 0.5e-6))
-    sides = [arrays(settings, ns), arrays(settings, ns)]
-    for backend, (sw, ru, pa, co, st) in zip((ref, KERNEL), sides):
-        backend.reset(sw, ru, pa, co, st.f, st.i)
-    n = len(kinds)
+    sw, ru, pa, co, st_k = arrays(settings, ns)
+    KERNEL.reset(sw, ru, pa, co, st_k.f, st_k.i)
+    n = len(ev.kinds)
     flags = np.zeros(n, dtype=np.int32)
-    step = 50
-    for start in range(0, n, step):
-        sl = slice(start, min(n, start + step))
-        for backend, (sw, ru, pa, co, st) in zip((ref, KERNEL), sides):
-            backend.run_events(sw, ru, pa, co, st.f, st.i, kinds[sl], stamps[sl], values[sl],
-                               flags[sl], None, None, None, None, 0)
-        r, k = sides[0][4], sides[1][4]
-        check_states(r.f, r.i, k.f, k.i, f'events {sl.start}-{sl.stop}')
-    st = sides[1][4]
-    assert np.all(st.mag_iron_observed > 0) and np.all(st.mag_iron_realignments > 0)
-    assert np.all(st.mag_iron_outliers > 0)
+    first = int(np.searchsorted(ev.stamps, t0 + 22 * 10 ** 9))
+    last = int(np.searchsorted(ev.stamps, t0 + 27 * 10 ** 9))
+    KERNEL.run_events(sw, ru, pa, co, st_k.f, st_k.i, ev.kinds[:first], ev.stamps[:first],
+                      ev.values[:first], flags[:first], None, None, None, None, 0)
+    assert np.all(st_k.mag_iron_updates == 0)  # nothing applied yet
+    st_r = st_k.copy()
+    for start in range(first, last, 50):
+        sl = slice(start, min(last, start + 50))
+        for backend, st in ((ref, st_r), (KERNEL, st_k)):
+            backend.run_events(sw, ru, pa, co, st.f, st.i, ev.kinds[sl], ev.stamps[sl],
+                               ev.values[sl], flags[sl], None, None, None, None, 0)
+        check_states(st_r.f, st_r.i, st_k.f, st_k.i, f'events {sl.start}-{sl.stop}')
+    assert np.all(st_k.mag_iron_observed == 3) and np.all(st_k.mag_iron_updates > 0)
+    assert np.all(st_k.mag_iron_realignments > 0) and np.all(st_k.mag_iron_outliers > 0)

@@ -1454,12 +1454,13 @@ static void iron_learn(Set *s, const double *m, double y, double lam)
 }
 
 /* reference._iron_solve: the offset the fit observes (b_old held along unobserved
- * directions) into b; returns the number of observed directions (0: b = b_old). */
-static int iron_solve(const Set *s, double *b)
+ * directions) into b, taken only when it differs from b_old by more than twice the fit's
+ * error bound (counted); returns the number of observed directions. */
+static int iron_solve(Set *s, double *b)
 {
     const double *b_old = s->f + SF_MAG_IRON_OFFSET, *cr = s->f + SF_MAG_IRON_CROSS;
-    double r2 = iron_radius_square(s, b_old), lam[3], v[9], bound, explained = 0.0, tol;
-    double residual;
+    double r2 = iron_radius_square(s, b_old), lam[3], v[9], bound, explained = 0.0;
+    double residual, moved[3], lam_min = 0.0;
     int i, k, observed = 0;
     for (i = 0; i < 3; i++) b[i] = b_old[i];
     if (!(r2 > 0.0)) return 0;
@@ -1473,15 +1474,17 @@ static int iron_solve(const Set *s, double *b)
         coef = along / (2.0 * lam[k]) - dot3(vk, b_old);
         for (i = 0; i < 3; i++) b[i] = b[i] + coef * vk[i];
         explained += along * along / lam[k];
+        if (observed == 0) lam_min = lam[k];
         observed += 1;
     }
-    tol = PA_(s, MAG_NORM_TOLERANCE);
     residual = F_(s, MAG_IRON_SQUARE_VARIANCE) - explained;
     if (residual < 0.0) residual = 0.0;
-    if (observed == 0 || (tol > 0.0 && residual > 4.0 * tol * tol * r2 * r2)) {
+    for (i = 0; i < 3; i++) moved[i] = b[i] - b_old[i];
+    if (observed < 3 || !(dot3(moved, moved) * lam_min > residual)) {
         for (i = 0; i < 3; i++) b[i] = b_old[i];
-        return 0;
+        return observed;
     }
+    I_(s, MAG_IRON_UPDATES) += 1;
     return observed;
 }
 

@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "1aee84f9e8d768aa"
+#define LAYOUT_HASH "466fd199ea161f3e"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -160,7 +160,8 @@
 #define SI_MAG_IRON_OUTLIERS 64  /* () online hard iron: samples not learned (outliers) [count] */
 #define SI_MAG_IRON_OBSERVED 65  /* () online hard iron: directions observed at the last sample (0-3) [count] */
 #define SI_MAG_IRON_REALIGNMENTS 66  /* () online hard iron: heading and reference realigned after the offset moved [count] */
-#define SI_SIZE 67
+#define SI_MAG_IRON_UPDATES 67  /* () online hard iron: times the fit moved the offset [count] */
+#define SI_SIZE 68
 
 /* RE: float64 */
 #define RE_Q 0  /* (4,) attitude [x, y, z, w] */

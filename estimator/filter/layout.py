@@ -287,6 +287,7 @@ STATE_I = Block('SI', np.int64, [
           'sample (0-3)'),
     Field('mag_iron_realignments', (), 'count',
           'online hard iron: heading and reference realigned after the offset moved'),
+    Field('mag_iron_updates', (), 'count', 'online hard iron: times the fit moved the offset'),
 ])
 
 # ---------------------------------------------------------------------- record

@@ -1296,11 +1296,16 @@ def _iron_solve(st):
     (eigenvalue ``l``, the samples' variance along ``v``) ``b . v = v . cross / (2 l)``,
     independent of ``b``'s other components: ``v`` is observed when ``l >= (min_spread r)^2``
     (``r^2`` the mean ``|m - b_old|^2``); there ``b`` takes the fit's value, elsewhere it keeps
-    ``b_old``. The fit is refused (``b_old`` kept) when its norm residual, ``sqrt(var_y -
-    sum (v . cross)^2 / l) / (2 r)``, exceeds ``mag_norm_tolerance r`` (gate on): the samples
-    then lie on no sphere (a field that changed during the window, not a hard iron).
+    ``b_old``. The fit's norm residual ``e = sqrt(res) / (2 r)`` (``res = var_y - sum
+    (v . cross)^2 / l``, the variance of ``|m|^2`` the fit leaves) bounds the error of ``b``
+    along ``v``, whatever the residual's correlation (Cauchy-Schwarz), by ``r e / sqrt(l) =
+    sqrt(res) / (2 sqrt(l))``: ``B`` with the smallest observed ``l``. The fit replaces
+    ``b_old`` only when it differs from it by more than ``2 B`` (then it is closer to the truth
+    whatever the errors): a window that lies on no sphere (a field that changed during it)
+    has a large residual and moves nothing.
 
-    :returns: ``(b, observed)``: the offset (3,) T and the number of observed directions.
+    :returns: ``(b, observed)``: the offset (3,) T (``b_old`` when kept) and the number of
+        observed directions.
     """
     x, p = st.x, st.p
     b_old = x.mag_iron_offset.copy()
@@ -1313,17 +1318,21 @@ def _iron_solve(st):
     b = b_old.copy()
     explained = 0.0
     observed = 0
+    lam_min = 0.0
     for k in range(3):
         if lam[k] >= bound and lam[k] > 0.0:
             v = vec[:, k]
             along = _dot3(v, cross_)
             b = b + (along / (2.0 * lam[k]) - _dot3(v, b_old)) * v
             explained += along * along / lam[k]
+            if observed == 0:
+                lam_min = lam[k]  # ascending: the first observed is the smallest
             observed += 1
-    tol = p.mag_norm_tolerance
     residual = max(0.0, x.mag_iron_square_variance - explained)
-    if observed == 0 or (tol > 0.0 and residual > 4.0 * tol * tol * r2 * r2):
-        return b_old, 0
+    moved = b - b_old
+    if observed < 3 or not _dot3(moved, moved) * lam_min > residual:
+        return b_old, observed
+    x.mag_iron_updates += 1
     return b, observed
 
 
