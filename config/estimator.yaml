@@ -138,8 +138,8 @@
     accel_external_gain: 0.0
     # Online hard-iron estimate: learn a body-fixed offset b (on top of mag_hard_iron /
     #   mag_soft_iron) by a sphere fit |m - b| = r of the magnetometer samples with this
-    #   forgetting time constant, and subtract it before the filter along the directions the
-    #   rotation has observed (mag_online_hard_iron_min_spread); 0 = off [s]
+    #   forgetting time constant, and subtract it before the filter once the rotation has
+    #   observed every direction (mag_online_hard_iron_min_spread); 0 = off [s]
     mag_online_hard_iron_time_constant: 0.0
     # Online hard-iron estimate: a direction is observed when the std of the samples along it
     #   is at least this fraction of the field strength (the body turned by about +-20 deg

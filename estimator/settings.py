@@ -310,8 +310,8 @@ class FilterSettings(_Validated):
     mag_online_hard_iron_time_constant: float = setting(
         0.0, 'Online hard-iron estimate: learn a body-fixed offset b (on top of mag_hard_iron / '
         'mag_soft_iron) by a sphere fit |m - b| = r of the magnetometer samples with this '
-        'forgetting time constant, and subtract it before the filter along the directions the '
-        'rotation has observed (mag_online_hard_iron_min_spread); 0 = off', unit='s',
+        'forgetting time constant, and subtract it before the filter once the rotation has '
+        'observed every direction (mag_online_hard_iron_min_spread); 0 = off', unit='s',
         low=0.0, high=1e5)
     mag_online_hard_iron_min_spread: float = setting(
         0.2, 'Online hard-iron estimate: a direction is observed when the std of the samples '

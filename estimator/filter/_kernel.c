@@ -1453,9 +1453,9 @@ static void iron_learn(Set *s, const double *m, double y, double lam)
     F_(s, MAG_IRON_SQUARE_VARIANCE) = (1.0 - a) * (F_(s, MAG_IRON_SQUARE_VARIANCE) + a * e * e);
 }
 
-/* reference._iron_solve: the offset the fit observes (b_old held along unobserved
- * directions) into b, taken only when it differs from b_old by more than twice the fit's
- * error bound (counted); returns the number of observed directions. */
+/* reference._iron_solve: the sphere fit's offset into b when all three directions are
+ * observed and it differs from b_old by more than twice the fit's error bound (counted),
+ * else b_old; returns the number of observed directions. */
 static int iron_solve(Set *s, double *b)
 {
     const double *b_old = s->f + SF_MAG_IRON_OFFSET, *cr = s->f + SF_MAG_IRON_CROSS;

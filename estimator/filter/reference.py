@@ -1287,22 +1287,23 @@ def _iron_radius_square(x, b):
 
 
 def _iron_solve(st):
-    """Return the offset the fit observes: the old one held along unobserved directions.
+    """Return the offset of the sphere fit when it is observed and significant, else the old.
 
     The sphere ``|m - b|^2 = r^2`` is linear in ``b`` and ``c = r^2 - |b|^2``:
     ``|m|^2 = 2 m . b + c``. Eliminating ``c`` (its least-squares value is
     ``mean_square - 2 mean . b``) leaves ``2 Cov b = cross`` (Cov: the samples' covariance,
     cross: their covariance with ``|m|^2``). Along an eigenvector ``v`` of ``Cov``
-    (eigenvalue ``l``, the samples' variance along ``v``) ``b . v = v . cross / (2 l)``,
-    independent of ``b``'s other components: ``v`` is observed when ``l >= (min_spread r)^2``
-    (``r^2`` the mean ``|m - b_old|^2``); there ``b`` takes the fit's value, elsewhere it keeps
-    ``b_old``. The fit's norm residual ``e = sqrt(res) / (2 r)`` (``res = var_y - sum
-    (v . cross)^2 / l``, the variance of ``|m|^2`` the fit leaves) bounds the error of ``b``
-    along ``v``, whatever the residual's correlation (Cauchy-Schwarz), by ``r e / sqrt(l) =
-    sqrt(res) / (2 sqrt(l))``: ``B`` with the smallest observed ``l``. The fit replaces
-    ``b_old`` only when it differs from it by more than ``2 B`` (then it is closer to the truth
-    whatever the errors): a window that lies on no sphere (a field that changed during it)
-    has a large residual and moves nothing.
+    (eigenvalue ``l``, the samples' variance along ``v``) ``b . v = v . cross / (2 l)``.
+    A direction is observed when ``l >= (min_spread r)^2`` (``r^2`` the mean
+    ``|m - b_old|^2``); the fit is used only when all three are (a family of spheres fits
+    samples of fewer, e.g. a ring of turns about one axis). The fit's norm residual
+    ``e = sqrt(res) / (2 r)`` (``res = var_y - sum (v . cross)^2 / l``, the variance of
+    ``|m|^2`` the fit leaves) moves ``b`` along ``v`` by at most ``r e / sqrt(l) =
+    sqrt(res) / (2 sqrt(l))`` whatever its correlation (Cauchy-Schwarz): ``B`` with the
+    smallest ``l``. The fit replaces ``b_old`` only when it differs from it by more than ``2 B``
+    (then it is the closer of the two if its residual is its error). An error the fit absorbs
+    into ``b`` leaves no residual: a field fixed in the world that changed inside the window
+    (README "Online hard-iron estimate") is not caught by it.
 
     :returns: ``(b, observed)``: the offset (3,) T (``b_old`` when kept) and the number of
         observed directions.
