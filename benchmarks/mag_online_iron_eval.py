@@ -27,20 +27,9 @@ if str(REPO) not in sys.path:
 
 from estimator import metrics, params, simulate as sim  # noqa: E402
 from estimator.filter import layout  # noqa: E402
-from estimator.filter.kernel import Events, KernelFilter  # noqa: E402
+from estimator.filter.kernel import KernelFilter  # noqa: E402
 
 SCENARIOS = ('turntable', 'auv', 'seed')
-
-
-def scenario_events(sc):
-    """Return the ``Events`` of a scenario: by stamp, the IMU message first (as the core)."""
-    n, m = len(sc.stamps_ns), len(sc.mag_stamps_ns)
-    kinds = np.concatenate([np.full(n, layout.IMU), np.full(m, layout.MAG)])
-    stamps = np.concatenate([sc.stamps_ns, sc.mag_stamps_ns])
-    values = np.zeros((n + m, 6))
-    values[:n, 0:3], values[:n, 3:6], values[n:, 0:3] = sc.gyro, sc.accel, sc.mag
-    order = np.lexsort((kinds, stamps))
-    return Events.from_arrays(kinds[order], stamps[order], values[order])
 
 
 def heading_scores(sc, record):
@@ -75,7 +64,7 @@ def main(argv=None):
         fs, ns = params.load_settings(args.params_file,
                                       [f'world_frame:={sc.world_frame}'] + args.overrides)
         online = fs.replaced(mag_online_hard_iron_time_constant=args.time_constant)
-        ev = scenario_events(sc)
+        ev = sim.scenario_events(sc)
         plain = KernelFilter([fs, online], ns)
         out = plain.run(ev, record='imu')
         static = KernelFilter([fs], ns.replaced(mag_hard_iron=tuple(h)))
@@ -107,7 +96,7 @@ def hull_table(args):
                                       [f'world_frame:={sc.world_frame}'] + args.overrides)
         kf = KernelFilter([fs, fs.replaced(
             mag_online_hard_iron_time_constant=args.time_constant)], ns)
-        out = kf.run(scenario_events(sc), record='imu')
+        out = kf.run(sim.scenario_events(sc), record='imu')
         t = (sc.stamps_ns - sc.stamps_ns[0]) * 1e-9
         cells = []
         for k in range(2):

@@ -742,6 +742,24 @@ class MessyRecording:
         return arrival_events(self.scenario, self.arrival_ns)
 
 
+def scenario_events(scenario):
+    """Return a scenario's samples as the kernel's ``Events``, by stamp, IMU first (as the core).
+
+    :param scenario: a ``Scenario``.
+    """
+    from estimator.filter import layout
+    from estimator.filter.kernel import Events
+
+    s = scenario
+    n, m = len(s.stamps_ns), len(s.mag_stamps_ns)
+    kinds = np.concatenate([np.full(n, layout.IMU), np.full(m, layout.MAG)])
+    stamps = np.concatenate([s.stamps_ns, s.mag_stamps_ns])
+    values = np.zeros((n + m, 6))
+    values[:n, 0:3], values[:n, 3:6], values[n:, 0:3] = s.gyro, s.accel, s.mag
+    order = np.lexsort((kinds, stamps))
+    return Events.from_arrays(kinds[order], stamps[order], values[order])
+
+
 def arrival_events(scenario, arrival_ns=None):
     """Return a scenario's messages ``[(arrival ns, kind, message)]`` in arrival order.
 

@@ -14,7 +14,7 @@ from reference_compare import arrays, check_states, KERNEL, NIS_TOL
 
 from estimator import metrics, simulate as sim
 from estimator.filter import layout, reference as ref
-from estimator.filter.kernel import Events, KernelFilter
+from estimator.filter.kernel import KernelFilter
 from estimator.settings import FilterSettings, NodeSettings
 
 pytestmark = pytest.mark.skipif(KERNEL is None, reason='the kernel is not built')
@@ -29,15 +29,7 @@ def turntable():
     return sim.turntable_scenario(seed=3, duration=60.0)
 
 
-def scenario_events(sc):
-    """Return the ``Events`` of a scenario: by stamp, the IMU message first (as the core)."""
-    n, m = len(sc.stamps_ns), len(sc.mag_stamps_ns)
-    kinds = np.concatenate([np.full(n, layout.IMU), np.full(m, layout.MAG)])
-    stamps = np.concatenate([sc.stamps_ns, sc.mag_stamps_ns])
-    values = np.zeros((n + m, 6))
-    values[:n, 0:3], values[:n, 3:6], values[n:, 0:3] = sc.gyro, sc.accel, sc.mag
-    order = np.lexsort((kinds, stamps))
-    return Events.from_arrays(kinds[order], stamps[order], values[order])
+scenario_events = sim.scenario_events  # by stamp, the IMU message first (as the core)
 
 
 def run(sc, settings):

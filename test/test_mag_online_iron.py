@@ -66,8 +66,11 @@ def test_a_spike_is_not_learned_and_does_not_move_the_offset(iron):
 
 
 def test_the_kernel_equals_the_reference_with_the_online_estimate(iron):
-    """Event by event over 22-27 s (the third direction observed, the offset applied, the
-    heading realigned) and a spike at 24 s; the state at 22 s is the kernel's, given to both."""
+    """Compare event by event over 22-27 s of the turntable, with a spike at 24 s.
+
+    There the third direction is observed, the offset applied and the heading realigned; the
+    state at 22 s is the kernel's, given to both.
+    """
     sc = sim.mag_spike(iron, 24.0, duration_s=0.1)
     ev = scenario_events(sc)
     t0 = sc.stamps_ns[0]
