@@ -476,9 +476,14 @@ static void exact_step(double *q, double w0, double w1, double w2, double dt)
     double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3];
     double rate = sqrt(w0 * w0 + w1 * w1 + w2 * w2);
     double half = 0.5 * rate * dt, sinc, b1, b2, b3, b0, x, y, z, w, n;
-    if (half < 1e-4) sinc = 0.5 * dt * (1.0 - half * half / 6.0);
-    else sinc = sin(half) / rate;
-    b1 = w0 * sinc; b2 = w1 * sinc; b3 = w2 * sinc; b0 = cos(half);
+    if (half < 1e-4) {
+        sinc = 0.5 * dt * (1.0 - half * half / 6.0);
+        b0 = cos(half);
+    } else {                                          /* sin and cos of one angle: sincos */
+        sinc = sin(half) / rate;
+        b0 = cos(half);
+    }
+    b1 = w0 * sinc; b2 = w1 * sinc; b3 = w2 * sinc;
     x = eta * b1 + b0 * e1 + e2 * b3 - e3 * b2;
     y = eta * b2 + b0 * e2 + e3 * b1 - e1 * b3;
     z = eta * b3 + b0 * e3 + e1 * b2 - e2 * b1;
@@ -597,22 +602,27 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
     } else {
         q11 = CO_(s, QG); q12 = 0.0; q22 = CO_(s, QBG); q33 = CO_(s, QBA);
     }
-    for (i = 0; i < 3; i++)                           /* T = [F11 F12] P[0:6, :] (3, 9) */
-        for (j = 0; j < 9; j++) {
-            double acc = 0.0;
-            for (k = 0; k < 6; k++) acc += f[6 * i + k] * p[9 * k + j];
-            t[9 * i + j] = acc;
+    for (j = 0; j < 9; j++) {                         /* T = [F11 F12] P[0:6, :] (3, 9) */
+        double p0 = p[j], p1 = p[9 + j], p2 = p[18 + j], p3 = p[27 + j], p4 = p[36 + j];
+        double p5 = p[45 + j];
+        for (i = 0; i < 3; i++) {
+            const double *fi = f + 6 * i;
+            t[9 * i + j] = ((((fi[0] * p0 + fi[1] * p1) + fi[2] * p2) + fi[3] * p3)
+                            + fi[4] * p4) + fi[5] * p5;
         }
+    }
     for (i = 0; i < 3; i++) {
+        const double *ti = t + 9 * i;
         for (j = i; j < 3; j++) {                     /* attitude block: T [F11 F12]^T */
-            double acc = 0.0;
-            for (k = 0; k < 6; k++) acc += t[9 * i + k] * f[6 * j + k];
+            const double *fj = f + 6 * j;
+            double acc = ((((ti[0] * fj[0] + ti[1] * fj[1]) + ti[2] * fj[2]) + ti[3] * fj[3])
+                          + ti[4] * fj[4]) + ti[5] * fj[5];
             if (i == j) acc += q11;
             p[9 * i + j] = acc;
             p[9 * j + i] = acc;
         }
         for (j = 3; j < 9; j++) {                     /* attitude rows x bias columns: T */
-            double v = t[9 * i + j];
+            double v = ti[j];
             if (j == i + 3) v += q12;
             p[9 * i + j] = v;
             p[9 * j + i] = v;
