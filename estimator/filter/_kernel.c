@@ -29,7 +29,25 @@
 /* Suh's adaptive estimate: number of innovations (reference.EXTERNAL_ACCEL_WINDOW). */
 #define WINDOW 3
 
-/* One filter set: its settings and its state (pointers into the batch's arrays). */
+/* The last argument and value of a libm call whose argument repeats at a steady rate (dt,
+ * dt / tau): the same argument gives the value the call returned, bit for bit. */
+typedef struct {
+    double x, value;
+} Memo;
+
+/* The memos of a set, one per call site. */
+enum {
+    MEMO_DT_CUBED,       /* dt^3 (transition_top, propagate_covariance) */
+    MEMO_REST_GYRO,      /* exp(-dt / rest_filter_time_constant) of the IMU step */
+    MEMO_REST_ACCEL,     /* the same of the accelerometer step */
+    MEMO_LOWPASS,        /* exp(-dt / accel_lowpass_time_constant) */
+    MEMO_NEW_FIELD,      /* exp(-dt / mag_new_field_time_constant) */
+    MEMO_MAG_REFERENCE,  /* exp(-dt / mag_reference_time_constant) */
+    MEMO_COUNT
+};
+
+/* One filter set: its settings and its state (pointers into the batch's arrays), and the
+ * memos of its run (not state: a fresh Set recomputes them). */
 typedef struct {
     const int64_t *sw;   /* SW_SIZE switches (shared) */
     const double *ru;    /* RU_SIZE input rules (shared) */
@@ -37,6 +55,7 @@ typedef struct {
     const double *co;    /* CO_SIZE derived coefficients */
     double *f;           /* SF_SIZE float state */
     int64_t *i;          /* SI_SIZE int state */
+    Memo memo[MEMO_COUNT];
 } Set;
 
 /* The outcome of one measurement update: the reference's (accepted, reason, nis). */
@@ -54,6 +73,38 @@ typedef struct {
 #define Q_(s) ((s)->f + SF_Q)
 
 /* ------------------------------------------------------------------ small helpers */
+
+/* Forget the memos (NaN never equals an argument). */
+static void memo_clear(Set *s)
+{
+    int k;
+    for (k = 0; k < MEMO_COUNT; k++) {
+        s->memo[k].x = NAN;
+        s->memo[k].value = NAN;
+    }
+}
+
+/* exp(x), from the memo when x is its last argument. */
+static double memo_exp(Set *s, int slot, double x)
+{
+    Memo *m = s->memo + slot;
+    if (x != m->x) {
+        m->x = x;
+        m->value = exp(x);
+    }
+    return m->value;
+}
+
+/* pow(x, 3.0) (Python's x ** 3), from the memo when x is its last argument. */
+static double memo_cube(Set *s, int slot, double x)
+{
+    Memo *m = s->memo + slot;
+    if (x != m->x) {
+        m->x = x;
+        m->value = pow(x, 3.0);
+    }
+    return m->value;
+}
 
 static int finite3(const double *v)
 {
@@ -521,7 +572,8 @@ static void rest_gyro_window(Set *s, const double *y, double dt)
     if (!I_(s, HAS_LP_GYRO)) {
         l0 = y[0]; l1 = y[1]; l2 = y[2];
     } else {
-        double a = exp(-dt / PA_(s, REST_FILTER_TIME_CONSTANT)), b = 1.0 - a;
+        double a = memo_exp(s, MEMO_REST_GYRO, -dt / PA_(s, REST_FILTER_TIME_CONSTANT));
+        double b = 1.0 - a;
         l0 = a * lp[0] + b * y[0]; l1 = a * lp[1] + b * y[1]; l2 = a * lp[2] + b * y[2];
     }
     lp[0] = l0; lp[1] = l1; lp[2] = l2;
@@ -539,14 +591,15 @@ static void mag_rotation_window(Set *s, const double *y, double dt)
     if (!I_(s, HAS_MAG_LP_GYRO)) {
         lp[0] = y[0]; lp[1] = y[1]; lp[2] = y[2];
     } else {
-        double a = exp(-dt / PA_(s, REST_FILTER_TIME_CONSTANT)), b = 1.0 - a;
+        double a = memo_exp(s, MEMO_REST_GYRO, -dt / PA_(s, REST_FILTER_TIME_CONSTANT));
+        double b = 1.0 - a;
         lp[0] = a * lp[0] + b * y[0]; lp[1] = a * lp[1] + b * y[1]; lp[2] = a * lp[2] + b * y[2];
     }
     I_(s, HAS_MAG_LP_GYRO) = 1;
 }
 
 /* The upper 3x6 block [F11, F12] of F = expm(A dt), row-major (reference.transition). */
-static void transition_top(const Set *s, double w0, double w1, double w2, double dt, double *t)
+static void transition_top(Set *s, double w0, double w1, double w2, double dt, double *t)
 {
     double a, b, c, rate2, theta2, s1, c1, s2, d0, d1, d2, xy, xz, yz;
     double sx, sy, sz, cx, cy, cz, cxy, cxz, cyz, txy, txz, tyz;
@@ -563,7 +616,7 @@ static void transition_top(const Set *s, double w0, double w1, double w2, double
     if (theta2 < SMALL_ANGLE * SMALL_ANGLE) {         /* series of sin, 1 - cos, x - sin */
         s1 = dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0));
         c1 = dt * dt * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0));
-        s2 = pow(dt, 3.0) * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0));
+        s2 = memo_cube(s, MEMO_DT_CUBED, dt) * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0));
     } else {
         double rate = sqrt(rate2), sn = sin(rate * dt);
         s1 = sn / rate;
@@ -595,7 +648,7 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
     transition_top(s, w0, w1, w2, dt, f);
     if (s->sw[SW_PROCESS_NOISE] == PROCESS_NOISE_CONTINUOUS) {
         double qg = CO_(s, QG), qbg = CO_(s, QBG), qba = CO_(s, QBA);
-        q11 = qg * dt + qbg * pow(dt, 3.0) / 12.0;   /* 0.25 sg^2 dt + sbg^2 dt^3 / 12 */
+        q11 = qg * dt + qbg * memo_cube(s, MEMO_DT_CUBED, dt) / 12.0;   /* 0.25 sg^2 dt + sbg^2 dt^3 / 12 */
         q12 = -0.25 * qbg * dt * dt;                  /* -sbg^2 dt^2 / 4 */
         q22 = qbg * dt;
         q33 = qba * dt;
@@ -794,7 +847,7 @@ static Update correct(Set *s, const double *z, const double *hp, const double *s
 static void rest_accel_window(Set *s, const double *y, double dt)
 {
     double *lp = s->f + SF_LP_ACCEL, a, b, l0, l1, l2, d0, d1, d2, thr = PA_(s, REST_ACCEL_THRESHOLD);
-    a = exp(-dt / PA_(s, REST_FILTER_TIME_CONSTANT));
+    a = memo_exp(s, MEMO_REST_ACCEL, -dt / PA_(s, REST_FILTER_TIME_CONSTANT));
     b = 1.0 - a;
     l0 = a * lp[0] + b * y[0]; l1 = a * lp[1] + b * y[1]; l2 = a * lp[2] + b * y[2];
     lp[0] = l0; lp[1] = l1; lp[2] = l2;
@@ -829,7 +882,7 @@ static void lowpass_world(Set *s, double *y, double dt)
 {
     double c[9], a, b, *lp = s->f + SF_ACCEL_WORLD_LP, l0, l1, l2, w0, w1, w2, d0, d1, d2;
     dcm(Q_(s), c);
-    a = exp(-dt / PA_(s, ACCEL_LOWPASS_TIME_CONSTANT));
+    a = memo_exp(s, MEMO_LOWPASS, -dt / PA_(s, ACCEL_LOWPASS_TIME_CONSTANT));
     b = 1.0 - a;
     w0 = c[0] * y[0] + c[3] * y[1] + c[6] * y[2];
     w1 = c[1] * y[0] + c[4] * y[1] + c[7] * y[2];
@@ -1018,7 +1071,7 @@ static int mag_new_field(Set *s, double yn, double dip, double dt)
     rate = PA_(s, MAG_NEW_FIELD_MIN_RATE);
     if (I_(s, HAS_MAG_LP_GYRO) && lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2] >= rate * rate)
         F_(s, MAG_CANDIDATE_TIME) += dt;
-    k = 1.0 - exp(-dt / PA_(s, MAG_NEW_FIELD_TIME_CONSTANT));
+    k = 1.0 - memo_exp(s, MEMO_NEW_FIELD, -dt / PA_(s, MAG_NEW_FIELD_TIME_CONSTANT));
     F_(s, MAG_CANDIDATE_STRENGTH) = cn + k * (yn - cn);
     F_(s, MAG_CANDIDATE_DIP) = cd + k * (dip - cd);
     if (F_(s, MAG_CANDIDATE_TIME) < PA_(s, MAG_NEW_FIELD_TIME)) return 0;
@@ -1064,7 +1117,7 @@ static double mag_disturbance(Set *s, const double *y, const double *r3)
         tau = PA_(s, MAG_REFERENCE_TIME_CONSTANT);
         if (tau > 0.0 && s->sw[SW_LEARN_MAGNETIC_REFERENCE]) {
             int64_t n = I_(s, MAG_REFERENCE_SAMPLES) + 1;
-            double a = 1.0 / (double)n, b = 1.0 - exp(-dt / tau);
+            double a = 1.0 / (double)n, b = 1.0 - memo_exp(s, MEMO_MAG_REFERENCE, -dt / tau);
             I_(s, MAG_REFERENCE_SAMPLES) = n;
             if (b > a) a = b;                              /* max(1 / n, 1 - exp(-dt / tau)) */
             F_(s, MAG_STRENGTH) = strength + a * (yn - strength);
@@ -1664,6 +1717,7 @@ static PyObject *run_events(PyObject *self, PyObject *args)
         Py_ssize_t e;
         s.sw = sw; s.ru = ru; s.pa = pa + k * PA_SIZE; s.co = co + k * CO_SIZE;
         s.f = sf + k * SF_SIZE; s.i = si + k * SI_SIZE;
+        memo_clear(&s);
         for (e = 0; e < n; e++) {
             int outcome, est = 0;
             const double *cov = covs ? covs + 9 * e : NULL;
@@ -1728,6 +1782,7 @@ static PyObject *reset(PyObject *self, PyObject *args)
         s.co = (const double *)b[3].b.buf + k * CO_SIZE;
         s.f = (double *)b[4].b.buf + k * SF_SIZE;
         s.i = (int64_t *)b[5].b.buf + k * SI_SIZE;
+        memo_clear(&s);
         memset(s.f, 0, SF_SIZE * sizeof(double));
         memset(s.i, 0, SI_SIZE * sizeof(int64_t));
         filter_reset(&s);
@@ -1797,6 +1852,7 @@ static PyObject *bind(PyObject *self, PyObject *args)
     bd->s.sw = b[0].b.buf; bd->s.ru = b[1].b.buf; bd->s.pa = b[2].b.buf;
     bd->s.co = b[3].b.buf; bd->s.f = b[4].b.buf; bd->s.i = b[5].b.buf;
     bd->record = b[6].b.buf;
+    memo_clear(&bd->s);
     for (k = 0; k < 7; k++) {
         Py_INCREF(o[k]);
         bd->refs[k] = o[k];
