@@ -748,9 +748,12 @@ static void apply_error(Set *s, const double *dx, int biases)
 }
 
 /* Joseph's form as two rank-3 terms (reference._joseph, see correct): P <- P - B B^T + U U^T
- * with the columns b0..b2 of B and u0..u2 of U (9 each), on the upper triangle, mirrored. */
-static void joseph_rank3(double *p, const double *b0, const double *b1, const double *b2,
-                         const double *u0, const double *u1, const double *u2)
+ * with the columns b0..b2 of B and u0..u2 of U (9 each), on the upper triangle (rows
+ * contiguous: the compiler vectorises them), then mirrored. */
+static void joseph_rank3(double *restrict p, const double *restrict b0,
+                         const double *restrict b1, const double *restrict b2,
+                         const double *restrict u0, const double *restrict u1,
+                         const double *restrict u2)
 {
     int i, j;
     for (i = 0; i < 9; i++) {
@@ -759,11 +762,11 @@ static void joseph_rank3(double *p, const double *b0, const double *b1, const do
         for (j = i; j < 9; j++) {
             double bb = (bi0 * b0[j] + bi1 * b1[j]) + bi2 * b2[j];     /* (B B^T)_ij */
             double uu = (ui0 * u0[j] + ui1 * u1[j]) + ui2 * u2[j];     /* (U U^T)_ij */
-            double v = (row[j] - bb) + uu;
-            row[j] = v;
-            p[9 * j + i] = v;
+            row[j] = (row[j] - bb) + uu;
         }
     }
+    for (i = 1; i < 9; i++)                                            /* P_ji = P_ij */
+        for (j = 0; j < i; j++) p[9 * i + j] = p[9 * j + i];
 }
 
 /* The Kalman correction for the innovation z with the Jacobian rows hp = H P (3, 9), the
@@ -1871,20 +1874,50 @@ static const char imu_doc[] =
     "One IMU message (no message covariance) through the bound set: the outcome code, plus 256\n"
     "when it yields an estimate (then written to the bound record row).";
 
-static PyObject *imu(PyObject *self, PyObject *args)
+/* The bound set of a capsule and the arguments of imu() / mag() (vectorcall: no argument
+ * tuple, no format string): nargs floats from args[first], the int stamp args[1] and the int
+ * flags args[nargs - 1]; NULL with the exception set on a wrong count or type. */
+static Bound *message_args(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t expected,
+                           const char *name, int64_t *stamp, double *v, int *flags)
 {
-    PyObject *capsule;
+    Bound *b;
     long long t;
+    long fl;
+    Py_ssize_t k;
+    if (nargs != expected) {
+        PyErr_Format(PyExc_TypeError, "%s() takes %zd arguments (%zd given)", name, expected,
+                     nargs);
+        return NULL;
+    }
+    b = PyCapsule_GetPointer(args[0], BOUND_NAME);
+    if (b == NULL) return NULL;
+    t = PyLong_AsLongLong(args[1]);
+    if (t == -1 && PyErr_Occurred()) return NULL;
+    for (k = 0; k < expected - 3; k++) {
+        v[k] = PyFloat_AsDouble(args[2 + k]);
+        if (v[k] == -1.0 && PyErr_Occurred()) return NULL;
+    }
+    fl = PyLong_AsLong(args[expected - 1]);
+    if (fl == -1 && PyErr_Occurred()) return NULL;
+    if (fl < INT32_MIN || fl > INT32_MAX) {
+        PyErr_SetString(PyExc_OverflowError, "flags does not fit in int32");
+        return NULL;
+    }
+    *stamp = (int64_t)t;
+    *flags = (int)fl;
+    return b;
+}
+
+static PyObject *imu(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    int64_t t;
     double v[6];
     int flags, est = 0, outcome;
     Bound *b;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OLddddddi", &capsule, &t, &v[0], &v[1], &v[2], &v[3], &v[4],
-                          &v[5], &flags))
-        return NULL;
-    b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    b = message_args(args, nargs, 9, "imu", &t, v, &flags);
     if (b == NULL) return NULL;
-    outcome = core_on_imu(&b->s, (int64_t)t, v, (int32_t)flags, NULL, &est);
+    outcome = core_on_imu(&b->s, t, v, (int32_t)flags, NULL, &est);
     if (est) write_record(&b->s, b->record, 0);
     return PyLong_FromLong(outcome + (est ? 256 : 0));
 }
@@ -1893,27 +1926,24 @@ static const char mag_doc[] =
     "mag(bound, stamp_ns, mx, my, mz, flags) -> int\n\n"
     "One magnetometer message (no message covariance) through the bound set: its outcome.";
 
-static PyObject *mag(PyObject *self, PyObject *args)
+static PyObject *mag(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    PyObject *capsule;
-    long long t;
+    int64_t t;
     double v[3];
     int flags;
     Bound *b;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OLdddi", &capsule, &t, &v[0], &v[1], &v[2], &flags))
-        return NULL;
-    b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    b = message_args(args, nargs, 6, "mag", &t, v, &flags);
     if (b == NULL) return NULL;
-    return PyLong_FromLong(core_on_mag(&b->s, (int64_t)t, v, (int32_t)flags, NULL));
+    return PyLong_FromLong(core_on_mag(&b->s, t, v, (int32_t)flags, NULL));
 }
 
 static PyMethodDef methods[] = {
     {"run_events", run_events, METH_VARARGS, run_events_doc},
     {"reset", reset, METH_VARARGS, reset_doc},
     {"bind", bind, METH_VARARGS, bind_doc},
-    {"imu", imu, METH_VARARGS, imu_doc},
-    {"mag", mag, METH_VARARGS, mag_doc},
+    {"imu", (PyCFunction)(void (*)(void))imu, METH_FASTCALL, imu_doc},
+    {"mag", (PyCFunction)(void (*)(void))mag, METH_FASTCALL, mag_doc},
     {NULL, NULL, 0, NULL},
 };
 
