@@ -11,7 +11,8 @@ filter_dir = os.path.join(here, 'estimator', 'filter')
 
 # The filter's C99 kernel. Absolute source paths: colcon builds from another directory,
 # where relative Extension sources are not found. No -march=native: the build must run on any
-# machine of the architecture.
+# machine of the architecture. -O3 (the vectoriser) with -ffp-contract=off and without
+# -ffast-math keeps IEEE arithmetic: the NaN checks and the reference's rounding hold.
 kernel = Extension(
     'estimator.filter._kernel',
     sources=[os.path.join(filter_dir, '_kernel.c')],
