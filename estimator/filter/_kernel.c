@@ -616,7 +616,8 @@ static void transition_top(Set *s, double w0, double w1, double w2, double dt, d
     if (theta2 < SMALL_ANGLE * SMALL_ANGLE) {         /* series of sin, 1 - cos, x - sin */
         s1 = dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0));
         c1 = dt * dt * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0));
-        s2 = memo_cube(s, MEMO_DT_CUBED, dt) * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0));
+        s2 = memo_cube(s, MEMO_DT_CUBED, dt)
+             * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0));
     } else {
         double rate = sqrt(rate2), sn = sin(rate * dt);
         s1 = sn / rate;
@@ -648,7 +649,8 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
     transition_top(s, w0, w1, w2, dt, f);
     if (s->sw[SW_PROCESS_NOISE] == PROCESS_NOISE_CONTINUOUS) {
         double qg = CO_(s, QG), qbg = CO_(s, QBG), qba = CO_(s, QBA);
-        q11 = qg * dt + qbg * memo_cube(s, MEMO_DT_CUBED, dt) / 12.0;   /* 0.25 sg^2 dt + sbg^2 dt^3 / 12 */
+        /* 0.25 sg^2 dt + sbg^2 dt^3 / 12 */
+        q11 = qg * dt + qbg * memo_cube(s, MEMO_DT_CUBED, dt) / 12.0;
         q12 = -0.25 * qbg * dt * dt;                  /* -sbg^2 dt^2 / 4 */
         q22 = qbg * dt;
         q33 = qba * dt;
@@ -748,8 +750,7 @@ static void apply_error(Set *s, const double *dx, int biases)
 }
 
 /* Joseph's form for the gain K = P H^T M of correct (reference._joseph): P <- P - B B^T with
- * the columns b0..b2 (9 each) of B = P H^T L^-T, on the upper triangle (rows contiguous: the
- * compiler vectorises them), then mirrored. */
+ * the columns b0..b2 (9 each) of B = P H^T L^-T, on the upper triangle, then mirrored. */
 static void joseph_rank3(double *restrict p, const double *restrict b0,
                          const double *restrict b1, const double *restrict b2)
 {
@@ -769,8 +770,8 @@ static void joseph_rank3(double *restrict p, const double *restrict b0,
  * M = S^-1 = L^-T L^-1, K = P H^T M; the correction K z = P H^T (M z). Joseph's form
  * (I - K H) P (I - K H)^T + K R K^T is P - B B^T + U U^T with B = P H^T L^-T and
  * U = P H^T (M L - L^-T); M is computed as L^-T L^-1, so U is M's rounding alone and
- * U U^T ~ eps^2 B B^T lies below half an ulp of P: it changed no bit of P in 160 000 updates
- * of eight configurations, and is left out (P - B B^T, symmetric by construction).
+ * U U^T ~ eps^2 B B^T lies below half an ulp of P: it changed no bit of P in about 160 000
+ * updates of eight configurations, and is left out (P - B B^T, symmetric by construction).
  * gate > 0: an innovation with NIS above it is not applied. */
 static Update correct(Set *s, const double *z, const double *hp, const double *sfull,
                       const double *r, double gate, int reason_singular, int reason_gate)
@@ -1850,9 +1851,10 @@ static const char imu_doc[] =
     "One IMU message (no message covariance) through the bound set: the outcome code, plus 256\n"
     "when it yields an estimate (then written to the bound record row).";
 
-/* The bound set of a capsule and the arguments of imu() / mag() (vectorcall: no argument
- * tuple, no format string): nargs floats from args[first], the int stamp args[1] and the int
- * flags args[nargs - 1]; NULL with the exception set on a wrong count or type. */
+/* The bound set of the capsule args[0] and the arguments of imu() / mag() (METH_FASTCALL: no
+ * argument tuple, no format string): the int stamp args[1], expected - 3 floats from args[2]
+ * into v, the int flags args[expected - 1]; NULL with the exception set on a wrong count or
+ * type. */
 static Bound *message_args(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t expected,
                            const char *name, int64_t *stamp, double *v, int *flags)
 {
