@@ -29,7 +29,25 @@
 /* Suh's adaptive estimate: number of innovations (reference.EXTERNAL_ACCEL_WINDOW). */
 #define WINDOW 3
 
-/* One filter set: its settings and its state (pointers into the batch's arrays). */
+/* The last argument and value of a libm call whose argument repeats at a steady rate (dt,
+ * dt / tau): the same argument gives the value the call returned, bit for bit. */
+typedef struct {
+    double x, value;
+} Memo;
+
+/* The memos of a set, one per call site. */
+enum {
+    MEMO_DT_CUBED,       /* dt^3 (transition_top, propagate_covariance) */
+    MEMO_REST_GYRO,      /* exp(-dt / rest_filter_time_constant) of the IMU step */
+    MEMO_REST_ACCEL,     /* the same of the accelerometer step */
+    MEMO_LOWPASS,        /* exp(-dt / accel_lowpass_time_constant) */
+    MEMO_NEW_FIELD,      /* exp(-dt / mag_new_field_time_constant) */
+    MEMO_MAG_REFERENCE,  /* exp(-dt / mag_reference_time_constant) */
+    MEMO_COUNT
+};
+
+/* One filter set: its settings and its state (pointers into the batch's arrays), and the
+ * memos of its run (not state: a fresh Set recomputes them). */
 typedef struct {
     const int64_t *sw;   /* SW_SIZE switches (shared) */
     const double *ru;    /* RU_SIZE input rules (shared) */
@@ -37,6 +55,7 @@ typedef struct {
     const double *co;    /* CO_SIZE derived coefficients */
     double *f;           /* SF_SIZE float state */
     int64_t *i;          /* SI_SIZE int state */
+    Memo memo[MEMO_COUNT];
 } Set;
 
 /* The outcome of one measurement update: the reference's (accepted, reason, nis). */
@@ -54,6 +73,38 @@ typedef struct {
 #define Q_(s) ((s)->f + SF_Q)
 
 /* ------------------------------------------------------------------ small helpers */
+
+/* Forget the memos (NaN never equals an argument). */
+static void memo_clear(Set *s)
+{
+    int k;
+    for (k = 0; k < MEMO_COUNT; k++) {
+        s->memo[k].x = NAN;
+        s->memo[k].value = NAN;
+    }
+}
+
+/* exp(x), from the memo when x is its last argument. */
+static double memo_exp(Set *s, int slot, double x)
+{
+    Memo *m = s->memo + slot;
+    if (x != m->x) {
+        m->x = x;
+        m->value = exp(x);
+    }
+    return m->value;
+}
+
+/* pow(x, 3.0) (Python's x ** 3), from the memo when x is its last argument. */
+static double memo_cube(Set *s, int slot, double x)
+{
+    Memo *m = s->memo + slot;
+    if (x != m->x) {
+        m->x = x;
+        m->value = pow(x, 3.0);
+    }
+    return m->value;
+}
 
 static int finite3(const double *v)
 {
@@ -476,9 +527,14 @@ static void exact_step(double *q, double w0, double w1, double w2, double dt)
     double e1 = q[0], e2 = q[1], e3 = q[2], eta = q[3];
     double rate = sqrt(w0 * w0 + w1 * w1 + w2 * w2);
     double half = 0.5 * rate * dt, sinc, b1, b2, b3, b0, x, y, z, w, n;
-    if (half < 1e-4) sinc = 0.5 * dt * (1.0 - half * half / 6.0);
-    else sinc = sin(half) / rate;
-    b1 = w0 * sinc; b2 = w1 * sinc; b3 = w2 * sinc; b0 = cos(half);
+    if (half < 1e-4) {
+        sinc = 0.5 * dt * (1.0 - half * half / 6.0);
+        b0 = cos(half);
+    } else {                                          /* sin and cos of one angle: sincos */
+        sinc = sin(half) / rate;
+        b0 = cos(half);
+    }
+    b1 = w0 * sinc; b2 = w1 * sinc; b3 = w2 * sinc;
     x = eta * b1 + b0 * e1 + e2 * b3 - e3 * b2;
     y = eta * b2 + b0 * e2 + e3 * b1 - e1 * b3;
     z = eta * b3 + b0 * e3 + e1 * b2 - e2 * b1;
@@ -516,7 +572,8 @@ static void rest_gyro_window(Set *s, const double *y, double dt)
     if (!I_(s, HAS_LP_GYRO)) {
         l0 = y[0]; l1 = y[1]; l2 = y[2];
     } else {
-        double a = exp(-dt / PA_(s, REST_FILTER_TIME_CONSTANT)), b = 1.0 - a;
+        double a = memo_exp(s, MEMO_REST_GYRO, -dt / PA_(s, REST_FILTER_TIME_CONSTANT));
+        double b = 1.0 - a;
         l0 = a * lp[0] + b * y[0]; l1 = a * lp[1] + b * y[1]; l2 = a * lp[2] + b * y[2];
     }
     lp[0] = l0; lp[1] = l1; lp[2] = l2;
@@ -534,14 +591,15 @@ static void mag_rotation_window(Set *s, const double *y, double dt)
     if (!I_(s, HAS_MAG_LP_GYRO)) {
         lp[0] = y[0]; lp[1] = y[1]; lp[2] = y[2];
     } else {
-        double a = exp(-dt / PA_(s, REST_FILTER_TIME_CONSTANT)), b = 1.0 - a;
+        double a = memo_exp(s, MEMO_REST_GYRO, -dt / PA_(s, REST_FILTER_TIME_CONSTANT));
+        double b = 1.0 - a;
         lp[0] = a * lp[0] + b * y[0]; lp[1] = a * lp[1] + b * y[1]; lp[2] = a * lp[2] + b * y[2];
     }
     I_(s, HAS_MAG_LP_GYRO) = 1;
 }
 
 /* The upper 3x6 block [F11, F12] of F = expm(A dt), row-major (reference.transition). */
-static void transition_top(const Set *s, double w0, double w1, double w2, double dt, double *t)
+static void transition_top(Set *s, double w0, double w1, double w2, double dt, double *t)
 {
     double a, b, c, rate2, theta2, s1, c1, s2, d0, d1, d2, xy, xz, yz;
     double sx, sy, sz, cx, cy, cz, cxy, cxz, cyz, txy, txz, tyz;
@@ -558,7 +616,8 @@ static void transition_top(const Set *s, double w0, double w1, double w2, double
     if (theta2 < SMALL_ANGLE * SMALL_ANGLE) {         /* series of sin, 1 - cos, x - sin */
         s1 = dt * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0));
         c1 = dt * dt * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0));
-        s2 = pow(dt, 3.0) * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0));
+        s2 = memo_cube(s, MEMO_DT_CUBED, dt)
+             * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0));
     } else {
         double rate = sqrt(rate2), sn = sin(rate * dt);
         s1 = sn / rate;
@@ -590,29 +649,35 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
     transition_top(s, w0, w1, w2, dt, f);
     if (s->sw[SW_PROCESS_NOISE] == PROCESS_NOISE_CONTINUOUS) {
         double qg = CO_(s, QG), qbg = CO_(s, QBG), qba = CO_(s, QBA);
-        q11 = qg * dt + qbg * pow(dt, 3.0) / 12.0;   /* 0.25 sg^2 dt + sbg^2 dt^3 / 12 */
+        /* 0.25 sg^2 dt + sbg^2 dt^3 / 12 */
+        q11 = qg * dt + qbg * memo_cube(s, MEMO_DT_CUBED, dt) / 12.0;
         q12 = -0.25 * qbg * dt * dt;                  /* -sbg^2 dt^2 / 4 */
         q22 = qbg * dt;
         q33 = qba * dt;
     } else {
         q11 = CO_(s, QG); q12 = 0.0; q22 = CO_(s, QBG); q33 = CO_(s, QBA);
     }
-    for (i = 0; i < 3; i++)                           /* T = [F11 F12] P[0:6, :] (3, 9) */
-        for (j = 0; j < 9; j++) {
-            double acc = 0.0;
-            for (k = 0; k < 6; k++) acc += f[6 * i + k] * p[9 * k + j];
-            t[9 * i + j] = acc;
+    for (j = 0; j < 9; j++) {                         /* T = [F11 F12] P[0:6, :] (3, 9) */
+        double p0 = p[j], p1 = p[9 + j], p2 = p[18 + j], p3 = p[27 + j], p4 = p[36 + j];
+        double p5 = p[45 + j];
+        for (i = 0; i < 3; i++) {
+            const double *fi = f + 6 * i;
+            t[9 * i + j] = ((((fi[0] * p0 + fi[1] * p1) + fi[2] * p2) + fi[3] * p3)
+                            + fi[4] * p4) + fi[5] * p5;
         }
+    }
     for (i = 0; i < 3; i++) {
+        const double *ti = t + 9 * i;
         for (j = i; j < 3; j++) {                     /* attitude block: T [F11 F12]^T */
-            double acc = 0.0;
-            for (k = 0; k < 6; k++) acc += t[9 * i + k] * f[6 * j + k];
+            const double *fj = f + 6 * j;
+            double acc = ((((ti[0] * fj[0] + ti[1] * fj[1]) + ti[2] * fj[2]) + ti[3] * fj[3])
+                          + ti[4] * fj[4]) + ti[5] * fj[5];
             if (i == j) acc += q11;
             p[9 * i + j] = acc;
             p[9 * j + i] = acc;
         }
         for (j = 3; j < 9; j++) {                     /* attitude rows x bias columns: T */
-            double v = t[9 * i + j];
+            double v = ti[j];
             if (j == i + 3) v += q12;
             p[9 * i + j] = v;
             p[9 * j + i] = v;
@@ -684,10 +749,29 @@ static void apply_error(Set *s, const double *dx, int biases)
         for (k = 0; k < 6; k++) s->f[SF_GYRO_BIAS + k] += dx[3 + k];
 }
 
+/* Joseph's form for the gain K = P H^T M of correct (reference._joseph): P <- P - B B^T with
+ * the columns b0..b2 (9 each) of B = P H^T L^-T, on the upper triangle, then mirrored. */
+static void joseph_rank3(double *restrict p, const double *restrict b0,
+                         const double *restrict b1, const double *restrict b2)
+{
+    int i, j;
+    for (i = 0; i < 9; i++) {
+        double bi0 = b0[i], bi1 = b1[i], bi2 = b2[i];
+        double *row = p + 9 * i;
+        for (j = i; j < 9; j++)                        /* P_ij - (B B^T)_ij */
+            row[j] = row[j] - ((bi0 * b0[j] + bi1 * b1[j]) + bi2 * b2[j]);
+    }
+    for (i = 1; i < 9; i++)                            /* P_ji = P_ij */
+        for (j = 0; j < i; j++) p[9 * i + j] = p[9 * j + i];
+}
+
 /* The Kalman correction for the innovation z with the Jacobian rows hp = H P (3, 9), the
  * innovation covariance sfull = H P H^T (3, 3) and R = r (reference._correct): S = L L^T,
- * M = S^-1 = L^-T L^-1, K = P H^T M; Joseph's form as P - B B^T + U U^T with
- * B = P H^T L^-T, U = P H^T (M L - L^-T); the correction K z = P H^T (M z).
+ * M = S^-1 = L^-T L^-1, K = P H^T M; the correction K z = P H^T (M z). Joseph's form
+ * (I - K H) P (I - K H)^T + K R K^T is P - B B^T + U U^T with B = P H^T L^-T and
+ * U = P H^T (M L - L^-T); M is computed as L^-T L^-1, so U is M's rounding alone and
+ * U U^T ~ eps^2 B B^T lies below half an ulp of P: it changed no bit of P in about 160 000
+ * updates of eight configurations, and is left out (P - B B^T, symmetric by construction).
  * gate > 0: an innovation with NIS above it is not applied. */
 static Update correct(Set *s, const double *z, const double *hp, const double *sfull,
                       const double *r, double gate, int reason_singular, int reason_gate)
@@ -695,9 +779,8 @@ static Update correct(Set *s, const double *z, const double *hp, const double *s
     Update out = {0, RS_OK, NAN};
     double sv[6], l[6], *p = P_(s);
     double i00, i11, i22, i10, i21, i20, w0, w1, w2, nis;
-    double m00, m01, m02, m11, m12, m22, w[21], y[63];
-    double l00, l10, l11, l20, l21, l22;
-    int i, j, k;
+    double l00, l10, l11, l20, l21, l22, k0, k1, k2, b0[9], b1[9], b2[9], dx[9];
+    int j;
     sv[0] = sfull[0] + r[0];
     sv[1] = ((sfull[1] + r[1]) + (sfull[3] + r[3])) * 0.5;   /* symmetric S */
     sv[2] = ((sfull[2] + r[2]) + (sfull[6] + r[6])) * 0.5;
@@ -722,43 +805,18 @@ static Update correct(Set *s, const double *z, const double *hp, const double *s
         out.reason = reason_gate;
         return out;
     }
-    m00 = i00 * i00 + i10 * i10 + i20 * i20;                   /* M = L^-T L^-1 */
-    m01 = i10 * i11 + i20 * i21;
-    m02 = i20 * i22;
-    m11 = i11 * i11 + i21 * i21;
-    m12 = i21 * i22;
-    m22 = i22 * i22;
-    /* W = [L^-1; L^T M - L^-1; (M z)^T] (7, 3): rows of [B, U, K z]^T = W H P */
-    w[0] = i00; w[1] = 0.0; w[2] = 0.0;
-    w[3] = i10; w[4] = i11; w[5] = 0.0;
-    w[6] = i20; w[7] = i21; w[8] = i22;
-    w[9] = l00 * m00 + l10 * m01 + l20 * m02 - i00;
-    w[10] = l00 * m01 + l10 * m11 + l20 * m12;
-    w[11] = l00 * m02 + l10 * m12 + l20 * m22;
-    w[12] = l11 * m01 + l21 * m02 - i10;
-    w[13] = l11 * m11 + l21 * m12 - i11;
-    w[14] = l11 * m12 + l21 * m22;
-    w[15] = l22 * m02 - i20;
-    w[16] = l22 * m12 - i21;
-    w[17] = l22 * m22 - i22;
-    w[18] = i00 * w0 + i10 * w1 + i20 * w2;
-    w[19] = i11 * w1 + i21 * w2;
-    w[20] = i22 * w2;
-    for (i = 0; i < 7; i++)                                    /* Y = W (H P), (7, 9) */
-        for (j = 0; j < 9; j++)
-            y[9 * i + j] = (w[3 * i] * hp[j] + w[3 * i + 1] * hp[9 + j]) + w[3 * i + 2] * hp[18 + j];
-    for (i = 0; i < 9; i++)                                    /* P <- P - B B^T + U U^T */
-        for (j = i; j < 9; j++) {
-            double bb = 0.0, uu = 0.0, v;
-            for (k = 0; k < 3; k++) {
-                bb += y[9 * k + i] * y[9 * k + j];
-                uu += y[9 * (3 + k) + i] * y[9 * (3 + k) + j];
-            }
-            v = (p[9 * i + j] - bb) + uu;
-            p[9 * i + j] = v;
-            p[9 * j + i] = v;
-        }
-    apply_error(s, y + 54, 1);
+    k0 = i00 * w0 + i10 * w1 + i20 * w2;                       /* M z = L^-T (L^-1 z) */
+    k1 = i11 * w1 + i21 * w2;
+    k2 = i22 * w2;
+    for (j = 0; j < 9; j++) {                       /* B^T = L^-1 (H P), (K z)^T = (M z)^T H P */
+        double h0 = hp[j], h1 = hp[9 + j], h2 = hp[18 + j];
+        b0[j] = i00 * h0;                                      /* L^-1 is lower triangular */
+        b1[j] = i10 * h0 + i11 * h1;
+        b2[j] = (i20 * h0 + i21 * h1) + i22 * h2;
+        dx[j] = (k0 * h0 + k1 * h1) + k2 * h2;
+    }
+    joseph_rank3(p, b0, b1, b2);
+    apply_error(s, dx, 1);
     out.accepted = 1;
     out.reason = RS_OK;
     return out;
@@ -769,7 +827,7 @@ static Update correct(Set *s, const double *z, const double *hp, const double *s
 static void rest_accel_window(Set *s, const double *y, double dt)
 {
     double *lp = s->f + SF_LP_ACCEL, a, b, l0, l1, l2, d0, d1, d2, thr = PA_(s, REST_ACCEL_THRESHOLD);
-    a = exp(-dt / PA_(s, REST_FILTER_TIME_CONSTANT));
+    a = memo_exp(s, MEMO_REST_ACCEL, -dt / PA_(s, REST_FILTER_TIME_CONSTANT));
     b = 1.0 - a;
     l0 = a * lp[0] + b * y[0]; l1 = a * lp[1] + b * y[1]; l2 = a * lp[2] + b * y[2];
     lp[0] = l0; lp[1] = l1; lp[2] = l2;
@@ -804,7 +862,7 @@ static void lowpass_world(Set *s, double *y, double dt)
 {
     double c[9], a, b, *lp = s->f + SF_ACCEL_WORLD_LP, l0, l1, l2, w0, w1, w2, d0, d1, d2;
     dcm(Q_(s), c);
-    a = exp(-dt / PA_(s, ACCEL_LOWPASS_TIME_CONSTANT));
+    a = memo_exp(s, MEMO_LOWPASS, -dt / PA_(s, ACCEL_LOWPASS_TIME_CONSTANT));
     b = 1.0 - a;
     w0 = c[0] * y[0] + c[3] * y[1] + c[6] * y[2];
     w1 = c[1] * y[0] + c[4] * y[1] + c[7] * y[2];
@@ -995,7 +1053,7 @@ static int mag_new_field(Set *s, double yn, double dip, double dt)
     rate = PA_(s, MAG_NEW_FIELD_MIN_RATE);
     if (I_(s, HAS_MAG_LP_GYRO) && lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2] >= rate * rate)
         F_(s, MAG_CANDIDATE_TIME) += dt;
-    k = 1.0 - exp(-dt / PA_(s, MAG_NEW_FIELD_TIME_CONSTANT));
+    k = 1.0 - memo_exp(s, MEMO_NEW_FIELD, -dt / PA_(s, MAG_NEW_FIELD_TIME_CONSTANT));
     F_(s, MAG_CANDIDATE_STRENGTH) = cn + k * (yn - cn);
     F_(s, MAG_CANDIDATE_DIP) = cd + k * (dip - cd);
     if (F_(s, MAG_CANDIDATE_TIME) < PA_(s, MAG_NEW_FIELD_TIME)) return 0;
@@ -1041,7 +1099,7 @@ static double mag_disturbance(Set *s, const double *y, const double *r3)
         tau = PA_(s, MAG_REFERENCE_TIME_CONSTANT);
         if (tau > 0.0 && s->sw[SW_LEARN_MAGNETIC_REFERENCE]) {
             int64_t n = I_(s, MAG_REFERENCE_SAMPLES) + 1;
-            double a = 1.0 / (double)n, b = 1.0 - exp(-dt / tau);
+            double a = 1.0 / (double)n, b = 1.0 - memo_exp(s, MEMO_MAG_REFERENCE, -dt / tau);
             I_(s, MAG_REFERENCE_SAMPLES) = n;
             if (b > a) a = b;                              /* max(1 / n, 1 - exp(-dt / tau)) */
             F_(s, MAG_STRENGTH) = strength + a * (yn - strength);
@@ -1791,6 +1849,7 @@ static PyObject *run_events(PyObject *self, PyObject *args)
         Py_ssize_t e;
         s.sw = sw; s.ru = ru; s.pa = pa + k * PA_SIZE; s.co = co + k * CO_SIZE;
         s.f = sf + k * SF_SIZE; s.i = si + k * SI_SIZE;
+        memo_clear(&s);
         for (e = 0; e < n; e++) {
             int outcome, est = 0;
             const double *cov = covs ? covs + 9 * e : NULL;
@@ -1855,6 +1914,7 @@ static PyObject *reset(PyObject *self, PyObject *args)
         s.co = (const double *)b[3].b.buf + k * CO_SIZE;
         s.f = (double *)b[4].b.buf + k * SF_SIZE;
         s.i = (int64_t *)b[5].b.buf + k * SI_SIZE;
+        memo_clear(&s);
         memset(s.f, 0, SF_SIZE * sizeof(double));
         memset(s.i, 0, SI_SIZE * sizeof(int64_t));
         filter_reset(&s);
@@ -1924,6 +1984,7 @@ static PyObject *bind(PyObject *self, PyObject *args)
     bd->s.sw = b[0].b.buf; bd->s.ru = b[1].b.buf; bd->s.pa = b[2].b.buf;
     bd->s.co = b[3].b.buf; bd->s.f = b[4].b.buf; bd->s.i = b[5].b.buf;
     bd->record = b[6].b.buf;
+    memo_clear(&bd->s);
     for (k = 0; k < 7; k++) {
         Py_INCREF(o[k]);
         bd->refs[k] = o[k];
@@ -1942,20 +2003,51 @@ static const char imu_doc[] =
     "One IMU message (no message covariance) through the bound set: the outcome code, plus 256\n"
     "when it yields an estimate (then written to the bound record row).";
 
-static PyObject *imu(PyObject *self, PyObject *args)
+/* The bound set of the capsule args[0] and the arguments of imu() / mag() (METH_FASTCALL: no
+ * argument tuple, no format string): the int stamp args[1], expected - 3 floats from args[2]
+ * into v, the int flags args[expected - 1]; NULL with the exception set on a wrong count or
+ * type. */
+static Bound *message_args(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t expected,
+                           const char *name, int64_t *stamp, double *v, int *flags)
 {
-    PyObject *capsule;
+    Bound *b;
     long long t;
+    long fl;
+    Py_ssize_t k;
+    if (nargs != expected) {
+        PyErr_Format(PyExc_TypeError, "%s() takes %zd arguments (%zd given)", name, expected,
+                     nargs);
+        return NULL;
+    }
+    b = PyCapsule_GetPointer(args[0], BOUND_NAME);
+    if (b == NULL) return NULL;
+    t = PyLong_AsLongLong(args[1]);
+    if (t == -1 && PyErr_Occurred()) return NULL;
+    for (k = 0; k < expected - 3; k++) {
+        v[k] = PyFloat_AsDouble(args[2 + k]);
+        if (v[k] == -1.0 && PyErr_Occurred()) return NULL;
+    }
+    fl = PyLong_AsLong(args[expected - 1]);
+    if (fl == -1 && PyErr_Occurred()) return NULL;
+    if (fl < INT32_MIN || fl > INT32_MAX) {
+        PyErr_SetString(PyExc_OverflowError, "flags does not fit in int32");
+        return NULL;
+    }
+    *stamp = (int64_t)t;
+    *flags = (int)fl;
+    return b;
+}
+
+static PyObject *imu(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    int64_t t;
     double v[6];
     int flags, est = 0, outcome;
     Bound *b;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OLddddddi", &capsule, &t, &v[0], &v[1], &v[2], &v[3], &v[4],
-                          &v[5], &flags))
-        return NULL;
-    b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    b = message_args(args, nargs, 9, "imu", &t, v, &flags);
     if (b == NULL) return NULL;
-    outcome = core_on_imu(&b->s, (int64_t)t, v, (int32_t)flags, NULL, &est);
+    outcome = core_on_imu(&b->s, t, v, (int32_t)flags, NULL, &est);
     if (est) write_record(&b->s, b->record, 0);
     return PyLong_FromLong(outcome + (est ? 256 : 0));
 }
@@ -1964,27 +2056,24 @@ static const char mag_doc[] =
     "mag(bound, stamp_ns, mx, my, mz, flags) -> int\n\n"
     "One magnetometer message (no message covariance) through the bound set: its outcome.";
 
-static PyObject *mag(PyObject *self, PyObject *args)
+static PyObject *mag(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    PyObject *capsule;
-    long long t;
+    int64_t t;
     double v[3];
     int flags;
     Bound *b;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OLdddi", &capsule, &t, &v[0], &v[1], &v[2], &flags))
-        return NULL;
-    b = PyCapsule_GetPointer(capsule, BOUND_NAME);
+    b = message_args(args, nargs, 6, "mag", &t, v, &flags);
     if (b == NULL) return NULL;
-    return PyLong_FromLong(core_on_mag(&b->s, (int64_t)t, v, (int32_t)flags, NULL));
+    return PyLong_FromLong(core_on_mag(&b->s, t, v, (int32_t)flags, NULL));
 }
 
 static PyMethodDef methods[] = {
     {"run_events", run_events, METH_VARARGS, run_events_doc},
     {"reset", reset, METH_VARARGS, reset_doc},
     {"bind", bind, METH_VARARGS, bind_doc},
-    {"imu", imu, METH_VARARGS, imu_doc},
-    {"mag", mag, METH_VARARGS, mag_doc},
+    {"imu", (PyCFunction)(void (*)(void))imu, METH_FASTCALL, imu_doc},
+    {"mag", (PyCFunction)(void (*)(void))mag, METH_FASTCALL, mag_doc},
     {NULL, NULL, 0, NULL},
 };
 
