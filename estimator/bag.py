@@ -19,12 +19,15 @@ Message builders (``imu_msg``, ``mag_msg``, ``pose_msg``) make rosbags message o
 have the same field names as the rclpy ones. Stamps are int nanoseconds.
 """
 
+from collections import defaultdict
 from contextlib import contextmanager
 from dataclasses import dataclass
+import io
 import json
 import os
 from pathlib import Path
 import shutil
+import struct
 
 import numpy as np
 from rosbags.highlevel import AnyReader
@@ -192,21 +195,32 @@ def deserialize(raw, msgtype):
 
 # --- writing --------------------------------------------------------------------------------
 
+# write_raw_many / write_tables close their chunk once it holds more than this (uncompressed).
+MCAP_CHUNK_BYTES = 2**20
 # An MCAP message record: opcode, record length, channel id, sequence, log and publish time.
 _MCAP_MSG_DTYPE = np.dtype([('op', 'u1'), ('len', '<u8'), ('channel', '<u2'), ('seq', '<u4'),
                             ('log', '<u8'), ('pub', '<u8')])
 
 
 def _fast_mcap_ok(writer, storage):
-    """Return True when ``write_raw_many`` may append to rosbags' MCAP chunk directly."""
+    """Return True when ``write_raw_many`` may write MCAP chunks into rosbags' file itself."""
     return (type(storage).__name__ == 'McapWriter'
             and writer.compression_mode != CompressionMode.MESSAGE
             and all(hasattr(storage, a) for a in (
                 'chunk', 'channel_stats', 'close_chunk', 'message_start_time',
-                'message_end_time'))
+                'message_end_time', 'bio', 'chunks', 'compressor', 'compression'))
             and all(hasattr(writer, a) for a in ('counts', 'min_timestamp', 'max_timestamp'))
             and all(hasattr(storage.chunk, a) for a in (
                 'bio', 'msgs', 'message_start_time', 'message_end_time')))
+
+
+def _zstd_fast(data):
+    """Return zstd level 1 of ``data`` (the default level 3 takes 1.7x the time, 4 % smaller)."""
+    try:
+        from compression import zstd  # noqa: I100 - Python >= 3.14
+    except ImportError:  # pragma: no cover - depends on the Python version
+        from backports import zstd
+    return zstd.compress(data, level=1)
 
 
 class BagWriter:
@@ -248,6 +262,7 @@ class BagWriter:
         self._tmpdir = None
         self._partial = None
         self._connections = {}
+        self._pend = None  # the MCAP chunk write_raw_many / write_tables are filling
         self.custom_data = {}
         for key, value in (custom_data or {}).items():
             self.set_custom_data(key, value)
@@ -291,6 +306,7 @@ class BagWriter:
             raise ValueError(f'topic {topic} was added already')
         if msgtype not in _T:
             raise ValueError(f'unknown message type {msgtype!r} (not in the Jazzy typestore)')
+        self._close_chunk()  # the channel record goes after the records written so far
         self._connections[topic] = self._writer.add_connection(
             topic, msgtype, typestore=TYPESTORE)
 
@@ -306,79 +322,208 @@ class BagWriter:
             raise ValueError(f'topic {topic} was not added; call add_topic first')
         data = msg if isinstance(msg, (bytes, bytearray, memoryview)) \
             else TYPESTORE.serialize_cdr(msg, conn.msgtype)
+        self._close_chunk()  # the records of write_tables first
         self._writer.write(conn, int(stamp_ns), data)
 
     def write_raw_many(self, items):
         """Write many messages of CDR bytes, in the given order.
 
-        Same bag as ``write`` called per item. For MCAP storage the records are appended to
-        rosbags' open chunk directly (the same record bytes and index entries rosbags' own
-        ``McapWriter.write`` makes, without its per-message overhead); anything else goes
-        through ``write``.
+        Same bag as ``write`` called per item. For MCAP storage the records go to chunks
+        this writer assembles and indexes itself with numpy (``write_tables``); anything else
+        goes through ``write``.
 
         :param items: iterable of ``(topic, log_time_ns int, CDR bytes)``.
         """
-        writer = self._writer
-        if writer is None:
+        if self._writer is None:
             raise BagError('BagWriter is not open; use it in a with block')
-        storage = getattr(writer, 'storage', None)
-        if not (_fast_mcap_ok(writer, storage)):
+        if not self._fast_ok():
             for topic, t, data in items:
                 self.write(topic, t, data)
             return
         items = items if isinstance(items, list) else list(items)
         if not items:
             return
-        cid_of = {}
-        for topic in {topic for topic, _, _ in items}:
-            conn = self._connections.get(topic)
-            if conn is None:
-                raise ValueError(f'topic {topic} was not added; call add_topic first')
-            cid_of[topic] = conn.id
-        cids = [cid_of[topic] for topic, _, _ in items]
-        ts = [int(t) for _, t, _ in items]
+        cids = np.array([self._cid(topic) for topic, _, _ in items], dtype=np.int64)
+        ts = np.array([int(t) for _, t, _ in items], dtype=np.int64)
         datas = [d for _, _, d in items]
         sizes = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas)) + 31
-        heads = np.zeros(len(items), dtype=_MCAP_MSG_DTYPE)
+        heads = self._heads(cids, ts, sizes - 31).tobytes()
+        pieces = []
+        for i, d in enumerate(datas):
+            pieces.append(heads[31 * i:31 * i + 31])
+            pieces.append(d)
+        self._append(b''.join(pieces), cids, ts, np.cumsum(sizes) - sizes)
+
+    def write_tables(self, tables, before=()):
+        """Write messages given as tables of equal-length CDR rows, row by row.
+
+        Row j of every table is written before row j + 1 of any, in the order of ``tables``:
+        the same bag as ``write_raw_many`` of ``[(topic_0, log_0[0], rows_0[0]), (topic_1,
+        ...), ...]``, with the items of ``before`` in between.
+
+        :param tables: list of ``(topic, log times (m,) int ns, rows (m, L) uint8)``, the same
+            m for all; L, the message length, may differ between tables.
+        :param before: ``[(j, topic, log_time_ns int, CDR bytes)]`` in order of j: messages
+            written before row j (j >= m: after the last row).
+        """
+        if self._writer is None:
+            raise BagError('BagWriter is not open; use it in a with block')
+        m = len(tables[0][1]) if tables else 0
+        if any(len(t) != m or r.shape[0] != m for _, t, r in tables):
+            raise ValueError('write_tables needs the same number of rows in every table')
+        if any(b[0] < a[0] for a, b in zip(before, before[1:])):
+            raise ValueError('write_tables: the items of before must be in order of row')
+        if not self._fast_ok() or not m:
+            items, d = [], 0
+            for j in range(m):
+                while d < len(before) and before[d][0] <= j:
+                    items.append(before[d][1:])
+                    d += 1
+                items.extend((topic, int(t[j]), r[j].tobytes()) for topic, t, r in tables)
+            self.write_raw_many(items + [b[1:] for b in before[d:]])
+            return
+        widths = [31 + r.shape[1] for _, _, r in tables]
+        block = np.empty((m, sum(widths)), dtype=np.uint8)
+        cids = np.empty((m, len(tables)), dtype=np.int64)
+        logs = np.empty((m, len(tables)), dtype=np.int64)
+        offs = np.empty((m, len(tables)), dtype=np.int64)
+        col = 0
+        for i, (topic, t, rows) in enumerate(tables):
+            cids[:, i] = self._cid(topic)
+            logs[:, i] = t
+            offs[:, i] = np.arange(m) * block.shape[1] + col
+            block[:, col:col + 31] = self._heads(cids[:, i], logs[:, i], np.full(
+                m, rows.shape[1])).view(np.uint8).reshape(m, 31)
+            block[:, col + 31:col + widths[i]] = rows
+            col += widths[i]
+        blob = block.tobytes()
+        cids, logs, offs = cids.reshape(-1), logs.reshape(-1), offs.reshape(-1)
+        if before:  # weave the other messages in between the rows
+            k = len(tables)
+            pieces, c_parts, l_parts, o_parts, row, extra = [], [], [], [], 0, 0
+            for j, topic, t, data in list(before) + [(m, None, None, None)]:
+                j = min(int(j), m)
+                if j > row:
+                    a, b = row * block.shape[1], j * block.shape[1]
+                    pieces.append(blob[a:b])
+                    c_parts.append(cids[row * k:j * k])
+                    l_parts.append(logs[row * k:j * k])
+                    o_parts.append(offs[row * k:j * k] + extra)
+                    row = j
+                if topic is not None:
+                    head = self._heads([self._cid(topic)], [int(t)], [len(data)]).tobytes()
+                    pieces += [head, data]
+                    c_parts.append([self._cid(topic)])
+                    l_parts.append([int(t)])
+                    o_parts.append([row * block.shape[1] + extra])
+                    extra += 31 + len(data)
+            blob = b''.join(pieces)
+            cids, logs, offs = (np.concatenate(x).astype(np.int64)
+                                for x in (c_parts, l_parts, o_parts))
+        self._append(blob, cids, logs, offs)
+
+    # --- the MCAP chunks of write_raw_many / write_tables ---------------------------------
+
+    def _fast_ok(self):
+        """Return True when the records may go to this writer's own MCAP chunks."""
+        return _fast_mcap_ok(self._writer, getattr(self._writer, 'storage', None))
+
+    def _cid(self, topic):
+        conn = self._connections.get(topic)
+        if conn is None:
+            raise ValueError(f'topic {topic} was not added; call add_topic first')
+        return conn.id
+
+    @staticmethod
+    def _heads(cids, logs, data_lens):
+        """Return the (n,) MCAP message record headers (publish time = log time, seq 0)."""
+        heads = np.zeros(len(cids), dtype=_MCAP_MSG_DTYPE)
         heads['op'] = 0x05
-        heads['len'] = sizes - 9
+        heads['len'] = np.asarray(data_lens, dtype=np.int64) + 22
         heads['channel'] = cids
-        heads['log'] = ts
-        heads['pub'] = ts
-        head_bytes = heads.tobytes()
-        start, n = 0, len(items)
-        while start < n:
+        heads['log'] = logs
+        heads['pub'] = logs
+        return heads
+
+    def _append(self, block, cids, logs, offsets):
+        """Add message records (``block``, their channels, log times, offsets in it)."""
+        storage = self._writer.storage
+        if self._pend is None:
+            self._pend = [[], 0, [], [], []]  # blocks, size, channels, log times, offsets
             chunk = storage.chunk
-            bio = chunk.bio
-            pos0 = bio.tell()
-            ends = pos0 + np.cumsum(sizes[start:])
-            # rosbags closes the chunk after the first message that takes it past 1 MiB.
-            over = np.flatnonzero(ends > 2**20)
-            stop = start + (int(over[0]) + 1 if len(over) else n - start)
-            offsets = (ends[:stop - start] - sizes[start:stop]).tolist()
-            pieces = []
-            for i in range(start, stop):
-                pieces.append(head_bytes[31 * i:31 * i + 31])
-                pieces.append(datas[i])
-            bio.write(b''.join(pieces))
-            seg_t = ts[start:stop]
-            msgs = chunk.msgs
-            for cid, t, off in zip(cids[start:stop], seg_t, offsets):
-                msgs[cid].append((t, off))
-            for cid in set(cids[start:stop]):
-                count = cids[start:stop].count(cid)
-                storage.channel_stats[cid] += count
-                writer.counts[cid] += count
-            lo, hi = min(seg_t), max(seg_t)
-            chunk.message_start_time = min(chunk.message_start_time, lo)
-            chunk.message_end_time = max(chunk.message_end_time, hi)
-            storage.message_start_time = min(storage.message_start_time, lo)
-            storage.message_end_time = max(storage.message_end_time, hi)
-            writer.min_timestamp = min(writer.min_timestamp, lo)
-            writer.max_timestamp = max(writer.max_timestamp, hi)
-            if bio.tell() > 2**20:
-                storage.close_chunk()
-            start = stop
+            if chunk.bio.tell() and any(chunk.msgs.values()):
+                storage.close_chunk()  # messages written one by one: rosbags' own chunk
+            elif chunk.bio.tell():  # schema and channel records: they open our chunk
+                self._pend[0].append(chunk.bio.getvalue())
+                self._pend[1] = chunk.bio.tell()
+                storage.chunk = type(chunk)(2**63 - 1, 0, io.BytesIO(), defaultdict(list))
+        pend = self._pend
+        offsets = np.asarray(offsets, dtype=np.int64)
+        # rosbags closes a chunk after the first message that takes it past 1 MiB: so do we
+        # (the same file as ``write`` per message).
+        ends = pend[1] + np.append(offsets[1:], len(block))
+        over = np.flatnonzero(ends > MCAP_CHUNK_BYTES)
+        if len(over):
+            cut = int(over[0]) + 1
+            split = int(ends[cut - 1] - pend[1])
+            tail = (block[split:], cids[cut:], logs[cut:], offsets[cut:] - split)
+            block, cids, logs, offsets = block[:split], cids[:cut], logs[:cut], offsets[:cut]
+        pend[0].append(block)
+        pend[2].append(cids)
+        pend[3].append(logs)
+        pend[4].append(offsets + pend[1])
+        pend[1] += len(block)
+        if len(over):
+            self._close_chunk()
+            if len(tail[1]):
+                self._append(*tail)
+
+    def _close_chunk(self):
+        """Write the pending chunk, its message indexes and its chunk index entry."""
+        pend, self._pend = self._pend, None
+        if pend is None:
+            return
+        writer, storage = self._writer, self._writer.storage
+        if not pend[2]:  # schema and channel records only: back to rosbags' chunk
+            storage.chunk.bio.write(b''.join(pend[0]))
+            return
+        data = b''.join(pend[0])
+        cids, logs, offs = (np.concatenate(x) for x in pend[2:])
+        start, end = int(logs.min()), int(logs.max())
+        packed = _zstd_fast(data) if storage.compression == 'zstd' else storage.compressor(data)
+        comp = storage.compression.encode()
+        bio = storage.bio
+        chunk_start = bio.tell()
+        head = struct.pack('<QQQI', start, end, len(data), 0) + struct.pack(
+            '<I', len(comp)) + comp + struct.pack('<Q', len(packed))
+        bio.write(b'\x06' + struct.pack('<Q', len(head) + len(packed)) + head)
+        bio.write(packed)
+        chunk_end = bio.tell()
+        index = []
+        _, first = np.unique(cids, return_index=True)
+        for cid in cids[np.sort(first)].tolist():  # rosbags' order: first message first
+            sel = cids == cid
+            entries = np.empty((int(np.count_nonzero(sel)), 2), dtype='<u8')
+            entries[:, 0] = logs[sel]
+            entries[:, 1] = offs[sel]
+            index.append((cid, bio.tell(), len(entries)))
+            n_bytes = 16 * len(entries)
+            bio.write(b'\x07' + struct.pack('<QHI', 6 + n_bytes, cid, n_bytes)
+                      + entries.tobytes())
+        rec = io.BytesIO()
+        rec.write(struct.pack('<QQQQI', start, end, chunk_start, chunk_end - chunk_start,
+                              10 * len(index)))
+        rec.write(b''.join(struct.pack('<HQ', cid, pos) for cid, pos, _ in index))
+        rec.write(struct.pack('<Q', bio.tell() - chunk_end) + struct.pack('<I', len(comp))
+                  + comp + struct.pack('<QQ', len(packed), len(data)))
+        storage.chunks.append(rec)
+        for cid, _, count in index:
+            storage.channel_stats[cid] += count
+            writer.counts[cid] += count
+        storage.message_start_time = min(storage.message_start_time, start)
+        storage.message_end_time = max(storage.message_end_time, end)
+        writer.min_timestamp = min(writer.min_timestamp, start)
+        writer.max_timestamp = max(writer.max_timestamp, end)
 
     def __exit__(self, exc_type, exc, tb):
         """Finish and move the bag into place, or remove everything on an exception."""
@@ -389,6 +534,9 @@ class BagWriter:
             if exc_type is not None:
                 writer.abort()
                 return False
+            self._writer = writer
+            self._close_chunk()
+            self._writer = None
             writer.close()
             with interrupt.signals_deferred():  # SIGINT/SIGTERM: after the rename
                 if self.path.exists() and self.overwrite:
@@ -629,7 +777,8 @@ def decode_stamped(raws, msgtype, deserialize=None, fast=True):
     (big-endian, or anything that does not add up) is decoded with rosbags, so the result
     equals rosbags' own decoding on every message.
 
-    :param raws: sequence of n CDR byte strings, all of type ``msgtype``.
+    :param raws: sequence of n CDR byte strings, all of type ``msgtype``, or an (n, L)
+        uint8 array of n messages of L bytes each.
     :param msgtype: ``sensor_msgs/msg/Imu``, ``sensor_msgs/msg/MagneticField`` or
         ``geometry_msgs/msg/PoseStamped``.
     :param deserialize: ``f(raw, msgtype) -> message`` for the fallback (default: the Jazzy
@@ -647,7 +796,14 @@ def decode_stamped(raws, msgtype, deserialize=None, fast=True):
     ids = [''] * n
     if n == 0:
         return stamps, ids, vals, 0
-    lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
+    table = isinstance(raws, np.ndarray)
+    if table:
+        if raws.ndim != 2 or raws.dtype != np.uint8:
+            raise ValueError(f'raws must be a list of bytes or an (n, L) uint8 array, got '
+                             f'{raws.dtype} {raws.shape}')
+        lens = np.full(n, raws.shape[1], dtype=np.int64)
+    else:
+        lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
     ok_all = np.zeros(n, dtype=bool)
     first = int(lens[0])
     groups = [(None, first)] if np.all(lens == first) else \
@@ -655,8 +811,11 @@ def decode_stamped(raws, msgtype, deserialize=None, fast=True):
     if not fast:
         groups = []
     for idx, length in groups:
-        part = raws if idx is None else [raws[i] for i in idx]
-        rows = np.frombuffer(b''.join(part), dtype=np.uint8).reshape(len(part), length)
+        if table:
+            rows = raws
+        else:
+            part = raws if idx is None else [raws[i] for i in idx]
+            rows = np.frombuffer(b''.join(part), dtype=np.uint8).reshape(len(part), length)
         if length < 4 + 8 * k + 13:
             continue
         ok, st, gid, gv = _decode_group(rows, k)
@@ -674,7 +833,7 @@ def decode_stamped(raws, msgtype, deserialize=None, fast=True):
         ok_all[where[ok]] = True
     bad = np.flatnonzero(~ok_all)
     for i in bad:
-        msg = deserialize(raws[i], msgtype)
+        msg = deserialize(raws[i].tobytes() if table else raws[i], msgtype)
         stamps[i] = stamp_to_ns(msg.header.stamp)
         ids[i] = msg.header.frame_id
         vals[i] = _flat_values(msg, msgtype)

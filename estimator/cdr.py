@@ -91,7 +91,7 @@ def decode_one(raw, msgtype):
     return sec, nanosec, frame_id, unpack(raw, 4 + d0)
 
 
-def encode_stamped(stamps_ns, frame_id, values, msgtype):
+def encode_stamped(stamps_ns, frame_id, values, msgtype, as_rows=False):
     """Serialise Imu, MagneticField or PoseStamped messages in bulk; return a list of bytes.
 
     The bytes equal rosbags' ``serialize_cdr`` of the same message (little-endian CDR).
@@ -100,6 +100,7 @@ def encode_stamped(stamps_ns, frame_id, values, msgtype):
     :param frame_id: one frame_id for all n messages, str.
     :param values: (n, K) float64 fields after the header in CDR order (see ``FLAT_FIELDS``).
     :param msgtype: one of the three types.
+    :param as_rows: return the (n, L) uint8 array of the n messages (L bytes each) instead.
     """
     k = _n_values(msgtype)
     stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
@@ -119,5 +120,43 @@ def encode_stamped(stamps_ns, frame_id, values, msgtype):
     out[:, 8:12] = nsec.astype('<u4').view(np.uint8).reshape(n, 4)
     out[:, 12:4 + d0] = np.frombuffer(block, dtype=np.uint8)
     out[:, 4 + d0:] = np.ascontiguousarray(values).view(np.uint8).reshape(n, 8 * k)
+    if as_rows:
+        return out
     blob = out.tobytes()
     return [blob[i:i + length] for i in range(0, n * length, length)]
+
+
+def _cdr_string(out, text):
+    """Append a CDR string (4-aligned length with the NUL, the bytes, the NUL) to ``out``."""
+    out += bytes(-len(out) % 4)
+    data = text.encode()
+    out += struct.pack('<I', len(data) + 1)
+    out += data
+    out += b'\x00'
+
+
+def encode_diagnostic_array(stamp_ns, frame_id, statuses):
+    """Serialise a ``diagnostic_msgs/DiagnosticArray``; return its CDR bytes.
+
+    The bytes equal rosbags' ``serialize_cdr`` of the same message (little-endian CDR).
+
+    :param stamp_ns: header stamp in ns, int.
+    :param frame_id: header frame_id, str.
+    :param statuses: ``[(level int 0..255, name str, message str, hardware_id str,
+        [(key str, value str)])]``.
+    """
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    if not -2**31 <= sec < 2**31:
+        raise ValueError('the stamp does not fit a builtin_interfaces/Time (int32 seconds)')
+    out = bytearray(struct.pack('<iI', sec, nsec))  # offsets count after the 4-byte header
+    _cdr_string(out, frame_id)
+    out += bytes(-len(out) % 4) + struct.pack('<I', len(statuses))
+    for level, name, message, hardware_id, values in statuses:
+        out += struct.pack('<B', int(level))
+        for text in (name, message, hardware_id):
+            _cdr_string(out, text)
+        out += bytes(-len(out) % 4) + struct.pack('<I', len(values))
+        for key, value in values:
+            _cdr_string(out, key)
+            _cdr_string(out, value)
+    return CDR_LE + bytes(out)

@@ -162,7 +162,7 @@ class Mounting:
         :param frame_ids: the m IMU frame_ids.
         :returns: ``(values, frame_ids)``, new arrays when anything changes.
         """
-        ids = [self.frame_id(f) for f in frame_ids]
+        ids = [self.body_frame_id] * len(frame_ids) if self.body_frame_id else list(frame_ids)
         if self.is_identity or not len(values):
             return values, ids
         v = np.array(values, dtype=float)

@@ -36,9 +36,10 @@ import time
 import numpy as np
 
 from estimator import bag as bagio
-from estimator import interrupt, metrics
+from estimator import interrupt, mcapio, metrics
 from estimator import mounting
 from estimator import tf_bag
+from estimator.cdr import encode_diagnostic_array
 from estimator.core import EstimatorCore
 from estimator.diagnostics import RateCheck, status_name
 from estimator.filter import layout
@@ -174,12 +175,13 @@ class ReplayResult:
             self.spill.close()
 
 
-def _checked_topics(path, imu_topic, mag_topic, gt_topic):
+def _checked_topics(path, imu_topic, mag_topic, gt_topic, info=None):
     """Return the bag's ``{topic: (msgtype, count)}`` after checking its input topics.
 
+    :param info: the bag's ``bag.bag_info`` when known already.
     :raises BagError: when the bag has no IMU topic or a topic has an unexpected type.
     """
-    topics = bagio.bag_info(path)['topics']
+    topics = (info or bagio.bag_info(path))['topics']
     if imu_topic not in topics:
         have = ', '.join(sorted(topics)) or 'no topics'
         raise bagio.BagError(f'{path}: no IMU topic {imu_topic} in the bag (it has {have})')
@@ -418,9 +420,10 @@ def replay_bag(input_bag, output=None, filter_settings=None, node_settings=None,
 
 # --- streaming replay ----------------------------------------------------------------------
 
-# Messages read per chunk, and how far (ns) a header stamp may lag its log time in a streamed
-# replay; a bag that breaks this is replayed from a full sort (same result, more memory).
-CHUNK_SIZE = 1024
+# Messages read per batch (at most), and how far (ns) a header stamp may lag its log time in a
+# streamed replay; a bag that breaks this is replayed from a full sort (same result, more
+# memory).
+CHUNK_SIZE = 8192
 REORDER_WINDOW_NS = 2_000_000_000
 
 
@@ -445,14 +448,74 @@ def _decoder(reader, conn):
     return decode
 
 
-def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_ids):
+def _rosbags_batches(path, wanted):
+    """Yield ``_raw_batches``' batches read with rosbags, ``CHUNK_SIZE`` messages at a time."""
+    decoders = {}
+    for reader, chunk in bagio.iter_raw_chunks(path, wanted, CHUNK_SIZE):
+        by_conn = {}
+        for i, (conn, _, raw) in enumerate(chunk):
+            entry = by_conn.get(conn.id)
+            if entry is None:
+                entry = by_conn[conn.id] = (conn, [], [])
+            entry[1].append(i)
+            entry[2].append(raw)
+        groups = []
+        for conn, idx, raws in by_conn.values():
+            dec = decoders.get(conn.id)
+            if dec is None:
+                dec = decoders[conn.id] = _decoder(reader, conn)
+            groups.append((conn.topic, np.asarray(idx, dtype=np.int64), raws, dec))
+        yield chunk[-1][1], len(chunk), groups
+
+
+def _mcap_batches(fast, chunks, wanted):
+    """Yield ``_raw_batches``' batches of an ``mcapio.McapBag`` (MCAP chunks, cut in batches)."""
+    cids = fast.channel_ids(wanted)
+    decoders = {cid: (lambda raws, t=fast.topics[topic][0]: bagio.decode_stamped(raws, t)[:3])
+                for cid, topic in cids.items()}
+    for chunk in chunks:
+        log_all, chan_all, offs_all, lens_all, data = fast.read_chunk(chunk, cids)
+        for a in range(0, len(log_all), CHUNK_SIZE):
+            log, chan = log_all[a:a + CHUNK_SIZE], chan_all[a:a + CHUNK_SIZE]
+            offs, lens = offs_all[a:a + CHUNK_SIZE], lens_all[a:a + CHUNK_SIZE]
+            groups = []
+            for cid, topic in cids.items():
+                idx = np.flatnonzero(chan == cid)
+                if not len(idx):
+                    continue
+                n = lens[idx]
+                if np.all(n == n[0]):  # one length: the messages as rows of a table
+                    raws = mcapio.rows_at(data, offs[idx], int(n[0]))
+                else:
+                    raws = [data[o:o + k].tobytes()
+                            for o, k in zip(offs[idx].tolist(), n.tolist())]
+                groups.append((topic, idx, raws, decoders[cid]))
+            yield int(log[-1]), len(log), groups
+
+
+def _raw_batches(path, wanted, fast=None, chunks=None):
+    """Yield the messages of ``wanted`` topics in rosbags' order, a batch at a time.
+
+    A batch is ``(log time of its last message, message count m, groups)``, a group
+    ``(topic, idx (j,) positions in the batch, raws, decode)``: the topic's messages of the
+    batch (a list of CDR bytes or a (j, L) uint8 table) and ``decode(raws) -> (stamps, frame
+    ids, values)``. Read with numpy from the MCAP chunks (``fast``, an ``mcapio.McapBag``, and
+    its ``chunks`` plan) or with rosbags (``fast`` None).
+    """
+    if fast is not None:
+        return _mcap_batches(fast, chunks, wanted)
+    return _rosbags_batches(path, wanted)
+
+
+def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_ids,
+                   fast=None, chunks=None):
     """Yield batches of IMU and magnetometer events in header-stamp order (ties: bag order).
 
     A batch is ``(stamps (m,) int64, kinds (m,) int8, frame codes (m,) int32, values (m, 37))``
     (a magnetometer event uses the first 12 columns); ``frame_ids`` (a list, filled here) maps
     a code to its frame_id. Ground-truth poses go to ``gt_sink(stamps, q, log_ns)``, with the
     log time of the chunk's last message. Raises ``_OutOfOrder`` when a stamp arrives that is
-    older than one already yielded.
+    older than one already yielded. ``fast``, ``chunks``: see ``_raw_batches``.
     """
     wanted = [t for t in (imu_topic, mag_topic, gt_topic) if t in topics]
     kind_of = {imu_topic: _IMU, mag_topic: _MAG}
@@ -461,7 +524,6 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
             np.empty(0, dtype=np.int8), np.empty(0, dtype=np.int32), np.empty((0, 37)))
     last_out = None
     seq0 = 0
-    decoders = {}
 
     def code_of(ids):
         first = ids[0]
@@ -480,36 +542,26 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
             out[i] = c
         return out
 
-    for reader, chunk in bagio.iter_raw_chunks(path, wanted, CHUNK_SIZE):
-        by_conn = {}
-        for i, (conn, _, raw) in enumerate(chunk):
-            entry = by_conn.get(conn.id)
-            if entry is None:
-                entry = by_conn[conn.id] = (conn, [], [])
-            entry[1].append(i)
-            entry[2].append(raw)
+    for last_log, m, groups in _raw_batches(path, wanted, fast, chunks):
         parts = [[x] for x in pend]
-        for conn, idx, raws in by_conn.values():
-            dec = decoders.get(conn.id)
-            if dec is None:
-                dec = decoders[conn.id] = _decoder(reader, conn)
+        for topic, idx, raws, dec in groups:
             st, ids, vals = dec(raws)
-            if conn.topic == gt_topic:
-                gt_sink(st, vals[:, 3:7], chunk[-1][1])
+            if topic == gt_topic:
+                gt_sink(st, vals[:, 3:7], last_log)
                 continue
             if last_out is not None and st.min() < last_out:
                 raise _OutOfOrder()
-            kind = kind_of[conn.topic]
+            kind = kind_of[topic]
             parts[0].append(st)
-            parts[1].append(seq0 + np.asarray(idx, dtype=np.int64))
+            parts[1].append(seq0 + idx)
             parts[2].append(np.full(len(st), kind, dtype=np.int8))
             parts[3].append(code_of(ids))
             parts[4].append(vals if kind == _IMU else
                             np.pad(vals, ((0, 0), (0, 37 - vals.shape[1]))))
-        seq0 += len(chunk)
+        seq0 += m
         t_all, seq_all, k_all, c_all, v_all = (np.concatenate(x) for x in parts)
         order = np.lexsort((seq_all, t_all))
-        horizon = chunk[-1][1] - REORDER_WINDOW_NS
+        horizon = last_log - REORDER_WINDOW_NS
         n_out = int(np.searchsorted(t_all[order], horizon, side='right'))
         out, keep = order[:n_out], order[n_out:]
         if n_out:
@@ -543,6 +595,9 @@ class _FastOutput(_OutputBag):
         """
         m = len(stamps)
         imu_vals, ids = self.mounting.output_rows(imu_vals, ids)
+        if m and ids.count(ids[0]) == m:
+            self._write_tables(stamps, ids[0], imu_vals, diags_before)
+            return
         pose_vals = np.zeros((m, 7))
         pose_vals[:, 3:7] = imu_vals[:, 0:4]
         poses = bagio.encode_stamped(stamps, self.world, pose_vals, bagio.POSE)
@@ -565,8 +620,25 @@ class _FastOutput(_OutputBag):
             add(self._diag(*item[1:]))
         self.w.write_raw_many(items)
 
+    def _write_tables(self, stamps, frame_id, imu_vals, diags_before):
+        """Do ``write_batch`` for estimates of one frame id, as tables of CDR rows."""
+        m = len(stamps)
+        pose_vals = np.zeros((m, 7))
+        pose_vals[:, 3:7] = imu_vals[:, 0:4]
+        stamps = np.asarray(stamps, dtype=np.int64)
+        rows = ((POSE_TOPIC, bagio.encode_stamped(stamps, self.world, pose_vals, bagio.POSE,
+                                                  as_rows=True)),
+                (tf_bag.TF_TOPIC, tf_bag.encode_tf(stamps, self.world, frame_id,
+                                                   imu_vals[:, 0:4], as_rows=True)),
+                (IMU_OUT_TOPIC, bagio.encode_stamped(stamps, frame_id, imu_vals, bagio.IMU,
+                                                     as_rows=True)))
+        diags = [(j,) + self._diag(t, report, hw) for j, t, report, hw in diags_before]
+        self.w.write_tables([(topic, stamps, r) for topic, r in rows], diags)
+
     def _diag(self, t, report, hardware_id):
-        return DIAG_TOPIC, t, bagio.serialize(_diag_array(t, report, hardware_id), DIAG_ARRAY)
+        """Return the write item of ``_diag_array``'s message (bytes equal rosbags')."""
+        return DIAG_TOPIC, t, encode_diagnostic_array(t, '', [(
+            report.level, DIAG_NAME, report.message, hardware_id, report.values)])
 
 
 def run_stream(input_bag, filter_settings=None, node_settings=None, output=None,
@@ -665,9 +737,28 @@ def _batch_events(kinds, stamps, vals, use_message_covariance):
 def _run_stream(spill, path, filter_settings, node_settings, output, progress, overwrite,
                 sidecar, hardware_id, imu_topic, mag_topic, gt_topic):
     """Do ``run_stream`` with the result's rows in ``spill``."""
-    topics = _checked_topics(path, imu_topic, mag_topic, gt_topic)
+    fast = mcapio.open_bag(path)
+    try:
+        return _run_stream_bag(spill, path, fast, filter_settings, node_settings, output,
+                               progress, overwrite, sidecar, hardware_id, imu_topic,
+                               mag_topic, gt_topic)
+    finally:
+        if fast is not None:
+            fast.file.close()
+
+
+def _run_stream_bag(spill, path, fast, filter_settings, node_settings, output, progress,
+                    overwrite, sidecar, hardware_id, imu_topic, mag_topic, gt_topic):
+    """Do ``_run_stream`` with the bag opened by ``mcapio.open_bag`` (None: rosbags)."""
+    topics = _checked_topics(path, imu_topic, mag_topic, gt_topic,
+                             None if fast is None else fast.info())
     if topics[imu_topic][1] == 0:
         raise bagio.BagError(f'{path}: the IMU topic {imu_topic} has no messages')
+    chunks = None
+    if fast is not None:
+        chunks = fast.plan([t for t in (imu_topic, mag_topic, gt_topic) if t in topics])
+        if chunks is None:  # chunks that overlap in log time: rosbags merges them
+            fast = None
     core = EstimatorCore(filter_settings, node_settings)
     fs, ns = core.filter.settings, core.node_settings
     rate = RateCheck.from_settings(ns)
@@ -685,7 +776,7 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
         next_diag, hw = None, hardware_id
         frame_ids = []
         for bt, bk, bc, bv in _stream_events(path, imu_topic, mag_topic, gt_topic, topics,
-                                             truth.add, frame_ids):
+                                             truth.add, frame_ids, fast, chunks):
             if next_diag is None:
                 next_diag = int(bt[0])
                 if hw is None:
@@ -734,8 +825,10 @@ def _run_stream(spill, path, filter_settings, node_settings, output, progress, o
                 vals = bv[rows]
                 vals[:, 0:4] = qs[k0:k]
                 vals[:, 4:13] = ocov[k0:k]
-                out.write_batch(stamps[k0:k], [frame_ids[c] for c in bc[rows].tolist()],
-                                vals, dbefore)
+                codes = bc[rows]
+                ids = [frame_ids[codes[0]]] * len(codes) if len(codes) and np.all(
+                    codes == codes[0]) else [frame_ids[c] for c in codes.tolist()]
+                out.write_batch(stamps[k0:k], ids, vals, dbefore)
             estimates.commit(k - k0)
             if bar is not None:
                 bar.update(len(bt))

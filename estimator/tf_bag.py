@@ -32,7 +32,7 @@ def tf_message(stamp_ns, parent, child, q_xyzw):
     return t[TF_MESSAGE](transforms=[stamped])
 
 
-def encode_tf(stamps_ns, parent, child, q_xyzw):
+def encode_tf(stamps_ns, parent, child, q_xyzw, as_rows=False):
     """Serialise TFMessages of parent -> child in bulk; return a list of bytes.
 
     The bytes equal rosbags' serialisation of ``tf_message`` for each row (tested).
@@ -41,6 +41,7 @@ def encode_tf(stamps_ns, parent, child, q_xyzw):
     :param parent: the world frame id.
     :param child: the body frame id.
     :param q_xyzw: (n, 4) orientations of the child in the parent.
+    :param as_rows: return the (n, L) uint8 array of the n messages (L bytes each) instead.
     """
     stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
     q = np.asarray(q_xyzw, dtype='<f8').reshape(-1, 4)
@@ -57,6 +58,8 @@ def encode_tf(stamps_ns, parent, child, q_xyzw):
     out[:, 8:12] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
     out[:, 12:16] = nsec.astype('<u4').view(np.uint8).reshape(n, 4)
     out[:, -32:] = np.ascontiguousarray(q).view(np.uint8).reshape(n, 32)
+    if as_rows:
+        return out
     blob = out.tobytes()
     length = len(template)
     return [blob[i:i + length] for i in range(0, n * length, length)]

@@ -195,7 +195,10 @@ def _write_lagged_bag(path, src, lag_ns, every, seconds=30.0):
 
 
 @pytest.mark.parametrize('lag_s', [0.5, 10.0])
-def test_lagging_stamps_stream_or_fall_back_to_the_same_result(tmp_path, lag_s):
+def test_lagging_stamps_stream_or_fall_back_to_the_same_result(tmp_path, monkeypatch, lag_s):
+    # Batches shorter than the lag (the bag holds 30 s, about 4000 messages): a stamp beyond
+    # the reorder window then arrives after later ones were replayed.
+    monkeypatch.setattr(replay, 'CHUNK_SIZE', 1024)
     src = tmp_path / 'lagged'
     _write_lagged_bag(src, BAGS_DIR / 'seed_reference', int(lag_s * 1e9), every=97,
                       seconds=30.0)

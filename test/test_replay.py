@@ -533,6 +533,7 @@ def test_streamed_replay_closes_its_temporary_file_on_every_exit(tmp_path, monke
         for k, (conn, t, raw) in enumerate(reader.messages(stop=reader.start_time + 30 * 10**9)):
             late = conn.topic == replay.IMU_TOPIC and k % 101 == 0
             w.write(conn.topic, t + (3 * replay.REORDER_WINDOW_NS if late else 0), raw)
+    monkeypatch.setattr(replay, 'CHUNK_SIZE', 1024)  # batches shorter than the 30-s bag
     with pytest.raises(replay._OutOfOrder):  # the stamps lag more than the reorder window
         replay.run_stream(lagged)
     assert len(files) == 5 and all(f.closed for f in files)
@@ -582,7 +583,7 @@ def test_streamed_replay_memory_stays_flat(monkeypatch):
 
     The streamed replay keeps its rows in a temporary file, so after its first chunks its
     memory does not grow with the bag (the reliability soak in ``benchmarks/`` is the long
-    version). The RSS is read where the replay reads the bag (``bag.iter_raw_chunks``), so
+    version). The RSS is read where the replay reads the bag (``replay._raw_batches``), so
     the samples follow the messages read, whatever the machine's load.
     """
     status = Path('/proc/self/status')
@@ -596,16 +597,17 @@ def test_streamed_replay_memory_stays_flat(monkeypatch):
                 return int(line.split()[1])
 
     samples = []  # (messages read, RSS in KiB)
-    chunks = bagio.iter_raw_chunks
+    batches = replay._raw_batches
 
     def recording(*args, **kwargs):
         n = 0
-        for reader, chunk in chunks(*args, **kwargs):
-            n += len(chunk)
+        for last_log, m, groups in batches(*args, **kwargs):
+            n += m
             samples.append((n, rss_kib()))
-            yield reader, chunk
+            yield last_log, m, groups
 
-    monkeypatch.setattr(bagio, 'iter_raw_chunks', recording)
+    monkeypatch.setattr(replay, '_raw_batches', recording)
+    monkeypatch.setattr(replay, 'CHUNK_SIZE', 1024)
     fs, ns = load_settings([CONFIG_DIR / 'auv_waves.yaml'])
     result = replay_bag(path, filter_settings=fs, node_settings=ns, sidecar=None)
     assert result.n_estimates == 12000
