@@ -26,14 +26,17 @@ import io
 import json
 import os
 from pathlib import Path
+import re
 import shutil
 import struct
+import threading
 
 import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import get_typestore, Stores
+import yaml
 
 from estimator import interrupt
 # The CDR layouts without rosbags (the live node uses them too), re-exported here.
@@ -195,6 +198,7 @@ def deserialize(raw, msgtype):
 
 # --- writing --------------------------------------------------------------------------------
 
+_YAML_SWAP = threading.Lock()
 # write_raw_many / write_tables close their chunk once it holds more than this (uncompressed).
 MCAP_CHUNK_BYTES = 2**20
 # An MCAP message record: opcode, record length, channel id, sequence, log and publish time.
@@ -212,6 +216,60 @@ def _fast_mcap_ok(writer, storage):
             and all(hasattr(writer, a) for a in ('counts', 'min_timestamp', 'max_timestamp'))
             and all(hasattr(storage.chunk, a) for a in (
                 'bio', 'msgs', 'message_start_time', 'message_end_time')))
+
+
+class _QuotedDumper(yaml.CSafeDumper):
+    """libyaml's safe dumper; a string is plain only when it reads as one in YAML 1.1 and 1.2.
+
+    That is a name (letters, digits, ``_ . / -``, not starting with a digit, ``.`` or ``-``)
+    other than the words either version reads as a boolean or null; every other string is
+    single-quoted.
+    """
+
+
+_PLAIN = re.compile(r'[A-Za-z_/][A-Za-z0-9_./-]*\Z')
+_SPECIAL = {'y', 'n', 'yes', 'no', 'on', 'off', 'true', 'false', 'null'}
+
+
+def _represent_str(dumper, text):
+    plain = _PLAIN.match(text) and text.lower() not in _SPECIAL
+    return dumper.represent_scalar('tag:yaml.org,2002:str', text,
+                                   style=None if plain else "'")
+
+
+_QuotedDumper.add_representer(str, _represent_str)
+
+
+class _LibYaml:
+    """ruamel's ``YAML(typ='safe')`` dump, as rosbags' ``Writer.close`` uses it, on libyaml.
+
+    rosbags dumps metadata.yaml twice with ruamel's pure-Python emitter (a tenth of a
+    second for a replay's metadata); libyaml writes the same data (tested) in a
+    millisecond.
+    """
+
+    def __init__(self, typ='safe', **_):
+        self.default_flow_style = False
+
+    def dump(self, data, stream):
+        stream.write(yaml.dump(data, Dumper=_QuotedDumper, allow_unicode=True, sort_keys=True,
+                               default_flow_style=self.default_flow_style))
+
+
+@contextmanager
+def _metadata_on_libyaml():
+    """Have rosbags' ``Writer.close`` dump its metadata with ``_LibYaml`` meanwhile."""
+    from rosbags.rosbag2 import writer as rosbags_writer
+    with _YAML_SWAP:
+        saved = getattr(rosbags_writer, 'YAML', None)
+        if saved is None:  # another rosbags: leave it alone
+            yield
+            return
+        rosbags_writer.YAML = _LibYaml
+        try:
+            yield
+        finally:
+            rosbags_writer.YAML = saved
 
 
 def _zstd_fast(data):
@@ -392,11 +450,14 @@ class BagWriter:
             cids[:, i] = self._cid(topic)
             logs[:, i] = t
             offs[:, i] = np.arange(m) * block.shape[1] + col
-            block[:, col:col + 31] = self._heads(cids[:, i], logs[:, i], np.full(
-                m, rows.shape[1])).view(np.uint8).reshape(m, 31)
+            head = self._heads(cids[:1, i], logs[:1, i], [rows.shape[1]])
+            block[:, col:col + 15] = head.view(np.uint8)[:15]  # op, length, channel, seq
+            stamp = logs[:, i].astype('<u8').view(np.uint8).reshape(m, 8)
+            block[:, col + 15:col + 23] = stamp  # log time
+            block[:, col + 23:col + 31] = stamp  # publish time
             block[:, col + 31:col + widths[i]] = rows
             col += widths[i]
-        blob = block.tobytes()
+        blob = memoryview(block).cast('B')  # no copy: the chunk joins the blocks
         cids, logs, offs = cids.reshape(-1), logs.reshape(-1), offs.reshape(-1)
         if before:  # weave the other messages in between the rows
             k = len(tables)
@@ -537,7 +598,8 @@ class BagWriter:
             self._writer = writer
             self._close_chunk()
             self._writer = None
-            writer.close()
+            with _metadata_on_libyaml():
+                writer.close()
             with interrupt.signals_deferred():  # SIGINT/SIGTERM: after the rename
                 if self.path.exists() and self.overwrite:
                     if self.path.is_dir():

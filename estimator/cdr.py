@@ -126,13 +126,21 @@ def encode_stamped(stamps_ns, frame_id, values, msgtype, as_rows=False):
     return [blob[i:i + length] for i in range(0, n * length, length)]
 
 
-def _cdr_string(out, text):
-    """Append a CDR string (4-aligned length with the NUL, the bytes, the NUL) to ``out``."""
-    out += bytes(-len(out) % 4)
-    data = text.encode()
-    out += struct.pack('<I', len(data) + 1)
-    out += data
-    out += b'\x00'
+def _cdr_strings(parts, pos, texts):
+    """Append CDR strings (4-aligned length with the NUL, bytes, NUL) to ``parts``.
+
+    :param pos: the length written so far (from the end of the encapsulation header).
+    :returns: the new length.
+    """
+    for text in texts:
+        data = text.encode()
+        pad = -pos % 4
+        parts.append(b'\x00' * pad + _U32.pack(len(data) + 1) + data + b'\x00')
+        pos += pad + 5 + len(data)
+    return pos
+
+
+_U32 = struct.Struct('<I')
 
 
 def encode_diagnostic_array(stamp_ns, frame_id, statuses):
@@ -148,15 +156,17 @@ def encode_diagnostic_array(stamp_ns, frame_id, statuses):
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
     if not -2**31 <= sec < 2**31:
         raise ValueError('the stamp does not fit a builtin_interfaces/Time (int32 seconds)')
-    out = bytearray(struct.pack('<iI', sec, nsec))  # offsets count after the 4-byte header
-    _cdr_string(out, frame_id)
-    out += bytes(-len(out) % 4) + struct.pack('<I', len(statuses))
-    for level, name, message, hardware_id, values in statuses:
-        out += struct.pack('<B', int(level))
-        for text in (name, message, hardware_id):
-            _cdr_string(out, text)
-        out += bytes(-len(out) % 4) + struct.pack('<I', len(values))
-        for key, value in values:
-            _cdr_string(out, key)
-            _cdr_string(out, value)
-    return CDR_LE + bytes(out)
+    parts = [CDR_LE, struct.pack('<iI', sec, nsec)]  # lengths count after the 4-byte header
+    pos = _cdr_strings(parts, 8, (frame_id,))
+    for count, texts in [(len(statuses), ())] + [
+            x for level, name, message, hardware_id, values in statuses
+            for x in ((None, (int(level), name, message, hardware_id)),
+                      (len(values), [t for kv in values for t in kv]))]:
+        if count is None:  # a status: its level byte, then three strings
+            parts.append(struct.pack('<B', texts[0]))
+            pos = _cdr_strings(parts, pos + 1, texts[1:])
+            continue
+        pad = -pos % 4
+        parts.append(b'\x00' * pad + _U32.pack(count))
+        pos = _cdr_strings(parts, pos + pad + 4, texts)
+    return b''.join(parts)

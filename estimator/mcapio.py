@@ -279,15 +279,18 @@ class McapBag:
             raise self._corrupt('Chunk checksum mismatch.')
         data = np.frombuffer(raw, dtype=np.uint8)
         offs = self._message_offsets(buf, offset, length, index)
-        if offs is None or not self._tiles(raw, offs):
+        head = None if offs is None else self._tiles(raw, offs)
+        if head is None:
             offs = self._walk(raw, 0, len(raw), every=True)
             if offs is None:
                 raise self._corrupt(f'Invalid records in the chunk at offset {offset}.')
-        head = rows_at(data, offs, 31)
+            head = rows_at(data, offs, 31)
         lens = np.ascontiguousarray(head[:, 1:9]).view('<u8').reshape(-1).astype(np.int64)
         chan = np.ascontiguousarray(head[:, 9:11]).view('<u2').reshape(-1).astype(np.int64)
         log = np.ascontiguousarray(head[:, 15:23]).view('<u8').reshape(-1).astype(np.int64)
-        keep = np.isin(chan, list(cids)) & (log >= start) & (log <= end)
+        wanted = np.zeros(2**16, dtype=bool)  # channel ids are uint16
+        wanted[list(cids)] = True
+        keep = wanted[chan] & (log >= start) & (log <= end)
         order = np.flatnonzero(keep)
         order = order[np.argsort(log[order], kind='stable')]
         return log[order], chan[order], offs[order] + 31, lens[order] - 22, data
@@ -310,33 +313,31 @@ class McapBag:
         return np.sort(offs.astype(np.int64))
 
     def _tiles(self, raw, offs):
-        """Return True when the message records at ``offs`` and the gaps tile the chunk.
+        """Return the (n, 31) record heads at ``offs`` when they and the gaps tile the chunk.
 
         A gap between message records may only hold other records (walked one by one): a
-        message record found there means the index missed it.
+        message record found there means the index missed it (then None).
         """
         n = len(raw)
         if len(offs) and (offs[0] < 0 or offs[-1] + 31 > n):
-            return False
-        data = np.frombuffer(raw, dtype=np.uint8)
+            return None
+        head = rows_at(np.frombuffer(raw, dtype=np.uint8), offs, 31)
         if len(offs):
-            if np.any(data[offs] != 0x05):
-                return False
-            lens = rows_at(data, offs + 1, 8).view('<u8')
-            ends = offs + 9 + lens.reshape(-1).astype(np.int64)
-            if np.any(lens.reshape(-1) < 22) or ends[-1] > n:
-                return False
+            lens = np.ascontiguousarray(head[:, 1:9]).view('<u8').reshape(-1)
+            ends = offs + 9 + lens.astype(np.int64)
+            if np.any(head[:, 0] != 0x05) or np.any(lens < 22) or ends[-1] > n:
+                return None
             starts = np.concatenate(([0], ends))
             stops = np.concatenate((offs, [n]))
         else:
             starts, stops = np.array([0]), np.array([n])
         if np.any(stops < starts):
-            return False
+            return None
         for a, b in zip(*(x[np.flatnonzero(stops != starts)].tolist()
                           for x in (starts, stops))):
             if self._walk(raw, a, b, every=False) is None:
-                return False
-        return True
+                return None
+        return head
 
     @staticmethod
     def _walk(raw, a, b, every):

@@ -349,6 +349,27 @@ def rotation_error_world(q_est, q_true):
     return e[:, :3] * scale[:, None]
 
 
+def _surely_positive_definite(s):
+    """Return (N,) bool: the lower triangles of ``s`` (N, d, d), d = 2 or 3, are surely PD.
+
+    True only when every leading minor exceeds ``1e-6 trace^k`` (Sylvester's criterion with
+    a margin that rounding cannot cross): then the smallest eigenvalue is above ``4e-6
+    trace``, so ``eigvalsh`` (which reads the lower triangle) finds it positive as well.
+    False means "not settled here", not "not positive definite".
+    """
+    d = s.shape[-1]
+    a, b, c = s[:, 0, 0], s[:, 1, 0], s[:, 1, 1]
+    m2 = a * c - b * b
+    if d == 2:
+        tr = a + c
+        return (a > 0.0) & (m2 > 1e-6 * tr * tr)
+    dd, e, f = s[:, 2, 0], s[:, 2, 1], s[:, 2, 2]
+    tr = a + c + f
+    det = a * (c * f - e * e) - b * (b * f - e * dd) + dd * (b * e - c * dd)
+    with np.errstate(invalid='ignore', over='ignore'):
+        return (a > 0.0) & (m2 > 1e-6 * (a + c) ** 2) & (det > 1e-6 * tr ** 3)
+
+
 def nees_sums(err, cov):
     """Return the sums of the NEES of world-frame attitude errors, per part (``NEES_PARTS``).
 
@@ -377,7 +398,11 @@ def nees_sums(err, cov):
         ok = np.all(np.isfinite(s.reshape(len(s), dof * dof)), axis=1) & \
             np.all(np.isfinite(e), axis=1)
         if dof > 1:
-            ok &= np.linalg.eigvalsh(np.where(ok[:, None, None], s, np.eye(dof)))[:, 0] > 0.0
+            # eigvalsh only where the leading minors do not settle it with a wide margin
+            # (the same answer: ``_surely_positive_definite``).
+            check = ok & ~_surely_positive_definite(s)
+            if np.any(check):
+                ok[check] = np.linalg.eigvalsh(s[check])[:, 0] > 0.0
         else:
             ok &= s[:, 0, 0] > 0.0
         s_ok = np.where(ok[:, None, None], s, np.eye(dof))
