@@ -20,6 +20,7 @@ have the same field names as the rclpy ones. Stamps are int nanoseconds.
 """
 
 from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 import io
@@ -321,6 +322,8 @@ class BagWriter:
         self._partial = None
         self._connections = {}
         self._pend = None  # the MCAP chunk write_raw_many / write_tables are filling
+        self._queued = []  # closed chunks (compressing) not yet written, in order
+        self._pool = None  # the thread that compresses them
         self.custom_data = {}
         for key, value in (custom_data or {}).items():
             self.set_custom_data(key, value)
@@ -364,7 +367,7 @@ class BagWriter:
             raise ValueError(f'topic {topic} was added already')
         if msgtype not in _T:
             raise ValueError(f'unknown message type {msgtype!r} (not in the Jazzy typestore)')
-        self._close_chunk()  # the channel record goes after the records written so far
+        self._flush()  # the channel record goes after the records written so far
         self._connections[topic] = self._writer.add_connection(
             topic, msgtype, typestore=TYPESTORE)
 
@@ -380,7 +383,7 @@ class BagWriter:
             raise ValueError(f'topic {topic} was not added; call add_topic first')
         data = msg if isinstance(msg, (bytes, bytearray, memoryview)) \
             else TYPESTORE.serialize_cdr(msg, conn.msgtype)
-        self._close_chunk()  # the records of write_tables first
+        self._flush()  # the records of write_tables first
         self._writer.write(conn, int(stamp_ns), data)
 
     def write_raw_many(self, items):
@@ -540,22 +543,44 @@ class BagWriter:
                 self._append(*tail)
 
     def _close_chunk(self):
-        """Write the pending chunk, its message indexes and its chunk index entry."""
+        """Close the pending chunk: compress it (in the writer's thread) and queue its write.
+
+        The chunk, its message indexes and its chunk index entry are written in order once
+        compressed (``_write_chunks``): at most one chunk waits while the next one fills.
+        """
         pend, self._pend = self._pend, None
         if pend is None:
             return
-        writer, storage = self._writer, self._writer.storage
+        storage = self._writer.storage
         if not pend[2]:  # schema and channel records only: back to rosbags' chunk
             storage.chunk.bio.write(b''.join(pend[0]))
             return
         data = b''.join(pend[0])
         cids, logs, offs = (np.concatenate(x) for x in pend[2:])
+        if storage.compression == 'zstd':  # zstd releases the GIL: compress beside Python
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix='bag-zstd')
+            packed = self._pool.submit(_zstd_fast, data)
+        else:
+            packed = storage.compressor(data)
+        self._queued.append((packed, len(data), cids, logs, offs))
+        self._write_chunks(keep=1)
+
+    def _write_chunks(self, keep=0):
+        """Write the queued chunks in order, all but the last ``keep``."""
+        while len(self._queued) > keep:
+            packed, size, cids, logs, offs = self._queued.pop(0)
+            self._write_chunk(packed if isinstance(packed, bytes) else packed.result(),
+                              size, cids, logs, offs)
+
+    def _write_chunk(self, packed, size, cids, logs, offs):
+        """Write one chunk record (``size`` bytes before compression) and its indexes."""
+        writer, storage = self._writer, self._writer.storage
         start, end = int(logs.min()), int(logs.max())
-        packed = _zstd_fast(data) if storage.compression == 'zstd' else storage.compressor(data)
         comp = storage.compression.encode()
         bio = storage.bio
         chunk_start = bio.tell()
-        head = struct.pack('<QQQI', start, end, len(data), 0) + struct.pack(
+        head = struct.pack('<QQQI', start, end, size, 0) + struct.pack(
             '<I', len(comp)) + comp + struct.pack('<Q', len(packed))
         bio.write(b'\x06' + struct.pack('<Q', len(head) + len(packed)) + head)
         bio.write(packed)
@@ -576,7 +601,7 @@ class BagWriter:
                               10 * len(index)))
         rec.write(b''.join(struct.pack('<HQ', cid, pos) for cid, pos, _ in index))
         rec.write(struct.pack('<Q', bio.tell() - chunk_end) + struct.pack('<I', len(comp))
-                  + comp + struct.pack('<QQ', len(packed), len(data)))
+                  + comp + struct.pack('<QQ', len(packed), size))
         storage.chunks.append(rec)
         for cid, _, count in index:
             storage.channel_stats[cid] += count
@@ -586,6 +611,17 @@ class BagWriter:
         writer.min_timestamp = min(writer.min_timestamp, start)
         writer.max_timestamp = max(writer.max_timestamp, end)
 
+    def _flush(self):
+        """Close the pending chunk and write every queued one (before rosbags writes)."""
+        self._close_chunk()
+        self._write_chunks()
+
+    def _stop_pool(self):
+        pool, self._pool = self._pool, None
+        self._queued = []
+        if pool is not None:
+            pool.shutdown(wait=True)
+
     def __exit__(self, exc_type, exc, tb):
         """Finish and move the bag into place, or remove everything on an exception."""
         writer, self._writer = self._writer, None
@@ -593,11 +629,15 @@ class BagWriter:
         partial, self._partial = self._partial, None
         try:
             if exc_type is not None:
+                self._stop_pool()
                 writer.abort()
                 return False
             self._writer = writer
-            self._close_chunk()
-            self._writer = None
+            try:
+                self._flush()
+            finally:
+                self._writer = None
+                self._stop_pool()
             with _metadata_on_libyaml():
                 writer.close()
             with interrupt.signals_deferred():  # SIGINT/SIGTERM: after the rename
