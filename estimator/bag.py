@@ -274,11 +274,11 @@ def _metadata_on_libyaml():
 
 
 def _zstd_fast(data):
-    """Return zstd level 1 of ``data`` (the default level 3 takes 1.7x the time, 4 % smaller)."""
-    try:
-        from compression import zstd  # noqa: I100 - Python >= 3.14
-    except ImportError:  # pragma: no cover - depends on the Python version
-        from backports import zstd
+    """Return zstd level 1 of ``data`` (the default level 3 takes 1.7x the time, 4 % smaller).
+
+    With the zstd module rosbags compresses with (the standard library's or backports.zstd).
+    """
+    from rosbags.rosbag2.storage_mcap import zstd
     return zstd.compress(data, level=1)
 
 

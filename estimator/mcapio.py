@@ -15,7 +15,6 @@ hash that does not match): the caller then reads the bag with rosbags. Corruptio
 while reading (a bad chunk record, checksum or size) raises ``BagError`` like rosbags' path.
 """
 
-from binascii import crc32
 from pathlib import Path
 import struct
 
@@ -23,11 +22,7 @@ import numpy as np
 from numpy.lib.stride_tricks import as_strided
 import yaml
 
-try:  # the same modules rosbags decompresses with
-    from compression import zstd  # noqa: I100 - Python >= 3.14
-except ImportError:  # pragma: no cover - depends on the Python version
-    from backports import zstd
-from lz4.frame import decompress as lz4_decompress
+from rosbags.rosbag2.storage_mcap import decompress  # rosbags' own: size and CRC checked
 
 from estimator.bag import _one_line, BagError, TYPESTORE
 
@@ -37,8 +32,6 @@ _U32 = struct.Struct('<I')
 _U64 = struct.Struct('<Q')
 _CHUNK_HEAD = struct.Struct('<QQQI')  # start, end, uncompressed size, crc
 _CHUNK_INDEX = struct.Struct('<QQQQ')  # start, end, chunk offset, chunk length
-
-_DECOMPRESS = {'': lambda data: data, 'zstd': zstd.decompress, 'lz4': lz4_decompress}
 
 # Message definitions already compared with the Jazzy typestore: (encoding, text) -> bool.
 _DEFINITIONS_OK = {}
@@ -264,19 +257,12 @@ class McapBag:
         _, _, usize, crc = _CHUNK_HEAD.unpack_from(buf, 9)
         compression, p = _string(buf, 37)
         csize = _U64.unpack_from(buf, p)[0]
-        if compression not in _DECOMPRESS:
-            raise self._corrupt(f'Unsupported chunk compression {compression!r}.')
         if p + 8 + csize > length:
             raise self._corrupt('Compressed data exceeds its chunk record boundary.')
-        try:
-            raw = _DECOMPRESS[compression](buf[p + 8:p + 8 + csize])
+        try:  # checks the compression, the size and the CRC as rosbags' reader does
+            raw = decompress(buf[p + 8:p + 8 + csize], compression, usize, crc)
         except Exception as err:  # noqa: B902 - any decompressor failure is corruption
             raise self._corrupt(_one_line(err)) from None
-        if len(raw) != usize:
-            raise self._corrupt(f'Chunk size mismatch: expected {usize} bytes, got '
-                                f'{len(raw)}.')
-        if crc and crc32(raw) != crc:
-            raise self._corrupt('Chunk checksum mismatch.')
         data = np.frombuffer(raw, dtype=np.uint8)
         offs = self._message_offsets(buf, offset, length, index)
         head = None if offs is None else self._tiles(raw, offs)
