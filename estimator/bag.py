@@ -719,7 +719,13 @@ def bag_world_frame(path):
     """
     from estimator.settings import WORLD_FRAMES
 
-    custom = bag_info(path).get('custom_data') or {}
+    from estimator import mcapio  # it reads bags with this module
+    fast = mcapio.open_bag(path)  # metadata.yaml through libyaml, when rosbags reads as it
+    if fast is None:
+        custom = bag_info(path).get('custom_data') or {}
+    else:
+        with fast:
+            custom = fast.info().get('custom_data') or {}
     for key in WORLD_FRAME_KEYS:
         value = str(custom.get(key, '')).strip().strip('"').lower()
         if value in WORLD_FRAMES:

@@ -281,3 +281,16 @@ def test_surely_positive_definite_implies_eigvalsh_positive():
         sure = metrics._surely_positive_definite(s)
         pd = np.linalg.eigvalsh(s)[:, 0] > 0.0
         assert not np.any(sure & ~pd) and sure.mean() > 0.5 and (pd & ~sure).any()
+
+
+def test_world_frame_of_the_metadata_without_rosbags(tmp_path, monkeypatch):
+    """``bag_world_frame`` reads an MCAP bag's metadata itself, others through rosbags."""
+    assert bag.bag_world_frame(BAGS_DIR / 'auv_waves') == 'ned'
+    calls = []
+    info = bag.bag_info
+    monkeypatch.setattr(bag, 'bag_info', lambda p: calls.append(p) or info(p))
+    assert bag.bag_world_frame(BAGS_DIR / 'auv_waves') == 'ned' and calls == []
+    sq = tmp_path / 'sq'
+    with bag.BagWriter(sq, storage='sqlite3', custom_data={'world_frame': 'nwu'}) as w:
+        w.add_topic(replay.IMU_TOPIC, bag.IMU)
+    assert bag.bag_world_frame(sq) == 'nwu' and calls == [sq]
