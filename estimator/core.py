@@ -126,6 +126,15 @@ REASON_TEXT = {
 
 # The outcome codes of a message that counted nothing.
 _UNCOUNTED = frozenset(layout.REASON[r] for r in layout.UNCOUNTED)
+# Where the per-message steps read the state and the record (``Block.slice`` is not free:
+# computed once here rather than per message).
+_COUNTERS = layout.STATE_I.slice('counters')
+_I_HAS_LAST_IMU = layout.STATE_I.offset['has_last_imu']
+_I_LAST_IMU_NS = layout.STATE_I.offset['last_imu_ns']
+_I_IMU_COUNT = layout.STATE_I.offset['imu_count']
+_I_MAG_COUNT = layout.STATE_I.offset['mag_count']
+_REC_Q = layout.RECORD.slice('q')
+_REC_OCOV = layout.RECORD.slice('orientation_covariance')
 # The outcomes of a magnetometer message the rules dropped (not in mag_count).
 _MAG_DROPPED_CODES = [layout.REASON[r] for r in (
     'mag_nonfinite', 'mag_implausible', 'mag_zero_stamp', 'mag_stale')]
@@ -236,6 +245,12 @@ class EstimatorCore:
         self._since_report = {}
         self._log = []
         self._log_state = {}
+        # Views into the filter's state and record (written in place by the kernel).
+        self._state_i = self.filter.state.i[0]
+        self._counters = self._state_i[_COUNTERS]
+        rec = self.filter.record
+        self.orientation_view = rec[_REC_Q]
+        self.orientation_covariance_view = rec[_REC_OCOV]
         self._clear_state()
 
     # --- state --------------------------------------------------------------------------
@@ -255,18 +270,22 @@ class EstimatorCore:
                               doc='NIS of the last accelerometer update (NaN: none).')
     last_nis_mag = property(lambda self: float(self._state_value('last_nis_mag')),
                             doc='NIS of the last magnetometer update (NaN: none).')
-    imu_count = property(lambda self: int(self.filter.state.imu_count[0]),
+    imu_count = property(lambda self: int(self._state_i[_I_IMU_COUNT]),
                          doc='IMU messages that yielded an estimate.')
-    mag_count = property(lambda self: int(self.filter.state.mag_count[0]),
+    mag_count = property(lambda self: int(self._state_i[_I_MAG_COUNT]),
                          doc='Magnetometer messages accepted by the rules.')
 
     @property
-    def _last_imu_ns(self):
-        st = self.filter.state
-        return int(st.last_imu_ns[0]) if st.has_last_imu[0] else None
+    def has_log(self):
+        """Return True when log lines are queued (``pop_log`` would return some)."""
+        return bool(self._log)
 
     def _count(self, reason, now_ns=None, detail=''):
-        """Count ``reason``; queue its log line unless one was queued < the throttle ago."""
+        """Count ``reason``; queue its log line unless one was queued < the throttle ago.
+
+        :param detail: the line's detail: a str, or ``f(reason) -> str`` called only when the
+            line is queued.
+        """
         self.counters[reason] = self.counters.get(reason, 0) + 1
         self._since_report[reason] = self._since_report.get(reason, 0) + 1
         text = REASON_TEXT.get(reason)
@@ -277,6 +296,8 @@ class EstimatorCore:
         if last is not None and 0 <= now_ns - last < period_ns:
             self._log_state[reason] = (last, suppressed + 1)
             return
+        if callable(detail):
+            detail = detail(reason)
         line = text + (f' ({detail})' if detail else '')
         if suppressed:
             line += f'; {suppressed} more since the last such line'
@@ -284,13 +305,17 @@ class EstimatorCore:
         self._log.append((level, reason, line))
         self._log_state[reason] = (now_ns, 0)
 
-    def _count_new(self, before, rx, details):
-        """Count the reasons the kernel counted since the counters were ``before``."""
-        after = self.filter.counter_array()
+    def _count_new(self, before, rx, detail):
+        """Count the reasons the kernel counted since the counters were ``before``.
+
+        :param before: a copy of the counters (``layout.STATE_I`` 'counters') before the step.
+        :param detail: ``f(reason) -> str``: the log detail of a reason (see ``_count``).
+        """
+        after = self._counters
         for j in np.flatnonzero(after != before):
             reason = layout.REASONS[j]
             for _ in range(int(after[j] - before[j])):
-                self._count(reason, rx, details.get(reason, ''))
+                self._count(reason, rx, detail)
 
     def pop_log(self):
         """Return and clear the queued log lines ``[(level, reason, text)]``.
@@ -336,11 +361,37 @@ class EstimatorCore:
             default: the header stamp (right for a replay in bag time).
         """
         t = stamp_ns(msg.header.stamp)
-        rx = t if now_ns is None else int(now_ns)
         gyro = _vec(msg.angular_velocity)
         accel = _vec(msg.linear_acceleration)
         gyro_cov = getattr(msg, 'angular_velocity_covariance', None)
         accel_cov = getattr(msg, 'linear_acceleration_covariance', None)
+        if not self.step_imu(t, gyro, accel, gyro_cov, accel_cov, now_ns):
+            return None
+        return ImuEstimate(
+            stamp_ns=t, frame_id=msg.header.frame_id,
+            orientation=self.orientation_view.copy(),
+            orientation_covariance=self.orientation_covariance_view.copy(),
+            angular_velocity=np.array(gyro),
+            angular_velocity_covariance=_cov9(gyro_cov),
+            linear_acceleration=np.array(accel),
+            linear_acceleration_covariance=_cov9(accel_cov))
+
+    def step_imu(self, t, gyro, accel, gyro_cov, accel_cov, now_ns=None):
+        """Process the fields of one ``sensor_msgs/Imu``; return True when it gave an estimate.
+
+        ``on_imu`` without building an ``ImuEstimate`` (the live node's raw path): the
+        estimate is then in ``orientation_view`` (x, y, z, w) and
+        ``orientation_covariance_view`` (row-major (9,), rad^2, world axes), views of the
+        kernel's record that the next message overwrites.
+
+        :param t: the header stamp, int ns.
+        :param gyro: angular_velocity x, y, z, rad/s, body (3 floats).
+        :param accel: linear_acceleration x, y, z, m/s^2, body (3 floats).
+        :param gyro_cov: angular_velocity_covariance (9 values, row-major) or None.
+        :param accel_cov: linear_acceleration_covariance (9 values, row-major) or None.
+        :param now_ns: arrival time, int ns (see ``on_imu``).
+        """
+        rx = t if now_ns is None else int(now_ns)
         flags = 0
         if _first(gyro_cov) == -1.0:
             flags |= layout.FLAG_NO_GYRO
@@ -348,35 +399,38 @@ class EstimatorCore:
             flags |= layout.FLAG_NO_ACCEL
         cov_flag, r = self._cov_flags(accel_cov)
         f = self.filter
-        before = f.counter_array()
-        last = self._last_imu_ns
+        before = self._state_i.copy()
         outcome = f.imu(t, gyro, accel, flags | cov_flag, r)
         if outcome not in _UNCOUNTED or cov_flag:
-            self._count_new(before, rx, self._imu_details(t, last))
+            self._count_new(before[_COUNTERS], rx,
+                            lambda reason: self._imu_detail(reason, t, before))
         if not f.estimated:
-            return None
+            return False
         self._last_imu_rx_ns = rx
         self._imu_rx.append(rx)
-        rec = f.record
-        return ImuEstimate(
-            stamp_ns=t, frame_id=msg.header.frame_id,
-            orientation=rec[layout.RECORD.slice('q')].copy(),
-            orientation_covariance=rec[layout.RECORD.slice('orientation_covariance')].copy(),
-            angular_velocity=np.array(gyro),
-            angular_velocity_covariance=_cov9(gyro_cov),
-            linear_acceleration=np.array(accel),
-            linear_acceleration_covariance=_cov9(accel_cov))
+        return True
 
-    def _imu_details(self, t, last):
-        """Return the log details of the stamp rules for a message stamped ``t``."""
-        if last is None:
-            return {}
-        d = (t - last) * 1e-9
-        return {'imu_out_of_order': f'{-d:.6g} s older', 'time_jump_back': f'by {-d:.6g} s',
-                'imu_gap': f'{d:.6g} s > max_gap {self.node_settings.max_gap:g} s',
-                'imu_gap_bridged': f'{d:.6g} s > max_dt {self.node_settings.max_dt:g} s',
-                'imu_gap_inconsistent': f'{d:.6g} s gap, NIS {self.last_nis_accel:.4g} > '
-                                        f'{self.node_settings.gap_nis_threshold:g}'}
+    def _imu_detail(self, reason, t, before):
+        """Return the log detail of a stamp rule's ``reason`` for a message stamped ``t``.
+
+        :param before: a copy of the state's int row before the message.
+        """
+        if not before[_I_HAS_LAST_IMU]:
+            return ''
+        d = (t - int(before[_I_LAST_IMU_NS])) * 1e-9
+        ns = self.node_settings
+        if reason == 'imu_out_of_order':
+            return f'{-d:.6g} s older'
+        if reason == 'time_jump_back':
+            return f'by {-d:.6g} s'
+        if reason == 'imu_gap':
+            return f'{d:.6g} s > max_gap {ns.max_gap:g} s'
+        if reason == 'imu_gap_bridged':
+            return f'{d:.6g} s > max_dt {ns.max_dt:g} s'
+        if reason == 'imu_gap_inconsistent':
+            return (f'{d:.6g} s gap, NIS {self.last_nis_accel:.4g} > '
+                    f'{ns.gap_nis_threshold:g}')
+        return ''
 
     def on_mag(self, msg, now_ns=None):
         """Process one ``sensor_msgs/MagneticField`` (tesla, body axes).
@@ -390,16 +444,21 @@ class EstimatorCore:
         cov_flag, r = self._cov_flags(getattr(msg, 'magnetic_field_covariance', None)) \
             if self.filter.settings.use_mag else (0, None)
         f = self.filter
-        before = f.counter_array()
-        last = self._last_imu_ns
-        count = self.mag_count
+        before = self._state_i.copy()
         outcome = f.mag(t, m, cov_flag, r)
-        if self.mag_count != count:
+        if self._state_i[_I_MAG_COUNT] != before[_I_MAG_COUNT]:
             self._mag_rx.append(rx)
         if outcome not in _UNCOUNTED or cov_flag:
-            details = {} if last is None else {'mag_stale': f'{(last - t) * 1e-9:.6g} s old'}
-            self._count_new(before, rx, details)
+            self._count_new(before[_COUNTERS], rx,
+                            lambda reason: self._mag_detail(reason, t, before))
         return None
+
+    @staticmethod
+    def _mag_detail(reason, t, before):
+        """Return the log detail of ``reason`` for a magnetometer message stamped ``t``."""
+        if reason != 'mag_stale' or not before[_I_HAS_LAST_IMU]:
+            return ''
+        return f'{(int(before[_I_LAST_IMU_NS]) - t) * 1e-9:.6g} s old'
 
     def run_events(self, events, record_mode='full'):
         """Run a batch of events (``estimator.filter.kernel.Events``) through the kernel.

@@ -233,6 +233,10 @@ def _make_node_class():
             self._qos = qos
             self._gate = PublishGate()
             self._clock_handle = self.get_clock().handle
+            # The raw path publishes bytes through rclpy's publisher handle: what
+            # Publisher.publish does for bytes, without its type checks (a few us each).
+            self._publish_pose_raw = self._pose_pub.handle.publish_raw
+            self._publish_imu_raw = self._imu_pub.handle.publish_raw
             # Both paths subscribe raw: rclpy deserialising in the executor would raise out of
             # spin on bytes that do not decode; the codecs count and drop them instead.
             from rclpy.serialization import deserialize_message
@@ -405,6 +409,25 @@ def _make_node_class():
 
         def _on_imu_raw(self, data):
             raw = self._raw
+            got = None if self._objects_out else raw.imu_sample(data)
+            if got is None:  # another layout, a mounting or /tf: as messages
+                self._on_imu_raw_messages(data)
+                return
+            core = self._core
+            estimated = core.step_imu(*got, now_ns=self._clock_handle.get_now().nanoseconds)
+            if core.has_log:
+                self._log_core()
+            ns = core.node_settings
+            if not estimated or not self._gate.due(got[0], ns.publish_every_n,
+                                                   ns.publish_max_rate):
+                return
+            q = core.orientation_view
+            self._publish_pose_raw(raw.pose_of(data, q))
+            self._publish_imu_raw(raw.imu_of(data, q, core.orientation_covariance_view))
+
+        def _on_imu_raw_messages(self, data):
+            """Filter and publish raw Imu bytes through message objects (the general case)."""
+            raw = self._raw
             msg = raw.imu(data)
             if msg is None:
                 self._log_raw()
@@ -412,16 +435,11 @@ def _make_node_class():
             est = self._estimate(msg)
             if est is None:
                 return
-            if msg is not raw.imu_view:  # decoded by rclpy: an unusual layout
-                self._publish(msg, est)
-                return
-            if self._objects_out:
-                # A mounting changes the output Imu's readings and frame, /tf is a message of
-                # its own: build the outputs as messages (the raw input decoded once more).
-                self._publish(raw.deserialize_imu(data), est)
-                return
-            self._pose_pub.publish(raw.pose_bytes(est))
-            self._imu_pub.publish(raw.imu_bytes(data, est))
+            if msg is raw.imu_view:
+                # The standard layout with a mounting (it changes the output Imu's readings and
+                # frame) or /tf (a message of its own): the input decoded once more by rclpy.
+                msg = raw.deserialize_imu(data)
+            self._publish(msg, est)
 
         def _log_raw(self):
             """Log undecodable raw messages: at most one line per log_throttle_period."""

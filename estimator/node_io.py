@@ -1,11 +1,13 @@
 """The live node's message path and executor, kept apart from the node's ROS interface.
 
-- ``RawCodec``: Imu and MagneticField CDR bytes (a ``raw=True`` subscription) decoded into a
-  reusable ``MsgView`` for ``EstimatorCore`` (``cdr.decode_one``: the standard little-endian
-  layout), with rclpy's own deserialisation as the counted fallback for anything else and a
-  counted drop for bytes nothing decodes; ``attitude/pose`` and ``imu/data`` built as CDR bytes
-  (the pose from a template made by ``cdr.encode_stamped``, the output Imu from the input's
-  bytes with orientation and its covariance written in).
+- ``RawCodec``: Imu CDR bytes (a ``raw=True`` subscription) decoded into the fields of
+  ``EstimatorCore.step_imu`` (``imu_sample``: the standard little-endian layout that
+  ``cdr.decode_one`` reads, the layout of the last message remembered so that the next one of
+  the same layout costs two struct calls) and MagneticField bytes into a reusable ``MsgView``,
+  with rclpy's own deserialisation as the counted fallback for anything else and a counted
+  drop for bytes nothing decodes; ``attitude/pose`` and ``imu/data`` built as CDR bytes (the
+  pose from a template made by ``cdr.encode_stamped``, the output Imu from the input's bytes
+  with orientation and its covariance written in).
 - ``ObjectCodec``: the ``objects`` path's input: the same raw subscription, each message
   deserialised by rclpy into its message object inside a ``try`` (rclpy's own deserialisation
   in the executor would raise out of ``spin`` on bytes that do not decode), with the same
@@ -20,6 +22,7 @@ rclpy is imported only inside the functions that need it.
 
 import math
 import struct
+import sys
 
 from estimator import cdr
 from estimator.msgview import MsgView
@@ -30,7 +33,16 @@ from estimator.settings import EXECUTORS
 SPIN_PERIOD_S = 1.0
 
 _N_IMU = 37  # float64 fields of an Imu after its header (cdr.FLAT_FIELDS)
-_IMU_OUT = struct.Struct('<13d')  # orientation x, y, z, w and its covariance (9)
+_N_ORIENTATION = 13  # orientation (4) and orientation_covariance (9): what imu/data fills in
+# The gyro, its covariance, the accelerometer and its covariance (the doubles after the 13).
+_IMU_READINGS = struct.Struct(f'<{_N_IMU - _N_ORIENTATION}d')
+_STAMP = struct.Struct('<iI')
+_ZERO3 = bytes(24)  # a pose's position: x, y, z = 0.0
+
+
+def _le_bytes(a):
+    """Return the little-endian float64 bytes of a float64 array (CDR's byte order)."""
+    return a.tobytes() if sys.byteorder == 'little' else a.byteswap().tobytes()
 
 
 class RawCodec:
@@ -56,8 +68,35 @@ class RawCodec:
         self.last_error = ''
         template = cdr.encode_stamped([0], str(world_frame_id), [[0.0] * 7], cdr.POSE)[0]
         head = template[12:len(template) - 7 * 8]  # frame_id's length, the frame_id, padding
-        self._pose = struct.Struct(f'<4siI{len(head)}s7d')
-        self._pose_head = head
+        self._pose_head_pos = head + _ZERO3
+        # The layout of the last Imu decoded: its length, where its doubles start and its
+        # bytes from the frame_id's length to there (the same bytes and length: the same
+        # layout, decoded without cdr.decode_one's checks).
+        self._imu_n = -1
+        self._imu_d = 0
+        self._imu_head = b''
+
+    def imu_sample(self, data):
+        """Return the fields ``EstimatorCore.step_imu`` takes of Imu CDR bytes, or None.
+
+        :param data: the CDR bytes of a ``sensor_msgs/Imu``.
+        :returns: ``(stamp_ns, gyro, accel, gyro_cov, accel_cov)`` (tuples of floats) of the
+            standard layout (exactly what ``cdr.decode_one`` decodes); None for any other
+            (``imu`` then decodes it with rclpy, or counts it undecodable).
+        """
+        d = self._imu_d
+        if len(data) == self._imu_n and data[12:d] == self._imu_head and data[:4] == cdr.CDR_LE:
+            sec, nanosec = _STAMP.unpack_from(data, 4)
+        else:
+            got = cdr.decode_one(data, cdr.IMU)
+            if got is None:
+                return None
+            sec, nanosec = got[0], got[1]
+            self._imu_n = len(data)
+            self._imu_d = d = len(data) - 8 * _N_IMU
+            self._imu_head = data[12:d]
+        v = _IMU_READINGS.unpack_from(data, d + 8 * _N_ORIENTATION)
+        return sec * 1_000_000_000 + nanosec, v[0:3], v[12:15], v[3:12], v[15:24]
 
     def imu(self, data):
         """Return the Imu of CDR bytes for ``EstimatorCore.on_imu``, or None when undecodable.
@@ -107,25 +146,24 @@ class RawCodec:
             self.counts[f'{kind}_fallback'] += 1
         return msg
 
-    def pose_bytes(self, est):
-        """Return the CDR bytes of the ``geometry_msgs/PoseStamped`` of an estimate.
+    def pose_of(self, data, q):
+        """Return the ``attitude/pose`` CDR bytes of an Imu that ``imu_sample`` read.
 
-        :param est: the ``ImuEstimate`` (stamp = the IMU stamp, orientation x, y, z, w).
+        :param data: the input's CDR bytes (its stamp is copied as it is).
+        :param q: the orientation x, y, z, w, (4,) float64 array.
         """
-        sec, nanosec = divmod(est.stamp_ns, 1_000_000_000)
-        return self._pose.pack(cdr.CDR_LE, sec, nanosec, self._pose_head, 0.0, 0.0, 0.0,
-                               *_floats(est.orientation))
+        return b''.join((cdr.CDR_LE, data[4:12], self._pose_head_pos, _le_bytes(q)))
 
-    def imu_bytes(self, data, est):
-        """Return the input Imu's CDR bytes with the estimate's orientation and covariance.
+    def imu_of(self, data, q, cov):
+        """Return the ``imu/data`` CDR bytes of an Imu that ``imu_sample`` read.
 
-        :param data: the input's CDR bytes, of the layout ``imu`` decoded into ``imu_view``.
-        :param est: its ``ImuEstimate``.
+        :param data: the input's CDR bytes.
+        :param q: the orientation x, y, z, w, (4,) float64 array.
+        :param cov: its covariance, row-major (9,) float64 array, rad^2.
         """
         d = len(data) - 8 * _N_IMU
-        return b''.join((data[:d], _IMU_OUT.pack(*_floats(est.orientation),
-                                                 *_floats(est.orientation_covariance)),
-                         data[d + 8 * 13:]))
+        return b''.join((data[:d], _le_bytes(q), _le_bytes(cov),
+                         data[d + 8 * _N_ORIENTATION:]))
 
 
 def _deserialize_counted(codec, data, msg_class, kind):
@@ -186,11 +224,6 @@ def _decode_into(view, data, msgtype):
     st = view.header.stamp
     st.sec, st.nanosec, view.header.frame_id, vals = got
     return vals
-
-
-def _floats(a):
-    """Return a numpy array (or a sequence) of numbers as a list of Python floats."""
-    return a.tolist() if hasattr(a, 'tolist') else [float(x) for x in a]
 
 
 class PublishGate:

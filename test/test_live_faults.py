@@ -485,14 +485,14 @@ def test_parameters_from_two_clients_at_1khz_are_all_or_nothing(live, tmp_path):
     lv = live(use_mag=False, diagnostics_period=0.5, max_dt=1.0, mag_timeout=1.0)
     core = lv.node.core
     seen = []  # the settings each IMU message was processed with (the node's thread)
-    real_on_imu = core.on_imu
+    real_step_imu = core.step_imu
 
-    def on_imu(msg, now_ns=None):
+    def step_imu(*args, **kwargs):  # what both message paths run per IMU message
         fs, ns = core.filter.settings, core.node_settings
         seen.append((fs.accel_noise, fs.gyro_noise, ns.max_dt, ns.mag_timeout))
-        return real_on_imu(msg, now_ns)
+        return real_step_imu(*args, **kwargs)
 
-    core.on_imu = on_imu
+    core.step_imu = step_imu
     start = (core.filter_settings.accel_noise, core.filter_settings.gyro_noise, 1.0, 1.0)
     env = dict(os.environ,
                PYTHONPATH=f'{REPO_ROOT}{os.pathsep}{os.environ.get("PYTHONPATH", "")}')

@@ -147,14 +147,13 @@ def test_output_bytes_equal_rosbags_serialisation(world):
                                1_700_000_001_020_000_002)):
         msg = _imu(stamp, 'imu' if k else 'an_imu_frame', rng)
         raw = bag.serialize(msg)
-        est = core.on_imu(codec.imu(raw))
-        assert est is not None
-        assert codec.pose_bytes(est) == bag.serialize(bag.pose_msg(stamp, world,
-                                                                   est.orientation))
+        assert core.step_imu(*codec.imu_sample(raw))
+        q, cov = core.orientation_view, core.orientation_covariance_view
+        assert codec.pose_of(raw, q) == bag.serialize(bag.pose_msg(stamp, world, q))
         msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w = (
-            float(c) for c in est.orientation)
-        msg.orientation_covariance = np.array(est.orientation_covariance, dtype=float)
-        assert codec.imu_bytes(raw, est) == bag.serialize(msg)
+            float(c) for c in q)
+        msg.orientation_covariance = np.array(cov, dtype=float)
+        assert codec.imu_of(raw, q, cov) == bag.serialize(msg)
 
 
 def test_unusual_layouts_fall_back_to_rclpy_and_are_counted():
