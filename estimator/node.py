@@ -246,6 +246,8 @@ def _make_node_class():
                 self._raw = RawCodec(world_frame_id(filter_settings.world_frame,
                                                     node_settings.world_frame_id),
                                      deserialize_message, Imu, MagneticField)
+                self._raw.bind_estimate(self._core.orientation_view,
+                                        self._core.orientation_covariance_view)
                 self._codec = self._raw
             else:
                 self._codec = ObjectCodec(deserialize_message, Imu, MagneticField)
@@ -421,9 +423,8 @@ def _make_node_class():
             if not estimated or not self._gate.due(got[0], ns.publish_every_n,
                                                    ns.publish_max_rate):
                 return
-            q = core.orientation_view
-            self._publish_pose_raw(raw.pose_of(data, q))
-            self._publish_imu_raw(raw.imu_of(data, q, core.orientation_covariance_view))
+            self._publish_pose_raw(raw.pose_of(data))
+            self._publish_imu_raw(raw.imu_of(data))
 
         def _on_imu_raw_messages(self, data):
             """Filter and publish raw Imu bytes through message objects (the general case)."""

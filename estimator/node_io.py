@@ -40,9 +40,11 @@ _STAMP = struct.Struct('<iI')
 _ZERO3 = bytes(24)  # a pose's position: x, y, z = 0.0
 
 
-def _le_bytes(a):
-    """Return the little-endian float64 bytes of a float64 array (CDR's byte order)."""
-    return a.tobytes() if sys.byteorder == 'little' else a.byteswap().tobytes()
+def _le_bytes_of(a):
+    """Return ``f() -> the little-endian bytes of float64 array a`` (CDR's byte order)."""
+    if sys.byteorder == 'little':
+        return a.tobytes
+    return lambda: a.byteswap().tobytes()
 
 
 class RawCodec:
@@ -75,6 +77,7 @@ class RawCodec:
         self._imu_n = -1
         self._imu_d = 0
         self._imu_head = b''
+        self._q_bytes = self._cov_bytes = None
 
     def imu_sample(self, data):
         """Return the fields ``EstimatorCore.step_imu`` takes of Imu CDR bytes, or None.
@@ -146,23 +149,35 @@ class RawCodec:
             self.counts[f'{kind}_fallback'] += 1
         return msg
 
-    def pose_of(self, data, q):
+    def bind_estimate(self, q, cov):
+        """Set the arrays ``pose_of`` and ``imu_of`` read (views refilled per estimate).
+
+        :param q: the orientation x, y, z, w, (4,) float64 array
+            (``EstimatorCore.orientation_view``).
+        :param cov: its covariance, row-major (9,) float64 array, rad^2
+            (``EstimatorCore.orientation_covariance_view``).
+        """
+        self._q_bytes = _le_bytes_of(q)
+        self._cov_bytes = _le_bytes_of(cov)
+
+    def pose_of(self, data):
         """Return the ``attitude/pose`` CDR bytes of an Imu that ``imu_sample`` read.
 
-        :param data: the input's CDR bytes (its stamp is copied as it is).
-        :param q: the orientation x, y, z, w, (4,) float64 array.
-        """
-        return b''.join((cdr.CDR_LE, data[4:12], self._pose_head_pos, _le_bytes(q)))
+        The orientation is the one of the arrays of ``bind_estimate``.
 
-    def imu_of(self, data, q, cov):
-        """Return the ``imu/data`` CDR bytes of an Imu that ``imu_sample`` read.
+        :param data: the input's CDR bytes (its stamp is copied as it is).
+        """
+        return b''.join((cdr.CDR_LE, data[4:12], self._pose_head_pos, self._q_bytes()))
+
+    def imu_of(self, data):
+        """Return the ``imu/data`` CDR bytes of the Imu that ``imu_sample`` read last.
+
+        The orientation and its covariance are the ones of the arrays of ``bind_estimate``.
 
         :param data: the input's CDR bytes.
-        :param q: the orientation x, y, z, w, (4,) float64 array.
-        :param cov: its covariance, row-major (9,) float64 array, rad^2.
         """
-        d = len(data) - 8 * _N_IMU
-        return b''.join((data[:d], _le_bytes(q), _le_bytes(cov),
+        d = self._imu_d
+        return b''.join((data[:d], self._q_bytes(), self._cov_bytes(),
                          data[d + 8 * _N_ORIENTATION:]))
 
 

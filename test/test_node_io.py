@@ -149,11 +149,12 @@ def test_output_bytes_equal_rosbags_serialisation(world):
         raw = bag.serialize(msg)
         assert core.step_imu(*codec.imu_sample(raw))
         q, cov = core.orientation_view, core.orientation_covariance_view
-        assert codec.pose_of(raw, q) == bag.serialize(bag.pose_msg(stamp, world, q))
+        codec.bind_estimate(q, cov)
+        assert codec.pose_of(raw) == bag.serialize(bag.pose_msg(stamp, world, q))
         msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w = (
             float(c) for c in q)
         msg.orientation_covariance = np.array(cov, dtype=float)
-        assert codec.imu_of(raw, q, cov) == bag.serialize(msg)
+        assert codec.imu_of(raw) == bag.serialize(msg)
 
 
 def test_unusual_layouts_fall_back_to_rclpy_and_are_counted():
