@@ -135,6 +135,9 @@ class _Capture:
     def publish(self, msg):
         self.msgs.append(msg)
 
+    def get_subscription_count(self):  # the node's diagnostics report its readers
+        return 0
+
 
 @pytest.fixture()
 def rclpy_context():
