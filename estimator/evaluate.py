@@ -44,11 +44,17 @@ MEAN_KEYS = ('samples', 'rmse_deg', 'inclination_rmse_deg', 'heading_rmse_deg',
              'nees_trace_ratio', 'rejected')
 
 
-def evaluate_bag(path, filter_settings, node_settings):
+def evaluate_bag(path, filter_settings, node_settings, parameters=None):
     """Replay one bag and return its row (a small dict; the unit of work of ``evaluate``).
 
     :param path: the bag folder, read where it is (a path every worker can read).
     :param filter_settings: ``FilterSettings``; ``node_settings``: ``NodeSettings``.
+    :param parameters: None, or ``(params_files, overrides, node_name, namespace)`` to replay
+        with the settings ``replay.settings_for_bag`` makes of them for this bag (the world
+        frame its metadata declares unless the parameters set one), resolved here in the
+        task rather than in the calling process (it opens the bag); when the bag's metadata
+        cannot be read, ``filter_settings`` / ``node_settings`` are used and the replay says
+        why.
     :returns: ``{'bag', 'path', 'samples', 'missing', 'rmse_deg', 'inclination_rmse_deg',
         'heading_rmse_deg', 'max_error_deg', 'broad_mode', 'broad_rmse_deg',
         'broad_inclination_deg', 'broad_scored', 'nees_mean', 'nees_inside',
@@ -62,6 +68,11 @@ def evaluate_bag(path, filter_settings, node_settings):
            'broad_mode': None, 'broad_rmse_deg': None, 'broad_inclination_deg': None,
            'broad_scored': 0, 'nees_mean': None, 'nees_inside': None, 'nees_trace_ratio': None,
            'nees': None, 'rejected': 0, 'counters': {}, 'error': None}
+    if parameters is not None:
+        try:
+            filter_settings, node_settings = replay.settings_for_bag(path, *parameters)[:2]
+        except ValueError:
+            pass
     try:
         result = replay.replay_bag(path, None, filter_settings, node_settings,
                                    sidecar='auto', progress=False)
@@ -152,7 +163,7 @@ def format_csv(rows):
 
 
 def evaluate(bags, filter_settings, node_settings, executor=None, progress=False,
-             per_bag=None):
+             per_bag=None, parameters=None):
     """Evaluate settings on bags; return their rows in the order of ``bags``.
 
     :param bags: bag folders.
@@ -160,6 +171,8 @@ def evaluate(bags, filter_settings, node_settings, executor=None, progress=False
     :param progress: show a tqdm bar over the bags on stderr.
     :param per_bag: ``[(FilterSettings, NodeSettings)]`` per bag (e.g. each bag's declared
         world frame, ``replay.settings_for_bag``), or None for the same settings on all.
+    :param parameters: None, or ``(params_files, overrides, node_name, namespace)``: each
+        task makes its bag's settings of them (``evaluate_bag``), as ``estimator evaluate``.
     """
     executor = executor or ex.LocalExecutor(1)
     settings = per_bag if per_bag is not None else [(filter_settings, node_settings)] * len(bags)
@@ -168,7 +181,7 @@ def evaluate(bags, filter_settings, node_settings, executor=None, progress=False
         from tqdm import tqdm
         bar = tqdm(total=len(bags), unit='bag', file=sys.stderr, leave=False)
     try:
-        return executor.map(evaluate_bag, [(str(b), fs, ns)
+        return executor.map(evaluate_bag, [(str(b), fs, ns, parameters)
                                            for b, (fs, ns) in zip(bags, settings)],
                             on_result=None if bar is None else lambda i, r: bar.update(1))
     finally:
@@ -189,27 +202,26 @@ def add_arguments(parser):
 
 def run(args):
     """Run ``estimator evaluate``; return the exit code."""
+    executor = None
     try:
         fs, ns = load_settings(args.params_file, args.params,
                                *replay.parameter_scope(args))
-        per_bag = []
         for b in args.bags:
             if not Path(b).exists():
                 raise ValueError(f'bag {b} does not exist')
-            # The world frame a bag declares, unless the parameters set one (as replay); a
-            # bag whose metadata cannot be read keeps the parameters' settings and gets its
-            # row's error from the replay.
-            try:
-                per_bag.append(replay.settings_for_bag(b, args.params_file, args.params,
-                                                       *replay.parameter_scope(args))[:2])
-            except ValueError:
-                per_bag.append((fs, ns))
         executor = ex.make_executor(args.workers, args.ray)
+        executor.start()
     except (ValueError, ex.ExecutorError) as err:
+        if executor is not None:
+            executor.close()
         return replay.error(PROG, err)
     try:
+        # Each task makes its bag's settings (the world frame the bag declares, unless the
+        # parameters set one, as replay): reading the bags' metadata runs in the workers,
+        # not one bag after the other here.
         rows = evaluate(args.bags, fs, ns, executor, progress=sys.stderr.isatty(),
-                        per_bag=per_bag)
+                        parameters=(args.params_file, args.params,
+                                    *replay.parameter_scope(args)))
     except ex.ExecutorError as err:
         return replay.error(PROG, err)
     finally:

@@ -20,6 +20,7 @@ output does not depend on the executor or the number of workers.
 
 from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
 from concurrent.futures.process import BrokenProcessPool
+import gc
 import os
 import signal
 import socket
@@ -68,6 +69,17 @@ class LocalExecutor:
         self.retries = retries
         self.restarts = 0
         self._pool = None
+
+    def start(self):
+        """Start the pool's processes now (nothing for one worker); ``map`` would otherwise.
+
+        Call it early (e.g. before reading settings) so that the forks are not in the timed
+        part of the work; the processes are forked with the calling process's objects frozen
+        out of the garbage collector (``gc.freeze``), so that a worker's full collections do
+        not walk (and copy-on-write fault in) the objects it inherited.
+        """
+        if self.workers > 1:
+            self._get_pool()
 
     def describe(self):
         """Return a short description, e.g. ``2 local processes``."""
@@ -128,7 +140,18 @@ class LocalExecutor:
 
     def _get_pool(self):
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, initializer=_ignore_sigint)
+            gc.collect()
+            gc.freeze()
+            try:
+                pool = ProcessPoolExecutor(self.workers, initializer=_ignore_sigint)
+                try:  # with the fork start method the first submit forks every worker
+                    pool.submit(os.getpid).result()
+                except BaseException:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
+            finally:
+                gc.unfreeze()
+            self._pool = pool
         return self._pool
 
     def _discard_pool(self, terminate=False):
@@ -203,6 +226,9 @@ class RayExecutor:
                                     f'{" ".join(str(err).split())}') from None
             self._started = True
         self._remote = {}
+
+    def start(self):
+        """Do nothing: Ray starts its workers itself (the interface of ``LocalExecutor``)."""
 
     def describe(self):
         """Return a short description with the cluster's CPU count."""

@@ -1,0 +1,65 @@
+"""The local pool started ahead of the work, and evaluate's per-bag settings made in the tasks."""
+
+import gc
+import json
+import os
+
+import pytest
+
+from estimator import cli, evaluate, executor, replay, simulate
+from estimator.params import load_settings
+
+
+@pytest.fixture(scope='module')
+def ned_bags(tmp_path_factory):
+    """Two short simulated AUV bags whose metadata declares the NED world frame."""
+    root = tmp_path_factory.mktemp('fleet_pool')
+    paths = []
+    for seed in (3, 4):
+        p = root / f'auv{seed}'
+        simulate.write_scenario_bag(simulate.auv_scenario(seed=seed, duration=8.0), p)
+        paths.append(str(p))
+    return paths
+
+
+def _worker_state():
+    return os.getpid(), gc.get_freeze_count()
+
+
+def test_start_forks_the_workers_before_the_first_task():
+    one = executor.LocalExecutor(1)
+    one.start()
+    assert one._pool is None  # one worker: the calling process, no pool
+    pool = executor.LocalExecutor(2)
+    try:
+        pool.start()
+        started = set(pool._pool._processes)
+        assert len(started) == 2
+        assert gc.get_freeze_count() == 0  # the calling process's objects are not left frozen
+        got = pool.map(_worker_state, [()] * 6)
+        assert {pid for pid, _ in got} <= started  # the tasks ran in the started processes
+        assert all(frozen > 0 for _, frozen in got)  # what they inherited is out of the gc
+        pool.start()  # started already: the same processes
+        assert set(pool._pool._processes) == started
+    finally:
+        pool.close()
+
+
+def _rows(capsys, argv):
+    assert cli.main(argv) == 0
+    return json.loads(capsys.readouterr().out)['bags']
+
+
+def test_evaluate_makes_each_bags_settings_in_its_task(ned_bags, capsys):
+    fs, ns = load_settings([])
+    assert fs.world_frame == 'enu'  # the default; the bags declare ned
+    declared = [replay.settings_for_bag(b)[:2] for b in ned_bags]
+    assert {f.world_frame for f, _ in declared} == {'ned'}
+    want = evaluate.evaluate(ned_bags, fs, ns, per_bag=declared)
+    default = evaluate.evaluate(ned_bags, fs, ns)
+    assert [r['rmse_deg'] for r in want] != [r['rmse_deg'] for r in default]
+    for workers in ('1', '2'):
+        assert _rows(capsys, ['evaluate', *ned_bags, '--json', '--workers', workers]) == want
+    # A world frame set by the parameters wins over the bag's, in the task as before.
+    assert _rows(capsys, ['evaluate', *ned_bags, '--json', '--workers', '2',
+                          '-p', 'world_frame:=enu']) == default
