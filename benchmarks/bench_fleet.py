@@ -6,6 +6,11 @@ scored on every bag by the batched filter) on a local process pool of 1 and of 2
 (``--workers``), optionally also on a local Ray instance (``--ray``); prints bags per second,
 set-bags per second and the ratio of each to 1 worker. The round is timed twice: cold (each
 worker reads the bags it is given first) and warm (the bags are in the workers' caches).
+The workers are started before the timed parts. Per evaluated bag it also prints the CPU time
+its task took and the time the task waited for a core (runnable while the cores ran other
+processes: Linux's ``/proc/thread-self/schedstat``): on a shared machine the wall clock's
+scaling is bound by that wait, while the CPU per bag with 1 and 2 workers shows whether the
+pool adds work. ``--no-round`` times evaluate only.
 
 ``--searches BUDGET`` also runs the three searches of ``estimator tune`` (lhs, optuna with
 CMA-ES, optuna with TPE) with the same evaluation budget on the bags and prints the objective
@@ -19,11 +24,13 @@ deliberately poor ``accel_noise`` and ``gyro_noise``, so that the searches have 
 Usage::
 
     .venv/bin/python benchmarks/bench_fleet.py [BAG ...] [--bags 4] [--duration 60]
-        [--sets 64] [--workers 1 2] [--ray] [--searches 49 [--seeds 0 1 2] [--batch 8]]
-        [--no-throughput] [--params-file YAML] [-p N:=V]
+        [--sets 64] [--workers 1 2] [--ray] [--no-round]
+        [--searches 49 [--seeds 0 1 2] [--batch 8]] [--no-throughput] [--params-file YAML]
+        [-p N:=V]
 """
 
 import argparse
+import math
 import os
 from pathlib import Path
 import sys
@@ -37,33 +44,53 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from estimator import evaluate, executor, simulate, tune  # noqa: E402
-from estimator.params import load_settings, merge_parameters  # noqa: E402
+from estimator.params import DEFAULT_NODE_NAME, load_settings, merge_parameters  # noqa: E402
 from estimator.settings import settings_from_parameters  # noqa: E402
 
 POOR_START = ['accel_noise:=0.01', 'gyro_noise:=0.01']
 
 
+def _runqueue_wait_s():
+    """Return the s this thread has waited for a core so far (Linux schedstat; else NaN)."""
+    try:
+        with open('/proc/thread-self/schedstat') as f:
+            return int(f.read().split()[1]) * 1e-9
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
 def _timed(fn, args):
-    """Run ``fn(*args)`` and return ``(its result, the CPU time it took in its process)``."""
+    """Run ``fn(*args)``; return ``(its result, its CPU time, its time waiting for a core)``.
+
+    Both times in s, in the process it ran in; the wait is the time the task was runnable but
+    the machine's cores were busy with other processes (the load), not work of the task.
+    """
+    w0 = _runqueue_wait_s()
     c0 = time.process_time()
     res = fn(*args)
-    return res, time.process_time() - c0
+    return res, time.process_time() - c0, _runqueue_wait_s() - w0
 
 
 class CpuCounting:
-    """An executor that adds up the CPU time its tasks took in the workers (``cpu_s``)."""
+    """An executor that adds up its tasks' CPU time (``cpu_s``) and core waits (``wait_s``)."""
 
     def __init__(self, inner):
         self.inner = inner
         self.cpu_s = 0.0
+        self.wait_s = 0.0
 
     def map(self, fn, tasks, on_result=None):
         """Run the tasks on the inner executor, counting their CPU time."""
         def done(i, r):
             self.cpu_s += r[1]
+            self.wait_s += r[2]
             if on_result is not None:
                 on_result(i, r[0])
         return [r[0] for r in self.inner.map(_timed, [(fn, t) for t in tasks], done)]
+
+    def start(self):
+        """Start the inner executor's workers."""
+        self.inner.start()
 
     def close(self):
         """Close the inner executor."""
@@ -76,21 +103,28 @@ def _make_executor(kind, workers):
     return CpuCounting(executor.LocalExecutor(workers))
 
 
-def measure(bags, start, names, sets, kind, workers):
+def measure(bags, start, names, sets, kind, workers, parameters, round_=True):
     """Return wall times (evaluate, cold round, warm round), CPU times and the round's scores.
 
     The CPU times are those the tasks of evaluate and of the warm round took in the workers.
+    The workers are started (forked) before the timed part, as ``estimator evaluate`` does
+    before its work; evaluate's tasks make each bag's settings of ``parameters`` as there.
+    Without ``round_`` the round's times and CPU are NaN and its scores None.
     """
     _, ns = load_settings([])
     ex = _make_executor(kind, workers)
     try:
+        ex.start()
         t0 = time.perf_counter()
-        rows = evaluate.evaluate(bags, start, ns, ex)
+        rows = evaluate.evaluate(bags, start, ns, ex, parameters=parameters)
         t_eval = time.perf_counter() - t0
         cpu_eval = ex.cpu_s
+        wait_eval = ex.wait_s
         bad = [r for r in rows if r['error']]
         if bad:
             raise SystemExit(f'{bad[0]["path"]}: {bad[0]["error"]}')
+        if not round_:
+            return (t_eval, math.nan, math.nan), (cpu_eval, math.nan, wait_eval), None
         rng = np.random.default_rng(0)
         cands = tune.candidates(start, names, sets, 1.5, rng, include_center=True)
         ev = tune.Evaluator(bags, '9d', executor=ex)
@@ -106,7 +140,7 @@ def measure(bags, start, names, sets, kind, workers):
         np.testing.assert_array_equal(first, second)
     finally:
         ex.close()
-    return (t_eval, t_cold, t_warm), (cpu_eval, cpu_warm), first
+    return (t_eval, t_cold, t_warm), (cpu_eval, cpu_warm, wait_eval), first
 
 
 def compare_searches(bags, start, names, budget, workers, prior_weight, batch, seeds):
@@ -159,6 +193,7 @@ def main(argv=None):
     p.add_argument('--sets', type=int, default=64, help='parameter sets of the tuning round')
     p.add_argument('--workers', type=int, nargs='+', default=[1, 2])
     p.add_argument('--ray', action='store_true', help='also time a local Ray instance')
+    p.add_argument('--no-round', action='store_true', help='only time evaluate')
     p.add_argument('--searches', type=int, default=0, metavar='BUDGET',
                    help='also compare the three searches with this budget')
     p.add_argument('--no-throughput', action='store_true',
@@ -186,7 +221,8 @@ def main(argv=None):
               f'start {" ".join(overrides) or "as the file"}')
         print(f'load average {" ".join(f"{x:.1f}" for x in os.getloadavg())}')
         print(f'{"executor":<18} {"evaluate bags/s":>16} {"x":>6} {"round cold set-bag/s":>21} '
-              f'{"x":>6} {"round warm set-bag/s":>21} {"x":>6} {"task cpu s eval/warm":>21}')
+              f'{"x":>6} {"round warm set-bag/s":>21} {"x":>6} {"task cpu s eval/warm":>21} '
+              f'{"eval cpu s/bag":>15} {"eval wait s/bag":>16}')
         base = None
         ref_scores = None
         runs = [('pool', w) for w in args.workers] + \
@@ -194,8 +230,9 @@ def main(argv=None):
         if args.no_throughput:
             runs = []
         for kind, w in runs:
-            (t_eval, t_cold, t_warm), cpu, scores = measure(bags, start, names, args.sets,
-                                                            kind, w)
+            (t_eval, t_cold, t_warm), cpu, scores = measure(
+                bags, start, names, args.sets, kind, w,
+                (files, overrides, DEFAULT_NODE_NAME, '/'), not args.no_round)
             if ref_scores is None:
                 ref_scores = scores
             same = np.array_equal(scores, ref_scores)
@@ -205,7 +242,8 @@ def main(argv=None):
             label = f'{kind} {w} worker{"s" if w > 1 else ""}'
             print(f'{label:<18} {rates[0]:16.3f} {rates[0] / base[0]:6.2f} '
                   f'{rates[1]:21.1f} {rates[1] / base[1]:6.2f} {rates[2]:21.1f} '
-                  f'{rates[2] / base[2]:6.2f} {cpu[0]:10.1f} {cpu[1]:10.1f}'
+                  f'{rates[2] / base[2]:6.2f} {cpu[0]:10.1f} {cpu[1]:10.1f} '
+                  f'{cpu[0] / len(bags):15.3f} {cpu[2] / len(bags):16.3f}'
                   + ('' if same else '  SCORES DIFFER'))
         if runs:
             print(f'load average {" ".join(f"{x:.1f}" for x in os.getloadavg())}')
