@@ -30,9 +30,11 @@ Usage::
 """
 
 import argparse
+import json
 import math
 import os
 from pathlib import Path
+import subprocess
 import sys
 import tempfile
 import time
@@ -143,6 +145,42 @@ def measure(bags, start, names, sets, kind, workers, parameters, round_=True):
     return (t_eval, t_cold, t_warm), (cpu_eval, cpu_warm, wait_eval), first
 
 
+def _solo(bags, parameters):
+    """Evaluate ``bags`` in this process; print ``[[cpu s, wait s], ...]`` per bag as JSON."""
+    start, ns = settings_from_parameters(merge_parameters(parameters[0], parameters[1]))
+    out = []
+    for b in bags:
+        row, cpu, wait = _timed(evaluate.evaluate_bag, (b, start, ns, parameters))
+        if row['error']:
+            raise SystemExit(f'{b}: {row["error"]}')
+        out.append([cpu, wait])
+    print(json.dumps(out))
+
+
+def control(bags, files, overrides):
+    """Evaluate half the bags in each of two new interpreters at once (no pool, no fork).
+
+    :returns: ``(bags/s, CPU s per bag, wait s per bag)``: what two processes that share
+        nothing with this one pay when they run at the same time (the control of the pool).
+    """
+    argv = [sys.executable, __file__, '--solo', '--no-round', '--params-file', *files]
+    argv += [f'-p={o}' for o in overrides]
+    procs = []
+    t0 = time.perf_counter()
+    for half in (bags[0::2], bags[1::2]):
+        procs.append(subprocess.Popen(argv + list(half), stdout=subprocess.PIPE, text=True))
+    got = []
+    for proc in procs:
+        out, _ = proc.communicate()
+        if proc.returncode:
+            raise SystemExit(f'the control process failed ({proc.returncode})')
+        got += json.loads(out)
+    # The interpreters' start (imports) is in the wall time: it is not a fair rate.
+    wall = time.perf_counter() - t0
+    cpu, wait = np.mean(got, axis=0)
+    return len(bags) / wall, cpu, wait
+
+
 def compare_searches(bags, start, names, budget, workers, prior_weight, batch, seeds):
     """Run lhs, optuna-cmaes and optuna-tpe with one budget; print objective and time.
 
@@ -194,6 +232,10 @@ def main(argv=None):
     p.add_argument('--workers', type=int, nargs='+', default=[1, 2])
     p.add_argument('--ray', action='store_true', help='also time a local Ray instance')
     p.add_argument('--no-round', action='store_true', help='only time evaluate')
+    p.add_argument('--control', action='store_true',
+                   help='also evaluate half the bags in each of two new interpreters at once '
+                        '(no pool): the CPU per bag two processes pay side by side')
+    p.add_argument('--solo', action='store_true', help=argparse.SUPPRESS)
     p.add_argument('--searches', type=int, default=0, metavar='BUDGET',
                    help='also compare the three searches with this budget')
     p.add_argument('--no-throughput', action='store_true',
@@ -207,6 +249,9 @@ def main(argv=None):
     files = args.params_file or [str(REPO / 'config' / 'auv_waves.yaml')]
     overrides = args.params if args.params is not None else (
         POOR_START if args.params_file is None else [])
+    if args.solo:
+        _solo(args.bags, (files, overrides, DEFAULT_NODE_NAME, '/'))
+        return 0
     start, _ = settings_from_parameters(merge_parameters(files, overrides))
     names = tune.tunable_names(start, '9d')
     with tempfile.TemporaryDirectory() as tmp:
@@ -245,6 +290,11 @@ def main(argv=None):
                   f'{rates[2] / base[2]:6.2f} {cpu[0]:10.1f} {cpu[1]:10.1f} '
                   f'{cpu[0] / len(bags):15.3f} {cpu[2] / len(bags):16.3f}'
                   + ('' if same else '  SCORES DIFFER'))
+        if runs and args.control:
+            rate, cpu, wait = control(bags, files, overrides)
+            print(f'{"2 interpreters":<18} {rate:16.3f} {rate / base[0]:6.2f} {"":>21} {"":>6} '
+                  f'{"":>21} {"":>6} {cpu * len(bags):10.1f} {"":>10} {cpu:15.3f} {wait:16.3f}'
+                  '  (control: no pool; its wall time has two interpreter starts)')
         if runs:
             print(f'load average {" ".join(f"{x:.1f}" for x in os.getloadavg())}')
         if args.searches:
