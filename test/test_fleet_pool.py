@@ -10,16 +10,17 @@ from estimator import cli, evaluate, executor, replay, simulate
 from estimator.params import load_settings
 
 
+def _auv_bag(path, seed):
+    """Write a short simulated AUV bag (its metadata declares NED) at ``path``."""
+    simulate.write_scenario_bag(simulate.auv_scenario(seed=seed, duration=8.0), path)
+    return str(path)
+
+
 @pytest.fixture(scope='module')
 def ned_bags(tmp_path_factory):
     """Two short simulated AUV bags whose metadata declares the NED world frame."""
     root = tmp_path_factory.mktemp('fleet_pool')
-    paths = []
-    for seed in (3, 4):
-        p = root / f'auv{seed}'
-        simulate.write_scenario_bag(simulate.auv_scenario(seed=seed, duration=8.0), p)
-        paths.append(str(p))
-    return paths
+    return [_auv_bag(root / f'auv{seed}', seed) for seed in (3, 4)]
 
 
 def _worker_state():
