@@ -144,11 +144,9 @@ class LocalExecutor:
             gc.freeze()
             try:
                 pool = ProcessPoolExecutor(self.workers, initializer=_ignore_sigint)
-                try:  # with the fork start method the first submit forks every worker
-                    pool.submit(os.getpid).result()
-                except BaseException:
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    raise
+                # With the fork start method the first submit forks every worker, there and
+                # then; a worker that dies breaks the futures of map, which retries.
+                pool.submit(os.getpid)
             finally:
                 gc.unfreeze()
             self._pool = pool
