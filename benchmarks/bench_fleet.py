@@ -105,16 +105,15 @@ def _make_executor(kind, workers):
     return CpuCounting(executor.LocalExecutor(workers))
 
 
-def measure(bags, start, names, sets, kind, workers, parameters, round_=True):
+def measure(bags, start, names, sets, ex, parameters, round_=True):
     """Return wall times (evaluate, cold round, warm round), CPU times and the round's scores.
 
-    The CPU times are those the tasks of evaluate and of the warm round took in the workers.
-    The workers are started (forked) before the timed part, as ``estimator evaluate`` does
-    before its work; evaluate's tasks make each bag's settings of ``parameters`` as there.
-    Without ``round_`` the round's times and CPU are NaN and its scores None.
+    :param ex: a ``CpuCounting`` executor, closed here. The CPU times are those the tasks of
+        evaluate and of the warm round took in the workers. Evaluate's tasks make each bag's
+        settings of ``parameters``, as ``estimator evaluate`` does. Without ``round_`` the
+        round's times and CPU are NaN and its scores None.
     """
     _, ns = load_settings([])
-    ex = _make_executor(kind, workers)
     try:
         ex.start()
         t0 = time.perf_counter()
@@ -254,6 +253,22 @@ def main(argv=None):
         return 0
     start, _ = settings_from_parameters(merge_parameters(files, overrides))
     names = tune.tunable_names(start, '9d')
+    # The pools' workers are forked first, from this process before it simulates bags or runs
+    # anything in itself (the 1-worker run's round grows it), as estimator evaluate and tune
+    # fork theirs before their work.
+    pools = {}
+    if not args.no_throughput:
+        pools = {w: _make_executor('pool', w) for w in sorted(set(args.workers))}
+    for ex in pools.values():
+        ex.start()
+    try:
+        return _main(args, files, overrides, start, names, pools)
+    finally:
+        for ex in pools.values():
+            ex.close()
+
+
+def _main(args, files, overrides, start, names, pools):
     with tempfile.TemporaryDirectory() as tmp:
         bags = args.bags
         if not bags:
@@ -275,8 +290,9 @@ def main(argv=None):
         if args.no_throughput:
             runs = []
         for kind, w in runs:
+            ex = pools.pop(w, None) if kind == 'pool' else None
             (t_eval, t_cold, t_warm), cpu, scores = measure(
-                bags, start, names, args.sets, kind, w,
+                bags, start, names, args.sets, ex or _make_executor(kind, w),
                 (files, overrides, DEFAULT_NODE_NAME, '/'), not args.no_round)
             if ref_scores is None:
                 ref_scores = scores
