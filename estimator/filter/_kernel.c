@@ -622,6 +622,15 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
     for (k = 6; k < 9; k++) p[10 * k] += q33;
 }
 
+/* P11 += 0.25 (k |w|)^2 dt I, k = gyro_rate_noise (reference._add_rate_noise): the angle a
+ * gyro scale-factor or misalignment error turns per step grows with the rate. */
+static void add_rate_noise(Set *s, double w0, double w1, double w2, double dt)
+{
+    double k = PA_(s, GYRO_RATE_NOISE), *p = P_(s);
+    double v = 0.25 * (k * k) * (w0 * w0 + w1 * w1 + w2 * w2) * dt;
+    p[0] += v; p[10] += v; p[20] += v;
+}
+
 /* reference.filter_predict(gyro, dt): propagate the attitude and the covariance over one step
  * ending at this sample (dt > 0 and the gyro finite: the caller's rules ensure both).
  * bridge (a bridged IMU gap): exact with the mean of the two samples, whatever the
@@ -662,6 +671,7 @@ static void filter_predict(Set *s, const double *y, double dt, int bridge)
     if (s->sw[SW_REST_DETECTION]) rest_gyro_window(s, y, dt);
     if (s->sw[SW_USE_MAG] && PA_(s, MAG_NEW_FIELD_TIME) > 0.0) mag_rotation_window(s, y, dt);
     propagate_covariance(s, w0, w1, w2, dt);
+    if (PA_(s, GYRO_RATE_NOISE) > 0.0) add_rate_noise(s, w0, w1, w2, dt);
 }
 
 /* ------------------------------------------------------------------ updates */

@@ -594,6 +594,24 @@ def filter_predict(st, gyro, dt, bridge=False):
         _mag_rotation_window(st, gyro, dt)
     f = transition(w, dt, sw.a_matrix_block == 'skew')
     x.P = _symmetric(f @ x.P @ f.T + process_noise(dt, st.c, sw.process_noise == 'continuous'))
+    if st.p.gyro_rate_noise > 0.0:
+        _add_rate_noise(st, w, dt)
+
+
+def _add_rate_noise(st, w, dt):
+    """Add the rate-proportional angle random walk to the attitude block of ``P``.
+
+    ``P11 += 0.25 (k |w|)^2 dt I`` (``k = gyro_rate_noise``; 0.25: the error state is the
+    half-angle vector, as ``qg = gyro_noise^2 / 4``): a gyro scale-factor or misalignment
+    error ``s`` turns the attitude by ``s |w| dt`` per step, unknown in sign and axis.
+
+    :param w: the bias-corrected rate of the step, rad/s, body (3,).
+    :param dt: step, s.
+    """
+    k = st.p.gyro_rate_noise
+    v = 0.25 * (k * k) * _dot3(w, w) * dt
+    x = st.x
+    x.P = x.P + v * np.diag((1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
 
 
 def _rest_gyro_window(st, y, dt):
