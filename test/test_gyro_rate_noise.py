@@ -1,8 +1,9 @@
 """The rate-proportional angle random walk ``gyro_rate_noise`` (issue 17).
 
 The kernel equals the numpy reference with it (every field after every event, as
-``test_accel_model``); it adds exactly ``0.25 (k |w|)^2 dt`` per step to each attitude
-variance, nothing while the body is still, and nothing when off.
+``test_accel_model``); it adds exactly ``0.25 (k |w|)^2 dt`` per step to the attitude variance
+about each horizontal axis, nothing about the vertical, nothing while the body is still, and
+nothing when off.
 """
 
 import math
@@ -78,8 +79,9 @@ def test_the_variance_grows_by_the_rate_squared():
         rec = _spin(fs, w, n)
         var[name] = rec[-1, sig] ** 2 - rec[0, sig] ** 2  # per body axis, rad^2
     grown = var['on'] - var['off']
-    # Full-angle variance: (k |w|)^2 per second over the n - 1 steps of 10 ms.
-    want = (k * rate) ** 2 * (n - 1) * 0.01
-    np.testing.assert_allclose(grown, want, rtol=1e-6)
+    # Full-angle variance: (k |w|)^2 per second over the n - 1 steps of 10 ms, about the
+    # level body's x and y (horizontal), none about z (the vertical: the heading).
+    want = (k * rate) ** 2 * (n - 1) * 0.01 * np.array([1.0, 1.0, 0.0])
+    np.testing.assert_allclose(grown, want, rtol=1e-6, atol=1e-15)
     assert np.array_equal(var['still'], _spin(base, 0.0, n)[-1, sig] ** 2
                           - _spin(base, 0.0, n)[0, sig] ** 2)  # no rotation, no noise

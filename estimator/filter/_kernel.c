@@ -622,13 +622,19 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
     for (k = 6; k < 9; k++) p[10 * k] += q33;
 }
 
-/* P11 += 0.25 (k |w|)^2 dt I, k = gyro_rate_noise (reference._add_rate_noise): the angle a
- * gyro scale-factor or misalignment error turns per step grows with the rate. */
+/* P11 += 0.25 (k |w|)^2 dt (I - u u^T), k = gyro_rate_noise, u = C(q) e_z
+ * (reference._add_rate_noise): the tilt a gyro scale-factor or misalignment error turns per
+ * step grows with the rate. */
 static void add_rate_noise(Set *s, double w0, double w1, double w2, double dt)
 {
-    double k = PA_(s, GYRO_RATE_NOISE), *p = P_(s);
+    double k = PA_(s, GYRO_RATE_NOISE), *p = P_(s), c[9], u[3];
     double v = 0.25 * (k * k) * (w0 * w0 + w1 * w1 + w2 * w2) * dt;
-    p[0] += v; p[10] += v; p[20] += v;
+    int i, j;
+    dcm(Q_(s), c);
+    u[0] = c[2]; u[1] = c[5]; u[2] = c[8];
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++)
+            p[9 * i + j] += v * ((i == j ? 1.0 : 0.0) - u[i] * u[j]);
 }
 
 /* reference.filter_predict(gyro, dt): propagate the attitude and the covariance over one step

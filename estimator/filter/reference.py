@@ -599,11 +599,15 @@ def filter_predict(st, gyro, dt, bridge=False):
 
 
 def _add_rate_noise(st, w, dt):
-    """Add the rate-proportional angle random walk to the attitude block of ``P``.
+    """Add the rate-proportional tilt random walk to the attitude block of ``P``.
 
-    ``P11 += 0.25 (k |w|)^2 dt I`` (``k = gyro_rate_noise``; 0.25: the error state is the
-    half-angle vector, as ``qg = gyro_noise^2 / 4``): a gyro scale-factor or misalignment
-    error ``s`` turns the attitude by ``s |w| dt`` per step, unknown in sign and axis.
+    ``P11 += 0.25 (k |w|)^2 dt (I - u u^T)`` (``k = gyro_rate_noise``, ``u = C(q) e_z`` the
+    world vertical in body axes; 0.25: the error state is the half-angle vector, as
+    ``qg = gyro_noise^2 / 4``): a gyro scale-factor or misalignment error ``s`` turns the
+    attitude by ``s |w| dt`` per step, unknown in sign and axis. Only its tilt part is added:
+    the accelerometer corrects it; a heading variance grown with every turn would let a
+    disturbed magnetometer (9D) and the tilt's correlations with the gyro bias (6D) turn the
+    heading.
 
     :param w: the bias-corrected rate of the step, rad/s, body (3,).
     :param dt: step, s.
@@ -611,7 +615,9 @@ def _add_rate_noise(st, w, dt):
     k = st.p.gyro_rate_noise
     v = 0.25 * (k * k) * _dot3(w, w) * dt
     x = st.x
-    x.P = x.P + v * np.diag((1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    u = dcm(x.q)[:, 2]
+    x.P = x.P.copy()
+    x.P[0:3, 0:3] += v * (EYE3 - np.outer(u, u))
 
 
 def _rest_gyro_window(st, y, dt):
