@@ -136,6 +136,12 @@
     #   the accelerometer variance, so that a quiet accelerometer is trusted and a shaken one
     #   is not; 0 = off
     accel_external_gain: 0.0
+    # Tilt random walk per unit of rotation rate added to the attitude covariance in every
+    #   prediction step, (gyro_rate_noise * rate)^2 dt about the two horizontal axes: the
+    #   gyro's scale-factor and misalignment errors tilt the attitude by an angle proportional
+    #   to the rotation, so that the accelerometer is trusted more while the body turns fast
+    #   and the published tilt variance grows with it; 0 = off [(rad/sqrt(s))/(rad/s)]
+    gyro_rate_noise: 0.0
     # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
     #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
     world_frame_id: ''

@@ -308,11 +308,11 @@ class FilterSettings(_Validated):
         'constant) to the accelerometer variance, so that a quiet accelerometer is trusted '
         'and a shaken one is not; 0 = off', low=0.0, high=100.0)
     gyro_rate_noise: float = setting(
-        0.0, 'Angle random walk per unit of rotation rate added to the attitude covariance in '
-        'every prediction step, (gyro_rate_noise |w|)^2 dt: the gyro\'s scale-factor and '
-        'misalignment errors turn the attitude by an angle proportional to the rotation, so '
-        'that the accelerometer (and magnetometer) are trusted more while the body turns fast '
-        'and the published covariance grows with it; 0 = off',
+        0.0, 'Tilt random walk per unit of rotation rate added to the attitude covariance in '
+        'every prediction step, (gyro_rate_noise * rate)^2 dt about the two horizontal '
+        "axes: the gyro's scale-factor and misalignment errors tilt the attitude by an angle "
+        'proportional to the rotation, so that the accelerometer is trusted more while the '
+        'body turns fast and the published tilt variance grows with it; 0 = off',
         unit='(rad/sqrt(s))/(rad/s)', low=0.0, high=10.0)
 
 
