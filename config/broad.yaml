@@ -12,6 +12,13 @@
 #   Measured on the ten against accel_noise 5 alone (benchmarks/broad_results.md, issue 17):
 #   9D 2.96 -> 2.86, 6D 2.59 -> 2.57, BROAD inclination 0.905 -> 0.859; accel_noise 3 without
 #   the gain: 9D 2.87 but 6D 2.68 (the translation trials 10, 15 tilt);
+# - a tilt random walk proportional to the rotation rate, (0.0025 |w|)^2 rad^2/s about the
+#   horizontal axes (gyro_rate_noise, issue 17): the gyro's scale-factor and misalignment
+#   errors (0.2-1.3 % on these trials, fitted against the ground truth) tilt the estimate in
+#   proportion to the rotation, so the accelerometer is trusted more while the sensor turns
+#   fast and less when it is still or translating; with accel_noise 4 (3 before) measured on
+#   the ten (README "Tilt ..."): 9D 1.603 -> 1.480, 6D 2.568 -> 2.530, BROAD inclination
+#   0.860 -> 0.732 (08: 2.10 -> 1.36, 30: 1.57 -> 1.17);
 # - the NIS gate off (accel_nis_gate 0; the default 30 gave the same scores at accel_noise 5);
 # - the accelerometer bias frozen (it absorbs external acceleration on fast translation);
 # - the magnetic reference learned as a running mean of undisturbed samples, and updates that
@@ -32,7 +39,7 @@
     gyro_noise: 5.0e-3
     gyro_bias_noise: 1.0e-5
     accel_bias_noise: 0.0
-    accel_noise: 3.0
+    accel_noise: 4.0
     mag_noise: 2.0e-5
     initial_attitude_sigma: 0.1
     initial_heading_sigma: 0.02
@@ -57,3 +64,4 @@
     mag_max_rejection_time: 0.0
     mag_rejected_heading_noise: 0.005
     accel_external_gain: 0.5
+    gyro_rate_noise: 0.0025
