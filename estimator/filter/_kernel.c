@@ -622,6 +622,16 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
     for (k = 6; k < 9; k++) p[10 * k] += q33;
 }
 
+/* The rate of a step whose gyro samples lag their stamps by d = gyro_delay
+ * (reference._delayed_rate): 0.5 (y + prev) + d (y - prev) / dt. */
+static void delayed_rate(const Set *s, const double *y, const double *prev, double dt,
+                         double *r)
+{
+    double c = PA_(s, GYRO_DELAY) / dt;
+    int k;
+    for (k = 0; k < 3; k++) r[k] = 0.5 * (y[k] + prev[k]) + c * (y[k] - prev[k]);
+}
+
 /* P11 += 0.25 (k |w|)^2 dt (I - u u^T), k = gyro_rate_noise, u = C(q) e_z
  * (reference._add_rate_noise): the tilt a gyro scale-factor or misalignment error turns per
  * step grows with the rate. */
@@ -657,6 +667,11 @@ static void filter_predict(Set *s, const double *y, double dt, int bridge)
             w2 = 0.5 * (y[2] + pv[2]) - bg[2];
         } else {
             w0 = y[0] - bg[0]; w1 = y[1] - bg[1]; w2 = y[2] - bg[2];
+        }
+        if (PA_(s, GYRO_DELAY) > 0.0 && has_prev && !bridge) {
+            double r[3];
+            delayed_rate(s, y, pv, dt, r);
+            w0 = r[0] - bg[0]; w1 = r[1] - bg[1]; w2 = r[2] - bg[2];
         }
         exact_step(q, w0, w1, w2, dt);
     } else {

@@ -578,6 +578,8 @@ def filter_predict(st, gyro, dt, bridge=False):
     if sw.integrator == 'exact' or bridge:
         mean = sw.gyro_step_rate == 'mean' or bridge
         y = 0.5 * (gyro + prev) if mean and prev is not None else gyro
+        if st.p.gyro_delay > 0.0 and prev is not None and not bridge:
+            y = _delayed_rate(st, gyro, prev, dt)
         w = y - bg
         q = _normalise(qmul(x.q, exp_increment(w, dt)))
     else:
@@ -596,6 +598,19 @@ def filter_predict(st, gyro, dt, bridge=False):
     x.P = _symmetric(f @ x.P @ f.T + process_noise(dt, st.c, sw.process_noise == 'continuous'))
     if st.p.gyro_rate_noise > 0.0:
         _add_rate_noise(st, w, dt)
+
+
+def _delayed_rate(st, gyro, prev, dt):
+    """Return the rate of a step whose gyro samples lag their stamps by ``gyro_delay`` d.
+
+    ``0.5 (y_k + y_k-1) + d (y_k - y_k-1) / dt``: the two samples interpolated (or
+    extrapolated) at the step's midpoint plus ``d``, where the true rate of the midpoint is
+    when ``y_k = w(t_k - d)``.
+
+    :param gyro: this sample ``y_k``; ``prev``: the previous one, rad/s, body (3,).
+    :param dt: step, s, > 0.
+    """
+    return 0.5 * (gyro + prev) + (st.p.gyro_delay / dt) * (gyro - prev)
 
 
 def _add_rate_noise(st, w, dt):
