@@ -320,6 +320,12 @@ class FilterSettings(_Validated):
         'rate of the last two samples interpolated at the step\'s midpoint plus this delay, '
         '0.5 (y_k + y_k-1) + gyro_delay (y_k - y_k-1) / dt, instead of gyro_step_rate\'s '
         '(gyro_delay dt/2 = latest); suh3 ignores it; 0 = off', unit='s', low=0.0, high=0.1)
+    accel_delay: float = setting(
+        0.0, 'How long the accelerometer samples lag their stamps: with '
+        'accel_lowpass_time_constant a sample is turned into the world frame with the attitude '
+        'this much earlier (the attitude turned back by the latest bias-corrected rate), so '
+        'that a sensor turning fast is not seen as tilted by the lag; 0 = off', unit='s',
+        low=0.0, high=0.1)
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,10 @@
-"""The gyro's delay ``gyro_delay`` (issue 17): samples that lag their stamps.
+"""The IMU's delays ``gyro_delay`` and ``accel_delay`` (issue 17): samples that lag their stamps.
 
-The kernel equals the numpy reference with it (every field after every event, as
-``test_accel_model``); ``gyro_delay`` dt/2 is ``gyro_step_rate: latest``; with samples that lag
-the motion by ``d`` the compensated attitude follows the truth, the uncompensated one lags it.
+The kernel equals the numpy reference with them (every field after every event, as
+``test_accel_model``); ``gyro_delay`` dt/2 is ``gyro_step_rate: latest``; with gyro samples
+that lag the motion by ``d`` the compensated attitude follows the truth, the uncompensated one
+lags it; with accelerometer samples that lag too, ``accel_delay`` keeps a fast turn from
+tilting the estimate.
 """
 
 import math
@@ -22,7 +24,9 @@ needs_kernel = pytest.mark.skipif(KERNEL is None, reason='the kernel is not buil
 
 SETTINGS = [  # the switches are common to the sets of a run
     FilterSettings(gyro_delay=0.004),
-    FilterSettings(gyro_delay=0.02, gyro_rate_noise=0.01),
+    FilterSettings(gyro_delay=0.02, gyro_rate_noise=0.01, accel_lowpass_time_constant=0.3,
+                   accel_delay=0.004),
+    FilterSettings(accel_lowpass_time_constant=0.3, accel_delay=0.02),
     FilterSettings(),
 ]
 
@@ -43,7 +47,7 @@ def test_kernel_equals_the_reference_after_every_event():
         _check_states(st, kst, f'event {e}')
         assert np.array_equal(reasons, k_reasons), f'event {e}'
     q = st.q.reshape(m, 4)
-    assert not np.allclose(q[0], q[2]) and not np.allclose(q[1], q[2])  # it reached q
+    assert not np.any([np.allclose(q[k], q[3]) for k in range(3)])  # they reached q
 
 
 RATE_HZ = 100.0

@@ -831,15 +831,27 @@ static void rest_accel_window(Set *s, const double *y, double dt)
 /* Low-pass the specific force in the world frame, return it in body axes
  * (reference._lowpass_world):
  * lp <- a lp + (1 - a) C^T y, y <- C lp. */
+/* C of the attitude accel_delay d before now, q (x) exp(-w d) with w the latest raw gyro
+ * sample minus the bias (reference._delayed_dcm). */
+static void delayed_dcm(const Set *s, double *c)
+{
+    const double *g = s->f + SF_GYRO_PREV, *bg = s->f + SF_GYRO_BIAS, *q = Q_(s);
+    double ql[4] = {q[0], q[1], q[2], q[3]};
+    exact_step(ql, -(g[0] - bg[0]), -(g[1] - bg[1]), -(g[2] - bg[2]), PA_(s, ACCEL_DELAY));
+    dcm(ql, c);
+}
+
 static void lowpass_world(Set *s, double *y, double dt)
 {
-    double c[9], a, b, *lp = s->f + SF_ACCEL_WORLD_LP, l0, l1, l2, w0, w1, w2, d0, d1, d2;
+    double c[9], cw[9], a, b, *lp = s->f + SF_ACCEL_WORLD_LP, l0, l1, l2, w0, w1, w2, d0, d1, d2;
     dcm(Q_(s), c);
+    if (PA_(s, ACCEL_DELAY) > 0.0) delayed_dcm(s, cw);
+    else memcpy(cw, c, sizeof c);
     a = exp(-dt / PA_(s, ACCEL_LOWPASS_TIME_CONSTANT));
     b = 1.0 - a;
-    w0 = c[0] * y[0] + c[3] * y[1] + c[6] * y[2];
-    w1 = c[1] * y[0] + c[4] * y[1] + c[7] * y[2];
-    w2 = c[2] * y[0] + c[5] * y[1] + c[8] * y[2];
+    w0 = cw[0] * y[0] + cw[3] * y[1] + cw[6] * y[2];
+    w1 = cw[1] * y[0] + cw[4] * y[1] + cw[7] * y[2];
+    w2 = cw[2] * y[0] + cw[5] * y[1] + cw[8] * y[2];
     l0 = a * lp[0] + b * w0;
     l1 = a * lp[1] + b * w1;
     l2 = a * lp[2] + b * w2;

@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "daca7cdce60f5f25"
+#define LAYOUT_HASH "bc87efa696980ccb"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -70,7 +70,8 @@
 #define PA_ACCEL_EXTERNAL_GAIN 33  /* () FilterSettings */
 #define PA_GYRO_RATE_NOISE 34  /* () FilterSettings [(rad/sqrt(s))/(rad/s)] */
 #define PA_GYRO_DELAY 35  /* () FilterSettings [s] */
-#define PA_SIZE 36
+#define PA_ACCEL_DELAY 36  /* () FilterSettings [s] */
+#define PA_SIZE 37
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */

@@ -693,20 +693,34 @@ def _rest_accel_window(st, y, dt):
 
 
 def _lowpass_world(st, y, dt):
-    """Return ``C lp`` after ``lp <- a lp + (1 - a) C^T y`` (world frame, ``C = C(q)``).
+    """Return ``C lp`` after ``lp <- a lp + (1 - a) C_d^T y`` (world frame, ``C = C(q)``).
+
+    ``C_d`` is ``C``, or with ``accel_delay`` the attitude that much earlier (``_delayed_dcm``).
 
     Also low-passes the power of the specific force about it, ``pow <- a pow + (1 - a)
     |C^T y - lp|^2`` (``accel_external_power``).
     """
     x = st.x
     cm = dcm(x.q)
+    cw = _delayed_dcm(st) if st.p.accel_delay > 0.0 else cm
     a = math.exp(-dt / st.p.accel_lowpass_time_constant)
-    yw = cm.T @ y
+    yw = cw.T @ y
     lp = a * x.accel_world_lp + (1.0 - a) * yw
     x.accel_world_lp = lp
     d = yw - lp
     x.accel_external_power = a * x.accel_external_power + (1.0 - a) * _dot3(d, d)
     return cm @ lp
+
+
+def _delayed_dcm(st):
+    """Return ``C`` of the attitude ``accel_delay`` d before now: ``q (x) exp(-w d)``.
+
+    ``w`` = the latest raw gyro sample minus the gyro bias (rad/s, body); the rotation as in
+    ``filter_predict``'s exact step (``exp_increment``, normalised).
+    """
+    x = st.x
+    w = x.gyro_prev - x.gyro_bias
+    return dcm(_normalise(qmul(x.q, exp_increment(-w, st.p.accel_delay))))
 
 
 def _apply_error(st, dx):
