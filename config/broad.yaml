@@ -19,6 +19,11 @@
 #   fast and less when it is still or translating; with accel_noise 4 (3 before) measured on
 #   the ten (README "Tilt ..."): 9D 1.603 -> 1.480, 6D 2.568 -> 2.530, BROAD inclination
 #   0.860 -> 0.732 (08: 2.10 -> 1.36, 30: 1.57 -> 1.17);
+# - the IMU's delay: the gyro lags the optical ground truth's rate by 4.0-4.2 ms on all ten
+#   trials (benchmarks/gyro_lag.py), the accelerometer as much: gyro_delay integrates the rate
+#   of 4.1 ms later, accel_delay turns the accelerometer into the world frame with the attitude
+#   of 4.1 ms earlier (issue 17): 9D 1.475 -> 1.39, 6D 2.532 -> 2.39, BROAD inclination
+#   0.732 -> 0.537; with one of the two alone the estimate's tilt lags or leads the turn;
 # - the NIS gate off (accel_nis_gate 0; the default 30 gave the same scores at accel_noise 5);
 # - the accelerometer bias frozen (it absorbs external acceleration on fast translation);
 # - the magnetic reference learned as a running mean of undisturbed samples, and updates that
@@ -65,3 +70,5 @@
     mag_rejected_heading_noise: 0.005
     accel_external_gain: 0.5
     gyro_rate_noise: 0.0025
+    gyro_delay: 0.0041
+    accel_delay: 0.0041

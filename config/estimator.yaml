@@ -142,6 +142,17 @@
     #   to the rotation, so that the accelerometer is trusted more while the body turns fast
     #   and the published tilt variance grows with it; 0 = off [(rad/sqrt(s))/(rad/s)]
     gyro_rate_noise: 0.0
+    # How long the gyro samples lag their stamps (the group delay of the sensor's internal
+    #   filter, or a clock offset): with the exact integrator the step holds the rate of the
+    #   last two samples interpolated at the step's midpoint plus this delay, 0.5 (y_k + y_k-1)
+    #   + gyro_delay (y_k - y_k-1) / dt, instead of gyro_step_rate's (gyro_delay dt/2 =
+    #   latest); suh3 ignores it; 0 = off [s]
+    gyro_delay: 0.0
+    # How long the accelerometer samples lag their stamps: with accel_lowpass_time_constant a
+    #   sample is turned into the world frame with the attitude this much earlier (the attitude
+    #   turned back by the latest bias-corrected rate), so that a sensor turning fast is not
+    #   seen as tilted by the lag; 0 = off [s]
+    accel_delay: 0.0
     # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
     #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
     world_frame_id: ''

@@ -315,10 +315,10 @@ class FilterSettings(_Validated):
         'body turns fast and the published tilt variance grows with it; 0 = off',
         unit='(rad/sqrt(s))/(rad/s)', low=0.0, high=10.0)
     gyro_delay: float = setting(
-        0.0, 'How long the gyro samples lag their stamps (the group delay of the sensor\'s '
+        0.0, "How long the gyro samples lag their stamps (the group delay of the sensor's "
         'internal filter, or a clock offset): with the exact integrator the step holds the '
-        'rate of the last two samples interpolated at the step\'s midpoint plus this delay, '
-        '0.5 (y_k + y_k-1) + gyro_delay (y_k - y_k-1) / dt, instead of gyro_step_rate\'s '
+        "rate of the last two samples interpolated at the step's midpoint plus this delay, "
+        "0.5 (y_k + y_k-1) + gyro_delay (y_k - y_k-1) / dt, instead of gyro_step_rate's "
         '(gyro_delay dt/2 = latest); suh3 ignores it; 0 = off', unit='s', low=0.0, high=0.1)
     accel_delay: float = setting(
         0.0, 'How long the accelerometer samples lag their stamps: with '

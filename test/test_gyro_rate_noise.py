@@ -6,8 +6,6 @@ about each horizontal axis, nothing about the vertical, nothing while the body i
 nothing when off.
 """
 
-import math
-
 import numpy as np
 import pytest
 from reference_cases import events, motion
