@@ -38,6 +38,31 @@ def _check_states(st, kst, where):
         raise AssertionError(f'{where} set {k}: {name} {st.f[k, j]!r} != {kst.f[k, j]!r}')
 
 
+def compare_every_event(settings, msgs, where):
+    """Run ``msgs`` through the reference and the kernel one event at a time; return the state.
+
+    After every event the states (``_check_states``) and the outcomes must agree.
+
+    :param settings: ``FilterSettings`` of the sets (their switches must agree).
+    :param msgs: the recording (``reference_cases.Msg`` list).
+    :param where: the recording's name in a failure's message.
+    :returns: the reference's ``layout.State`` after the last event.
+    """
+    sw, ru, pa, co, st = arrays(settings, NodeSettings())
+    kst = layout.State(len(settings))
+    KERNEL.reset(sw, ru, pa, co, kst.f, kst.i)
+    ev = events(msgs)
+    m = len(settings)
+    reasons, k_reasons = np.zeros((1, m), dtype=np.int16), np.zeros((1, m), dtype=np.int16)
+    for e in range(len(msgs)):
+        one = tuple(a[e:e + 1] for a in ev)
+        ref.run_events(sw, ru, pa, co, st.f, st.i, *one, reasons, None, None, 0)
+        KERNEL.run_events(sw, ru, pa, co, kst.f, kst.i, *one, k_reasons, None, None, 0)
+        _check_states(st, kst, f'{where} event {e}')
+        assert np.array_equal(reasons, k_reasons), f'{where} event {e}'
+    return st
+
+
 SETTINGS = [  # the switches (rest_detection, ...) are common to the sets of a run
     FilterSettings(rest_detection=True, accel_rest_noise=0.02, rest_min_duration=0.2,
                    accel_nis_gate=0.0),
@@ -70,19 +95,7 @@ def test_kernel_equals_the_reference_after_every_event(recording):
         msgs = messy(msgs)
     elif recording == 'knock':
         msgs = _with_knock(msgs, 100, np.array([3.0, 0.0, 0.0]))
-    ns = NodeSettings()
-    sw, ru, pa, co, st = arrays(SETTINGS, ns)
-    kst = layout.State(len(SETTINGS))
-    KERNEL.reset(sw, ru, pa, co, kst.f, kst.i)
-    ev = events(msgs)
-    m = len(SETTINGS)
-    reasons, k_reasons = np.zeros((1, m), dtype=np.int16), np.zeros((1, m), dtype=np.int16)
-    for e in range(len(msgs)):
-        one = tuple(a[e:e + 1] for a in ev)
-        ref.run_events(sw, ru, pa, co, st.f, st.i, *one, reasons, None, None, 0)
-        KERNEL.run_events(sw, ru, pa, co, kst.f, kst.i, *one, k_reasons, None, None, 0)
-        _check_states(st, kst, f'{recording} event {e}')
-        assert np.array_equal(reasons, k_reasons), f'{recording} event {e}'
+    st = compare_every_event(SETTINGS, msgs, recording)
     if recording == 'messy':
         return  # its faults restart the filter too often to reach the branches below
     # The runs reached what they test: rest noise, gated updates and the timeout opening.

@@ -12,13 +12,13 @@ import math
 import numpy as np
 import pytest
 from reference_cases import events, motion
-from reference_compare import arrays, KERNEL
-from test_accel_model import _check_states
+from reference_compare import KERNEL
+from test_accel_model import compare_every_event
 
 from estimator import quaternion as qm
-from estimator.filter import layout, reference as ref
+from estimator.filter import layout
 from estimator.filter.kernel import Events, KernelFilter
-from estimator.settings import FilterSettings, NodeSettings
+from estimator.settings import FilterSettings
 
 needs_kernel = pytest.mark.skipif(KERNEL is None, reason='the kernel is not built')
 
@@ -34,18 +34,8 @@ SETTINGS = [  # the switches are common to the sets of a run
 @needs_kernel
 def test_kernel_equals_the_reference_after_every_event():
     msgs = motion(300, seed=13)
-    sw, ru, pa, co, st = arrays(SETTINGS, NodeSettings())
-    kst = layout.State(len(SETTINGS))
-    KERNEL.reset(sw, ru, pa, co, kst.f, kst.i)
-    ev = events(msgs)
+    st = compare_every_event(SETTINGS, msgs, 'delays')
     m = len(SETTINGS)
-    reasons, k_reasons = np.zeros((1, m), dtype=np.int16), np.zeros((1, m), dtype=np.int16)
-    for e in range(len(msgs)):
-        one = tuple(a[e:e + 1] for a in ev)
-        ref.run_events(sw, ru, pa, co, st.f, st.i, *one, reasons, None, None, 0)
-        KERNEL.run_events(sw, ru, pa, co, kst.f, kst.i, *one, k_reasons, None, None, 0)
-        _check_states(st, kst, f'event {e}')
-        assert np.array_equal(reasons, k_reasons), f'event {e}'
     q = st.q.reshape(m, 4)
     assert not np.any([np.allclose(q[k], q[3]) for k in range(3)])  # they reached q
 

@@ -8,13 +8,13 @@ nothing when off.
 
 import numpy as np
 import pytest
-from reference_cases import events, motion
-from reference_compare import arrays, KERNEL
-from test_accel_model import _check_states
+from reference_cases import motion
+from reference_compare import KERNEL
+from test_accel_model import compare_every_event
 
-from estimator.filter import layout, reference as ref
+from estimator.filter import layout
 from estimator.filter.kernel import Events, KernelFilter
-from estimator.settings import FilterSettings, NodeSettings
+from estimator.settings import FilterSettings
 
 needs_kernel = pytest.mark.skipif(KERNEL is None, reason='the kernel is not built')
 
@@ -29,18 +29,8 @@ SETTINGS = [  # the switches are common to the sets of a run
 @needs_kernel
 def test_kernel_equals_the_reference_after_every_event():
     msgs = motion(300, seed=11)
-    sw, ru, pa, co, st = arrays(SETTINGS, NodeSettings())
-    kst = layout.State(len(SETTINGS))
-    KERNEL.reset(sw, ru, pa, co, kst.f, kst.i)
-    ev = events(msgs)
+    st = compare_every_event(SETTINGS, msgs, 'rate noise')
     m = len(SETTINGS)
-    reasons, k_reasons = np.zeros((1, m), dtype=np.int16), np.zeros((1, m), dtype=np.int16)
-    for e in range(len(msgs)):
-        one = tuple(a[e:e + 1] for a in ev)
-        ref.run_events(sw, ru, pa, co, st.f, st.i, *one, reasons, None, None, 0)
-        KERNEL.run_events(sw, ru, pa, co, kst.f, kst.i, *one, k_reasons, None, None, 0)
-        _check_states(st, kst, f'event {e}')
-        assert np.array_equal(reasons, k_reasons), f'event {e}'
     # The setting reached the covariance: more noise, larger attitude variances.
     p = st.P.reshape(m, 9, 9)
     att = [float(np.trace(p[k, 0:3, 0:3])) for k in range(m)]
