@@ -687,6 +687,31 @@ static void propagate_covariance(Set *s, double w0, double w1, double w2, double
     for (k = 6; k < 9; k++) p[10 * k] += q33;
 }
 
+/* The rate of a step whose gyro samples lag their stamps by d = gyro_delay
+ * (reference._delayed_rate): 0.5 (y + prev) + d (y - prev) / dt. */
+static void delayed_rate(const Set *s, const double *y, const double *prev, double dt,
+                         double *r)
+{
+    double c = PA_(s, GYRO_DELAY) / dt;
+    int k;
+    for (k = 0; k < 3; k++) r[k] = 0.5 * (y[k] + prev[k]) + c * (y[k] - prev[k]);
+}
+
+/* P11 += 0.25 (k |w|)^2 dt (I - u u^T), k = gyro_rate_noise, u = C(q) e_z
+ * (reference._add_rate_noise): the tilt a gyro scale-factor or misalignment error turns per
+ * step grows with the rate. */
+static void add_rate_noise(Set *s, double w0, double w1, double w2, double dt)
+{
+    double k = PA_(s, GYRO_RATE_NOISE), *p = P_(s), c[9], u[3];
+    double v = 0.25 * (k * k) * (w0 * w0 + w1 * w1 + w2 * w2) * dt;
+    int i, j;
+    dcm(Q_(s), c);
+    u[0] = c[2]; u[1] = c[5]; u[2] = c[8];
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++)
+            p[9 * i + j] += v * ((i == j ? 1.0 : 0.0) - u[i] * u[j]);
+}
+
 /* reference.filter_predict(gyro, dt): propagate the attitude and the covariance over one step
  * ending at this sample (dt > 0 and the gyro finite: the caller's rules ensure both).
  * bridge (a bridged IMU gap): exact with the mean of the two samples, whatever the
@@ -708,6 +733,11 @@ static void filter_predict(Set *s, const double *y, double dt, int bridge)
         } else {
             w0 = y[0] - bg[0]; w1 = y[1] - bg[1]; w2 = y[2] - bg[2];
         }
+        if (PA_(s, GYRO_DELAY) > 0.0 && has_prev && !bridge) {
+            double r[3];
+            delayed_rate(s, y, pv, dt, r);
+            w0 = r[0] - bg[0]; w1 = r[1] - bg[1]; w2 = r[2] - bg[2];
+        }
         exact_step(q, w0, w1, w2, dt);
     } else {
         double w[3], wp[3];
@@ -727,6 +757,7 @@ static void filter_predict(Set *s, const double *y, double dt, int bridge)
     if (s->sw[SW_REST_DETECTION]) rest_gyro_window(s, y, dt);
     if (s->sw[SW_USE_MAG] && PA_(s, MAG_NEW_FIELD_TIME) > 0.0) mag_rotation_window(s, y, dt);
     propagate_covariance(s, w0, w1, w2, dt);
+    if (PA_(s, GYRO_RATE_NOISE) > 0.0) add_rate_noise(s, w0, w1, w2, dt);
 }
 
 /* ------------------------------------------------------------------ updates */
@@ -858,15 +889,27 @@ static void rest_accel_window(Set *s, const double *y, double dt)
 /* Low-pass the specific force in the world frame, return it in body axes
  * (reference._lowpass_world):
  * lp <- a lp + (1 - a) C^T y, y <- C lp. */
+/* C of the attitude accel_delay d before now, q (x) exp(-w d) with w the latest raw gyro
+ * sample minus the bias (reference._delayed_dcm). */
+static void delayed_dcm(const Set *s, double *c)
+{
+    const double *g = s->f + SF_GYRO_PREV, *bg = s->f + SF_GYRO_BIAS, *q = Q_(s);
+    double ql[4] = {q[0], q[1], q[2], q[3]};
+    exact_step(ql, -(g[0] - bg[0]), -(g[1] - bg[1]), -(g[2] - bg[2]), PA_(s, ACCEL_DELAY));
+    dcm(ql, c);
+}
+
 static void lowpass_world(Set *s, double *y, double dt)
 {
-    double c[9], a, b, *lp = s->f + SF_ACCEL_WORLD_LP, l0, l1, l2, w0, w1, w2, d0, d1, d2;
+    double c[9], cw[9], a, b, *lp = s->f + SF_ACCEL_WORLD_LP, l0, l1, l2, w0, w1, w2, d0, d1, d2;
     dcm(Q_(s), c);
+    if (PA_(s, ACCEL_DELAY) > 0.0) delayed_dcm(s, cw);
+    else memcpy(cw, c, sizeof c);
     a = memo_exp(s, MEMO_LOWPASS, -dt / PA_(s, ACCEL_LOWPASS_TIME_CONSTANT));
     b = 1.0 - a;
-    w0 = c[0] * y[0] + c[3] * y[1] + c[6] * y[2];
-    w1 = c[1] * y[0] + c[4] * y[1] + c[7] * y[2];
-    w2 = c[2] * y[0] + c[5] * y[1] + c[8] * y[2];
+    w0 = cw[0] * y[0] + cw[3] * y[1] + cw[6] * y[2];
+    w1 = cw[1] * y[0] + cw[4] * y[1] + cw[7] * y[2];
+    w2 = cw[2] * y[0] + cw[5] * y[1] + cw[8] * y[2];
     l0 = a * lp[0] + b * w0;
     l1 = a * lp[1] + b * w1;
     l2 = a * lp[2] + b * w2;

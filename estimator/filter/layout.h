@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "466fd199ea161f3e"
+#define LAYOUT_HASH "55b17329ee2f3d47"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -70,7 +70,10 @@
 #define PA_ACCEL_EXTERNAL_GAIN 33  /* () FilterSettings */
 #define PA_MAG_ONLINE_HARD_IRON_TIME_CONSTANT 34  /* () FilterSettings [s] */
 #define PA_MAG_ONLINE_HARD_IRON_MIN_SPREAD 35  /* () FilterSettings */
-#define PA_SIZE 36
+#define PA_GYRO_RATE_NOISE 36  /* () FilterSettings [(rad/sqrt(s))/(rad/s)] */
+#define PA_GYRO_DELAY 37  /* () FilterSettings [s] */
+#define PA_ACCEL_DELAY 38  /* () FilterSettings [s] */
+#define PA_SIZE 39
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */

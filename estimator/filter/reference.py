@@ -578,6 +578,8 @@ def filter_predict(st, gyro, dt, bridge=False):
     if sw.integrator == 'exact' or bridge:
         mean = sw.gyro_step_rate == 'mean' or bridge
         y = 0.5 * (gyro + prev) if mean and prev is not None else gyro
+        if st.p.gyro_delay > 0.0 and prev is not None and not bridge:
+            y = _delayed_rate(st, gyro, prev, dt)
         w = y - bg
         q = _normalise(qmul(x.q, exp_increment(w, dt)))
     else:
@@ -594,6 +596,43 @@ def filter_predict(st, gyro, dt, bridge=False):
         _mag_rotation_window(st, gyro, dt)
     f = transition(w, dt, sw.a_matrix_block == 'skew')
     x.P = _symmetric(f @ x.P @ f.T + process_noise(dt, st.c, sw.process_noise == 'continuous'))
+    if st.p.gyro_rate_noise > 0.0:
+        _add_rate_noise(st, w, dt)
+
+
+def _delayed_rate(st, gyro, prev, dt):
+    """Return the rate of a step whose gyro samples lag their stamps by ``gyro_delay`` d.
+
+    ``0.5 (y_k + y_k-1) + d (y_k - y_k-1) / dt``: the two samples interpolated (or
+    extrapolated) at the step's midpoint plus ``d``, where the true rate of the midpoint is
+    when ``y_k = w(t_k - d)``.
+
+    :param gyro: this sample ``y_k``; ``prev``: the previous one, rad/s, body (3,).
+    :param dt: step, s, > 0.
+    """
+    return 0.5 * (gyro + prev) + (st.p.gyro_delay / dt) * (gyro - prev)
+
+
+def _add_rate_noise(st, w, dt):
+    """Add the rate-proportional tilt random walk to the attitude block of ``P``.
+
+    ``P11 += 0.25 (k |w|)^2 dt (I - u u^T)`` (``k = gyro_rate_noise``, ``u = C(q) e_z`` the
+    world vertical in body axes; 0.25: the error state is the half-angle vector, as
+    ``qg = gyro_noise^2 / 4``): a gyro scale-factor or misalignment error ``s`` turns the
+    attitude by ``s |w| dt`` per step, unknown in sign and axis. Only its tilt part is added:
+    the accelerometer corrects it; a heading variance grown with every turn would let a
+    disturbed magnetometer (9D) and the tilt's correlations with the gyro bias (6D) turn the
+    heading.
+
+    :param w: the bias-corrected rate of the step, rad/s, body (3,).
+    :param dt: step, s.
+    """
+    k = st.p.gyro_rate_noise
+    v = 0.25 * (k * k) * _dot3(w, w) * dt
+    x = st.x
+    u = dcm(x.q)[:, 2]
+    x.P = x.P.copy()
+    x.P[0:3, 0:3] += v * (EYE3 - np.outer(u, u))
 
 
 def _rest_gyro_window(st, y, dt):
@@ -654,20 +693,34 @@ def _rest_accel_window(st, y, dt):
 
 
 def _lowpass_world(st, y, dt):
-    """Return ``C lp`` after ``lp <- a lp + (1 - a) C^T y`` (world frame, ``C = C(q)``).
+    """Return ``C lp`` after ``lp <- a lp + (1 - a) C_d^T y`` (world frame, ``C = C(q)``).
+
+    ``C_d`` is ``C``, or with ``accel_delay`` the attitude that much earlier (``_delayed_dcm``).
 
     Also low-passes the power of the specific force about it, ``pow <- a pow + (1 - a)
     |C^T y - lp|^2`` (``accel_external_power``).
     """
     x = st.x
     cm = dcm(x.q)
+    cw = _delayed_dcm(st) if st.p.accel_delay > 0.0 else cm
     a = math.exp(-dt / st.p.accel_lowpass_time_constant)
-    yw = cm.T @ y
+    yw = cw.T @ y
     lp = a * x.accel_world_lp + (1.0 - a) * yw
     x.accel_world_lp = lp
     d = yw - lp
     x.accel_external_power = a * x.accel_external_power + (1.0 - a) * _dot3(d, d)
     return cm @ lp
+
+
+def _delayed_dcm(st):
+    """Return ``C`` of the attitude ``accel_delay`` d before now: ``q (x) exp(-w d)``.
+
+    ``w`` = the latest raw gyro sample minus the gyro bias (rad/s, body); the rotation as in
+    ``filter_predict``'s exact step (``exp_increment``, normalised).
+    """
+    x = st.x
+    w = x.gyro_prev - x.gyro_bias
+    return dcm(_normalise(qmul(x.q, exp_increment(-w, st.p.accel_delay))))
 
 
 def _apply_error(st, dx):
