@@ -237,9 +237,11 @@ def _make_node_class():
             self._gate = PublishGate()
             self._clock_handle = self.get_clock().handle
             # The raw path publishes bytes through rclpy's publisher handle: what
-            # Publisher.publish does for bytes, without its type checks (a few us each).
-            self._publish_pose_raw = self._pose_pub.handle.publish_raw
-            self._publish_imu_raw = self._imu_pub.handle.publish_raw
+            # Publisher.publish does for bytes, without its type checks (a few us each), but
+            # inside the handle's guard as it does: a node destroyed while another thread
+            # publishes then raises InvalidHandle instead of freeing the publisher under it.
+            self._pose_handle = self._pose_pub.handle
+            self._imu_handle = self._imu_pub.handle
             # Both paths subscribe raw: rclpy deserialising in the executor would raise out of
             # spin on bytes that do not decode; the codecs count and drop them instead.
             from rclpy.serialization import deserialize_message
@@ -426,8 +428,10 @@ def _make_node_class():
             if not estimated or not self._gate.due(got[0], ns.publish_every_n,
                                                    ns.publish_max_rate):
                 return
-            self._publish_pose_raw(raw.pose_of(data))
-            self._publish_imu_raw(raw.imu_of(data))
+            with self._pose_handle:
+                self._pose_handle.publish_raw(raw.pose_of(data))
+            with self._imu_handle:
+                self._imu_handle.publish_raw(raw.imu_of(data))
 
         def _on_imu_raw_messages(self, data):
             """Filter and publish raw Imu bytes through message objects (the general case)."""

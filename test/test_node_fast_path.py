@@ -8,6 +8,7 @@ of the same bytes-before-the-doubles with two struct calls: it must accept exact
 """
 
 import numpy as np
+import pytest
 
 from estimator import bag, cdr
 from estimator.core import EstimatorCore
@@ -101,3 +102,57 @@ def test_step_imu_leaves_the_core_as_on_imu_does():
     assert any('s older)' in text for text in lines), lines  # the details are compared too
     assert estimates == a.imu_count == b.imu_count > 250
     assert a.diagnostic_status(T0).values == b.diagnostic_status(T0).values
+
+
+@pytest.mark.ros
+def test_raw_publish_keeps_the_publisher_handle_guard():
+    """The raw path's publish holds the publisher's handle as ``Publisher.publish`` does.
+
+    Without the guard a node destroyed while another thread (an executor's) is inside the
+    publish frees the publisher under it; with it the destruction waits, and a publish after
+    it raises ``InvalidHandle`` instead.
+    """
+    import rclpy
+    from rclpy.exceptions import InvalidHandle
+
+    from estimator.node import node_class
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = node_class()(context=ctx, namespace='/fast_path_guard')
+        rng = np.random.default_rng(20)
+        published = []
+        handle = node._pose_handle
+        try:
+            node._pose_handle = _Recording(handle, published)
+            for i in range(3):
+                node._on_imu_raw(_raw(T0 + i * 10_000_000, 'imu', rng))
+            assert len(published) == 3 and all(published), published  # held while publishing
+            node._pose_handle = handle
+        finally:
+            node.destroy_node()
+        with pytest.raises(InvalidHandle):
+            node._on_imu_raw(_raw(T0 + 40_000_000, 'imu', rng))
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+class _Recording:
+    """A publisher handle that records whether it was entered when ``publish_raw`` ran."""
+
+    def __init__(self, handle, out):
+        self._handle, self._out, self._held = handle, out, False
+
+    def __enter__(self):
+        self._handle.__enter__()
+        self._held = True
+        return self
+
+    def __exit__(self, *exc):
+        self._held = False
+        return self._handle.__exit__(*exc)
+
+    def publish_raw(self, data):
+        self._out.append(self._held)
+        self._handle.publish_raw(data)
