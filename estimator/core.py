@@ -393,20 +393,11 @@ class EstimatorCore:
         """
         rx = t if now_ns is None else int(now_ns)
         flags = 0
-        try:  # _first inline (the live node's hot path): the flags of absent readings
-            if float(gyro_cov[0]) == -1.0:
-                flags = layout.FLAG_NO_GYRO
-        except (TypeError, IndexError, ValueError):
-            pass
-        try:
-            if float(accel_cov[0]) == -1.0:
-                flags |= layout.FLAG_NO_ACCEL
-        except (TypeError, IndexError, ValueError):
-            pass
-        if self.node_settings.use_message_covariance:
-            cov_flag, r = self._cov_flags(accel_cov)
-        else:
-            cov_flag, r = 0, None
+        if _first(gyro_cov) == -1.0:
+            flags |= layout.FLAG_NO_GYRO
+        if _first(accel_cov) == -1.0:
+            flags |= layout.FLAG_NO_ACCEL
+        cov_flag, r = self._cov_flags(accel_cov)
         f = self.filter
         before = self._state_i.copy()
         outcome = f.imu(t, gyro, accel, flags | cov_flag, r)
