@@ -38,10 +38,14 @@ pytestmark = pytest.mark.ros
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BAGS = (REPO_ROOT / 'bags' / 'auv_waves', REPO_ROOT / 'bags' / 'seed_reference')
 DOMAIN_ID = int(os.environ.get('NODE_TEST_DOMAIN_ID', '71'))  # a free domain of your own
-# Concurrent pytest sessions (several checkouts, CI) share the domain: each session's node
-# lives in a namespace of its own, so no session sees another's messages.
+# Concurrent pytest sessions (several checkouts, CI) share the domain: each session's nodes
+# live in namespaces of their own, so no session sees another's messages; and each node the
+# session starts gets a namespace of its own too (``Harness.bind``): a reliable reader holds
+# samples behind a lost one until the writer repairs it, and releases them when the writer
+# goes away, so the outputs of a node stopped at the end of one test could otherwise reach
+# the next test's subscriptions (two stray imu/data messages failed a full run once).
 NS = f'/node_test_{os.getpid()}'
-NODE_FQN = f'{NS}/attitude_estimator'
+NODE_NAME = 'attitude_estimator'
 SLICE_S = 12.0
 # Ceiling of every wait on a condition (an estimate, a reply, a report): generous, for a
 # loaded machine; a passing test waits only as long as the condition takes.
@@ -153,17 +157,44 @@ class Harness:
         self.node = rclpy.create_node('node_test_harness', context=ctx)
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.node)
-        reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        self.imu_pub = self.node.create_publisher(Imu, f'{NS}/imu/data_raw', reliable)
-        self.mag_pub = self.node.create_publisher(MagneticField, f'{NS}/imu/mag', reliable)
-        self.node.create_subscription(PoseStamped, f'{NS}/attitude/pose', self._on_pose,
-                                      reliable)
-        self.node.create_subscription(Imu, f'{NS}/imu/data', self._on_imu_out, reliable)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 100)
-        self.params = AsyncParameterClient(self.node, NODE_FQN)
-        self.reset_client = self.node.create_client(Trigger, f'{NODE_FQN}/reset')
         self.trigger = Trigger
+        self._types = (Imu, MagneticField, PoseStamped, AsyncParameterClient, Trigger,
+                       QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        self._pubs, self._subs = [], []
+        self._count = 0
+        self.bind(NS)
+
+    def bind(self, ns):
+        """Point the publishers, subscriptions and clients at the node of namespace ``ns``.
+
+        The former ones are destroyed, so nothing a former node published reaches them.
+        """
+        imu_t, mag_t, pose_t, params_t, trigger_t, reliable = self._types
+        for pub in self._pubs:
+            self.node.destroy_publisher(pub)
+        for sub in self._subs:
+            self.node.destroy_subscription(sub)
+        for client in list(self.node.clients):
+            self.node.destroy_client(client)
+        self.ns = ns
+        self.fqn = f'{ns}/{NODE_NAME}'
+        self.imu_pub = self.node.create_publisher(imu_t, f'{ns}/imu/data_raw', reliable)
+        self.mag_pub = self.node.create_publisher(mag_t, f'{ns}/imu/mag', reliable)
+        self._pubs = [self.imu_pub, self.mag_pub]
+        self._subs = [
+            self.node.create_subscription(pose_t, f'{ns}/attitude/pose', self._on_pose,
+                                          reliable),
+            self.node.create_subscription(imu_t, f'{ns}/imu/data', self._on_imu_out, reliable)]
+        self.params = params_t(self.node, self.fqn)
+        self.reset_client = self.node.create_client(trigger_t, f'{self.fqn}/reset')
         self.clear()
+
+    def fresh_namespace(self):
+        """Bind to a namespace no node of this session has used; return it."""
+        self._count += 1
+        self.bind(f'{NS}_{self._count}')
+        return self.ns
 
     def clear(self):
         self.poses = []
@@ -182,7 +213,7 @@ class Harness:
 
     def _on_diag(self, msg):
         for s in msg.status:
-            if s.hardware_id == NODE_FQN:
+            if s.hardware_id == self.fqn:
                 self.diags.append((time.monotonic(), s))
 
     def spin_until(self, predicate, timeout_s):
@@ -201,7 +232,7 @@ class Harness:
             lambda: proc.poll() is not None or (
                 self.imu_pub.get_subscription_count() > 0
                 and (not mag or self.mag_pub.get_subscription_count() > 0)
-                and self.node.count_publishers(f'{NS}/attitude/pose') > 0
+                and self.node.count_publishers(f'{self.ns}/attitude/pose') > 0
                 and self.params.services_are_ready()
                 and self.reset_client.service_is_ready()), timeout_s)
         assert ok and proc.poll() is None, 'the node did not come up'
@@ -285,14 +316,14 @@ def _params_file(path, world_frame, **extra):
 class NodeProcess:
     """The node started from the colcon install, as ``ros2 run`` starts it."""
 
-    def __init__(self, install, params_file, tmp_path, extra_args=()):
+    def __init__(self, install, params_file, tmp_path, ns, extra_args=()):
         self.log_path = tmp_path / 'node.log'
         self.err_path = tmp_path / 'node.err'
         env = _env()
         site = next((install / 'lib').glob('python3*/site-packages'))
         env['PYTHONPATH'] = f'{site}{os.pathsep}{env.get("PYTHONPATH", "")}'
         self.cmd = [str(install / 'lib' / 'estimator' / 'attitude_estimator'), '--ros-args',
-                    '--params-file', str(params_file), '-r', f'__ns:={NS}', *extra_args]
+                    '--params-file', str(params_file), '-r', f'__ns:={ns}', *extra_args]
         self._out = open(self.log_path, 'w')
         self._err = open(self.err_path, 'w')
         self.proc = subprocess.Popen(self.cmd, env=env, stdout=self._out, stderr=self._err)
@@ -317,9 +348,9 @@ def start_node(install, harness, tmp_path):
     started = []
 
     def start(params_file, extra_args=(), mag=True):
-        node = NodeProcess(install, params_file, tmp_path, extra_args)
+        node = NodeProcess(install, params_file, tmp_path, harness.fresh_namespace(),
+                           extra_args)
         started.append(node)
-        harness.clear()
         harness.wait_ready(node.proc, mag=mag)
         return node
 
@@ -383,7 +414,7 @@ def test_help_without_ros(install):
 
 def test_invalid_params_file_exits_nonzero(install, tmp_path, bag_slice):
     params = _params_file(tmp_path / 'bad.yaml', bag_slice[1], a_matrix_block='diagonal')
-    node = NodeProcess(install, params, tmp_path)
+    node = NodeProcess(install, params, tmp_path, f'{NS}_invalid')
     rc = node.proc.wait(timeout=30)
     _, err = node.stop()
     assert rc == 1
@@ -553,7 +584,7 @@ def test_diagnostics_timeout_and_reset(start_node, harness, events, bag_slice, t
     assert b'\x00' in levels and levels[-1] == b'\x02'
     ok = [s for t, s in harness.diags if s.level == b'\x00'][-1]
     values = {kv.key: kv.value for kv in ok.values}
-    assert ok.name == f'{NODE_FQN.lstrip("/")}: filter'  # the full name: instances apart
+    assert ok.name == f'{harness.fqn.lstrip("/")}: filter'  # the full name: instances apart
     trace = float(values['covariance_trace'])
     assert math.isfinite(trace) and 0.0 < trace < ns.trace_warn_threshold
     err = harness.diags[-1][1]
@@ -576,8 +607,7 @@ def test_diagnostics_timeout_and_reset(start_node, harness, events, bag_slice, t
 
 def test_sigint_exits_cleanly(install, harness, bag_slice, tmp_path):
     params = _params_file(tmp_path / 'p.yaml', bag_slice[1])
-    node = NodeProcess(install, params, tmp_path)
-    harness.clear()
+    node = NodeProcess(install, params, tmp_path, harness.fresh_namespace())
     harness.wait_ready(node.proc)
     t0 = time.monotonic()
     rc, err = node.stop()
@@ -638,10 +668,11 @@ def test_default_best_effort_qos_takes_a_sensor_data_publisher(start_node, harne
     fs, ns = load_settings([params])
     assert ns.qos_reliability == 'best_effort'  # the default, what users run
     for topic in ('imu/data_raw', 'imu/mag'):
-        infos = harness.node.get_subscriptions_info_by_topic(f'{NS}/{topic}')
+        infos = harness.node.get_subscriptions_info_by_topic(f'{harness.ns}/{topic}')
         assert [i.qos_profile.reliability for i in infos] == [ReliabilityPolicy.BEST_EFFORT]
-    imu_pub = harness.node.create_publisher(Imu, f'{NS}/imu/data_raw', qos_profile_sensor_data)
-    mag_pub = harness.node.create_publisher(MagneticField, f'{NS}/imu/mag',
+    imu_pub = harness.node.create_publisher(Imu, f'{harness.ns}/imu/data_raw',
+                                            qos_profile_sensor_data)
+    mag_pub = harness.node.create_publisher(MagneticField, f'{harness.ns}/imu/mag',
                                             qos_profile_sensor_data)
     try:
         assert harness.spin_until(lambda: imu_pub.get_subscription_count() > 0
