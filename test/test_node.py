@@ -8,8 +8,9 @@ out before the IMU message that follows them), so the node sees the messages in 
 order and its estimates must equal the offline replay's to 1e-9. Parameters are exercised
 through ``rclpy.parameter_client.AsyncParameterClient`` (what ``ros2 param`` uses).
 
-Everything runs in ROS domain ``DOMAIN_ID`` (this module's own), discovery on localhost only,
-and in a namespace of this pytest process (``-r __ns:=...``: the topics are relative).
+Everything runs in ROS domain ``DOMAIN_ID`` (the session's ``ROS_DOMAIN_ID``, which conftest,
+``make test`` and ``.ci/run`` set), discovery on localhost only, and in a namespace of this pytest
+process and node (``-r __ns:=...``: the topics are relative).
 ``NODE_TEST_BAG=<bag>`` runs the tests on another bag (IMU, magnetometer, ground truth);
 ``NODE_TEST_DOMAIN_ID`` sets the domain, ``NODE_TEST_EXECUTOR`` and ``NODE_TEST_MESSAGE_PATH``
 the node's executor and message path of every test.
@@ -37,7 +38,7 @@ pytestmark = pytest.mark.ros
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BAGS = (REPO_ROOT / 'bags' / 'auv_waves', REPO_ROOT / 'bags' / 'seed_reference')
-DOMAIN_ID = int(os.environ.get('NODE_TEST_DOMAIN_ID', '71'))  # a free domain of your own
+DOMAIN_ID = int(os.environ.get('NODE_TEST_DOMAIN_ID', os.environ.get('ROS_DOMAIN_ID', '59')))
 # Concurrent pytest sessions (several checkouts, CI) share the domain: each session's nodes
 # live in namespaces of their own, so no session sees another's messages; and each node the
 # session starts gets a namespace of its own too (``Harness.bind``): a reliable reader holds
