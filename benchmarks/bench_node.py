@@ -98,6 +98,35 @@ def _cpu_seconds(pid):
 
 # --- publisher process -----------------------------------------------------------------------
 
+# The synthetic motion: a swing about a fixed tilted axis, angle SWING_RAD * sin(2 pi f t), so
+# that the gyro, the accelerometer (gravity's reaction, world z up) and the magnetometer (a
+# world-fixed field, tesla) agree, as a real sensor's do: the node's gates see no outlier and
+# every update runs, which is what a vehicle costs.
+SWING_AXIS = (0.6, 0.0, 0.8)
+SWING_RAD, SWING_HZ = 0.5, 0.2
+GRAVITY_UP = (0.0, 0.0, 9.80665)
+FIELD = (0.0, 2.7e-5, -4.2e-5)
+
+
+def _swing(t):
+    """Return (body rate (rad/s, 3), angle (rad)) of the swing at ``t`` (s)."""
+    w = 2.0 * math.pi * SWING_HZ
+    rate = SWING_RAD * w * math.cos(w * t)
+    return tuple(rate * a for a in SWING_AXIS), SWING_RAD * math.sin(w * t)
+
+
+def _to_body(angle, v):
+    """Return the world vector ``v`` in the body frame turned by ``angle`` about the axis.
+
+    Rodrigues' formula for the rotation by -angle: v c - (a x v) s + a (a . v)(1 - c).
+    """
+    ax, ay, az = SWING_AXIS
+    c, s = math.cos(angle), math.sin(angle)
+    cx, cy, cz = ay * v[2] - az * v[1], az * v[0] - ax * v[2], ax * v[1] - ay * v[0]
+    d = (ax * v[0] + ay * v[1] + az * v[2]) * (1.0 - c)
+    return (v[0] * c - cx * s + ax * d, v[1] * c - cy * s + ay * d, v[2] * c - cz * s + az * d)
+
+
 def publish(ns, rate, duration, out_path, mag_every=10):
     """Publish IMU at ``rate`` Hz (and mag every ``mag_every``-th) for warm-up + ``duration``.
 
@@ -125,14 +154,14 @@ def publish(ns, rate, duration, out_path, mag_every=10):
     imu_vals = [0.0] * 37
     imu_vals[3] = 1.0  # orientation w
     imu_vals[4] = -1.0  # orientation_covariance[0]: no orientation
-    imu_vals[27] = 9.80665  # linear_acceleration.z
     mag_vals = [0.0] * 12
-    mag_vals[1], mag_vals[2] = 2.7e-5, -4.2e-5
     imu_t = bytearray(bagio.encode_stamped([0], 'imu', [imu_vals], bagio.IMU)[0])
     mag_t = bytearray(bagio.encode_stamped([0], 'imu', [mag_vals], bagio.MAG)[0])
     stamp = struct.Struct('<iI')
     gyro_at = len(imu_t) - 8 * (37 - 13)  # angular_velocity: values 13..15
-    gyro = struct.Struct('<3d')
+    accel_at = len(imu_t) - 8 * (37 - 25)  # linear_acceleration: values 25..27
+    mag_at = len(mag_t) - 8 * (12 - 0)  # magnetic_field: values 0..2
+    vec = struct.Struct('<3d')
     period = 1.0 / rate
     n_warm = int(round(WARMUP_S * rate))
     n = n_warm + int(round(duration * rate))
@@ -148,12 +177,14 @@ def publish(ns, rate, duration, out_path, mag_every=10):
             late += 1
         t = time.time_ns()
         sec, nsec = divmod(t, 1_000_000_000)
-        phase = 2.0 * math.pi * 0.2 * k * period
+        rate_body, turn = _swing(k * period)
         if k % mag_every == 0:
             stamp.pack_into(mag_t, 4, sec, nsec)
+            vec.pack_into(mag_t, mag_at, *_to_body(turn, FIELD))
             mag_pub.publish(bytes(mag_t))
         stamp.pack_into(imu_t, 4, sec, nsec)
-        gyro.pack_into(imu_t, gyro_at, 0.3 * math.sin(phase), 0.0, 0.2 * math.cos(phase))
+        vec.pack_into(imu_t, gyro_at, *rate_body)
+        vec.pack_into(imu_t, accel_at, *_to_body(turn, GRAVITY_UP))
         imu_pub.publish(bytes(imu_t))
         if k >= n_warm:
             stamps.append(t)
