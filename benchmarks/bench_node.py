@@ -280,7 +280,51 @@ def _print(r, label):
           f'(publisher achieved {r["achieved_rate"]:.0f} Hz)', flush=True)
 
 
+def floor_node(ns):
+    """Run the issue's floor until SIGINT: raw Imu bytes in, a fixed PoseStamped out.
+
+    What the estimator node cannot go below with rclpy and Fast DDS: the same QoS as the node
+    (inputs best effort, depth ``SUBSCRIPTION_DEPTH``; ``attitude/pose`` reliable, depth
+    ``OUTPUT_DEPTH``), the EventsExecutor spun as the node spins it (``node_io.spin``), and per
+    IMU message only the stamp copied into a fixed pose's bytes and one publish; magnetometer
+    messages are taken and dropped.
+    """
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu, MagneticField
+
+    from estimator import node as enode
+    from estimator import node_io
+    from estimator.cdr import encode_stamped, POSE
+
+    rclpy.init()
+    node = rclpy.create_node('floor', namespace=ns)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=enode.SUBSCRIPTION_DEPTH,
+                     reliability=ReliabilityPolicy.BEST_EFFORT)
+    pub = node.create_publisher(PoseStamped, 'attitude/pose', enode.OUTPUT_DEPTH)
+    pose = bytearray(encode_stamped([0], 'world', [[0.0] * 6 + [1.0]], POSE)[0])
+
+    def on_imu(data):
+        pose[4:12] = data[4:12]  # the header stamp, after the CDR encapsulation header
+        pub.publish(bytes(pose))
+
+    node.create_subscription(Imu, 'imu/data_raw', on_imu, qos, raw=True)
+    node.create_subscription(MagneticField, 'imu/mag', lambda data: None, qos, raw=True)
+    try:
+        node_io.spin(node, node_io.make_executor('events'))
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
 def _start_node(ns, env, message_path, executor):
+    if message_path == 'floor':
+        return subprocess.Popen([sys.executable, __file__, '--floor', ns], env=env,
+                                cwd=str(REPO))
     return subprocess.Popen(
         [sys.executable, '-m', 'estimator.node', '--ros-args', '-r', f'__ns:={ns}',
          '-p', f'message_path:={message_path}', '-p', f'executor:={executor}'],
@@ -450,6 +494,9 @@ def main(argv=None):
         ns, rate, duration, out = argv[1:5]
         publish(ns, int(rate), float(duration), out)
         return 0
+    if argv and argv[0] == '--floor':
+        floor_node(argv[1])
+        return 0
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--duration', type=float, default=60.0, help='s at --rate (default 60)')
     ap.add_argument('--rate', type=int, default=1000, help='IMU rate of the main run, Hz')
@@ -457,7 +504,9 @@ def main(argv=None):
                     help='IMU rates tried after the main run, until one drops messages')
     ap.add_argument('--ramp-duration', type=float, default=10.0)
     ap.add_argument('--configs', nargs='+', default=['objects:single_threaded', 'raw:events'],
-                    help='message_path:executor of each node measured (default: old and new)')
+                    help='message_path:executor of each node measured (default: old and new); '
+                    'floor:events is the issue\'s floor, a node that only copies the stamp '
+                    'into a fixed pose')
     ap.add_argument('--domain-id', type=int, default=87)
     ap.add_argument('--costs-only', action='store_true',
                     help='measure only the in-process costs of the callbacks and executors')
