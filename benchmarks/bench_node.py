@@ -505,7 +505,7 @@ def main(argv=None):
     ap.add_argument('--ramp-duration', type=float, default=10.0)
     ap.add_argument('--configs', nargs='+', default=['objects:single_threaded', 'raw:events'],
                     help='message_path:executor of each node measured (default: old and new); '
-                    'floor:events is the issue\'s floor, a node that only copies the stamp '
+                    "floor:events is the issue's floor, a node that only copies the stamp "
                     'into a fixed pose')
     ap.add_argument('--domain-id', type=int, default=87)
     ap.add_argument('--costs-only', action='store_true',
