@@ -163,6 +163,16 @@
     #   turned back by the latest bias-corrected rate), so that a sensor turning fast is not
     #   seen as tilted by the lag; 0 = off [s]
     accel_delay: 0.0
+    # Factor on the tilt part (about the two horizontal world axes) of the published
+    #   orientation covariance: the filter keeps its own P (its gains are unchanged), the
+    #   published covariance is D C^T (4 P_qe) C D with D = diag(sqrt(tilt), sqrt(tilt),
+    #   sqrt(heading)) in world axes, for a sensor whose accelerometer noise is inflated to
+    #   stand in for external acceleration (the tilt error then is smaller than P says); 1 =
+    #   the filter P as it is
+    published_tilt_variance_scale: 1.0
+    # Factor on the heading part (about the world vertical) of the published orientation
+    #   covariance, as published_tilt_variance_scale; 1 = the filter P as it is
+    published_heading_variance_scale: 1.0
     # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
     #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
     world_frame_id: ''

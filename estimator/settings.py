@@ -337,6 +337,17 @@ class FilterSettings(_Validated):
         'this much earlier (the attitude turned back by the latest bias-corrected rate), so '
         'that a sensor turning fast is not seen as tilted by the lag; 0 = off', unit='s',
         low=0.0, high=0.1)
+    published_tilt_variance_scale: float = setting(
+        1.0, 'Factor on the tilt part (about the two horizontal world axes) of the published '
+        'orientation covariance: the filter keeps its own P (its gains are unchanged), the '
+        'published covariance is D C^T (4 P_qe) C D with D = diag(sqrt(tilt), sqrt(tilt), '
+        'sqrt(heading)) in world axes, for a sensor whose accelerometer noise is inflated to '
+        'stand in for external acceleration (the tilt error then is smaller than P says); '
+        '1 = the filter P as it is', low=1e-6, high=1e6)
+    published_heading_variance_scale: float = setting(
+        1.0, 'Factor on the heading part (about the world vertical) of the published '
+        'orientation covariance, as published_tilt_variance_scale; 1 = the filter P as it is',
+        low=1e-6, high=1e6)
 
 
 @dataclass(frozen=True)

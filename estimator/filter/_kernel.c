@@ -1741,6 +1741,21 @@ static void orientation_covariance_world(const Set *s, double *out)
     out[3] = out[1]; out[6] = out[2]; out[7] = out[5];
 }
 
+/* The published covariance's factors (issue 17): element (i, j) times d_i d_j, d = (sqrt t,
+ * sqrt t, sqrt h), t = published_tilt_variance_scale, h = published_heading_variance_scale
+ * (world z is vertical); both 1: unchanged. The filter's P is not touched. */
+static void scale_published_covariance(const Set *s, double *out)
+{
+    double t = s->pa[PA_PUBLISHED_TILT_VARIANCE_SCALE];
+    double h = s->pa[PA_PUBLISHED_HEADING_VARIANCE_SCALE];
+    double d[3];
+    int i, j;
+    if (t == 1.0 && h == 1.0) return;
+    d[0] = sqrt(t); d[1] = d[0]; d[2] = sqrt(h);
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) out[3 * i + j] *= d[i] * d[j];
+}
+
 static void write_record(const Set *s, double *rec, int mode)
 {
     const double *f = s->f;
@@ -1748,6 +1763,7 @@ static void write_record(const Set *s, double *rec, int mode)
     for (k = 0; k < 4; k++) rec[RE_Q + k] = f[SF_Q + k];
     if (mode == 1) return;
     orientation_covariance_world(s, rec + RE_ORIENTATION_COVARIANCE);
+    scale_published_covariance(s, rec + RE_ORIENTATION_COVARIANCE);
     for (k = 0; k < 3; k++) {
         rec[RE_ATTITUDE_SIGMA + k] = 2.0 * sqrt(f[SF_P + 10 * k]);
         rec[RE_GYRO_BIAS + k] = f[SF_GYRO_BIAS + k];

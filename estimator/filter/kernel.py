@@ -495,9 +495,16 @@ class KernelEKF:
     def orientation_covariance_world(self):
         """Return the attitude error covariance about the world axes, rad^2, shape (3, 3).
 
-        ``C^T (4 P_qe) C`` with ``C = C(q)`` (the kernel records it with every estimate).
+        ``C^T (4 P_qe) C`` with ``C = C(q)``, with the published factors
+        (``published_tilt_variance_scale``, ``published_heading_variance_scale``) as the kernel
+        records it with every estimate.
         """
         p = self._f[self._sl['P']].reshape(9, 9)[0:3, 0:3]
         c = rotation_matrix(self._f[self._sl['q']])
         out = c.T @ (4.0 * p) @ c
+        fs = self.settings
+        t, h = fs.published_tilt_variance_scale, fs.published_heading_variance_scale
+        if t != 1.0 or h != 1.0:
+            d = np.sqrt(np.array((t, t, h)))
+            out = out * np.outer(d, d)
         return 0.5 * (out + out.T)

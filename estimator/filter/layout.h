@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "55b17329ee2f3d47"
+#define LAYOUT_HASH "9e0f155188cdc04e"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -73,7 +73,9 @@
 #define PA_GYRO_RATE_NOISE 36  /* () FilterSettings [(rad/sqrt(s))/(rad/s)] */
 #define PA_GYRO_DELAY 37  /* () FilterSettings [s] */
 #define PA_ACCEL_DELAY 38  /* () FilterSettings [s] */
-#define PA_SIZE 39
+#define PA_PUBLISHED_TILT_VARIANCE_SCALE 39  /* () FilterSettings */
+#define PA_PUBLISHED_HEADING_VARIANCE_SCALE 40  /* () FilterSettings */
+#define PA_SIZE 41
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */

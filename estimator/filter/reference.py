@@ -1528,11 +1528,30 @@ def core_on_mag(st, t, v, flags, cov):
 # ----------------------------------------------------------------------------- record
 
 
-def write_record(x, out, mode):
+def published_scale(p):
+    """Return ``d d^T`` (3, 3) of the published covariance's factors, or None when both are 1.
+
+    ``d = (sqrt(t), sqrt(t), sqrt(h))`` with ``t = published_tilt_variance_scale`` and ``h =
+    published_heading_variance_scale`` (world axes: z is vertical in ENU, NED and NWU).
+
+    :param p: the set's params (``_Row``).
+    """
+    t, h = p.published_tilt_variance_scale, p.published_heading_variance_scale
+    if t == 1.0 and h == 1.0:
+        return None
+    d = np.array((math.sqrt(t), math.sqrt(t), math.sqrt(h)))
+    return np.outer(d, d)
+
+
+def write_record(x, out, mode, p=None):
     """Write the estimate of set state ``x`` into ``out`` (``layout.RECORD`` or ``RECORD_Q``).
 
     ``orientation_covariance = C^T (4 P_qe) C`` (rad^2, world axes: ``dtheta_body = 2 q_e``),
-    ``attitude_sigma = 2 sqrt(diag P_qe)``.
+    element by element times ``published_scale`` (issue 17: the published covariance's tilt
+    and heading factors; the filter's P is not changed), ``attitude_sigma = 2 sqrt(diag
+    P_qe)`` (the filter's own).
+
+    :param p: the set's params (``_Row``), or None: no published factors.
     """
     if mode == 1:
         out[:] = x.q
@@ -1541,7 +1560,9 @@ def write_record(x, out, mode):
     pm = x.P
     cm = dcm(x.q)
     rec.q = x.q
-    rec.orientation_covariance = cm.T @ (4.0 * pm[0:3, 0:3]) @ cm
+    cov = cm.T @ (4.0 * pm[0:3, 0:3]) @ cm
+    scale = None if p is None else published_scale(p)
+    rec.orientation_covariance = cov if scale is None else cov * scale
     rec.attitude_sigma = 2.0 * np.sqrt(np.diag(pm)[0:3])
     rec.trace_P = np.trace(pm)
     rec.gyro_bias = x.gyro_bias
@@ -1627,7 +1648,7 @@ def run_events(switches, rules, params, coeffs, state_f, state_i, kinds, stamps,
                 if record is not None and record_index[e] >= 0:
                     out = record[record_index[e], k]
                     if estimate:
-                        write_record(st.x, out, record_mode)
+                        write_record(st.x, out, record_mode, st.p)
                     else:
                         out[:] = np.nan
             else:
