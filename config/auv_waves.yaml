@@ -10,17 +10,19 @@
 #   accel_noise 0.3, bias estimated: 1.465 / 0.751 / 1.258
 #   accel_noise 0.3, bias frozen:    1.137 / 0.697 / 0.899
 #   accel_noise 1.0, bias frozen:    0.801 / 0.648 / 0.470   <- this file
-#   published covariance (issue 17; the estimate is unchanged): the tilt variance times 2.5, the
-#     heading variance times 0.1, also in-sample: the frozen bias (the sensor's is 0.04-0.05
-#     m/s^2, 0.3 deg of tilt) is not in P, so P's tilt variance is 1.8x too small, and the
-#     heading's 11x too large (mag_noise and gyro_noise are the defaults, above this sensor's);
-#     full attitude in the 95 % band 0.861 -> 0.919, trace ratio 0.25 -> 0.76 (tilt 1.77 ->
-#     0.71, heading 0.09 -> 0.91); 2-3 / 0.08-0.12 all give 0.88-0.93 and 0.64-0.95.
+#   published covariance (issue 17; the estimate is unchanged): the tilt variance times 1.8,
+#     the heading variance times 0.09, each the ratio of the mean squared error to the mean
+#     published variance of that part on this bag (the rule of config/broad.yaml; in-sample):
+#     the frozen bias (the sensor's is 0.04-0.05 m/s^2, 0.3 deg of tilt) is not in P, so P's
+#     tilt variance is 1.8x too small, and the heading's 11x too large (gyro_noise and
+#     mag_noise are the defaults, 4-5x this sensor's). Full attitude: mean NEES 3.89 -> 2.97,
+#     trace ratio 0.25 -> 0.99, in the 95 % band 0.861 -> 0.885 (the errors are not Gaussian:
+#     2.5 / 0.1 reach 0.919 with a trace ratio of 0.76, by overstating the tilt).
 /**:
   ros__parameters:
     world_frame: ned
     accel_noise: 1.0
     accel_bias_noise: 0.0
     initial_accel_bias_sigma: 1.0e-6
-    published_tilt_variance_scale: 2.5
-    published_heading_variance_scale: 0.1
+    published_tilt_variance_scale: 1.8
+    published_heading_variance_scale: 0.09

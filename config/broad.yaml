@@ -36,15 +36,16 @@
 # - while samples are rejected the heading variance grows by 0.005^2 rad^2 per second
 #   (mag_rejected_heading_noise), so that the magnetometer pulls the heading back after a
 #   disturbance (trial 08: 4.4 -> 4.0 deg) and the published covariance stays honest.
-# - the published covariance (issue 17): the tilt part of orientation_covariance times 0.22,
-#   the heading part times 0.6 (published_*_variance_scale; the filter's P, its gains and the
-#   estimate are unchanged): accel_noise 4 stands in for external acceleration and the 1-s
-#   low-pass makes the samples' errors correlated, so P's tilt variance is 3-15x the tilt
-#   error on all ten (inclination trace ratio 0.06-0.37); the heading's is 0.05-2.9x, a
-#   systematic per-trial error no innovation measure followed (correlation 0.16 over 10-s
-#   windows). Chosen on the ten by the number of trials with >= 90 % in the band and a trace
-#   ratio in 0.5-2 (leave-one-out picks the same pair for every trial): 9D in band 0.72 ->
-#   0.89, goals met on 5 of 10 (before: 0); README "Tilt ..." has the per-trial table.
+# - the published covariance (issue 17): the tilt part of orientation_covariance times 0.13
+#   (published_tilt_variance_scale; the filter's P, its gains and the estimate are unchanged):
+#   accel_noise 4 stands in for external acceleration and the 1-s low-pass makes the samples'
+#   errors correlated, so P's tilt variance is 3-15x the tilt error on every one of the ten.
+#   0.13 is the ratio of the mean squared tilt error to the mean published tilt variance over
+#   the ten (0.116-0.144 leaving one out). The heading part stays as P has it: its ratio is
+#   0.05-2.9 per trial (a systematic error per trial, which no innovation or disturbance
+#   measure followed over 5-10 s windows), pooled 0.76; a factor below 1 would make the
+#   magnetically disturbed trials (26, 08, 30) more overconfident still. 9D: in the 95 % band
+#   0.717 -> 0.901 on average, trace ratio 0.53 -> 0.88 (README "Tilt ...": per trial).
 /**:
   ros__parameters:
     world_frame: enu
@@ -81,5 +82,4 @@
     gyro_rate_noise: 0.0025
     gyro_delay: 0.0041
     accel_delay: 0.0041
-    published_tilt_variance_scale: 0.22
-    published_heading_variance_scale: 0.6
+    published_tilt_variance_scale: 0.13
