@@ -45,7 +45,7 @@
 #   0.05-2.9 per trial (a systematic error per trial, which no innovation or disturbance
 #   measure followed over 5-10 s windows), pooled 0.76; a factor below 1 would make the
 #   magnetically disturbed trials (26, 08, 30) more overconfident still. 9D: in the 95 % band
-#   0.717 -> 0.901 on average, trace ratio 0.53 -> 0.88 (README "Tilt ...": per trial).
+#   0.717 -> 0.896 on average, trace ratio 0.53 -> 0.89 (README "Tilt ...": per trial).
 /**:
   ros__parameters:
     world_frame: enu
