@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from reference_cases import events, motion
 from reference_compare import arrays, KERNEL
+from test_honesty import _model_draw
 
 from estimator import metrics
-from estimator import quaternion as qm
 from estimator import replay
 from estimator import simulate
 from estimator.filter import layout, reference as ref
@@ -80,7 +80,8 @@ def test_factors_of_one_and_bad_factors():
             FilterSettings(published_heading_variance_scale=bad)
 
 
-# The seed motion with the noise the defaults model (test_honesty's ensemble, fewer runs).
+# The seed motion with the noise the defaults model (test_honesty's ensemble and its draw,
+# fewer runs).
 MC_RUNS = 30
 MC_DURATION_S = 100.0
 # Every noise density and prior of the filter times K: the gains are unchanged, P is K^2 x.
@@ -88,21 +89,6 @@ K = 3.0
 SCALED = ('gyro_noise', 'gyro_bias_noise', 'accel_noise', 'accel_bias_noise', 'mag_noise',
           'initial_attitude_sigma', 'initial_heading_sigma', 'initial_gyro_bias_sigma',
           'initial_accel_bias_sigma')
-
-
-def _model_draw(sc, fs, rng):
-    """Return gyro, accel, mag (N, 3) of ``sc``'s truth with the noise ``fs`` models."""
-    n, dt = len(sc.stamps_ns), sc.dt
-    c = qm.rotation_matrix(sc.q_true)
-    bg = rng.normal(0.0, fs.initial_gyro_bias_sigma, 3) + np.cumsum(
-        rng.normal(0.0, fs.gyro_bias_noise * math.sqrt(dt), (n, 3)), axis=0)
-    ba = rng.normal(0.0, fs.initial_accel_bias_sigma, 3) + np.cumsum(
-        rng.normal(0.0, fs.accel_bias_noise * math.sqrt(dt), (n, 3)), axis=0)
-    gyro = sc.omega_true + bg + rng.normal(0.0, fs.gyro_noise / math.sqrt(dt), (n, 3))
-    accel = c @ (sc.g * fs.gravity / np.linalg.norm(sc.g)) + ba + \
-        rng.normal(0.0, fs.accel_noise, (n, 3))
-    mag = c @ sc.m + rng.normal(0.0, fs.mag_noise, (n, 3))
-    return gyro, accel, mag
 
 
 def _run(fs, kinds, stamps, values):
