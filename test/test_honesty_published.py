@@ -19,6 +19,7 @@ from test_honesty import _model_draw
 from estimator import metrics
 from estimator import replay
 from estimator import simulate
+from estimator.core import EstimatorCore
 from estimator.filter import layout, reference as ref
 from estimator.filter.kernel import Events, KernelFilter
 from estimator.settings import FilterSettings, NodeSettings
@@ -180,3 +181,25 @@ def test_a_disturbed_magnetometer_does_not_make_the_published_heading_overconfid
     s = metrics.nees_summary(total)['heading']
     assert s['inside_band'] >= 0.9, s
     assert s['mean_nees'] < 1.5 and s['trace_ratio'] < 1.5, s
+
+
+@pytest.mark.parametrize('backend', ['kernel', 'reference'])
+def test_the_core_publishes_the_scaled_covariance_and_its_heading_sigma(backend):
+    """``EstimatorCore``'s estimate and ``heading_sigma_deg`` carry the factors."""
+    if backend == 'kernel' and KERNEL is None:
+        pytest.skip('the kernel is not built')
+    fs = FilterSettings(published_tilt_variance_scale=0.25, published_heading_variance_scale=4.0)
+    cores = {name: EstimatorCore(s, backend=backend) for name, s in
+             (('scaled', fs), ('plain', FilterSettings()))}
+    views = {}
+    for name, core in cores.items():
+        for k in range(50):
+            t = 1_000_000_000 + k * 10_000_000
+            assert core.step_imu(t, (0.01, -0.02, 0.03), (0.3, -0.2, 9.8), None, None) or k == 0
+        views[name] = np.array(core.orientation_covariance_view).reshape(3, 3)
+    d = np.sqrt(np.array([0.25, 0.25, 4.0]))
+    np.testing.assert_allclose(views['scaled'], views['plain'] * np.outer(d, d), rtol=1e-12)
+    sig = {name: core.heading_sigma_deg() for name, core in cores.items()}
+    assert sig['scaled'] == pytest.approx(2.0 * sig['plain'], rel=1e-9)
+    assert sig['scaled'] == pytest.approx(math.degrees(math.sqrt(views['scaled'][2, 2])),
+                                          rel=1e-9)
