@@ -36,6 +36,16 @@
 # - while samples are rejected the heading variance grows by 0.005^2 rad^2 per second
 #   (mag_rejected_heading_noise), so that the magnetometer pulls the heading back after a
 #   disturbance (trial 08: 4.4 -> 4.0 deg) and the published covariance stays honest.
+# - the published covariance (issue 17): the tilt part of orientation_covariance times 0.13
+#   (published_tilt_variance_scale; the filter's P, its gains and the estimate are unchanged):
+#   accel_noise 4 stands in for external acceleration and the 1-s low-pass makes the samples'
+#   errors correlated, so P's tilt variance is 3-15x the tilt error on every one of the ten.
+#   0.13 is the ratio of the mean squared tilt error to the mean published tilt variance over
+#   the ten (0.116-0.144 leaving one out). The heading part stays as P has it: its ratio is
+#   0.05-2.9 per trial (a systematic error per trial, which no innovation or disturbance
+#   measure followed over 5-10 s windows), pooled 0.76; a factor below 1 would make the
+#   magnetically disturbed trials (26, 08, 30) more overconfident still. 9D: in the 95 % band
+#   0.717 -> 0.896 on average, trace ratio 0.53 -> 0.89 (README "Tilt ...": per trial).
 /**:
   ros__parameters:
     world_frame: enu
@@ -72,3 +82,4 @@
     gyro_rate_noise: 0.0025
     gyro_delay: 0.0041
     accel_delay: 0.0041
+    published_tilt_variance_scale: 0.13
