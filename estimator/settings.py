@@ -337,6 +337,24 @@ class FilterSettings(_Validated):
         'this much earlier (the attitude turned back by the latest bias-corrected rate), so '
         'that a sensor turning fast is not seen as tilted by the lag; 0 = off', unit='s',
         low=0.0, high=0.1)
+    gyro_scale_x: float = setting(
+        1.0, 'Gyro scale-factor calibration of the sensor x axis: the x reading is multiplied '
+        'by it before the filter (rest detection included), w = gyro_scale * y_g - b_g, so '
+        "that a sensitivity error (the reading (1 + e) times the true rate: gyro_scale = "
+        "1 / (1 + e)) does not turn the heading in proportion to the rotation, which no "
+        'accelerometer update corrects in 6D; 1 = off', unit='1', low=0.5, high=2.0)
+    gyro_scale_y: float = setting(
+        1.0, 'Gyro scale-factor calibration of the sensor y axis: the y reading is multiplied '
+        'by it before the filter (rest detection included), w = gyro_scale * y_g - b_g, so '
+        "that a sensitivity error (the reading (1 + e) times the true rate: gyro_scale = "
+        "1 / (1 + e)) does not turn the heading in proportion to the rotation, which no "
+        'accelerometer update corrects in 6D; 1 = off', unit='1', low=0.5, high=2.0)
+    gyro_scale_z: float = setting(
+        1.0, 'Gyro scale-factor calibration of the sensor z axis: the z reading is multiplied '
+        'by it before the filter (rest detection included), w = gyro_scale * y_g - b_g, so '
+        "that a sensitivity error (the reading (1 + e) times the true rate: gyro_scale = "
+        "1 / (1 + e)) does not turn the heading in proportion to the rotation, which no "
+        'accelerometer update corrects in 6D; 1 = off', unit='1', low=0.5, high=2.0)
 
 
 @dataclass(frozen=True)

@@ -712,16 +712,36 @@ static void add_rate_noise(Set *s, double w0, double w1, double w2, double dt)
             p[9 * i + j] += v * ((i == j ? 1.0 : 0.0) - u[i] * u[j]);
 }
 
+/* reference.gyro_scale_on: any of gyro_scale_x, _y, _z other than 1. */
+static int gyro_scale_on(const Set *s)
+{
+    return PA_(s, GYRO_SCALE_X) != 1.0 || PA_(s, GYRO_SCALE_Y) != 1.0
+        || PA_(s, GYRO_SCALE_Z) != 1.0;
+}
+
+/* reference.scale_gyro: out = (s_x y_x, s_y y_y, s_z y_z). */
+static void scale_gyro(const Set *s, const double *y, double *out)
+{
+    out[0] = PA_(s, GYRO_SCALE_X) * y[0];
+    out[1] = PA_(s, GYRO_SCALE_Y) * y[1];
+    out[2] = PA_(s, GYRO_SCALE_Z) * y[2];
+}
+
 /* reference.filter_predict(gyro, dt): propagate the attitude and the covariance over one step
  * ending at this sample (dt > 0 and the gyro finite: the caller's rules ensure both).
  * bridge (a bridged IMU gap): exact with the mean of the two samples, whatever the
  * integrator and gyro_step_rate (reference.filter_predict). */
-static void filter_predict(Set *s, const double *y, double dt, int bridge)
+static void filter_predict(Set *s, const double *y_raw, double dt, int bridge)
 {
-    double *prev = s->f + SF_GYRO_PREV, *q = Q_(s);
+    double *prev = s->f + SF_GYRO_PREV, *q = Q_(s), ys[3];
+    const double *y = y_raw;
     const double *bg = s->f + SF_GYRO_BIAS;
     int has_prev = (int)I_(s, HAS_GYRO_PREV);
     double pv[3] = {prev[0], prev[1], prev[2]}, w0, w1, w2;
+    if (gyro_scale_on(s)) {
+        scale_gyro(s, y_raw, ys);
+        y = ys;
+    }
     prev[0] = y[0]; prev[1] = y[1]; prev[2] = y[2];
     I_(s, HAS_GYRO_PREV) = 1;
     if (!I_(s, INITIALIZED)) return;

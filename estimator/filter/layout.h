@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "55b17329ee2f3d47"
+#define LAYOUT_HASH "6413b54af3cc647f"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -73,7 +73,10 @@
 #define PA_GYRO_RATE_NOISE 36  /* () FilterSettings [(rad/sqrt(s))/(rad/s)] */
 #define PA_GYRO_DELAY 37  /* () FilterSettings [s] */
 #define PA_ACCEL_DELAY 38  /* () FilterSettings [s] */
-#define PA_SIZE 39
+#define PA_GYRO_SCALE_X 39  /* () FilterSettings [1] */
+#define PA_GYRO_SCALE_Y 40  /* () FilterSettings [1] */
+#define PA_GYRO_SCALE_Z 41  /* () FilterSettings [1] */
+#define PA_SIZE 42
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */

@@ -563,13 +563,17 @@ def filter_predict(st, gyro, dt, bridge=False):
     or this one) held over the step; ``suh3``: Suh's step of this and the previous sample.
     ``bridge`` (a bridged IMU gap): ``exact`` with the mean of the gap's two end samples,
     whatever ``integrator`` and ``gyro_step_rate`` say (Suh's step and a single sample are
-    accurate over a sample period only, not over a gap).
+    accurate over a sample period only, not over a gap). With ``gyro_scale_*`` the sample is
+    first scale-calibrated (``scale_gyro``); everything after (the previous sample kept, the
+    rest and rotation windows) sees the calibrated one.
 
     :param gyro: raw gyro, rad/s, body (3,).
     :param dt: step, s, > 0.
     :param bridge: True for the step across a bridged gap.
     """
     x, sw = st.x, st.sw
+    if gyro_scale_on(st.p):
+        gyro = scale_gyro(st.p, gyro)
     prev = x.gyro_prev.copy() if x.has_gyro_prev else None
     x.gyro_prev, x.has_gyro_prev = gyro, 1
     if not x.initialized:
@@ -598,6 +602,21 @@ def filter_predict(st, gyro, dt, bridge=False):
     x.P = _symmetric(f @ x.P @ f.T + process_noise(dt, st.c, sw.process_noise == 'continuous'))
     if st.p.gyro_rate_noise > 0.0:
         _add_rate_noise(st, w, dt)
+
+
+def gyro_scale_on(p):
+    """Return True unless ``gyro_scale_x``, ``_y`` and ``_z`` are all 1 (the default: off)."""
+    return p.gyro_scale_x != 1.0 or p.gyro_scale_y != 1.0 or p.gyro_scale_z != 1.0
+
+
+def scale_gyro(p, gyro):
+    """Return the scale-calibrated gyro ``(s_x y_x, s_y y_y, s_z y_z)`` (``gyro_scale_*``).
+
+    :param p: the set's parameters.
+    :param gyro: raw gyro, rad/s, body (3,).
+    """
+    return np.array((p.gyro_scale_x * gyro[0], p.gyro_scale_y * gyro[1],
+                     p.gyro_scale_z * gyro[2]))
 
 
 def _delayed_rate(st, gyro, prev, dt):
