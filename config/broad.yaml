@@ -36,6 +36,14 @@
 # - while samples are rejected the heading variance grows by 0.005^2 rad^2 per second
 #   (mag_rejected_heading_noise), so that the magnetometer pulls the heading back after a
 #   disturbance (trial 08: 4.4 -> 4.0 deg) and the published covariance stays honest.
+# - the gyro's scale factor, calibrated: the x and z readings times 1.0005 (gyro_scale_x,
+#   gyro_scale_z; issue 13's 6D goal): without the magnetometer the heading drifts during
+#   motion by 0.2-0.65 % of the rotation about the vertical (04, 08, 30), which no update
+#   corrects. Chosen from a grid of x, z in 1 .. 1.001 (benchmarks/gyro_scale_eval.py) as the
+#   point that lowers the 6D mean without raising the 9D or inclination mean: 6D 2.389 ->
+#   2.111, 9D 1.394 -> 1.387, BROAD inclination 0.537 -> 0.533 (30 loses: 9D 2.05 -> 2.48);
+#   leave-one-out over the grid 6D 2.143, 9D 1.486, inclination 0.547. The y axis is left at
+#   1: a larger y reading made the 6D heading worse wherever it mattered (y 1.004: 6D 2.97).
 /**:
   ros__parameters:
     world_frame: enu
@@ -72,3 +80,5 @@
     gyro_rate_noise: 0.0025
     gyro_delay: 0.0041
     accel_delay: 0.0041
+    gyro_scale_x: 1.0005
+    gyro_scale_z: 1.0005

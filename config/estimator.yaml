@@ -163,6 +163,24 @@
     #   turned back by the latest bias-corrected rate), so that a sensor turning fast is not
     #   seen as tilted by the lag; 0 = off [s]
     accel_delay: 0.0
+    # Gyro scale-factor calibration of the sensor x axis: the x reading is multiplied by it
+    #   before the filter (rest detection included), w = gyro_scale * y_g - b_g, so that a
+    #   sensitivity error (the reading (1 + e) times the true rate: gyro_scale = 1 / (1 + e))
+    #   does not turn the heading in proportion to the rotation, which no accelerometer update
+    #   corrects in 6D; 1 = off [1]
+    gyro_scale_x: 1.0
+    # Gyro scale-factor calibration of the sensor y axis: the y reading is multiplied by it
+    #   before the filter (rest detection included), w = gyro_scale * y_g - b_g, so that a
+    #   sensitivity error (the reading (1 + e) times the true rate: gyro_scale = 1 / (1 + e))
+    #   does not turn the heading in proportion to the rotation, which no accelerometer update
+    #   corrects in 6D; 1 = off [1]
+    gyro_scale_y: 1.0
+    # Gyro scale-factor calibration of the sensor z axis: the z reading is multiplied by it
+    #   before the filter (rest detection included), w = gyro_scale * y_g - b_g, so that a
+    #   sensitivity error (the reading (1 + e) times the true rate: gyro_scale = 1 / (1 + e))
+    #   does not turn the heading in proportion to the rotation, which no accelerometer update
+    #   corrects in 6D; 1 = off [1]
+    gyro_scale_z: 1.0
     # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
     #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
     world_frame_id: ''

@@ -20,22 +20,23 @@ pytestmark = pytest.mark.slow
 
 # Measured with config/broad.yaml through the replay path (deg) on the ten trials of
 # ../shared/data/broad (2026-12-17); the bound is this plus max(MARGIN_DEG, 3 %).
-# Means over the ten: 9D 1.394 (VQF 2.52; 2.964 before issue 13's new-field rule replaced the
+# Means over the ten: 9D 1.387 (VQF 2.52; 2.964 before issue 13's new-field rule replaced the
 # 20-s disturbance timeout and issue 17's accelerometer model, 1.603 before issue 17's
-# gyro_rate_noise, 1.475 before its gyro_delay and accel_delay), 6D 2.389 (VQF 2.58; 2.587
-# before issue 17's accel_noise 3 + accel_external_gain 0.5, 2.568 before gyro_rate_noise,
-# 2.532 before the delays).
+# gyro_rate_noise, 1.475 before its gyro_delay and accel_delay, 1.394 before the gyro scale
+# calibration), 6D 2.111 (VQF 2.58; 2.587 before issue 17's accel_noise 3 +
+# accel_external_gain 0.5, 2.568 before gyro_rate_noise, 2.532 before the delays, 2.389
+# before gyro_scale_x / gyro_scale_z 1.0005).
 MEASURED_DEG = {
-    '02_undisturbed_slow_rotation_B': {'9D': 1.210, '6D': 0.544},
-    '04_undisturbed_slow_rotation_with_breaks_A': {'9D': 0.868, '6D': 3.944},
-    '07_undisturbed_fast_rotation_B': {'9D': 1.289, '6D': 1.116},
-    '08_undisturbed_fast_rotation_with_breaks_A': {'9D': 2.487, '6D': 7.670},
-    '10_undisturbed_slow_translation_A': {'9D': 0.951, '6D': 0.610},
-    '15_undisturbed_fast_translation_A': {'9D': 0.676, '6D': 1.315},
-    '24_disturbed_tapping_A': {'9D': 0.991, '6D': 0.724},
-    '26_disturbed_phone_vibration_A': {'9D': 1.599, '6D': 0.946},
-    '30_disturbed_stationary_magnet_C': {'9D': 2.052, '6D': 5.037},
-    '32_disturbed_attached_magnet_1cm': {'9D': 1.815, '6D': 1.989},
+    '02_undisturbed_slow_rotation_B': {'9D': 1.121, '6D': 0.440},
+    '04_undisturbed_slow_rotation_with_breaks_A': {'9D': 0.881, '6D': 3.332},
+    '07_undisturbed_fast_rotation_B': {'9D': 1.292, '6D': 1.102},
+    '08_undisturbed_fast_rotation_with_breaks_A': {'9D': 2.051, '6D': 6.336},
+    '10_undisturbed_slow_translation_A': {'9D': 0.950, '6D': 0.609},
+    '15_undisturbed_fast_translation_A': {'9D': 0.670, '6D': 1.316},
+    '24_disturbed_tapping_A': {'9D': 0.944, '6D': 0.628},
+    '26_disturbed_phone_vibration_A': {'9D': 1.633, '6D': 0.935},
+    '30_disturbed_stationary_magnet_C': {'9D': 2.476, '6D': 4.378},
+    '32_disturbed_attached_magnet_1cm': {'9D': 1.855, '6D': 2.038},
 }
 MARGIN_DEG = 0.1
 
@@ -134,9 +135,9 @@ VQF_DEG = {
 
 
 # The goal (issue 13): a mean below VQF's over the trials, in 9D and in 6D, with one settings
-# file: 9D 1.394 against 2.52 (issue 13's new-field rule), 6D 2.389 against 2.58 (issue 17's
-# accelerometer model, gyro_rate_noise and the IMU's delays; guarded by the per-trial bounds
-# above too).
+# file: 9D 1.387 against 2.52 (issue 13's new-field rule), 6D 2.111 against 2.58 (issue 17's
+# accelerometer model, gyro_rate_noise and the IMU's delays, the gyro scale calibration;
+# guarded by the per-trial bounds above too; issue 13's 6D goal is 2.2).
 @pytest.mark.parametrize('mode', ['9D', '6D'])
 def test_broad_mean_below_vqf(broad_results, mode):
     trials = sorted(broad_results)
@@ -146,8 +147,8 @@ def test_broad_mean_below_vqf(broad_results, mode):
     assert mean < vqf, f'{mode} mean {mean:.3f} deg is not below VQF ({vqf:.3f} deg)'
 
 
-# Issue 13's second goal: no trial worse than VQF's by more than 25 % (closest: 9D 30, 2.05
-# against 2.57; 6D 04, 3.94 against 3.92).
+# Issue 13's second goal: no trial worse than VQF's by more than 25 % (closest: 9D 30, 2.48
+# against 2.57; 6D 32, 2.04 against 2.09).
 @pytest.mark.parametrize('mode', ['9D', '6D'])
 def test_broad_no_trial_worse_than_vqf_by_more_than_25_percent(broad_results, mode):
     worse = {t: round(broad_results[t][mode][0], 3) for t in broad_results
@@ -156,7 +157,7 @@ def test_broad_no_trial_worse_than_vqf_by_more_than_25_percent(broad_results, mo
 
 
 # BROAD's inclination (heading part removed, movement intervals only) of VQF 2.1.2 with its
-# defaults (issue 17), deg; ours with config/broad.yaml (9D): mean 0.537 against 0.775.
+# defaults (issue 17), deg; ours with config/broad.yaml (9D): mean 0.533 against 0.775.
 VQF_INCLINATION_DEG = {
     '02_undisturbed_slow_rotation_B': 0.43,
     '04_undisturbed_slow_rotation_with_breaks_A': 0.79,
@@ -177,12 +178,12 @@ def _inclination(broad_results, trial):
 
 
 # Issue 17's goals for the tilt: the mean below VQF's, and no trial worse than VQF's by more
-# than 10 % (closest: 32, 0.586 against 0.56, +4.6 %; the others 5-51 % better than VQF).
+# than 10 % (closest: 32, 0.558 against 0.56; the others 5-52 % better than VQF).
 def test_broad_inclination_mean_below_vqf(broad_results):
     trials = sorted(broad_results)
     mean = sum(_inclination(broad_results, t) for t in trials) / len(trials)
     vqf = sum(VQF_INCLINATION_DEG[t] for t in trials) / len(trials)
-    # Issue 17's goal: 0.65 deg (0.537 measured).
+    # Issue 17's goal: 0.65 deg (0.533 measured).
     assert mean <= 0.6, f'inclination mean {mean:.3f} deg, VQF {vqf:.3f} deg'
     assert mean < vqf
 
