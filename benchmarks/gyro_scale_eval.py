@@ -57,9 +57,10 @@ def score(job):
 
 
 def leave_one_out(grid, trials):
-    """Return ``{trial: (point, 6D, 9D, inclination)}``: each trial scored at the point chosen
-    on the others (lowest 6D mean with 9D and inclination means no worse than the first
-    point's on them).
+    """Return ``{trial: (point, 6D, 9D, inclination)}`` at the point chosen on the others.
+
+    The chosen point: the lowest 6D mean on the other trials among the points whose 9D and
+    inclination means there are no worse than the first point's.
 
     :param grid: ``{point: (6D (T,), 9D (T,), incl (T,))}``, insertion order; the first point
         is the reference.

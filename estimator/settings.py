@@ -148,6 +148,19 @@ class _Validated:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+def _gyro_scale_setting(axis):
+    """Return the ``setting`` of ``gyro_scale_<axis>`` (the three differ in the axis only).
+
+    :param axis: ``x``, ``y`` or ``z`` (sensor axes).
+    """
+    return setting(
+        1.0, f'Gyro scale-factor calibration of the sensor {axis} axis: the {axis} reading is '
+        'multiplied by it before the filter (rest detection included), w = gyro_scale * y_g '
+        '- b_g, so that a sensitivity error (the reading (1 + e) times the true rate: '
+        'gyro_scale = 1 / (1 + e)) does not turn the heading in proportion to the rotation, '
+        'which no accelerometer update corrects in 6D; 1 = off', unit='1', low=0.5, high=2.0)
+
+
 @dataclass(frozen=True)
 class FilterSettings(_Validated):
     """Settings of the quaternion indirect Kalman filter (``estimator.filter``).
@@ -337,24 +350,9 @@ class FilterSettings(_Validated):
         'this much earlier (the attitude turned back by the latest bias-corrected rate), so '
         'that a sensor turning fast is not seen as tilted by the lag; 0 = off', unit='s',
         low=0.0, high=0.1)
-    gyro_scale_x: float = setting(
-        1.0, 'Gyro scale-factor calibration of the sensor x axis: the x reading is multiplied '
-        'by it before the filter (rest detection included), w = gyro_scale * y_g - b_g, so '
-        "that a sensitivity error (the reading (1 + e) times the true rate: gyro_scale = "
-        "1 / (1 + e)) does not turn the heading in proportion to the rotation, which no "
-        'accelerometer update corrects in 6D; 1 = off', unit='1', low=0.5, high=2.0)
-    gyro_scale_y: float = setting(
-        1.0, 'Gyro scale-factor calibration of the sensor y axis: the y reading is multiplied '
-        'by it before the filter (rest detection included), w = gyro_scale * y_g - b_g, so '
-        "that a sensitivity error (the reading (1 + e) times the true rate: gyro_scale = "
-        "1 / (1 + e)) does not turn the heading in proportion to the rotation, which no "
-        'accelerometer update corrects in 6D; 1 = off', unit='1', low=0.5, high=2.0)
-    gyro_scale_z: float = setting(
-        1.0, 'Gyro scale-factor calibration of the sensor z axis: the z reading is multiplied '
-        'by it before the filter (rest detection included), w = gyro_scale * y_g - b_g, so '
-        "that a sensitivity error (the reading (1 + e) times the true rate: gyro_scale = "
-        "1 / (1 + e)) does not turn the heading in proportion to the rotation, which no "
-        'accelerometer update corrects in 6D; 1 = off', unit='1', low=0.5, high=2.0)
+    gyro_scale_x: float = _gyro_scale_setting('x')
+    gyro_scale_y: float = _gyro_scale_setting('y')
+    gyro_scale_z: float = _gyro_scale_setting('z')
 
 
 @dataclass(frozen=True)

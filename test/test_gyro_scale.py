@@ -21,20 +21,22 @@ from estimator.settings import FilterSettings
 
 needs_kernel = pytest.mark.skipif(KERNEL is None, reason='the kernel is not built')
 
-SETTINGS = [  # the switches are common to the sets of a run
-    FilterSettings(rest_detection=True, gyro_scale_x=1.01, gyro_scale_y=0.98,
-                   gyro_scale_z=1.003),
-    FilterSettings(rest_detection=True, gyro_scale_z=0.95, gyro_delay=0.004,
-                   accel_lowpass_time_constant=0.3, accel_delay=0.004),
-    FilterSettings(rest_detection=True),
-]
+
+def _scaled_sets():
+    """Return three sets of one run: two scale calibrations (one with the delays) and none."""
+    base = FilterSettings(rest_detection=True)
+    return [base.replaced(gyro_scale_x=1.01, gyro_scale_y=0.98, gyro_scale_z=1.003),
+            base.replaced(gyro_scale_z=0.95, gyro_delay=0.004, accel_delay=0.004,
+                          accel_lowpass_time_constant=0.3),
+            base]
 
 
 @needs_kernel
-def test_kernel_equals_the_reference_after_every_event():
-    msgs = motion(300, seed=17)
-    st = compare_every_event(SETTINGS, msgs, 'gyro scale')
-    q = st.q.reshape(len(SETTINGS), 4)
+@pytest.mark.parametrize('seed', [17, 18])
+def test_kernel_equals_the_reference_after_every_event(seed):
+    sets = _scaled_sets()
+    q = compare_every_event(sets, motion(250, seed=seed), f'gyro scale {seed}').q
+    q = q.reshape(len(sets), 4)
     assert not np.allclose(q[0], q[2]) and not np.allclose(q[1], q[2])  # they reached q
 
 
