@@ -181,6 +181,13 @@
     #   does not turn the heading in proportion to the rotation, which no accelerometer update
     #   corrects in 6D; 1 = off [1]
     gyro_scale_z: 1.0
+    # Online gyro scale-factor estimate: the initial standard deviation of the scale errors s
+    #   (per sensor axis, on top of gyro_scale_*; the rate is (1 + s) times the reading),
+    #   learned from the accelerometer-observed tilt while the body turns by a separate-bias
+    #   (two-stage) filter: the attitude's sensitivity to s is propagated with the rate and
+    #   corrected with every update, so that a scale error seen while an axis is horizontal
+    #   also stops the heading drift when it is vertical; 0 = off [1]
+    gyro_scale_sigma: 0.0
     # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
     #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
     world_frame_id: ''

@@ -353,6 +353,14 @@ class FilterSettings(_Validated):
     gyro_scale_x: float = _gyro_scale_setting('x')
     gyro_scale_y: float = _gyro_scale_setting('y')
     gyro_scale_z: float = _gyro_scale_setting('z')
+    gyro_scale_sigma: float = setting(
+        0.0, 'Online gyro scale-factor estimate: the initial standard deviation of the scale '
+        'errors s (per sensor axis, on top of gyro_scale_*; the rate is (1 + s) times the '
+        'reading), learned from the accelerometer-observed tilt while the body turns by a '
+        "separate-bias (two-stage) filter: the attitude's sensitivity to s is propagated "
+        'with the rate and corrected with every update, so that a scale error seen while an '
+        'axis is horizontal also stops the heading drift when it is vertical; 0 = off',
+        unit='1', low=0.0, high=0.1)
 
 
 @dataclass(frozen=True)

@@ -23,11 +23,12 @@ needs_kernel = pytest.mark.skipif(KERNEL is None, reason='the kernel is not buil
 
 
 def _scaled_sets():
-    """Return three sets of one run: two scale calibrations (one with the delays) and none."""
+    """Return four sets of one run: two calibrations (one with the delays), online, none."""
     base = FilterSettings(rest_detection=True)
     return [base.replaced(gyro_scale_x=1.01, gyro_scale_y=0.98, gyro_scale_z=1.003),
             base.replaced(gyro_scale_z=0.95, gyro_delay=0.004, accel_delay=0.004,
                           accel_lowpass_time_constant=0.3),
+            base.replaced(gyro_scale_sigma=0.01),
             base]
 
 
@@ -37,7 +38,7 @@ def test_kernel_equals_the_reference_after_every_event(seed):
     sets = _scaled_sets()
     q = compare_every_event(sets, motion(250, seed=seed), f'gyro scale {seed}').q
     q = q.reshape(len(sets), 4)
-    assert not np.allclose(q[0], q[2]) and not np.allclose(q[1], q[2])  # they reached q
+    assert not any(np.allclose(q[k], q[-1]) for k in range(len(sets) - 1))  # they reached q
 
 
 RATE_HZ = 100.0

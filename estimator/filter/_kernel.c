@@ -343,6 +343,16 @@ static const int reset_zero_f[] = {SF_ACCEL_EXTERNAL_POWER};
 
 #define COUNT_OF(a) ((int)(sizeof(a) / sizeof((a)[0])))
 
+/* reference._scale_reset: the online gyro scale s = 0, V = 0, P_s = gyro_scale_sigma^2 I. */
+static void scale_reset(Set *s)
+{
+    double sig = PA_(s, GYRO_SCALE_SIGMA), *ps = s->f + SF_GYRO_SCALE_COVARIANCE;
+    int k;
+    for (k = 0; k < 3; k++) s->f[SF_GYRO_SCALE_ERROR + k] = 0.0;
+    for (k = 0; k < 27; k++) s->f[SF_GYRO_SCALE_SENSITIVITY + k] = 0.0;
+    for (k = 0; k < 9; k++) ps[k] = (k % 4 == 0) ? sig * sig : 0.0;
+}
+
 /* reference.filter_reset: uninitialised, identity attitude, zero biases, P = P0 (diagonal). */
 static void filter_reset(Set *s)
 {
@@ -377,6 +387,7 @@ static void filter_reset(Set *s)
         F_(s, MAG_DIP) = PA_(s, MAGNETIC_DIP);
     }
     update_mag_reference(s);
+    scale_reset(s);
 }
 
 /* ------------------------------------------------------------------ initialisation */
@@ -712,6 +723,75 @@ static void add_rate_noise(Set *s, double w0, double w1, double w2, double dt)
             p[9 * i + j] += v * ((i == j ? 1.0 : 0.0) - u[i] * u[j]);
 }
 
+/* reference._scale_propagate: V <- F V + [-F12 diag(y); 0; 0] over the step of the rate
+ * w (bias-corrected) and y = w + b_g; only the attitude rows of V change. */
+static void scale_propagate(Set *s, double w0, double w1, double w2, double y0, double y1,
+                            double y2, double dt)
+{
+    double f[18], *v = s->f + SF_GYRO_SCALE_SENSITIVITY, t[9], y[3] = {y0, y1, y2};
+    int i, j;
+    transition_top(s, w0, w1, w2, dt, f);
+    for (i = 0; i < 3; i++) {
+        const double *fi = f + 6 * i;
+        for (j = 0; j < 3; j++)
+            t[3 * i + j] = (((((fi[0] * v[j] + fi[1] * v[3 + j]) + fi[2] * v[6 + j])
+                              + fi[3] * v[9 + j]) + fi[4] * v[12 + j]) + fi[5] * v[15 + j])
+                           - fi[3 + j] * y[j];
+    }
+    for (i = 0; i < 9; i++) v[i] = t[i];
+}
+
+/* reference._scale_update, after the filter's gain K (9, 3, row-major) of an update with
+ * H V = hv (3, 3) and S = H P H^T + R = sv (upper triangle): V <- U = V - K hv; with learn,
+ * K_s = P_s hv^T (S + hv P_s hv^T)^-1, ds = K_s z, s += ds, P_s -= K_s hv P_s, and
+ * dx += U ds. */
+static void scale_update(Set *s, const double *kg, const double *hv_in, const double *sv,
+                         const double *z, int learn, double *dx)
+{
+    double *v = s->f + SF_GYRO_SCALE_SENSITIVITY, *ps = s->f + SF_GYRO_SCALE_COVARIANCE;
+    double *se = s->f + SF_GYRO_SCALE_ERROR, a[9], st[9], tp[6], m[6], mi[9], ks[9], ds[3];
+    double kh[9], np[9], hv[9];
+    int i, j, k;
+    for (i = 0; i < 9; i++) hv[i] = hv_in[i];     /* hv may point into V (the zero-rate H) */
+    for (i = 0; i < 9; i++)                                   /* U = V - K hv */
+        for (j = 0; j < 3; j++)
+            v[3 * i + j] -= (kg[3 * i] * hv[j] + kg[3 * i + 1] * hv[3 + j])
+                            + kg[3 * i + 2] * hv[6 + j];
+    if (!learn) return;
+    for (i = 0; i < 3; i++)                                   /* a = hv P_s */
+        for (j = 0; j < 3; j++)
+            a[3 * i + j] = (hv[3 * i] * ps[j] + hv[3 * i + 1] * ps[3 + j])
+                           + hv[3 * i + 2] * ps[6 + j];
+    for (i = 0; i < 3; i++)                                   /* hv P_s hv^T */
+        for (j = 0; j < 3; j++)
+            st[3 * i + j] = (a[3 * i] * hv[3 * j] + a[3 * i + 1] * hv[3 * j + 1])
+                            + a[3 * i + 2] * hv[3 * j + 2];
+    tp[0] = sv[0] + st[0];
+    tp[1] = sv[1] + 0.5 * (st[1] + st[3]);
+    tp[2] = sv[2] + 0.5 * (st[2] + st[6]);
+    tp[3] = sv[3] + st[4];
+    tp[4] = sv[4] + 0.5 * (st[5] + st[7]);
+    tp[5] = sv[5] + st[8];
+    if (!inv_sym3(tp, m)) return;
+    mi[0] = m[0]; mi[1] = m[1]; mi[2] = m[2];
+    mi[3] = m[1]; mi[4] = m[3]; mi[5] = m[4];
+    mi[6] = m[2]; mi[7] = m[4]; mi[8] = m[5];
+    for (i = 0; i < 3; i++)                                   /* K_s = (hv P_s)^T M */
+        for (j = 0; j < 3; j++)
+            ks[3 * i + j] = (a[i] * mi[j] + a[3 + i] * mi[3 + j]) + a[6 + i] * mi[6 + j];
+    for (i = 0; i < 3; i++)
+        ds[i] = (ks[3 * i] * z[0] + ks[3 * i + 1] * z[1]) + ks[3 * i + 2] * z[2];
+    for (i = 0; i < 3; i++) se[i] += ds[i];
+    for (i = 0; i < 3; i++)                                   /* K_s hv P_s = K_s a */
+        for (j = 0; j < 3; j++)
+            kh[3 * i + j] = (ks[3 * i] * a[j] + ks[3 * i + 1] * a[3 + j]) + ks[3 * i + 2] * a[6 + j];
+    for (i = 0; i < 9; i++) np[i] = ps[i] - kh[i];
+    for (i = 0; i < 3; i++)                                   /* symmetric */
+        for (j = 0; j < 3; j++) ps[3 * i + j] = 0.5 * (np[3 * i + j] + np[3 * j + i]);
+    for (k = 0; k < 9; k++)                                   /* dx += U ds */
+        dx[k] += (v[3 * k] * ds[0] + v[3 * k + 1] * ds[1]) + v[3 * k + 2] * ds[2];
+}
+
 /* reference.gyro_scale_on: any of gyro_scale_x, _y, _z other than 1. */
 static int gyro_scale_on(const Set *s)
 {
@@ -740,6 +820,12 @@ static void filter_predict(Set *s, const double *y_raw, double dt, int bridge)
     double pv[3] = {prev[0], prev[1], prev[2]}, w0, w1, w2;
     if (gyro_scale_on(s)) {
         scale_gyro(s, y_raw, ys);
+        y = ys;
+    }
+    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0) {          /* the online scale: (1 + s) y */
+        const double *se = s->f + SF_GYRO_SCALE_ERROR;
+        double y0 = y[0], y1 = y[1], y2 = y[2];
+        ys[0] = y0 * (1.0 + se[0]); ys[1] = y1 * (1.0 + se[1]); ys[2] = y2 * (1.0 + se[2]);
         y = ys;
     }
     prev[0] = y[0]; prev[1] = y[1]; prev[2] = y[2];
@@ -777,6 +863,8 @@ static void filter_predict(Set *s, const double *y_raw, double dt, int bridge)
     if (s->sw[SW_REST_DETECTION]) rest_gyro_window(s, y, dt);
     if (s->sw[SW_USE_MAG] && PA_(s, MAG_NEW_FIELD_TIME) > 0.0) mag_rotation_window(s, y, dt);
     propagate_covariance(s, w0, w1, w2, dt);
+    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0)
+        scale_propagate(s, w0, w1, w2, w0 + bg[0], w1 + bg[1], w2 + bg[2], dt);
     if (PA_(s, GYRO_RATE_NOISE) > 0.0) add_rate_noise(s, w0, w1, w2, dt);
 }
 
@@ -825,7 +913,8 @@ static void joseph_rank3(double *restrict p, const double *restrict b0,
  * updates of eight configurations, and is left out (P - B B^T, symmetric by construction).
  * gate > 0: an innovation with NIS above it is not applied. */
 static Update correct(Set *s, const double *z, const double *hp, const double *sfull,
-                      const double *r, double gate, int reason_singular, int reason_gate)
+                      const double *r, double gate, int reason_singular, int reason_gate,
+                      const double *hv)
 {
     Update out = {0, RS_OK, NAN};
     double sv[6], l[6], *p = P_(s);
@@ -866,6 +955,15 @@ static Update correct(Set *s, const double *z, const double *hp, const double *s
         b2[j] = (i20 * h0 + i21 * h1) + i22 * h2;
         dx[j] = (k0 * h0 + k1 * h1) + k2 * h2;
     }
+    if (hv != NULL) {                 /* the online gyro scale: K = B L^-1 (9, 3) */
+        double kg[27];
+        for (j = 0; j < 9; j++) {
+            kg[3 * j] = (b0[j] * i00 + b1[j] * i10) + b2[j] * i20;
+            kg[3 * j + 1] = b1[j] * i11 + b2[j] * i21;
+            kg[3 * j + 2] = b2[j] * i22;
+        }
+        scale_update(s, kg, hv, sv, z, 1, dx);
+    }
     joseph_rank3(p, b0, b1, b2);
     apply_error(s, dx, 1);
     out.accepted = 1;
@@ -901,7 +999,9 @@ static void rest_accel_window(Set *s, const double *y, double dt)
                 sf[3 * i + j] = hp[9 * i + 3 + j];
                 r[3 * i + j] = (i == j) ? rz : 0.0;
             }
-        res = correct(s, z, hp, sf, r, 0.0, RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE, RS_OK);
+        res = correct(s, z, hp, sf, r, 0.0, RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE, RS_OK,
+                      PA_(s, GYRO_SCALE_SIGMA) > 0.0 ? s->f + SF_GYRO_SCALE_SENSITIVITY + 9
+                                                     : NULL);   /* H V = V[3:6] */
         if (res.accepted) I_(s, ZERO_RATE_UPDATES) += 1;
     }
 }
@@ -1035,7 +1135,7 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov,
 {
     Update out = {0, RS_OK, NAN};
     double y[3] = {y_in[0], y_in[1], y_in[2]}, r[9], dt, c0, c1, c2, z[3], h[3], gate;
-    double hp[27], sf[9], *p = P_(s);
+    double hp[27], sf[9], *p = P_(s), hv[9];
     const double *q = Q_(s), *ba = s->f + SF_ACCEL_BIAS;
     double gz = CO_(s, G_Z);
     int i, j, k;
@@ -1091,8 +1191,16 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov,
         for (k = 0; k < 9; k++) s0[k] = sf[k] + r[k];
         adapt_external_accel(s, z, s0, r);
     }
+    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0) {   /* H V = [h x] V[0:3] + V[6:9] */
+        const double *v = s->f + SF_GYRO_SCALE_SENSITIVITY;
+        for (j = 0; j < 3; j++) {
+            hv[j] = (-h[2] * v[3 + j] + h[1] * v[6 + j]) + v[18 + j];
+            hv[3 + j] = (h[2] * v[j] - h[0] * v[6 + j]) + v[21 + j];
+            hv[6 + j] = (-h[1] * v[j] + h[0] * v[3 + j]) + v[24 + j];
+        }
+    }
     out = correct(s, z, hp, sf, r, gate, RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE,
-                  RS_ACCEL_NIS_GATE);
+                  RS_ACCEL_NIS_GATE, PA_(s, GYRO_SCALE_SIGMA) > 0.0 ? hv : NULL);
     if (out.reason == RS_ACCEL_NIS_GATE) I_(s, SKIPPED_NIS) += 1;
     if (!gap_check) accel_gate_after(s, gate, out.nis);
     return out;
@@ -1268,6 +1376,17 @@ static Update correct_heading(Set *s, const double *z, const double *c, const do
             p[j] = x; p[9 * j] = x;
             p[9 + j] = y; p[9 * j + 1] = y;
             p[18 + j] = zz; p[9 * j + 2] = zz;
+        }
+    }
+    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0) {  /* online gyro scale (reference._scale_update,
+                                              * not learning): V <- V - K [h x] V[0:3] */
+        double *v = s->f + SF_GYRO_SCALE_SENSITIVITY;
+        for (j = 0; j < 3; j++) {
+            double hv0 = -h2 * v[3 + j] + h1 * v[6 + j];
+            double hv1 = h2 * v[j] - h0 * v[6 + j];
+            double hv2 = -h1 * v[j] + h0 * v[3 + j];
+            double kh = (k0 * hv0 + k1 * hv1) + k2 * hv2;
+            v[j] -= u0 * kh; v[3 + j] -= u1 * kh; v[6 + j] -= u2 * kh;
         }
     }
     kz = k0 * z[0] + k1 * z[1] + k2 * z[2];

@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "6413b54af3cc647f"
+#define LAYOUT_HASH "a6b4941ced1675fe"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -76,7 +76,8 @@
 #define PA_GYRO_SCALE_X 39  /* () FilterSettings [1] */
 #define PA_GYRO_SCALE_Y 40  /* () FilterSettings [1] */
 #define PA_GYRO_SCALE_Z 41  /* () FilterSettings [1] */
-#define PA_SIZE 42
+#define PA_GYRO_SCALE_SIGMA 42  /* () FilterSettings [1] */
+#define PA_SIZE 43
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */
@@ -131,7 +132,10 @@
 #define SF_MAG_IRON_SQUARE_VARIANCE 163  /* () online hard iron: weighted variance of |m|^2 [T^4] */
 #define SF_MAG_IRON_OFFSET 164  /* (3,) online hard iron: offset b applied (sensor axes) [T] */
 #define SF_MAG_IRON_REFERENCE_OFFSET 167  /* (3,) online hard iron: b when the heading and reference were last (re)aligned [T] */
-#define SF_SIZE 170
+#define SF_GYRO_SCALE_ERROR 170  /* (3,) online gyro scale: estimate s, rate = (1 + s) y */
+#define SF_GYRO_SCALE_SENSITIVITY 173  /* (9, 3) online gyro scale: V = d[q_e, b_g, b_a] / ds of the filter (two-stage) */
+#define SF_GYRO_SCALE_COVARIANCE 200  /* (3, 3) online gyro scale: covariance of s */
+#define SF_SIZE 209
 
 /* SI: int64 */
 #define SI_INITIALIZED 0  /* () the filter has been initialised [bool] */

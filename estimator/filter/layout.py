@@ -248,6 +248,10 @@ STATE_F = Block('SF', np.float64, [
     Field('mag_iron_offset', (3,), 'T', 'online hard iron: offset b applied (sensor axes)'),
     Field('mag_iron_reference_offset', (3,), 'T',
           'online hard iron: b when the heading and reference were last (re)aligned'),
+    Field('gyro_scale_error', (3,), '', 'online gyro scale: estimate s, rate = (1 + s) y'),
+    Field('gyro_scale_sensitivity', (9, 3), '',
+          'online gyro scale: V = d[q_e, b_g, b_a] / ds of the filter (two-stage)'),
+    Field('gyro_scale_covariance', (3, 3), '', 'online gyro scale: covariance of s'),
 ])
 
 STATE_I = Block('SI', np.int64, [

@@ -450,6 +450,15 @@ def filter_reset(st):
         x.mag_strength = p.magnetic_field_strength
         x.mag_dip = p.magnetic_dip
     _mag_reference_update(st)
+    _scale_reset(st)
+
+
+def _scale_reset(st):
+    """Reset the online gyro scale: ``s = 0``, ``V = 0``, ``P_s = gyro_scale_sigma^2 I``."""
+    x, sig = st.x, st.p.gyro_scale_sigma
+    x.gyro_scale_error = np.zeros(3)
+    x.gyro_scale_sensitivity = np.zeros((9, 3))
+    x.gyro_scale_covariance = (sig * sig) * EYE3
 
 
 def _flip_sign(x):
@@ -574,6 +583,8 @@ def filter_predict(st, gyro, dt, bridge=False):
     x, sw = st.x, st.sw
     if gyro_scale_on(st.p):
         gyro = scale_gyro(st.p, gyro)
+    if st.p.gyro_scale_sigma > 0.0:
+        gyro = gyro * (1.0 + x.gyro_scale_error)
     prev = x.gyro_prev.copy() if x.has_gyro_prev else None
     x.gyro_prev, x.has_gyro_prev = gyro, 1
     if not x.initialized:
@@ -600,6 +611,8 @@ def filter_predict(st, gyro, dt, bridge=False):
         _mag_rotation_window(st, gyro, dt)
     f = transition(w, dt, sw.a_matrix_block == 'skew')
     x.P = _symmetric(f @ x.P @ f.T + process_noise(dt, st.c, sw.process_noise == 'continuous'))
+    if st.p.gyro_scale_sigma > 0.0:
+        _scale_propagate(st, f, w + bg)
     if st.p.gyro_rate_noise > 0.0:
         _add_rate_noise(st, w, dt)
 
@@ -617,6 +630,52 @@ def scale_gyro(p, gyro):
     """
     return np.array((p.gyro_scale_x * gyro[0], p.gyro_scale_y * gyro[1],
                      p.gyro_scale_z * gyro[2]))
+
+
+def _scale_propagate(st, f, y):
+    """Propagate the sensitivity ``V`` of the error state to the scale errors over a step.
+
+    ``V <- F V + G``, ``G = [-F12 diag(y); 0; 0]``: a scale error ``ds`` is the rate error
+    ``diag(y) ds`` (``y`` the step's rate before the bias, rad/s, body), which enters the
+    half-angle error as a bias error of opposite sign does (``F12``).
+
+    :param f: the step's transition matrix (9, 9).
+    :param y: the step's rate ``w + b_g``, rad/s, body (3,).
+    """
+    x = st.x
+    v = f @ x.gyro_scale_sensitivity
+    v[0:3] -= f[0:3, 3:6] * y
+    x.gyro_scale_sensitivity = v
+
+
+def _scale_update(st, k, h, r, z, learn):
+    """Return the correction ``dx`` (9) of an update with the online gyro scale on.
+
+    Friedland's two-stage filter: with ``H_s = H V`` and ``S = H P H^T + R``, the scale gain
+    ``K_s = P_s H_s^T (S + H_s P_s H_s^T)^-1`` (``learn``), ``ds = K_s z``, ``s += ds``,
+    ``P_s -= K_s H_s P_s``; ``V <- U = V - K H_s``; ``dx = K z + U ds``. Without ``learn``
+    (the heading-only magnetometer correction: it turns the heading only) ``ds = 0``. Called
+    before ``P`` is updated.
+
+    :param k: the filter's gain (9, 3); ``h`` (3, 9), ``r`` (3, 3), ``z`` (3) its update's.
+    :param learn: True to update ``s`` from this innovation.
+    """
+    x = st.x
+    v, ps = x.gyro_scale_sensitivity, x.gyro_scale_covariance
+    hs = h @ v
+    u = v - k @ hs
+    x.gyro_scale_sensitivity = u
+    dx = k @ z
+    if not learn:
+        return dx
+    s_inv = inverse_by_cofactors(_symmetric(h @ x.P @ h.T + r + hs @ ps @ hs.T))
+    if s_inv is None:
+        return dx
+    ks = ps @ hs.T @ s_inv
+    ds = ks @ z
+    x.gyro_scale_error = x.gyro_scale_error + ds
+    x.gyro_scale_covariance = _symmetric(ps - ks @ hs @ ps)
+    return dx + u @ ds
 
 
 def _delayed_rate(st, gyro, prev, dt):
@@ -800,10 +859,15 @@ def _gain_terms(pm, h, r, inverse, branches):
     return None if s_inv is None else (hp.T, s_inv)
 
 
-def _apply_gain(st, k, h, r, z):
-    """Apply the gain ``K`` (9, 3): Joseph's form for ``P``, then the reset with ``K z``."""
+def _apply_gain(st, k, h, r, z, learn=True):
+    """Apply the gain ``K`` (9, 3): Joseph's form for ``P``, then the reset with ``K z``.
+
+    With the online gyro scale (``gyro_scale_sigma``) the correction is ``_scale_update``'s
+    (``learn``: see there).
+    """
+    dx = _scale_update(st, k, h, r, z, learn) if st.p.gyro_scale_sigma > 0.0 else k @ z
     st.x.P = _joseph(st.x.P, k, h, r)
-    _apply_error(st, k @ z)
+    _apply_error(st, dx)
 
 
 def _adapt_external_accel(st, z, h, r):
@@ -1063,7 +1127,7 @@ def _correct_heading(st, z, c_m, r, r3):
     k = pht @ s_inv  # K = P H^T S^-1, then projected: K_q <- r3 r3^T K_q, K_b <- 0
     k[0:3] = np.outer(r3, r3) @ k[0:3]
     k[3:9] = 0.0
-    _apply_gain(st, k, h, r, z)
+    _apply_gain(st, k, h, r, z, learn=False)
     return True, 'ok', float(z @ s_inv @ z)
 
 
