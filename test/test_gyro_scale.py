@@ -104,3 +104,45 @@ def test_the_default_is_bit_for_bit_unchanged():
 def test_an_implausible_scale_is_refused(value):
     with pytest.raises(ValueError, match='gyro_scale_y'):
         FilterSettings(gyro_scale_y=value)
+
+
+def _roll(fs, rate, error, seed, n=3000):
+    """Return the kernel's state after a body rolling about its x axis (horizontal) for n/100 s.
+
+    The gyro's x reads ``(1 + error)`` times the true rate ``rate`` (rad/s) plus white noise
+    (1e-3 rad/s); the accelerometer reads the true gravity in body axes plus white noise
+    (0.05 m/s^2): the tilt the scale error turns is observed.
+    """
+    rng = np.random.default_rng(seed)
+    dt = 1.0 / RATE_HZ
+    t = np.arange(n) * dt
+    w = rate * (1.0 + 0.3 * np.sin(0.5 * t + rng.uniform(0.0, 2.0 * math.pi)))
+    angle = np.concatenate(([0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)))
+    truth = qm.from_axis_angle(np.array([1.0, 0.0, 0.0]), angle)
+    values = np.zeros((n, 6))
+    values[:, 0] = (1.0 + error) * w + rng.normal(0.0, 1e-3, n)
+    values[:, 3:6] = qm.rotation_matrix(truth) @ np.array([0.0, 0.0, fs.gravity])
+    values[:, 3:6] += rng.normal(0.0, 0.05, (n, 3))
+    stamps = 1_000_000_000 + np.arange(n, dtype=np.int64) * 10_000_000
+    kf = KernelFilter(fs)
+    kf.run(Events.from_arrays(np.zeros(n, dtype=np.int8), stamps, values))
+    return kf.state
+
+
+@needs_kernel
+@pytest.mark.parametrize('seed', [1, 2, 3])
+def test_the_online_estimate_learns_a_scale_error_from_the_tilt(seed):
+    error = 0.01  # the x reading 1 % high: the rate is 1 / 1.01 times it, s = -0.0099
+    base = FilterSettings(use_mag=False, gyro_noise=1e-3, accel_noise=0.5)
+    st = _roll(base.replaced(gyro_scale_sigma=0.02), 2.0, error, seed)
+    s = st.gyro_scale_error[0]
+    sigma = np.sqrt(np.diag(st.gyro_scale_covariance[0].reshape(3, 3)))
+    want = 1.0 / (1.0 + error) - 1.0
+    assert abs(s[0] - want) < 0.1 * abs(want)
+    assert abs(s[0] - want) < 3.0 * sigma[0]  # the claimed uncertainty covers the error
+    assert sigma[0] < 0.1 * 0.02  # learned: the prior 2 % shrank
+    # y and z never turned: their scales stay at the prior (no information).
+    assert np.all(np.abs(s[1:]) < 1e-3) and np.all(sigma[1:] > 0.9 * 0.02)
+    # Off: nothing learned.
+    off = _roll(base, 2.0, error, seed)
+    assert np.array_equal(off.gyro_scale_error[0], np.zeros(3))
