@@ -46,6 +46,14 @@
 #   measure followed over 5-10 s windows), pooled 0.76; a factor below 1 would make the
 #   magnetically disturbed trials (26, 08, 30) more overconfident still. 9D: in the 95 % band
 #   0.717 -> 0.896 on average, trace ratio 0.53 -> 0.89 (README "Tilt ...": per trial).
+# - the gyro's scale factor, calibrated: the x and z readings times 1.0005 (gyro_scale_x,
+#   gyro_scale_z; issue 13's 6D goal): without the magnetometer the heading drifts during
+#   motion by 0.2-0.65 % of the rotation about the vertical (04, 08, 30), which no update
+#   corrects. Chosen from a grid of x, z in 1 .. 1.001 (benchmarks/gyro_scale_eval.py) as the
+#   point that lowers the 6D mean without raising the 9D or inclination mean: 6D 2.389 ->
+#   2.111, 9D 1.394 -> 1.387, BROAD inclination 0.537 -> 0.533 (30 loses: 9D 2.05 -> 2.48);
+#   leave-one-out over the grid 6D 2.143, 9D 1.486, inclination 0.547. The y axis is left at
+#   1: a larger y reading made the 6D heading worse wherever it mattered (y 1.004: 6D 2.97).
 /**:
   ros__parameters:
     world_frame: enu
@@ -83,3 +91,5 @@
     gyro_delay: 0.0041
     accel_delay: 0.0041
     published_tilt_variance_scale: 0.13
+    gyro_scale_x: 1.0005
+    gyro_scale_z: 1.0005

@@ -148,6 +148,19 @@ class _Validated:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+def _gyro_scale_setting(axis):
+    """Return the ``setting`` of ``gyro_scale_<axis>`` (the three differ in the axis only).
+
+    :param axis: ``x``, ``y`` or ``z`` (sensor axes).
+    """
+    return setting(
+        1.0, f'Gyro scale-factor calibration of the sensor {axis} axis: the {axis} reading is '
+        'multiplied by it before the filter (rest detection included), w = gyro_scale * y_g '
+        '- b_g, so that a sensitivity error (the reading (1 + e) times the true rate: '
+        'gyro_scale = 1 / (1 + e)) does not turn the heading in proportion to the rotation, '
+        'which no accelerometer update corrects in 6D; 1 = off', unit='1', low=0.5, high=2.0)
+
+
 @dataclass(frozen=True)
 class FilterSettings(_Validated):
     """Settings of the quaternion indirect Kalman filter (``estimator.filter``).
@@ -348,6 +361,17 @@ class FilterSettings(_Validated):
         1.0, 'Factor on the heading part (about the world vertical) of the published '
         'orientation covariance, as published_tilt_variance_scale; 1 = the filter P as it is',
         low=1e-6, high=1e6)
+    gyro_scale_x: float = _gyro_scale_setting('x')
+    gyro_scale_y: float = _gyro_scale_setting('y')
+    gyro_scale_z: float = _gyro_scale_setting('z')
+    gyro_scale_sigma: float = setting(
+        0.0, 'Online gyro scale-factor estimate: the initial standard deviation of the scale '
+        'errors s (per sensor axis, on top of gyro_scale_*; the rate is (1 + s) times the '
+        'reading), learned from the accelerometer-observed tilt while the body turns by a '
+        "separate-bias (two-stage) filter: the attitude's sensitivity to s is propagated "
+        'with the rate and corrected with every update, so that a scale error seen while an '
+        'axis is horizontal also stops the heading drift when it is vertical; 0 = off',
+        unit='1', low=0.0, high=0.1)
 
 
 @dataclass(frozen=True)

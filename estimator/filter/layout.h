@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "9e0f155188cdc04e"
+#define LAYOUT_HASH "a99e45c48fedf683"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -75,7 +75,11 @@
 #define PA_ACCEL_DELAY 38  /* () FilterSettings [s] */
 #define PA_PUBLISHED_TILT_VARIANCE_SCALE 39  /* () FilterSettings */
 #define PA_PUBLISHED_HEADING_VARIANCE_SCALE 40  /* () FilterSettings */
-#define PA_SIZE 41
+#define PA_GYRO_SCALE_X 41  /* () FilterSettings [1] */
+#define PA_GYRO_SCALE_Y 42  /* () FilterSettings [1] */
+#define PA_GYRO_SCALE_Z 43  /* () FilterSettings [1] */
+#define PA_GYRO_SCALE_SIGMA 44  /* () FilterSettings [1] */
+#define PA_SIZE 45
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */
@@ -130,7 +134,10 @@
 #define SF_MAG_IRON_SQUARE_VARIANCE 163  /* () online hard iron: weighted variance of |m|^2 [T^4] */
 #define SF_MAG_IRON_OFFSET 164  /* (3,) online hard iron: offset b applied (sensor axes) [T] */
 #define SF_MAG_IRON_REFERENCE_OFFSET 167  /* (3,) online hard iron: b when the heading and reference were last (re)aligned [T] */
-#define SF_SIZE 170
+#define SF_GYRO_SCALE_ERROR 170  /* (3,) online gyro scale: estimate s, rate = (1 + s) y */
+#define SF_GYRO_SCALE_SENSITIVITY 173  /* (9, 3) online gyro scale: V = d[q_e, b_g, b_a] / ds of the filter (two-stage) */
+#define SF_GYRO_SCALE_COVARIANCE 200  /* (3, 3) online gyro scale: covariance of s */
+#define SF_SIZE 209
 
 /* SI: int64 */
 #define SI_INITIALIZED 0  /* () the filter has been initialised [bool] */
