@@ -136,8 +136,9 @@ _I_MAG_COUNT = layout.STATE_I.offset['mag_count']
 _REC_Q = layout.RECORD.slice('q')
 _REC_OCOV = layout.RECORD.slice('orientation_covariance')
 # The outcomes of a magnetometer message the rules dropped (not in mag_count).
-_MAG_DROPPED_CODES = [layout.REASON[r] for r in (
-    'mag_nonfinite', 'mag_implausible', 'mag_zero_stamp', 'mag_stale')]
+_MAG_DROPPED = np.zeros(len(layout.REASONS), dtype=bool)
+_MAG_DROPPED[[layout.REASON[r] for r in (
+    'mag_nonfinite', 'mag_implausible', 'mag_zero_stamp', 'mag_stale')]] = True
 
 
 @dataclass
@@ -460,7 +461,7 @@ class EstimatorCore:
             return ''
         return f'{(int(before[_I_LAST_IMU_NS]) - t) * 1e-9:.6g} s old'
 
-    def run_events(self, events, record_mode='full'):
+    def run_events(self, events, record_mode='full', stops=(), on_stop=None):
         """Run a batch of events (``estimator.filter.kernel.Events``) through the kernel.
 
         The same as ``on_imu`` / ``on_mag`` on each event in turn (arrival time = stamp),
@@ -468,30 +469,57 @@ class EstimatorCore:
         state are brought up to date from the batch's outcomes; no log lines are queued (a
         replay does not log).
 
+        With ``stops`` the batch runs in pieces (one kernel call each) and ``on_stop(k)`` is
+        called once the events ``[0, stops[k])`` have run, with the core (counters, rates,
+        filter state) as after ``run_events`` of just those events: ``diagnostic_status``
+        there gives the report that splitting the batch at ``stops[k]`` would give.
+
         :param events: ``Events`` in arrival order.
         :param record_mode: ``'full'`` or ``'q'``: the columns recorded per IMU event.
+        :param stops: non-decreasing event indices in ``[0, len(events)]``.
+        :param on_stop: ``f(k)``, called at each stop (needed with ``stops``).
         :returns: ``(RunResult, estimated)``: the result (outcome codes and a record row per
             IMU event, NaN where it yielded no estimate) and the (R,) bool of the rows that
             are estimates.
         """
-        f = self.filter
-        before = f.counter_array()
-        res = f.run(events, record='imu', record_mode=record_mode)
-        after = f.counter_array()
-        for j in np.flatnonzero(after != before):
-            reason = layout.REASONS[j]
-            n = int(after[j] - before[j])
+        done = [0, 0, self.filter.counter_array()]  # events, record rows, counters taken in
+
+        def catch_up(j, res):
+            self._take_outcomes(events, res, done, j)
+
+        def stop(k, res):
+            catch_up(stops[k], res)
+            on_stop(k)
+
+        stops = list(stops)
+        res = self.filter.run(events, record='imu', record_mode=record_mode, stops=stops,
+                              on_stop=stop if stops else None)
+        catch_up(len(events), res)
+        return res, ~np.isnan(res.record[:, 0, 0])
+
+    def _take_outcomes(self, events, res, done, j):
+        """Bring counters and input rates up to event ``j`` of a batch being run.
+
+        :param done: ``[events, record rows, counter array]`` taken in so far (updated).
+        """
+        after = self.filter.counter_array()
+        for c in np.flatnonzero(after != done[2]):
+            reason = layout.REASONS[c]
+            n = int(after[c] - done[2][c])
             self.counters[reason] = self.counters.get(reason, 0) + n
             self._since_report[reason] = self._since_report.get(reason, 0) + n
-        estimated = ~np.isnan(res.record[:, 0, 0])
-        if np.any(estimated):
-            st = events.stamps[res.record_events[estimated]]
+        r0 = done[1]
+        r1 = r0 + int(np.searchsorted(res.record_events[r0:], j))
+        rows = res.record_events[r0:r1][~np.isnan(res.record[r0:r1, 0, 0])]
+        if len(rows):
+            st = events.stamps[rows]
             self._imu_rx.extend(st[-RATE_WINDOW:].tolist())
             self._last_imu_rx_ns = int(st[-1])
-        used = (events.kinds == layout.MAG) & ~np.isin(res.reasons[:, 0], _MAG_DROPPED_CODES)
+        e0 = done[0]
+        used = (events.kinds[e0:j] == layout.MAG) & ~_MAG_DROPPED[res.reasons[e0:j, 0]]
         if np.any(used):
-            self._mag_rx.extend(events.stamps[used][-RATE_WINDOW:].tolist())
-        return res, estimated
+            self._mag_rx.extend(events.stamps[e0:j][used][-RATE_WINDOW:].tolist())
+        done[:] = [j, r1, after]
 
     # --- parameters ---------------------------------------------------------------------
 

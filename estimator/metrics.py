@@ -99,7 +99,16 @@ def angle_errors(q_est, q_true):
     :param q_true: truth, shape (N, 4), same frames.
     :returns: ``AngleErrors``.
     """
-    total, heading, inclination = _split(error_quaternion(q_est, q_true))
+    return error_angles(error_quaternion(q_est, q_true))
+
+
+def error_angles(e):
+    """Return ``angle_errors`` from the error quaternions ``e`` (N, 4) of the samples.
+
+    :param e: ``error_quaternion(q_est, q_true)``, shape (N, 4).
+    :returns: ``AngleErrors``.
+    """
+    total, heading, inclination = _split(e)
     return AngleErrors(total=total, heading=heading, inclination=inclination)
 
 
@@ -341,7 +350,14 @@ def rotation_error_world(q_est, q_true):
     :param q_est: estimates x, y, z, w, shape (N, 4).
     :param q_true: truth, shape (N, 4).
     """
-    e = error_quaternion(q_est, q_true)
+    return rotation_vector_world(error_quaternion(q_est, q_true))
+
+
+def rotation_vector_world(e):
+    """Return ``rotation_error_world`` from the error quaternions ``e`` (N, 4) of the samples.
+
+    :param e: ``error_quaternion(q_est, q_true)``, shape (N, 4).
+    """
     e = np.where(e[:, 3:] < 0.0, -e, e)
     vec = np.linalg.norm(e[:, :3], axis=1)
     angle = 2.0 * np.arctan2(vec, e[:, 3])
@@ -370,6 +386,39 @@ def _surely_positive_definite(s):
         return (a > 0.0) & (m2 > 1e-6 * (a + c) ** 2) & (det > 1e-6 * tr ** 3)
 
 
+def _quadratic_form_inverse(s, e):
+    """Return ``e^T s^-1 e`` per sample: ``s`` (N, d, d) invertible, ``e`` (N, d), d <= 3.
+
+    By the adjugate (Cramer's rule): no per-matrix solver call (``np.linalg.solve`` on
+    stacked 3x3 matrices costs about a microsecond per matrix).
+    """
+    d = s.shape[-1]
+    if d == 1:
+        return e[:, 0] * (e[:, 0] / s[:, 0, 0])
+    if d == 2:
+        a, b, c, f = s[:, 0, 0], s[:, 0, 1], s[:, 1, 0], s[:, 1, 1]
+        x0, x1 = e[:, 0], e[:, 1]
+        det = a * f - b * c
+        return (x0 * (f * x0 - b * x1) + x1 * (a * x1 - c * x0)) / det
+    if d != 3:
+        raise ValueError(f'only 1, 2 or 3 dimensions, got {d}')
+    a = s.reshape(-1, 9)
+    s00, s01, s02, s10, s11, s12, s20, s21, s22 = (a[:, k] for k in range(9))
+    c00 = s11 * s22 - s12 * s21
+    c01 = s02 * s21 - s01 * s22
+    c02 = s01 * s12 - s02 * s11
+    c10 = s12 * s20 - s10 * s22
+    c11 = s00 * s22 - s02 * s20
+    c12 = s02 * s10 - s00 * s12
+    c20 = s10 * s21 - s11 * s20
+    c21 = s01 * s20 - s00 * s21
+    c22 = s00 * s11 - s01 * s10
+    det = s00 * c00 + s01 * c10 + s02 * c20
+    x0, x1, x2 = e[:, 0], e[:, 1], e[:, 2]
+    return (x0 * (c00 * x0 + c01 * x1 + c02 * x2) + x1 * (c10 * x0 + c11 * x1 + c12 * x2)
+            + x2 * (c20 * x0 + c21 * x1 + c22 * x2)) / det
+
+
 def nees_sums(err, cov):
     """Return the sums of the NEES of world-frame attitude errors, per part (``NEES_PARTS``).
 
@@ -392,9 +441,9 @@ def nees_sums(err, cov):
                          f'{err.shape}, {cov.shape}')
     out = {}
     for name, axes, dof in NEES_PARTS:
-        ix = np.array(axes)
+        ix = slice(axes[0], axes[-1] + 1)  # the parts' axes are consecutive
         e = err[:, ix]
-        s = cov[:, ix[:, None], ix[None, :]]
+        s = cov[:, ix, ix]
         ok = np.all(np.isfinite(s.reshape(len(s), dof * dof)), axis=1) & \
             np.all(np.isfinite(e), axis=1)
         if dof > 1:
@@ -406,7 +455,8 @@ def nees_sums(err, cov):
         else:
             ok &= s[:, 0, 0] > 0.0
         s_ok = np.where(ok[:, None, None], s, np.eye(dof))
-        nees = np.einsum('ni,ni->n', e, np.linalg.solve(s_ok, e[:, :, None])[:, :, 0])
+        e_ok = np.where(ok[:, None], e, 0.0)
+        nees = _quadratic_form_inverse(s_ok, e_ok)
         lo, hi = CHI2_BAND_95[dof]
         good = ok & (nees >= lo) & (nees <= hi)
         out[name] = {'n': len(e), 'nees': float(np.sum(nees[ok])),

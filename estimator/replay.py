@@ -785,32 +785,40 @@ def _run_stream_bag(spill, path, fast, filter_settings, node_settings, output, p
             events = _batch_events(bk, bt, bv, ns.use_message_covariance)
             n_imu += int(np.count_nonzero(bk == _IMU))
             n_mag += len(bk) - int(np.count_nonzero(bk == _IMU))
-            dbefore, recs, rec_events = [], [], []
-            i, n, n_est = 0, len(bt), 0
+            # the diagnostics due in this batch: report times, and the events before each
+            stops, due, i, n = [], [], 0, len(bt)
             while i < n:
-                # events up to the next diagnostics time, then the report(s) due before
                 j = i + int(np.searchsorted(bt[i:], next_diag, side='left'))
-                if j > i:
-                    c0 = clock()
-                    res, estimated = core.run_events(events.slice(i, j))
-                    cpu_ns += clock() - c0
-                    recs.append(res.record[estimated, 0])
-                    rec_events.append(i + res.record_events[estimated])
-                    n_est += int(np.count_nonzero(estimated))
                 if j == n:
                     break
                 t = int(bt[j])
+                times = []
                 while t >= next_diag:
                     if t - next_diag > 100 * period_ns:
                         next_diag = t
-                    report = rate.apply(core.diagnostic_status(next_diag), core.imu_count,
-                                        next_diag)
-                    diags.append((next_diag, report))
-                    dbefore.append((n_est, next_diag, report, hw))
+                    times.append(next_diag)
                     next_diag += period_ns
+                stops.append(j)
+                due.append(times)
                 i = j
-            rec = np.concatenate(recs) if recs else np.empty((0, RECORD.size))
-            rows = np.concatenate(rec_events) if rec_events else np.empty(0, dtype=np.int64)
+            reports = []
+            diag_ns = [0]
+
+            def report(k):
+                d0 = clock()
+                for td in due[k]:
+                    rep = rate.apply(core.diagnostic_status(td), core.imu_count, td)
+                    diags.append((td, rep))
+                    reports.append((stops[k], td, rep))
+                diag_ns[0] += clock() - d0
+
+            c0 = clock()
+            res, estimated = core.run_events(events, stops=stops, on_stop=report)
+            cpu_ns += clock() - c0 - diag_ns[0]
+            rec = res.record[estimated, 0]
+            rows = res.record_events[estimated]
+            n_before = np.searchsorted(rows, [j for j, _, _ in reports], side='left')
+            dbefore = [(int(nb), td, rep, hw) for nb, (_, td, rep) in zip(n_before, reports)]
             (stamps, qs, sig, trace, bg, ba, nis, ocov), k0 = estimates.reserve(len(rows))
             k = k0 + len(rows)
             stamps[k0:k] = bt[rows]
@@ -959,11 +967,11 @@ def score(result):
         q_est = e_q[:, :4]
         t_s = (e_st - t_origin) * 1e-9
         warm = t_s >= NEES_WARMUP_S
+        e = metrics.error_quaternion(q_est, q_true)
         if np.any(warm):
             metrics.add_nees_sums(nees, metrics.nees_sums(
-                metrics.rotation_error_world(q_est[warm], q_true[warm]),
-                e_q[warm, 4:].reshape(-1, 3, 3)))
-        err = metrics.angle_errors(q_est, q_true)
+                metrics.rotation_vector_world(e[warm]), e_q[warm, 4:].reshape(-1, 3, 3)))
+        err = metrics.error_angles(e)
         ang = np.degrees(err.total)
         sq += [np.sum(np.square(ang)), np.sum(np.square(np.degrees(err.inclination))),
                np.sum(np.square(np.degrees(err.heading)))]

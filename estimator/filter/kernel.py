@@ -211,7 +211,8 @@ class KernelFilter:
         self.state.f[:] = state.f
         self.state.i[:] = state.i
 
-    def run(self, events, *, reasons=False, record=None, record_mode='full'):
+    def run(self, events, *, reasons=False, record=None, record_mode='full', stops=(),
+            on_stop=None):
         """Run a batch of events through every set, in place; return a ``RunResult``.
 
         :param events: ``Events``.
@@ -219,6 +220,12 @@ class KernelFilter:
         :param record: None (no estimates), ``'imu'`` (a row per IMU event) or an (R,) int
             array of the IMU event indices to record (sorted or not, unique).
         :param record_mode: ``'full'`` (``layout.RECORD`` columns) or ``'q'`` (the attitude).
+        :param stops: non-decreasing event indices in ``[0, N]``: the batch is run in pieces
+            that end there (the same state as one call), and ``on_stop(k, result)`` is called
+            when the events ``[0, stops[k])`` have run: the state is then the one after event
+            ``stops[k] - 1``, and the ``RunResult`` being filled holds the outcomes and record
+            rows of those events.
+        :param on_stop: the function called at each stop (with ``stops``).
         """
         if record_mode not in RECORD_MODES:
             raise ValueError(f'record_mode must be one of {sorted(RECORD_MODES)}')
@@ -242,10 +249,22 @@ class KernelFilter:
             rec = np.empty((len(idx), m, block.size))
             out.record = rec
             out.record_events = idx
-        self._impl.run_events(self.switches, self.rules, self.params, self.coeffs,
-                              self.state.f, self.state.i, events.kinds, events.stamps,
-                              events.values, events.flags, events.covs, out.reasons, rindex,
-                              rec, mode)
+        stops = [int(s) for s in stops]
+        if stops and (on_stop is None or stops[0] < 0 or stops[-1] > n or
+                      any(b < a for a, b in zip(stops, stops[1:]))):
+            raise ValueError('stops must be non-decreasing indices in [0, N], with on_stop')
+        a = 0
+        for k, b in enumerate(stops + [n]):
+            if b > a:
+                covs = None if events.covs is None else events.covs[a:b]
+                self._impl.run_events(
+                    self.switches, self.rules, self.params, self.coeffs, self.state.f,
+                    self.state.i, events.kinds[a:b], events.stamps[a:b], events.values[a:b],
+                    events.flags[a:b], covs, None if out.reasons is None else out.reasons[a:b],
+                    None if rindex is None else rindex[a:b], rec, mode)
+                a = b
+            if k < len(stops):
+                on_stop(k, out)
         return out
 
     def counters(self, k=0):
@@ -355,9 +374,13 @@ class KernelEKF:
         """Return to a fresh core's state (uninitialised filter, no stamps, counters zero)."""
         self._kf.reset()
 
-    def run(self, events, record=None, record_mode='full'):
-        """Run a batch of ``Events``; return the ``RunResult`` (with the outcome codes)."""
-        return self._kf.run(events, reasons=True, record=record, record_mode=record_mode)
+    def run(self, events, record=None, record_mode='full', stops=(), on_stop=None):
+        """Run a batch of ``Events``; return the ``RunResult`` (with the outcome codes).
+
+        ``record``, ``record_mode``, ``stops`` and ``on_stop``: see ``KernelFilter.run``.
+        """
+        return self._kf.run(events, reasons=True, record=record, record_mode=record_mode,
+                            stops=stops, on_stop=on_stop)
 
     def counter_array(self):
         """Return a copy of the (N_REASONS,) int64 counters."""
