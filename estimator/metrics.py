@@ -74,7 +74,16 @@ def error_quaternion(q_est, q_true):
     b = _quats(q_true, 'q_true')
     if a.shape != b.shape:
         raise ValueError(f'q_est and q_true must have the same shape, got {a.shape}, {b.shape}')
-    return qm.multiply(a, qm.inverse(b))
+    # qm.multiply(a, qm.inverse(b)) without re-checking its unit, finite arguments: the same
+    # element formulas in the same order (the same floats; test_scoring_fast_paths checks it).
+    ax, ay, az, aw = a[:, 0:1], a[:, 1:2], a[:, 2:3], a[:, 3:4]
+    bx, by, bz, bw = -b[:, 0:1], -b[:, 1:2], -b[:, 2:3], b[:, 3:4]
+    out = np.empty_like(a)
+    out[:, 0:1] = aw * bx + bw * ax + (ay * bz - az * by)
+    out[:, 1:2] = aw * by + bw * ay + (az * bx - ax * bz)
+    out[:, 2:3] = aw * bz + bw * az + (ax * by - ay * bx)
+    out[:, 3:4] = aw * bw - ((ax * bx + ay * by) + az * bz)
+    return out
 
 
 def _split(e):
@@ -387,36 +396,39 @@ def _surely_positive_definite(s):
 
 
 def _quadratic_form_inverse(s, e):
-    """Return ``e^T s^-1 e`` per sample: ``s`` (N, d, d) invertible, ``e`` (N, d), d <= 3.
+    """Return ``e^T s^-1 e`` per sample: ``s`` (N, d, d) symmetric positive definite, d <= 3.
 
-    By the adjugate (Cramer's rule): no per-matrix solver call (``np.linalg.solve`` on
-    stacked 3x3 matrices costs about a microsecond per matrix).
+    By the Cholesky factor ``s = L L^T`` written out (``|L^-1 e|^2``; the lower triangle of
+    ``s`` is read), as accurate as ``np.linalg.solve`` without its cost of about a
+    microsecond per matrix; a row whose factor breaks down (a pivot not positive after
+    rounding) is solved by ``np.linalg.solve``.
+
+    :param s: (N, d, d) matrices.
+    :param e: (N, d) vectors.
     """
     d = s.shape[-1]
     if d == 1:
         return e[:, 0] * (e[:, 0] / s[:, 0, 0])
-    if d == 2:
-        a, b, c, f = s[:, 0, 0], s[:, 0, 1], s[:, 1, 0], s[:, 1, 1]
-        x0, x1 = e[:, 0], e[:, 1]
-        det = a * f - b * c
-        return (x0 * (f * x0 - b * x1) + x1 * (a * x1 - c * x0)) / det
-    if d != 3:
+    if d not in (2, 3):
         raise ValueError(f'only 1, 2 or 3 dimensions, got {d}')
-    a = s.reshape(-1, 9)
-    s00, s01, s02, s10, s11, s12, s20, s21, s22 = (a[:, k] for k in range(9))
-    c00 = s11 * s22 - s12 * s21
-    c01 = s02 * s21 - s01 * s22
-    c02 = s01 * s12 - s02 * s11
-    c10 = s12 * s20 - s10 * s22
-    c11 = s00 * s22 - s02 * s20
-    c12 = s02 * s10 - s00 * s12
-    c20 = s10 * s21 - s11 * s20
-    c21 = s01 * s20 - s00 * s21
-    c22 = s00 * s11 - s01 * s10
-    det = s00 * c00 + s01 * c10 + s02 * c20
-    x0, x1, x2 = e[:, 0], e[:, 1], e[:, 2]
-    return (x0 * (c00 * x0 + c01 * x1 + c02 * x2) + x1 * (c10 * x0 + c11 * x1 + c12 * x2)
-            + x2 * (c20 * x0 + c21 * x1 + c22 * x2)) / det
+    with np.errstate(invalid='ignore', divide='ignore'):
+        l00 = np.sqrt(s[:, 0, 0])
+        l10 = s[:, 1, 0] / l00
+        l11 = np.sqrt(s[:, 1, 1] - l10 * l10)
+        y0 = e[:, 0] / l00
+        y1 = (e[:, 1] - l10 * y0) / l11
+        out = y0 * y0 + y1 * y1
+        if d == 3:
+            l20 = s[:, 2, 0] / l00
+            l21 = (s[:, 2, 1] - l20 * l10) / l11
+            l22 = np.sqrt(s[:, 2, 2] - l20 * l20 - l21 * l21)
+            y2 = (e[:, 2] - l20 * y0 - l21 * y1) / l22
+            out += y2 * y2
+    bad = ~np.isfinite(out)
+    if np.any(bad):
+        out[bad] = np.einsum('ni,ni->n', e[bad],
+                             np.linalg.solve(s[bad], e[bad][:, :, None])[:, :, 0])
+    return out
 
 
 def nees_sums(err, cov):
