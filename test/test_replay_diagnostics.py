@@ -15,7 +15,8 @@ import pytest
 from estimator import replay, simulate
 from estimator.core import EstimatorCore, WARN
 from estimator.filter import layout
-from estimator.filter.kernel import Events
+from estimator.filter.kernel import _rotation_matrix, Events
+from estimator.quaternion import rotation_matrix
 from estimator.settings import FilterSettings, NodeSettings
 
 PERIOD_NS = 250_000_000
@@ -134,3 +135,21 @@ def test_streamed_replay_diagnostics_equal_the_message_by_message_replay(
         assert (t, a.level, a.message, a.values) == (u, b.level, b.message, b.values)
     assert streamed.counters == by_message.counters
     assert any('since the last report' in r.message for _, r in got)
+
+
+def test_the_reports_rotation_matrix_is_the_quaternion_modules_bit_for_bit():
+    """``heading_sigma_deg``'s rotation matrix (Python floats) = ``rotation_matrix``'s."""
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(5000, 4))
+    q[::7, 1] = 0.0
+    q[::13, 2] = -0.0
+    q[::17, 0] = -0.0
+    q[::19, 3] = 0.0
+    q[::11, :3] = 0.0
+    q[~np.any(q, axis=1), 3] = -1.0
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    for row in q:
+        assert _rotation_matrix(row).tobytes() == rotation_matrix(row).tobytes(), row
+    for bad in ([np.nan, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 2.0]):
+        with pytest.raises(ValueError):
+            _rotation_matrix(np.array(bad))
