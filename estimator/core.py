@@ -482,7 +482,7 @@ class EstimatorCore:
             IMU event, NaN where it yielded no estimate) and the (R,) bool of the rows that
             are estimates.
         """
-        done = [0, 0, self.filter.counter_array()]  # events, record rows, counters taken in
+        done = [0, 0, self._counters.copy()]  # events, record rows, counters taken in
 
         def catch_up(j, res):
             self._take_outcomes(events, res, done, j)
@@ -502,7 +502,7 @@ class EstimatorCore:
 
         :param done: ``[events, record rows, counter array]`` taken in so far (updated).
         """
-        after = self.filter.counter_array()
+        after = self._counters.copy()
         for c in np.flatnonzero(after != done[2]):
             reason = layout.REASONS[c]
             n = int(after[c] - done[2][c])
@@ -510,15 +510,16 @@ class EstimatorCore:
             self._since_report[reason] = self._since_report.get(reason, 0) + n
         r0 = done[1]
         r1 = r0 + int(np.searchsorted(res.record_events[r0:], j))
-        rows = res.record_events[r0:r1][~np.isnan(res.record[r0:r1, 0, 0])]
+        rows = res.record_events[r0:r1][~np.isnan(res.record[r0:r1, 0, 0])][-RATE_WINDOW:]
         if len(rows):
-            st = events.stamps[rows]
-            self._imu_rx.extend(st[-RATE_WINDOW:].tolist())
-            self._last_imu_rx_ns = int(st[-1])
+            st = events.stamps[rows].tolist()
+            self._imu_rx.extend(st)
+            self._last_imu_rx_ns = st[-1]
         e0 = done[0]
-        used = (events.kinds[e0:j] == layout.MAG) & ~_MAG_DROPPED[res.reasons[e0:j, 0]]
-        if np.any(used):
-            self._mag_rx.extend(events.stamps[e0:j][used][-RATE_WINDOW:].tolist())
+        used = np.flatnonzero((events.kinds[e0:j] == layout.MAG)
+                              & ~_MAG_DROPPED[res.reasons[e0:j, 0]])[-RATE_WINDOW:]
+        if len(used):
+            self._mag_rx.extend(events.stamps[e0 + used].tolist())
         done[:] = [j, r1, after]
 
     # --- parameters ---------------------------------------------------------------------

@@ -466,15 +466,21 @@ def nees_sums(err, cov):
                 ok[check] = np.linalg.eigvalsh(s[check])[:, 0] > 0.0
         else:
             ok &= s[:, 0, 0] > 0.0
-        s_ok = np.where(ok[:, None, None], s, np.eye(dof))
-        e_ok = np.where(ok[:, None], e, 0.0)
+        all_ok = bool(np.all(ok))
+        if all_ok:  # the common case: no copies (the same sums)
+            s_ok, e_ok = s, e
+        else:
+            s_ok = np.where(ok[:, None, None], s, np.eye(dof))
+            e_ok = np.where(ok[:, None], e, 0.0)
         nees = _quadratic_form_inverse(s_ok, e_ok)
+        trace = np.trace(s_ok, axis1=1, axis2=2)
+        if not all_ok:
+            nees, e_ok, trace = nees[ok], e[ok], trace[ok]
         lo, hi = CHI2_BAND_95[dof]
-        good = ok & (nees >= lo) & (nees <= hi)
-        out[name] = {'n': len(e), 'nees': float(np.sum(nees[ok])),
-                     'inside': int(np.count_nonzero(good)), 'bad': int(np.count_nonzero(~ok)),
-                     'err2': float(np.sum(np.square(e[ok]))),
-                     'trace': float(np.sum(np.trace(s_ok, axis1=1, axis2=2)[ok]))}
+        out[name] = {'n': len(e), 'nees': float(np.sum(nees)),
+                     'inside': int(np.count_nonzero((nees >= lo) & (nees <= hi))),
+                     'bad': int(np.count_nonzero(~ok)),
+                     'err2': float(np.sum(np.square(e_ok))), 'trace': float(np.sum(trace))}
     return out
 
 
