@@ -61,7 +61,13 @@ def _quats(q, name):
         q = q[None, :]
     if q.ndim != 2 or q.shape[1] != 4:
         raise ValueError(f'{name} must have shape (N, 4) (x, y, z, w), got {q.shape}')
-    return qm.normalize(q)
+    # qm.normalize(q) with its norm summed as np.linalg.norm sums four squares (in order):
+    # the same floats at a third of the cost; its errors where it would raise.
+    sq = q * q
+    norm = np.sqrt(((sq[:, 0:1] + sq[:, 1:2]) + sq[:, 2:3]) + sq[:, 3:4])
+    if not np.all((norm >= 1e-12) & (norm <= 1e300)):  # zero, huge, not finite: normalize
+        return qm.normalize(q)
+    return q / norm
 
 
 def error_quaternion(q_est, q_true):

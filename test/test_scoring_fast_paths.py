@@ -2,12 +2,14 @@
 
 ``metrics.error_quaternion`` multiplies by the inverse with the element formulas of
 ``quaternion.multiply`` / ``inverse`` written out (no re-validation of its own normalised
-arguments): bit for bit the same. ``metrics.nees_sums`` solves ``S x = e`` by its Cholesky factor
+arguments) and normalises with ``np.linalg.norm``'s sum of squares written out: bit for bit
+the same. ``metrics.nees_sums`` solves ``S x = e`` by its Cholesky factor
 instead of ``np.linalg.solve`` per matrix: the same NEES to rounding (both exact to
 about the condition number times the machine epsilon).
 """
 
 import numpy as np
+import pytest
 
 from estimator import metrics, quaternion as qm
 
@@ -66,3 +68,18 @@ def test_a_factor_that_breaks_down_is_solved_by_the_solver():
     got = metrics._quadratic_form_inverse(s, e)
     assert np.all(np.isfinite(got))
     np.testing.assert_allclose(got, want, rtol=1e-10)
+
+
+def test_the_scores_normalisation_is_the_quaternion_modules():
+    rng = np.random.default_rng(11)
+    q = _quats(rng, 5000)
+    assert metrics._quats(q, 'q').tobytes() == qm.normalize(q).tobytes()
+    for bad in ([np.nan, 0.0, 0.0, 1.0], [np.inf, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 0.0]):
+        with pytest.raises(ValueError) as got:
+            metrics._quats(np.array([bad, [0.0, 0.0, 0.0, 1.0]]), 'q')
+        with pytest.raises(ValueError) as want:
+            qm.normalize(np.array([bad, [0.0, 0.0, 0.0, 1.0]]))
+        assert str(got.value) == str(want.value)
+    huge = np.array([[1e200, 0.0, 0.0, 1e200]])
+    with np.errstate(over='ignore'):  # both overflow the same way
+        np.testing.assert_array_equal(metrics._quats(huge, 'q'), qm.normalize(huge))
