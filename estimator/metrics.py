@@ -458,12 +458,16 @@ def nees_sums(err, cov):
         raise ValueError(f'err (N, 3) and cov (N, 3, 3) must be equally long, got '
                          f'{err.shape}, {cov.shape}')
     out = {}
+    finite = bool(np.all(np.isfinite(err))) and bool(np.all(np.isfinite(cov)))
     for name, axes, dof in NEES_PARTS:
         ix = slice(axes[0], axes[-1] + 1)  # the parts' axes are consecutive
         e = err[:, ix]
         s = cov[:, ix, ix]
-        ok = np.all(np.isfinite(s.reshape(len(s), dof * dof)), axis=1) & \
-            np.all(np.isfinite(e), axis=1)
+        if finite:
+            ok = np.ones(len(e), dtype=bool)
+        else:
+            ok = np.all(np.isfinite(s.reshape(len(s), dof * dof)), axis=1) & \
+                np.all(np.isfinite(e), axis=1)
         if dof > 1:
             # eigvalsh only where the leading minors do not settle it with a wide margin
             # (the same answer: ``_surely_positive_definite``).
