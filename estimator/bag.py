@@ -413,7 +413,7 @@ class BagWriter:
         for i, d in enumerate(datas):
             pieces.append(heads[31 * i:31 * i + 31])
             pieces.append(d)
-        self._append(b''.join(pieces), cids, ts, np.cumsum(sizes) - sizes)
+        self._append(memoryview(b''.join(pieces)), cids, ts, np.cumsum(sizes) - sizes)
 
     def write_tables(self, tables, before=()):
         """Write messages given as tables of equal-length CDR rows, row by row.
@@ -481,7 +481,7 @@ class BagWriter:
                     l_parts.append([int(t)])
                     o_parts.append([row * block.shape[1] + extra])
                     extra += 31 + len(data)
-            blob = b''.join(pieces)
+            blob = memoryview(b''.join(pieces))  # sliced into chunks by _append: no copies
             cids, logs, offs = (np.concatenate(x).astype(np.int64)
                                 for x in (c_parts, l_parts, o_parts))
         self._append(blob, cids, logs, offs)
