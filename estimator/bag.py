@@ -23,6 +23,7 @@ from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
+import functools
 import io
 import json
 import os
@@ -282,6 +283,15 @@ def _zstd_fast(data):
     return zstd.compress(data, level=1)
 
 
+@functools.lru_cache(maxsize=None)
+def _definition(msgtype):
+    """Return ``(definition, RIHS01 hash)`` as rosbags' writer derives them (cached).
+
+    :param msgtype: a message type of the Jazzy typestore, e.g. ``sensor_msgs/msg/Imu``.
+    """
+    return TYPESTORE.generate_msgdef(msgtype, ros_version=2)[0], TYPESTORE.hash_rihs01(msgtype)
+
+
 class BagWriter:
     """Write a rosbag2 bag (metadata version 9); use as a context manager.
 
@@ -369,7 +379,7 @@ class BagWriter:
             raise ValueError(f'unknown message type {msgtype!r} (not in the Jazzy typestore)')
         self._flush()  # the channel record goes after the records written so far
         self._connections[topic] = self._writer.add_connection(
-            topic, msgtype, typestore=TYPESTORE)
+            topic, msgtype, msgdef=_definition(msgtype)[0], rihs01=_definition(msgtype)[1])
 
     def write(self, topic, stamp_ns, msg):
         """Write one message.
