@@ -61,7 +61,13 @@ def _quats(q, name):
         q = q[None, :]
     if q.ndim != 2 or q.shape[1] != 4:
         raise ValueError(f'{name} must have shape (N, 4) (x, y, z, w), got {q.shape}')
-    return qm.normalize(q)
+    # qm.normalize(q) with its norm summed as np.linalg.norm sums four squares (in order):
+    # the same floats at a third of the cost; its errors where it would raise.
+    sq = q * q
+    norm = np.sqrt(((sq[:, 0:1] + sq[:, 1:2]) + sq[:, 2:3]) + sq[:, 3:4])
+    if not np.all((norm >= 1e-12) & (norm <= 1e300)):  # zero, huge, not finite: normalize
+        return qm.normalize(q)
+    return q / norm
 
 
 def error_quaternion(q_est, q_true):
@@ -74,7 +80,16 @@ def error_quaternion(q_est, q_true):
     b = _quats(q_true, 'q_true')
     if a.shape != b.shape:
         raise ValueError(f'q_est and q_true must have the same shape, got {a.shape}, {b.shape}')
-    return qm.multiply(a, qm.inverse(b))
+    # qm.multiply(a, qm.inverse(b)) without re-checking its unit, finite arguments: the same
+    # element formulas in the same order (the same floats; test_scoring_fast_paths checks it).
+    ax, ay, az, aw = a[:, 0:1], a[:, 1:2], a[:, 2:3], a[:, 3:4]
+    bx, by, bz, bw = -b[:, 0:1], -b[:, 1:2], -b[:, 2:3], b[:, 3:4]
+    out = np.empty_like(a)
+    out[:, 0:1] = aw * bx + bw * ax + (ay * bz - az * by)
+    out[:, 1:2] = aw * by + bw * ay + (az * bx - ax * bz)
+    out[:, 2:3] = aw * bz + bw * az + (ax * by - ay * bx)
+    out[:, 3:4] = aw * bw - ((ax * bx + ay * by) + az * bz)
+    return out
 
 
 def _split(e):
@@ -99,7 +114,16 @@ def angle_errors(q_est, q_true):
     :param q_true: truth, shape (N, 4), same frames.
     :returns: ``AngleErrors``.
     """
-    total, heading, inclination = _split(error_quaternion(q_est, q_true))
+    return error_angles(error_quaternion(q_est, q_true))
+
+
+def error_angles(e):
+    """Return ``angle_errors`` from the error quaternions ``e`` (N, 4) of the samples.
+
+    :param e: ``error_quaternion(q_est, q_true)``, shape (N, 4).
+    :returns: ``AngleErrors``.
+    """
+    total, heading, inclination = _split(e)
     return AngleErrors(total=total, heading=heading, inclination=inclination)
 
 
@@ -341,7 +365,14 @@ def rotation_error_world(q_est, q_true):
     :param q_est: estimates x, y, z, w, shape (N, 4).
     :param q_true: truth, shape (N, 4).
     """
-    e = error_quaternion(q_est, q_true)
+    return rotation_vector_world(error_quaternion(q_est, q_true))
+
+
+def rotation_vector_world(e):
+    """Return ``rotation_error_world`` from the error quaternions ``e`` (N, 4) of the samples.
+
+    :param e: ``error_quaternion(q_est, q_true)``, shape (N, 4).
+    """
     e = np.where(e[:, 3:] < 0.0, -e, e)
     vec = np.linalg.norm(e[:, :3], axis=1)
     angle = 2.0 * np.arctan2(vec, e[:, 3])
@@ -370,6 +401,42 @@ def _surely_positive_definite(s):
         return (a > 0.0) & (m2 > 1e-6 * (a + c) ** 2) & (det > 1e-6 * tr ** 3)
 
 
+def _quadratic_form_inverse(s, e):
+    """Return ``e^T s^-1 e`` per sample: ``s`` (N, d, d) symmetric positive definite, d <= 3.
+
+    By the Cholesky factor ``s = L L^T`` written out (``|L^-1 e|^2``; the lower triangle of
+    ``s`` is read), as accurate as ``np.linalg.solve`` without its cost of about a
+    microsecond per matrix; a row whose factor breaks down (a pivot not positive after
+    rounding) is solved by ``np.linalg.solve``.
+
+    :param s: (N, d, d) matrices.
+    :param e: (N, d) vectors.
+    """
+    d = s.shape[-1]
+    if d == 1:
+        return e[:, 0] * (e[:, 0] / s[:, 0, 0])
+    if d not in (2, 3):
+        raise ValueError(f'only 1, 2 or 3 dimensions, got {d}')
+    with np.errstate(invalid='ignore', divide='ignore'):
+        l00 = np.sqrt(s[:, 0, 0])
+        l10 = s[:, 1, 0] / l00
+        l11 = np.sqrt(s[:, 1, 1] - l10 * l10)
+        y0 = e[:, 0] / l00
+        y1 = (e[:, 1] - l10 * y0) / l11
+        out = y0 * y0 + y1 * y1
+        if d == 3:
+            l20 = s[:, 2, 0] / l00
+            l21 = (s[:, 2, 1] - l20 * l10) / l11
+            l22 = np.sqrt(s[:, 2, 2] - l20 * l20 - l21 * l21)
+            y2 = (e[:, 2] - l20 * y0 - l21 * y1) / l22
+            out += y2 * y2
+    bad = ~np.isfinite(out)
+    if np.any(bad):
+        out[bad] = np.einsum('ni,ni->n', e[bad],
+                             np.linalg.solve(s[bad], e[bad][:, :, None])[:, :, 0])
+    return out
+
+
 def nees_sums(err, cov):
     """Return the sums of the NEES of world-frame attitude errors, per part (``NEES_PARTS``).
 
@@ -391,12 +458,16 @@ def nees_sums(err, cov):
         raise ValueError(f'err (N, 3) and cov (N, 3, 3) must be equally long, got '
                          f'{err.shape}, {cov.shape}')
     out = {}
+    finite = bool(np.all(np.isfinite(err))) and bool(np.all(np.isfinite(cov)))
     for name, axes, dof in NEES_PARTS:
-        ix = np.array(axes)
+        ix = slice(axes[0], axes[-1] + 1)  # the parts' axes are consecutive
         e = err[:, ix]
-        s = cov[:, ix[:, None], ix[None, :]]
-        ok = np.all(np.isfinite(s.reshape(len(s), dof * dof)), axis=1) & \
-            np.all(np.isfinite(e), axis=1)
+        s = cov[:, ix, ix]
+        if finite:
+            ok = np.ones(len(e), dtype=bool)
+        else:
+            ok = np.all(np.isfinite(s.reshape(len(s), dof * dof)), axis=1) & \
+                np.all(np.isfinite(e), axis=1)
         if dof > 1:
             # eigvalsh only where the leading minors do not settle it with a wide margin
             # (the same answer: ``_surely_positive_definite``).
@@ -405,14 +476,21 @@ def nees_sums(err, cov):
                 ok[check] = np.linalg.eigvalsh(s[check])[:, 0] > 0.0
         else:
             ok &= s[:, 0, 0] > 0.0
-        s_ok = np.where(ok[:, None, None], s, np.eye(dof))
-        nees = np.einsum('ni,ni->n', e, np.linalg.solve(s_ok, e[:, :, None])[:, :, 0])
+        all_ok = bool(np.all(ok))
+        if all_ok:  # the common case: no copies (the same sums)
+            s_ok, e_ok = s, e
+        else:
+            s_ok = np.where(ok[:, None, None], s, np.eye(dof))
+            e_ok = np.where(ok[:, None], e, 0.0)
+        nees = _quadratic_form_inverse(s_ok, e_ok)
+        trace = np.trace(s_ok, axis1=1, axis2=2)
+        if not all_ok:
+            nees, e_ok, trace = nees[ok], e[ok], trace[ok]
         lo, hi = CHI2_BAND_95[dof]
-        good = ok & (nees >= lo) & (nees <= hi)
-        out[name] = {'n': len(e), 'nees': float(np.sum(nees[ok])),
-                     'inside': int(np.count_nonzero(good)), 'bad': int(np.count_nonzero(~ok)),
-                     'err2': float(np.sum(np.square(e[ok]))),
-                     'trace': float(np.sum(np.trace(s_ok, axis1=1, axis2=2)[ok]))}
+        out[name] = {'n': len(e), 'nees': float(np.sum(nees)),
+                     'inside': int(np.count_nonzero((nees >= lo) & (nees <= hi))),
+                     'bad': int(np.count_nonzero(~ok)),
+                     'err2': float(np.sum(np.square(e_ok))), 'trace': float(np.sum(trace))}
     return out
 
 
