@@ -15,7 +15,8 @@ import pytest
 from estimator import replay, simulate
 from estimator.core import EstimatorCore, WARN
 from estimator.filter import layout
-from estimator.filter.kernel import _rotation_matrix, Events
+from estimator.filter import _kernel
+from estimator.filter.kernel import Events
 from estimator.quaternion import rotation_matrix
 from estimator.settings import FilterSettings, NodeSettings
 
@@ -137,19 +138,29 @@ def test_streamed_replay_diagnostics_equal_the_message_by_message_replay(
     assert any('since the last report' in r.message for _, r in got)
 
 
-def test_the_reports_rotation_matrix_is_the_quaternion_modules_bit_for_bit():
-    """``heading_sigma_deg``'s rotation matrix (Python floats) = ``rotation_matrix``'s."""
-    rng = np.random.default_rng(0)
-    q = rng.normal(size=(5000, 4))
-    q[::7, 1] = 0.0
-    q[::13, 2] = -0.0
-    q[::17, 0] = -0.0
-    q[::19, 3] = 0.0
-    q[::11, :3] = 0.0
-    q[~np.any(q, axis=1), 3] = -1.0
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    for row in q:
-        assert _rotation_matrix(row).tobytes() == rotation_matrix(row).tobytes(), row
-    for bad in ([np.nan, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 2.0]):
-        with pytest.raises(ValueError):
-            _rotation_matrix(np.array(bad))
+@pytest.mark.parametrize('factors', [(1.0, 1.0), (0.13, 1.0), (2.0, 0.09)])
+def test_the_reports_covariance_is_the_kernels_and_the_formulas(factors):
+    """``heading_sigma_deg``'s covariance: the kernel's function = ``C^T (4 P_qe) C`` in numpy."""
+    t, h = factors
+    fs = FilterSettings(published_tilt_variance_scale=t, published_heading_variance_scale=h)
+    rec = simulate.seed_scenario(seed=3, duration=6.0)
+    d = np.sqrt(np.array((t, t, h)))
+    for backend in ('kernel', 'reference'):
+        core = EstimatorCore(fs, NodeSettings(), backend=backend)
+        checked = 0
+        for i, (stamp, gyro, accel) in enumerate(zip(rec.stamps_ns, rec.gyro, rec.accel)):
+            core.step_imu(int(stamp), gyro.tolist(), accel.tolist(), None, None)
+            if i % 25 == 24:
+                f = core.filter
+                p = f.state.f[0][f._sl['P']].reshape(9, 9)[:3, :3]
+                c = rotation_matrix(f.state.f[0][f._sl['q']])
+                want = (c.T @ (4.0 * p) @ c) * np.outer(d, d)
+                got = f.orientation_covariance_world()
+                assert got.shape == (3, 3)
+                np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-18)
+                checked += 1
+        assert checked >= 10
+    with pytest.raises(TypeError, match='1 argument'):
+        _kernel.covariance()
+    with pytest.raises(ValueError):
+        _kernel.covariance(object())

@@ -2266,12 +2266,34 @@ static PyObject *mag(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     return PyLong_FromLong(core_on_mag(&b->s, t, v, (int32_t)flags, NULL));
 }
 
+static const char covariance_doc[] =
+    "covariance(bound) -> tuple of 9 floats\n\n"
+    "The bound set's published orientation covariance about the world axes, rad^2, row-major:\n"
+    "C^T (4 P_qe) C with the published factors, what write_record records with an estimate.";
+
+static PyObject *covariance(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double c[9];
+    Bound *b;
+    (void)self;
+    if (nargs != 1) {
+        PyErr_Format(PyExc_TypeError, "covariance() takes 1 argument (%zd given)", nargs);
+        return NULL;
+    }
+    b = PyCapsule_GetPointer(args[0], BOUND_NAME);
+    if (b == NULL) return NULL;
+    orientation_covariance_world(&b->s, c);
+    scale_published_covariance(&b->s, c);
+    return Py_BuildValue("(ddddddddd)", c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]);
+}
+
 static PyMethodDef methods[] = {
     {"run_events", run_events, METH_VARARGS, run_events_doc},
     {"reset", reset, METH_VARARGS, reset_doc},
     {"bind", bind, METH_VARARGS, bind_doc},
     {"imu", (PyCFunction)(void (*)(void))imu, METH_FASTCALL, imu_doc},
     {"mag", (PyCFunction)(void (*)(void))mag, METH_FASTCALL, mag_doc},
+    {"covariance", (PyCFunction)(void (*)(void))covariance, METH_FASTCALL, covariance_doc},
     {NULL, NULL, 0, NULL},
 };
 

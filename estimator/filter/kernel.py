@@ -520,10 +520,13 @@ class KernelEKF:
 
         ``C^T (4 P_qe) C`` with ``C = C(q)``, with the published factors
         (``published_tilt_variance_scale``, ``published_heading_variance_scale``) as the kernel
-        records it with every estimate.
+        records it with every estimate: the kernel's own function on the kernel backend (the
+        diagnostics ask for it per report), the same formula in numpy on the reference's.
         """
+        if self._bound is not None:
+            return np.array(_kernel.covariance(self._bound)).reshape(3, 3)
         p = self._f[self._sl['P']].reshape(9, 9)[0:3, 0:3]
-        c = _rotation_matrix(self._f[self._sl['q']])
+        c = rotation_matrix(self._f[self._sl['q']])
         out = c.T @ (4.0 * p) @ c
         fs = self.settings
         t, h = fs.published_tilt_variance_scale, fs.published_heading_variance_scale
@@ -531,28 +534,3 @@ class KernelEKF:
             d = np.sqrt(np.array((t, t, h)))
             out = out * np.outer(d, d)
         return 0.5 * (out + out.T)
-
-
-def _rotation_matrix(q):
-    """Return ``quaternion.rotation_matrix(q)`` of one quaternion (4,): the same floats, faster.
-
-    Its element formulas in its order of operations on Python floats (a tenth of the numpy
-    calls' cost, the diagnostics compute it per report); a quaternion that is not finite or
-    not of unit norm goes to ``rotation_matrix`` (its ValueError).
-    """
-    x, y, z, w = q.tolist()
-    s = (x * x + y * y) + z * z
-    n2 = s + w * w
-    if not (abs(n2 - 1.0) <= 1e-6):  # |norm - 1| <= UNIT_TOLERANCE is checked there
-        return rotation_matrix(q)
-    d = w * w - s
-    t = 2.0 * w
-    # (d I + 2 e e^T) - 2 eta [e x], term by term as numpy evaluates it (einsum sums e e^T
-    # into zeros: 0.0 + x y, +0.0 for a -0.0 product)
-    return np.array([
-        [(d * 1.0 + 2.0 * (0.0 + x * x)) - t * 0.0, (d * 0.0 + 2.0 * (0.0 + x * y)) - t * -z,
-         (d * 0.0 + 2.0 * (0.0 + x * z)) - t * y],
-        [(d * 0.0 + 2.0 * (0.0 + y * x)) - t * z, (d * 1.0 + 2.0 * (0.0 + y * y)) - t * 0.0,
-         (d * 0.0 + 2.0 * (0.0 + y * z)) - t * -x],
-        [(d * 0.0 + 2.0 * (0.0 + z * x)) - t * -y, (d * 0.0 + 2.0 * (0.0 + z * y)) - t * x,
-         (d * 1.0 + 2.0 * (0.0 + z * z)) - t * 0.0]])
