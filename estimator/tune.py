@@ -196,8 +196,11 @@ def score_sets(bag, settings_list, mode='9d'):
 
 
 # Prepared bags kept by each process (a worker of the pool or of Ray, or the calling process):
-# the tasks name a bag by its path, the worker reads it once and keeps the last few.
-BAG_CACHE_SIZE = 8
+# the tasks name a bag by its path, the worker reads it once and keeps the last few. A search
+# cycles through its bags every round, so with more bags than this every task of a worker
+# reads its bag again (least recently used goes first): 16 keeps the ten BROAD trials (about
+# 18 MB each prepared, 7 s of CPU to read), with 8 a ten-trial search read them every round.
+BAG_CACHE_SIZE = 16
 _BAG_CACHE = OrderedDict()
 
 
