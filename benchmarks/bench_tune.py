@@ -11,9 +11,11 @@ tree's ``estimator``.
 Per run it prints the parameter sets the search scored, the search's own time (the
 ``searched N parameter sets in X s`` line of the command: the scoring, without reading the
 bags in this tree; with the pool's start, which sends the bags to the workers, in the old
-one), the whole command's wall clock and CPU time (children included), and the set-bag
-replays per minute of each (sets x bags x modes scored per minute), then the ratio of this
-tree's median rate to the baseline's (issue 12's target: >= 20x). The objective each run
+one), the whole command's wall clock and CPU time (children included, reading the bags
+included), and the set-bag replays per minute of each (sets x bags x modes scored per minute
+of the search, of the wall clock, and of CPU time: on a loaded machine the last is the one
+that does not depend on the wait for a core), then the ratio of this tree's median rates to
+the baseline's (issue 12's target: >= 20x). The objective each run
 reaches is printed too: both searches make the same Latin-hypercube draws, so their tuned
 values should agree to the filter's round-off (a different value means a different
 filter, not a faster one).
@@ -146,16 +148,16 @@ def main(argv=None):
           f'budget {args.budget}, metric {args.metric}, {args.workers} workers, '
           f'load average {os.getloadavg()[0]:.1f}')
     print(f'{"":10s} {"set-bags/min (search)":>22s} {"set-bags/min (wall)":>20s} '
-          f'{"CPU s per set-bag":>18s}')
+          f'{"set-bags/CPU-min":>17s}')
     med = {}
     for name, rs in rows.items():
         med[name] = (statistics.median(x['per_min_search'] for x in rs),
                      statistics.median(x['per_min_wall'] for x in rs),
-                     statistics.median(x['cpu_s'] / x['set_bags'] for x in rs))
-        print(f'{name:10s} {med[name][0]:22.0f} {med[name][1]:20.0f} {med[name][2]:18.3f}')
+                     statistics.median(60.0 * x['set_bags'] / x['cpu_s'] for x in rs))
+        print(f'{name:10s} {med[name][0]:22.0f} {med[name][1]:20.0f} {med[name][2]:17.0f}')
     print(f'ratio this tree / baseline: {med["this tree"][0] / med["baseline"][0]:.1f}x '
           f'(search), {med["this tree"][1] / med["baseline"][1]:.1f}x (wall), '
-          f'{med["baseline"][2] / med["this tree"][2]:.1f}x (CPU per set-bag); '
+          f'{med["this tree"][2] / med["baseline"][2]:.1f}x (per CPU minute); '
           f'issue 12 target >= 20x')
     return 0
 
