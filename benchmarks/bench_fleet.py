@@ -25,7 +25,8 @@ Usage::
 
     .venv/bin/python benchmarks/bench_fleet.py [BAG ...] [--bags 4] [--duration 60]
         [--sets 64] [--workers 1 2] [--ray] [--no-round]
-        [--searches 49 [--seeds 0 1 2] [--batch 8]] [--no-throughput] [--params-file YAML]
+        [--searches 49 [--seeds 0 1 2] [--batch 8] [--metric 9d]] [--no-throughput]
+        [--params-file YAML]
         [-p N:=V]
 """
 
@@ -180,16 +181,19 @@ def control(bags, files, overrides):
     return len(bags) / wall, cpu, wait
 
 
-def compare_searches(bags, start, names, budget, workers, prior_weight, batch, seeds):
+def compare_searches(bags, start, names, budget, workers, prior_weight, batch, seeds,
+                     metric='9d'):
     """Run lhs, optuna-cmaes and optuna-tpe with one budget; print objective and time.
 
     :param seeds: the search seeds; each search runs once per seed, the mean is printed too.
+    :param metric: ``9d``, ``6d`` or ``both``, as ``estimator tune --metric``.
     """
     ex = executor.LocalExecutor(workers)
-    ev = tune.Evaluator(bags, '9d', executor=ex)
+    ev = tune.Evaluator(bags, metric, executor=ex)
     ev.check()
-    obj = [list(range(len(bags)))]
-    print(f'\nsearches, budget {budget} parameter sets each, {len(bags)} bags, prior '
+    obj = [list(range(len(bags) * len(tune.metric_modes(metric))))]
+    print(f'\nsearches, metric {metric}, budget {budget} parameter sets each, {len(bags)} bags, '
+          f'prior '
           f'{prior_weight:g}, optuna batches of {batch}, seeds {" ".join(map(str, seeds))}:')
     print(f'{"search":<8} {"seed":>5} {"objective":>10} {"mean RMSE":>10} {"time s":>8}')
     try:
@@ -241,6 +245,8 @@ def main(argv=None):
                    help='only compare the searches (--searches)')
     p.add_argument('--seeds', type=int, nargs='+', default=[0], help='search seeds')
     p.add_argument('--batch', type=int, default=tune.OPTUNA_BATCH, help='optuna batch')
+    p.add_argument('--metric', choices=tune.METRICS, default='9d',
+                   help='metric of the searches (--searches), as estimator tune --metric')
     p.add_argument('--prior-weight', type=float, default=tune.PRIOR_WEIGHT)
     p.add_argument('--params-file', action='append', default=None)
     p.add_argument('-p', '--param', action='append', default=None, dest='params')
@@ -252,7 +258,8 @@ def main(argv=None):
         _solo(args.bags, (files, overrides, DEFAULT_NODE_NAME, '/'))
         return 0
     start, _ = settings_from_parameters(merge_parameters(files, overrides))
-    names = tune.tunable_names(start, '9d')
+    start = tune._mode_settings(start, args.metric)
+    names = tune.tunable_names(start, args.metric)
     # The pools' workers are forked first, from this process before it simulates bags or runs
     # anything in itself (the 1-worker run's round grows it), as estimator evaluate and tune
     # fork theirs before their work.
@@ -315,7 +322,7 @@ def _main(args, files, overrides, start, names, pools):
             print(f'load average {" ".join(f"{x:.1f}" for x in os.getloadavg())}')
         if args.searches:
             compare_searches(bags, start, names, args.searches, max(args.workers),
-                             args.prior_weight, args.batch, args.seeds)
+                             args.prior_weight, args.batch, args.seeds, args.metric)
     return 0
 
 
