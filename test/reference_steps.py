@@ -74,7 +74,7 @@ class ReferenceSteps:
     def record(self):
         """Return the estimate's record as ``{layout.RECORD field: value}``."""
         out = np.zeros((1, layout.RECORD.size))
-        ref.write_record(self.x, out[0], 0)
+        ref.write_record(self.x, out[0], 0, self.set.p)
         view = layout.View(layout.RECORD, out)
         return {name: getattr(view, name)[0] for name in layout.RECORD.names()}
 

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from estimator.filter import layout
+from estimator.filter import layout, reference
 from estimator.quaternion import rotation_matrix
 from estimator.settings import FilterSettings, NodeSettings
 
@@ -528,9 +528,7 @@ class KernelEKF:
         p = self._f[self._sl['P']].reshape(9, 9)[0:3, 0:3]
         c = rotation_matrix(self._f[self._sl['q']])
         out = c.T @ (4.0 * p) @ c
-        fs = self.settings
-        t, h = fs.published_tilt_variance_scale, fs.published_heading_variance_scale
-        if t != 1.0 or h != 1.0:
-            d = np.sqrt(np.array((t, t, h)))
-            out = out * np.outer(d, d)
+        scale = reference.published_scale(self.settings)
+        if scale is not None:
+            out = out * scale
         return 0.5 * (out + out.T)

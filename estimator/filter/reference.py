@@ -1617,7 +1617,7 @@ def published_scale(p):
     ``d = (sqrt(t), sqrt(t), sqrt(h))`` with ``t = published_tilt_variance_scale`` and ``h =
     published_heading_variance_scale`` (world axes: z is vertical in ENU, NED and NWU).
 
-    :param p: the set's params (``_Row``).
+    :param p: the set's params (``_Row``, or ``FilterSettings``: the same names).
     """
     t, h = p.published_tilt_variance_scale, p.published_heading_variance_scale
     if t == 1.0 and h == 1.0:
@@ -1626,7 +1626,7 @@ def published_scale(p):
     return np.outer(d, d)
 
 
-def write_record(x, out, mode, p=None):
+def write_record(x, out, mode, p):
     """Write the estimate of set state ``x`` into ``out`` (``layout.RECORD`` or ``RECORD_Q``).
 
     ``orientation_covariance = C^T (4 P_qe) C`` (rad^2, world axes: ``dtheta_body = 2 q_e``),
@@ -1634,7 +1634,7 @@ def write_record(x, out, mode, p=None):
     and heading factors; the filter's P is not changed), ``attitude_sigma = 2 sqrt(diag
     P_qe)`` (the filter's own).
 
-    :param p: the set's params (``_Row``), or None: no published factors.
+    :param p: the set's params (``_Row``): the published factors.
     """
     if mode == 1:
         out[:] = x.q
@@ -1644,7 +1644,7 @@ def write_record(x, out, mode, p=None):
     cm = dcm(x.q)
     rec.q = x.q
     cov = cm.T @ (4.0 * pm[0:3, 0:3]) @ cm
-    scale = None if p is None else published_scale(p)
+    scale = published_scale(p)
     rec.orientation_covariance = cov if scale is None else cov * scale
     rec.attitude_sigma = 2.0 * np.sqrt(np.diag(pm)[0:3])
     rec.trace_P = np.trace(pm)
