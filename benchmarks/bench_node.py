@@ -199,7 +199,7 @@ def publish(ns, rate, duration, out_path, mag_every=10):
 class PoseListener:
     """Subscribe to ``<ns>/attitude/pose``; record (stamp ns, receipt ns) of every pose."""
 
-    def __init__(self, ns):
+    def __init__(self, ns, reliability='reliable'):
         import rclpy
         from geometry_msgs.msg import PoseStamped
         from rclpy.executors import SingleThreadedExecutor
@@ -207,7 +207,8 @@ class PoseListener:
 
         self.node = rclpy.create_node('bench_listener', namespace=ns)
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                         reliability=ReliabilityPolicy.RELIABLE)
+                         reliability=ReliabilityPolicy.RELIABLE if reliability == 'reliable'
+                         else ReliabilityPolicy.BEST_EFFORT)
         self.records = []
         self.sub = self.node.create_subscription(PoseStamped, 'attitude/pose', self._on_pose,
                                                  qos, raw=True)
@@ -280,14 +281,14 @@ def _print(r, label):
           f'(publisher achieved {r["achieved_rate"]:.0f} Hz)', flush=True)
 
 
-def floor_node(ns):
+def floor_node(ns, reliability='reliable'):
     """Run the issue's floor until SIGINT: raw Imu bytes in, a fixed PoseStamped out.
 
     What the estimator node cannot go below with rclpy and Fast DDS: the same QoS as the node
-    (inputs best effort, depth ``SUBSCRIPTION_DEPTH``; ``attitude/pose`` reliable, depth
-    ``OUTPUT_DEPTH``), the EventsExecutor spun as the node spins it (``node_io.spin``), and per
-    IMU message only the stamp copied into a fixed pose's bytes and one publish; magnetometer
-    messages are taken and dropped.
+    (inputs best effort, depth ``SUBSCRIPTION_DEPTH``; ``attitude/pose`` ``reliability``
+    (the node's ``output_reliability``), depth ``OUTPUT_DEPTH``), the EventsExecutor spun as
+    the node spins it (``node_io.spin``), and per IMU message only the stamp copied into a
+    fixed pose's bytes and one publish; magnetometer messages are taken and dropped.
     """
     import rclpy
     from geometry_msgs.msg import PoseStamped
@@ -303,7 +304,10 @@ def floor_node(ns):
     node = rclpy.create_node('floor', namespace=ns)
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=enode.SUBSCRIPTION_DEPTH,
                      reliability=ReliabilityPolicy.BEST_EFFORT)
-    pub = node.create_publisher(PoseStamped, 'attitude/pose', enode.OUTPUT_DEPTH)
+    out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=enode.OUTPUT_DEPTH,
+                         reliability=ReliabilityPolicy.RELIABLE if reliability == 'reliable'
+                         else ReliabilityPolicy.BEST_EFFORT)
+    pub = node.create_publisher(PoseStamped, 'attitude/pose', out_qos)
     pose = bytearray(encode_stamped([0], 'world', [[0.0] * 6 + [1.0]], POSE)[0])
 
     def on_imu(data):
@@ -321,14 +325,31 @@ def floor_node(ns):
         rclpy.try_shutdown()
 
 
-def _start_node(ns, env, message_path, executor):
+def _start_node(ns, env, message_path, executor, reliability='reliable'):
     if message_path == 'floor':
-        return subprocess.Popen([sys.executable, __file__, '--floor', ns], env=env,
-                                cwd=str(REPO))
+        return subprocess.Popen([sys.executable, __file__, '--floor', ns, reliability],
+                                env=env, cwd=str(REPO))
     return subprocess.Popen(
         [sys.executable, '-m', 'estimator.node', '--ros-args', '-r', f'__ns:={ns}',
-         '-p', f'message_path:={message_path}', '-p', f'executor:={executor}'],
+         '-p', f'message_path:={message_path}', '-p', f'executor:={executor}',
+         '-p', f'output_reliability:={reliability}'],
         env=env, cwd=str(REPO))
+
+
+def parse_config(config):
+    """Return (message_path, executor, output reliability) of a ``--configs`` entry.
+
+    :param config: ``message_path:executor`` or ``message_path:executor:reliability``
+        (``reliable``, the default, or ``best_effort``).
+    :raises ValueError: for another form.
+    """
+    parts = config.split(':')
+    if len(parts) == 2:
+        parts.append('reliable')
+    if len(parts) != 3 or parts[2] not in ('reliable', 'best_effort'):
+        raise ValueError(f'--configs entries are message_path:executor[:reliable|best_effort], '
+                         f'got {config!r}')
+    return tuple(parts)
 
 
 def _stop(proc):
@@ -342,10 +363,14 @@ def callback_costs(n=2000):
 
     Per message: what the executor and the callback do without DDS and the executor's wait:
     for ``objects`` rclpy's deserialisation (the executor's take) and ``_on_imu``, for ``raw``
-    ``_on_imu_raw`` of the bytes; both publish their outputs (serialised, no subscriber).
+    ``_on_imu_raw`` of the bytes; both publish their two outputs to a subscriber in this
+    process (serialised and written; the sink is never spun). ``raw_unread``: the raw path
+    with nobody subscribed to either output (the node then skips them: ``node_io.Listened``).
     ``core``: ``EstimatorCore`` alone on ready messages (the filter's share). A magnetometer
     message goes with every tenth IMU message, as in the live runs.
     """
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
     from rclpy.parameter import Parameter
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import Imu, MagneticField
@@ -373,9 +398,22 @@ def callback_costs(n=2000):
             core.on_mag(mag_msgs[k], now_ns=k)
         core.on_imu(msgs[k], now_ns=k)
     out = {'core': 1e6 * (time.process_time() - c0) / n}
-    for path in ('objects', 'raw'):
-        node = node_class()(namespace=f'/bench_cost_{os.getpid()}', parameter_overrides=[
+    for key in ('objects', 'raw', 'raw_unread'):
+        path = key.split('_')[0]
+        ns = f'/bench_cost_{os.getpid()}_{key}'
+        node = node_class()(namespace=ns, parameter_overrides=[
             Parameter('message_path', value=path)])
+        sink = None
+        if key != 'raw_unread':
+            sink = rclpy.create_node('bench_sink', namespace=ns)
+            sink.create_subscription(PoseStamped, 'attitude/pose', lambda data: None, 10,
+                                     raw=True)
+            sink.create_subscription(Imu, 'imu/data', lambda data: None, 10, raw=True)
+            deadline = time.monotonic() + 30.0
+            while node._pose_listened.count == 0 or node._imu_listened.count == 0:
+                rclpy.spin_once(node, timeout_sec=0.1)  # the matched events
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f'{key}: the sink did not match the outputs')
         try:
             c0 = time.process_time()
             for k in range(n):
@@ -387,11 +425,13 @@ def callback_costs(n=2000):
                     if k % 10 == 0:
                         node._on_mag(deserialize_message(mags[k], MagneticField))
                     node._on_imu(deserialize_message(imus[k], Imu))
-            out[path] = 1e6 * (time.process_time() - c0) / n
+            out[key] = 1e6 * (time.process_time() - c0) / n
             if node.core.imu_count != n:
-                raise RuntimeError(f'{path}: {node.core.imu_count} of {n} IMU messages used')
+                raise RuntimeError(f'{key}: {node.core.imu_count} of {n} IMU messages used')
         finally:
             node.destroy_node()
+            if sink is not None:
+                sink.destroy_node()
     return out
 
 
@@ -454,10 +494,10 @@ def executor_costs(n=3000):
 
 def run_config(config, args, env, tmp):
     """Measure one ``message_path:executor`` configuration; return its results and best rate."""
-    message_path, executor = config.split(':')
-    ns = f'/bench_node_{os.getpid()}_{message_path}_{executor}'
-    node = _start_node(ns, env, message_path, executor)
-    listener = PoseListener(ns)
+    message_path, executor, reliability = parse_config(config)
+    ns = f'/bench_node_{os.getpid()}_{message_path}_{executor}_{reliability}'
+    node = _start_node(ns, env, message_path, executor, reliability)
+    listener = PoseListener(ns, reliability)
     results, best = [], None
     try:
         # The node up and its pose publisher matched before anything is measured: its
@@ -495,7 +535,7 @@ def main(argv=None):
         publish(ns, int(rate), float(duration), out)
         return 0
     if argv and argv[0] == '--floor':
-        floor_node(argv[1])
+        floor_node(*argv[1:3])
         return 0
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--duration', type=float, default=60.0, help='s at --rate (default 60)')
@@ -504,16 +544,19 @@ def main(argv=None):
                     help='IMU rates tried after the main run, until one drops messages')
     ap.add_argument('--ramp-duration', type=float, default=10.0)
     ap.add_argument('--configs', nargs='+', default=['objects:single_threaded', 'raw:events'],
-                    help='message_path:executor of each node measured (default: old and new); '
-                    "floor:events is the issue's floor, a node that only copies the stamp "
-                    'into a fixed pose')
+                    help='message_path:executor[:reliable|best_effort] of each node measured '
+                    "(default: old and new; the third field is the node's output_reliability, "
+                    "default reliable); floor:events is the issue's floor, a node that only "
+                    'copies the stamp into a fixed pose')
     ap.add_argument('--domain-id', type=int, default=87)
     ap.add_argument('--costs-only', action='store_true',
                     help='measure only the in-process costs of the callbacks and executors')
     args = ap.parse_args(argv)
     for c in args.configs:
-        if c.count(':') != 1:
-            ap.error(f'--configs entries are message_path:executor, got {c!r}')
+        try:
+            parse_config(c)
+        except ValueError as e:
+            ap.error(str(e))
 
     env = _ros_env(args.domain_id)
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
@@ -526,7 +569,8 @@ def main(argv=None):
         print(f'callbacks in-process (no DDS, no executor wait), CPU per IMU message: '
               f'objects {costs["objects"]:.0f} us, raw {costs["raw"]:.0f} us '
               f'({costs["raw"] / costs["objects"]:.2f} x), of which EstimatorCore alone '
-              f'{costs["core"]:.0f} us', flush=True)
+              f'{costs["core"]:.0f} us; raw with neither output subscribed '
+              f'{costs["raw_unread"]:.0f} us', flush=True)
         costs = executor_costs()
         print(f'executors in-process (raw messages taken and dispatched to a counting '
               f'callback), CPU per message: single_threaded {costs["single_threaded"]:.0f} us, '

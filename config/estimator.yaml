@@ -242,6 +242,11 @@
     # Reliability of the IMU and magnetometer subscriptions (best_effort | reliable)
     #   (read-only)
     qos_reliability: best_effort
+    # Reliability of the attitude/pose and imu/data writers: reliable (the ROS default; every
+    #   subscriber matches it) or best_effort (no acknowledgements: less CPU on a small
+    #   computer; a subscriber asking for reliable does not match it); /tf stays reliable
+    #   (best_effort | reliable) (read-only)
+    output_reliability: reliable
     # Diagnostics WARN when the covariance trace exceeds this (the default initial covariance
     #   has a trace of about 0.12)
     trace_warn_threshold: 0.2

@@ -11,7 +11,9 @@ Topics (REP 145, relative names, remappable):
 - publishes ``attitude/pose`` (geometry_msgs/PoseStamped, stamp = the IMU stamp,
   frame_id = ``world_frame_id``), ``imu/data`` (the input Imu with orientation and its
   covariance filled in), ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) and, with
-  ``publish_tf``, ``/tf`` (tf2_msgs/TFMessage: world frame -> body frame);
+  ``publish_tf``, ``/tf`` (tf2_msgs/TFMessage: world frame -> body frame); ``attitude/pose``
+  and ``imu/data`` are reliable (or best effort, per ``output_reliability``), each written
+  only while a subscription matches it (``node_io.Listened``);
 - with a mounting (``mounting_*``) the orientation and the output Imu are the vehicle body's
   (``body_frame_id``), not the IMU's (:mod:`estimator.mounting`);
 - serves ``~/reset`` (std_srvs/Trigger): re-initialise from the next samples.
@@ -182,6 +184,7 @@ def parameter_table():
 def _make_node_class():
     """Build the rclpy node class (rclpy is imported only when the node runs)."""
     import rclpy
+    from rclpy.event_handler import PublisherEventCallbacks
     from rclpy.node import Node
     from rclpy.qos import (HistoryPolicy, QoSDurabilityPolicy, QoSProfile,
                            ReliabilityPolicy)
@@ -192,7 +195,7 @@ def _make_node_class():
     from std_srvs.srv import Trigger
 
     from estimator.core import EstimatorCore
-    from estimator.node_io import ObjectCodec, PublishGate, RawCodec
+    from estimator.node_io import Listened, ObjectCodec, PublishGate, RawCodec
     from estimator.settings import settings_from_parameters
 
     class AttitudeEstimatorNode(Node):
@@ -229,8 +232,23 @@ def _make_node_class():
                              durability=QoSDurabilityPolicy.VOLATILE)
             # 0.1 s of history at 1 kHz: a reliable subscriber (a recorder) that falls behind
             # under load gets what DDS must send again (depth 10 lost estimates in tests).
-            self._pose_pub = self.create_publisher(PoseStamped, POSE_TOPIC, OUTPUT_DEPTH)
-            self._imu_pub = self.create_publisher(Imu, IMU_OUT_TOPIC, OUTPUT_DEPTH)
+            out_qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=OUTPUT_DEPTH,
+                reliability=ReliabilityPolicy.RELIABLE
+                if node_settings.output_reliability == 'reliable'
+                else ReliabilityPolicy.BEST_EFFORT,
+                durability=QoSDurabilityPolicy.VOLATILE)
+            self._out_qos = out_qos
+            # An output nobody subscribes to is not serialised nor written (Listened).
+            self._pose_listened, self._imu_listened = Listened(), Listened()
+            self._pose_pub = self.create_publisher(
+                PoseStamped, POSE_TOPIC, out_qos, event_callbacks=PublisherEventCallbacks(
+                    matched=self._pose_listened.on_matched))
+            self._imu_pub = self.create_publisher(
+                Imu, IMU_OUT_TOPIC, out_qos, event_callbacks=PublisherEventCallbacks(
+                    matched=self._imu_listened.on_matched))
+            self._pose_listened.publisher = self._pose_pub
+            self._imu_listened.publisher = self._imu_pub
             self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
             self._mag_msg_class = MagneticField
             self._qos = qos
@@ -428,10 +446,12 @@ def _make_node_class():
             if not estimated or not self._gate.due(got[0], ns.publish_every_n,
                                                    ns.publish_max_rate):
                 return
-            with self._pose_handle:
-                self._pose_handle.publish_raw(raw.pose_of(data))
-            with self._imu_handle:
-                self._imu_handle.publish_raw(raw.imu_of(data))
+            if self._pose_listened.any():
+                with self._pose_handle:
+                    self._pose_handle.publish_raw(raw.pose_of(data))
+            if self._imu_listened.any():
+                with self._imu_handle:
+                    self._imu_handle.publish_raw(raw.imu_of(data))
 
         def _on_imu_raw_messages(self, data):
             """Filter and publish raw Imu bytes through message objects (the general case)."""
@@ -489,7 +509,19 @@ def _make_node_class():
             pose.header.frame_id = self._world_frame_id
             o = pose.pose.orientation
             o.x, o.y, o.z, o.w = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-            self._pose_pub.publish(pose)
+            if self._pose_listened.any():
+                self._pose_pub.publish(pose)
+            if self._imu_listened.any():
+                self._publish_imu(msg, est)
+            self._publish_tf(msg, est, o)
+
+        def _publish_imu(self, msg, est):
+            """Publish the output Imu: the input message with the estimate written into it.
+
+            :param msg: the input ``sensor_msgs/Imu`` (rclpy class; reused as the output).
+            :param est: its ``ImuEstimate`` in the body frame.
+            """
+            q = est.orientation
             out = msg
             out.orientation.x, out.orientation.y = float(q[0]), float(q[1])
             out.orientation.z, out.orientation.w = float(q[2]), float(q[3])
@@ -506,6 +538,14 @@ def _make_node_class():
                     float(v) for v in est.linear_acceleration_covariance]
             out.header.frame_id = est.frame_id
             self._imu_pub.publish(out)
+
+        def _publish_tf(self, msg, est, o):
+            """Publish the estimate's world -> body transform on ``/tf`` when ``publish_tf``.
+
+            :param msg: the input ``sensor_msgs/Imu`` (its header stamp is the transform's).
+            :param est: its ``ImuEstimate`` in the body frame (the child frame's id).
+            :param o: the pose's orientation (geometry_msgs/Quaternion, world <- body).
+            """
             if self._tf_pub is not None:
                 tf_message, transform_stamped = self._tf_classes
                 t = transform_stamped()

@@ -293,6 +293,33 @@ class PublishGate:
         return (self.published - n0) * 1e9 / (now_ns - t0)
 
 
+class Listened:
+    """Tell whether a publisher has a matched subscription, at no cost while it has one.
+
+    The node skips serialising and writing an output nobody subscribes to (on a small
+    computer the unread ``imu/data`` of a vehicle that only uses the pose is a few percent of
+    a core at 1 kHz). The publisher's matched events (``PublisherEventCallbacks(matched=
+    self.on_matched)``) keep ``count``; while it is 0 each ``any`` call asks the publisher
+    itself (about 1 us), so that a subscriber matched before its event was taken (both come
+    through the executor) still gets every estimate from its match on.
+    """
+
+    def __init__(self):
+        """Start with no subscription known."""
+        self.count = 0
+        self.publisher = None
+
+    def on_matched(self, info):
+        """Take a matched event: ``info.current_count`` subscriptions now match."""
+        self.count = int(info.current_count)
+
+    def any(self):
+        """Return True when the publisher (set in ``publisher``) has a matched subscription."""
+        if self.count > 0:
+            return True
+        return self.publisher.get_subscription_count() > 0
+
+
 def make_executor(name, context=None):
     """Return a new executor of ``name`` (one of ``EXECUTORS``).
 

@@ -433,6 +433,12 @@ class NodeSettings(_Validated):
     qos_reliability: str = setting(
         'best_effort', 'Reliability of the IMU and magnetometer subscriptions',
         choices=QOS_RELIABILITIES, read_only=True)
+    output_reliability: str = setting(
+        'reliable', 'Reliability of the attitude/pose and imu/data writers: reliable (the ROS '
+        'default; every subscriber matches it) or best_effort (no acknowledgements: less CPU '
+        'on a small computer; a subscriber asking for reliable does not match it); /tf stays '
+        'reliable',
+        choices=QOS_RELIABILITIES, read_only=True)
     trace_warn_threshold: float = setting(
         0.2, 'Diagnostics WARN when the covariance trace exceeds this (the default initial '
         'covariance has a trace of about 0.12)', low=0.0, high=1e6)

@@ -7,6 +7,8 @@ of the same bytes-before-the-doubles with two struct calls: it must accept exact
 ``on_imu`` does: the same estimate, counters and log lines, also for messages the rules count.
 """
 
+import time
+
 import numpy as np
 import pytest
 
@@ -113,6 +115,7 @@ def test_raw_publish_keeps_the_publisher_handle_guard():
     it raises ``InvalidHandle`` instead.
     """
     import rclpy
+    from geometry_msgs.msg import PoseStamped
     from rclpy.exceptions import InvalidHandle
 
     from estimator.node import node_class
@@ -125,6 +128,12 @@ def test_raw_publish_keeps_the_publisher_handle_guard():
         published = []
         handle = node._pose_handle
         try:
+            # A subscriber: an output nobody subscribes to is not written at all.
+            node.create_subscription(PoseStamped, 'attitude/pose', lambda m: None, 10)
+            deadline = time.monotonic() + 30.0
+            while node._pose_pub.get_subscription_count() == 0:
+                assert time.monotonic() < deadline, 'the subscription never matched'
+                time.sleep(0.01)
             node._pose_handle = _Recording(handle, published)
             for i in range(3):
                 node._on_imu_raw(_raw(T0 + i * 10_000_000, 'imu', rng))
