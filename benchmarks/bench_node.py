@@ -197,13 +197,19 @@ def publish(ns, rate, duration, out_path, mag_every=10):
 # --- measuring process -----------------------------------------------------------------------
 
 class PoseListener:
-    """Subscribe to ``<ns>/attitude/pose``; record (stamp ns, receipt ns) of every pose."""
+    """Subscribe to ``<ns>/attitude/pose``; record (stamp ns, receipt ns) of every pose.
+
+    Spun by an EventsExecutor (``spin_once`` with a timeout, see ``node_io.spin``): the
+    SingleThreadedExecutor takes about 200 us of CPU per message, a core at 5 kHz, which made
+    this process, not the node, the limit of the ramp.
+    """
 
     def __init__(self, ns, reliability='reliable'):
         import rclpy
         from geometry_msgs.msg import PoseStamped
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        from estimator import node_io
 
         self.node = rclpy.create_node('bench_listener', namespace=ns)
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -212,7 +218,7 @@ class PoseListener:
         self.records = []
         self.sub = self.node.create_subscription(PoseStamped, 'attitude/pose', self._on_pose,
                                                  qos, raw=True)
-        self.executor = SingleThreadedExecutor()
+        self.executor = node_io.make_executor('events')
         self.executor.add_node(self.node)
         self._stop = False
         self.thread = threading.Thread(target=self._spin, daemon=True)
@@ -235,6 +241,7 @@ class PoseListener:
     def close(self):
         self._stop = True
         self.thread.join(timeout=2.0)
+        self.executor.shutdown()
         self.node.destroy_node()
 
 
