@@ -372,6 +372,15 @@ class FilterSettings(_Validated):
         'with the rate and corrected with every update, so that a scale error seen while an '
         'axis is horizontal also stops the heading drift when it is vertical; 0 = off',
         unit='1', low=0.0, high=0.1)
+    published_gyro_scale_sigma: float = setting(
+        0.0, 'Published covariance only (a consider term, the filter and its P are unchanged): '
+        'the standard deviation of an unestimated gyro scale-factor error s per sensor axis; '
+        "the attitude's sensitivity V to s is propagated with the rate and corrected with "
+        'every update (as for gyro_scale_sigma, nothing is learned) and sigma^2 C^T (4 V_q '
+        'V_q^T) C is added to the published orientation covariance, so that the heading '
+        'variance grows with the net rotation about the vertical while nothing observes the '
+        'heading (6D, a rejected magnetometer) and shrinks as the magnetometer corrects it; '
+        '0 = off', unit='1', low=0.0, high=0.1)
 
 
 @dataclass(frozen=True)

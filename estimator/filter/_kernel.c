@@ -343,6 +343,11 @@ static const int reset_zero_f[] = {SF_ACCEL_EXTERNAL_POWER};
 
 #define COUNT_OF(a) ((int)(sizeof(a) / sizeof((a)[0])))
 
+/* reference.scale_tracked: the sensitivity V to the gyro scale errors is propagated (the
+ * online estimate, or the published covariance's consider term alone). */
+#define SCALE_TRACKED(s) (PA_((s), GYRO_SCALE_SIGMA) > 0.0 \
+                          || PA_((s), PUBLISHED_GYRO_SCALE_SIGMA) > 0.0)
+
 /* reference._scale_reset: the online gyro scale s = 0, V = 0, P_s = gyro_scale_sigma^2 I. */
 static void scale_reset(Set *s)
 {
@@ -863,7 +868,7 @@ static void filter_predict(Set *s, const double *y_raw, double dt, int bridge)
     if (s->sw[SW_REST_DETECTION]) rest_gyro_window(s, y, dt);
     if (s->sw[SW_USE_MAG] && PA_(s, MAG_NEW_FIELD_TIME) > 0.0) mag_rotation_window(s, y, dt);
     propagate_covariance(s, w0, w1, w2, dt);
-    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0)
+    if (SCALE_TRACKED(s))
         scale_propagate(s, w0, w1, w2, w0 + bg[0], w1 + bg[1], w2 + bg[2], dt);
     if (PA_(s, GYRO_RATE_NOISE) > 0.0) add_rate_noise(s, w0, w1, w2, dt);
 }
@@ -962,7 +967,7 @@ static Update correct(Set *s, const double *z, const double *hp, const double *s
             kg[3 * j + 1] = b1[j] * i11 + b2[j] * i21;
             kg[3 * j + 2] = b2[j] * i22;
         }
-        scale_update(s, kg, hv, sv, z, 1, dx);
+        scale_update(s, kg, hv, sv, z, PA_(s, GYRO_SCALE_SIGMA) > 0.0, dx);
     }
     joseph_rank3(p, b0, b1, b2);
     apply_error(s, dx, 1);
@@ -1000,7 +1005,7 @@ static void rest_accel_window(Set *s, const double *y, double dt)
                 r[3 * i + j] = (i == j) ? rz : 0.0;
             }
         res = correct(s, z, hp, sf, r, 0.0, RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE, RS_OK,
-                      PA_(s, GYRO_SCALE_SIGMA) > 0.0 ? s->f + SF_GYRO_SCALE_SENSITIVITY + 9
+                      SCALE_TRACKED(s) ? s->f + SF_GYRO_SCALE_SENSITIVITY + 9
                                                      : NULL);   /* H V = V[3:6] */
         if (res.accepted) I_(s, ZERO_RATE_UPDATES) += 1;
     }
@@ -1191,7 +1196,7 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov,
         for (k = 0; k < 9; k++) s0[k] = sf[k] + r[k];
         adapt_external_accel(s, z, s0, r);
     }
-    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0) {   /* H V = [h x] V[0:3] + V[6:9] */
+    if (SCALE_TRACKED(s)) {   /* H V = [h x] V[0:3] + V[6:9] */
         const double *v = s->f + SF_GYRO_SCALE_SENSITIVITY;
         for (j = 0; j < 3; j++) {
             hv[j] = (-h[2] * v[3 + j] + h[1] * v[6 + j]) + v[18 + j];
@@ -1200,7 +1205,7 @@ static Update filter_update_accel(Set *s, const double *y_in, const double *cov,
         }
     }
     out = correct(s, z, hp, sf, r, gate, RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE,
-                  RS_ACCEL_NIS_GATE, PA_(s, GYRO_SCALE_SIGMA) > 0.0 ? hv : NULL);
+                  RS_ACCEL_NIS_GATE, SCALE_TRACKED(s) ? hv : NULL);
     if (out.reason == RS_ACCEL_NIS_GATE) I_(s, SKIPPED_NIS) += 1;
     if (!gap_check) accel_gate_after(s, gate, out.nis);
     return out;
@@ -1378,7 +1383,7 @@ static Update correct_heading(Set *s, const double *z, const double *c, const do
             p[18 + j] = zz; p[9 * j + 2] = zz;
         }
     }
-    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0) {  /* online gyro scale (reference._scale_update,
+    if (SCALE_TRACKED(s)) {  /* online gyro scale (reference._scale_update,
                                               * not learning): V <- V - K [h x] V[0:3] */
         double *v = s->f + SF_GYRO_SCALE_SENSITIVITY;
         for (j = 0; j < 3; j++) {
@@ -1895,6 +1900,26 @@ static void scale_published_covariance(const Set *s, double *out)
         for (j = 0; j < 3; j++) out[3 * i + j] *= d[i] * d[j];
 }
 
+/* reference.consider_scale: the published covariance plus sigma^2 W W^T, W = 2 C^T V_q (the
+ * attitude rows of the sensitivity to the gyro scale errors in world axes), sigma =
+ * published_gyro_scale_sigma; 0: unchanged. */
+static void add_consider_scale(const Set *s, double *out)
+{
+    double sig = s->pa[PA_PUBLISHED_GYRO_SCALE_SIGMA], c[9], w[9], k;
+    const double *v = s->f + SF_GYRO_SCALE_SENSITIVITY;
+    int i, j;
+    if (!(sig > 0.0)) return;
+    dcm(s->f + SF_Q, c);
+    for (i = 0; i < 3; i++)                                   /* W = C^T V_q */
+        for (j = 0; j < 3; j++)
+            w[3 * i + j] = (c[i] * v[j] + c[3 + i] * v[3 + j]) + c[6 + i] * v[6 + j];
+    k = 4.0 * sig * sig;
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++)
+            out[3 * i + j] += k * ((w[3 * i] * w[3 * j] + w[3 * i + 1] * w[3 * j + 1])
+                                   + w[3 * i + 2] * w[3 * j + 2]);
+}
+
 static void write_record(const Set *s, double *rec, int mode)
 {
     const double *f = s->f;
@@ -1903,6 +1928,7 @@ static void write_record(const Set *s, double *rec, int mode)
     if (mode == 1) return;
     orientation_covariance_world(s, rec + RE_ORIENTATION_COVARIANCE);
     scale_published_covariance(s, rec + RE_ORIENTATION_COVARIANCE);
+    add_consider_scale(s, rec + RE_ORIENTATION_COVARIANCE);
     for (k = 0; k < 3; k++) {
         rec[RE_ATTITUDE_SIGMA + k] = 2.0 * sqrt(f[SF_P + 10 * k]);
         rec[RE_GYRO_BIAS + k] = f[SF_GYRO_BIAS + k];
@@ -2284,6 +2310,7 @@ static PyObject *covariance(PyObject *self, PyObject *const *args, Py_ssize_t na
     if (b == NULL) return NULL;
     orientation_covariance_world(&b->s, c);
     scale_published_covariance(&b->s, c);
+    add_consider_scale(&b->s, c);
     return Py_BuildValue("(ddddddddd)", c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]);
 }
 

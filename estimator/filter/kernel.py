@@ -519,8 +519,9 @@ class KernelEKF:
         """Return the attitude error covariance about the world axes, rad^2, shape (3, 3).
 
         ``C^T (4 P_qe) C`` with ``C = C(q)``, with the published factors
-        (``published_tilt_variance_scale``, ``published_heading_variance_scale``) as the kernel
-        records it with every estimate: the kernel's own function on the kernel backend (the
+        (``published_tilt_variance_scale``, ``published_heading_variance_scale``) and the
+        consider term of ``published_gyro_scale_sigma`` (``reference.consider_scale``) as the
+        kernel records it with every estimate: the kernel's own function on the kernel backend (the
         diagnostics ask for it per report), the same formula in numpy on the reference's.
         """
         if self._bound is not None:
@@ -531,4 +532,6 @@ class KernelEKF:
         scale = reference.published_scale(self.settings)
         if scale is not None:
             out = out * scale
+        out = reference.consider_scale(self._f[self._sl['q']], self._fv(
+            'gyro_scale_sensitivity').reshape(9, 3), self.settings, out)
         return 0.5 * (out + out.T)

@@ -611,10 +611,19 @@ def filter_predict(st, gyro, dt, bridge=False):
         _mag_rotation_window(st, gyro, dt)
     f = transition(w, dt, sw.a_matrix_block == 'skew')
     x.P = _symmetric(f @ x.P @ f.T + process_noise(dt, st.c, sw.process_noise == 'continuous'))
-    if st.p.gyro_scale_sigma > 0.0:
+    if scale_tracked(st.p):
         _scale_propagate(st, f, w + bg)
     if st.p.gyro_rate_noise > 0.0:
         _add_rate_noise(st, w, dt)
+
+
+def scale_tracked(p):
+    """Return True when the sensitivity ``V`` to the gyro scale errors is propagated.
+
+    ``gyro_scale_sigma`` (the online estimate) or ``published_gyro_scale_sigma`` (its consider
+    term in the published covariance, learning nothing) above 0.
+    """
+    return p.gyro_scale_sigma > 0.0 or p.published_gyro_scale_sigma > 0.0
 
 
 def gyro_scale_on(p):
@@ -863,9 +872,13 @@ def _apply_gain(st, k, h, r, z, learn=True):
     """Apply the gain ``K`` (9, 3): Joseph's form for ``P``, then the reset with ``K z``.
 
     With the online gyro scale (``gyro_scale_sigma``) the correction is ``_scale_update``'s
-    (``learn``: see there).
+    (``learn``: see there); with ``published_gyro_scale_sigma`` alone it corrects ``V`` and
+    learns nothing.
     """
-    dx = _scale_update(st, k, h, r, z, learn) if st.p.gyro_scale_sigma > 0.0 else k @ z
+    if scale_tracked(st.p):
+        dx = _scale_update(st, k, h, r, z, learn and st.p.gyro_scale_sigma > 0.0)
+    else:
+        dx = k @ z
     st.x.P = _joseph(st.x.P, k, h, r)
     _apply_error(st, dx)
 
@@ -1626,6 +1639,23 @@ def published_scale(p):
     return np.outer(d, d)
 
 
+def consider_scale(q, v, p, cov):
+    """Return the published covariance ``cov`` plus the gyro scale's consider term.
+
+    ``sigma^2 C^T (4 V_q V_q^T) C`` (world axes), ``sigma = published_gyro_scale_sigma``,
+    ``V_q`` the half-angle rows of the sensitivity to the scale errors (issue 17: a scale
+    error nothing estimates turns the attitude by ``V s``); ``cov`` itself when it is 0.
+
+    :param q: the attitude [x, y, z, w] (4,); ``v``: the sensitivity ``V`` (9, 3).
+    :param p: the set's params; ``cov``: (3, 3) rad^2, world axes.
+    """
+    sig = p.published_gyro_scale_sigma
+    if sig <= 0.0:
+        return cov
+    w = dcm(q).T @ v[0:3]
+    return cov + (4.0 * sig * sig) * (w @ w.T)
+
+
 def write_record(x, out, mode, p):
     """Write the estimate of set state ``x`` into ``out`` (``layout.RECORD`` or ``RECORD_Q``).
 
@@ -1645,7 +1675,8 @@ def write_record(x, out, mode, p):
     rec.q = x.q
     cov = cm.T @ (4.0 * pm[0:3, 0:3]) @ cm
     scale = published_scale(p)
-    rec.orientation_covariance = cov if scale is None else cov * scale
+    rec.orientation_covariance = consider_scale(x.q, x.gyro_scale_sensitivity, p,
+                                                cov if scale is None else cov * scale)
     rec.attitude_sigma = 2.0 * np.sqrt(np.diag(pm)[0:3])
     rec.trace_P = np.trace(pm)
     rec.gyro_bias = x.gyro_bias
