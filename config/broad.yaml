@@ -54,6 +54,17 @@
 #   2.111, 9D 1.394 -> 1.387, BROAD inclination 0.537 -> 0.533 (30 loses: 9D 2.05 -> 2.48);
 #   leave-one-out over the grid 6D 2.143, 9D 1.486, inclination 0.547. The y axis is left at
 #   1: a larger y reading made the 6D heading worse wherever it mattered (y 1.004: 6D 2.97).
+# - the published covariance's gyro scale term (issue 17; the filter, its P and the estimate
+#   are unchanged): the scale error the calibration leaves is 0.05-0.4 % per trial (the 6D
+#   heading error is s times the net rotation about the vertical, residual 0.2-1.2 deg), so
+#   0.003^2 times the attitude's sensitivity to it (propagated with the rate, corrected by
+#   every update) is added (published_gyro_scale_sigma), and the heading part of P is halved
+#   (published_heading_variance_scale 0.5: P's heading, mag_noise 2e-5 T, is 2x the error
+#   pooled over the ten; the term now covers the fast trials that a factor below 1 made
+#   overconfident). Chosen on a grid (sigma 0-0.004, factor 0.5 / 0.7 / 1) by the trials
+#   meeting both honesty goals in 9D and 6D; leave-one-out picks the same point for every
+#   trial. Met (>= 90 % in the 95 % band, trace ratio 0.5-2): 9D 3 -> 5, 6D 2 -> 4 of ten
+#   (README "Tilt ...": per trial).
 /**:
   ros__parameters:
     world_frame: enu
@@ -93,3 +104,5 @@
     published_tilt_variance_scale: 0.13
     gyro_scale_x: 1.0005
     gyro_scale_z: 1.0005
+    published_heading_variance_scale: 0.5
+    published_gyro_scale_sigma: 0.003
