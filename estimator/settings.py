@@ -381,6 +381,13 @@ class FilterSettings(_Validated):
         'variance grows with the net rotation about the vertical while nothing observes the '
         'heading (6D, a rejected magnetometer) and shrinks as the magnetometer corrects it; '
         '0 = off', unit='1', low=0.0, high=0.1)
+    published_accel_bias_sigma: float = setting(
+        0.0, 'Published covariance only (a consider term, the filter and its P are unchanged): '
+        'the standard deviation per axis of an accelerometer bias the filter does not '
+        'estimate (frozen: accel_bias_noise 0 and a tiny initial_accel_bias_sigma); '
+        '(sigma / gravity)^2 is added to the published tilt variance about each horizontal '
+        "world axis, the tilt the accelerometer's corrections settle to (b_horizontal / g); "
+        '0 = off', unit='m/s^2', low=0.0, high=10.0)
 
 
 @dataclass(frozen=True)

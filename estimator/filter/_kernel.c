@@ -1900,24 +1900,32 @@ static void scale_published_covariance(const Set *s, double *out)
         for (j = 0; j < 3; j++) out[3 * i + j] *= d[i] * d[j];
 }
 
-/* reference.consider_scale: the published covariance plus sigma^2 W W^T, W = 2 C^T V_q (the
+/* reference.consider_terms: the published covariance plus sigma^2 W W^T, W = 2 C^T V_q (the
  * attitude rows of the sensitivity to the gyro scale errors in world axes), sigma =
- * published_gyro_scale_sigma; 0: unchanged. */
-static void add_consider_scale(const Set *s, double *out)
+ * published_gyro_scale_sigma, and (published_accel_bias_sigma / gravity)^2 on the two
+ * horizontal world axes; both 0: unchanged. */
+static void add_consider_terms(const Set *s, double *out)
 {
-    double sig = s->pa[PA_PUBLISHED_GYRO_SCALE_SIGMA], c[9], w[9], k;
+    double sig = s->pa[PA_PUBLISHED_GYRO_SCALE_SIGMA], sb = s->pa[PA_PUBLISHED_ACCEL_BIAS_SIGMA];
+    double c[9], w[9], k;
     const double *v = s->f + SF_GYRO_SCALE_SENSITIVITY;
     int i, j;
-    if (!(sig > 0.0)) return;
-    dcm(s->f + SF_Q, c);
-    for (i = 0; i < 3; i++)                                   /* W = C^T V_q */
-        for (j = 0; j < 3; j++)
-            w[3 * i + j] = (c[i] * v[j] + c[3 + i] * v[3 + j]) + c[6 + i] * v[6 + j];
-    k = 4.0 * sig * sig;
-    for (i = 0; i < 3; i++)
-        for (j = 0; j < 3; j++)
-            out[3 * i + j] += k * ((w[3 * i] * w[3 * j] + w[3 * i + 1] * w[3 * j + 1])
-                                   + w[3 * i + 2] * w[3 * j + 2]);
+    if (sig > 0.0) {
+        dcm(s->f + SF_Q, c);
+        for (i = 0; i < 3; i++)                               /* W = C^T V_q */
+            for (j = 0; j < 3; j++)
+                w[3 * i + j] = (c[i] * v[j] + c[3 + i] * v[3 + j]) + c[6 + i] * v[6 + j];
+        k = 4.0 * sig * sig;
+        for (i = 0; i < 3; i++)
+            for (j = 0; j < 3; j++)
+                out[3 * i + j] += k * ((w[3 * i] * w[3 * j] + w[3 * i + 1] * w[3 * j + 1])
+                                       + w[3 * i + 2] * w[3 * j + 2]);
+    }
+    if (sb > 0.0) {
+        k = pow(sb / s->pa[PA_GRAVITY], 2.0);
+        out[0] += k;
+        out[4] += k;
+    }
 }
 
 static void write_record(const Set *s, double *rec, int mode)
@@ -1928,7 +1936,7 @@ static void write_record(const Set *s, double *rec, int mode)
     if (mode == 1) return;
     orientation_covariance_world(s, rec + RE_ORIENTATION_COVARIANCE);
     scale_published_covariance(s, rec + RE_ORIENTATION_COVARIANCE);
-    add_consider_scale(s, rec + RE_ORIENTATION_COVARIANCE);
+    add_consider_terms(s, rec + RE_ORIENTATION_COVARIANCE);
     for (k = 0; k < 3; k++) {
         rec[RE_ATTITUDE_SIGMA + k] = 2.0 * sqrt(f[SF_P + 10 * k]);
         rec[RE_GYRO_BIAS + k] = f[SF_GYRO_BIAS + k];
@@ -2310,7 +2318,7 @@ static PyObject *covariance(PyObject *self, PyObject *const *args, Py_ssize_t na
     if (b == NULL) return NULL;
     orientation_covariance_world(&b->s, c);
     scale_published_covariance(&b->s, c);
-    add_consider_scale(&b->s, c);
+    add_consider_terms(&b->s, c);
     return Py_BuildValue("(ddddddddd)", c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]);
 }
 

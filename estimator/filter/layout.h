@@ -2,7 +2,7 @@
 #ifndef ESTIMATOR_FILTER_LAYOUT_H
 #define ESTIMATOR_FILTER_LAYOUT_H
 
-#define LAYOUT_HASH "9ece4123f8c6407f"
+#define LAYOUT_HASH "705de511ae21a2ce"
 
 /* SW: int64 */
 #define SW_WORLD_FRAME 0  /* () index into enu/ned/nwu [code] */
@@ -80,7 +80,8 @@
 #define PA_GYRO_SCALE_Z 43  /* () FilterSettings [1] */
 #define PA_GYRO_SCALE_SIGMA 44  /* () FilterSettings [1] */
 #define PA_PUBLISHED_GYRO_SCALE_SIGMA 45  /* () FilterSettings [1] */
-#define PA_SIZE 46
+#define PA_PUBLISHED_ACCEL_BIAS_SIGMA 46  /* () FilterSettings [m/s^2] */
+#define PA_SIZE 47
 
 /* CO: float64 */
 #define CO_UP 0  /* (3,) the world's up in world axes */

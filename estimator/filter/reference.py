@@ -1639,21 +1639,27 @@ def published_scale(p):
     return np.outer(d, d)
 
 
-def consider_scale(q, v, p, cov):
-    """Return the published covariance ``cov`` plus the gyro scale's consider term.
+def consider_terms(q, v, p, cov):
+    """Return the published covariance ``cov`` plus its consider terms (issue 17).
 
     ``sigma^2 C^T (4 V_q V_q^T) C`` (world axes), ``sigma = published_gyro_scale_sigma``,
-    ``V_q`` the half-angle rows of the sensitivity to the scale errors (issue 17: a scale
-    error nothing estimates turns the attitude by ``V s``); ``cov`` itself when it is 0.
+    ``V_q`` the half-angle rows of the sensitivity to the gyro scale errors (a scale error
+    nothing estimates turns the attitude by ``V s``); ``(published_accel_bias_sigma /
+    gravity)^2`` on the two horizontal world axes (an unestimated accelerometer bias tilts the
+    estimate by its horizontal part over g; world z is vertical in ENU, NED and NWU); ``cov``
+    itself when both are 0.
 
     :param q: the attitude [x, y, z, w] (4,); ``v``: the sensitivity ``V`` (9, 3).
     :param p: the set's params; ``cov``: (3, 3) rad^2, world axes.
     """
-    sig = p.published_gyro_scale_sigma
-    if sig <= 0.0:
-        return cov
-    w = dcm(q).T @ v[0:3]
-    return cov + (4.0 * sig * sig) * (w @ w.T)
+    sig, sb = p.published_gyro_scale_sigma, p.published_accel_bias_sigma
+    if sig > 0.0:
+        w = dcm(q).T @ v[0:3]
+        cov = cov + (4.0 * sig * sig) * (w @ w.T)
+    if sb > 0.0:
+        tilt = (sb / p.gravity) ** 2
+        cov = cov + np.diag((tilt, tilt, 0.0))
+    return cov
 
 
 def write_record(x, out, mode, p):
@@ -1675,7 +1681,7 @@ def write_record(x, out, mode, p):
     rec.q = x.q
     cov = cm.T @ (4.0 * pm[0:3, 0:3]) @ cm
     scale = published_scale(p)
-    rec.orientation_covariance = consider_scale(x.q, x.gyro_scale_sensitivity, p,
+    rec.orientation_covariance = consider_terms(x.q, x.gyro_scale_sensitivity, p,
                                                 cov if scale is None else cov * scale)
     rec.attitude_sigma = 2.0 * np.sqrt(np.diag(pm)[0:3])
     rec.trace_P = np.trace(pm)
