@@ -164,18 +164,17 @@ def test_a_frozen_accelerometer_bias_is_honest_with_the_term():
     with_term = base.replaced(published_accel_bias_sigma=BIAS_SIGMA)
     biases = np.random.default_rng(7).normal(0.0, BIAS_SIGMA, (12, 3))
     sums = {'without': [0.0, 0.0], 'with': [0.0, 0.0]}
+    tilt = (BIAS_SIGMA / base.gravity) ** 2 * np.eye(2)
     for k, b in enumerate(biases):
-        for name, fs in (('without', base), ('with', with_term)):
-            e, c = _spin(fs, 0.0, seed=k, n=2000, rate=0.2, accel_bias=b)
+        runs = {name: _spin(fs, 0.0, seed=k, n=2000, rate=0.2, accel_bias=b)
+                for name, fs in (('without', base), ('with', with_term))}
+        for name, (e, c) in runs.items():
             sums[name][0] += np.sum(e[500:, 0:2] ** 2)
             sums[name][1] += np.sum(c[500:, 0, 0] + c[500:, 1, 1])
-            if name == 'with':
-                tilt = np.broadcast_to((BIAS_SIGMA / fs.gravity) ** 2 * np.eye(2), (len(c), 2, 2))
-                np.testing.assert_allclose(c[:, 0:2, 0:2] - c0[:, 0:2, 0:2], tilt, rtol=1e-9,
-                                           atol=1e-15)
-                np.testing.assert_array_equal(c[:, 2], c0[:, 2])
-            else:
-                c0 = c
+        c, c0 = runs['with'][1], runs['without'][1]
+        np.testing.assert_allclose(c[:, 0:2, 0:2] - c0[:, 0:2, 0:2],
+                                   np.broadcast_to(tilt, (len(c), 2, 2)), rtol=1e-9, atol=1e-15)
+        np.testing.assert_array_equal(c[:, 2], c0[:, 2])
     without = sums['without'][0] / sums['without'][1]
     with_ratio = sums['with'][0] / sums['with'][1]
     assert without > 5.0, without
