@@ -59,9 +59,9 @@
 #   heading error is s times the net rotation about the vertical, residual 0.2-1.2 deg), so
 #   0.003^2 times the attitude's sensitivity to it (propagated with the rate, corrected by
 #   every update) is added (published_gyro_scale_sigma), and the heading part of P is halved
-#   (published_heading_variance_scale 0.5: P's heading, mag_noise 2e-5 T, is 2x the error
-#   pooled over the ten; the term now covers the fast trials that a factor below 1 made
-#   overconfident). Chosen on a grid (sigma 0-0.004, factor 0.5 / 0.7 / 1) by the trials
+#   (published_heading_variance_scale 0.5: P's heading variance, mag_noise 2e-5 T, is above
+#   the squared error on seven of the ten, 1.3x pooled; the term now covers the fast trials
+#   that a factor below 1 made overconfident). Chosen on a grid (sigma 0-0.004, factor 0.5 / 0.7 / 1) by the trials
 #   meeting both honesty goals in 9D and 6D; leave-one-out picks the same point for every
 #   trial. Met (>= 90 % in the 95 % band, trace ratio 0.5-2): 9D 3 -> 5, 6D 2 -> 4 of ten
 #   (README "Tilt ...": per trial).
