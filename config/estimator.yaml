@@ -198,6 +198,20 @@
     #   corrected with every update, so that a scale error seen while an axis is horizontal
     #   also stops the heading drift when it is vertical; 0 = off [1]
     gyro_scale_sigma: 0.0
+    # Published covariance only (a consider term, the filter and its P are unchanged): the
+    #   standard deviation of an unestimated gyro scale-factor error s per sensor axis; the
+    #   attitude's sensitivity V to s is propagated with the rate and corrected with every
+    #   update (as for gyro_scale_sigma, nothing is learned) and sigma^2 C^T (4 V_q V_q^T) C is
+    #   added to the published orientation covariance, so that the heading variance grows with
+    #   the net rotation about the vertical while nothing observes the heading (6D, a rejected
+    #   magnetometer) and shrinks as the magnetometer corrects it; 0 = off [1]
+    published_gyro_scale_sigma: 0.0
+    # Published covariance only (a consider term, the filter and its P are unchanged): the
+    #   standard deviation per axis of an accelerometer bias the filter does not estimate
+    #   (frozen: accel_bias_noise 0 and a tiny initial_accel_bias_sigma); (sigma / gravity)^2
+    #   is added to the published tilt variance about each horizontal world axis, the tilt the
+    #   accelerometer's corrections settle to (b_horizontal / g); 0 = off [m/s^2]
+    published_accel_bias_sigma: 0.0
     # frame_id of the world frame (pose header, TF parent); empty = follows world_frame: world
     #   for enu, world_ned for ned, world_nwu for nwu (REP 103/105 suffixes) (read-only)
     world_frame_id: ''
