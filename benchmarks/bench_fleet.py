@@ -51,6 +51,8 @@ from estimator.params import DEFAULT_NODE_NAME, load_settings, merge_parameters 
 from estimator.settings import settings_from_parameters  # noqa: E402
 
 POOR_START = ['accel_noise:=0.01', 'gyro_noise:=0.01']
+# The searches --searches compares: estimator tune's lhs, and optuna with each sampler.
+SEARCH_KINDS = ('lhs', 'cmaes', 'tpe')
 
 
 def _runqueue_wait_s():
@@ -182,11 +184,12 @@ def control(bags, files, overrides):
 
 
 def compare_searches(bags, start, names, budget, workers, prior_weight, batch, seeds,
-                     metric='9d'):
+                     metric='9d', kinds=SEARCH_KINDS):
     """Run lhs, optuna-cmaes and optuna-tpe with one budget; print objective and time.
 
     :param seeds: the search seeds; each search runs once per seed, the mean is printed too.
     :param metric: ``9d``, ``6d`` or ``both``, as ``estimator tune --metric``.
+    :param kinds: the searches to run, of ``SEARCH_KINDS``.
     """
     ex = executor.LocalExecutor(workers)
     ev = tune.Evaluator(bags, metric, executor=ex)
@@ -197,7 +200,7 @@ def compare_searches(bags, start, names, budget, workers, prior_weight, batch, s
           f'{prior_weight:g}, optuna batches of {batch}, seeds {" ".join(map(str, seeds))}:')
     print(f'{"search":<8} {"seed":>5} {"objective":>10} {"mean RMSE":>10} {"time s":>8}')
     try:
-        for name in ('lhs', 'cmaes', 'tpe'):
+        for name in kinds:
             got = []
             for seed in seeds:
                 t0 = time.perf_counter()
@@ -211,7 +214,7 @@ def compare_searches(bags, start, names, budget, workers, prior_weight, batch, s
                 dt = time.perf_counter() - t0
                 best, after, before = res[0]
                 pen = tune.prior_penalty([best], start, names, prior_weight)[0]
-                if name == 'lhs' and not got:
+                if name == kinds[0] and not got:
                     print(f'{"start":<8} {"":>5} {np.mean(before):10.4f} '
                           f'{np.mean(before):10.4f}')
                 got.append((np.mean(after) + pen, np.mean(after), dt))
@@ -244,6 +247,8 @@ def main(argv=None):
     p.add_argument('--no-throughput', action='store_true',
                    help='only compare the searches (--searches)')
     p.add_argument('--seeds', type=int, nargs='+', default=[0], help='search seeds')
+    p.add_argument('--kinds', nargs='+', choices=SEARCH_KINDS, default=list(SEARCH_KINDS),
+                   help='the searches to compare (--searches; default all three)')
     p.add_argument('--batch', type=int, default=tune.OPTUNA_BATCH, help='optuna batch')
     p.add_argument('--metric', choices=tune.METRICS, default='9d',
                    help='metric of the searches (--searches), as estimator tune --metric')
@@ -322,7 +327,8 @@ def _main(args, files, overrides, start, names, pools):
             print(f'load average {" ".join(f"{x:.1f}" for x in os.getloadavg())}')
         if args.searches:
             compare_searches(bags, start, names, args.searches, max(args.workers),
-                             args.prior_weight, args.batch, args.seeds, args.metric)
+                             args.prior_weight, args.batch, args.seeds, args.metric,
+                             args.kinds)
     return 0
 
 

@@ -39,6 +39,7 @@ import math
 from pathlib import Path
 import sys
 import time
+import warnings
 
 import numpy as np
 
@@ -453,31 +454,78 @@ SAMPLERS = ('cmaes', 'tpe')
 OPTUNA_BATCH = 32
 # An objective that is not finite (a diverged set) is told as this many degrees.
 WORST_OBJECTIVE = 1e4
+# Optuna's first step from the start, decades (log10): the standard deviation of lhs's first
+# refinement (uniform over +-ROUND_SPREADS[1]). CMA-ES's first generation is drawn around the
+# start with it; TPE's first round is a Latin hypercube over +-ROUND_SPREADS[1] around it.
+# The prior makes the useful region around a good start this small: a step of OPTUNA_SIGMA
+# in each of five settings costs PRIOR_WEIGHT * 5 * 0.23^2 = 0.013 deg.
+OPTUNA_SIGMA = ROUND_SPREADS[1] / math.sqrt(3.0)
 
 
-def search_box(start, names):
-    """Return ``{name: (low, high)}``: +-1.5 decades around the start, within the bounds."""
+def search_box(start, names, spread=ROUND_SPREADS[0]):
+    """Return ``{name: (low, high)}``: +-``spread`` decades around the start, within bounds."""
     box = {}
     for n in names:
         lo, hi = _bounds(n)
         c = math.log10(getattr(start, n))
-        box[n] = (10.0 ** max(lo, c - ROUND_SPREADS[0]), 10.0 ** min(hi, c + ROUND_SPREADS[0]))
+        box[n] = (10.0 ** max(lo, c - spread), 10.0 ** min(hi, c + spread))
     return box
 
 
-def make_sampler(kind, seed, batch):
+def first_step(box):
+    """Return CMA-ES's initial standard deviation in Optuna's unit-cube coordinates.
+
+    Optuna's CMA-ES works on each parameter's log range scaled to [0, 1]; ``OPTUNA_SIGMA``
+    decades over the widest range of ``box`` gives no parameter a larger first step than that.
+
+    :param box: ``{name: (low, high)}`` of ``search_box``.
+    :returns: the standard deviation (> 0) as a fraction of the widest log range.
+    """
+    width = max(math.log10(hi / lo) for lo, hi in box.values())
+    return OPTUNA_SIGMA / width if width > 0.0 else OPTUNA_SIGMA
+
+
+def make_sampler(kind, seed, batch, start=None, box=None):
     """Return an Optuna sampler: ``cmaes`` (CMA-ES, one generation per batch) or ``tpe``.
+
+    With ``start`` and ``box``, CMA-ES's first generation is drawn around the start with a
+    standard deviation of ``OPTUNA_SIGMA`` decades (``first_step``) instead of at random over
+    the box (Optuna's CMA-ES samples at random until a trial is complete: this one knows its
+    search space, ``box``, from the first ask); TPE's first round is the caller's
+    (``optuna_search`` enqueues a design around the start), its model takes over from the
+    second.
 
     :param seed: its seed (the search gives each batch its own, so that a resumed study
         asks what an uninterrupted one would).
     :param batch: parameter sets asked per round (CMA-ES's population size).
+    :param start: ``{name: value}`` of the start settings (CMA-ES's initial mean), or None
+        for Optuna's default (the box's centre, after one random generation).
+    :param box: ``{name: (low, high)}`` of ``search_box`` (needed with ``start``).
     """
     import optuna
     if kind == 'cmaes':
-        return optuna.samplers.CmaEsSampler(seed=seed, popsize=batch,
-                                            warn_independent_sampling=False)
+        if start is None:
+            return optuna.samplers.CmaEsSampler(seed=seed, popsize=batch,
+                                                warn_independent_sampling=False)
+        dists = {n: optuna.distributions.FloatDistribution(lo, hi, log=True)
+                 for n, (lo, hi) in box.items() if hi > lo}
+
+        class StartCmaEs(optuna.samplers.CmaEsSampler):
+            """CMA-ES whose search space is known before the first trial completes."""
+
+            def infer_relative_search_space(self, study, trial):
+                return dict(dists)
+
+        # x0 and sigma0 are deprecated since Optuna 4.9 (removal planned for 6.0, no
+        # replacement named; the pinned 5.1 has them): silence the FutureWarning.
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore', FutureWarning)
+            return StartCmaEs(seed=seed, popsize=batch, x0=dict(start),
+                              sigma0=first_step(box), n_startup_trials=0,
+                              warn_independent_sampling=False)
     if kind == 'tpe':
-        return optuna.samplers.TPESampler(seed=seed, multivariate=True)
+        return optuna.samplers.TPESampler(seed=seed, multivariate=True,
+                                          n_startup_trials=0 if start is not None else 10)
     raise ValueError(f'sampler must be one of {", ".join(SAMPLERS)}, got {kind!r}')
 
 
@@ -536,8 +584,12 @@ def optuna_search(evaluate, start, names, budget, objectives, seed=0, prior_weig
     Each objective has its own study (``open_studies``); every round asks up to ``batch``
     parameter sets of each study, scores all of them in one ``evaluate`` call (one batched
     run per bag) and tells each study its sets' objective: the mean RMSE over its bags plus
-    ``prior_penalty`` (as ``search``). The start is scored in the first round and is the
-    result when no set beats it. ``budget`` counts the start, as in ``search``. A study
+    ``prior_penalty`` (as ``search``). The start is scored in the first round, then told to
+    every study as a completed trial (marked ``start``), and is the result when no set beats
+    it. The search starts where ``search`` does: CMA-ES's first generation is drawn around
+    the start (``make_sampler``: ``OPTUNA_SIGMA`` decades, no random round), TPE's first
+    round is a Latin hypercube over +-``ROUND_SPREADS[1]`` decades around it; both may then
+    go anywhere in ``search_box``. ``budget`` counts the start, as in ``search``. A study
     interrupted between ask and tell keeps its asked sets as running trials: the next call
     on it scores those first, so a resumed search loses nothing and, resumed at a round's
     end, asks what an uninterrupted one would (each round's sampler is seeded from ``seed``,
@@ -558,8 +610,12 @@ def optuna_search(evaluate, start, names, budget, objectives, seed=0, prior_weig
         studies = open_studies(len(objectives))
     if len(studies) != len(objectives):
         raise ValueError('one study per objective is needed')
+    # TPE's kernels are as wide as the gaps between its best trials and the box's ends, so
+    # it gets the box lhs refines in first; CMA-ES adapts its step, so it gets lhs's first.
+    box = search_box(start, names, ROUND_SPREADS[1] if sampler == 'tpe' else ROUND_SPREADS[0])
     dists = {n: optuna.distributions.FloatDistribution(lo, hi, log=True)
-             for n, (lo, hi) in search_box(start, names).items()}
+             for n, (lo, hi) in box.items()}
+    x0 = {n: float(getattr(start, n)) for n in names}
     n_trials = budget - 1
     start_scores = studies[0].user_attrs.get('start_scores')
     while True:
@@ -569,11 +625,24 @@ def optuna_search(evaluate, start, names, budget, objectives, seed=0, prior_weig
                 asked.append((k, t.number, _settings_of(start, t.params)))
         if not asked:
             for k, st in enumerate(studies):
-                done = len(st.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
+                if start_scores is not None:
+                    _tell_start(st, x0, dists, float(np.mean(np.asarray(start_scores)[
+                        objectives[k]])))
+                done = sum(1 for t in st.get_trials(deepcopy=False,
+                                                    states=(TrialState.COMPLETE,))
+                           if not t.user_attrs.get('start'))
                 m = min(batch, n_trials - done)
                 if m <= 0:
                     continue
-                st.sampler = make_sampler(sampler, (seed * 1009 + k) * 100003 + done, batch)
+                k_seed = (seed * 1009 + k) * 100003
+                st.sampler = make_sampler(sampler, k_seed + done, batch, x0, box)
+                if sampler == 'tpe' and not st.get_trials(deepcopy=False):
+                    # TPE's first round: a Latin hypercube around the start, at lhs's first
+                    # refinement's spread (enqueued at once: a study interrupted before all
+                    # are asked asks the rest first).
+                    rng = np.random.default_rng(k_seed)
+                    for s in candidates(start, names, m, ROUND_SPREADS[1], rng):
+                        st.enqueue_trial({n: float(getattr(s, n)) for n in names})
                 for _ in range(m):
                     t = st.ask(dists)
                     asked.append((k, t.number, _settings_of(start, t.params)))
@@ -598,11 +667,27 @@ def optuna_search(evaluate, start, names, budget, objectives, seed=0, prior_weig
         best = (start, start_scores, float(np.mean(start_scores[obj])))
         attrs = st.user_attrs
         for t in st.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
-            if t.value < best[2]:
+            if t.value < best[2] and not t.user_attrs.get('start'):
                 best = (_settings_of(start, t.params),
                         np.asarray(attrs[f'scores-{t.number}']), t.value)
         results.append((best[0], best[1], start_scores))
     return results
+
+
+def _tell_start(study, x0, dists, value):
+    """Add the start to ``study`` as a completed trial (once), so that TPE models it.
+
+    :param x0: ``{name: value}`` of the start; ``dists``: the search's distributions.
+    :param value: the start's objective (its mean RMSE; no prior penalty at the start).
+    """
+    import optuna
+    from optuna.trial import TrialState
+    if any(t.user_attrs.get('start')
+           for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))):
+        return
+    value = value if math.isfinite(value) else WORST_OBJECTIVE
+    study.add_trial(optuna.trial.create_trial(params=x0, distributions=dists, value=value,
+                                              user_attrs={'start': True}))
 
 
 def write_params(path, params, tuned, header_lines):
@@ -668,7 +753,7 @@ def _study_config(args, names, bags):
     return {'bags': [str(b) for b in bags], 'names': list(names), 'metric': args.metric,
             'budget': args.budget, 'loo': bool(args.loo), 'seed': args.seed,
             'sampler': args.sampler, 'batch': args.batch,
-            'prior_weight': float(args.prior_weight)}
+            'prior_weight': float(args.prior_weight), 'first_step': OPTUNA_SIGMA}
 
 
 def run(args):
