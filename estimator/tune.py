@@ -9,9 +9,11 @@ constant heading offset per bag, ``both`` averages both over every bag (one sett
 (``estimator.filter``, the node's filter and input rules). ``--search lhs`` (default): a
 Latin-hypercube round over +-1.5 decades around the start settings (the start itself included),
 then two refinement rounds (+-0.4 and +-0.1 decades) around the best so far. ``--search
-optuna``: Optuna's ask-and-tell over the same +-1.5 decades (log scale), ``--batch`` sets asked
-per round and scored in one batched run per bag, with ``--sampler cmaes`` (CMA-ES, one
-generation per round) or ``tpe``; ``--study FILE`` keeps the study in Optuna's journal file,
+optuna``: Optuna's ask-and-tell (log scale), ``--batch`` sets asked per round and scored in
+one batched run per bag, with ``--sampler cmaes`` (CMA-ES over the same +-1.5 decades, one
+generation per round, the first drawn around the start with lhs's first refinement's spread)
+or ``tpe`` (over +-0.4 decades, the first round a Latin hypercube there); both are told the
+start's score. ``--study FILE`` keeps the study in Optuna's journal file,
 and ``--resume`` goes on with an interrupted one (the sets asked but not told are scored first;
 nothing is lost). A set's objective is its mean RMSE plus a regularising penalty,
 ``--prior-weight`` degrees per squared decade it lies from the start (a log-space prior around

@@ -102,3 +102,29 @@ def test_the_start_is_told_once_and_not_counted_in_the_budget(tmp_path, sampler)
     for (b1, s1, _), (b2, s2, _) in zip(res, again):
         assert b1 == b2
         np.testing.assert_array_equal(s1, s2)
+
+
+class _Interrupt(Exception):
+    pass
+
+
+@pytest.mark.parametrize('sampler', tune.SAMPLERS)
+def test_a_search_interrupted_in_its_first_round_resumes_to_the_same_trials(tmp_path, sampler):
+    start = _start()
+    kwargs = {'seed': 2, 'prior_weight': 0.05, 'sampler': sampler, 'batch': 4}
+    ref = tune.open_studies(1, tmp_path / 'ref.journal')
+    tune.optuna_search(_recorder([]), start, NAMES, 9, [[0, 1]], studies=ref, **kwargs)
+
+    def dies(sets):
+        raise _Interrupt
+
+    path = tmp_path / 's.journal'
+    with pytest.raises(_Interrupt):  # the first round asked (the start not yet scored)
+        tune.optuna_search(dies, start, NAMES, 9, [[0, 1]], studies=tune.open_studies(1, path),
+                           **kwargs)
+    rounds = []
+    got = tune.open_studies(1, path, resume=True)
+    tune.optuna_search(_recorder(rounds), start, NAMES, 9, [[0, 1]], studies=got, **kwargs)
+    assert [len(r) for r in rounds] == [1 + 4, 4]
+    assert ([(t.number, t.params, t.value) for t in got[0].get_trials()]
+            == [(t.number, t.params, t.value) for t in ref[0].get_trials()])
