@@ -15,7 +15,7 @@ pool adds work. ``--no-round`` times evaluate only.
 ``--searches BUDGET`` also runs the three searches of ``estimator tune`` (lhs, optuna with
 CMA-ES, optuna with TPE) with the same evaluation budget on the bags and prints the objective
 each reaches (mean RMSE plus the prior) and its time: the measurement behind the README's
-choice of sampler.
+choice of sampler; ``--kinds`` runs only some of them (e.g. ``--kinds cmaes tpe``).
 
 Without BAG arguments it simulates ``--bags`` AUV bags of ``--duration`` s in a temporary
 folder. Tune's start is ``--params-file`` / ``-p`` (default ``config/auv_waves.yaml`` with a
@@ -25,7 +25,8 @@ Usage::
 
     .venv/bin/python benchmarks/bench_fleet.py [BAG ...] [--bags 4] [--duration 60]
         [--sets 64] [--workers 1 2] [--ray] [--no-round]
-        [--searches 49 [--seeds 0 1 2] [--batch 8] [--metric 9d]] [--no-throughput]
+        [--searches 49 [--seeds 0 1 2] [--batch 8] [--metric 9d] [--kinds lhs cmaes tpe]]
+        [--no-throughput]
         [--params-file YAML]
         [-p N:=V]
 """
