@@ -465,7 +465,11 @@ OPTUNA_SIGMA = ROUND_SPREADS[1] / math.sqrt(3.0)
 
 
 def search_box(start, names, spread=ROUND_SPREADS[0]):
-    """Return ``{name: (low, high)}``: +-``spread`` decades around the start, within bounds."""
+    """Return ``{name: (low, high)}``: +-``spread`` decades around the start, within bounds.
+
+    :param start: ``FilterSettings`` (the box's centre); ``names``: the tuned settings.
+    :param spread: half-width in decades (log10), ``ROUND_SPREADS[0]`` by default.
+    """
     box = {}
     for n in names:
         lo, hi = _bounds(n)
@@ -590,8 +594,10 @@ def optuna_search(evaluate, start, names, budget, objectives, seed=0, prior_weig
     every study as a completed trial (marked ``start``), and is the result when no set beats
     it. The search starts where ``search`` does: CMA-ES's first generation is drawn around
     the start (``make_sampler``: ``OPTUNA_SIGMA`` decades, no random round), TPE's first
-    round is a Latin hypercube over +-``ROUND_SPREADS[1]`` decades around it; both may then
-    go anywhere in ``search_box``. ``budget`` counts the start, as in ``search``. A study
+    round is a Latin hypercube over +-``ROUND_SPREADS[1]`` decades around it; CMA-ES may
+    then go anywhere in the +-1.5-decade ``search_box``, TPE within +-``ROUND_SPREADS[1]``
+    (its kernels are as wide as the gaps between its best trials and the box's ends).
+    ``budget`` counts the start, as in ``search``. A study
     interrupted between ask and tell keeps its asked sets as running trials: the next call
     on it scores those first, so a resumed search loses nothing and, resumed at a round's
     end, asks what an uninterrupted one would (each round's sampler is seeded from ``seed``,
