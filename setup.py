@@ -18,7 +18,7 @@ kernel = Extension(
     sources=[os.path.join(filter_dir, '_kernel.c')],
     include_dirs=[filter_dir],
     depends=[os.path.join(filter_dir, 'layout.h')],
-    extra_compile_args=['-std=c99', '-O3', '-fno-math-errno', '-ffp-contract=off', '-Wall'],
+    extra_compile_args=['-std=c99', '-O3', '-fno-math-errno', '-ffp-contract=off', '-fno-trapping-math', '-Wall'],
 )
 
 setup(
