@@ -2120,6 +2120,48 @@ static void lanes_propagate(Group *g, const Lane *f, const Lane *q11, const Lane
     for (k = 6; k < 9; k++) VN V_(GP(g, 10 * k)) += V_(*q33);
 }
 
+/* exact_step on every lane: q <- normalise(q (x) exp_increment(w, dt)), the sign kept
+ * positive with sign_flip (filter_predict); sin and cos per lane (libm). */
+static void lanes_exact_step(Group *g, const Lane *w, const Lane *dt)
+{
+    Lane rate, half, sinc, b0;
+    long long fl = mask_of((int)g->s[0].sw[SW_SIGN_FLIP]);
+    M2 flip = {fl, fl};
+    int l, v;
+    VN {
+        V2 w0 = V_(w[0]), w1 = V_(w[1]), w2 = V_(w[2]);
+        V_(rate) = vsqrt(w0 * w0 + w1 * w1 + w2 * w2);
+        V_(half) = 0.5 * V_(rate) * V_(*dt);
+    }
+    LN {
+        double hf = half.d[l];
+        if (hf < 1e-4) {
+            sinc.d[l] = 0.5 * dt->d[l] * (1.0 - hf * hf / 6.0);
+            b0.d[l] = cos(hf);
+        } else {                                      /* sin and cos of one angle: sincos */
+            sinc.d[l] = sin(hf) / rate.d[l];
+            b0.d[l] = cos(hf);
+        }
+    }
+    VN {
+        V2 e1 = V_(GX(g, 0)), e2 = V_(GX(g, 1)), e3 = V_(GX(g, 2)), eta = V_(GX(g, 3));
+        V2 sn = V_(sinc), c0 = V_(b0);
+        V2 b1 = V_(w[0]) * sn, b2 = V_(w[1]) * sn, b3 = V_(w[2]) * sn;
+        V2 x = eta * b1 + c0 * e1 + e2 * b3 - e3 * b2;
+        V2 y = eta * b2 + c0 * e2 + e3 * b1 - e1 * b3;
+        V2 z = eta * b3 + c0 * e3 + e1 * b2 - e2 * b1;
+        V2 ww = eta * c0 - e1 * b1 - e2 * b2 - e3 * b3;
+        V2 n = vsqrt(x * x + y * y + z * z + ww * ww);
+        M2 neg;
+        x = x / n; y = y / n; z = z / n; ww = ww / n;
+        neg = flip & (ww < ZERO2);                    /* sign_flip: q <- -q when eta < 0 */
+        V_(GX(g, 0)) = vsel(neg, -x, x);
+        V_(GX(g, 1)) = vsel(neg, -y, y);
+        V_(GX(g, 2)) = vsel(neg, -z, z);
+        V_(GX(g, 3)) = vsel(neg, -ww, ww);
+    }
+}
+
 /* apply_error on the lanes of use: q <- normalise(q (x) [dx_q, 1]) (the sign kept positive
  * with sign_flip), and with biases b += dx_b. */
 static void lanes_apply_error(Group *g, const Lane *dx, const Mask *use, int biases)
@@ -2195,22 +2237,24 @@ static void lanes_correct(Group *g, const Lane *z, const Lane *hp, const Lane *s
         V_(i00) = j00; V_(i10) = j10; V_(i11) = j11;
         V_(i20) = j20; V_(i21) = j21; V_(i22) = j22;
     }
-    for (j = 0; j < 9; j++)                 /* B^T = L^-1 (H P), (K z)^T = (M z)^T H P */
+    /* B^T = L^-1 (H P), zero on the lanes not applied; (K z)^T = (M z)^T H P */
+    for (j = 0; j < 9; j++)
         VN {
             V2 h0 = V_(hp[j]), h1 = V_(hp[9 + j]), h2 = V_(hp[18 + j]);
-            V_(b0[j]) = V_(i00) * h0;
-            V_(b1[j]) = V_(i10) * h0 + V_(i11) * h1;
-            V_(b2[j]) = (V_(i20) * h0 + V_(i21) * h1) + V_(i22) * h2;
+            M2 ap = V_(*applied);
+            V_(b0[j]) = (V2)(ap & (M2)(V_(i00) * h0));
+            V_(b1[j]) = (V2)(ap & (M2)(V_(i10) * h0 + V_(i11) * h1));
+            V_(b2[j]) = (V2)(ap & (M2)((V_(i20) * h0 + V_(i21) * h1) + V_(i22) * h2));
             V_(dx[j]) = (V_(k0) * h0 + V_(k1) * h1) + V_(k2) * h2;
         }
-    /* joseph_rank3: P_ij - (B B^T)_ij for j >= i, mirrored to P_ji, on the applied lanes */
+    /* joseph_rank3: P_ij - (B B^T)_ij for j >= i (P_ij - 0 = P_ij exactly where B = 0),
+     * mirrored to P_ji on the applied lanes */
     for (i = 0; i < 9; i++)
         for (j = i; j < 9; j++)
             VN {
-                V2 p = V_(GP(g, 9 * i + j));
-                V2 val = p - ((V_(b0[i]) * V_(b0[j]) + V_(b1[i]) * V_(b1[j]))
-                              + V_(b2[i]) * V_(b2[j]));
-                V_(GP(g, 9 * i + j)) = vsel(V_(*applied), val, p);
+                V2 val = V_(GP(g, 9 * i + j)) - ((V_(b0[i]) * V_(b0[j]) + V_(b1[i]) * V_(b1[j]))
+                                                 + V_(b2[i]) * V_(b2[j]));
+                V_(GP(g, 9 * i + j)) = val;
                 if (j > i) V_(GP(g, 9 * j + i)) = vsel(V_(*applied), val, V_(GP(g, 9 * j + i)));
             }
     lanes_apply_error(g, dx, applied, 1);
@@ -2223,23 +2267,19 @@ static void lanes_correct(Group *g, const Lane *z, const Lane *hp, const Lane *s
 static void lanes_imu(Group *g, const Mask *act, int64_t t, const double *y,
                       const double *accel, int *outcome, int *est)
 {
-    Lane f[18], z[3], hp[27], sf[9], h[3], q11, q12, q22, q33, r, gate, gz, nis;
+    Lane f[18], z[3], hp[27], sf[9], h[3], q11, q12, q22, q33, r, gate, gz, nis, wl[3], dtl;
     Mask ok, applied;
     double dt[LANES];
     const int64_t *sw = g->s[0].sw;
     int l, i, j, k, v;
     LN {                                            /* filter_predict */
         Set *s = g->s + l;
-        double *prev = s->f + SF_GYRO_PREV, ql[4], ft[18], w0, w1, w2;
+        double *prev = s->f + SF_GYRO_PREV, ft[18], w0, w1, w2;
         dt[l] = (double)(t - I_(s, LAST_IMU_NS)) * 1e-9;
         w0 = 0.5 * (y[0] + prev[0]) - GX(g, SF_GYRO_BIAS).d[l];   /* mean rate - b_g */
         w1 = 0.5 * (y[1] + prev[1]) - GX(g, SF_GYRO_BIAS + 1).d[l];
         w2 = 0.5 * (y[2] + prev[2]) - GX(g, SF_GYRO_BIAS + 2).d[l];
-        for (k = 0; k < 4; k++) ql[k] = GX(g, k).d[l];
-        exact_step(ql, w0, w1, w2, dt[l]);
-        if (sw[SW_SIGN_FLIP] && ql[3] < 0.0)
-            for (k = 0; k < 4; k++) ql[k] = -ql[k];
-        for (k = 0; k < 4; k++) GX(g, k).d[l] = ql[k];
+        wl[0].d[l] = w0; wl[1].d[l] = w1; wl[2].d[l] = w2; dtl.d[l] = dt[l];
         transition_top(s, w0, w1, w2, dt[l], ft);
         for (k = 0; k < 18; k++) f[k].d[l] = ft[k];
         if (sw[SW_PROCESS_NOISE] == PROCESS_NOISE_CONTINUOUS) {
@@ -2264,6 +2304,7 @@ static void lanes_imu(Group *g, const Mask *act, int64_t t, const double *y,
         I_(s, LAST_IMU_NS) = t;
         F_(s, LAST_ACCEL_TIME) = F_(s, TIME);
     }
+    lanes_exact_step(g, wl, &dtl);
     lanes_propagate(g, f, &q11, &q12, &q22, &q33);
     VN {                                            /* z and H = [2 [c x], 0, I], c = C(q) g */
         V2 e1 = V_(GX(g, 0)), e2 = V_(GX(g, 1)), e3 = V_(GX(g, 2)), eta = V_(GX(g, 3));
