@@ -17,7 +17,7 @@ kernel = Extension(
     'estimator.filter._kernel',
     sources=[os.path.join(filter_dir, '_kernel.c')],
     include_dirs=[filter_dir],
-    depends=[os.path.join(filter_dir, 'layout.h')],
+    depends=[os.path.join(filter_dir, 'layout.h'), os.path.join(filter_dir, '_lanes.h')],
     extra_compile_args=['-std=c99', '-O3', '-fno-math-errno', '-ffp-contract=off', '-fno-trapping-math', '-Wall'],
 )
 

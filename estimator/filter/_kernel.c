@@ -1968,84 +1968,22 @@ static int get_buf(PyObject *obj, Buf *out, const char *name, char fmt, Py_ssize
 
 /* ------------------------------------------------------------------ lane groups */
 
-/* The batch loop runs LANES sets side by side (a group): the hot path of the sets that take
- * their common branch (the prediction's covariance, the accelerometer update, the heading
- * update) is computed on vectors of two lanes (GCC/Clang vector types: SSE2 on x86-64, no
- * -march needed) over a struct-of-arrays copy of q, b_g, b_a and P. Every lane does exactly
- * the scalar routine's operations in its order (no contraction, no reassociation; a select
- * where the scalar code branches), so a set in a group gives the bits it gives alone. A set
- * whose step takes another branch runs the scalar routine on its own state, written out of
- * the group before and read back after. */
+/* The batch loop runs LANES sets side by side (a group, _lanes.h): the hot path of the sets
+ * that take their common branch (the prediction, the accelerometer update with Joseph's form,
+ * the heading update) runs on vectors of lanes over a struct-of-arrays copy of q, b_g, b_a
+ * and P, with exactly the scalar routines' operations per lane, so that a set gives the same
+ * bits in a group as alone; a set taking another branch runs the scalar routine. */
 #define LANES 8
-#define NV (LANES / 2)
 /* q, b_g, b_a and P: the first LANE_STATE doubles of SF. */
 #define LANE_STATE (SF_P + 81)
 #if SF_Q != 0 || SF_GYRO_BIAS != 4 || SF_ACCEL_BIAS != 7 || SF_P != 10
 #error "the lane state assumes q, b_g, b_a, P at the start of SF"
 #endif
 
-typedef double V2 __attribute__((vector_size(16)));
-typedef long long M2 __attribute__((vector_size(16)));   /* a lane mask: -1 (true) or 0 */
-
-/* One double per lane, as NV vectors (v) or LANES doubles (d). */
-typedef union {
-    V2 v[NV];
-    double d[LANES];
-} Lane;
-
-typedef union {
-    M2 v[NV];
-    long long d[LANES];
-} Mask;
-
-typedef struct {
-    Set s[LANES];
-    Lane x[LANE_STATE];      /* x[SF offset]: the group's q, b_g, b_a, P */
-} Group;
-
-#define LN for (l = 0; l < LANES; l++)
-#define VN for (v = 0; v < NV; v++)
-#define V_(a) ((a).v[v])                     /* lane vector v of a Lane or Mask */
-#define GX(g, k) ((g)->x[k])
-#define GP(g, idx) ((g)->x[SF_P + (idx)])   /* P element idx (row-major 9x9) */
-
-static const V2 ZERO2 = {0.0, 0.0};
-
-/* m ? a : b, lane by lane. */
-static inline V2 vsel(M2 m, V2 a, V2 b)
-{
-    return (V2)((m & (M2)a) | (~m & (M2)b));
-}
-
-static inline V2 vsqrt(V2 a)
-{
-    V2 r = {sqrt(a[0]), sqrt(a[1])};
-    return r;
-}
-
-/* isfinite, lane by lane: a - a is 0 exactly when a is finite (NaN for NaN and +-inf). */
-static inline M2 vfinite(V2 a)
-{
-    return (a - a) == ZERO2;
-}
-
+/* -1 (a true lane mask) or 0. */
 static inline long long mask_of(int b)
 {
     return b ? -1 : 0;
-}
-
-/* Lane l's q, b_g, b_a and P from its set's state. */
-static void lane_in(Group *g, int l)
-{
-    int k;
-    for (k = 0; k < LANE_STATE; k++) g->x[k].d[l] = g->s[l].f[k];
-}
-
-/* Lane l's q, b_g, b_a and P into its set's state. */
-static void lane_out(Group *g, int l)
-{
-    int k;
-    for (k = 0; k < LANE_STATE; k++) g->s[l].f[k] = g->x[k].d[l];
 }
 
 /* 1 when the group's switches let its sets take the lane path of an IMU event. */
@@ -2080,311 +2018,6 @@ static int imu_lane_ok(const Set *s, int64_t t, const double *gyro, const double
     return 1;
 }
 
-/* propagate_covariance on every lane: P <- F P F^T + Q_d with the lanes' [F11 F12] f and
- * noise q11, q12, q22, q33 (the same products and sums in the same order). */
-static void lanes_propagate(Group *g, const Lane *f, const Lane *q11, const Lane *q12,
-                            const Lane *q22, const Lane *q33)
-{
-    Lane t[27];
-    int i, j, k, v;
-    for (j = 0; j < 9; j++)                           /* T = [F11 F12] P[0:6, :] (3, 9) */
-        for (i = 0; i < 3; i++) {
-            const Lane *fi = f + 6 * i;
-            VN V_(t[9 * i + j]) =
-                ((((V_(fi[0]) * V_(GP(g, j)) + V_(fi[1]) * V_(GP(g, 9 + j)))
-                   + V_(fi[2]) * V_(GP(g, 18 + j))) + V_(fi[3]) * V_(GP(g, 27 + j)))
-                 + V_(fi[4]) * V_(GP(g, 36 + j))) + V_(fi[5]) * V_(GP(g, 45 + j));
-        }
-    for (i = 0; i < 3; i++) {
-        const Lane *ti = t + 9 * i;
-        for (j = i; j < 3; j++) {                     /* attitude block: T [F11 F12]^T */
-            const Lane *fj = f + 6 * j;
-            VN {
-                V2 acc = ((((V_(ti[0]) * V_(fj[0]) + V_(ti[1]) * V_(fj[1]))
-                            + V_(ti[2]) * V_(fj[2])) + V_(ti[3]) * V_(fj[3]))
-                          + V_(ti[4]) * V_(fj[4])) + V_(ti[5]) * V_(fj[5]);
-                if (i == j) acc += V_(*q11);
-                V_(GP(g, 9 * i + j)) = acc;
-                V_(GP(g, 9 * j + i)) = acc;
-            }
-        }
-        for (j = 3; j < 9; j++)                       /* attitude rows x bias columns: T */
-            VN {
-                V2 val = V_(ti[j]);
-                if (j == i + 3) val += V_(*q12);
-                V_(GP(g, 9 * i + j)) = val;
-                V_(GP(g, 9 * j + i)) = val;
-            }
-    }
-    for (k = 3; k < 6; k++) VN V_(GP(g, 10 * k)) += V_(*q22);
-    for (k = 6; k < 9; k++) VN V_(GP(g, 10 * k)) += V_(*q33);
-}
-
-/* exact_step on every lane: q <- normalise(q (x) exp_increment(w, dt)), the sign kept
- * positive with sign_flip (filter_predict); sin and cos per lane (libm). */
-static void lanes_exact_step(Group *g, const Lane *w, const Lane *dt)
-{
-    Lane rate, half, sinc, b0;
-    long long fl = mask_of((int)g->s[0].sw[SW_SIGN_FLIP]);
-    M2 flip = {fl, fl};
-    int l, v;
-    VN {
-        V2 w0 = V_(w[0]), w1 = V_(w[1]), w2 = V_(w[2]);
-        V_(rate) = vsqrt(w0 * w0 + w1 * w1 + w2 * w2);
-        V_(half) = 0.5 * V_(rate) * V_(*dt);
-    }
-    LN {
-        double hf = half.d[l];
-        if (hf < 1e-4) {
-            sinc.d[l] = 0.5 * dt->d[l] * (1.0 - hf * hf / 6.0);
-            b0.d[l] = cos(hf);
-        } else {                                      /* sin and cos of one angle: sincos */
-            sinc.d[l] = sin(hf) / rate.d[l];
-            b0.d[l] = cos(hf);
-        }
-    }
-    VN {
-        V2 e1 = V_(GX(g, 0)), e2 = V_(GX(g, 1)), e3 = V_(GX(g, 2)), eta = V_(GX(g, 3));
-        V2 sn = V_(sinc), c0 = V_(b0);
-        V2 b1 = V_(w[0]) * sn, b2 = V_(w[1]) * sn, b3 = V_(w[2]) * sn;
-        V2 x = eta * b1 + c0 * e1 + e2 * b3 - e3 * b2;
-        V2 y = eta * b2 + c0 * e2 + e3 * b1 - e1 * b3;
-        V2 z = eta * b3 + c0 * e3 + e1 * b2 - e2 * b1;
-        V2 ww = eta * c0 - e1 * b1 - e2 * b2 - e3 * b3;
-        V2 n = vsqrt(x * x + y * y + z * z + ww * ww);
-        M2 neg;
-        x = x / n; y = y / n; z = z / n; ww = ww / n;
-        neg = flip & (ww < ZERO2);                    /* sign_flip: q <- -q when eta < 0 */
-        V_(GX(g, 0)) = vsel(neg, -x, x);
-        V_(GX(g, 1)) = vsel(neg, -y, y);
-        V_(GX(g, 2)) = vsel(neg, -z, z);
-        V_(GX(g, 3)) = vsel(neg, -ww, ww);
-    }
-}
-
-/* apply_error on the lanes of use: q <- normalise(q (x) [dx_q, 1]) (the sign kept positive
- * with sign_flip), and with biases b += dx_b. */
-static void lanes_apply_error(Group *g, const Lane *dx, const Mask *use, int biases)
-{
-    long long fl = mask_of((int)g->s[0].sw[SW_SIGN_FLIP]);
-    M2 flip = {fl, fl};
-    int k, v;
-    VN {
-        V2 d1 = V_(dx[0]), d2 = V_(dx[1]), d3 = V_(dx[2]);
-        V2 e1 = V_(GX(g, 0)), e2 = V_(GX(g, 1)), e3 = V_(GX(g, 2)), eta = V_(GX(g, 3));
-        V2 x = eta * d1 + e1 + e2 * d3 - e3 * d2;
-        V2 y = eta * d2 + e2 + e3 * d1 - e1 * d3;
-        V2 z = eta * d3 + e3 + e1 * d2 - e2 * d1;
-        V2 w = eta - e1 * d1 - e2 * d2 - e3 * d3;
-        V2 n = vsqrt(x * x + y * y + z * z + w * w);
-        M2 u = V_(*use);
-        n = vsel(flip & (w < ZERO2), -n, n);
-        V_(GX(g, 0)) = vsel(u, x / n, e1);
-        V_(GX(g, 1)) = vsel(u, y / n, e2);
-        V_(GX(g, 2)) = vsel(u, z / n, e3);
-        V_(GX(g, 3)) = vsel(u, w / n, eta);
-    }
-    if (biases)
-        for (k = 0; k < 6; k++)
-            VN {
-                V2 b = V_(GX(g, SF_GYRO_BIAS + k));
-                V_(GX(g, SF_GYRO_BIAS + k)) = vsel(V_(*use), b + V_(dx[3 + k]), b);
-            }
-}
-
-/* correct on every lane (the accelerometer's R = r I): S = H P H^T + R = L L^T, the NIS,
- * and on the lanes whose S is positive definite and whose NIS passes the gate (> 0),
- * Joseph's form P <- P - B B^T (B = P H^T L^-T) and the correction K z folded into q and
- * the biases. Per lane: ok (S positive definite), nis (NaN when not), applied. */
-static void lanes_correct(Group *g, const Lane *z, const Lane *hp, const Lane *sf,
-                          const Lane *r, const Lane *gate, Mask *ok, Lane *nis,
-                          Mask *applied)
-{
-    Lane b0[9], b1[9], b2[9], dx[9], k0, k1, k2, i00, i10, i11, i20, i21, i22;
-    const V2 nan2 = {NAN, NAN};
-    int i, j, v;
-    VN {
-        /* S, symmetric, as correct forms it (R's zero off-diagonal added) */
-        V2 a = V_(sf[0]) + V_(*r);
-        V2 b = ((V_(sf[1]) + ZERO2) + (V_(sf[3]) + ZERO2)) * 0.5;
-        V2 c = ((V_(sf[2]) + ZERO2) + (V_(sf[6]) + ZERO2)) * 0.5;
-        V2 d = V_(sf[4]) + V_(*r);
-        V2 e = ((V_(sf[5]) + ZERO2) + (V_(sf[7]) + ZERO2)) * 0.5;
-        V2 f = V_(sf[8]) + V_(*r);
-        /* cholesky3: L L^T = S */
-        V2 l00 = vsqrt(a), l10 = b / l00, l20 = c / l00, r1 = d - l10 * l10;
-        M2 good = (a > ZERO2) & vfinite(a) & (r1 > ZERO2);
-        V2 l11 = vsqrt(r1);
-        V2 l21 = (e - l20 * l10) / l11;
-        V2 r2 = f - l20 * l20 - l21 * l21;
-        V2 l22, j00, j11, j22, j10, j21, j20, w0, w1, w2, n;
-        good = good & (r2 > ZERO2) & vfinite(r2);
-        l22 = vsqrt(r2);
-        j00 = 1.0 / l00; j11 = 1.0 / l11; j22 = 1.0 / l22;               /* L^-1 */
-        j10 = -l10 * j00 * j11;
-        j21 = -l21 * j11 * j22;
-        j20 = (l10 * l21 - l11 * l20) * j00 * j11 * j22;
-        w0 = j00 * V_(z[0]);                                              /* L^-1 z */
-        w1 = j10 * V_(z[0]) + j11 * V_(z[1]);
-        w2 = j20 * V_(z[0]) + j21 * V_(z[1]) + j22 * V_(z[2]);
-        n = w0 * w0 + w1 * w1 + w2 * w2;
-        V_(*ok) = good;
-        V_(*nis) = vsel(good, n, nan2);
-        V_(*applied) = good & ~((V_(*gate) > ZERO2) & (n > V_(*gate)));
-        V_(k0) = j00 * w0 + j10 * w1 + j20 * w2;                          /* M z */
-        V_(k1) = j11 * w1 + j21 * w2;
-        V_(k2) = j22 * w2;
-        V_(i00) = j00; V_(i10) = j10; V_(i11) = j11;
-        V_(i20) = j20; V_(i21) = j21; V_(i22) = j22;
-    }
-    /* B^T = L^-1 (H P), zero on the lanes not applied; (K z)^T = (M z)^T H P */
-    for (j = 0; j < 9; j++)
-        VN {
-            V2 h0 = V_(hp[j]), h1 = V_(hp[9 + j]), h2 = V_(hp[18 + j]);
-            M2 ap = V_(*applied);
-            V_(b0[j]) = (V2)(ap & (M2)(V_(i00) * h0));
-            V_(b1[j]) = (V2)(ap & (M2)(V_(i10) * h0 + V_(i11) * h1));
-            V_(b2[j]) = (V2)(ap & (M2)((V_(i20) * h0 + V_(i21) * h1) + V_(i22) * h2));
-            V_(dx[j]) = (V_(k0) * h0 + V_(k1) * h1) + V_(k2) * h2;
-        }
-    /* joseph_rank3: P_ij - (B B^T)_ij for j >= i (P_ij - 0 = P_ij exactly where B = 0),
-     * mirrored to P_ji on the applied lanes */
-    for (i = 0; i < 9; i++)
-        for (j = i; j < 9; j++)
-            VN {
-                V2 val = V_(GP(g, 9 * i + j)) - ((V_(b0[i]) * V_(b0[j]) + V_(b1[i]) * V_(b1[j]))
-                                                 + V_(b2[i]) * V_(b2[j]));
-                V_(GP(g, 9 * i + j)) = val;
-                if (j > i) V_(GP(g, 9 * j + i)) = vsel(V_(*applied), val, V_(GP(g, 9 * j + i)));
-            }
-    lanes_apply_error(g, dx, applied, 1);
-}
-
-/* The lanes' step of core_on_imu's common branch (act: the lanes that take it):
- * filter_predict (exact, mean rate), propagate_covariance, filter_update_accel with the
- * configured R and the NIS gate, the core's counters and the finite-state check. outcome[l]
- * and est[l] as core_on_imu returns them (on the active lanes). */
-static void lanes_imu(Group *g, const Mask *act, int64_t t, const double *y,
-                      const double *accel, int *outcome, int *est)
-{
-    Lane f[18], z[3], hp[27], sf[9], h[3], q11, q12, q22, q33, r, gate, gz, nis, wl[3], dtl;
-    Mask ok, applied;
-    double dt[LANES];
-    const int64_t *sw = g->s[0].sw;
-    int l, i, j, k, v;
-    LN {                                            /* filter_predict */
-        Set *s = g->s + l;
-        double *prev = s->f + SF_GYRO_PREV, ft[18], w0, w1, w2;
-        dt[l] = (double)(t - I_(s, LAST_IMU_NS)) * 1e-9;
-        w0 = 0.5 * (y[0] + prev[0]) - GX(g, SF_GYRO_BIAS).d[l];   /* mean rate - b_g */
-        w1 = 0.5 * (y[1] + prev[1]) - GX(g, SF_GYRO_BIAS + 1).d[l];
-        w2 = 0.5 * (y[2] + prev[2]) - GX(g, SF_GYRO_BIAS + 2).d[l];
-        wl[0].d[l] = w0; wl[1].d[l] = w1; wl[2].d[l] = w2; dtl.d[l] = dt[l];
-        transition_top(s, w0, w1, w2, dt[l], ft);
-        for (k = 0; k < 18; k++) f[k].d[l] = ft[k];
-        if (sw[SW_PROCESS_NOISE] == PROCESS_NOISE_CONTINUOUS) {
-            double qbg = CO_(s, QBG);
-            q11.d[l] = CO_(s, QG) * dt[l] + qbg * memo_cube(s, MEMO_DT_CUBED, dt[l]) / 12.0;
-            q12.d[l] = -0.25 * qbg * dt[l] * dt[l];
-            q22.d[l] = qbg * dt[l];
-            q33.d[l] = CO_(s, QBA) * dt[l];
-        } else {
-            q11.d[l] = CO_(s, QG); q12.d[l] = 0.0; q22.d[l] = CO_(s, QBG);
-            q33.d[l] = CO_(s, QBA);
-        }
-        r.d[l] = CO_(s, R_ACCEL);
-        gate.d[l] = PA_(s, ACCEL_NIS_GATE);
-        gz.d[l] = CO_(s, G_Z);
-        if (!act->d[l]) continue;
-        F_(s, LAST_DT) = dt[l];
-        prev[0] = y[0]; prev[1] = y[1]; prev[2] = y[2];
-        F_(s, TIME) += dt[l];
-        if (sw[SW_USE_MAG] && PA_(s, MAG_NEW_FIELD_TIME) > 0.0)
-            mag_rotation_window(s, y, dt[l]);
-        I_(s, LAST_IMU_NS) = t;
-        F_(s, LAST_ACCEL_TIME) = F_(s, TIME);
-    }
-    lanes_exact_step(g, wl, &dtl);
-    lanes_propagate(g, f, &q11, &q12, &q22, &q33);
-    VN {                                            /* z and H = [2 [c x], 0, I], c = C(q) g */
-        V2 e1 = V_(GX(g, 0)), e2 = V_(GX(g, 1)), e3 = V_(GX(g, 2)), eta = V_(GX(g, 3));
-        V2 c0 = 2.0 * (e1 * e3 - eta * e2) * V_(gz);
-        V2 c1 = 2.0 * (e2 * e3 + eta * e1) * V_(gz);
-        V2 c2 = (1.0 - 2.0 * (e1 * e1 + e2 * e2)) * V_(gz);
-        V_(z[0]) = accel[0] - (c0 + V_(GX(g, SF_ACCEL_BIAS)));
-        V_(z[1]) = accel[1] - (c1 + V_(GX(g, SF_ACCEL_BIAS + 1)));
-        V_(z[2]) = accel[2] - (c2 + V_(GX(g, SF_ACCEL_BIAS + 2)));
-        V_(h[0]) = 2.0 * c0; V_(h[1]) = 2.0 * c1; V_(h[2]) = 2.0 * c2;
-    }
-    for (j = 0; j < 9; j++)                         /* H P */
-        VN {
-            V2 p0 = V_(GP(g, j)), p1 = V_(GP(g, 9 + j)), p2 = V_(GP(g, 18 + j));
-            V_(hp[j]) = (-V_(h[2]) * p1 + V_(h[1]) * p2) + V_(GP(g, 54 + j));
-            V_(hp[9 + j]) = (V_(h[2]) * p0 - V_(h[0]) * p2) + V_(GP(g, 63 + j));
-            V_(hp[18 + j]) = (-V_(h[1]) * p0 + V_(h[0]) * p1) + V_(GP(g, 72 + j));
-        }
-    for (i = 0; i < 3; i++)                         /* H P H^T */
-        VN {
-            const Lane *row = hp + 9 * i;
-            V_(sf[3 * i]) = (-V_(h[2]) * V_(row[1]) + V_(h[1]) * V_(row[2])) + V_(row[6]);
-            V_(sf[3 * i + 1]) = (V_(h[2]) * V_(row[0]) - V_(h[0]) * V_(row[2])) + V_(row[7]);
-            V_(sf[3 * i + 2]) = (-V_(h[1]) * V_(row[0]) + V_(h[0]) * V_(row[1])) + V_(row[8]);
-        }
-    lanes_correct(g, z, hp, sf, &r, &gate, &ok, &nis, &applied);
-    LN {                                            /* the filter's and the core's counters */
-        Set *s = g->s + l;
-        int reason = !ok.d[l] ? RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE
-                     : (applied.d[l] ? RS_OK : RS_ACCEL_NIS_GATE), last = -1;
-        double trace;
-        if (!act->d[l]) continue;
-        if (reason == RS_ACCEL_NIS_GATE) I_(s, SKIPPED_NIS) += 1;
-        accel_gate_after(s, gate.d[l], nis.d[l]);
-        I_(s, LAST_ACCEL_REASON) = reason;
-        F_(s, LAST_NIS_ACCEL) = nis.d[l];
-        if (!applied.d[l]) count(s, reason, &last);
-        trace = GP(g, 0).d[l];                      /* state_finite */
-        for (k = 1; k < 9; k++) trace += GP(g, 10 * k).d[l];
-        if (!(isfinite(trace) &&
-              isfinite(GX(g, 0).d[l] + GX(g, 1).d[l] + GX(g, 2).d[l] + GX(g, 3).d[l]))) {
-            count(s, RS_FILTER_NONFINITE, &last);
-            lane_out(g, l);
-            core_restart(s);
-            lane_in(g, l);
-            outcome[l] = last;
-            est[l] = 0;
-            continue;
-        }
-        I_(s, IMU_COUNT) += 1;
-        est[l] = 1;
-        outcome[l] = last >= 0 ? last : RS_OK;
-    }
-}
-
-/* One IMU event through the group: the lanes that take the common branch together, the
- * others by core_on_imu on their own state. */
-static void group_imu(Group *g, int64_t t, const double *val, int32_t flags,
-                      const double *cov, int *outcome, int *est)
-{
-    const double *gyro = val, *accel = val + 3;
-    Mask act;
-    int l, any = 0;
-    int event_ok = finite3(gyro) && finite3(accel) && max_abs3(gyro) <= PLAUSIBLE_GYRO &&
-                   max_abs3(accel) <= PLAUSIBLE_ACCEL && !(flags & FLAG_NO_GYRO) && t != 0 &&
-                   group_imu_switches(g->s[0].sw);
-    LN {
-        int a = event_ok && imu_lane_ok(g->s + l, t, gyro, accel, flags);
-        act.d[l] = mask_of(a);
-        any |= a;
-        if (!a) lane_out(g, l);
-    }
-    if (any) lanes_imu(g, &act, t, gyro, accel, outcome, est);
-    LN
-        if (!act.d[l]) {
-            outcome[l] = core_on_imu(g->s + l, t, val, flags, cov, est + l);
-            lane_in(g, l);
-        }
-}
-
 /* 1 when core_on_mag would take the common branch for set s on this (finite, plausible,
  * stamped) sample: initialised, not stale, the heading aligned and a magnetic reference,
  * the configured R, no online hard iron and no heading noise of a rejected sample. */
@@ -2399,199 +2032,6 @@ static int mag_lane_ok(const Set *s, int64_t t)
             PA_(s, MAG_REJECTED_HEADING_NOISE) > 0.0 || isnan(F_(s, MAG_REF)))
         return 0;
     return 1;
-}
-
-/* correct_heading on the lanes of use (H = [2 [c x], 0, 0], R = r I with the off-diagonal
- * roff, u the body vertical): S, its cofactor inverse M, the NIS, k = M T^T u,
- * g = P[:, 0:3] (k x h) - (k^T S k / 2) e, P <- P - e g^T - g e^T on the attitude rows and
- * columns, q corrected by (k . z) u. ok: S invertible; nis (NaN when not). */
-static void lanes_correct_heading(Group *g, const Lane *z, const Lane *c, const Lane *r,
-                                  const Lane *roff, const Lane *u, const Mask *use, Mask *ok,
-                                  Lane *nis)
-{
-    Lane gg[9], dx[3], w0, w1, w2, hs;
-    Mask applied;
-    const V2 nan2 = {NAN, NAN};
-    int j, v;
-    VN {
-        V2 h0 = 2.0 * V_(c[0]), h1 = 2.0 * V_(c[1]), h2 = 2.0 * V_(c[2]);
-        V2 p00 = V_(GP(g, 0)), p01 = V_(GP(g, 1)), p02 = V_(GP(g, 2));
-        V2 p11 = V_(GP(g, 10)), p12 = V_(GP(g, 11)), p22 = V_(GP(g, 20));
-        V2 u0 = V_(u[0]), u1 = V_(u[1]), u2 = V_(u[2]);
-        V2 z0 = V_(z[0]), z1 = V_(z[1]), z2 = V_(z[2]), ro = V_(*roff);
-        /* T = P_qq H_s^T with H_s = [h x]: row i is h x P[i, 0:3] */
-        V2 t00 = h1 * p02 - h2 * p01, t01 = h2 * p00 - h0 * p02, t02 = h0 * p01 - h1 * p00;
-        V2 t10 = h1 * p12 - h2 * p11, t11 = h2 * p01 - h0 * p12, t12 = h0 * p11 - h1 * p01;
-        V2 t20 = h1 * p22 - h2 * p12, t21 = h2 * p02 - h0 * p22, t22 = h0 * p12 - h1 * p02;
-        /* S = H_s T + R, upper triangle */
-        V2 a = h1 * t20 - h2 * t10 + V_(*r);
-        V2 b = h1 * t21 - h2 * t11 + 0.5 * (ro + ro);
-        V2 cc = h1 * t22 - h2 * t12 + 0.5 * (ro + ro);
-        V2 d = h2 * t01 - h0 * t21 + V_(*r);
-        V2 e = h2 * t02 - h0 * t22 + 0.5 * (ro + ro);
-        V2 f = h0 * t12 - h1 * t02 + V_(*r);
-        /* inv_sym3: the cofactor inverse */
-        V2 c00 = d * f - e * e, c01 = cc * e - b * f, c02 = b * e - cc * d;
-        V2 det = a * c00 + b * c01 + cc * c02;
-        V2 m0 = c00 / det, m1 = c01 / det, m2 = c02 / det;
-        V2 m3 = (a * f - cc * cc) / det, m4 = (b * cc - a * e) / det;
-        V2 m5 = (a * d - b * b) / det;
-        V2 v0 = m0 * z0 + m1 * z1 + m2 * z2;                             /* M z */
-        V2 v1 = m1 * z0 + m3 * z1 + m4 * z2;
-        V2 v2 = m2 * z0 + m4 * z1 + m5 * z2;
-        V2 n = z0 * v0 + z1 * v1 + z2 * v2;
-        V2 a0 = u0 * t00 + u1 * t10 + u2 * t20;                          /* a = T^T u */
-        V2 a1 = u0 * t01 + u1 * t11 + u2 * t21;
-        V2 a2 = u0 * t02 + u1 * t12 + u2 * t22;
-        V2 k0 = m0 * a0 + m1 * a1 + m2 * a2;                             /* k = M a */
-        V2 k1 = m1 * a0 + m3 * a1 + m4 * a2;
-        V2 k2 = m2 * a0 + m4 * a1 + m5 * a2;
-        V2 kz = k0 * z0 + k1 * z1 + k2 * z2;
-        M2 good = (det > ZERO2) & vfinite(det);
-        V_(hs) = 0.5 * (k0 * (a * k0 + b * k1 + cc * k2) +                /* k^T S k / 2 */
-                        k1 * (b * k0 + d * k1 + e * k2) +
-                        k2 * (cc * k0 + e * k1 + f * k2));
-        V_(w0) = k1 * h2 - k2 * h1; V_(w1) = k2 * h0 - k0 * h2; V_(w2) = k0 * h1 - k1 * h0;
-        V_(*ok) = good;
-        V_(*nis) = vsel(good, n, nan2);
-        V_(applied) = good & V_(*use);
-        V_(dx[0]) = kz * u0; V_(dx[1]) = kz * u1; V_(dx[2]) = kz * u2;
-    }
-    for (j = 3; j < 9; j++)                         /* g = P[:, 0:3] (k x h), bias rows */
-        VN V_(gg[j]) = V_(w0) * V_(GP(g, j)) + V_(w1) * V_(GP(g, 9 + j))
-                       + V_(w2) * V_(GP(g, 18 + j));
-    VN {                                            /* the attitude rows, - hs e */
-        V2 p00 = V_(GP(g, 0)), p01 = V_(GP(g, 1)), p02 = V_(GP(g, 2));
-        V2 p11 = V_(GP(g, 10)), p12 = V_(GP(g, 11)), p22 = V_(GP(g, 20));
-        V2 u0 = V_(u[0]), u1 = V_(u[1]), u2 = V_(u[2]);
-        V2 g0 = V_(w0) * p00 + V_(w1) * p01 + V_(w2) * p02 - V_(hs) * u0;
-        V2 g1 = V_(w0) * p01 + V_(w1) * p11 + V_(w2) * p12 - V_(hs) * u1;
-        V2 g2 = V_(w0) * p02 + V_(w1) * p12 + V_(w2) * p22 - V_(hs) * u2;
-        /* P - e g^T - g e^T on the attitude block, symmetric by construction */
-        V2 q01 = p01 - (u0 * g1 + g0 * u1);
-        V2 q02 = p02 - (u0 * g2 + g0 * u2);
-        V2 q12 = p12 - (u1 * g2 + g1 * u2);
-        M2 ap = V_(applied);
-        V_(GP(g, 0)) = vsel(ap, p00 - 2.0 * u0 * g0, p00);
-        V_(GP(g, 10)) = vsel(ap, p11 - 2.0 * u1 * g1, p11);
-        V_(GP(g, 20)) = vsel(ap, p22 - 2.0 * u2 * g2, p22);
-        V_(GP(g, 1)) = V_(GP(g, 9)) = vsel(ap, q01, p01);
-        V_(GP(g, 2)) = V_(GP(g, 18)) = vsel(ap, q02, p02);
-        V_(GP(g, 11)) = V_(GP(g, 19)) = vsel(ap, q12, p12);
-    }
-    for (j = 3; j < 9; j++)                         /* attitude rows x bias columns */
-        VN {
-            V2 x0 = V_(GP(g, j)), x1 = V_(GP(g, 9 + j)), x2 = V_(GP(g, 18 + j));
-            M2 ap = V_(applied);
-            V2 y0 = vsel(ap, x0 - V_(u[0]) * V_(gg[j]), x0);
-            V2 y1 = vsel(ap, x1 - V_(u[1]) * V_(gg[j]), x1);
-            V2 y2 = vsel(ap, x2 - V_(u[2]) * V_(gg[j]), x2);
-            V_(GP(g, j)) = y0; V_(GP(g, 9 * j)) = y0;
-            V_(GP(g, 9 + j)) = y1; V_(GP(g, 9 * j + 1)) = y1;
-            V_(GP(g, 18 + j)) = y2; V_(GP(g, 9 * j + 2)) = y2;
-        }
-    lanes_apply_error(g, dx, &applied, 0);
-}
-
-/* The lanes' part of core_on_mag's common branch (act): the count, the disturbance gate
- * (mag_disturbance, per set), the innovation z = y - C(q) m, correct_heading, the core's
- * counters and the finite-state check; outcome[l] as core_on_mag returns it. y is the
- * calibrated sample. */
-static void lanes_mag(Group *g, const Mask *act, const double *y, int *outcome)
-{
-    Lane z[3], c[3], u[3], r, roff, nis;
-    Mask use, ok;
-    int l, k;
-    LN {
-        Set *s = g->s + l;
-        double e1 = GX(g, 0).d[l], e2 = GX(g, 1).d[l], e3 = GX(g, 2).d[l];
-        double eta = GX(g, 3).d[l], uz = s->co[CO_UP + 2], r3[3], scale, m0, m1, m2;
-        double e11, e22, e33, e12, e13, e23, n1, n2, n3;
-        const double *mw = s->f + SF_MAG_REF;
-        use.d[l] = 0;
-        for (k = 0; k < 3; k++) { z[k].d[l] = 0.0; c[k].d[l] = 0.0; u[k].d[l] = 0.0; }
-        r.d[l] = 1.0;
-        roff.d[l] = 0.0;
-        if (!act->d[l]) continue;
-        I_(s, MAG_COUNT) += 1;
-        r3[0] = 2.0 * (e1 * e3 - eta * e2) * uz;              /* vertical_in_body */
-        r3[1] = 2.0 * (e2 * e3 + eta * e1) * uz;
-        r3[2] = (1.0 - 2.0 * (e1 * e1 + e2 * e2)) * uz;
-        scale = CO_(s, MAG_GATING) != 0.0 ? mag_disturbance(s, y, r3) : 1.0;
-        m0 = mw[0]; m1 = mw[1]; m2 = mw[2];
-        e11 = e1 * e1; e22 = e2 * e2; e33 = e3 * e3;
-        e12 = e1 * e2; e13 = e1 * e3; e23 = e2 * e3;
-        n1 = eta * e1; n2 = eta * e2; n3 = eta * e3;
-        /* c = C(q) m */
-        c[0].d[l] = (1.0 - 2.0 * (e22 + e33)) * m0 + 2.0 * (e12 + n3) * m1
-                    + 2.0 * (e13 - n2) * m2;
-        c[1].d[l] = 2.0 * (e12 - n3) * m0 + (1.0 - 2.0 * (e33 + e11)) * m1
-                    + 2.0 * (e23 + n1) * m2;
-        c[2].d[l] = 2.0 * (e13 + n2) * m0 + 2.0 * (e23 - n1) * m1
-                    + (1.0 - 2.0 * (e11 + e22)) * m2;
-        for (k = 0; k < 3; k++) {
-            z[k].d[l] = y[k] - c[k].d[l];
-            u[k].d[l] = r3[k];
-        }
-        r.d[l] = CO_(s, R_MAG);
-        if (scale != 1.0) {                         /* rejection budget spent: reduced gain */
-            r.d[l] *= scale;
-            roff.d[l] *= scale;
-        }
-        use.d[l] = mask_of(scale != 0.0);
-    }
-    lanes_correct_heading(g, z, c, &r, &roff, u, &use, &ok, &nis);
-    LN {
-        Set *s = g->s + l;
-        int reason = !use.d[l] ? RS_MAG_DISTURBED
-                     : (ok.d[l] ? RS_OK : RS_MAG_SINGULAR_INNOVATION_COVARIANCE), last = -1;
-        double trace;
-        if (!act->d[l]) continue;
-        I_(s, LAST_MAG_REASON) = reason;
-        F_(s, LAST_NIS_MAG) = use.d[l] ? nis.d[l] : NAN;
-        if (reason != RS_OK) count(s, reason, &last);
-        trace = GP(g, 0).d[l];                      /* state_finite */
-        for (k = 1; k < 9; k++) trace += GP(g, 10 * k).d[l];
-        if (!(isfinite(trace) &&
-              isfinite(GX(g, 0).d[l] + GX(g, 1).d[l] + GX(g, 2).d[l] + GX(g, 3).d[l]))) {
-            count(s, RS_FILTER_NONFINITE, &last);
-            lane_out(g, l);
-            core_restart(s);
-            lane_in(g, l);
-            outcome[l] = last;
-            continue;
-        }
-        outcome[l] = last >= 0 ? last : reason;
-    }
-}
-
-/* One magnetometer event through the group: the lanes that take the common branch
- * together, the others by core_on_mag on their own state. */
-static void group_mag(Group *g, int64_t t, const double *m, int32_t flags, const double *cov,
-                      int *outcome)
-{
-    Mask act;
-    double m_cal[3];
-    const double *y = m;
-    int l, any = 0;
-    int event_ok = finite3(m) && max_abs3(m) <= PLAUSIBLE_MAG && t != 0;
-    if (event_ok && mag_calibration_on(g->s[0].ru)) {
-        mag_calibrate(g->s[0].ru, m, NULL, m_cal, NULL);
-        y = m_cal;
-    }
-    event_ok = event_ok && finite3(y);
-    LN {
-        int a = event_ok && mag_lane_ok(g->s + l, t);
-        act.d[l] = mask_of(a);
-        any |= a;
-        if (!a) lane_out(g, l);
-    }
-    if (any) lanes_mag(g, &act, y, outcome);
-    LN
-        if (!act.d[l]) {
-            outcome[l] = core_on_mag(g->s + l, t, m, flags, cov);
-            lane_in(g, l);
-        }
 }
 
 /* 1 when set s's settings let it run in a lane group (its IMU events' common branch is the
@@ -2623,9 +2063,65 @@ static void record_row(const Set *s, double *rec, int est, int record_mode, Py_s
     }
 }
 
-/* The batch loop of run_events: every event through every set. Groups of LANES sets whose
- * settings allow it run as a lane group (events outer, the group's lanes inner), the other
- * sets one by one; each set's steps are those it takes alone, in the events' order. */
+/* The lane code for SSE2 pairs (any x86-64; the generic vectors elsewhere) and, where the
+ * compiler can target it, AVX2 quads chosen at run time (function multiversioning by hand:
+ * the same source, the same operations, the same bits). */
+#define VW 2
+#define LANE_FN
+#define LANE_SUFFIX w2
+#include "_lanes.h"
+#undef VW
+#undef LANE_FN
+#undef LANE_SUFFIX
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define HAVE_LANES_AVX2 1
+#define VW 4
+#define LANE_FN __attribute__((target("avx2")))
+#define LANE_SUFFIX w4
+#include "_lanes.h"
+#undef VW
+#undef LANE_FN
+#undef LANE_SUFFIX
+#endif
+
+/* The lane path of run_events: LANES_NONE (every set by the scalar routines), LANES_W2, or
+ * LANES_W4 (AVX2); the widest the processor runs, chosen at import (lanes() changes it). */
+enum { LANES_NONE, LANES_W2, LANES_W4 };
+static int lane_path = LANES_W2;
+
+static int widest_lane_path(void)
+{
+#ifdef HAVE_LANES_AVX2
+    if (__builtin_cpu_supports("avx2")) return LANES_W4;
+#endif
+    return LANES_W2;
+}
+
+/* One set (set k of the batch, bound in s) through every event by the scalar routines. */
+static void run_set(Set *s, Py_ssize_t k, Py_ssize_t m, const int8_t *kinds,
+                    const int64_t *stamps, const double *values, const int32_t *flags,
+                    const double *covs, Py_ssize_t n, int16_t *reasons, const int64_t *rindex,
+                    double *record, int record_mode, Py_ssize_t rec_size)
+{
+    Py_ssize_t e;
+    for (e = 0; e < n; e++) {
+        int out, est = 0;
+        const double *cov = covs ? covs + 9 * e : NULL;
+        if (kinds[e] == EV_IMU) {
+            out = core_on_imu(s, stamps[e], values + 6 * e, flags[e], cov, &est);
+            if (rindex != NULL && rindex[e] >= 0)
+                record_row(s, record + (rindex[e] * m + k) * rec_size, est, record_mode,
+                           rec_size);
+        } else {
+            out = core_on_mag(s, stamps[e], values + 6 * e, flags[e], cov);
+        }
+        if (reasons != NULL) reasons[e * m + k] = (int16_t)out;
+    }
+}
+
+/* The batch loop of run_events: every event through every set. Each run of LANES sets
+ * whose settings allow it is a lane group (events outer, the group's lanes inner); the other
+ * sets run one by one. Either way each set's steps are those it takes alone. */
 static void run_blocks(const int64_t *sw, const double *ru, const double *pa, const double *co,
                        double *sf, int64_t *si, Py_ssize_t m, const int8_t *kinds,
                        const int64_t *stamps, const double *values, const int32_t *flags,
@@ -2633,52 +2129,72 @@ static void run_blocks(const int64_t *sw, const double *ru, const double *pa, co
                        const int64_t *rindex, double *record, int record_mode,
                        Py_ssize_t rec_size)
 {
-    Group g;
-    Py_ssize_t k0 = 0, k, e;
-    int l, outcome[LANES], est[LANES];
-    for (; k0 + LANES <= m; k0 += LANES) {
-        int lanes_ok = 1;
-        for (l = 0; l < LANES; l++) {
-            bind_set(g.s + l, sw, ru, pa, co, sf, si, k0 + l);
-            lanes_ok = lanes_ok && lane_settings_ok(g.s + l);
+    Py_ssize_t k0 = 0;
+    int l;
+    while (k0 < m) {
+        Set gs[LANES];
+        int lanes_ok = lane_path != LANES_NONE && k0 + LANES <= m;
+        for (l = 0; l < LANES && lanes_ok; l++) {
+            bind_set(gs + l, sw, ru, pa, co, sf, si, k0 + l);
+            lanes_ok = lane_settings_ok(gs + l);
         }
-        if (!lanes_ok) break;
-        for (l = 0; l < LANES; l++) lane_in(&g, l);
-        for (e = 0; e < n; e++) {
-            const double *cov = covs ? covs + 9 * e : NULL;
-            if (kinds[e] == EV_IMU) {
-                group_imu(&g, stamps[e], values + 6 * e, flags[e], cov, outcome, est);
-                if (rindex != NULL && rindex[e] >= 0)
-                    for (l = 0; l < LANES; l++) {
-                        if (est[l]) lane_out(&g, l);
-                        record_row(g.s + l, record + (rindex[e] * m + k0 + l) * rec_size,
-                                   est[l], record_mode, rec_size);
-                    }
-            } else {
-                group_mag(&g, stamps[e], values + 6 * e, flags[e], cov, outcome);
-            }
-            if (reasons != NULL)
-                for (l = 0; l < LANES; l++) reasons[e * m + k0 + l] = (int16_t)outcome[l];
+        if (!lanes_ok) {                            /* set k0 alone */
+            bind_set(gs, sw, ru, pa, co, sf, si, k0);
+            run_set(gs, k0, m, kinds, stamps, values, flags, covs, n, reasons, rindex, record,
+                    record_mode, rec_size);
+            k0 += 1;
+            continue;
         }
-        for (l = 0; l < LANES; l++) lane_out(&g, l);
+#ifdef HAVE_LANES_AVX2
+        if (lane_path == LANES_W4) {
+            Group_w4 g;
+            memcpy(g.s, gs, sizeof gs);
+            run_group_w4(&g, k0, m, kinds, stamps, values, flags, covs, n, reasons, rindex,
+                         record, record_mode, rec_size);
+            k0 += LANES;
+            continue;
+        }
+#endif
+        {
+            Group_w2 g;
+            memcpy(g.s, gs, sizeof gs);
+            run_group_w2(&g, k0, m, kinds, stamps, values, flags, covs, n, reasons, rindex,
+                         record, record_mode, rec_size);
+        }
+        k0 += LANES;
     }
-    for (k = k0; k < m; k++) {                      /* the other sets, one by one */
-        Set s;
-        bind_set(&s, sw, ru, pa, co, sf, si, k);
-        for (e = 0; e < n; e++) {
-            int out, one = 0;
-            const double *cov = covs ? covs + 9 * e : NULL;
-            if (kinds[e] == EV_IMU) {
-                out = core_on_imu(&s, stamps[e], values + 6 * e, flags[e], cov, &one);
-                if (rindex != NULL && rindex[e] >= 0)
-                    record_row(&s, record + (rindex[e] * m + k) * rec_size, one, record_mode,
-                               rec_size);
-            } else {
-                out = core_on_mag(&s, stamps[e], values + 6 * e, flags[e], cov);
-            }
-            if (reasons != NULL) reasons[e * m + k] = (int16_t)out;
-        }
+}
+
+static const char lanes_doc[] =
+    "lanes(path=None) -> str\n\n"
+    "The batch loop's lane path: 'none' (every set by the scalar routines), 'w2' (SSE2 pairs)\n"
+    "or 'w4' (AVX2 quads, where the processor has them); the widest at import. With a path,\n"
+    "select it (tests and benchmarks: every path gives the same bits) and return the old one.";
+
+static const char *const lane_path_names[] = {"none", "w2", "w4"};
+
+static PyObject *lanes(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    int old = lane_path, k;
+    const char *name;
+    (void)self;
+    if (nargs > 1) {
+        PyErr_Format(PyExc_TypeError, "lanes() takes at most 1 argument (%zd given)", nargs);
+        return NULL;
     }
+    if (nargs == 1 && args[0] != Py_None) {
+        name = PyUnicode_AsUTF8(args[0]);
+        if (name == NULL) return NULL;
+        for (k = 0; k < 3; k++)
+            if (strcmp(name, lane_path_names[k]) == 0) break;
+        if (k == 3 || (k == LANES_W4 && widest_lane_path() != LANES_W4)) {
+            PyErr_Format(PyExc_ValueError, "lane path must be one of 'none', 'w2'%s, got %R",
+                         widest_lane_path() == LANES_W4 ? ", 'w4'" : "", args[0]);
+            return NULL;
+        }
+        lane_path = k;
+    }
+    return PyUnicode_FromString(lane_path_names[old]);
 }
 
 static const char run_events_doc[] =
@@ -2986,6 +2502,7 @@ static PyMethodDef methods[] = {
     {"imu", (PyCFunction)(void (*)(void))imu, METH_FASTCALL, imu_doc},
     {"mag", (PyCFunction)(void (*)(void))mag, METH_FASTCALL, mag_doc},
     {"covariance", (PyCFunction)(void (*)(void))covariance, METH_FASTCALL, covariance_doc},
+    {"lanes", (PyCFunction)(void (*)(void))lanes, METH_FASTCALL, lanes_doc},
     {NULL, NULL, 0, NULL},
 };
 
@@ -2999,6 +2516,7 @@ PyMODINIT_FUNC PyInit__kernel(void)
 {
     PyObject *mod = PyModule_Create(&module);
     if (mod == NULL) return NULL;
+    lane_path = widest_lane_path();
     if (PyModule_AddStringConstant(mod, "LAYOUT_HASH", LAYOUT_HASH) < 0) {
         Py_DECREF(mod);
         return NULL;
