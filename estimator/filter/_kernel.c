@@ -1980,6 +1980,15 @@ static int get_buf(PyObject *obj, Buf *out, const char *name, char fmt, Py_ssize
 #error "the lane state assumes q, b_g, b_a, P at the start of SF"
 #endif
 
+/* The number of lanes of the mask act (LANES long) that are set. */
+static int lanes_taken(const void *act)
+{
+    const long long *d = act;
+    int l, k = 0;
+    for (l = 0; l < LANES; l++) k += d[l] != 0;
+    return k;
+}
+
 /* -1 (a true lane mask) or 0. */
 static inline long long mask_of(int b)
 {
@@ -2088,6 +2097,8 @@ static void record_row(const Set *s, double *rec, int est, int record_mode, Py_s
  * LANES_W4 (AVX2); the widest the processor runs, chosen at import (lanes() changes it). */
 enum { LANES_NONE, LANES_W2, LANES_W4 };
 static int lane_path = LANES_W2;
+/* The set-events the lane path took since import (lane_steps()): updated with the GIL held. */
+static long long lane_steps_total = 0;
 
 static int widest_lane_path(void)
 {
@@ -2121,8 +2132,9 @@ static void run_set(Set *s, Py_ssize_t k, Py_ssize_t m, const int8_t *kinds,
 
 /* The batch loop of run_events: every event through every set. Each run of LANES sets
  * whose settings allow it is a lane group (events outer, the group's lanes inner); the other
- * sets run one by one. Either way each set's steps are those it takes alone. */
-static void run_blocks(const int64_t *sw, const double *ru, const double *pa, const double *co,
+ * sets run one by one. Either way each set's steps are those it takes alone. Returns the
+ * number of set-events the lane path took. */
+static int64_t run_blocks(const int64_t *sw, const double *ru, const double *pa, const double *co,
                        double *sf, int64_t *si, Py_ssize_t m, const int8_t *kinds,
                        const int64_t *stamps, const double *values, const int32_t *flags,
                        const double *covs, Py_ssize_t n, int16_t *reasons,
@@ -2130,6 +2142,7 @@ static void run_blocks(const int64_t *sw, const double *ru, const double *pa, co
                        Py_ssize_t rec_size)
 {
     Py_ssize_t k0 = 0;
+    int64_t taken = 0;
     int l;
     while (k0 < m) {
         Set gs[LANES];
@@ -2149,8 +2162,8 @@ static void run_blocks(const int64_t *sw, const double *ru, const double *pa, co
         if (lane_path == LANES_W4) {
             Group_w4 g;
             memcpy(g.s, gs, sizeof gs);
-            run_group_w4(&g, k0, m, kinds, stamps, values, flags, covs, n, reasons, rindex,
-                         record, record_mode, rec_size);
+            taken += run_group_w4(&g, k0, m, kinds, stamps, values, flags, covs, n, reasons,
+                                  rindex, record, record_mode, rec_size);
             k0 += LANES;
             continue;
         }
@@ -2158,11 +2171,27 @@ static void run_blocks(const int64_t *sw, const double *ru, const double *pa, co
         {
             Group_w2 g;
             memcpy(g.s, gs, sizeof gs);
-            run_group_w2(&g, k0, m, kinds, stamps, values, flags, covs, n, reasons, rindex,
-                         record, record_mode, rec_size);
+            taken += run_group_w2(&g, k0, m, kinds, stamps, values, flags, covs, n, reasons,
+                                  rindex, record, record_mode, rec_size);
         }
         k0 += LANES;
     }
+    return taken;
+}
+
+static const char lane_steps_doc[] =
+    "lane_steps() -> int\n\n"
+    "The set-events (one set, one event) that run_events ran on the lane path since import.";
+
+static PyObject *lane_steps(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    (void)args;
+    if (nargs != 0) {
+        PyErr_Format(PyExc_TypeError, "lane_steps() takes no arguments (%zd given)", nargs);
+        return NULL;
+    }
+    return PyLong_FromLongLong(lane_steps_total);
 }
 
 static const char lanes_doc[] =
@@ -2217,6 +2246,7 @@ static PyObject *run_events(PyObject *self, PyObject *args)
     const int32_t *flags;
     int16_t *reasons;
     Py_ssize_t nrec, rec_size;
+    int64_t taken;
     (void)self;
     memset(b, 0, sizeof b);
     if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOOi", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
@@ -2274,9 +2304,10 @@ static PyObject *run_events(PyObject *self, PyObject *args)
                 goto fail;
             }
     Py_BEGIN_ALLOW_THREADS
-    run_blocks(sw, ru, pa, co, sf, si, m, kinds, stamps, values, flags, covs, n, reasons,
-               rindex, record, record_mode, rec_size);
+    taken = run_blocks(sw, ru, pa, co, sf, si, m, kinds, stamps, values, flags, covs, n,
+                       reasons, rindex, record, record_mode, rec_size);
     Py_END_ALLOW_THREADS
+    lane_steps_total += taken;
     release(b, 15);
     Py_RETURN_NONE;
 fail:
@@ -2503,6 +2534,7 @@ static PyMethodDef methods[] = {
     {"mag", (PyCFunction)(void (*)(void))mag, METH_FASTCALL, mag_doc},
     {"covariance", (PyCFunction)(void (*)(void))covariance, METH_FASTCALL, covariance_doc},
     {"lanes", (PyCFunction)(void (*)(void))lanes, METH_FASTCALL, lanes_doc},
+    {"lane_steps", (PyCFunction)(void (*)(void))lane_steps, METH_FASTCALL, lane_steps_doc},
     {NULL, NULL, 0, NULL},
 };
 

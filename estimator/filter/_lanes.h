@@ -384,8 +384,8 @@ static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double
 }
 
 /* One IMU event through the group: the lanes that take the common branch together, the
- * others by core_on_imu on their own state. */
-static LANE_FN void group_imu(Group *g, int64_t t, const double *val, int32_t flags,
+ * others by core_on_imu on their own state. Returns the number of lanes that took it. */
+static LANE_FN int group_imu(Group *g, int64_t t, const double *val, int32_t flags,
                       const double *cov, int *outcome, int *est)
 {
     const double *gyro = val, *accel = val + 3;
@@ -406,6 +406,7 @@ static LANE_FN void group_imu(Group *g, int64_t t, const double *val, int32_t fl
             outcome[l] = core_on_imu(g->s + l, t, val, flags, cov, est + l);
             lane_in(g, l);
         }
+    return lanes_taken(&act);
 }
 
 
@@ -574,8 +575,9 @@ static LANE_FN void lanes_mag(Group *g, const Mask *act, const double *y, int *o
 }
 
 /* One magnetometer event through the group: the lanes that take the common branch
- * together, the others by core_on_mag on their own state. */
-static LANE_FN void group_mag(Group *g, int64_t t, const double *m, int32_t flags, const double *cov,
+ * together, the others by core_on_mag on their own state. Returns the number of lanes that
+ * took it. */
+static LANE_FN int group_mag(Group *g, int64_t t, const double *m, int32_t flags, const double *cov,
                       int *outcome)
 {
     Mask act;
@@ -600,23 +602,26 @@ static LANE_FN void group_mag(Group *g, int64_t t, const double *m, int32_t flag
             outcome[l] = core_on_mag(g->s + l, t, m, flags, cov);
             lane_in(g, l);
         }
+    return lanes_taken(&act);
 }
 
 /* One group (the sets k0 .. k0 + LANES - 1 of the batch, bound in g) through every event, as
- * run_blocks runs a set (outcomes into reasons, estimates into record). */
-static LANE_FN void run_group(Group *g, Py_ssize_t k0, Py_ssize_t m, const int8_t *kinds,
+ * run_blocks runs a set (outcomes into reasons, estimates into record). Returns the number of
+ * set-events the lane path took. */
+static LANE_FN int64_t run_group(Group *g, Py_ssize_t k0, Py_ssize_t m, const int8_t *kinds,
                               const int64_t *stamps, const double *values,
                               const int32_t *flags, const double *covs, Py_ssize_t n,
                               int16_t *reasons, const int64_t *rindex, double *record,
                               int record_mode, Py_ssize_t rec_size)
 {
     Py_ssize_t e;
+    int64_t taken = 0;
     int l, outcome[LANES], est[LANES];
     for (l = 0; l < LANES; l++) lane_in(g, l);
     for (e = 0; e < n; e++) {
         const double *cov = covs ? covs + 9 * e : NULL;
         if (kinds[e] == EV_IMU) {
-            group_imu(g, stamps[e], values + 6 * e, flags[e], cov, outcome, est);
+            taken += group_imu(g, stamps[e], values + 6 * e, flags[e], cov, outcome, est);
             if (rindex != NULL && rindex[e] >= 0)
                 for (l = 0; l < LANES; l++) {
                     if (est[l]) lane_out(g, l);
@@ -624,12 +629,13 @@ static LANE_FN void run_group(Group *g, Py_ssize_t k0, Py_ssize_t m, const int8_
                                record_mode, rec_size);
                 }
         } else {
-            group_mag(g, stamps[e], values + 6 * e, flags[e], cov, outcome);
+            taken += group_mag(g, stamps[e], values + 6 * e, flags[e], cov, outcome);
         }
         if (reasons != NULL)
             for (l = 0; l < LANES; l++) reasons[e * m + k0 + l] = (int16_t)outcome[l];
     }
     for (l = 0; l < LANES; l++) lane_out(g, l);
+    return taken;
 }
 
 #undef NV
