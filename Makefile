@@ -32,7 +32,8 @@ venv: $(STAMP) $(SCRIPTS)
 # requirements-cluster.txt (Ray, the optional cluster extra) is installed too: the tests of
 # the Ray executor need it.
 $(STAMP): requirements.txt requirements-cluster.txt constraints.txt setup.py setup.cfg \
-		package.xml estimator/filter/_kernel.c estimator/filter/layout.h
+		package.xml estimator/filter/_kernel.c estimator/filter/_lanes.h \
+		estimator/filter/layout.h
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt \
 		-r requirements-cluster.txt -c constraints.txt

@@ -11,8 +11,11 @@ filter_dir = os.path.join(here, 'estimator', 'filter')
 
 # The filter's C99 kernel. Absolute source paths: colcon builds from another directory,
 # where relative Extension sources are not found. No -march=native: the build must run on any
-# machine of the architecture. -O3 (the vectoriser) with -ffp-contract=off and without
-# -ffast-math keeps IEEE arithmetic: the NaN checks and the reference's rounding hold.
+# machine of the architecture (the batch loop's AVX2 lane code is compiled beside the SSE2 one
+# with a function attribute and chosen at run time, _lanes.h). -O3 (the vectoriser) with
+# -ffp-contract=off and without -ffast-math keeps IEEE arithmetic: the NaN checks and the
+# reference's rounding hold; -fno-trapping-math only drops the floating-point exception flags
+# (never read) so that lane selects need no branch, it changes no result.
 kernel = Extension(
     'estimator.filter._kernel',
     sources=[os.path.join(filter_dir, '_kernel.c')],

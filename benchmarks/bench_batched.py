@@ -15,9 +15,15 @@ magnetic reference) on calmer inputs, which its rest detector takes for rest fro
 measures the thread's CPU time instead of the wall clock, which other processes on a shared
 machine inflate less. Each figure is the best of ``--repeat`` runs.
 
+The kernel runs groups of 8 sets side by side on vectors (``_kernel.lanes()``: 'w4' AVX2 quads
+where the processor has them, else 'w2' SSE2 pairs); ``--lanes none`` times the scalar
+routines set by set (the loop before the lane groups), ``--lanes w2`` the SSE2 pairs on an
+AVX2 machine. The path is printed with the figures.
+
 Usage::
 
     .venv/bin/python benchmarks/bench_batched.py [--steps 300] [--params-file YAML] [--cpu]
+        [--lanes none|w2|w4]
 """
 
 import argparse
@@ -33,6 +39,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from bench_filter import kernel_events  # noqa: E402 (benchmarks/ is the script's folder)
+from estimator.filter import _kernel  # noqa: E402
 from estimator.filter.kernel import KernelFilter  # noqa: E402
 from estimator.params import load_settings  # noqa: E402
 from estimator.settings import FilterSettings  # noqa: E402
@@ -72,7 +79,11 @@ def main(argv=None):
     ap.add_argument('--repeat', type=int, default=1, help='best of this many runs')
     ap.add_argument('--reference-steps', type=int, default=100,
                     help="the reference baseline's steps (4 sets; it is slow)")
+    ap.add_argument('--lanes', choices=('none', 'w2', 'w4'),
+                    help="the kernel's lane path (default: the widest this processor runs)")
     args = ap.parse_args(argv)
+    if args.lanes:
+        _kernel.lanes(args.lanes)
     gyro, accel, mag = _inputs(args.steps)
     dt = 1.0 / 285.714
     if args.params_file:
@@ -95,7 +106,7 @@ def main(argv=None):
     ref = _run_kernel(sets_of(4), kernel_events(gyro[:nr], accel[:nr], mag[:nr], dt), nr, clock,
                       1, 'reference') / 4
     print(f'reference M=    4: {ref * 1e6:8.1f} us per set-step (numpy, {nr} steps) '
-          '[baseline]')
+          f'[baseline]; kernel lane path {_kernel.lanes()}')
     single = None
     for m in args.sets:
         tk = _run_kernel(sets_of(m), events, len(gyro), clock, args.repeat)
