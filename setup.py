@@ -20,8 +20,9 @@ kernel = Extension(
     'estimator.filter._kernel',
     sources=[os.path.join(filter_dir, '_kernel.c')],
     include_dirs=[filter_dir],
-    depends=[os.path.join(filter_dir, 'layout.h'), os.path.join(filter_dir, '_lanes.h')],
-    extra_compile_args=['-std=c99', '-O3', '-fno-math-errno', '-ffp-contract=off', '-fno-trapping-math', '-Wall'],
+    depends=[os.path.join(filter_dir, name) for name in ('layout.h', '_lanes.h')],
+    extra_compile_args=['-std=c99', '-O3', '-fno-math-errno', '-ffp-contract=off',
+                        '-fno-trapping-math', '-Wall'],
 )
 
 setup(

@@ -26,6 +26,8 @@
 #define vfinite LANE_NAME(vfinite, LANE_SUFFIX)
 #define lane_in LANE_NAME(lane_in, LANE_SUFFIX)
 #define lane_out LANE_NAME(lane_out, LANE_SUFFIX)
+#define sign_flip_mask LANE_NAME(sign_flip_mask, LANE_SUFFIX)
+#define lane_restart_nonfinite LANE_NAME(lane_restart_nonfinite, LANE_SUFFIX)
 #define lanes_propagate LANE_NAME(lanes_propagate, LANE_SUFFIX)
 #define lanes_exact_step LANE_NAME(lanes_exact_step, LANE_SUFFIX)
 #define lanes_apply_error LANE_NAME(lanes_apply_error, LANE_SUFFIX)
@@ -101,6 +103,24 @@ static LANE_FN void lane_out(Group *g, int l)
 
 
 
+/* The core's finite-state check after a lane's update (state_finite): when its trace P or q is
+ * not finite, count RS_FILTER_NONFINITE (into *last) and restart the set (core_restart, on its
+ * own state); 1 then. */
+static LANE_FN int lane_restart_nonfinite(Group *g, int l, int *last)
+{
+    double trace = GP(g, 0).d[l];
+    int k;
+    for (k = 1; k < 9; k++) trace += GP(g, 10 * k).d[l];
+    if (isfinite(trace) &&
+            isfinite(GX(g, 0).d[l] + GX(g, 1).d[l] + GX(g, 2).d[l] + GX(g, 3).d[l]))
+        return 0;
+    count(g->s + l, RS_FILTER_NONFINITE, last);
+    lane_out(g, l);
+    core_restart(g->s + l);
+    lane_in(g, l);
+    return 1;
+}
+
 /* propagate_covariance on every lane: P <- F P F^T + Q_d with the lanes' [F11 F12] f and
  * noise q11, q12, q22, q33 (the same products and sums in the same order). */
 static LANE_FN void lanes_propagate(Group *g, const Lane *f, const Lane *q11, const Lane *q12,
@@ -141,14 +161,19 @@ static LANE_FN void lanes_propagate(Group *g, const Lane *f, const Lane *q11, co
     for (k = 6; k < 9; k++) VN V_(GP(g, 10 * k)) += V_(*q33);
 }
 
+/* All lanes -1 with sign_flip (q's sign kept so that eta >= 0), else 0. */
+static LANE_FN M2 sign_flip_mask(const Group *g)
+{
+    M2 m = {0};
+    return m + mask_of((int)g->s[0].sw[SW_SIGN_FLIP]);
+}
+
 /* exact_step on every lane: q <- normalise(q (x) exp_increment(w, dt)), the sign kept
  * positive with sign_flip (filter_predict); sin and cos per lane (libm). */
 static LANE_FN void lanes_exact_step(Group *g, const Lane *w, const Lane *dt)
 {
     Lane rate, half, sinc, b0;
-    long long fl = mask_of((int)g->s[0].sw[SW_SIGN_FLIP]);
-    M2 flip = {0};
-    flip = flip + fl;
+    M2 flip = sign_flip_mask(g);
     int l, v;
     VN {
         V2 w0 = V_(w[0]), w1 = V_(w[1]), w2 = V_(w[2]);
@@ -188,9 +213,7 @@ static LANE_FN void lanes_exact_step(Group *g, const Lane *w, const Lane *dt)
  * with sign_flip), and with biases b += dx_b. */
 static LANE_FN void lanes_apply_error(Group *g, const Lane *dx, const Mask *use, int biases)
 {
-    long long fl = mask_of((int)g->s[0].sw[SW_SIGN_FLIP]);
-    M2 flip = {0};
-    flip = flip + fl;
+    M2 flip = sign_flip_mask(g);
     int k, v;
     VN {
         V2 d1 = V_(dx[0]), d2 = V_(dx[1]), d3 = V_(dx[2]);
@@ -358,21 +381,13 @@ static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double
         Set *s = g->s + l;
         int reason = !ok.d[l] ? RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE
                      : (applied.d[l] ? RS_OK : RS_ACCEL_NIS_GATE), last = -1;
-        double trace;
         if (!act->d[l]) continue;
         if (reason == RS_ACCEL_NIS_GATE) I_(s, SKIPPED_NIS) += 1;
         accel_gate_after(s, gate.d[l], nis.d[l]);
         I_(s, LAST_ACCEL_REASON) = reason;
         F_(s, LAST_NIS_ACCEL) = nis.d[l];
         if (!applied.d[l]) count(s, reason, &last);
-        trace = GP(g, 0).d[l];                      /* state_finite */
-        for (k = 1; k < 9; k++) trace += GP(g, 10 * k).d[l];
-        if (!(isfinite(trace) &&
-              isfinite(GX(g, 0).d[l] + GX(g, 1).d[l] + GX(g, 2).d[l] + GX(g, 3).d[l]))) {
-            count(s, RS_FILTER_NONFINITE, &last);
-            lane_out(g, l);
-            core_restart(s);
-            lane_in(g, l);
+        if (lane_restart_nonfinite(g, l, &last)) {
             outcome[l] = last;
             est[l] = 0;
             continue;
@@ -554,19 +569,11 @@ static LANE_FN void lanes_mag(Group *g, const Mask *act, const double *y, int *o
         Set *s = g->s + l;
         int reason = !use.d[l] ? RS_MAG_DISTURBED
                      : (ok.d[l] ? RS_OK : RS_MAG_SINGULAR_INNOVATION_COVARIANCE), last = -1;
-        double trace;
         if (!act->d[l]) continue;
         I_(s, LAST_MAG_REASON) = reason;
         F_(s, LAST_NIS_MAG) = use.d[l] ? nis.d[l] : NAN;
         if (reason != RS_OK) count(s, reason, &last);
-        trace = GP(g, 0).d[l];                      /* state_finite */
-        for (k = 1; k < 9; k++) trace += GP(g, 10 * k).d[l];
-        if (!(isfinite(trace) &&
-              isfinite(GX(g, 0).d[l] + GX(g, 1).d[l] + GX(g, 2).d[l] + GX(g, 3).d[l]))) {
-            count(s, RS_FILTER_NONFINITE, &last);
-            lane_out(g, l);
-            core_restart(s);
-            lane_in(g, l);
+        if (lane_restart_nonfinite(g, l, &last)) {
             outcome[l] = last;
             continue;
         }
@@ -657,6 +664,8 @@ static LANE_FN int64_t run_group(Group *g, Py_ssize_t k0, Py_ssize_t m, const in
 #undef vfinite
 #undef lane_in
 #undef lane_out
+#undef sign_flip_mask
+#undef lane_restart_nonfinite
 #undef lanes_propagate
 #undef lanes_exact_step
 #undef lanes_apply_error
