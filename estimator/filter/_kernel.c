@@ -972,9 +972,10 @@ static Update correct(Set *s, const double *z, const double *hp, const double *s
     return out;
 }
 
-/* Low-pass the accelerometer, update the rest state, apply the zero-rate update at rest
- * (reference._rest_accel_window): z = lp(y_g) - b_g, H = [0, I, 0], R = zero_rate_noise^2 I. */
-static void rest_accel_window(Set *s, const double *y, double dt)
+/* Low-pass the accelerometer and update the rest state (the first half of
+ * reference._rest_accel_window); 1 when the zero-rate update applies (at rest, with a
+ * low-passed gyro). */
+static int rest_accel_state(Set *s, const double *y, double dt)
 {
     double *lp = s->f + SF_LP_ACCEL, a, b, l0, l1, l2, d0, d1, d2, thr = PA_(s, REST_ACCEL_THRESHOLD);
     a = memo_exp(s, MEMO_REST_ACCEL, -dt / PA_(s, REST_FILTER_TIME_CONSTANT));
@@ -987,7 +988,14 @@ static void rest_accel_window(Set *s, const double *y, double dt)
     else
         F_(s, REST_TIME) = 0.0;
     I_(s, AT_REST) = F_(s, REST_TIME) > 0.0 && F_(s, REST_TIME) >= PA_(s, REST_MIN_DURATION);
-    if (I_(s, AT_REST) && I_(s, HAS_LP_GYRO)) {
+    return I_(s, AT_REST) && I_(s, HAS_LP_GYRO);
+}
+
+/* Low-pass the accelerometer, update the rest state, apply the zero-rate update at rest
+ * (reference._rest_accel_window): z = lp(y_g) - b_g, H = [0, I, 0], R = zero_rate_noise^2 I. */
+static void rest_accel_window(Set *s, const double *y, double dt)
+{
+    if (rest_accel_state(s, y, dt)) {
         const double *g = s->f + SF_LP_GYRO, *bg = s->f + SF_GYRO_BIAS, *p = P_(s);
         double z[3], hp[27], sf[9], r[9], rz = CO_(s, R_ZERO_RATE);
         Update res;
@@ -1998,15 +2006,14 @@ static inline long long mask_of(int b)
 /* 1 when the group's switches let its sets take the lane path of an IMU event. */
 static int group_imu_switches(const int64_t *sw)
 {
-    return sw[SW_INTEGRATOR] == INTEGRATOR_EXACT && sw[SW_GYRO_STEP_RATE] == GYRO_STEP_RATE_MEAN
-        && !sw[SW_REST_DETECTION] && !sw[SW_ADAPTIVE_EXTERNAL_ACCEL]
+    return sw[SW_INTEGRATOR] == INTEGRATOR_EXACT && !sw[SW_ADAPTIVE_EXTERNAL_ACCEL]
         && !sw[SW_USE_MESSAGE_COVARIANCE];
 }
 
 /* 1 when core_on_imu would take the common branch for set s on this (finite, plausible,
  * stamped, gyro-carrying) message: initialised, a previous sample, 0 < dt <= max_dt,
- * the accelerometer used, no per-set feature of the prediction or update outside the lane
- * path, and the NIS gate not opening (accel_gate's reset of the tilt). */
+ * the accelerometer used, no online gyro scale (its sensitivity is not in the lane state),
+ * and the NIS gate not opening (accel_gate's reset of the tilt). */
 static int imu_lane_ok(const Set *s, int64_t t, const double *gyro, const double *accel,
                        int32_t flags)
 {
@@ -2015,9 +2022,7 @@ static int imu_lane_ok(const Set *s, int64_t t, const double *gyro, const double
     if (!(I_(s, INITIALIZED) && I_(s, HAS_LAST_IMU) && I_(s, HAS_GYRO_PREV))) return 0;
     dt_ns = t - I_(s, LAST_IMU_NS);
     if (dt_ns <= 0 || (double)dt_ns > s->ru[RU_MAX_DT] * 1e9) return 0;
-    if (gyro_scale_on(s) || PA_(s, GYRO_SCALE_SIGMA) > 0.0 || PA_(s, GYRO_DELAY) > 0.0 ||
-            PA_(s, GYRO_RATE_NOISE) > 0.0 || PA_(s, ACCEL_LOWPASS_TIME_CONSTANT) > 0.0)
-        return 0;
+    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0) return 0;
     if (accel_skip_reason(s, gyro, accel, !(flags & FLAG_NO_ACCEL)) >= 0) return 0;
     dt = (double)dt_ns * 1e-9;
     since = F_(s, ACCEL_GATED_SINCE);
@@ -2029,7 +2034,7 @@ static int imu_lane_ok(const Set *s, int64_t t, const double *gyro, const double
 
 /* 1 when core_on_mag would take the common branch for set s on this (finite, plausible,
  * stamped) sample: initialised, not stale, the heading aligned and a magnetic reference,
- * the configured R, no online hard iron and no heading noise of a rejected sample. */
+ * the configured R, no online hard iron and no online gyro scale. */
 static int mag_lane_ok(const Set *s, int64_t t)
 {
     if (!(I_(s, INITIALIZED) && I_(s, HEADING_ALIGNED)) || !s->sw[SW_USE_MAG] ||
@@ -2038,7 +2043,7 @@ static int mag_lane_ok(const Set *s, int64_t t)
     if (I_(s, HAS_LAST_IMU) && (double)(I_(s, LAST_IMU_NS) - t) > s->ru[RU_MAG_MAX_LAG] * 1e9)
         return 0;
     if (PA_(s, MAG_ONLINE_HARD_IRON_TIME_CONSTANT) > 0.0 || PA_(s, GYRO_SCALE_SIGMA) > 0.0 ||
-            PA_(s, MAG_REJECTED_HEADING_NOISE) > 0.0 || isnan(F_(s, MAG_REF)))
+            isnan(F_(s, MAG_REF)))
         return 0;
     return 1;
 }
@@ -2047,9 +2052,7 @@ static int mag_lane_ok(const Set *s, int64_t t)
  * lane path's). */
 static int lane_settings_ok(const Set *s)
 {
-    return group_imu_switches(s->sw) && !gyro_scale_on(s) && !(PA_(s, GYRO_SCALE_SIGMA) > 0.0)
-        && !(PA_(s, GYRO_DELAY) > 0.0) && !(PA_(s, GYRO_RATE_NOISE) > 0.0)
-        && !(PA_(s, ACCEL_LOWPASS_TIME_CONSTANT) > 0.0);
+    return group_imu_switches(s->sw) && !(PA_(s, GYRO_SCALE_SIGMA) > 0.0);
 }
 
 /* Set s = set k of the batch's arrays, with fresh memos. */

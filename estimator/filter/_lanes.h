@@ -26,6 +26,8 @@
 #define vfinite LANE_NAME(vfinite, LANE_SUFFIX)
 #define lane_in LANE_NAME(lane_in, LANE_SUFFIX)
 #define lane_out LANE_NAME(lane_out, LANE_SUFFIX)
+#define lanes_zero_rate LANE_NAME(lanes_zero_rate, LANE_SUFFIX)
+#define lanes_rate_noise LANE_NAME(lanes_rate_noise, LANE_SUFFIX)
 #define sign_flip_mask LANE_NAME(sign_flip_mask, LANE_SUFFIX)
 #define lane_restart_nonfinite LANE_NAME(lane_restart_nonfinite, LANE_SUFFIX)
 #define lanes_propagate LANE_NAME(lanes_propagate, LANE_SUFFIX)
@@ -238,13 +240,13 @@ static LANE_FN void lanes_apply_error(Group *g, const Lane *dx, const Mask *use,
             }
 }
 
-/* correct on every lane (the accelerometer's R = r I): S = H P H^T + R = L L^T, the NIS,
- * and on the lanes whose S is positive definite and whose NIS passes the gate (> 0),
- * Joseph's form P <- P - B B^T (B = P H^T L^-T) and the correction K z folded into q and
- * the biases. Per lane: ok (S positive definite), nis (NaN when not), applied. */
+/* correct on every lane (R = r I): S = H P H^T + R = L L^T, the NIS, and on the lanes of use
+ * whose S is positive definite and whose NIS passes the gate (> 0), Joseph's form
+ * P <- P - B B^T (B = P H^T L^-T) and the correction K z folded into q and the biases. Per
+ * lane: ok (S positive definite), nis (NaN when not), applied. */
 static LANE_FN void lanes_correct(Group *g, const Lane *z, const Lane *hp, const Lane *sf,
-                          const Lane *r, const Lane *gate, Mask *ok, Lane *nis,
-                          Mask *applied)
+                          const Lane *r, const Lane *gate, const Mask *use, Mask *ok,
+                          Lane *nis, Mask *applied)
 {
     Lane b0[9], b1[9], b2[9], dx[9], k0, k1, k2, i00, i10, i11, i20, i21, i22;
     const V2 nan2 = ZERO2 + NAN;
@@ -276,7 +278,7 @@ static LANE_FN void lanes_correct(Group *g, const Lane *z, const Lane *hp, const
         n = w0 * w0 + w1 * w1 + w2 * w2;
         V_(*ok) = good;
         V_(*nis) = vsel(good, n, nan2);
-        V_(*applied) = good & ~((V_(*gate) > ZERO2) & (n > V_(*gate)));
+        V_(*applied) = good & V_(*use) & ~((V_(*gate) > ZERO2) & (n > V_(*gate)));
         V_(k0) = j00 * w0 + j10 * w1 + j20 * w2;                          /* M z */
         V_(k1) = j11 * w1 + j21 * w2;
         V_(k2) = j22 * w2;
@@ -306,25 +308,89 @@ static LANE_FN void lanes_correct(Group *g, const Lane *z, const Lane *hp, const
     lanes_apply_error(g, dx, applied, 1);
 }
 
+/* add_rate_noise on the lanes of use: P11 += v (I - u u^T), u = C(q) e_z (its third
+ * column), v = 0.25 (k |w|)^2 dt per lane. */
+static LANE_FN void lanes_rate_noise(Group *g, const Lane *rv, const Mask *use)
+{
+    int i, j, v;
+    VN {
+        V2 e1 = V_(GX(g, 0)), e2 = V_(GX(g, 1)), e3 = V_(GX(g, 2)), eta = V_(GX(g, 3));
+        V2 u[3];
+        u[0] = 2.0 * (e1 * e3 - eta * e2);
+        u[1] = 2.0 * (e2 * e3 + eta * e1);
+        u[2] = 1.0 - 2.0 * (e1 * e1 + e2 * e2);
+        for (i = 0; i < 3; i++)
+            for (j = 0; j < 3; j++) {
+                V2 p = V_(GP(g, 9 * i + j));
+                V2 add = V_(*rv) * ((i == j ? 1.0 : 0.0) - u[i] * u[j]);
+                V_(GP(g, 9 * i + j)) = vsel(V_(*use), p + add, p);
+            }
+    }
+}
+
+/* The zero-rate update on the lanes of use (rest_accel_window at rest): z = lp(y_g) - b_g,
+ * H = [0, I, 0] (H P = P[3:6, :]), R = zero_rate_noise^2 I, no gate; counted per set. */
+static LANE_FN void lanes_zero_rate(Group *g, const Mask *use)
+{
+    Lane z[3], hp[27], sf[9], r, gate, nis;
+    Mask ok, applied;
+    int i, j, k, l, v;
+    LN {
+        const double *lg = g->s[l].f + SF_LP_GYRO;
+        for (k = 0; k < 3; k++) z[k].d[l] = lg[k] - GX(g, SF_GYRO_BIAS + k).d[l];
+        r.d[l] = CO_(g->s + l, R_ZERO_RATE);
+        gate.d[l] = 0.0;
+    }
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 9; j++) VN V_(hp[9 * i + j]) = V_(GP(g, 9 * (3 + i) + j));
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) VN V_(sf[3 * i + j]) = V_(hp[9 * i + 3 + j]);
+    lanes_correct(g, z, hp, sf, &r, &gate, use, &ok, &nis, &applied);
+    LN
+        if (applied.d[l]) I_(g->s + l, ZERO_RATE_UPDATES) += 1;
+}
+
 /* The lanes' step of core_on_imu's common branch (act: the lanes that take it):
- * filter_predict (exact, mean rate), propagate_covariance, filter_update_accel with the
- * configured R and the NIS gate, the core's counters and the finite-state check. outcome[l]
- * and est[l] as core_on_imu returns them (on the active lanes). */
+ * filter_predict (exact; mean, latest or delayed rate; the gyro scale factors), the rest
+ * detector's and the new-field rule's gyro windows, propagate_covariance, the rate noise,
+ * filter_update_accel (the rest detector with the zero-rate update, the world-frame low-pass
+ * and its noise, the configured R and the NIS gate), the core's counters and the finite-state
+ * check. outcome[l] and est[l] as core_on_imu returns them (on the active lanes). */
 static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double *y,
                       const double *accel, int *outcome, int *est)
 {
     Lane f[18], z[3], hp[27], sf[9], h[3], q11, q12, q22, q33, r, gate, gz, nis, wl[3], dtl;
-    Mask ok, applied;
+    Lane rv, ay[3];
+    Mask ok, applied, rate_noise, zero_rate, all;
     double dt[LANES];
     const int64_t *sw = g->s[0].sw;
-    int l, i, j, k, v;
+    int l, i, j, k, v, any_rate_noise = 0, any_zero_rate = 0;
     LN {                                            /* filter_predict */
         Set *s = g->s + l;
-        double *prev = s->f + SF_GYRO_PREV, ft[18], w0, w1, w2;
+        double *prev = s->f + SF_GYRO_PREV, ft[18], ys[3], pv[3], w0, w1, w2;
+        const double *yl = y;
         dt[l] = (double)(t - I_(s, LAST_IMU_NS)) * 1e-9;
-        w0 = 0.5 * (y[0] + prev[0]) - GX(g, SF_GYRO_BIAS).d[l];   /* mean rate - b_g */
-        w1 = 0.5 * (y[1] + prev[1]) - GX(g, SF_GYRO_BIAS + 1).d[l];
-        w2 = 0.5 * (y[2] + prev[2]) - GX(g, SF_GYRO_BIAS + 2).d[l];
+        if (gyro_scale_on(s)) {
+            scale_gyro(s, y, ys);
+            yl = ys;
+        }
+        for (k = 0; k < 3; k++) pv[k] = prev[k];
+        if (sw[SW_GYRO_STEP_RATE] == GYRO_STEP_RATE_MEAN) {        /* mean rate - b_g */
+            w0 = 0.5 * (yl[0] + pv[0]) - GX(g, SF_GYRO_BIAS).d[l];
+            w1 = 0.5 * (yl[1] + pv[1]) - GX(g, SF_GYRO_BIAS + 1).d[l];
+            w2 = 0.5 * (yl[2] + pv[2]) - GX(g, SF_GYRO_BIAS + 2).d[l];
+        } else {                                                   /* latest rate - b_g */
+            w0 = yl[0] - GX(g, SF_GYRO_BIAS).d[l];
+            w1 = yl[1] - GX(g, SF_GYRO_BIAS + 1).d[l];
+            w2 = yl[2] - GX(g, SF_GYRO_BIAS + 2).d[l];
+        }
+        if (PA_(s, GYRO_DELAY) > 0.0) {
+            double rd[3];
+            delayed_rate(s, yl, pv, dt[l], rd);
+            w0 = rd[0] - GX(g, SF_GYRO_BIAS).d[l];
+            w1 = rd[1] - GX(g, SF_GYRO_BIAS + 1).d[l];
+            w2 = rd[2] - GX(g, SF_GYRO_BIAS + 2).d[l];
+        }
         wl[0].d[l] = w0; wl[1].d[l] = w1; wl[2].d[l] = w2; dtl.d[l] = dt[l];
         transition_top(s, w0, w1, w2, dt[l], ft);
         for (k = 0; k < 18; k++) f[k].d[l] = ft[k];
@@ -338,28 +404,64 @@ static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double
             q11.d[l] = CO_(s, QG); q12.d[l] = 0.0; q22.d[l] = CO_(s, QBG);
             q33.d[l] = CO_(s, QBA);
         }
-        r.d[l] = CO_(s, R_ACCEL);
-        gate.d[l] = PA_(s, ACCEL_NIS_GATE);
+        {
+            double kr = PA_(s, GYRO_RATE_NOISE);
+            rv.d[l] = 0.25 * (kr * kr) * (w0 * w0 + w1 * w1 + w2 * w2) * dt[l];
+            rate_noise.d[l] = mask_of(act->d[l] && kr > 0.0);
+            any_rate_noise |= kr > 0.0;
+        }
         gz.d[l] = CO_(s, G_Z);
+        all.d[l] = -1;
         if (!act->d[l]) continue;
         F_(s, LAST_DT) = dt[l];
-        prev[0] = y[0]; prev[1] = y[1]; prev[2] = y[2];
+        prev[0] = yl[0]; prev[1] = yl[1]; prev[2] = yl[2];
         F_(s, TIME) += dt[l];
+        if (sw[SW_REST_DETECTION]) rest_gyro_window(s, yl, dt[l]);
         if (sw[SW_USE_MAG] && PA_(s, MAG_NEW_FIELD_TIME) > 0.0)
-            mag_rotation_window(s, y, dt[l]);
+            mag_rotation_window(s, yl, dt[l]);
         I_(s, LAST_IMU_NS) = t;
-        F_(s, LAST_ACCEL_TIME) = F_(s, TIME);
     }
     lanes_exact_step(g, wl, &dtl);
     lanes_propagate(g, f, &q11, &q12, &q22, &q33);
+    if (any_rate_noise) lanes_rate_noise(g, &rv, &rate_noise);
+    LN {                                            /* filter_update_accel: the rest detector */
+        Set *s = g->s + l;
+        double dta = F_(s, TIME) - F_(s, LAST_ACCEL_TIME);
+        zero_rate.d[l] = 0;
+        dtl.d[l] = dta;
+        if (!act->d[l]) continue;
+        F_(s, LAST_ACCEL_TIME) = F_(s, TIME);
+        if (sw[SW_REST_DETECTION] && rest_accel_state(s, accel, dta)) {
+            zero_rate.d[l] = -1;
+            any_zero_rate = 1;
+        }
+    }
+    if (any_zero_rate) lanes_zero_rate(g, &zero_rate);
+    LN {                                            /* R, the world-frame low-pass, the gate */
+        Set *s = g->s + l;
+        double yl[3] = {accel[0], accel[1], accel[2]};
+        r.d[l] = CO_(s, R_ACCEL);
+        gate.d[l] = PA_(s, ACCEL_NIS_GATE);
+        if (act->d[l]) {
+            if (sw[SW_REST_DETECTION] && I_(s, AT_REST) && PA_(s, ACCEL_REST_NOISE) > 0.0)
+                r.d[l] = pow(PA_(s, ACCEL_REST_NOISE), 2.0);   /* no external acceleration */
+            if (PA_(s, ACCEL_LOWPASS_TIME_CONSTANT) > 0.0) {
+                for (k = 0; k < SF_ACCEL_BIAS; k++) s->f[k] = GX(g, k).d[l];   /* q, b_g */
+                lowpass_world(s, yl, dtl.d[l]);
+                if (PA_(s, ACCEL_EXTERNAL_GAIN) > 0.0)   /* the shaking adds noise */
+                    r.d[l] += pow(PA_(s, ACCEL_EXTERNAL_GAIN), 2.0) * F_(s, ACCEL_EXTERNAL_POWER);
+            }
+        }
+        for (k = 0; k < 3; k++) ay[k].d[l] = yl[k];
+    }
     VN {                                            /* z and H = [2 [c x], 0, I], c = C(q) g */
         V2 e1 = V_(GX(g, 0)), e2 = V_(GX(g, 1)), e3 = V_(GX(g, 2)), eta = V_(GX(g, 3));
         V2 c0 = 2.0 * (e1 * e3 - eta * e2) * V_(gz);
         V2 c1 = 2.0 * (e2 * e3 + eta * e1) * V_(gz);
         V2 c2 = (1.0 - 2.0 * (e1 * e1 + e2 * e2)) * V_(gz);
-        V_(z[0]) = accel[0] - (c0 + V_(GX(g, SF_ACCEL_BIAS)));
-        V_(z[1]) = accel[1] - (c1 + V_(GX(g, SF_ACCEL_BIAS + 1)));
-        V_(z[2]) = accel[2] - (c2 + V_(GX(g, SF_ACCEL_BIAS + 2)));
+        V_(z[0]) = V_(ay[0]) - (c0 + V_(GX(g, SF_ACCEL_BIAS)));
+        V_(z[1]) = V_(ay[1]) - (c1 + V_(GX(g, SF_ACCEL_BIAS + 1)));
+        V_(z[2]) = V_(ay[2]) - (c2 + V_(GX(g, SF_ACCEL_BIAS + 2)));
         V_(h[0]) = 2.0 * c0; V_(h[1]) = 2.0 * c1; V_(h[2]) = 2.0 * c2;
     }
     for (j = 0; j < 9; j++)                         /* H P */
@@ -376,7 +478,7 @@ static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double
             V_(sf[3 * i + 1]) = (V_(h[2]) * V_(row[0]) - V_(h[0]) * V_(row[2])) + V_(row[7]);
             V_(sf[3 * i + 2]) = (-V_(h[1]) * V_(row[0]) + V_(h[0]) * V_(row[1])) + V_(row[8]);
         }
-    lanes_correct(g, z, hp, sf, &r, &gate, &ok, &nis, &applied);
+    lanes_correct(g, z, hp, sf, &r, &gate, &all, &ok, &nis, &applied);
     LN {                                            /* the filter's and the core's counters */
         Set *s = g->s + l;
         int reason = !ok.d[l] ? RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE
@@ -541,7 +643,20 @@ static LANE_FN void lanes_mag(Group *g, const Mask *act, const double *y, int *o
         r3[0] = 2.0 * (e1 * e3 - eta * e2) * uz;              /* vertical_in_body */
         r3[1] = 2.0 * (e2 * e3 + eta * e1) * uz;
         r3[2] = (1.0 - 2.0 * (e1 * e1 + e2 * e2)) * uz;
-        scale = CO_(s, MAG_GATING) != 0.0 ? mag_disturbance(s, y, r3) : 1.0;
+        if (CO_(s, MAG_GATING) != 0.0) {
+            /* the heading noise of a rejected sample (mag_disturbance) adds to P_qq: the set's
+             * own P_qq is the lane's around the call */
+            int noise = PA_(s, MAG_REJECTED_HEADING_NOISE) > 0.0, i, j;
+            if (noise)
+                for (i = 0; i < 3; i++)
+                    for (j = 0; j < 3; j++) s->f[SF_P + 9 * i + j] = GP(g, 9 * i + j).d[l];
+            scale = mag_disturbance(s, y, r3);
+            if (noise)
+                for (i = 0; i < 3; i++)
+                    for (j = 0; j < 3; j++) GP(g, 9 * i + j).d[l] = s->f[SF_P + 9 * i + j];
+        } else {
+            scale = 1.0;
+        }
         m0 = mw[0]; m1 = mw[1]; m2 = mw[2];
         e11 = e1 * e1; e22 = e2 * e2; e33 = e3 * e3;
         e12 = e1 * e2; e13 = e1 * e3; e23 = e2 * e3;
@@ -664,6 +779,8 @@ static LANE_FN int64_t run_group(Group *g, Py_ssize_t k0, Py_ssize_t m, const in
 #undef vfinite
 #undef lane_in
 #undef lane_out
+#undef lanes_zero_rate
+#undef lanes_rate_noise
 #undef sign_flip_mask
 #undef lane_restart_nonfinite
 #undef lanes_propagate
