@@ -29,7 +29,9 @@
 #define lanes_zero_rate LANE_NAME(lanes_zero_rate, LANE_SUFFIX)
 #define lanes_rate_noise LANE_NAME(lanes_rate_noise, LANE_SUFFIX)
 #define sign_flip_mask LANE_NAME(sign_flip_mask, LANE_SUFFIX)
-#define lane_restart_nonfinite LANE_NAME(lane_restart_nonfinite, LANE_SUFFIX)
+#define lane_restart LANE_NAME(lane_restart, LANE_SUFFIX)
+#define lanes_finite LANE_NAME(lanes_finite, LANE_SUFFIX)
+#define lanes_transition LANE_NAME(lanes_transition, LANE_SUFFIX)
 #define lanes_propagate LANE_NAME(lanes_propagate, LANE_SUFFIX)
 #define lanes_exact_step LANE_NAME(lanes_exact_step, LANE_SUFFIX)
 #define lanes_apply_error LANE_NAME(lanes_apply_error, LANE_SUFFIX)
@@ -105,22 +107,83 @@ static LANE_FN void lane_out(Group *g, int l)
 
 
 
-/* The core's finite-state check after a lane's update (state_finite): when its trace P or q is
- * not finite, count RS_FILTER_NONFINITE (into *last) and restart the set (core_restart, on its
- * own state); 1 then. */
-static LANE_FN int lane_restart_nonfinite(Group *g, int l, int *last)
+/* The core's finite-state check after the lanes' update (state_finite): fin is set on the
+ * lanes whose trace P and q sum are finite. */
+static LANE_FN void lanes_finite(Group *g, Mask *fin)
 {
-    double trace = GP(g, 0).d[l];
-    int k;
-    for (k = 1; k < 9; k++) trace += GP(g, 10 * k).d[l];
-    if (isfinite(trace) &&
-            isfinite(GX(g, 0).d[l] + GX(g, 1).d[l] + GX(g, 2).d[l] + GX(g, 3).d[l]))
-        return 0;
+    int k, v;
+    VN {
+        V2 trace = V_(GP(g, 0));
+        for (k = 1; k < 9; k++) trace += V_(GP(g, 10 * k));
+        V_(*fin) = vfinite(trace)
+                   & vfinite(V_(GX(g, 0)) + V_(GX(g, 1)) + V_(GX(g, 2)) + V_(GX(g, 3)));
+    }
+}
+
+/* A lane whose state is not finite (lanes_finite): count RS_FILTER_NONFINITE (into *last) and
+ * restart the set (core_restart, on its own state). */
+static LANE_FN void lane_restart(Group *g, int l, int *last)
+{
     count(g->s + l, RS_FILTER_NONFINITE, last);
     lane_out(g, l);
     core_restart(g->s + l);
     lane_in(g, l);
-    return 1;
+}
+
+/* transition_top on every lane: the upper 3x6 block [F11, F12] of F = expm(A dt) for the
+ * lanes' rate w and dt (the series of sin, 1 - cos and x - sin below SMALL_ANGLE, else the
+ * closed form with sin and cos per lane); f as transition_top's t, lane by lane. */
+static LANE_FN void lanes_transition(Group *g, const Lane *w, const Lane *dt, Lane *f)
+{
+    Lane s1, c1, s2, cube;
+    int k, l, v;
+    if (g->s[0].sw[SW_A_MATRIX_BLOCK] == A_MATRIX_BLOCK_ZERO) {   /* F11 = I, F12 = -dt/2 I */
+        VN {
+            V2 h = -0.5 * V_(*dt);
+            for (k = 0; k < 18; k++) V_(f[k]) = ZERO2;
+            V_(f[0]) = V_(f[7]) = V_(f[14]) = ZERO2 + 1.0;
+            V_(f[3]) = V_(f[10]) = V_(f[17]) = h;
+        }
+        return;
+    }
+    LN cube.d[l] = memo_cube(g->s + l, MEMO_DT_CUBED, dt->d[l]);
+    VN {                                             /* series of sin, 1 - cos, x - sin */
+        V2 w0 = V_(w[0]), w1 = V_(w[1]), w2 = V_(w[2]), d = V_(*dt);
+        V2 theta2 = (w0 * w0 + w1 * w1 + w2 * w2) * d * d;
+        V_(s1) = d * (1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0));
+        V_(c1) = d * d * (0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0));
+        V_(s2) = V_(cube) * (1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0));
+    }
+    LN {
+        double w0 = w[0].d[l], w1 = w[1].d[l], w2 = w[2].d[l], d = dt->d[l];
+        double rate2 = w0 * w0 + w1 * w1 + w2 * w2;
+        if (!(rate2 * d * d < SMALL_ANGLE * SMALL_ANGLE)) {   /* the closed form */
+            double rate = sqrt(rate2), sn = sin(rate * d);
+            s1.d[l] = sn / rate;
+            c1.d[l] = (1.0 - cos(rate * d)) / rate2;
+            s2.d[l] = (d - sn / rate) / rate2;
+        }
+    }
+    VN {
+        V2 w0 = V_(w[0]), w1 = V_(w[1]), w2 = V_(w[2]), d = V_(*dt);
+        V2 a = w0 * w0, b = w1 * w1, c = w2 * w2, p1 = V_(s1), p2 = V_(c1), p3 = V_(s2);
+        V2 d0 = -(b + c), d1 = -(a + c), d2 = -(a + b);       /* diagonal of [w x]^2 */
+        V2 xy = w0 * w1, xz = w0 * w2, yz = w1 * w2;
+        V2 sx = p1 * w0, sy = p1 * w1, sz = p1 * w2;
+        V2 cx = p2 * w0, cy = p2 * w1, cz = p2 * w2;
+        V2 cxy = p2 * xy, cxz = p2 * xz, cyz = p2 * yz;
+        V2 txy = p3 * xy, txz = p3 * xz, tyz = p3 * yz;
+        /* F11 = I - s1 [w x] + c1 [w x]^2, F12 = -0.5 (dt I - c1 [w x] + s2 [w x]^2) */
+        V_(f[0]) = 1.0 + p2 * d0; V_(f[1]) = sz + cxy; V_(f[2]) = cxz - sy;
+        V_(f[3]) = -0.5 * (d + p3 * d0); V_(f[4]) = -0.5 * (cz + txy);
+        V_(f[5]) = -0.5 * (txz - cy);
+        V_(f[6]) = cxy - sz; V_(f[7]) = 1.0 + p2 * d1; V_(f[8]) = sx + cyz;
+        V_(f[9]) = -0.5 * (txy - cz); V_(f[10]) = -0.5 * (d + p3 * d1);
+        V_(f[11]) = -0.5 * (cx + tyz);
+        V_(f[12]) = sy + cxz; V_(f[13]) = cyz - sx; V_(f[14]) = 1.0 + p2 * d2;
+        V_(f[15]) = -0.5 * (cy + txz); V_(f[16]) = -0.5 * (tyz - cx);
+        V_(f[17]) = -0.5 * (d + p3 * d2);
+    }
 }
 
 /* propagate_covariance on every lane: P <- F P F^T + Q_d with the lanes' [F11 F12] f and
@@ -361,13 +424,13 @@ static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double
 {
     Lane f[18], z[3], hp[27], sf[9], h[3], q11, q12, q22, q33, r, gate, gz, nis, wl[3], dtl;
     Lane rv, ay[3];
-    Mask ok, applied, rate_noise, zero_rate, all;
+    Mask ok, applied, rate_noise, zero_rate, all, fin;
     double dt[LANES];
     const int64_t *sw = g->s[0].sw;
     int l, i, j, k, v, any_rate_noise = 0, any_zero_rate = 0;
     LN {                                            /* filter_predict */
         Set *s = g->s + l;
-        double *prev = s->f + SF_GYRO_PREV, ft[18], ys[3], pv[3], w0, w1, w2;
+        double *prev = s->f + SF_GYRO_PREV, ys[3], pv[3], w0, w1, w2;
         const double *yl = y;
         dt[l] = (double)(t - I_(s, LAST_IMU_NS)) * 1e-9;
         if (gyro_scale_on(s)) {
@@ -392,8 +455,6 @@ static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double
             w2 = rd[2] - GX(g, SF_GYRO_BIAS + 2).d[l];
         }
         wl[0].d[l] = w0; wl[1].d[l] = w1; wl[2].d[l] = w2; dtl.d[l] = dt[l];
-        transition_top(s, w0, w1, w2, dt[l], ft);
-        for (k = 0; k < 18; k++) f[k].d[l] = ft[k];
         if (sw[SW_PROCESS_NOISE] == PROCESS_NOISE_CONTINUOUS) {
             double qbg = CO_(s, QBG);
             q11.d[l] = CO_(s, QG) * dt[l] + qbg * memo_cube(s, MEMO_DT_CUBED, dt[l]) / 12.0;
@@ -421,6 +482,7 @@ static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double
             mag_rotation_window(s, yl, dt[l]);
         I_(s, LAST_IMU_NS) = t;
     }
+    lanes_transition(g, wl, &dtl, f);
     lanes_exact_step(g, wl, &dtl);
     lanes_propagate(g, f, &q11, &q12, &q22, &q33);
     if (any_rate_noise) lanes_rate_noise(g, &rv, &rate_noise);
@@ -479,6 +541,7 @@ static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double
             V_(sf[3 * i + 2]) = (-V_(h[1]) * V_(row[0]) + V_(h[0]) * V_(row[1])) + V_(row[8]);
         }
     lanes_correct(g, z, hp, sf, &r, &gate, &all, &ok, &nis, &applied);
+    lanes_finite(g, &fin);
     LN {                                            /* the filter's and the core's counters */
         Set *s = g->s + l;
         int reason = !ok.d[l] ? RS_ACCEL_SINGULAR_INNOVATION_COVARIANCE
@@ -489,7 +552,8 @@ static LANE_FN void lanes_imu(Group *g, const Mask *act, int64_t t, const double
         I_(s, LAST_ACCEL_REASON) = reason;
         F_(s, LAST_NIS_ACCEL) = nis.d[l];
         if (!applied.d[l]) count(s, reason, &last);
-        if (lane_restart_nonfinite(g, l, &last)) {
+        if (!fin.d[l]) {
+            lane_restart(g, l, &last);
             outcome[l] = last;
             est[l] = 0;
             continue;
@@ -626,7 +690,7 @@ static LANE_FN void lanes_correct_heading(Group *g, const Lane *z, const Lane *c
 static LANE_FN void lanes_mag(Group *g, const Mask *act, const double *y, int *outcome)
 {
     Lane z[3], c[3], u[3], r, roff, nis;
-    Mask use, ok;
+    Mask use, ok, fin;
     int l, k;
     LN {
         Set *s = g->s + l;
@@ -680,6 +744,7 @@ static LANE_FN void lanes_mag(Group *g, const Mask *act, const double *y, int *o
         use.d[l] = mask_of(scale != 0.0);
     }
     lanes_correct_heading(g, z, c, &r, &roff, u, &use, &ok, &nis);
+    lanes_finite(g, &fin);
     LN {
         Set *s = g->s + l;
         int reason = !use.d[l] ? RS_MAG_DISTURBED
@@ -688,7 +753,8 @@ static LANE_FN void lanes_mag(Group *g, const Mask *act, const double *y, int *o
         I_(s, LAST_MAG_REASON) = reason;
         F_(s, LAST_NIS_MAG) = use.d[l] ? nis.d[l] : NAN;
         if (reason != RS_OK) count(s, reason, &last);
-        if (lane_restart_nonfinite(g, l, &last)) {
+        if (!fin.d[l]) {
+            lane_restart(g, l, &last);
             outcome[l] = last;
             continue;
         }
@@ -782,7 +848,9 @@ static LANE_FN int64_t run_group(Group *g, Py_ssize_t k0, Py_ssize_t m, const in
 #undef lanes_zero_rate
 #undef lanes_rate_noise
 #undef sign_flip_mask
-#undef lane_restart_nonfinite
+#undef lane_restart
+#undef lanes_finite
+#undef lanes_transition
 #undef lanes_propagate
 #undef lanes_exact_step
 #undef lanes_apply_error
