@@ -12,7 +12,9 @@ backward stamps, a gap, a time jump, saturation, a magnetometer spike) and on ra
 with rest, a shock and a magnet: with every lane path, every set's outcomes, records and
 final state equal the set run alone, bit for bit; ``_kernel.lane_steps()`` shows that the
 lane path ran and that some of the groups' steps fell back to the scalar routines (so the
-equality is not vacuous).
+equality is not vacuous). The lanes' Joseph update writes P_ji = P_ij, so they take a set
+only while its P is symmetric bit for bit (every update keeps it so); a state from elsewhere
+with P_ji != P_ij (a signed zero too) and gated updates equals the set run alone as well.
 """
 
 import numpy as np
@@ -20,8 +22,8 @@ import pytest
 from test_backends import steps
 from test_kernel import messy_events
 
-from estimator.filter import _kernel
-from estimator.filter.kernel import KernelFilter
+from estimator.filter import _kernel, layout
+from estimator.filter.kernel import Events, KernelFilter
 from estimator.settings import FilterSettings, NodeSettings
 
 LANES = 8
@@ -129,5 +131,51 @@ def test_lane_path_names():
         with pytest.raises(TypeError):
             _kernel.lanes('w2', 'w4')
         assert _kernel.lanes() == 'none'
+    finally:
+        _kernel.lanes(old)
+
+
+def _part(events, sl):
+    return Events.from_arrays(events.kinds[sl], events.stamps[sl], events.values[sl],
+                              events.flags[sl])
+
+
+@pytest.mark.parametrize('path', ('w2', 'w4'))
+def test_a_covariance_not_symmetric_takes_the_scalar_routines(path):
+    """A state with P_ji != P_ij (bit for bit: a signed zero too) gives the set's own bits.
+
+    The lane path needs a symmetric P; the scalar routines keep P_ji.
+    """
+    if path not in _paths():
+        pytest.skip('no AVX2')
+    events = steps(8, 'enu', 300)
+    first, second = _part(events, slice(0, 200)), _part(events, slice(200, None))
+    sets = _sets('plain')
+    old = _kernel.lanes(path)
+    try:
+        kf = KernelFilter(sets)
+        kf.run(first)
+        p = kf.state.f[:, layout.STATE_F.slice('P')].reshape(len(sets), 9, 9)
+        p[4, 1, 0] = np.nextafter(p[4, 0, 1], np.inf)       # attitude block, lower triangle
+        p[9, 3, 8], p[9, 8, 3] = 0.0, -0.0                  # a signed zero (biases)
+        p[12, 7, 5] = p[12, 5, 7] * (1.0 + 1e-9)            # the biases' block
+        # Their accelerometer updates gated (not applied): the scalar routines leave P_ji as
+        # it is, a lane's Joseph mirror would not.
+        kf.params[[4, 9, 12], layout.PARAMS.offset['accel_nis_gate']] = 1e-12
+        kf.params[[4, 9, 12], layout.PARAMS.offset['accel_gate_timeout']] = 0.0
+        start_f, start_i = kf.state.f.copy(), kf.state.i.copy()
+        res = kf.run(second, reasons=True, record='imu')
+        for k, s in enumerate(sets):
+            one = KernelFilter([s])
+            one.params[0] = kf.params[k]
+            one.state.f[0], one.state.i[0] = start_f[k], start_i[k]
+            r1 = one.run(second, reasons=True, record='imu')
+            assert np.array_equal(r1.reasons[:, 0], res.reasons[:, k]), k
+            assert np.array_equal(r1.record[:, 0], res.record[:, k], equal_nan=True), k
+            assert np.array_equal(one.state.f[0], kf.state.f[k], equal_nan=True), k
+            assert np.array_equal(one.state.i[0], kf.state.i[k]), k
+        p = kf.state.f[:, layout.STATE_F.slice('P')].reshape(len(sets), 9, 9)
+        # (the prediction rewrites the attitude block symmetric; the biases' block stays)
+        assert p[12, 7, 5] != p[12, 5, 7] and np.signbit(p[9, 8, 3]) != np.signbit(p[9, 3, 8])
     finally:
         _kernel.lanes(old)

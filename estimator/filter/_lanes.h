@@ -60,6 +60,7 @@ typedef union {
 typedef struct {
     Set s[LANES];
     Lane x[LANE_STATE];      /* x[SF offset]: the group's q, b_g, b_a, P */
+    int symmetric[LANES];    /* the lane's P is symmetric bit for bit (lane_in) */
 } Group;
 
 #define LN for (l = 0; l < LANES; l++)
@@ -94,8 +95,19 @@ static inline LANE_FN M2 vfinite(V2 a)
 /* Lane l's q, b_g, b_a and P from its set's state. */
 static LANE_FN void lane_in(Group *g, int l)
 {
-    int k;
+    const double *p = g->s[l].f + SF_P;
+    int k, i, j, sym = 1;
     for (k = 0; k < LANE_STATE; k++) g->x[k].d[l] = g->s[l].f[k];
+    /* Every update keeps P symmetric bit for bit (both triangles get one value), so that the
+     * lanes' Joseph update writes P_ji = P_ij without a select; a set whose P is not (a state
+     * from elsewhere) takes the scalar routines, which keep its lower triangle. */
+    for (i = 1; i < 9 && sym; i++)
+        for (j = 0; j < i; j++)
+            if (memcmp(p + 9 * i + j, p + 9 * j + i, sizeof(double)) != 0) {
+                sym = 0;
+                break;
+            }
+    g->symmetric[l] = sym;
 }
 
 /* Lane l's q, b_g, b_a and P into its set's state. */
@@ -359,14 +371,14 @@ static LANE_FN void lanes_correct(Group *g, const Lane *z, const Lane *hp, const
             V_(dx[j]) = (V_(k0) * h0 + V_(k1) * h1) + V_(k2) * h2;
         }
     /* joseph_rank3: P_ij - (B B^T)_ij for j >= i (P_ij - 0 = P_ij exactly where B = 0),
-     * mirrored to P_ji on the applied lanes */
+     * mirrored to P_ji (P is symmetric bit for bit on the lanes: lane_in) */
     for (i = 0; i < 9; i++)
         for (j = i; j < 9; j++)
             VN {
                 V2 val = V_(GP(g, 9 * i + j)) - ((V_(b0[i]) * V_(b0[j]) + V_(b1[i]) * V_(b1[j]))
                                                  + V_(b2[i]) * V_(b2[j]));
                 V_(GP(g, 9 * i + j)) = val;
-                if (j > i) V_(GP(g, 9 * j + i)) = vsel(V_(*applied), val, V_(GP(g, 9 * j + i)));
+                V_(GP(g, 9 * j + i)) = val;
             }
     lanes_apply_error(g, dx, applied, 1);
 }
@@ -576,7 +588,7 @@ static LANE_FN int group_imu(Group *g, int64_t t, const double *val, int32_t fla
                    max_abs3(accel) <= PLAUSIBLE_ACCEL && !(flags & FLAG_NO_GYRO) && t != 0 &&
                    group_imu_switches(g->s[0].sw);
     LN {
-        int a = event_ok && imu_lane_ok(g->s + l, t, gyro, accel, flags);
+        int a = event_ok && g->symmetric[l] && imu_lane_ok(g->s + l, t, gyro, accel, flags);
         act.d[l] = mask_of(a);
         any |= a;
         if (!a) lane_out(g, l);
@@ -779,7 +791,7 @@ static LANE_FN int group_mag(Group *g, int64_t t, const double *m, int32_t flags
     }
     event_ok = event_ok && finite3(y);
     LN {
-        int a = event_ok && mag_lane_ok(g->s + l, t);
+        int a = event_ok && g->symmetric[l] && mag_lane_ok(g->s + l, t);
         act.d[l] = mask_of(a);
         any |= a;
         if (!a) lane_out(g, l);
