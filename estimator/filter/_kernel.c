@@ -15,7 +15,6 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
-#include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
@@ -2133,23 +2132,24 @@ static void run_set(Set *s, Py_ssize_t k, Py_ssize_t m, const int8_t *kinds,
     }
 }
 
-/* The batch loop of run_events: every event through every set. Each run of LANES sets
- * whose settings allow it is a lane group (events outer, the group's lanes inner); the other
- * sets run one by one. Either way each set's steps are those it takes alone. Returns the
- * number of set-events the lane path took. */
-static int64_t run_blocks(const int64_t *sw, const double *ru, const double *pa, const double *co,
-                       double *sf, int64_t *si, Py_ssize_t m, const int8_t *kinds,
-                       const int64_t *stamps, const double *values, const int32_t *flags,
-                       const double *covs, Py_ssize_t n, int16_t *reasons,
-                       const int64_t *rindex, double *record, int record_mode,
-                       Py_ssize_t rec_size)
+/* The batch loop of run_events on the lane path `path` (lane_path, read with the GIL held):
+ * every event through every set. Each run of LANES sets whose settings allow it is a lane
+ * group (events outer, the group's lanes inner); the other sets run one by one. Either way
+ * each set's steps are those it takes alone. Returns the number of set-events the lane path
+ * took. */
+static int64_t run_blocks(int path, const int64_t *sw, const double *ru, const double *pa,
+                          const double *co, double *sf, int64_t *si, Py_ssize_t m,
+                          const int8_t *kinds, const int64_t *stamps, const double *values,
+                          const int32_t *flags, const double *covs, Py_ssize_t n,
+                          int16_t *reasons, const int64_t *rindex, double *record,
+                          int record_mode, Py_ssize_t rec_size)
 {
     Py_ssize_t k0 = 0;
     int64_t taken = 0;
     int l;
     while (k0 < m) {
         Set gs[LANES];
-        int lanes_ok = lane_path != LANES_NONE && k0 + LANES <= m;
+        int lanes_ok = path != LANES_NONE && k0 + LANES <= m;
         for (l = 0; l < LANES && lanes_ok; l++) {
             bind_set(gs + l, sw, ru, pa, co, sf, si, k0 + l);
             lanes_ok = lane_settings_ok(gs + l);
@@ -2162,7 +2162,7 @@ static int64_t run_blocks(const int64_t *sw, const double *ru, const double *pa,
             continue;
         }
 #ifdef HAVE_LANES_AVX2
-        if (lane_path == LANES_W4) {
+        if (path == LANES_W4) {
             Group_w4 g;
             memcpy(g.s, gs, sizeof gs);
             taken += run_group_w4(&g, k0, m, kinds, stamps, values, flags, covs, n, reasons,
@@ -2250,6 +2250,7 @@ static PyObject *run_events(PyObject *self, PyObject *args)
     int16_t *reasons;
     Py_ssize_t nrec, rec_size;
     int64_t taken;
+    int path = lane_path;
     (void)self;
     memset(b, 0, sizeof b);
     if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOOi", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
@@ -2307,7 +2308,7 @@ static PyObject *run_events(PyObject *self, PyObject *args)
                 goto fail;
             }
     Py_BEGIN_ALLOW_THREADS
-    taken = run_blocks(sw, ru, pa, co, sf, si, m, kinds, stamps, values, flags, covs, n,
+    taken = run_blocks(path, sw, ru, pa, co, sf, si, m, kinds, stamps, values, flags, covs, n,
                        reasons, rindex, record, record_mode, rec_size);
     Py_END_ALLOW_THREADS
     lane_steps_total += taken;
