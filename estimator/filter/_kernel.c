@@ -976,9 +976,10 @@ static Update correct(Set *s, const double *z, const double *hp, const double *s
     return out;
 }
 
-/* Low-pass the accelerometer, update the rest state, apply the zero-rate update at rest
- * (reference._rest_accel_window): z = lp(y_g) - b_g, H = [0, I, 0], R = zero_rate_noise^2 I. */
-static void rest_accel_window(Set *s, const double *y, double dt)
+/* Low-pass the accelerometer and update the rest state (the first half of
+ * reference._rest_accel_window); 1 when the zero-rate update applies (at rest, with a
+ * low-passed gyro). */
+static int rest_accel_state(Set *s, const double *y, double dt)
 {
     double *lp = s->f + SF_LP_ACCEL, a, b, l0, l1, l2, d0, d1, d2, thr = PA_(s, REST_ACCEL_THRESHOLD);
     a = memo_exp(s, MEMO_REST_ACCEL, -dt / PA_(s, REST_FILTER_TIME_CONSTANT));
@@ -991,7 +992,14 @@ static void rest_accel_window(Set *s, const double *y, double dt)
     else
         F_(s, REST_TIME) = 0.0;
     I_(s, AT_REST) = F_(s, REST_TIME) > 0.0 && F_(s, REST_TIME) >= PA_(s, REST_MIN_DURATION);
-    if (I_(s, AT_REST) && I_(s, HAS_LP_GYRO)) {
+    return I_(s, AT_REST) && I_(s, HAS_LP_GYRO);
+}
+
+/* Low-pass the accelerometer, update the rest state, apply the zero-rate update at rest
+ * (reference._rest_accel_window): z = lp(y_g) - b_g, H = [0, I, 0], R = zero_rate_noise^2 I. */
+static void rest_accel_window(Set *s, const double *y, double dt)
+{
+    if (rest_accel_state(s, y, dt)) {
         const double *g = s->f + SF_LP_GYRO, *bg = s->f + SF_GYRO_BIAS, *p = P_(s);
         double z[3], hp[27], sf[9], r[9], rz = CO_(s, R_ZERO_RATE);
         Update res;
@@ -1999,6 +2007,262 @@ static int get_buf(PyObject *obj, Buf *out, const char *name, char fmt, Py_ssize
     return 1;
 }
 
+/* ------------------------------------------------------------------ lane groups */
+
+/* The batch loop runs LANES sets side by side (a group, _lanes.h): the hot path of the sets
+ * that take their common branch (the prediction, the accelerometer update with Joseph's form,
+ * the heading update) runs on vectors of lanes over a struct-of-arrays copy of q, b_g, b_a
+ * and P, with exactly the scalar routines' operations per lane, so that a set gives the same
+ * bits in a group as alone; a set taking another branch runs the scalar routine. */
+#define LANES 8
+/* q, b_g, b_a and P: the first LANE_STATE doubles of SF. */
+#define LANE_STATE (SF_P + 81)
+#if SF_Q != 0 || SF_GYRO_BIAS != 4 || SF_ACCEL_BIAS != 7 || SF_P != 10
+#error "the lane state assumes q, b_g, b_a, P at the start of SF"
+#endif
+
+/* The number of lanes of the mask act (LANES long) that are set. */
+static int lanes_taken(const void *act)
+{
+    const long long *d = act;
+    int l, k = 0;
+    for (l = 0; l < LANES; l++) k += d[l] != 0;
+    return k;
+}
+
+/* -1 (a true lane mask) or 0. */
+static inline long long mask_of(int b)
+{
+    return b ? -1 : 0;
+}
+
+/* 1 when the group's switches let its sets take the lane path of an IMU event. */
+static int group_imu_switches(const int64_t *sw)
+{
+    return sw[SW_INTEGRATOR] == INTEGRATOR_EXACT && !sw[SW_ADAPTIVE_EXTERNAL_ACCEL]
+        && !sw[SW_USE_MESSAGE_COVARIANCE];
+}
+
+/* 1 when core_on_imu would take the common branch for set s on this (finite, plausible,
+ * stamped, gyro-carrying) message: initialised, a previous sample, 0 < dt <= max_dt,
+ * the accelerometer used, no online gyro scale (its sensitivity is not in the lane state),
+ * and the NIS gate not opening (accel_gate's reset of the tilt). */
+static int imu_lane_ok(const Set *s, int64_t t, const double *gyro, const double *accel,
+                       int32_t flags)
+{
+    int64_t dt_ns;
+    double since, dt;
+    if (!(I_(s, INITIALIZED) && I_(s, HAS_LAST_IMU) && I_(s, HAS_GYRO_PREV))) return 0;
+    dt_ns = t - I_(s, LAST_IMU_NS);
+    if (dt_ns <= 0 || (double)dt_ns > s->ru[RU_MAX_DT] * 1e9) return 0;
+    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0) return 0;
+    if (accel_skip_reason(s, gyro, accel, !(flags & FLAG_NO_ACCEL)) >= 0) return 0;
+    dt = (double)dt_ns * 1e-9;
+    since = F_(s, ACCEL_GATED_SINCE);
+    if (PA_(s, ACCEL_NIS_GATE) > 0.0 && PA_(s, ACCEL_GATE_TIMEOUT) > 0.0 && !isnan(since) &&
+            (F_(s, TIME) + dt) - since >= PA_(s, ACCEL_GATE_TIMEOUT))
+        return 0;
+    return 1;
+}
+
+/* 1 when core_on_mag would take the common branch for set s on this (finite, plausible,
+ * stamped) sample: initialised, not stale, the heading aligned and a magnetic reference,
+ * the configured R, no online hard iron and no online gyro scale. */
+static int mag_lane_ok(const Set *s, int64_t t)
+{
+    if (!(I_(s, INITIALIZED) && I_(s, HEADING_ALIGNED)) || !s->sw[SW_USE_MAG] ||
+            s->sw[SW_USE_MESSAGE_COVARIANCE])
+        return 0;
+    if (I_(s, HAS_LAST_IMU) && (double)(I_(s, LAST_IMU_NS) - t) > s->ru[RU_MAG_MAX_LAG] * 1e9)
+        return 0;
+    if (PA_(s, MAG_ONLINE_HARD_IRON_TIME_CONSTANT) > 0.0 || PA_(s, GYRO_SCALE_SIGMA) > 0.0 ||
+            isnan(F_(s, MAG_REF)))
+        return 0;
+    return 1;
+}
+
+/* 1 when set s's settings let it run in a lane group (its IMU events' common branch is the
+ * lane path's). */
+static int lane_settings_ok(const Set *s)
+{
+    return group_imu_switches(s->sw) && !(PA_(s, GYRO_SCALE_SIGMA) > 0.0);
+}
+
+/* Set s = set k of the batch's arrays, with fresh memos. */
+static void bind_set(Set *s, const int64_t *sw, const double *ru, const double *pa,
+                     const double *co, double *sf, int64_t *si, Py_ssize_t k)
+{
+    s->sw = sw; s->ru = ru; s->pa = pa + k * PA_SIZE; s->co = co + k * CO_SIZE;
+    s->f = sf + k * SF_SIZE; s->i = si + k * SI_SIZE;
+    memo_clear(s);
+}
+
+/* The record row of an IMU event's set: its estimate, or NaN without one. */
+static void record_row(const Set *s, double *rec, int est, int record_mode, Py_ssize_t rec_size)
+{
+    Py_ssize_t c;
+    if (est) {
+        write_record(s, rec, record_mode);
+    } else {
+        for (c = 0; c < rec_size; c++) rec[c] = NAN;
+    }
+}
+
+/* The lane code for SSE2 pairs (any x86-64; the generic vectors elsewhere) and, where the
+ * compiler can target it, AVX2 quads chosen at run time (function multiversioning by hand:
+ * the same source, the same operations, the same bits). */
+#define VW 2
+#define LANE_FN
+#define LANE_SUFFIX w2
+#include "_lanes.h"
+#undef VW
+#undef LANE_FN
+#undef LANE_SUFFIX
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define HAVE_LANES_AVX2 1
+#define VW 4
+#define LANE_FN __attribute__((target("avx2")))
+#define LANE_SUFFIX w4
+#include "_lanes.h"
+#undef VW
+#undef LANE_FN
+#undef LANE_SUFFIX
+#endif
+
+/* The lane path of run_events: LANES_NONE (every set by the scalar routines), LANES_W2, or
+ * LANES_W4 (AVX2); the widest the processor runs, chosen at import (lanes() changes it). */
+enum { LANES_NONE, LANES_W2, LANES_W4 };
+static int lane_path = LANES_W2;
+/* The set-events the lane path took since import (lane_steps()): updated with the GIL held. */
+static long long lane_steps_total = 0;
+
+static int widest_lane_path(void)
+{
+#ifdef HAVE_LANES_AVX2
+    if (__builtin_cpu_supports("avx2")) return LANES_W4;
+#endif
+    return LANES_W2;
+}
+
+/* One set (set k of the batch, bound in s) through every event by the scalar routines. */
+static void run_set(Set *s, Py_ssize_t k, Py_ssize_t m, const int8_t *kinds,
+                    const int64_t *stamps, const double *values, const int32_t *flags,
+                    const double *covs, Py_ssize_t n, int16_t *reasons, const int64_t *rindex,
+                    double *record, int record_mode, Py_ssize_t rec_size)
+{
+    Py_ssize_t e;
+    for (e = 0; e < n; e++) {
+        int out, est = 0;
+        const double *cov = covs ? covs + 9 * e : NULL;
+        if (kinds[e] == EV_IMU) {
+            out = core_on_imu(s, stamps[e], values + 6 * e, flags[e], cov, &est);
+            if (rindex != NULL && rindex[e] >= 0)
+                record_row(s, record + (rindex[e] * m + k) * rec_size, est, record_mode,
+                           rec_size);
+        } else {
+            out = core_on_mag(s, stamps[e], values + 6 * e, flags[e], cov);
+        }
+        if (reasons != NULL) reasons[e * m + k] = (int16_t)out;
+    }
+}
+
+/* The batch loop of run_events on the lane path `path` (lane_path, read with the GIL held):
+ * every event through every set. Each run of LANES sets whose settings allow it is a lane
+ * group (events outer, the group's lanes inner); the other sets run one by one. Either way
+ * each set's steps are those it takes alone. Returns the number of set-events the lane path
+ * took. */
+static int64_t run_blocks(int path, const int64_t *sw, const double *ru, const double *pa,
+                          const double *co, double *sf, int64_t *si, Py_ssize_t m,
+                          const int8_t *kinds, const int64_t *stamps, const double *values,
+                          const int32_t *flags, const double *covs, Py_ssize_t n,
+                          int16_t *reasons, const int64_t *rindex, double *record,
+                          int record_mode, Py_ssize_t rec_size)
+{
+    Py_ssize_t k0 = 0;
+    int64_t taken = 0;
+    int l;
+    while (k0 < m) {
+        Set gs[LANES];
+        int lanes_ok = path != LANES_NONE && k0 + LANES <= m;
+        for (l = 0; l < LANES && lanes_ok; l++) {
+            bind_set(gs + l, sw, ru, pa, co, sf, si, k0 + l);
+            lanes_ok = lane_settings_ok(gs + l);
+        }
+        if (!lanes_ok) {                            /* set k0 alone */
+            bind_set(gs, sw, ru, pa, co, sf, si, k0);
+            run_set(gs, k0, m, kinds, stamps, values, flags, covs, n, reasons, rindex, record,
+                    record_mode, rec_size);
+            k0 += 1;
+            continue;
+        }
+#ifdef HAVE_LANES_AVX2
+        if (path == LANES_W4) {
+            Group_w4 g;
+            memcpy(g.s, gs, sizeof gs);
+            taken += run_group_w4(&g, k0, m, kinds, stamps, values, flags, covs, n, reasons,
+                                  rindex, record, record_mode, rec_size);
+            k0 += LANES;
+            continue;
+        }
+#endif
+        {
+            Group_w2 g;
+            memcpy(g.s, gs, sizeof gs);
+            taken += run_group_w2(&g, k0, m, kinds, stamps, values, flags, covs, n, reasons,
+                                  rindex, record, record_mode, rec_size);
+        }
+        k0 += LANES;
+    }
+    return taken;
+}
+
+static const char lane_steps_doc[] =
+    "lane_steps() -> int\n\n"
+    "The set-events (one set, one event) that run_events ran on the lane path since import.";
+
+static PyObject *lane_steps(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    (void)args;
+    if (nargs != 0) {
+        PyErr_Format(PyExc_TypeError, "lane_steps() takes no arguments (%zd given)", nargs);
+        return NULL;
+    }
+    return PyLong_FromLongLong(lane_steps_total);
+}
+
+static const char lanes_doc[] =
+    "lanes(path=None) -> str\n\n"
+    "The batch loop's lane path: 'none' (every set by the scalar routines), 'w2' (SSE2 pairs)\n"
+    "or 'w4' (AVX2 quads, where the processor has them); the widest at import. With a path,\n"
+    "select it (tests and benchmarks: every path gives the same bits) and return the old one.";
+
+static const char *const lane_path_names[] = {"none", "w2", "w4"};
+
+static PyObject *lanes(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    int old = lane_path, k;
+    const char *name;
+    (void)self;
+    if (nargs > 1) {
+        PyErr_Format(PyExc_TypeError, "lanes() takes at most 1 argument (%zd given)", nargs);
+        return NULL;
+    }
+    if (nargs == 1 && args[0] != Py_None) {
+        name = PyUnicode_AsUTF8(args[0]);
+        if (name == NULL) return NULL;
+        for (k = 0; k < 3; k++)
+            if (strcmp(name, lane_path_names[k]) == 0) break;
+        if (k == 3 || (k == LANES_W4 && widest_lane_path() != LANES_W4)) {
+            PyErr_Format(PyExc_ValueError, "lane path must be one of 'none', 'w2'%s, got %R",
+                         widest_lane_path() == LANES_W4 ? ", 'w4'" : "", args[0]);
+            return NULL;
+        }
+        lane_path = k;
+    }
+    return PyUnicode_FromString(lane_path_names[old]);
+}
+
 static const char run_events_doc[] =
     "run_events(switches, rules, params, coeffs, state_f, state_i, kinds, stamps, values,\n"
     "           flags, covs, reasons, record_index, record, record_mode) -> None\n\n"
@@ -2019,6 +2283,8 @@ static PyObject *run_events(PyObject *self, PyObject *args)
     const int32_t *flags;
     int16_t *reasons;
     Py_ssize_t nrec, rec_size;
+    int64_t taken;
+    int path = lane_path;
     (void)self;
     memset(b, 0, sizeof b);
     if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOOi", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
@@ -2076,33 +2342,10 @@ static PyObject *run_events(PyObject *self, PyObject *args)
                 goto fail;
             }
     Py_BEGIN_ALLOW_THREADS
-    for (k = 0; k < m; k++) {
-        Set s;
-        Py_ssize_t e;
-        s.sw = sw; s.ru = ru; s.pa = pa + k * PA_SIZE; s.co = co + k * CO_SIZE;
-        s.f = sf + k * SF_SIZE; s.i = si + k * SI_SIZE;
-        memo_clear(&s);
-        for (e = 0; e < n; e++) {
-            int outcome, est = 0;
-            const double *cov = covs ? covs + 9 * e : NULL;
-            if (kinds[e] == EV_IMU) {
-                outcome = core_on_imu(&s, stamps[e], values + 6 * e, flags[e], cov, &est);
-                if (rindex != NULL && rindex[e] >= 0) {
-                    double *rec = record + (rindex[e] * m + k) * rec_size;
-                    if (est) {
-                        write_record(&s, rec, record_mode);
-                    } else {
-                        Py_ssize_t j;
-                        for (j = 0; j < rec_size; j++) rec[j] = NAN;
-                    }
-                }
-            } else {
-                outcome = core_on_mag(&s, stamps[e], values + 6 * e, flags[e], cov);
-            }
-            if (reasons != NULL) reasons[e * m + k] = (int16_t)outcome;
-        }
-    }
+    taken = run_blocks(path, sw, ru, pa, co, sf, si, m, kinds, stamps, values, flags, covs, n,
+                       reasons, rindex, record, record_mode, rec_size);
     Py_END_ALLOW_THREADS
+    lane_steps_total += taken;
     release(b, 15);
     Py_RETURN_NONE;
 fail:
@@ -2329,6 +2572,8 @@ static PyMethodDef methods[] = {
     {"imu", (PyCFunction)(void (*)(void))imu, METH_FASTCALL, imu_doc},
     {"mag", (PyCFunction)(void (*)(void))mag, METH_FASTCALL, mag_doc},
     {"covariance", (PyCFunction)(void (*)(void))covariance, METH_FASTCALL, covariance_doc},
+    {"lanes", (PyCFunction)(void (*)(void))lanes, METH_FASTCALL, lanes_doc},
+    {"lane_steps", (PyCFunction)(void (*)(void))lane_steps, METH_FASTCALL, lane_steps_doc},
     {NULL, NULL, 0, NULL},
 };
 
@@ -2342,6 +2587,7 @@ PyMODINIT_FUNC PyInit__kernel(void)
 {
     PyObject *mod = PyModule_Create(&module);
     if (mod == NULL) return NULL;
+    lane_path = widest_lane_path();
     if (PyModule_AddStringConstant(mod, "LAYOUT_HASH", LAYOUT_HASH) < 0) {
         Py_DECREF(mod);
         return NULL;
