@@ -177,6 +177,14 @@ def score_estimates(q_rec, bag, mode):
 
 
 def _mode_settings(s, mode):
+    """Return the settings ``s`` scored in ``mode`` ('9d' or '6d': without the magnetometer).
+
+    Only the estimates are scored: ``published_gyro_scale_sigma``'s consider term changes the
+    published covariance alone (q and P stay: test_honesty_rules.py), so it is dropped, which
+    lets the kernel's lane groups take the sets (they carry no gyro scale sensitivity).
+    """
+    if s.published_gyro_scale_sigma > 0.0:
+        s = s.replaced(published_gyro_scale_sigma=0.0)
     return s.replaced(use_mag=False) if mode == '6d' and s.use_mag else s
 
 

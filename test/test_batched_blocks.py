@@ -179,3 +179,36 @@ def test_a_covariance_not_symmetric_takes_the_scalar_routines(path):
         assert p[12, 7, 5] != p[12, 5, 7] and np.signbit(p[9, 8, 3]) != np.signbit(p[9, 3, 8])
     finally:
         _kernel.lanes(old)
+
+
+def test_published_consider_terms_keep_a_group_out_of_the_lanes():
+    """Sets with ``published_gyro_scale_sigma`` equal each set alone (V is tracked).
+
+    The consider term propagates the sensitivity V to the gyro scale, which the lanes do not
+    carry: a group with such a set runs set by set. ``published_accel_bias_sigma`` (added when
+    a record is written) may take the lanes.
+    """
+    events = steps(9, 'enu', 400)
+    plain = _sets('plain')[3:19]
+    sets = [s.replaced(published_gyro_scale_sigma=0.003) if k == 2 else
+            s.replaced(published_accel_bias_sigma=0.04) if k == 11 else s
+            for k, s in enumerate(plain)]
+    old = _kernel.lanes()
+    try:
+        for path in _paths():
+            _kernel.lanes(path)
+            kf = KernelFilter(sets)
+            before = _kernel.lane_steps()
+            res = kf.run(events, reasons=True, record='imu')
+            taken = _kernel.lane_steps() - before
+            if path != 'none':
+                assert 0 < taken <= LANES * len(events), (path, taken)   # the second group
+            for k, s in enumerate(sets):
+                one = KernelFilter([s])
+                r1 = one.run(events, reasons=True, record='imu')
+                where = (path, k)
+                assert np.array_equal(r1.record[:, 0], res.record[:, k], equal_nan=True), where
+                assert np.array_equal(one.state.f[0], kf.state.f[k], equal_nan=True), where
+                assert np.array_equal(one.state.i[0], kf.state.i[k]), where
+    finally:
+        _kernel.lanes(old)

@@ -2085,7 +2085,8 @@ static int mag_lane_ok(const Set *s, int64_t t)
  * lane path's). */
 static int lane_settings_ok(const Set *s)
 {
-    return group_imu_switches(s->sw) && !(PA_(s, GYRO_SCALE_SIGMA) > 0.0);
+    /* the lanes carry no V: neither the online gyro scale nor the consider term */
+    return group_imu_switches(s->sw) && !SCALE_TRACKED(s);
 }
 
 /* Set s = set k of the batch's arrays, with fresh memos. */
