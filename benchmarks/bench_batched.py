@@ -39,6 +39,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from bench_filter import kernel_events  # noqa: E402 (benchmarks/ is the script's folder)
+from estimator import tune  # noqa: E402
 from estimator.filter import _kernel  # noqa: E402
 from estimator.filter.kernel import KernelFilter  # noqa: E402
 from estimator.params import load_settings  # noqa: E402
@@ -88,6 +89,7 @@ def main(argv=None):
     dt = 1.0 / 285.714
     if args.params_file:
         base, _ = load_settings([args.params_file])
+        base = tune._mode_settings(base, '9d')  # what the tuner runs (see score_sets)
         # Calm inputs: broad.yaml's rest detector sees rest from about step 450 on.
         gyro *= 0.05
         accel = np.array([0.0, 0.0, 9.81]) + 0.1 * (accel - np.array([0.0, 0.0, 9.81]))
