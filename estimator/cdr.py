@@ -132,15 +132,29 @@ def _cdr_strings(parts, pos, texts):
     :param pos: the length written so far (from the end of the encapsulation header).
     :returns: the new length.
     """
+    get = _STRINGS.get
     for text in texts:
-        data = text.encode()
+        enc = get(text)
+        if enc is None:
+            data = text.encode()
+            enc = _U32.pack(len(data) + 1) + data + b'\x00'
+            if len(_STRINGS) >= _STRINGS_MAX:
+                _STRINGS.clear()
+            _STRINGS[text] = enc
         pad = -pos % 4
-        parts.append(b'\x00' * pad + _U32.pack(len(data) + 1) + data + b'\x00')
-        pos += pad + 5 + len(data)
+        if pad:
+            parts.append(_PADS[pad])
+        parts.append(enc)
+        pos += pad + len(enc)
     return pos
 
 
 _U32 = struct.Struct('<I')
+_PADS = (b'', b'\x00', b'\x00\x00', b'\x00\x00\x00')
+# The CDR encodings (length, bytes, NUL) of strings written lately: a diagnostics report's keys
+# and most of its values repeat from one report to the next.
+_STRINGS = {}
+_STRINGS_MAX = 1024
 
 
 def encode_diagnostic_array(stamp_ns, frame_id, statuses):

@@ -189,6 +189,11 @@ def _fmt(x):
     return f'{x:.6g}'
 
 
+def _sqrt(x):
+    """Return ``np.sqrt`` of a float as a Python float (NaN for a negative or NaN ``x``)."""
+    return math.sqrt(x) if x >= 0.0 else math.nan
+
+
 def _first(cov):
     """Return element 0 of a covariance field (None when the message has none)."""
     if cov is None:
@@ -628,23 +633,31 @@ class EstimatorCore:
         elif silent >= LATE_FRACTION * ns.input_timeout:
             level = WARN
             problems.append(f'IMU late ({silent:.3g} s)')
-        values = [('initialized', str(bool(f.initialized)))]
-        mag_disturbed = bool(getattr(f, 'mag_disturbed', False)) and f.initialized
-        if f.initialized:
+        initialized = bool(f.initialized)
+        values = [('initialized', str(initialized))]
+        mag_disturbed = bool(getattr(f, 'mag_disturbed', False)) and initialized
+        if initialized:
             trace = float(f.trace_P)
             if trace > ns.trace_warn_threshold:
                 level = max(level, WARN)
                 problems.append(f'covariance trace {trace:.3g} > {ns.trace_warn_threshold:g}')
-            sigma = np.degrees(np.asarray(f.attitude_sigma, dtype=float))
-            bg = np.asarray(f.gyro_bias, dtype=float)
-            ba = np.asarray(f.accel_bias, dtype=float)
-            q = f.q
-            values += [('covariance_trace', _fmt(trace))]
-            values += [(f'attitude_sigma_{a}_deg', _fmt(s)) for a, s in zip('xyz', sigma)]
-            values += [(f'gyro_bias_{a}_rad_s', _fmt(b)) for a, b in zip('xyz', bg)]
-            values += [(f'accel_bias_{a}_m_s2', _fmt(b)) for a, b in zip('xyz', ba)]
-            values += [('orientation_xyzw', ' '.join(_fmt(c) for c in q))]
-            values += [('heading_sigma_deg', _fmt(self.heading_sigma_deg()))]
+            # On Python floats: the same IEEE operations as numpy's sqrt, 2 * and degrees
+            # (bit for bit), without numpy's per-call and per-scalar costs.
+            p = f.P
+            sigma = [math.degrees(2.0 * _sqrt(x)) for x in (p[0, 0], p[1, 1], p[2, 2])]
+            bg = f.gyro_bias.tolist()
+            ba = f.accel_bias.tolist()
+            q = f.q.tolist()
+            values += [('covariance_trace', _fmt(trace)),
+                       ('attitude_sigma_x_deg', _fmt(sigma[0])),
+                       ('attitude_sigma_y_deg', _fmt(sigma[1])),
+                       ('attitude_sigma_z_deg', _fmt(sigma[2])),
+                       ('gyro_bias_x_rad_s', _fmt(bg[0])), ('gyro_bias_y_rad_s', _fmt(bg[1])),
+                       ('gyro_bias_z_rad_s', _fmt(bg[2])),
+                       ('accel_bias_x_m_s2', _fmt(ba[0])), ('accel_bias_y_m_s2', _fmt(ba[1])),
+                       ('accel_bias_z_m_s2', _fmt(ba[2])),
+                       ('orientation_xyzw', ' '.join(map(_fmt, q))),
+                       ('heading_sigma_deg', _fmt(self.heading_sigma_deg()))]
         quiet = self._mag_silence(now_ns)
         if quiet is not None:
             level = max(level, WARN)
