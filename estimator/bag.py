@@ -292,6 +292,16 @@ def _definition(msgtype):
     return TYPESTORE.generate_msgdef(msgtype, ros_version=2)[0], TYPESTORE.hash_rihs01(msgtype)
 
 
+def _split_pieces(pieces, n):
+    """Return ``(head, rest)``: the pieces of the first ``n`` bytes and of the others."""
+    for i, p in enumerate(pieces):
+        if n < len(p):
+            head = pieces[:i] + ([p[:n]] if n else [])
+            return head, [p[n:]] + pieces[i + 1:]
+        n -= len(p)
+    return pieces, []
+
+
 class BagWriter:
     """Write a rosbag2 bag (metadata version 9); use as a context manager.
 
@@ -423,7 +433,7 @@ class BagWriter:
         for i, d in enumerate(datas):
             pieces.append(heads[31 * i:31 * i + 31])
             pieces.append(d)
-        self._append(memoryview(b''.join(pieces)), cids, ts, np.cumsum(sizes) - sizes)
+        self._append(pieces, cids, ts, np.cumsum(sizes) - sizes)
 
     def write_tables(self, tables, before=()):
         """Write messages given as tables of equal-length CDR rows, row by row.
@@ -454,47 +464,51 @@ class BagWriter:
             self.write_raw_many(items + [b[1:] for b in before[d:]])
             return
         widths = [31 + r.shape[1] for _, _, r in tables]
-        block = np.empty((m, sum(widths)), dtype=np.uint8)
-        cids = np.empty((m, len(tables)), dtype=np.int64)
-        logs = np.empty((m, len(tables)), dtype=np.int64)
-        offs = np.empty((m, len(tables)), dtype=np.int64)
+        k, row_w = len(tables), sum(widths)
+        block = np.empty((m, row_w), dtype=np.uint8)
+        cids = np.empty((m, k), dtype=np.int64)
+        logs = np.empty((m, k), dtype=np.int64)
         col = 0
         for i, (topic, t, rows) in enumerate(tables):
             cids[:, i] = self._cid(topic)
             logs[:, i] = t
-            offs[:, i] = np.arange(m) * block.shape[1] + col
             head = self._heads(cids[:1, i], logs[:1, i], [rows.shape[1]])
             block[:, col:col + 15] = head.view(np.uint8)[:15]  # op, length, channel, seq
-            stamp = logs[:, i].astype('<u8').view(np.uint8).reshape(m, 8)
-            block[:, col + 15:col + 23] = stamp  # log time
-            block[:, col + 23:col + 31] = stamp  # publish time
+            times = block[:, col + 15:col + 31].view('<u8')  # log and publish time
+            times[:, 0] = logs[:, i]
+            times[:, 1] = logs[:, i]
             block[:, col + 31:col + widths[i]] = rows
             col += widths[i]
-        blob = memoryview(block).cast('B')  # no copy: the chunk joins the blocks
+        offs = (np.arange(m, dtype=np.int64) * row_w)[:, None] + np.cumsum([0] + widths[:-1])
         cids, logs, offs = cids.reshape(-1), logs.reshape(-1), offs.reshape(-1)
-        if before:  # weave the other messages in between the rows
-            k = len(tables)
-            pieces, c_parts, l_parts, o_parts, row, extra = [], [], [], [], 0, 0
-            for j, topic, t, data in list(before) + [(m, None, None, None)]:
-                j = min(int(j), m)
-                if j > row:
-                    a, b = row * block.shape[1], j * block.shape[1]
-                    pieces.append(blob[a:b])
-                    c_parts.append(cids[row * k:j * k])
-                    l_parts.append(logs[row * k:j * k])
-                    o_parts.append(offs[row * k:j * k] + extra)
-                    row = j
-                if topic is not None:
-                    head = self._heads([self._cid(topic)], [int(t)], [len(data)]).tobytes()
-                    pieces += [head, data]
-                    c_parts.append([self._cid(topic)])
-                    l_parts.append([int(t)])
-                    o_parts.append([row * block.shape[1] + extra])
-                    extra += 31 + len(data)
-            blob = memoryview(b''.join(pieces))  # sliced into chunks by _append: no copies
-            cids, logs, offs = (np.concatenate(x).astype(np.int64)
-                                for x in (c_parts, l_parts, o_parts))
-        self._append(blob, cids, logs, offs)
+        blob = memoryview(block).cast('B')  # no copy: the chunk joins the pieces
+        if not before:
+            self._append([blob], cids, logs, offs)
+            return
+        # Weave the other messages in between the rows: record j of ``before`` goes before
+        # row d_rows[j], after the ones before it; the rows after it move by its size.
+        d_rows = np.minimum(np.array([int(b[0]) for b in before], dtype=np.int64), m)
+        d_cids = [self._cid(b[1]) for b in before]
+        d_logs = [int(b[2]) for b in before]
+        datas = [b[3] for b in before]
+        d_lens = np.array([len(d) for d in datas], dtype=np.int64)
+        heads = self._heads(d_cids, d_logs, d_lens).tobytes()
+        ends = np.cumsum(d_lens + 31)
+        extra = np.concatenate(([0], ends))  # bytes woven in before the first j records
+        d_offs = d_rows * row_w + extra[:-1]
+        offs += np.repeat(extra[np.searchsorted(d_rows, np.arange(m), side='right')], k)
+        at = d_rows * k
+        cids, logs, offs = (np.insert(a, at, v) for a, v in ((cids, d_cids), (logs, d_logs),
+                                                           (offs, d_offs)))
+        pieces, row = [], 0
+        for j, (r, data) in enumerate(zip(d_rows.tolist(), datas)):
+            if r > row:
+                pieces.append(blob[row * row_w:r * row_w])
+                row = r
+            pieces += [heads[31 * j:31 * j + 31], data]
+        if row < m:
+            pieces.append(blob[row * row_w:])
+        self._append(pieces, cids, logs, offs)
 
     # --- the MCAP chunks of write_raw_many / write_tables ---------------------------------
 
@@ -519,11 +533,14 @@ class BagWriter:
         heads['pub'] = logs
         return heads
 
-    def _append(self, block, cids, logs, offsets):
-        """Add message records (``block``, their channels, log times, offsets in it)."""
+    def _append(self, pieces, cids, logs, offsets):
+        """Add message records (their channels, log times and offsets in the pieces).
+
+        :param pieces: a list of bytes-like objects (1-D, of bytes): the records, concatenated.
+        """
         storage = self._writer.storage
         if self._pend is None:
-            self._pend = [[], 0, [], [], []]  # blocks, size, channels, log times, offsets
+            self._pend = [[], 0, [], [], []]  # pieces, size, channels, log times, offsets
             chunk = storage.chunk
             if chunk.bio.tell() and any(chunk.msgs.values()):
                 storage.close_chunk()  # messages written one by one: rosbags' own chunk
@@ -533,20 +550,22 @@ class BagWriter:
                 storage.chunk = type(chunk)(2**63 - 1, 0, io.BytesIO(), defaultdict(list))
         pend = self._pend
         offsets = np.asarray(offsets, dtype=np.int64)
+        size = sum(map(len, pieces))
         # rosbags closes a chunk after the first message that takes it past 1 MiB: so do we
         # (the same file as ``write`` per message).
-        ends = pend[1] + np.append(offsets[1:], len(block))
+        ends = pend[1] + np.append(offsets[1:], size)
         over = np.flatnonzero(ends > MCAP_CHUNK_BYTES)
         if len(over):
             cut = int(over[0]) + 1
             split = int(ends[cut - 1] - pend[1])
-            tail = (block[split:], cids[cut:], logs[cut:], offsets[cut:] - split)
-            block, cids, logs, offsets = block[:split], cids[:cut], logs[:cut], offsets[:cut]
-        pend[0].append(block)
+            pieces, rest = _split_pieces(pieces, split)
+            tail = (rest, cids[cut:], logs[cut:], offsets[cut:] - split)
+            cids, logs, offsets, size = cids[:cut], logs[:cut], offsets[:cut], split
+        pend[0].extend(pieces)
         pend[2].append(cids)
         pend[3].append(logs)
         pend[4].append(offsets + pend[1])
-        pend[1] += len(block)
+        pend[1] += size
         if len(over):
             self._close_chunk()
             if len(tail[1]):
