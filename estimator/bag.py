@@ -615,16 +615,21 @@ class BagWriter:
         bio.write(packed)
         chunk_end = bio.tell()
         index = []
-        _, first = np.unique(cids, return_index=True)
-        for cid in cids[np.sort(first)].tolist():  # rosbags' order: first message first
-            sel = cids == cid
-            entries = np.empty((int(np.count_nonzero(sel)), 2), dtype='<u8')
-            entries[:, 0] = logs[sel]
-            entries[:, 1] = offs[sel]
-            index.append((cid, bio.tell(), len(entries)))
-            n_bytes = 16 * len(entries)
-            bio.write(b'\x07' + struct.pack('<QHI', 6 + n_bytes, cid, n_bytes)
-                      + entries.tobytes())
+        # The message index of each channel: its (log time, offset) pairs in record order,
+        # the channels in the order of their first message (rosbags' order).
+        order = np.argsort(cids.astype(np.uint16), kind='stable')  # channel ids are uint16
+        by_channel = cids[order]
+        entries = np.empty((len(order), 2), dtype='<u8')
+        entries[:, 0] = logs[order]
+        entries[:, 1] = offs[order]
+        cuts = (np.flatnonzero(by_channel[1:] != by_channel[:-1]) + 1).tolist()
+        starts, stops = [0] + cuts, cuts + [len(order)]
+        for _, a, b in sorted(zip(order[starts].tolist(), starts, stops)):
+            cid = int(by_channel[a])
+            index.append((cid, bio.tell(), b - a))
+            n_bytes = 16 * (b - a)
+            bio.write(b'\x07' + struct.pack('<QHI', 6 + n_bytes, cid, n_bytes))
+            bio.write(entries[a:b])
         rec = io.BytesIO()
         rec.write(struct.pack('<QQQQI', start, end, chunk_start, chunk_end - chunk_start,
                               10 * len(index)))
