@@ -260,7 +260,7 @@ class _LibYaml:
 
 @contextmanager
 def _metadata_on_libyaml():
-    """Have rosbags' ``Writer.close`` dump its metadata with ``_LibYaml`` meanwhile."""
+    """Have rosbags' ``Writer`` dump its YAML (metadata, QoS) with ``_LibYaml`` meanwhile."""
     from rosbags.rosbag2 import writer as rosbags_writer
     with _YAML_SWAP:
         saved = getattr(rosbags_writer, 'YAML', None)
@@ -388,8 +388,9 @@ class BagWriter:
         if msgtype not in _T:
             raise ValueError(f'unknown message type {msgtype!r} (not in the Jazzy typestore)')
         self._flush()  # the channel record goes after the records written so far
-        self._connections[topic] = self._writer.add_connection(
-            topic, msgtype, msgdef=_definition(msgtype)[0], rihs01=_definition(msgtype)[1])
+        with _metadata_on_libyaml():  # it dumps the (empty) QoS list as YAML
+            self._connections[topic] = self._writer.add_connection(
+                topic, msgtype, msgdef=_definition(msgtype)[0], rihs01=_definition(msgtype)[1])
 
     def write(self, topic, stamp_ns, msg):
         """Write one message.
