@@ -556,8 +556,11 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
             parts[1].append(seq0 + idx)
             parts[2].append(np.full(len(st), kind, dtype=np.int8))
             parts[3].append(code_of(ids))
-            parts[4].append(vals if kind == _IMU else
-                            np.pad(vals, ((0, 0), (0, 37 - vals.shape[1]))))
+            if kind != _IMU:  # the magnetometer's 12 columns, zero-padded to 37
+                padded = np.zeros((len(vals), 37))
+                padded[:, :vals.shape[1]] = vals
+                vals = padded
+            parts[4].append(vals)
         seq0 += m
         t_all, seq_all, k_all, c_all, v_all = (np.concatenate(x) for x in parts)
         order = np.lexsort((seq_all, t_all))
