@@ -17,12 +17,17 @@ while reading (a bad chunk record, checksum or size) raises ``BagError`` like ro
 
 from pathlib import Path
 import struct
+import zlib
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
 import yaml
 
 from rosbags.rosbag2.storage_mcap import decompress  # rosbags' own: size and CRC checked
+try:
+    import zstandard
+except ImportError:  # pragma: no cover - pinned (mcap's dependency): rosbags' path then
+    zstandard = None
 
 from estimator.bag import _one_line, BagError, TYPESTORE
 
@@ -53,6 +58,30 @@ def rows_at(data, offsets, length):
     windows = as_strided(data, shape=(len(data) - length + 1, length),
                          strides=(data.strides[0], data.strides[0]), writeable=False)
     return windows[offsets]
+
+
+def decompress_chunk(data, compression, size, crc):
+    """Return the records of a chunk: ``rosbags.rosbag2.storage_mcap.decompress``'s result.
+
+    A zstd chunk of one frame is decompressed with zstandard, which allocates its output once
+    from the frame's content size (a fifth of the CPU time of rosbags' decompressor, which
+    grows its output block by block); anything else, or a result that fails the checks
+    (size, CRC: corruption, several frames), goes to rosbags' ``decompress``, which gives
+    its result or raises its error.
+
+    :param data: the compressed bytes of the chunk record.
+    :param compression: the chunk's compression ('', 'zstd', 'lz4').
+    :param size: the uncompressed size the chunk record states, bytes.
+    :param crc: the CRC32 of the uncompressed records (0: none).
+    """
+    if compression == 'zstd' and zstandard is not None:
+        try:
+            raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        except zstandard.ZstdError:
+            raw = None
+        if raw is not None and len(raw) == size and (not crc or zlib.crc32(raw) == crc):
+            return raw
+    return decompress(data, compression, size, crc)
 
 
 def _string(buf, pos):
@@ -260,7 +289,7 @@ class McapBag:
         if p + 8 + csize > length:
             raise self._corrupt('Compressed data exceeds its chunk record boundary.')
         try:  # checks the compression, the size and the CRC as rosbags' reader does
-            raw = decompress(buf[p + 8:p + 8 + csize], compression, usize, crc)
+            raw = decompress_chunk(buf[p + 8:p + 8 + csize], compression, usize, crc)
         except Exception as err:  # noqa: B902 - any decompressor failure is corruption
             raise self._corrupt(_one_line(err)) from None
         data = np.frombuffer(raw, dtype=np.uint8)
