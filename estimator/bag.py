@@ -499,8 +499,8 @@ class BagWriter:
         d_offs = d_rows * row_w + extra[:-1]
         offs += np.repeat(extra[np.searchsorted(d_rows, np.arange(m), side='right')], k)
         at = d_rows * k
-        cids, logs, offs = (np.insert(a, at, v) for a, v in ((cids, d_cids), (logs, d_logs),
-                                                           (offs, d_offs)))
+        cids, logs, offs = (np.insert(a, at, v) for a, v in (
+            (cids, d_cids), (logs, d_logs), (offs, d_offs)))
         pieces, row = [], 0
         for j, (r, data) in enumerate(zip(d_rows.tolist(), datas)):
             if r > row:
