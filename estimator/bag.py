@@ -889,9 +889,10 @@ def _decode_group(rows, k):
     sec = np.ascontiguousarray(rows[:, 4:8]).view('<i4').reshape(m).astype(np.int64)
     nsec = np.ascontiguousarray(rows[:, 8:12]).view('<u4').reshape(m).astype(np.int64)
     stamps = sec * 1_000_000_000 + nsec
-    vals = np.ascontiguousarray(rows[:, 4 + d0:]).view('<f8').astype(float)
+    vals = np.ascontiguousarray(rows[:, 4 + d0:]).view('<f8').astype(float, copy=False)
     good = np.flatnonzero(ok)
-    if len(good) and np.all(rows[good, 12:4 + d0] == rows[good[0], 12:4 + d0]):
+    heads = rows[:, 12:4 + d0] if len(good) == m else rows[good, 12:4 + d0]
+    if len(good) and np.all(heads == heads[0]):
         # One frame_id for the whole group: decode it once.
         try:
             return ok, stamps, [rows[good[0], 16:15 + slen[good[0]]].tobytes().decode()] * m, \
