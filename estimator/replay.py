@@ -723,10 +723,9 @@ def _batch_events(kinds, stamps, vals, use_message_covariance):
     covariance 28..36; magnetometer rows: field 0..2, covariance 3..11.
     """
     imu = kinds == _IMU
-    values = np.zeros((len(kinds), 6))
-    values[imu, 0:3] = vals[imu, 13:16]
-    values[imu, 3:6] = vals[imu, 25:28]
-    values[~imu, 0:3] = vals[~imu, 0:3]
+    values = np.empty((len(kinds), 6))
+    values[:, 0:3] = np.where(imu[:, None], vals[:, 13:16], vals[:, 0:3])
+    values[:, 3:6] = np.where(imu[:, None], vals[:, 25:28], 0.0)
     flags = np.where(imu & (vals[:, 16] == -1.0), layout.FLAG_NO_GYRO, 0)
     flags |= np.where(imu & (vals[:, 28] == -1.0), layout.FLAG_NO_ACCEL, 0)
     covs = None
@@ -888,17 +887,22 @@ def matched_truth(result):
     return idx_c[ok], result.gt_q[ok], int(np.count_nonzero(~ok))
 
 
-def _match(stamps, q, e_st, e_q, last):
-    """Return one batch of ``_truth_matches`` from truth rows and the estimates at hand."""
+def _match(stamps, q, e_st, e_cols, last):
+    """Return one batch of ``_truth_matches`` from truth rows and the estimates at hand.
+
+    :param e_cols: the estimates' columns (arrays of len(e_st) rows) to take the rows of.
+    """
     if not len(e_st):
-        return stamps, q, np.zeros(len(stamps), dtype=bool), e_st, e_q
+        return (stamps, q, np.zeros(len(stamps), dtype=bool), e_st) + tuple(e_cols)
     if last:
         pos = np.maximum(np.searchsorted(e_st, stamps, side='right') - 1, 0)
     else:
         pos = np.minimum(np.searchsorted(e_st, stamps), len(e_st) - 1)
     ok = e_st[pos] == stamps
     sel = pos[ok]
-    return stamps, q, ok, e_st[sel], e_q[sel]
+    if len(sel) and sel[-1] - sel[0] == len(sel) - 1 and np.all(sel[1:] - sel[:-1] == 1):
+        sel = slice(int(sel[0]), int(sel[-1]) + 1)  # consecutive rows: views, no copies
+    return (stamps, q, ok, e_st[sel]) + tuple(c[sel] for c in e_cols)
 
 
 def _truth_matches(result, last=False, with_cov=False):
@@ -909,16 +913,14 @@ def _truth_matches(result, last=False, with_cov=False):
     with one stamp the first is taken (``last``: the last one), as ``matched_truth`` (and
     ``metrics.broad_rmse``) do. A merge over the chunks of both tables, one chunk of each in
     memory: a replay's estimates are in stamp order (it feeds the core in stamp order).
-    ``with_cov``: the estimate rows are (j, 13), q then the orientation covariance (9).
+    ``with_cov``: each batch also has the estimates' orientation covariances (j, 9).
 
     :raises ValueError: when the estimate stamps decrease.
     """
-    if with_cov:
-        chunks = ((st, np.column_stack((q, c))) for st, q, c in
-                  result.estimates.chunks(('stamps_ns', 'q', 'orientation_covariance')))
-    else:
-        chunks = (tuple(c) for c in result.estimates.chunks(('stamps_ns', 'q')))
-    e_st, e_q = np.empty(0, dtype=np.int64), np.empty((0, 13 if with_cov else 4))
+    names = ('stamps_ns', 'q', 'orientation_covariance') if with_cov else ('stamps_ns', 'q')
+    chunks = (tuple(c) for c in result.estimates.chunks(names))
+    e_st = np.empty(0, dtype=np.int64)
+    e_cols = (np.empty((0, 4)), np.empty((0, 9)))[:len(names) - 1]
     more = True
     for g_st, g_q in result.truth.chunks():
         s = 0
@@ -927,19 +929,19 @@ def _truth_matches(result, last=False, with_cov=False):
             end = len(g_st) if not more else \
                 int(np.searchsorted(g_st, e_st[-1])) if len(e_st) else 0
             if end > s:
-                yield _match(g_st[s:end], g_q[s:end], e_st, e_q, last)
+                yield _match(g_st[s:end], g_q[s:end], e_st, e_cols, last)
                 s = end
             if s < len(g_st) and more:
                 nxt = next(chunks, None)
                 if nxt is None:
                     more = False
                     continue
-                n_st, n_q = nxt
+                n_st, n_cols = nxt[0], nxt[1:]
                 if np.any(n_st[1:] < n_st[:-1]) or (len(e_st) and n_st[0] < e_st[-1]):
                     raise ValueError('cannot score estimates whose stamps decrease')
                 keep = int(np.searchsorted(e_st, e_st[-1])) if len(e_st) else 0
                 e_st = np.concatenate((e_st[keep:], n_st))  # the last stamp's run goes on
-                e_q = np.concatenate((e_q[keep:], n_q))
+                e_cols = tuple(np.concatenate((c[keep:], n)) for c, n in zip(e_cols, n_cols))
 
 
 def score(result):
@@ -955,9 +957,9 @@ def score(result):
     thr = CONVERGENCE_THRESHOLD_DEG
 
     def pairs():
-        for _, q_true, ok, e_st, e_q in _truth_matches(result, with_cov=True):
+        for _, q_true, ok, e_st, e_q, e_cov in _truth_matches(result, with_cov=True):
             out['missing'] += int(np.count_nonzero(~ok))
-            yield e_st, e_q, q_true[ok]
+            yield e_st, e_q, e_cov, q_true[ok]
 
     n = 0
     sq = np.zeros(3)  # squared errors in deg^2: total, inclination, heading
@@ -966,14 +968,13 @@ def score(result):
     t_first = t_after = None
     above_seen = False
     nees = {}
-    for e_st, e_q, q_true in reblock(pairs(), SCORE_ROWS):
-        q_est = e_q[:, :4]
+    for e_st, q_est, e_cov, q_true in reblock(pairs(), SCORE_ROWS):
         t_s = (e_st - t_origin) * 1e-9
         warm = t_s >= NEES_WARMUP_S
         e = metrics.error_quaternion(q_est, q_true)
         if np.any(warm):
             metrics.add_nees_sums(nees, metrics.nees_sums(
-                metrics.rotation_vector_world(e[warm]), e_q[warm, 4:].reshape(-1, 3, 3)))
+                metrics.rotation_vector_world(e[warm]), e_cov[warm].reshape(-1, 3, 3)))
         err = metrics.error_angles(e)
         ang = np.degrees(err.total)
         sq += [np.sum(np.square(ang)), np.sum(np.square(np.degrees(err.inclination))),
