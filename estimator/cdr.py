@@ -130,29 +130,38 @@ def _cdr_strings(parts, pos, texts):
     """Append CDR strings (4-aligned length with the NUL, bytes, NUL) to ``parts``.
 
     :param pos: the length written so far (from the end of the encapsulation header).
+    :param texts: a list or tuple of str.
     :returns: the new length.
     """
+    if not texts:
+        return pos
     get = _STRINGS.get
-    for text in texts:
-        enc = get(text)
-        if enc is None:
-            data = text.encode()
-            enc = _U32.pack(len(data) + 1) + data + b'\x00'
-            if len(_STRINGS) >= _STRINGS_MAX:
-                _STRINGS.clear()
-            _STRINGS[text] = enc
-        pad = -pos % 4
-        if pad:
-            parts.append(_PADS[pad])
-        parts.append(enc)
-        pos += pad + len(enc)
-    return pos
+    recs = [get(text) or _string_record(text) for text in texts]
+    pad = -pos % 4
+    if pad:  # the first string's alignment; each record keeps the next one aligned
+        parts.append(_PADS[pad])
+    last = recs[-1]
+    n_last = 4 + _U32.unpack_from(last)[0]  # the last record without its padding
+    parts.extend(recs[:-1])
+    parts.append(last[:n_last])
+    return pos + pad + sum(map(len, recs)) - len(last) + n_last
+
+
+def _string_record(text):
+    """Return the CDR record of ``text`` padded to a multiple of 4 bytes (and cache it)."""
+    data = text.encode()
+    rec = _U32.pack(len(data) + 1) + data + b'\x00'
+    rec += _PADS[-len(rec) % 4]
+    if len(_STRINGS) >= _STRINGS_MAX:
+        _STRINGS.clear()
+    _STRINGS[text] = rec
+    return rec
 
 
 _U32 = struct.Struct('<I')
 _PADS = (b'', b'\x00', b'\x00\x00', b'\x00\x00\x00')
-# The CDR encodings (length, bytes, NUL) of strings written lately: a diagnostics report's keys
-# and most of its values repeat from one report to the next.
+# The CDR records (length, bytes, NUL, padding to 4) of strings written lately: a diagnostics
+# report's keys and most of its values repeat from one report to the next.
 _STRINGS = {}
 _STRINGS_MAX = 1024
 
