@@ -139,6 +139,7 @@ _REC_OCOV = layout.RECORD.slice('orientation_covariance')
 _MAG_DROPPED = np.zeros(len(layout.REASONS), dtype=bool)
 _MAG_DROPPED[[layout.REASON[r] for r in (
     'mag_nonfinite', 'mag_implausible', 'mag_zero_stamp', 'mag_stale')]] = True
+_MAG_USED = ~_MAG_DROPPED  # a magnetometer event with any other outcome was used
 
 
 @dataclass
@@ -508,23 +509,31 @@ class EstimatorCore:
         :param done: ``[events, record rows, counter array]`` taken in so far (updated).
         """
         after = self._counters.copy()
-        for c in np.flatnonzero(after != done[2]):
-            reason = layout.REASONS[c]
-            n = int(after[c] - done[2][c])
-            self.counters[reason] = self.counters.get(reason, 0) + n
-            self._since_report[reason] = self._since_report.get(reason, 0) + n
-        r0 = done[1]
-        r1 = r0 + int(np.searchsorted(res.record_events[r0:], j))
-        rows = res.record_events[r0:r1][~np.isnan(res.record[r0:r1, 0, 0])][-RATE_WINDOW:]
-        if len(rows):
-            st = events.stamps[rows].tolist()
-            self._imu_rx.extend(st)
-            self._last_imu_rx_ns = st[-1]
-        e0 = done[0]
-        used = np.flatnonzero((events.kinds[e0:j] == layout.MAG)
-                              & ~_MAG_DROPPED[res.reasons[e0:j, 0]])[-RATE_WINDOW:]
-        if len(used):
-            self._mag_rx.extend(events.stamps[e0 + used].tolist())
+        prev = done[2]
+        changed = np.flatnonzero(after != prev)
+        if len(changed):
+            counters, since = self.counters, self._since_report
+            for c in changed.tolist():
+                reason = layout.REASONS[c]
+                n = int(after[c] - prev[c])
+                counters[reason] = counters.get(reason, 0) + n
+                since[reason] = since.get(reason, 0) + n
+        e0, r0 = done[0], done[1]
+        r1 = r0 + int(res.record_events[r0:].searchsorted(j))
+        if r1 > r0:
+            rows = res.record_events[r0:r1]
+            missed = np.isnan(res.record[r0:r1, 0, 0])  # no estimate
+            if missed.any():
+                rows = rows[~missed]
+            if len(rows):
+                st = events.stamps[rows[-RATE_WINDOW:]].tolist()
+                self._imu_rx.extend(st)
+                self._last_imu_rx_ns = st[-1]
+        if j > e0:
+            used = np.flatnonzero((events.kinds[e0:j] == layout.MAG)
+                                  & _MAG_USED[res.reasons[e0:j, 0]])[-RATE_WINDOW:]
+            if len(used):
+                self._mag_rx.extend(events.stamps[e0 + used].tolist())
         done[:] = [j, r1, after]
 
     # --- parameters ---------------------------------------------------------------------

@@ -817,8 +817,10 @@ def _run_stream_bag(spill, path, fast, filter_settings, node_settings, output, p
             c0 = clock()
             res, estimated = core.run_events(events, stops=stops, on_stop=report)
             cpu_ns += clock() - c0 - diag_ns[0]
-            rec = res.record[estimated, 0]
-            rows = res.record_events[estimated]
+            if estimated.all():  # the common case: views, no copies
+                rec, rows = res.record[:, 0], res.record_events
+            else:
+                rec, rows = res.record[estimated, 0], res.record_events[estimated]
             n_before = np.searchsorted(rows, [j for j, _, _ in reports], side='left')
             dbefore = [(int(nb), td, rep, hw) for nb, (_, td, rep) in zip(n_before, reports)]
             (stamps, qs, sig, trace, bg, ba, nis, ocov), k0 = estimates.reserve(len(rows))
