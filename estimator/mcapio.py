@@ -37,6 +37,10 @@ _U32 = struct.Struct('<I')
 _U64 = struct.Struct('<Q')
 _CHUNK_HEAD = struct.Struct('<QQQI')  # start, end, uncompressed size, crc
 _CHUNK_INDEX = struct.Struct('<QQQQ')  # start, end, chunk offset, chunk length
+# The 31 bytes before a message's data: opcode, record length, channel, sequence, log and
+# publish time.
+_MESSAGE_HEAD = np.dtype([('op', 'u1'), ('len', '<u8'), ('channel', '<u2'), ('seq', '<u4'),
+                          ('log', '<u8'), ('pub', '<u8')])
 
 # Message definitions already compared with the Jazzy typestore: (encoding, text) -> bool.
 _DEFINITIONS_OK = {}
@@ -300,9 +304,10 @@ class McapBag:
             if offs is None:
                 raise self._corrupt(f'Invalid records in the chunk at offset {offset}.')
             head = rows_at(data, offs, 31)
-        lens = np.ascontiguousarray(head[:, 1:9]).view('<u8').reshape(-1).astype(np.int64)
-        chan = np.ascontiguousarray(head[:, 9:11]).view('<u2').reshape(-1).astype(np.int64)
-        log = np.ascontiguousarray(head[:, 15:23]).view('<u8').reshape(-1).astype(np.int64)
+        rec = head.view(_MESSAGE_HEAD).reshape(-1)  # the fields as views of the rows
+        lens = rec['len'].astype(np.int64)
+        chan = rec['channel'].astype(np.int64)
+        log = rec['log'].astype(np.int64)
         wanted = np.zeros(2**16, dtype=bool)  # channel ids are uint16
         wanted[list(cids)] = True
         keep = wanted[chan] & (log >= start) & (log <= end)
@@ -338,7 +343,7 @@ class McapBag:
             return None
         head = rows_at(np.frombuffer(raw, dtype=np.uint8), offs, 31)
         if len(offs):
-            lens = np.ascontiguousarray(head[:, 1:9]).view('<u8').reshape(-1)
+            lens = head.view(_MESSAGE_HEAD).reshape(-1)['len']
             ends = offs + 9 + lens.astype(np.int64)
             if np.any(head[:, 0] != 0x05) or np.any(lens < 22) or ends[-1] > n:
                 return None
