@@ -511,8 +511,10 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
                    fast=None, chunks=None):
     """Yield batches of IMU and magnetometer events in header-stamp order (ties: bag order).
 
-    A batch is ``(stamps (m,) int64, kinds (m,) int8, frame codes (m,) int32, values (m, 37))``
-    (a magnetometer event uses the first 12 columns); ``frame_ids`` (a list, filled here) maps
+    A batch is ``(stamps (m,) int64, kinds (m,) int8, frame codes (m,) int32, (table, rows))``:
+    the events' values are ``table[rows]``, a (k, 37) float table and (m,) row indices into it
+    (the rows are gathered only where used; a magnetometer event uses the first 12 columns);
+    ``frame_ids`` (a list, filled here) maps
     a code to its frame_id. Ground-truth poses go to ``gt_sink(stamps, q, log_ns)``, with the
     log time of the chunk's last message. Raises ``_OutOfOrder`` when a stamp arrives that is
     older than one already yielded. ``fast``, ``chunks``: see ``_raw_batches``.
@@ -569,10 +571,10 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
         out, keep = order[:n_out], order[n_out:]
         if n_out:
             last_out = int(t_all[out[-1]])
-            yield t_all[out], k_all[out], c_all[out], v_all[out]
+            yield t_all[out], k_all[out], c_all[out], (v_all, out)
         pend = (t_all[keep], seq_all[keep], k_all[keep], c_all[keep], v_all[keep])
     if len(pend[0]):
-        yield pend[0], pend[2], pend[3], pend[4]
+        yield pend[0], pend[2], pend[3], (pend[4], np.arange(len(pend[0])))
 
 
 def _by_frame(stamps, ids, encode):
@@ -721,16 +723,20 @@ def _batch_events(kinds, stamps, vals, use_message_covariance):
 
     IMU rows: gyro in columns 13..15, its covariance 16..24, accelerometer 25..27, its
     covariance 28..36; magnetometer rows: field 0..2, covariance 3..11.
+
+    :param vals: ``(table, rows)``: the events' values are ``table[rows]`` (see
+        ``_stream_events``); only the columns used are gathered.
     """
+    table, idx = vals
     imu = kinds == _IMU
     values = np.empty((len(kinds), 6))
-    values[:, 0:3] = np.where(imu[:, None], vals[:, 13:16], vals[:, 0:3])
-    values[:, 3:6] = np.where(imu[:, None], vals[:, 25:28], 0.0)
-    flags = np.where(imu & (vals[:, 16] == -1.0), layout.FLAG_NO_GYRO, 0)
-    flags |= np.where(imu & (vals[:, 28] == -1.0), layout.FLAG_NO_ACCEL, 0)
+    values[:, 0:3] = np.where(imu[:, None], table[idx, 13:16], table[idx, 0:3])
+    values[:, 3:6] = np.where(imu[:, None], table[idx, 25:28], 0.0)
+    flags = np.where(imu & (table[idx, 16] == -1.0), layout.FLAG_NO_GYRO, 0)
+    flags |= np.where(imu & (table[idx, 28] == -1.0), layout.FLAG_NO_ACCEL, 0)
     covs = None
     if use_message_covariance:
-        raw = np.where(imu[:, None], vals[:, 28:37], vals[:, 3:12])
+        raw = np.where(imu[:, None], table[idx, 28:37], table[idx, 3:12])
         cov_flags, covs = covariance_flags(raw)
         flags |= cov_flags
     return Events.from_arrays(kinds, stamps, values, flags, covs)
@@ -834,7 +840,7 @@ def _run_stream_bag(spill, path, fast, filter_settings, node_settings, output, p
             nis[k0:k] = rec[:, RECORD.offset['nis_accel']]
             ocov[k0:k] = rec[:, RECORD.slice('orientation_covariance')]
             if out is not None:
-                vals = bv[rows]
+                vals = bv[0][bv[1][rows]]
                 vals[:, 0:4] = qs[k0:k]
                 vals[:, 4:13] = ocov[k0:k]
                 codes = bc[rows]
