@@ -190,6 +190,19 @@ def _fmt(x):
     return f'{x:.6g}'
 
 
+# The filter-state values of a diagnostics report and their strings (each ``_fmt``'s), in one
+# format call.
+_STATE_KEYS = ('covariance_trace', 'attitude_sigma_x_deg', 'attitude_sigma_y_deg',
+               'attitude_sigma_z_deg', 'gyro_bias_x_rad_s', 'gyro_bias_y_rad_s',
+               'gyro_bias_z_rad_s', 'accel_bias_x_m_s2', 'accel_bias_y_m_s2',
+               'accel_bias_z_m_s2', 'orientation_xyzw', 'heading_sigma_deg')
+_STATE_FORMAT = '\0'.join(['{:.6g}'] * 10 + [' '.join(['{:.6g}'] * 4), '{:.6g}'])
+
+_INPUT_KEYS = ('imu_rate_hz', 'mag_rate_hz', 'last_dt_s', 'last_nis_accel', 'last_nis_mag',
+               'time_since_last_imu_s', 'time_since_last_mag_s')
+_INPUT_FORMAT = '\0'.join(['{:.6g}'] * 7)
+
+
 def _sqrt(x):
     """Return ``np.sqrt`` of a float as a Python float (NaN for a negative or NaN ``x``)."""
     return math.sqrt(x) if x >= 0.0 else math.nan
@@ -657,16 +670,8 @@ class EstimatorCore:
             bg = f.gyro_bias.tolist()
             ba = f.accel_bias.tolist()
             q = f.q.tolist()
-            values += [('covariance_trace', _fmt(trace)),
-                       ('attitude_sigma_x_deg', _fmt(sigma[0])),
-                       ('attitude_sigma_y_deg', _fmt(sigma[1])),
-                       ('attitude_sigma_z_deg', _fmt(sigma[2])),
-                       ('gyro_bias_x_rad_s', _fmt(bg[0])), ('gyro_bias_y_rad_s', _fmt(bg[1])),
-                       ('gyro_bias_z_rad_s', _fmt(bg[2])),
-                       ('accel_bias_x_m_s2', _fmt(ba[0])), ('accel_bias_y_m_s2', _fmt(ba[1])),
-                       ('accel_bias_z_m_s2', _fmt(ba[2])),
-                       ('orientation_xyzw', ' '.join(map(_fmt, q))),
-                       ('heading_sigma_deg', _fmt(self.heading_sigma_deg()))]
+            values += zip(_STATE_KEYS, _STATE_FORMAT.format(
+                trace, *sigma, *bg, *ba, *q, self.heading_sigma_deg()).split('\0'))
         quiet = self._mag_silence(now_ns)
         if quiet is not None:
             level = max(level, WARN)
@@ -681,15 +686,11 @@ class EstimatorCore:
             level = max([level] + [REASON_LEVELS[k] for k, _ in events])
             problems.append('since the last report: '
                             + ', '.join(f'{k} {v}' for k, v in events))
+        values += zip(_INPUT_KEYS, _INPUT_FORMAT.format(
+            self._rate(self._imu_rx), self._rate(self._mag_rx), self.last_dt,
+            self.last_nis_accel, self.last_nis_mag, since,
+            (now_ns - self._mag_rx[-1]) * 1e-9 if self._mag_rx else float('nan')).split('\0'))
         values += [
-            ('imu_rate_hz', _fmt(self._rate(self._imu_rx))),
-            ('mag_rate_hz', _fmt(self._rate(self._mag_rx))),
-            ('last_dt_s', _fmt(self.last_dt)),
-            ('last_nis_accel', _fmt(self.last_nis_accel)),
-            ('last_nis_mag', _fmt(self.last_nis_mag)),
-            ('time_since_last_imu_s', _fmt(since)),
-            ('time_since_last_mag_s', _fmt((now_ns - self._mag_rx[-1]) * 1e-9
-                                           if self._mag_rx else float('nan'))),
             ('imu_gaps_bridged', str(self.counters.get('imu_gap_bridged', 0))),
             ('imu_gaps_reinitialized', str(self.counters.get('imu_gap', 0) +
                                            self.counters.get('imu_gap_inconsistent', 0))),
