@@ -277,10 +277,47 @@ def _metadata_on_libyaml():
 def _zstd_fast(data):
     """Return zstd level 1 of ``data`` (the default level 3 takes 1.7x the time, 4 % smaller).
 
-    With the zstd module rosbags compresses with (the standard library's or backports.zstd).
+    The bytes of the zstd module rosbags compresses with (the standard library's or
+    backports.zstd); with a reused zstandard compressor when zstandard wraps the same libzstd
+    version (the same bytes: one library, the same parameters), which keeps its context's
+    memory from one chunk to the next instead of allocating it per call.
     """
-    from rosbags.rosbag2.storage_mcap import zstd
-    return zstd.compress(data, level=1)
+    comp = _zstd_compressor()
+    if comp is None:
+        from rosbags.rosbag2.storage_mcap import zstd
+        return zstd.compress(data, level=1)
+    try:
+        return comp.compress(data)
+    finally:
+        with _ZSTD_LOCK:
+            if len(_ZSTD_POOL) < 4:
+                _ZSTD_POOL.append(comp)
+
+
+_ZSTD_POOL = []  # idle zstandard level-1 compressors, for _zstd_fast
+_ZSTD_LOCK = threading.Lock()
+
+
+def _zstd_compressor():
+    """Return an idle zstandard level-1 compressor, or None to use rosbags' zstd module."""
+    with _ZSTD_LOCK:
+        if _ZSTD_POOL:
+            return _ZSTD_POOL.pop()
+    if not _same_libzstd():
+        return None
+    import zstandard
+    return zstandard.ZstdCompressor(level=1)
+
+
+@functools.lru_cache(maxsize=None)
+def _same_libzstd():
+    """Return True when zstandard wraps the libzstd version of rosbags' zstd module."""
+    try:
+        import zstandard
+        from rosbags.rosbag2.storage_mcap import zstd
+        return tuple(zstandard.ZSTD_VERSION) == tuple(zstd.zstd_version_info)
+    except (ImportError, AttributeError):  # no zstandard, or an unknown version
+        return False
 
 
 @functools.lru_cache(maxsize=None)

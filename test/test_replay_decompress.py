@@ -1,8 +1,10 @@
-"""The replay's chunk decompression: zstandard for one zstd frame, rosbags' for the rest.
+"""The replay's zstd paths: zstandard where it gives rosbags' bytes, rosbags' zstd elsewhere.
 
 ``mcapio.decompress_chunk`` must give rosbags' ``decompress`` result, or raise its error, on
 every input: one frame (with and without its content size), several frames, a wrong size, a
 wrong CRC, corrupt data, another compression, and without zstandard installed.
+``bag._zstd_fast`` (the output chunks) must give the bytes of rosbags' zstd module at level 1,
+with its reused zstandard compressors and without them.
 """
 
 import zlib
@@ -80,3 +82,18 @@ def test_replay_without_zstandard_is_the_same(monkeypatch):
     assert np.array_equal(fast.stamps_ns, slow.stamps_ns) and len(fast.stamps_ns) > 1000
     assert np.array_equal(fast.q, slow.q)
     assert fast.metrics == slow.metrics and fast.counters == slow.counters
+
+
+@pytest.mark.parametrize('pooled', [True, False])
+def test_output_compression_is_rosbags_zstd_level_1(monkeypatch, pooled):
+    from estimator import bag
+    if not pooled:  # another libzstd behind zstandard (or none): rosbags' zstd module
+        monkeypatch.setattr(bag, '_same_libzstd', lambda: False)
+        monkeypatch.setattr(bag, '_ZSTD_POOL', [])
+    rng = np.random.default_rng(5)
+    datas = [b'', b'x', RECORDS, rng.integers(0, 256, 300_000, dtype=np.uint8).tobytes(),
+             (np.arange(200_000) % 97).astype(np.uint8).tobytes() * 3]
+    for _ in range(2):  # the second round reuses the pooled compressors
+        for data in datas:
+            assert bag._zstd_fast(data) == zstd.compress(data, level=1)
+    assert len(bag._ZSTD_POOL) == (1 if pooled else 0)
