@@ -381,6 +381,8 @@ class BagWriter:
         self._pend = None  # the MCAP chunk write_raw_many / write_tables are filling
         self._queued = []  # closed chunks (compressing) not yet written, in order
         self._pool = None  # the thread that compresses them
+        self._buffers = [None, None]  # the closed chunks' records, reused (_join)
+        self._joined = 0
         self.custom_data = {}
         for key, value in (custom_data or {}).items():
             self.set_custom_data(key, value)
@@ -622,16 +624,38 @@ class BagWriter:
         if not pend[2]:  # schema and channel records only: back to rosbags' chunk
             storage.chunk.bio.write(b''.join(pend[0]))
             return
-        data = b''.join(pend[0])
         cids, logs, offs = (np.concatenate(x) for x in pend[2:])
         if storage.compression == 'zstd':  # zstd releases the GIL: compress beside Python
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(1, thread_name_prefix='bag-zstd')
+            data = self._join(pend[0])
             packed = self._pool.submit(_zstd_fast, data)
         else:
+            data = b''.join(pend[0])
             packed = storage.compressor(data)
         self._queued.append((packed, len(data), cids, logs, offs))
         self._write_chunks(keep=1)
+
+    def _join(self, pieces):
+        """Return the concatenation of ``pieces`` (a memoryview) in a reused chunk buffer.
+
+        The writer has two buffers, used by turns: a chunk's buffer is used again two chunks
+        later, when its compression is done (``_close_chunk`` waits for the chunk before the
+        last one), so the chunks' memory is not allocated and faulted in anew each time.
+        """
+        size = sum(map(len, pieces))
+        k = self._joined % 2
+        self._joined += 1
+        buf = self._buffers[k]
+        if buf is None or len(buf) < size:
+            buf = self._buffers[k] = bytearray(max(size, MCAP_CHUNK_BYTES + 2**16))
+        view = memoryview(buf)[:size]
+        pos = 0
+        for piece in pieces:
+            n = len(piece)
+            view[pos:pos + n] = piece
+            pos += n
+        return view
 
     def _write_chunks(self, keep=0):
         """Write the queued chunks in order, all but the last ``keep``."""
