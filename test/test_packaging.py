@@ -36,7 +36,9 @@ NOT_INSTALLED_ROS = {'tf2_msgs': 'publish_tf only; refused with a clear error wi
 # Python libraries without a rosdep key, imported only inside the functions of an optional
 # feature that says what to install when they are missing (README: pip-only dependencies).
 PIP_ONLY_OPTIONAL = {'optuna': 'estimator tune --search optuna (requirements.txt)',
-                     'ray': "estimator evaluate/tune --ray (pip install '.[cluster]')"}
+                     'ray': "estimator evaluate/tune --ray (pip install '.[cluster]')",
+                     'zstandard': "the replay's faster zstd (requirements.txt); without it "
+                                  "rosbags' zstd module, the same result"}
 
 
 COPY_IGNORE = shutil.ignore_patterns('.venv', 'build', 'install', 'log', '.git', '.pytest_cache',
