@@ -260,7 +260,7 @@ class _LibYaml:
 
 @contextmanager
 def _metadata_on_libyaml():
-    """Have rosbags' ``Writer.close`` dump its metadata with ``_LibYaml`` meanwhile."""
+    """Have rosbags' ``Writer`` dump its YAML (metadata, QoS) with ``_LibYaml`` meanwhile."""
     from rosbags.rosbag2 import writer as rosbags_writer
     with _YAML_SWAP:
         saved = getattr(rosbags_writer, 'YAML', None)
@@ -277,10 +277,47 @@ def _metadata_on_libyaml():
 def _zstd_fast(data):
     """Return zstd level 1 of ``data`` (the default level 3 takes 1.7x the time, 4 % smaller).
 
-    With the zstd module rosbags compresses with (the standard library's or backports.zstd).
+    The bytes of the zstd module rosbags compresses with (the standard library's or
+    backports.zstd); with a reused zstandard compressor when zstandard wraps the same libzstd
+    version (the same bytes: one library, the same parameters), which keeps its context's
+    memory from one chunk to the next instead of allocating it per call.
     """
-    from rosbags.rosbag2.storage_mcap import zstd
-    return zstd.compress(data, level=1)
+    comp = _zstd_compressor()
+    if comp is None:
+        from rosbags.rosbag2.storage_mcap import zstd
+        return zstd.compress(data, level=1)
+    try:
+        return comp.compress(data)
+    finally:
+        with _ZSTD_LOCK:
+            if len(_ZSTD_POOL) < 4:
+                _ZSTD_POOL.append(comp)
+
+
+_ZSTD_POOL = []  # idle zstandard level-1 compressors, for _zstd_fast
+_ZSTD_LOCK = threading.Lock()
+
+
+def _zstd_compressor():
+    """Return an idle zstandard level-1 compressor, or None to use rosbags' zstd module."""
+    with _ZSTD_LOCK:
+        if _ZSTD_POOL:
+            return _ZSTD_POOL.pop()
+    if not _same_libzstd():
+        return None
+    import zstandard
+    return zstandard.ZstdCompressor(level=1)
+
+
+@functools.lru_cache(maxsize=None)
+def _same_libzstd():
+    """Return True when zstandard wraps the libzstd version of rosbags' zstd module."""
+    try:
+        import zstandard
+        from rosbags.rosbag2.storage_mcap import zstd
+        return tuple(zstandard.ZSTD_VERSION) == tuple(zstd.zstd_version_info)
+    except (ImportError, AttributeError):  # no zstandard, or an unknown version
+        return False
 
 
 @functools.lru_cache(maxsize=None)
@@ -290,6 +327,16 @@ def _definition(msgtype):
     :param msgtype: a message type of the Jazzy typestore, e.g. ``sensor_msgs/msg/Imu``.
     """
     return TYPESTORE.generate_msgdef(msgtype, ros_version=2)[0], TYPESTORE.hash_rihs01(msgtype)
+
+
+def _split_pieces(pieces, n):
+    """Return ``(head, rest)``: the pieces of the first ``n`` bytes and of the others."""
+    for i, p in enumerate(pieces):
+        if n < len(p):
+            head = pieces[:i] + ([p[:n]] if n else [])
+            return head, [p[n:]] + pieces[i + 1:]
+        n -= len(p)
+    return pieces, []
 
 
 class BagWriter:
@@ -334,6 +381,8 @@ class BagWriter:
         self._pend = None  # the MCAP chunk write_raw_many / write_tables are filling
         self._queued = []  # closed chunks (compressing) not yet written, in order
         self._pool = None  # the thread that compresses them
+        self._buffers = [None, None]  # the closed chunks' records, reused (_join)
+        self._joined = 0
         self.custom_data = {}
         for key, value in (custom_data or {}).items():
             self.set_custom_data(key, value)
@@ -378,8 +427,9 @@ class BagWriter:
         if msgtype not in _T:
             raise ValueError(f'unknown message type {msgtype!r} (not in the Jazzy typestore)')
         self._flush()  # the channel record goes after the records written so far
-        self._connections[topic] = self._writer.add_connection(
-            topic, msgtype, msgdef=_definition(msgtype)[0], rihs01=_definition(msgtype)[1])
+        with _metadata_on_libyaml():  # it dumps the (empty) QoS list as YAML
+            self._connections[topic] = self._writer.add_connection(
+                topic, msgtype, msgdef=_definition(msgtype)[0], rihs01=_definition(msgtype)[1])
 
     def write(self, topic, stamp_ns, msg):
         """Write one message.
@@ -423,7 +473,7 @@ class BagWriter:
         for i, d in enumerate(datas):
             pieces.append(heads[31 * i:31 * i + 31])
             pieces.append(d)
-        self._append(memoryview(b''.join(pieces)), cids, ts, np.cumsum(sizes) - sizes)
+        self._append(pieces, cids, ts, np.cumsum(sizes) - sizes)
 
     def write_tables(self, tables, before=()):
         """Write messages given as tables of equal-length CDR rows, row by row.
@@ -454,47 +504,51 @@ class BagWriter:
             self.write_raw_many(items + [b[1:] for b in before[d:]])
             return
         widths = [31 + r.shape[1] for _, _, r in tables]
-        block = np.empty((m, sum(widths)), dtype=np.uint8)
-        cids = np.empty((m, len(tables)), dtype=np.int64)
-        logs = np.empty((m, len(tables)), dtype=np.int64)
-        offs = np.empty((m, len(tables)), dtype=np.int64)
+        k, row_w = len(tables), sum(widths)
+        block = np.empty((m, row_w), dtype=np.uint8)
+        cids = np.empty((m, k), dtype=np.int64)
+        logs = np.empty((m, k), dtype=np.int64)
         col = 0
         for i, (topic, t, rows) in enumerate(tables):
             cids[:, i] = self._cid(topic)
             logs[:, i] = t
-            offs[:, i] = np.arange(m) * block.shape[1] + col
             head = self._heads(cids[:1, i], logs[:1, i], [rows.shape[1]])
             block[:, col:col + 15] = head.view(np.uint8)[:15]  # op, length, channel, seq
-            stamp = logs[:, i].astype('<u8').view(np.uint8).reshape(m, 8)
-            block[:, col + 15:col + 23] = stamp  # log time
-            block[:, col + 23:col + 31] = stamp  # publish time
+            times = block[:, col + 15:col + 31].view('<u8')  # log and publish time
+            times[:, 0] = logs[:, i]
+            times[:, 1] = logs[:, i]
             block[:, col + 31:col + widths[i]] = rows
             col += widths[i]
-        blob = memoryview(block).cast('B')  # no copy: the chunk joins the blocks
+        offs = (np.arange(m, dtype=np.int64) * row_w)[:, None] + np.cumsum([0] + widths[:-1])
         cids, logs, offs = cids.reshape(-1), logs.reshape(-1), offs.reshape(-1)
-        if before:  # weave the other messages in between the rows
-            k = len(tables)
-            pieces, c_parts, l_parts, o_parts, row, extra = [], [], [], [], 0, 0
-            for j, topic, t, data in list(before) + [(m, None, None, None)]:
-                j = min(int(j), m)
-                if j > row:
-                    a, b = row * block.shape[1], j * block.shape[1]
-                    pieces.append(blob[a:b])
-                    c_parts.append(cids[row * k:j * k])
-                    l_parts.append(logs[row * k:j * k])
-                    o_parts.append(offs[row * k:j * k] + extra)
-                    row = j
-                if topic is not None:
-                    head = self._heads([self._cid(topic)], [int(t)], [len(data)]).tobytes()
-                    pieces += [head, data]
-                    c_parts.append([self._cid(topic)])
-                    l_parts.append([int(t)])
-                    o_parts.append([row * block.shape[1] + extra])
-                    extra += 31 + len(data)
-            blob = memoryview(b''.join(pieces))  # sliced into chunks by _append: no copies
-            cids, logs, offs = (np.concatenate(x).astype(np.int64)
-                                for x in (c_parts, l_parts, o_parts))
-        self._append(blob, cids, logs, offs)
+        blob = memoryview(block).cast('B')  # no copy: the chunk joins the pieces
+        if not before:
+            self._append([blob], cids, logs, offs)
+            return
+        # Weave the other messages in between the rows: record j of ``before`` goes before
+        # row d_rows[j], after the ones before it; the rows after it move by its size.
+        d_rows = np.minimum(np.array([int(b[0]) for b in before], dtype=np.int64), m)
+        d_cids = [self._cid(b[1]) for b in before]
+        d_logs = [int(b[2]) for b in before]
+        datas = [b[3] for b in before]
+        d_lens = np.array([len(d) for d in datas], dtype=np.int64)
+        heads = self._heads(d_cids, d_logs, d_lens).tobytes()
+        ends = np.cumsum(d_lens + 31)
+        extra = np.concatenate(([0], ends))  # bytes woven in before the first j records
+        d_offs = d_rows * row_w + extra[:-1]
+        offs += np.repeat(extra[np.searchsorted(d_rows, np.arange(m), side='right')], k)
+        at = d_rows * k
+        cids, logs, offs = (np.insert(a, at, v) for a, v in (
+            (cids, d_cids), (logs, d_logs), (offs, d_offs)))
+        pieces, row = [], 0
+        for j, (r, data) in enumerate(zip(d_rows.tolist(), datas)):
+            if r > row:
+                pieces.append(blob[row * row_w:r * row_w])
+                row = r
+            pieces += [heads[31 * j:31 * j + 31], data]
+        if row < m:
+            pieces.append(blob[row * row_w:])
+        self._append(pieces, cids, logs, offs)
 
     # --- the MCAP chunks of write_raw_many / write_tables ---------------------------------
 
@@ -519,11 +573,14 @@ class BagWriter:
         heads['pub'] = logs
         return heads
 
-    def _append(self, block, cids, logs, offsets):
-        """Add message records (``block``, their channels, log times, offsets in it)."""
+    def _append(self, pieces, cids, logs, offsets):
+        """Add message records (their channels, log times and offsets in the pieces).
+
+        :param pieces: a list of bytes-like objects (1-D, of bytes): the records, concatenated.
+        """
         storage = self._writer.storage
         if self._pend is None:
-            self._pend = [[], 0, [], [], []]  # blocks, size, channels, log times, offsets
+            self._pend = [[], 0, [], [], []]  # pieces, size, channels, log times, offsets
             chunk = storage.chunk
             if chunk.bio.tell() and any(chunk.msgs.values()):
                 storage.close_chunk()  # messages written one by one: rosbags' own chunk
@@ -533,20 +590,22 @@ class BagWriter:
                 storage.chunk = type(chunk)(2**63 - 1, 0, io.BytesIO(), defaultdict(list))
         pend = self._pend
         offsets = np.asarray(offsets, dtype=np.int64)
+        size = sum(map(len, pieces))
         # rosbags closes a chunk after the first message that takes it past 1 MiB: so do we
         # (the same file as ``write`` per message).
-        ends = pend[1] + np.append(offsets[1:], len(block))
+        ends = pend[1] + np.append(offsets[1:], size)
         over = np.flatnonzero(ends > MCAP_CHUNK_BYTES)
         if len(over):
             cut = int(over[0]) + 1
             split = int(ends[cut - 1] - pend[1])
-            tail = (block[split:], cids[cut:], logs[cut:], offsets[cut:] - split)
-            block, cids, logs, offsets = block[:split], cids[:cut], logs[:cut], offsets[:cut]
-        pend[0].append(block)
+            pieces, rest = _split_pieces(pieces, split)
+            tail = (rest, cids[cut:], logs[cut:], offsets[cut:] - split)
+            cids, logs, offsets, size = cids[:cut], logs[:cut], offsets[:cut], split
+        pend[0].extend(pieces)
         pend[2].append(cids)
         pend[3].append(logs)
         pend[4].append(offsets + pend[1])
-        pend[1] += len(block)
+        pend[1] += size
         if len(over):
             self._close_chunk()
             if len(tail[1]):
@@ -565,16 +624,38 @@ class BagWriter:
         if not pend[2]:  # schema and channel records only: back to rosbags' chunk
             storage.chunk.bio.write(b''.join(pend[0]))
             return
-        data = b''.join(pend[0])
         cids, logs, offs = (np.concatenate(x) for x in pend[2:])
         if storage.compression == 'zstd':  # zstd releases the GIL: compress beside Python
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(1, thread_name_prefix='bag-zstd')
+            data = self._join(pend[0])
             packed = self._pool.submit(_zstd_fast, data)
         else:
+            data = b''.join(pend[0])
             packed = storage.compressor(data)
         self._queued.append((packed, len(data), cids, logs, offs))
         self._write_chunks(keep=1)
+
+    def _join(self, pieces):
+        """Return the concatenation of ``pieces`` (a memoryview) in a reused chunk buffer.
+
+        The writer has two buffers, used by turns: a chunk's buffer is used again two chunks
+        later, when its compression is done (``_close_chunk`` waits for the chunk before the
+        last one), so the chunks' memory is not allocated and faulted in anew each time.
+        """
+        size = sum(map(len, pieces))
+        k = self._joined % 2
+        self._joined += 1
+        buf = self._buffers[k]
+        if buf is None or len(buf) < size:
+            buf = self._buffers[k] = bytearray(max(size, MCAP_CHUNK_BYTES + 2**16))
+        view = memoryview(buf)[:size]
+        pos = 0
+        for piece in pieces:
+            n = len(piece)
+            view[pos:pos + n] = piece
+            pos += n
+        return view
 
     def _write_chunks(self, keep=0):
         """Write the queued chunks in order, all but the last ``keep``."""
@@ -596,16 +677,21 @@ class BagWriter:
         bio.write(packed)
         chunk_end = bio.tell()
         index = []
-        _, first = np.unique(cids, return_index=True)
-        for cid in cids[np.sort(first)].tolist():  # rosbags' order: first message first
-            sel = cids == cid
-            entries = np.empty((int(np.count_nonzero(sel)), 2), dtype='<u8')
-            entries[:, 0] = logs[sel]
-            entries[:, 1] = offs[sel]
-            index.append((cid, bio.tell(), len(entries)))
-            n_bytes = 16 * len(entries)
-            bio.write(b'\x07' + struct.pack('<QHI', 6 + n_bytes, cid, n_bytes)
-                      + entries.tobytes())
+        # The message index of each channel: its (log time, offset) pairs in record order,
+        # the channels in the order of their first message (rosbags' order).
+        order = np.argsort(cids.astype(np.uint16), kind='stable')  # channel ids are uint16
+        by_channel = cids[order]
+        entries = np.empty((len(order), 2), dtype='<u8')
+        entries[:, 0] = logs[order]
+        entries[:, 1] = offs[order]
+        cuts = (np.flatnonzero(by_channel[1:] != by_channel[:-1]) + 1).tolist()
+        starts, stops = [0] + cuts, cuts + [len(order)]
+        for _, a, b in sorted(zip(order[starts].tolist(), starts, stops)):
+            cid = int(by_channel[a])
+            index.append((cid, bio.tell(), b - a))
+            n_bytes = 16 * (b - a)
+            bio.write(b'\x07' + struct.pack('<QHI', 6 + n_bytes, cid, n_bytes))
+            bio.write(entries[a:b])
         rec = io.BytesIO()
         rec.write(struct.pack('<QQQQI', start, end, chunk_start, chunk_end - chunk_start,
                               10 * len(index)))
@@ -864,9 +950,10 @@ def _decode_group(rows, k):
     sec = np.ascontiguousarray(rows[:, 4:8]).view('<i4').reshape(m).astype(np.int64)
     nsec = np.ascontiguousarray(rows[:, 8:12]).view('<u4').reshape(m).astype(np.int64)
     stamps = sec * 1_000_000_000 + nsec
-    vals = np.ascontiguousarray(rows[:, 4 + d0:]).view('<f8').astype(float)
+    vals = np.ascontiguousarray(rows[:, 4 + d0:]).view('<f8').astype(float, copy=False)
     good = np.flatnonzero(ok)
-    if len(good) and np.all(rows[good, 12:4 + d0] == rows[good[0], 12:4 + d0]):
+    heads = rows[:, 12:4 + d0] if len(good) == m else rows[good, 12:4 + d0]
+    if len(good) and np.all(heads == heads[0]):
         # One frame_id for the whole group: decode it once.
         try:
             return ok, stamps, [rows[good[0], 16:15 + slen[good[0]]].tobytes().decode()] * m, \

@@ -139,6 +139,7 @@ _REC_OCOV = layout.RECORD.slice('orientation_covariance')
 _MAG_DROPPED = np.zeros(len(layout.REASONS), dtype=bool)
 _MAG_DROPPED[[layout.REASON[r] for r in (
     'mag_nonfinite', 'mag_implausible', 'mag_zero_stamp', 'mag_stale')]] = True
+_MAG_USED = ~_MAG_DROPPED  # a magnetometer event with any other outcome was used
 
 
 @dataclass
@@ -187,6 +188,24 @@ def _vec(v):
 
 def _fmt(x):
     return f'{x:.6g}'
+
+
+# The filter-state values of a diagnostics report and their strings (each ``_fmt``'s), in one
+# format call.
+_STATE_KEYS = ('covariance_trace', 'attitude_sigma_x_deg', 'attitude_sigma_y_deg',
+               'attitude_sigma_z_deg', 'gyro_bias_x_rad_s', 'gyro_bias_y_rad_s',
+               'gyro_bias_z_rad_s', 'accel_bias_x_m_s2', 'accel_bias_y_m_s2',
+               'accel_bias_z_m_s2', 'orientation_xyzw', 'heading_sigma_deg')
+_STATE_FORMAT = '\0'.join(['{:.6g}'] * 10 + [' '.join(['{:.6g}'] * 4), '{:.6g}'])
+
+_INPUT_KEYS = ('imu_rate_hz', 'mag_rate_hz', 'last_dt_s', 'last_nis_accel', 'last_nis_mag',
+               'time_since_last_imu_s', 'time_since_last_mag_s')
+_INPUT_FORMAT = '\0'.join(['{:.6g}'] * 7)
+
+
+def _sqrt(x):
+    """Return ``np.sqrt`` of a float as a Python float (NaN for a negative or NaN ``x``)."""
+    return math.sqrt(x) if x >= 0.0 else math.nan
 
 
 def _first(cov):
@@ -503,23 +522,31 @@ class EstimatorCore:
         :param done: ``[events, record rows, counter array]`` taken in so far (updated).
         """
         after = self._counters.copy()
-        for c in np.flatnonzero(after != done[2]):
-            reason = layout.REASONS[c]
-            n = int(after[c] - done[2][c])
-            self.counters[reason] = self.counters.get(reason, 0) + n
-            self._since_report[reason] = self._since_report.get(reason, 0) + n
-        r0 = done[1]
-        r1 = r0 + int(np.searchsorted(res.record_events[r0:], j))
-        rows = res.record_events[r0:r1][~np.isnan(res.record[r0:r1, 0, 0])][-RATE_WINDOW:]
-        if len(rows):
-            st = events.stamps[rows].tolist()
-            self._imu_rx.extend(st)
-            self._last_imu_rx_ns = st[-1]
-        e0 = done[0]
-        used = np.flatnonzero((events.kinds[e0:j] == layout.MAG)
-                              & ~_MAG_DROPPED[res.reasons[e0:j, 0]])[-RATE_WINDOW:]
-        if len(used):
-            self._mag_rx.extend(events.stamps[e0 + used].tolist())
+        prev = done[2]
+        changed = np.flatnonzero(after != prev)
+        if len(changed):
+            counters, since = self.counters, self._since_report
+            for c in changed.tolist():
+                reason = layout.REASONS[c]
+                n = int(after[c] - prev[c])
+                counters[reason] = counters.get(reason, 0) + n
+                since[reason] = since.get(reason, 0) + n
+        e0, r0 = done[0], done[1]
+        r1 = r0 + int(res.record_events[r0:].searchsorted(j))
+        if r1 > r0:
+            rows = res.record_events[r0:r1]
+            missed = np.isnan(res.record[r0:r1, 0, 0])  # no estimate
+            if missed.any():
+                rows = rows[~missed]
+            if len(rows):
+                st = events.stamps[rows[-RATE_WINDOW:]].tolist()
+                self._imu_rx.extend(st)
+                self._last_imu_rx_ns = st[-1]
+        if j > e0:
+            used = np.flatnonzero((events.kinds[e0:j] == layout.MAG)
+                                  & _MAG_USED[res.reasons[e0:j, 0]])[-RATE_WINDOW:]
+            if len(used):
+                self._mag_rx.extend(events.stamps[e0 + used].tolist())
         done[:] = [j, r1, after]
 
     # --- parameters ---------------------------------------------------------------------
@@ -628,23 +655,23 @@ class EstimatorCore:
         elif silent >= LATE_FRACTION * ns.input_timeout:
             level = WARN
             problems.append(f'IMU late ({silent:.3g} s)')
-        values = [('initialized', str(bool(f.initialized)))]
-        mag_disturbed = bool(getattr(f, 'mag_disturbed', False)) and f.initialized
-        if f.initialized:
+        initialized = bool(f.initialized)
+        values = [('initialized', str(initialized))]
+        mag_disturbed = bool(getattr(f, 'mag_disturbed', False)) and initialized
+        if initialized:
             trace = float(f.trace_P)
             if trace > ns.trace_warn_threshold:
                 level = max(level, WARN)
                 problems.append(f'covariance trace {trace:.3g} > {ns.trace_warn_threshold:g}')
-            sigma = np.degrees(np.asarray(f.attitude_sigma, dtype=float))
-            bg = np.asarray(f.gyro_bias, dtype=float)
-            ba = np.asarray(f.accel_bias, dtype=float)
-            q = f.q
-            values += [('covariance_trace', _fmt(trace))]
-            values += [(f'attitude_sigma_{a}_deg', _fmt(s)) for a, s in zip('xyz', sigma)]
-            values += [(f'gyro_bias_{a}_rad_s', _fmt(b)) for a, b in zip('xyz', bg)]
-            values += [(f'accel_bias_{a}_m_s2', _fmt(b)) for a, b in zip('xyz', ba)]
-            values += [('orientation_xyzw', ' '.join(_fmt(c) for c in q))]
-            values += [('heading_sigma_deg', _fmt(self.heading_sigma_deg()))]
+            # On Python floats: the same IEEE operations as numpy's sqrt, 2 * and degrees
+            # (bit for bit), without numpy's per-call and per-scalar costs.
+            p = f.P
+            sigma = [math.degrees(2.0 * _sqrt(x)) for x in (p[0, 0], p[1, 1], p[2, 2])]
+            bg = f.gyro_bias.tolist()
+            ba = f.accel_bias.tolist()
+            q = f.q.tolist()
+            values += zip(_STATE_KEYS, _STATE_FORMAT.format(
+                trace, *sigma, *bg, *ba, *q, self.heading_sigma_deg()).split('\0'))
         quiet = self._mag_silence(now_ns)
         if quiet is not None:
             level = max(level, WARN)
@@ -659,15 +686,11 @@ class EstimatorCore:
             level = max([level] + [REASON_LEVELS[k] for k, _ in events])
             problems.append('since the last report: '
                             + ', '.join(f'{k} {v}' for k, v in events))
+        values += zip(_INPUT_KEYS, _INPUT_FORMAT.format(
+            self._rate(self._imu_rx), self._rate(self._mag_rx), self.last_dt,
+            self.last_nis_accel, self.last_nis_mag, since,
+            (now_ns - self._mag_rx[-1]) * 1e-9 if self._mag_rx else float('nan')).split('\0'))
         values += [
-            ('imu_rate_hz', _fmt(self._rate(self._imu_rx))),
-            ('mag_rate_hz', _fmt(self._rate(self._mag_rx))),
-            ('last_dt_s', _fmt(self.last_dt)),
-            ('last_nis_accel', _fmt(self.last_nis_accel)),
-            ('last_nis_mag', _fmt(self.last_nis_mag)),
-            ('time_since_last_imu_s', _fmt(since)),
-            ('time_since_last_mag_s', _fmt((now_ns - self._mag_rx[-1]) * 1e-9
-                                           if self._mag_rx else float('nan'))),
             ('imu_gaps_bridged', str(self.counters.get('imu_gap_bridged', 0))),
             ('imu_gaps_reinitialized', str(self.counters.get('imu_gap', 0) +
                                            self.counters.get('imu_gap_inconsistent', 0))),

@@ -511,8 +511,10 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
                    fast=None, chunks=None):
     """Yield batches of IMU and magnetometer events in header-stamp order (ties: bag order).
 
-    A batch is ``(stamps (m,) int64, kinds (m,) int8, frame codes (m,) int32, values (m, 37))``
-    (a magnetometer event uses the first 12 columns); ``frame_ids`` (a list, filled here) maps
+    A batch is ``(stamps (m,) int64, kinds (m,) int8, frame codes (m,) int32, (table, rows))``:
+    the events' values are ``table[rows]``, a (k, 37) float table and (m,) row indices into it
+    (the rows are gathered only where used; a magnetometer event uses the first 12 columns);
+    ``frame_ids`` (a list, filled here) maps
     a code to its frame_id. Ground-truth poses go to ``gt_sink(stamps, q, log_ns)``, with the
     log time of the chunk's last message. Raises ``_OutOfOrder`` when a stamp arrives that is
     older than one already yielded. ``fast``, ``chunks``: see ``_raw_batches``.
@@ -556,8 +558,11 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
             parts[1].append(seq0 + idx)
             parts[2].append(np.full(len(st), kind, dtype=np.int8))
             parts[3].append(code_of(ids))
-            parts[4].append(vals if kind == _IMU else
-                            np.pad(vals, ((0, 0), (0, 37 - vals.shape[1]))))
+            if kind != _IMU:  # the magnetometer's 12 columns, zero-padded to 37
+                padded = np.zeros((len(vals), 37))
+                padded[:, :vals.shape[1]] = vals
+                vals = padded
+            parts[4].append(vals)
         seq0 += m
         t_all, seq_all, k_all, c_all, v_all = (np.concatenate(x) for x in parts)
         order = np.lexsort((seq_all, t_all))
@@ -566,10 +571,10 @@ def _stream_events(path, imu_topic, mag_topic, gt_topic, topics, gt_sink, frame_
         out, keep = order[:n_out], order[n_out:]
         if n_out:
             last_out = int(t_all[out[-1]])
-            yield t_all[out], k_all[out], c_all[out], v_all[out]
+            yield t_all[out], k_all[out], c_all[out], (v_all, out)
         pend = (t_all[keep], seq_all[keep], k_all[keep], c_all[keep], v_all[keep])
     if len(pend[0]):
-        yield pend[0], pend[2], pend[3], pend[4]
+        yield pend[0], pend[2], pend[3], (pend[4], np.arange(len(pend[0])))
 
 
 def _by_frame(stamps, ids, encode):
@@ -718,17 +723,20 @@ def _batch_events(kinds, stamps, vals, use_message_covariance):
 
     IMU rows: gyro in columns 13..15, its covariance 16..24, accelerometer 25..27, its
     covariance 28..36; magnetometer rows: field 0..2, covariance 3..11.
+
+    :param vals: ``(table, rows)``: the events' values are ``table[rows]`` (see
+        ``_stream_events``); only the columns used are gathered.
     """
+    table, idx = vals
     imu = kinds == _IMU
-    values = np.zeros((len(kinds), 6))
-    values[imu, 0:3] = vals[imu, 13:16]
-    values[imu, 3:6] = vals[imu, 25:28]
-    values[~imu, 0:3] = vals[~imu, 0:3]
-    flags = np.where(imu & (vals[:, 16] == -1.0), layout.FLAG_NO_GYRO, 0)
-    flags |= np.where(imu & (vals[:, 28] == -1.0), layout.FLAG_NO_ACCEL, 0)
+    values = np.empty((len(kinds), 6))
+    values[:, 0:3] = np.where(imu[:, None], table[idx, 13:16], table[idx, 0:3])
+    values[:, 3:6] = np.where(imu[:, None], table[idx, 25:28], 0.0)
+    flags = np.where(imu & (table[idx, 16] == -1.0), layout.FLAG_NO_GYRO, 0)
+    flags |= np.where(imu & (table[idx, 28] == -1.0), layout.FLAG_NO_ACCEL, 0)
     covs = None
     if use_message_covariance:
-        raw = np.where(imu[:, None], vals[:, 28:37], vals[:, 3:12])
+        raw = np.where(imu[:, None], table[idx, 28:37], table[idx, 3:12])
         cov_flags, covs = covariance_flags(raw)
         flags |= cov_flags
     return Events.from_arrays(kinds, stamps, values, flags, covs)
@@ -815,8 +823,10 @@ def _run_stream_bag(spill, path, fast, filter_settings, node_settings, output, p
             c0 = clock()
             res, estimated = core.run_events(events, stops=stops, on_stop=report)
             cpu_ns += clock() - c0 - diag_ns[0]
-            rec = res.record[estimated, 0]
-            rows = res.record_events[estimated]
+            if estimated.all():  # the common case: views, no copies
+                rec, rows = res.record[:, 0], res.record_events
+            else:
+                rec, rows = res.record[estimated, 0], res.record_events[estimated]
             n_before = np.searchsorted(rows, [j for j, _, _ in reports], side='left')
             dbefore = [(int(nb), td, rep, hw) for nb, (_, td, rep) in zip(n_before, reports)]
             (stamps, qs, sig, trace, bg, ba, nis, ocov), k0 = estimates.reserve(len(rows))
@@ -830,7 +840,7 @@ def _run_stream_bag(spill, path, fast, filter_settings, node_settings, output, p
             nis[k0:k] = rec[:, RECORD.offset['nis_accel']]
             ocov[k0:k] = rec[:, RECORD.slice('orientation_covariance')]
             if out is not None:
-                vals = bv[rows]
+                vals = bv[0][bv[1][rows]]
                 vals[:, 0:4] = qs[k0:k]
                 vals[:, 4:13] = ocov[k0:k]
                 codes = bc[rows]
@@ -885,17 +895,22 @@ def matched_truth(result):
     return idx_c[ok], result.gt_q[ok], int(np.count_nonzero(~ok))
 
 
-def _match(stamps, q, e_st, e_q, last):
-    """Return one batch of ``_truth_matches`` from truth rows and the estimates at hand."""
+def _match(stamps, q, e_st, e_cols, last):
+    """Return one batch of ``_truth_matches`` from truth rows and the estimates at hand.
+
+    :param e_cols: the estimates' columns (arrays of len(e_st) rows) to take the rows of.
+    """
     if not len(e_st):
-        return stamps, q, np.zeros(len(stamps), dtype=bool), e_st, e_q
+        return (stamps, q, np.zeros(len(stamps), dtype=bool), e_st) + tuple(e_cols)
     if last:
         pos = np.maximum(np.searchsorted(e_st, stamps, side='right') - 1, 0)
     else:
         pos = np.minimum(np.searchsorted(e_st, stamps), len(e_st) - 1)
     ok = e_st[pos] == stamps
     sel = pos[ok]
-    return stamps, q, ok, e_st[sel], e_q[sel]
+    if len(sel) and sel[-1] - sel[0] == len(sel) - 1 and np.all(sel[1:] - sel[:-1] == 1):
+        sel = slice(int(sel[0]), int(sel[-1]) + 1)  # consecutive rows: views, no copies
+    return (stamps, q, ok, e_st[sel]) + tuple(c[sel] for c in e_cols)
 
 
 def _truth_matches(result, last=False, with_cov=False):
@@ -906,16 +921,14 @@ def _truth_matches(result, last=False, with_cov=False):
     with one stamp the first is taken (``last``: the last one), as ``matched_truth`` (and
     ``metrics.broad_rmse``) do. A merge over the chunks of both tables, one chunk of each in
     memory: a replay's estimates are in stamp order (it feeds the core in stamp order).
-    ``with_cov``: the estimate rows are (j, 13), q then the orientation covariance (9).
+    ``with_cov``: each batch also has the estimates' orientation covariances (j, 9).
 
     :raises ValueError: when the estimate stamps decrease.
     """
-    if with_cov:
-        chunks = ((st, np.column_stack((q, c))) for st, q, c in
-                  result.estimates.chunks(('stamps_ns', 'q', 'orientation_covariance')))
-    else:
-        chunks = (tuple(c) for c in result.estimates.chunks(('stamps_ns', 'q')))
-    e_st, e_q = np.empty(0, dtype=np.int64), np.empty((0, 13 if with_cov else 4))
+    names = ('stamps_ns', 'q', 'orientation_covariance') if with_cov else ('stamps_ns', 'q')
+    chunks = (tuple(c) for c in result.estimates.chunks(names))
+    e_st = np.empty(0, dtype=np.int64)
+    e_cols = (np.empty((0, 4)), np.empty((0, 9)))[:len(names) - 1]
     more = True
     for g_st, g_q in result.truth.chunks():
         s = 0
@@ -924,19 +937,19 @@ def _truth_matches(result, last=False, with_cov=False):
             end = len(g_st) if not more else \
                 int(np.searchsorted(g_st, e_st[-1])) if len(e_st) else 0
             if end > s:
-                yield _match(g_st[s:end], g_q[s:end], e_st, e_q, last)
+                yield _match(g_st[s:end], g_q[s:end], e_st, e_cols, last)
                 s = end
             if s < len(g_st) and more:
                 nxt = next(chunks, None)
                 if nxt is None:
                     more = False
                     continue
-                n_st, n_q = nxt
+                n_st, n_cols = nxt[0], nxt[1:]
                 if np.any(n_st[1:] < n_st[:-1]) or (len(e_st) and n_st[0] < e_st[-1]):
                     raise ValueError('cannot score estimates whose stamps decrease')
                 keep = int(np.searchsorted(e_st, e_st[-1])) if len(e_st) else 0
                 e_st = np.concatenate((e_st[keep:], n_st))  # the last stamp's run goes on
-                e_q = np.concatenate((e_q[keep:], n_q))
+                e_cols = tuple(np.concatenate((c[keep:], n)) for c, n in zip(e_cols, n_cols))
 
 
 def score(result):
@@ -952,9 +965,9 @@ def score(result):
     thr = CONVERGENCE_THRESHOLD_DEG
 
     def pairs():
-        for _, q_true, ok, e_st, e_q in _truth_matches(result, with_cov=True):
+        for _, q_true, ok, e_st, e_q, e_cov in _truth_matches(result, with_cov=True):
             out['missing'] += int(np.count_nonzero(~ok))
-            yield e_st, e_q, q_true[ok]
+            yield e_st, e_q, e_cov, q_true[ok]
 
     n = 0
     sq = np.zeros(3)  # squared errors in deg^2: total, inclination, heading
@@ -963,14 +976,13 @@ def score(result):
     t_first = t_after = None
     above_seen = False
     nees = {}
-    for e_st, e_q, q_true in reblock(pairs(), SCORE_ROWS):
-        q_est = e_q[:, :4]
+    for e_st, q_est, e_cov, q_true in reblock(pairs(), SCORE_ROWS):
         t_s = (e_st - t_origin) * 1e-9
         warm = t_s >= NEES_WARMUP_S
         e = metrics.error_quaternion(q_est, q_true)
         if np.any(warm):
             metrics.add_nees_sums(nees, metrics.nees_sums(
-                metrics.rotation_vector_world(e[warm]), e_q[warm, 4:].reshape(-1, 3, 3)))
+                metrics.rotation_vector_world(e[warm]), e_cov[warm].reshape(-1, 3, 3)))
         err = metrics.error_angles(e)
         ang = np.degrees(err.total)
         sq += [np.sum(np.square(ang)), np.sum(np.square(np.degrees(err.inclination))),
