@@ -165,6 +165,8 @@ def test_node_publishes_what_the_replay_writes(ned_slice, tmp_path, rclpy_contex
     try:
         pose, imu, diag = _Capture(), _Capture(), _Capture()
         node._pose_pub, node._imu_pub, node._diag_pub = pose, imu, diag
+        # the outputs are written while a subscription matches: these captures count as one
+        node._pose_listened.publisher, node._imu_listened.publisher = pose, imu
         for _, kind, msg in load_inputs(ned_slice).events[:600]:
             if kind == 0:
                 node._on_imu(_rclpy_imu(msg))
