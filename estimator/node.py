@@ -223,22 +223,16 @@ def _make_node_class():
             self.add_on_set_parameters_callback(self._on_set_parameters)
             self.add_post_set_parameters_callback(self._after_set_parameters)
 
-            if node_settings.qos_reliability == 'reliable':
-                reliability = ReliabilityPolicy.RELIABLE
-            else:
-                reliability = ReliabilityPolicy.BEST_EFFORT
+            reliability = {'reliable': ReliabilityPolicy.RELIABLE,
+                           'best_effort': ReliabilityPolicy.BEST_EFFORT}
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SUBSCRIPTION_DEPTH,
-                             reliability=reliability,
+                             reliability=reliability[node_settings.qos_reliability],
                              durability=QoSDurabilityPolicy.VOLATILE)
             # 0.1 s of history at 1 kHz: a reliable subscriber (a recorder) that falls behind
             # under load gets what DDS must send again (depth 10 lost estimates in tests).
-            out_qos = QoSProfile(
-                history=HistoryPolicy.KEEP_LAST, depth=OUTPUT_DEPTH,
-                reliability=ReliabilityPolicy.RELIABLE
-                if node_settings.output_reliability == 'reliable'
-                else ReliabilityPolicy.BEST_EFFORT,
-                durability=QoSDurabilityPolicy.VOLATILE)
-            self._out_qos = out_qos
+            out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=OUTPUT_DEPTH,
+                                 reliability=reliability[node_settings.output_reliability],
+                                 durability=QoSDurabilityPolicy.VOLATILE)
             # An output nobody subscribes to is not serialised nor written (Listened).
             self._pose_listened, self._imu_listened = Listened(), Listened()
             self._pose_pub = self.create_publisher(
