@@ -1936,15 +1936,22 @@ static void add_consider_terms(const Set *s, double *out)
     }
 }
 
+/* reference.published_covariance: C^T (4 P_qe) C with the published factors and the
+ * consider terms, row-major (9): what write_record records and covariance() returns. */
+static void published_covariance(const Set *s, double *out)
+{
+    orientation_covariance_world(s, out);
+    scale_published_covariance(s, out);
+    add_consider_terms(s, out);
+}
+
 static void write_record(const Set *s, double *rec, int mode)
 {
     const double *f = s->f;
     int k;
     for (k = 0; k < 4; k++) rec[RE_Q + k] = f[SF_Q + k];
     if (mode == 1) return;
-    orientation_covariance_world(s, rec + RE_ORIENTATION_COVARIANCE);
-    scale_published_covariance(s, rec + RE_ORIENTATION_COVARIANCE);
-    add_consider_terms(s, rec + RE_ORIENTATION_COVARIANCE);
+    published_covariance(s, rec + RE_ORIENTATION_COVARIANCE);
     for (k = 0; k < 3; k++) {
         rec[RE_ATTITUDE_SIGMA + k] = 2.0 * sqrt(f[SF_P + 10 * k]);
         rec[RE_GYRO_BIAS + k] = f[SF_GYRO_BIAS + k];
@@ -2547,7 +2554,7 @@ static PyObject *mag(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 static const char covariance_doc[] =
     "covariance(bound) -> tuple of 9 floats\n\n"
     "The bound set's published orientation covariance about the world axes, rad^2, row-major:\n"
-    "C^T (4 P_qe) C with the published factors, what write_record records with an estimate.";
+    "C^T (4 P_qe) C with the published factors and consider terms, what write_record records.";
 
 static PyObject *covariance(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -2560,9 +2567,7 @@ static PyObject *covariance(PyObject *self, PyObject *const *args, Py_ssize_t na
     }
     b = PyCapsule_GetPointer(args[0], BOUND_NAME);
     if (b == NULL) return NULL;
-    orientation_covariance_world(&b->s, c);
-    scale_published_covariance(&b->s, c);
-    add_consider_terms(&b->s, c);
+    published_covariance(&b->s, c);
     return Py_BuildValue("(ddddddddd)", c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]);
 }
 

@@ -521,18 +521,14 @@ class KernelEKF:
         ``C^T (4 P_qe) C`` with ``C = C(q)``, with the published factors
         (``published_tilt_variance_scale``, ``published_heading_variance_scale``) and the
         consider terms of ``published_gyro_scale_sigma`` and ``published_accel_bias_sigma``
-        (``reference.consider_terms``) as the kernel records it with every estimate: the
-        kernel's own function on the kernel backend (the diagnostics ask for it per report),
-        the same formula in numpy on the reference's.
+        (``reference.published_covariance``) as the kernel records it with every estimate:
+        the kernel's own function on the kernel backend (the diagnostics ask for it per
+        report), the same formula in numpy on the reference's.
         """
         if self._bound is not None:
             return np.array(_kernel.covariance(self._bound)).reshape(3, 3)
         p = self._f[self._sl['P']].reshape(9, 9)[0:3, 0:3]
         c = rotation_matrix(self._f[self._sl['q']])
-        out = c.T @ (4.0 * p) @ c
-        scale = reference.published_scale(self.settings)
-        if scale is not None:
-            out = out * scale
-        out = reference.consider_terms(self._f[self._sl['q']], self._fv(
-            'gyro_scale_sensitivity').reshape(9, 3), self.settings, out)
+        out = reference.published_covariance(
+            c, p, self._fv('gyro_scale_sensitivity').reshape(9, 3), self.settings)
         return 0.5 * (out + out.T)

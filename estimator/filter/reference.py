@@ -1639,7 +1639,7 @@ def published_scale(p):
     return np.outer(d, d)
 
 
-def consider_terms(q, v, p, cov):
+def consider_terms(cm, v, p, cov):
     """Return the published covariance ``cov`` plus its consider terms (issue 17).
 
     ``sigma^2 C^T (4 V_q V_q^T) C`` (world axes), ``sigma = published_gyro_scale_sigma``,
@@ -1649,12 +1649,13 @@ def consider_terms(q, v, p, cov):
     estimate by its horizontal part over g; world z is vertical in ENU, NED and NWU); ``cov``
     itself when both are 0.
 
-    :param q: the attitude [x, y, z, w] (4,); ``v``: the sensitivity ``V`` (9, 3).
+    :param cm: ``C(q)`` of the attitude (3, 3), world to body; ``v``: the sensitivity ``V``
+        (9, 3).
     :param p: the set's params; ``cov``: (3, 3) rad^2, world axes.
     """
     sig, sb = p.published_gyro_scale_sigma, p.published_accel_bias_sigma
     if sig > 0.0:
-        w = dcm(q).T @ v[0:3]
+        w = cm.T @ v[0:3]
         cov = cov + (4.0 * sig * sig) * (w @ w.T)
     if sb > 0.0:
         tilt = (sb / p.gravity) ** 2
@@ -1662,13 +1663,27 @@ def consider_terms(q, v, p, cov):
     return cov
 
 
+def published_covariance(cm, p_qe, v, p):
+    """Return the published orientation covariance, rad^2, world axes (3, 3).
+
+    ``C^T (4 P_qe) C`` (``dtheta_body = 2 q_e``) element by element times ``published_scale``
+    (issue 17: the tilt and heading factors; the filter's P is not changed), plus
+    ``consider_terms``.
+
+    :param cm: ``C(q)`` of the attitude (3, 3), world to body.
+    :param p_qe: the attitude block of ``P`` (3, 3); ``v``: the sensitivity ``V`` (9, 3).
+    :param p: the set's params (``_Row``, or ``FilterSettings``: the same names).
+    """
+    cov = cm.T @ (4.0 * p_qe) @ cm
+    scale = published_scale(p)
+    return consider_terms(cm, v, p, cov if scale is None else cov * scale)
+
+
 def write_record(x, out, mode, p):
     """Write the estimate of set state ``x`` into ``out`` (``layout.RECORD`` or ``RECORD_Q``).
 
-    ``orientation_covariance = C^T (4 P_qe) C`` (rad^2, world axes: ``dtheta_body = 2 q_e``),
-    element by element times ``published_scale`` (issue 17: the published covariance's tilt
-    and heading factors; the filter's P is not changed), ``attitude_sigma = 2 sqrt(diag
-    P_qe)`` (the filter's own).
+    ``orientation_covariance``: ``published_covariance`` (rad^2, world axes),
+    ``attitude_sigma = 2 sqrt(diag P_qe)`` (the filter's own).
 
     :param p: the set's params (``_Row``): the published factors.
     """
@@ -1679,10 +1694,8 @@ def write_record(x, out, mode, p):
     pm = x.P
     cm = dcm(x.q)
     rec.q = x.q
-    cov = cm.T @ (4.0 * pm[0:3, 0:3]) @ cm
-    scale = published_scale(p)
-    rec.orientation_covariance = consider_terms(x.q, x.gyro_scale_sensitivity, p,
-                                                cov if scale is None else cov * scale)
+    rec.orientation_covariance = published_covariance(cm, pm[0:3, 0:3],
+                                                      x.gyro_scale_sensitivity, p)
     rec.attitude_sigma = 2.0 * np.sqrt(np.diag(pm)[0:3])
     rec.trace_P = np.trace(pm)
     rec.gyro_bias = x.gyro_bias
