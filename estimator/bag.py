@@ -427,9 +427,10 @@ class BagWriter:
         if msgtype not in _T:
             raise ValueError(f'unknown message type {msgtype!r} (not in the Jazzy typestore)')
         self._flush()  # the channel record goes after the records written so far
+        msgdef, rihs01 = _definition(msgtype)
         with _metadata_on_libyaml():  # it dumps the (empty) QoS list as YAML
             self._connections[topic] = self._writer.add_connection(
-                topic, msgtype, msgdef=_definition(msgtype)[0], rihs01=_definition(msgtype)[1])
+                topic, msgtype, msgdef=msgdef, rihs01=rihs01)
 
     def write(self, topic, stamp_ns, msg):
         """Write one message.
