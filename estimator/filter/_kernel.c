@@ -2052,8 +2052,8 @@ static int group_imu_switches(const int64_t *sw)
 
 /* 1 when core_on_imu would take the common branch for set s on this (finite, plausible,
  * stamped, gyro-carrying) message: initialised, a previous sample, 0 < dt <= max_dt,
- * the accelerometer used, no online gyro scale (its sensitivity is not in the lane state),
- * and the NIS gate not opening (accel_gate's reset of the tilt). */
+ * the accelerometer used and the NIS gate not opening (accel_gate's reset of the tilt).
+ * (A set with the gyro scale sensitivity never is in a group: lane_settings_ok.) */
 static int imu_lane_ok(const Set *s, int64_t t, const double *gyro, const double *accel,
                        int32_t flags)
 {
@@ -2062,7 +2062,6 @@ static int imu_lane_ok(const Set *s, int64_t t, const double *gyro, const double
     if (!(I_(s, INITIALIZED) && I_(s, HAS_LAST_IMU) && I_(s, HAS_GYRO_PREV))) return 0;
     dt_ns = t - I_(s, LAST_IMU_NS);
     if (dt_ns <= 0 || (double)dt_ns > s->ru[RU_MAX_DT] * 1e9) return 0;
-    if (PA_(s, GYRO_SCALE_SIGMA) > 0.0) return 0;
     if (accel_skip_reason(s, gyro, accel, !(flags & FLAG_NO_ACCEL)) >= 0) return 0;
     dt = (double)dt_ns * 1e-9;
     since = F_(s, ACCEL_GATED_SINCE);
@@ -2074,7 +2073,7 @@ static int imu_lane_ok(const Set *s, int64_t t, const double *gyro, const double
 
 /* 1 when core_on_mag would take the common branch for set s on this (finite, plausible,
  * stamped) sample: initialised, not stale, the heading aligned and a magnetic reference,
- * the configured R, no online hard iron and no online gyro scale. */
+ * the configured R and no online hard iron. */
 static int mag_lane_ok(const Set *s, int64_t t)
 {
     if (!(I_(s, INITIALIZED) && I_(s, HEADING_ALIGNED)) || !s->sw[SW_USE_MAG] ||
@@ -2082,8 +2081,7 @@ static int mag_lane_ok(const Set *s, int64_t t)
         return 0;
     if (I_(s, HAS_LAST_IMU) && (double)(I_(s, LAST_IMU_NS) - t) > s->ru[RU_MAG_MAX_LAG] * 1e9)
         return 0;
-    if (PA_(s, MAG_ONLINE_HARD_IRON_TIME_CONSTANT) > 0.0 || PA_(s, GYRO_SCALE_SIGMA) > 0.0 ||
-            isnan(F_(s, MAG_REF)))
+    if (PA_(s, MAG_ONLINE_HARD_IRON_TIME_CONSTANT) > 0.0 || isnan(F_(s, MAG_REF)))
         return 0;
     return 1;
 }
