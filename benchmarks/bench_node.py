@@ -207,14 +207,13 @@ class PoseListener:
     def __init__(self, ns, reliability='reliable'):
         import rclpy
         from geometry_msgs.msg import PoseStamped
-        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from rclpy.qos import HistoryPolicy, QoSProfile
 
         from estimator import node_io
 
         self.node = rclpy.create_node('bench_listener', namespace=ns)
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                         reliability=ReliabilityPolicy.RELIABLE if reliability == 'reliable'
-                         else ReliabilityPolicy.BEST_EFFORT)
+                         reliability=node_io.reliability_policy(reliability))
         self.records = []
         self.sub = self.node.create_subscription(PoseStamped, 'attitude/pose', self._on_pose,
                                                  qos, raw=True)
@@ -312,8 +311,7 @@ def floor_node(ns, reliability='reliable'):
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=enode.SUBSCRIPTION_DEPTH,
                      reliability=ReliabilityPolicy.BEST_EFFORT)
     out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=enode.OUTPUT_DEPTH,
-                         reliability=ReliabilityPolicy.RELIABLE if reliability == 'reliable'
-                         else ReliabilityPolicy.BEST_EFFORT)
+                         reliability=node_io.reliability_policy(reliability))
     pub = node.create_publisher(PoseStamped, 'attitude/pose', out_qos)
     pose = bytearray(encode_stamped([0], 'world', [[0.0] * 6 + [1.0]], POSE)[0])
 

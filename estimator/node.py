@@ -186,8 +186,7 @@ def _make_node_class():
     import rclpy
     from rclpy.event_handler import PublisherEventCallbacks
     from rclpy.node import Node
-    from rclpy.qos import (HistoryPolicy, QoSDurabilityPolicy, QoSProfile,
-                           ReliabilityPolicy)
+    from rclpy.qos import HistoryPolicy, QoSDurabilityPolicy, QoSProfile
     from rcl_interfaces.msg import SetParametersResult
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from geometry_msgs.msg import PoseStamped
@@ -195,7 +194,8 @@ def _make_node_class():
     from std_srvs.srv import Trigger
 
     from estimator.core import EstimatorCore
-    from estimator.node_io import Listened, ObjectCodec, PublishGate, RawCodec
+    from estimator.node_io import (Listened, ObjectCodec, PublishGate, RawCodec,
+                                   reliability_policy)
     from estimator.settings import settings_from_parameters
 
     class AttitudeEstimatorNode(Node):
@@ -223,15 +223,14 @@ def _make_node_class():
             self.add_on_set_parameters_callback(self._on_set_parameters)
             self.add_post_set_parameters_callback(self._after_set_parameters)
 
-            reliability = {'reliable': ReliabilityPolicy.RELIABLE,
-                           'best_effort': ReliabilityPolicy.BEST_EFFORT}
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SUBSCRIPTION_DEPTH,
-                             reliability=reliability[node_settings.qos_reliability],
+                             reliability=reliability_policy(node_settings.qos_reliability),
                              durability=QoSDurabilityPolicy.VOLATILE)
             # 0.1 s of history at 1 kHz: a reliable subscriber (a recorder) that falls behind
             # under load gets what DDS must send again (depth 10 lost estimates in tests).
             out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=OUTPUT_DEPTH,
-                                 reliability=reliability[node_settings.output_reliability],
+                                 reliability=reliability_policy(
+                                     node_settings.output_reliability),
                                  durability=QoSDurabilityPolicy.VOLATILE)
             # An output nobody subscribes to is not serialised nor written (Listened).
             self._pose_listened, self._imu_listened = Listened(), Listened()

@@ -320,6 +320,21 @@ class Listened:
         return self.publisher.get_subscription_count() > 0
 
 
+def reliability_policy(name):
+    """Return rclpy's ``ReliabilityPolicy`` of a reliability setting's value.
+
+    :param name: ``reliable`` or ``best_effort`` (``settings.QOS_RELIABILITIES``).
+    :raises ValueError: on another name.
+    """
+    from rclpy.qos import ReliabilityPolicy
+
+    if name == 'reliable':
+        return ReliabilityPolicy.RELIABLE
+    if name == 'best_effort':
+        return ReliabilityPolicy.BEST_EFFORT
+    raise ValueError(f'reliability must be reliable or best_effort, got {name!r}')
+
+
 def make_executor(name, context=None):
     """Return a new executor of ``name`` (one of ``EXECUTORS``).
 

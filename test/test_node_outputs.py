@@ -228,3 +228,16 @@ def test_output_reliability_sets_the_writers_qos(ros_context, reliability):
     finally:
         listener.destroy_node()
         node.destroy_node()
+
+
+def test_reliability_policy_names():
+    from rclpy.qos import ReliabilityPolicy
+
+    from estimator.node_io import reliability_policy
+    from estimator.settings import QOS_RELIABILITIES
+
+    got = {n: reliability_policy(n) for n in QOS_RELIABILITIES}
+    assert got == {'reliable': ReliabilityPolicy.RELIABLE,
+                   'best_effort': ReliabilityPolicy.BEST_EFFORT}
+    with pytest.raises(ValueError, match='reliable or best_effort'):
+        reliability_policy('system_default')
