@@ -10,7 +10,10 @@ The workers are started before the timed parts. Per evaluated bag it also prints
 its task took and the time the task waited for a core (runnable while the cores ran other
 processes: Linux's ``/proc/thread-self/schedstat``): on a shared machine the wall clock's
 scaling is bound by that wait, while the CPU per bag with 1 and 2 workers shows whether the
-pool adds work. ``--no-round`` times evaluate only.
+pool adds work. ``--no-round`` times evaluate only. ``--repeat N`` times every executor N
+times (new workers each time, forked first; the order alternates) and prints the median
+ratio to the 1-worker run beside each: this virtual machine's cores change speed by tens of
+percent from one minute to the next, so one run's ratio says little.
 
 ``--searches BUDGET`` also runs the three searches of ``estimator tune`` (lhs, optuna with
 CMA-ES, optuna with TPE) with the same evaluation budget on the bags and prints the objective
@@ -24,7 +27,7 @@ deliberately poor ``accel_noise`` and ``gyro_noise``, so that the searches have 
 Usage::
 
     .venv/bin/python benchmarks/bench_fleet.py [BAG ...] [--bags 4] [--duration 60]
-        [--sets 64] [--workers 1 2] [--ray] [--no-round]
+        [--sets 64] [--workers 1 2] [--repeat N] [--ray] [--no-round]
         [--searches 49 [--seeds 0 1 2] [--batch 8] [--metric 9d] [--kinds lhs cmaes tpe]]
         [--no-throughput]
         [--params-file YAML]
@@ -112,12 +115,15 @@ def _make_executor(kind, workers):
 def measure(bags, start, names, sets, ex, parameters, round_=True):
     """Return wall times (evaluate, cold round, warm round), CPU times and the round's scores.
 
-    :param ex: a ``CpuCounting`` executor, closed here. The CPU times are those the tasks of
+    :param ex: a ``CpuCounting`` executor, closed here. Every prepared bag of this process's
+        cache is dropped first (``tune``'s, which a 1-worker run fills), so that the cold round
+        reads the bags again wherever it runs. The CPU times are those the tasks of
         evaluate and of the warm round took in the workers. Evaluate's tasks make each bag's
         settings of ``parameters``, as ``estimator evaluate`` does. Without ``round_`` the
         round's times and CPU are NaN and its scores None.
     """
     _, ns = load_settings([])
+    tune._BAG_CACHE.clear()
     try:
         ex.start()
         t0 = time.perf_counter()
@@ -237,6 +243,9 @@ def main(argv=None):
     p.add_argument('--duration', type=float, default=60.0, help='s of each simulated bag')
     p.add_argument('--sets', type=int, default=64, help='parameter sets of the tuning round')
     p.add_argument('--workers', type=int, nargs='+', default=[1, 2])
+    p.add_argument('--repeat', type=int, default=1, metavar='N',
+                   help='time every executor N times, alternating their order, and print the '
+                        'median of the ratios of each run to the 1-worker run next to it')
     p.add_argument('--ray', action='store_true', help='also time a local Ray instance')
     p.add_argument('--no-round', action='store_true', help='only time evaluate')
     p.add_argument('--control', action='store_true',
@@ -269,15 +278,18 @@ def main(argv=None):
     # The pools' workers are forked first, from this process before it simulates bags or runs
     # anything in itself (the 1-worker run's round grows it), as estimator evaluate and tune
     # fork theirs before their work.
-    pools = {}
+    if args.repeat < 1:
+        raise SystemExit('--repeat must be >= 1')
+    pools = []
     if not args.no_throughput:
-        pools = {w: _make_executor('pool', w) for w in sorted(set(args.workers))}
-    for ex in pools.values():
+        pools = [{w: _make_executor('pool', w) for w in sorted(set(args.workers))}
+                 for _ in range(args.repeat)]
+    for ex in (e for run in pools for e in run.values()):
         ex.start()
     try:
         return _main(args, files, overrides, start, names, pools)
     finally:
-        for ex in pools.values():
+        for ex in (e for run in pools for e in run.values()):
             ex.close()
 
 
@@ -296,34 +308,56 @@ def _main(args, files, overrides, start, names, pools):
         print(f'{"executor":<18} {"evaluate bags/s":>16} {"x":>6} {"round cold set-bag/s":>21} '
               f'{"x":>6} {"round warm set-bag/s":>21} {"x":>6} {"task cpu s eval/warm":>21} '
               f'{"eval cpu s/bag":>15} {"eval wait s/bag":>16}')
-        base = None
         ref_scores = None
         runs = [('pool', w) for w in args.workers] + \
             ([('ray', max(args.workers))] if args.ray else [])
         if args.no_throughput:
             runs = []
-        for kind, w in runs:
-            ex = pools.pop(w, None) if kind == 'pool' else None
-            (t_eval, t_cold, t_warm), cpu, scores = measure(
-                bags, start, names, args.sets, ex or _make_executor(kind, w),
-                (files, overrides, DEFAULT_NODE_NAME, '/'), not args.no_round)
-            if ref_scores is None:
-                ref_scores = scores
-            same = np.array_equal(scores, ref_scores)
-            rates = (len(bags) / t_eval, args.sets * len(bags) / t_cold,
-                     args.sets * len(bags) / t_warm)
-            base = base or rates
-            label = f'{kind} {w} worker{"s" if w > 1 else ""}'
-            print(f'{label:<18} {rates[0]:16.3f} {rates[0] / base[0]:6.2f} '
-                  f'{rates[1]:21.1f} {rates[1] / base[1]:6.2f} {rates[2]:21.1f} '
-                  f'{rates[2] / base[2]:6.2f} {cpu[0]:10.1f} {cpu[1]:10.1f} '
-                  f'{cpu[0] / len(bags):15.3f} {cpu[2] / len(bags):16.3f}'
-                  + ('' if same else '  SCORES DIFFER'))
-        if runs and args.control:
-            rate, cpu, wait = control(bags, files, overrides)
-            print(f'{"2 interpreters":<18} {rate:16.3f} {rate / base[0]:6.2f} {"":>21} {"":>6} '
-                  f'{"":>21} {"":>6} {cpu * len(bags):10.1f} {"":>10} {cpu:15.3f} {wait:16.3f}'
-                  '  (control: no pool; its wall time has two interpreter starts)')
+        ratios = {}  # label -> [(x evaluate, x cold, x warm) of each repeat]
+        for r in range(args.repeat if runs else 0):
+            base = None
+            # odd repeats run the executors in the opposite order, so that a drift of the
+            # machine's speed during the run does not favour one of them
+            order = runs if r % 2 == 0 else runs[::-1]
+            got = {}
+            for kind, w in order:
+                ex = pools[r].pop(w, None) if kind == 'pool' else None
+                (t_eval, t_cold, t_warm), cpu, scores = measure(
+                    bags, start, names, args.sets, ex or _make_executor(kind, w),
+                    (files, overrides, DEFAULT_NODE_NAME, '/'), not args.no_round)
+                if ref_scores is None:
+                    ref_scores = scores
+                same = np.array_equal(scores, ref_scores)
+                rates = (len(bags) / t_eval, args.sets * len(bags) / t_cold,
+                         args.sets * len(bags) / t_warm)
+                got[(kind, w)] = rates, cpu, same
+            base = got[runs[0]][0]
+            for kind, w in runs:
+                rates, cpu, same = got[(kind, w)]
+                label = f'{kind} {w} worker{"s" if w > 1 else ""}'
+                x = [a / b for a, b in zip(rates, base)]
+                ratios.setdefault(label, []).append(x)
+                print(f'{label:<18} {rates[0]:16.3f} {x[0]:6.2f} '
+                      f'{rates[1]:21.1f} {x[1]:6.2f} {rates[2]:21.1f} '
+                      f'{x[2]:6.2f} {cpu[0]:10.1f} {cpu[1]:10.1f} '
+                      f'{cpu[0] / len(bags):15.3f} {cpu[2] / len(bags):16.3f}'
+                      + ('' if same else '  SCORES DIFFER'), flush=True)
+            if args.control:
+                rate, cpu, wait = control(bags, files, overrides)
+                x = rate / base[0]
+                ratios.setdefault('2 interpreters', []).append([x, math.nan, math.nan])
+                print(f'{"2 interpreters":<18} {rate:16.3f} {x:6.2f} {"":>21} {"":>6} '
+                      f'{"":>21} {"":>6} {cpu * len(bags):10.1f} {"":>10} {cpu:15.3f} '
+                      f'{wait:16.3f}  (control: no pool; its wall time has two interpreter '
+                      'starts)', flush=True)
+        if args.repeat > 1 and runs:
+            print(f'median over {args.repeat} runs of the ratio to the 1-worker run beside it '
+                  '(evaluate, cold round, warm round); lowest and highest in brackets:')
+            for label, xs in ratios.items():
+                xs = np.array(xs)
+                cells = [f'{np.median(xs[:, j]):.2f} [{xs[:, j].min():.2f}-{xs[:, j].max():.2f}]'
+                         if np.isfinite(xs[:, j]).all() else '-' for j in range(3)]
+                print(f'  {label:<18} ' + '   '.join(cells))
         if runs:
             print(f'load average {" ".join(f"{x:.1f}" for x in os.getloadavg())}')
         if args.searches:

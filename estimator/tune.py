@@ -70,6 +70,8 @@ PRIOR_WEIGHT = 0.05
 SKIP_NO_SIDECAR_NS = 10_000_000_000
 # At most this many parameter sets per batched run (memory of the recorded estimates).
 MAX_SETS_PER_RUN = 256
+# Estimates (rows x sets) per block of score_estimates: temporaries of 512 KiB, in cache.
+SCORE_BLOCK = 1 << 16
 
 
 @dataclass
@@ -147,33 +149,68 @@ def prepare_bag(path, node_settings=None):
                    est[record], node_settings)
 
 
+def _attitude_errors(q_rec, rows, q_ref):
+    """Return the error quaternions ``e = q_est (x) q_ref^-1`` of recorded estimates.
+
+    :param q_rec: (R, 4, M) recorded estimates x, y, z, w (unit, or NaN where none).
+    :param rows: (n,) rows of ``q_rec`` to take.
+    :param q_ref: (n, 4) unit reference attitudes x, y, z, w of those rows.
+    :returns: ``(e1, e2, e3, e0)``, each (n, M), of the norm of the estimates (the angles
+        taken of them below do not depend on it, so the estimates are not normalised again).
+    """
+    qe = q_rec[rows]  # (n, 4, M)
+    # q_ref^-1 = [-v, w]
+    a1, a2, a3, a0 = qe[:, 0], qe[:, 1], qe[:, 2], qe[:, 3]
+    b1, b2, b3, b0 = (-q_ref[:, 0:1], -q_ref[:, 1:2], -q_ref[:, 2:3], q_ref[:, 3:4])
+    return (a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2,
+            a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3,
+            a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1,
+            a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3)
+
+
 def score_estimates(q_rec, bag, mode):
     """Return BROAD RMSE in degrees per set of recorded estimates (as ``metrics.broad_rmse``).
 
-    :param q_rec: (R, 4, M) recorded estimates x, y, z, w.
+    The angle of each error quaternion e is ``2 atan(|e_v| / |e0|)`` (sign-invariant); 6D
+    first removes each set's mean heading offset, the circular mean of the error's heading
+    ``psi = 2 atan2(e3, e0)``, whose sine and cosine are ``2 e3 e0 / d`` and
+    ``(e0^2 - e3^2) / d`` with ``d = e0^2 + e3^2`` (an error without heading part, d = 0,
+    adds nothing to the mean). The scored rows go in blocks of about ``SCORE_BLOCK``
+    estimates, so that the arithmetic's temporaries stay in the core's cache: over all rows at
+    once they are tens of MB per array at 256 sets, and the task was bound by memory, which
+    the cores share. 6D passes twice (the offset, then the errors).
+
+    :param q_rec: (R, 4, M) recorded estimates x, y, z, w (unit, or NaN where none).
     :param bag: ``TuneBag``.
     :param mode: ``9d`` (angle) or ``6d`` (after removing the mean heading offset).
     :returns: (M,) RMSE in degrees (nan when an estimate is not finite).
     """
-    qe = q_rec[bag.ref_rows].astype(float)  # (n, 4, M)
-    qe /= np.sqrt(np.einsum('nim,nim->nm', qe, qe))[:, None]
-    qr = qm.normalize(bag.ref_q)
-    # e = q_est (x) q_ref^-1 with q_ref^-1 = [-v, w]
-    a1, a2, a3, a0 = qe[:, 0], qe[:, 1], qe[:, 2], qe[:, 3]
-    b1, b2, b3, b0 = (-qr[:, 0:1], -qr[:, 1:2], -qr[:, 2:3], qr[:, 3:4])
-    e1 = a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2
-    e2 = a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3
-    e3 = a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1
-    e0 = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
+    rows = bag.ref_rows
+    n, m = len(rows), q_rec.shape[2]
+    q_ref = qm.normalize(bag.ref_q)
+    step = max(1, SCORE_BLOCK // max(1, m))
+    blocks = [slice(j, j + step) for j in range(0, n, step)]
+    turn = None
     if mode == '6d':
-        heading = 2.0 * np.arctan2(e3, e0)
-        heading = (heading + math.pi) % (2.0 * math.pi) - math.pi
-        off = np.arctan2(np.mean(np.sin(heading), axis=0), np.mean(np.cos(heading), axis=0))
-        c, s = np.cos(-0.5 * off), np.sin(-0.5 * off)  # [0, 0, s, c] (x) e
-        e1, e2, e3, e0 = c * e1 - s * e2, c * e2 + s * e1, c * e3 + s * e0, c * e0 - s * e3
-    vec = np.sqrt(e1 * e1 + e2 * e2 + e3 * e3)
-    total = 2.0 * np.arctan2(vec, np.abs(e0))
-    return np.degrees(np.sqrt(np.mean(total * total, axis=0)))
+        sin_sum, cos_sum = np.zeros(m), np.zeros(m)
+        for b in blocks:
+            _, _, e3, e0 = _attitude_errors(q_rec, rows[b], q_ref[b])
+            d = e0 * e0 + e3 * e3
+            inv = 1.0 / np.where(d > 0.0, d, np.inf)
+            sin_sum += (2.0 * e3 * e0 * inv).sum(axis=0)
+            cos_sum += ((e0 * e0 - e3 * e3) * inv).sum(axis=0)
+        off = np.arctan2(sin_sum, cos_sum)
+        turn = np.cos(-0.5 * off), np.sin(-0.5 * off)  # [0, 0, s, c] (x) e
+    square_sum = np.zeros(m)
+    for b in blocks:
+        e1, e2, e3, e0 = _attitude_errors(q_rec, rows[b], q_ref[b])
+        if turn is not None:
+            c, s = turn
+            e1, e2, e3, e0 = c * e1 - s * e2, c * e2 + s * e1, c * e3 + s * e0, c * e0 - s * e3
+        with np.errstate(divide='ignore'):  # e0 = 0: 180 deg, atan(inf) = pi / 2
+            total = 2.0 * np.arctan(np.sqrt(e1 * e1 + e2 * e2 + e3 * e3) / np.abs(e0))
+        square_sum += (total * total).sum(axis=0)
+    return np.degrees(np.sqrt(square_sum / n))
 
 
 def _mode_settings(s, mode):

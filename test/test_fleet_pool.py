@@ -3,7 +3,10 @@
 import gc
 import json
 import os
+import platform
+import resource
 
+import numpy as np
 import pytest
 
 from estimator import cli, evaluate, executor, replay, simulate
@@ -49,6 +52,29 @@ def test_start_forks_the_workers_before_the_first_task():
 def _rows(capsys, argv):
     assert cli.main(argv) == 0
     return json.loads(capsys.readouterr().out)['bags']
+
+
+def _faults_of_repeated_tasks():
+    """Allocate, touch and free arrays of 1-20 MiB three times; return the later faults."""
+    faults = []
+    for _ in range(3):
+        f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        arrays = [np.ones(n // 8) for n in (1 << 20, 3 << 20, 9 << 20, 20 << 20)]
+        del arrays
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+    return faults[1:]
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != 'glibc', reason='mallopt is a glibc call')
+def test_pool_workers_keep_freed_memory_for_the_next_task():
+    """A task's freed arrays are not faulted in again by the next (glibc's defaults: 1800)."""
+    pool = executor.LocalExecutor(2)
+    try:
+        for later in pool.map(_faults_of_repeated_tasks, [()] * 2):
+            # 32 MiB of arrays a task: 8192 pages if they were fresh; a few for Python's objects
+            assert max(later) < 200, later
+    finally:
+        pool.close()
 
 
 def test_evaluate_makes_each_bags_settings_in_its_task(ned_bags, capsys):

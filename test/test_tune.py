@@ -3,6 +3,7 @@
 import math
 from pathlib import Path
 import re
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -39,6 +40,55 @@ def test_score_equals_broad_rmse(auv, mode):
                                  [(start, int(a.gt_stamps_ns.max()) + 1)], mode=mode)
         assert got[k] == pytest.approx(ref.rmse_deg, rel=1e-9, abs=1e-9)
     assert got[0] < got[1]  # the bag's own accel_noise is the better one
+
+
+def _hamilton(a, b):
+    """Return a (x) b for x, y, z, w quaternions broadcast over leading axes (score's product)."""
+    a1, a2, a3, a0 = np.moveaxis(a, -1, 0)
+    b1, b2, b3, b0 = np.moveaxis(b, -1, 0)
+    return np.stack([a0 * b1 + b0 * a1 + a2 * b3 - a3 * b2, a0 * b2 + b0 * a2 + a3 * b1 - a1 * b3,
+                     a0 * b3 + b0 * a3 + a1 * b2 - a2 * b1, a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3],
+                    axis=-1)
+
+
+@pytest.mark.parametrize('block', [tune.SCORE_BLOCK, 7, 1])
+def test_score_estimates_of_known_errors(monkeypatch, block):
+    """Errors R_z(psi_k) (x) R_x(theta_i): 9D scores the whole angle, 6D theta alone."""
+    monkeypatch.setattr(tune, 'SCORE_BLOCK', block)
+    rng = np.random.default_rng(3)
+    n, psi = 50, np.array([0.3, -2.9, 0.0])  # a heading offset per set
+    theta = rng.uniform(-0.2, 0.2, (n, 1)) * np.array([1.0, 2.0, 0.5])
+    q_ref = rng.normal(size=(n, 4))
+    q_ref /= np.linalg.norm(q_ref, axis=1, keepdims=True)
+    e = _hamilton(np.stack([0 * psi, 0 * psi, np.sin(psi / 2), np.cos(psi / 2)], -1),
+                  np.stack([np.sin(theta / 2), 0 * theta, 0 * theta, np.cos(theta / 2)], -1))
+    q_est = _hamilton(e, q_ref[:, None])  # (n, M, 4); e = q_est (x) q_ref^-1
+    rec = np.concatenate([np.full((1, 3, 4), np.nan), q_est])  # row 0 is never scored
+    bag = SimpleNamespace(ref_rows=np.arange(1, n + 1), ref_q=q_ref)
+    q_rec = rec.transpose(0, 2, 1)
+    half = np.abs(np.arctan2(np.linalg.norm(e[..., :3], axis=-1), e[..., 3]))
+    want_9d = np.degrees(np.sqrt(np.mean((2 * np.minimum(half, np.pi - half)) ** 2, axis=0)))
+    np.testing.assert_allclose(tune.score_estimates(q_rec, bag, '9d'), want_9d, rtol=1e-12)
+    want_6d = np.degrees(np.sqrt(np.mean(theta ** 2, axis=0)))
+    np.testing.assert_allclose(tune.score_estimates(q_rec, bag, '6d'), want_6d, rtol=1e-9)
+    # the estimates' scale does not matter; a NaN estimate makes its set's score NaN
+    scaled = rec * 3.0
+    np.testing.assert_allclose(tune.score_estimates(scaled.transpose(0, 2, 1), bag, '6d'),
+                               want_6d, rtol=1e-9)
+    rec[5, 1] = np.nan
+    with np.errstate(invalid='ignore'):
+        got = tune.score_estimates(rec.transpose(0, 2, 1), bag, '6d')
+    assert np.isnan(got[1]) and np.isfinite(got[[0, 2]]).all()
+
+
+def test_score_6d_error_without_heading_part():
+    """An error of 180 deg about a horizontal axis (e0 = e3 = 0) has no heading to remove."""
+    q_ref = np.array([[0.0, 0.0, 0.0, 1.0]] * 4)
+    e = np.array([[1.0, 0.0, 0.0, 0.0]] + [[0.0, 0.0, 0.0, 1.0]] * 3)  # pi about x, then none
+    rec = e[:, None, :]  # (R, 1, 4)
+    bag = SimpleNamespace(ref_rows=np.arange(4), ref_q=q_ref)
+    got = tune.score_estimates(rec.transpose(0, 2, 1), bag, '6d')
+    np.testing.assert_allclose(got, [np.degrees(np.pi / 2)])  # sqrt(pi^2 / 4)
 
 
 def test_tune_improves_a_bad_start(tmp_path, capsys):
