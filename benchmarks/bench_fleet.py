@@ -50,7 +50,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from estimator import evaluate, executor, simulate, tune  # noqa: E402
+from estimator import evaluate, executor, malloc, simulate, tune  # noqa: E402
 from estimator.params import DEFAULT_NODE_NAME, load_settings, merge_parameters  # noqa: E402
 from estimator.settings import settings_from_parameters  # noqa: E402
 
@@ -266,6 +266,7 @@ def main(argv=None):
     p.add_argument('--params-file', action='append', default=None)
     p.add_argument('-p', '--param', action='append', default=None, dest='params')
     args = p.parse_args(argv)
+    malloc.keep_freed_memory()  # as the estimator command does (the 1-worker runs are in it)
     files = args.params_file or [str(REPO / 'config' / 'auv_waves.yaml')]
     overrides = args.params if args.params is not None else (
         POOR_START if args.params_file is None else [])

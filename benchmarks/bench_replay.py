@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from estimator import bag as bagio  # noqa: E402
-from estimator import replay  # noqa: E402
+from estimator import malloc, replay  # noqa: E402
 
 DEFAULT_BAGS = [ROOT.parent / 'shared' / 'data' / 'broad' / '02_undisturbed_slow_rotation_B',
                 ROOT / 'bags' / 'auv_waves']
@@ -138,6 +138,7 @@ def main(argv=None):
     parser.add_argument('--no-warmup', action='store_false', dest='warmup',
                         help='no untimed first run of each pass')
     args = parser.parse_args(argv)
+    malloc.keep_freed_memory()  # as the estimator command does (both passes run with it)
     bags = args.bags or [p for p in DEFAULT_BAGS if p.exists()]
     for path in bags:
         bench(path, max(1, args.repeat), args.with_sorted, args.params_file, args.warmup)

@@ -11,7 +11,7 @@ import importlib
 import importlib.util
 import sys
 
-from estimator import interrupt
+from estimator import interrupt, malloc
 
 # Subcommand name -> module. Modules are imported only when present.
 SUBCOMMANDS = {
@@ -85,6 +85,7 @@ def main(argv=None):
     if not getattr(args, '_run', None):
         parser.print_help()
         return 2
+    malloc.keep_freed_memory()  # a batch command: its arrays' pages are reused, not faulted
     previous = interrupt.handle_sigterm()  # for this command only (main may be called in-process)
     try:
         return int(args._run(args) or 0)

@@ -20,20 +20,15 @@ output does not depend on the executor or the number of workers.
 
 from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
 from concurrent.futures.process import BrokenProcessPool
-import ctypes
 import gc
 import os
 import signal
 import socket
 
+from estimator.malloc import keep_freed_memory
+
 # How often a task whose worker died is run again.
 RETRIES = 3
-# glibc's malloc in a pool worker: blocks of up to this many bytes come from the heap, not from
-# a fresh mmap per block, and up to TRIM bytes of free heap are kept rather than returned to
-# the system (bytes; glibc's mallopt M_MMAP_THRESHOLD, at most 32 MiB on 64 bits, and
-# M_TRIM_THRESHOLD).
-WORKER_MMAP_THRESHOLD = 32 << 20
-WORKER_TRIM_THRESHOLD = 128 << 20
 
 
 class ExecutorError(RuntimeError):
@@ -48,33 +43,8 @@ def default_workers():
         return max(1, os.cpu_count() or 1)
 
 
-def keep_freed_memory(mmap_threshold=WORKER_MMAP_THRESHOLD, trim=WORKER_TRIM_THRESHOLD):
-    """Make glibc's malloc keep freed memory in this process for the next task.
-
-    A worker runs many tasks of one kind, each allocating and freeing the same arrays (a bag's
-    bytes, its decoded samples, the estimates). With glibc's defaults the large ones are
-    fresh mmaps and the heap's free top is returned to the system, so every task faults its
-    pages in again: measured here 2100-3000 minor faults and 6-8 ms of CPU per 55 ms task of
-    ``estimator evaluate`` in a forked worker (1200 in the calling process), and nearly none
-    with these thresholds after the first task. Fixed thresholds also stop glibc's dynamic
-    adjustment. Nothing happens where the C library is not glibc.
-
-    :param mmap_threshold: bytes; blocks up to this size come from the heap.
-    :param trim: bytes of free heap top kept.
-    :returns: True when both settings were taken.
-    """
-    try:
-        libc = ctypes.CDLL('libc.so.6')
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc
-        return False
-    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
-    return bool(mallopt(m_mmap_threshold, int(mmap_threshold))) and \
-        bool(mallopt(m_trim_threshold, int(trim)))
-
-
 def _worker_init():
-    """Prepare a pool worker: signals as below, and ``keep_freed_memory``.
+    """Prepare a pool worker: signals as below, and ``malloc.keep_freed_memory``.
 
     Ctrl-C is left to the calling process, which stops the pool (no traceback per worker).
     SIGTERM gets its default action back: a forked worker inherits the calling process's

@@ -9,7 +9,7 @@ import resource
 import numpy as np
 import pytest
 
-from estimator import cli, evaluate, executor, replay, simulate
+from estimator import cli, evaluate, executor, malloc, replay, simulate
 from estimator.params import load_settings
 
 
@@ -75,6 +75,21 @@ def test_pool_workers_keep_freed_memory_for_the_next_task():
             assert max(later) < 200, later
     finally:
         pool.close()
+
+
+def test_the_estimator_command_keeps_freed_memory(monkeypatch, tmp_path, capsys):
+    """Every batch command sets the thresholds first (a replay's chunks reuse their pages)."""
+    calls = []
+    monkeypatch.setattr(malloc, 'keep_freed_memory', lambda: calls.append(1) or True)
+    assert cli.main(['evaluate', str(tmp_path / 'missing')]) == 2
+    assert calls == [1]
+    capsys.readouterr()
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != 'glibc', reason='mallopt is a glibc call')
+def test_keep_freed_memory_takes_the_settings():
+    assert malloc.keep_freed_memory() is True
+    assert malloc.keep_freed_memory(malloc.MMAP_THRESHOLD, malloc.TRIM_THRESHOLD) is True
 
 
 def test_evaluate_makes_each_bags_settings_in_its_task(ned_bags, capsys):
