@@ -79,13 +79,18 @@ def _unavailable(args, why):
 
 
 def main(argv=None):
-    """Run the ``estimator`` command; return its exit code."""
+    """Run the ``estimator`` command; return its exit code.
+
+    :param argv: the arguments (None: ``sys.argv``, and this process is the command: it
+        keeps freed memory for its next use, ``malloc.keep_freed_memory``).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, '_run', None):
         parser.print_help()
         return 2
-    malloc.keep_freed_memory()  # a batch command: its arrays' pages are reused, not faulted
+    if argv is None:  # this process is the command: its arrays' pages are reused, not faulted
+        malloc.keep_freed_memory()  # (callers with argv, e.g. tests, keep their own malloc)
     previous = interrupt.handle_sigterm()  # for this command only (main may be called in-process)
     try:
         return int(args._run(args) or 0)

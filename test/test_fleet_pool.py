@@ -3,8 +3,11 @@
 import gc
 import json
 import os
+from pathlib import Path
 import platform
 import resource
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -78,18 +81,23 @@ def test_pool_workers_keep_freed_memory_for_the_next_task():
 
 
 def test_the_estimator_command_keeps_freed_memory(monkeypatch, tmp_path, capsys):
-    """Every batch command sets the thresholds first (a replay's chunks reuse their pages)."""
+    """The command sets the thresholds first; a caller passing arguments keeps its malloc."""
     calls = []
     monkeypatch.setattr(malloc, 'keep_freed_memory', lambda: calls.append(1) or True)
     assert cli.main(['evaluate', str(tmp_path / 'missing')]) == 2
+    assert calls == []
+    monkeypatch.setattr(sys, 'argv', ['estimator', 'evaluate', str(tmp_path / 'missing')])
+    assert cli.main() == 2
     assert calls == [1]
     capsys.readouterr()
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != 'glibc', reason='mallopt is a glibc call')
 def test_keep_freed_memory_takes_the_settings():
-    assert malloc.keep_freed_memory() is True
-    assert malloc.keep_freed_memory(malloc.MMAP_THRESHOLD, malloc.TRIM_THRESHOLD) is True
+    code = 'from estimator import malloc; print(malloc.keep_freed_memory())'
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == 'True'
 
 
 def test_evaluate_makes_each_bags_settings_in_its_task(ned_bags, capsys):
