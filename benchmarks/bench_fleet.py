@@ -154,40 +154,62 @@ def measure(bags, start, names, sets, ex, parameters, round_=True):
     return (t_eval, t_cold, t_warm), (cpu_eval, cpu_warm, wait_eval), first
 
 
-def _solo(bags, parameters):
-    """Evaluate ``bags`` in this process; print ``[[cpu s, wait s], ...]`` per bag as JSON."""
-    start, ns = settings_from_parameters(merge_parameters(parameters[0], parameters[1]))
+def _solo(bags, parameters, start=None, names=None, sets=0):
+    """Evaluate ``bags`` in this process, then score the round's sets on them twice.
+
+    Prints JSON ``{'eval': [[cpu s, wait s], ...] per bag, 'warm': CPU s of the second
+    scoring of all bags}`` (``warm`` 0 without ``sets``): the tasks of ``measure`` without a
+    pool.
+    """
+    fs, ns = settings_from_parameters(merge_parameters(parameters[0], parameters[1]))
     out = []
     for b in bags:
-        row, cpu, wait = _timed(evaluate.evaluate_bag, (b, start, ns, parameters))
+        row, cpu, wait = _timed(evaluate.evaluate_bag, (b, fs, ns, parameters))
         if row['error']:
             raise SystemExit(f'{b}: {row["error"]}')
         out.append([cpu, wait])
-    print(json.dumps(out))
+    warm = 0.0
+    if sets:
+        cands = tune.candidates(start, names, sets, 1.5, np.random.default_rng(0),
+                                include_center=True)
+        for rep in range(2):
+            c0 = time.process_time()
+            for b in bags:
+                for i in range(0, sets, tune.MAX_SETS_PER_RUN):
+                    tune.score_task(b, cands[i:i + tune.MAX_SETS_PER_RUN], '9d')
+            warm = time.process_time() - c0
+    print(json.dumps({'eval': out, 'warm': warm}))
 
 
-def control(bags, files, overrides):
+def control(bags, files, overrides, sets=0):
     """Evaluate half the bags in each of two new interpreters at once (no pool, no fork).
 
-    :returns: ``(bags/s, CPU s per bag, wait s per bag)``: what two processes that share
-        nothing with this one pay when they run at the same time (the control of the pool).
+    With ``sets`` each interpreter then scores that many sets of the round on its bags twice
+    (``_solo``).
+
+    :returns: ``(bags/s, CPU s per bag, wait s per bag, warm round CPU s)``: what two
+        processes that share nothing with this one pay when they run at the same time (the
+        control of the pool); the last is the CPU of both interpreters' second scoring (0
+        without ``sets``).
     """
-    argv = [sys.executable, __file__, '--solo', '--no-round', '--params-file', *files]
-    argv += [f'-p={o}' for o in overrides]
+    argv = [sys.executable, __file__, '--solo', '--sets', str(sets), '--params-file', *files]
+    argv += [f'-p={o}' for o in overrides] + (['--no-round'] if not sets else [])
     procs = []
     t0 = time.perf_counter()
     for half in (bags[0::2], bags[1::2]):
         procs.append(subprocess.Popen(argv + list(half), stdout=subprocess.PIPE, text=True))
-    got = []
+    got, warm = [], 0.0
     for proc in procs:
         out, _ = proc.communicate()
         if proc.returncode:
             raise SystemExit(f'the control process failed ({proc.returncode})')
-        got += json.loads(out)
+        res = json.loads(out)
+        got += res['eval']
+        warm += res['warm']
     # The interpreters' start (imports) is in the wall time: it is not a fair rate.
     wall = time.perf_counter() - t0
     cpu, wait = np.mean(got, axis=0)
-    return len(bags) / wall, cpu, wait
+    return len(bags) / wall, cpu, wait, warm
 
 
 def compare_searches(bags, start, names, budget, workers, prior_weight, batch, seeds,
@@ -250,7 +272,8 @@ def main(argv=None):
     p.add_argument('--no-round', action='store_true', help='only time evaluate')
     p.add_argument('--control', action='store_true',
                    help='also evaluate half the bags in each of two new interpreters at once '
-                        '(no pool): the CPU per bag two processes pay side by side')
+                        '(no pool), and score the round on them twice (its warm task CPU in '
+                        'the "task cpu" column): what two processes pay side by side')
     p.add_argument('--solo', action='store_true', help=argparse.SUPPRESS)
     p.add_argument('--searches', type=int, default=0, metavar='BUDGET',
                    help='also compare the three searches with this budget')
@@ -271,7 +294,10 @@ def main(argv=None):
     overrides = args.params if args.params is not None else (
         POOR_START if args.params_file is None else [])
     if args.solo:
-        _solo(args.bags, (files, overrides, DEFAULT_NODE_NAME, '/'))
+        start, _ = settings_from_parameters(merge_parameters(files, overrides))
+        start = tune._mode_settings(start, '9d')
+        _solo(args.bags, (files, overrides, DEFAULT_NODE_NAME, '/'), start,
+              tune.tunable_names(start, '9d'), 0 if args.no_round else args.sets)
         return 0
     start, _ = settings_from_parameters(merge_parameters(files, overrides))
     start = tune._mode_settings(start, args.metric)
@@ -344,11 +370,16 @@ def _main(args, files, overrides, start, names, pools):
                       f'{cpu[0] / len(bags):15.3f} {cpu[2] / len(bags):16.3f}'
                       + ('' if same else '  SCORES DIFFER'), flush=True)
             if args.control:
-                rate, cpu, wait = control(bags, files, overrides)
+                rate, cpu, wait, warm = control(bags, files, overrides,
+                                                0 if args.no_round else args.sets)
                 x = rate / base[0]
-                ratios.setdefault('2 interpreters', []).append([x, math.nan, math.nan])
+                if warm:  # its wall time has the scoring too: no rate of evaluate
+                    rate = x = math.nan
+                else:
+                    ratios.setdefault('2 interpreters', []).append([x, math.nan, math.nan])
                 print(f'{"2 interpreters":<18} {rate:16.3f} {x:6.2f} {"":>21} {"":>6} '
-                      f'{"":>21} {"":>6} {cpu * len(bags):10.1f} {"":>10} {cpu:15.3f} '
+                      f'{"":>21} {"":>6} {cpu * len(bags):10.1f} '
+                      f'{warm if warm else math.nan:10.1f} {cpu:15.3f} '
                       f'{wait:16.3f}  (control: no pool; its wall time has two interpreter '
                       'starts)', flush=True)
         if args.repeat > 1 and runs:
