@@ -174,8 +174,8 @@ def score_estimates(q_rec, bag, mode):
     The angle of each error quaternion e is ``2 atan(|e_v| / |e0|)`` (sign-invariant); 6D
     first removes each set's mean heading offset, the circular mean of the error's heading
     ``psi = 2 atan2(e3, e0)``, whose sine and cosine are ``2 e3 e0 / d`` and
-    ``(e0^2 - e3^2) / d`` with ``d = e0^2 + e3^2`` (an error without heading part, d = 0,
-    adds nothing to the mean). The scored rows go in blocks of about ``SCORE_BLOCK``
+    ``(e0^2 - e3^2) / d`` with ``d = e0^2 + e3^2`` (where d = 0, atan2 gives a heading of 0,
+    as ``metrics.broad_rmse`` takes it). The scored rows go in blocks of about ``SCORE_BLOCK``
     estimates, so that the arithmetic's temporaries stay in the core's cache: over all rows at
     once they are tens of MB per array at 256 sets, and the task was bound by memory, which
     the cores share. 6D passes twice (the offset, then the errors).
@@ -198,7 +198,8 @@ def score_estimates(q_rec, bag, mode):
             d = e0 * e0 + e3 * e3
             inv = 1.0 / np.where(d > 0.0, d, np.inf)
             sin_sum += (2.0 * e3 * e0 * inv).sum(axis=0)
-            cos_sum += ((e0 * e0 - e3 * e3) * inv).sum(axis=0)
+            # d = 0: atan2(0, 0) = 0, a heading of 0 as metrics takes it (cos 1)
+            cos_sum += np.where(d == 0.0, 1.0, (e0 * e0 - e3 * e3) * inv).sum(axis=0)
         off = np.arctan2(sin_sum, cos_sum)
         turn = np.cos(-0.5 * off), np.sin(-0.5 * off)  # [0, 0, s, c] (x) e
     square_sum = np.zeros(m)

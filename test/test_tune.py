@@ -82,13 +82,20 @@ def test_score_estimates_of_known_errors(monkeypatch, block):
 
 
 def test_score_6d_error_without_heading_part():
-    """An error of 180 deg about a horizontal axis (e0 = e3 = 0) has no heading to remove."""
-    q_ref = np.array([[0.0, 0.0, 0.0, 1.0]] * 4)
-    e = np.array([[1.0, 0.0, 0.0, 0.0]] + [[0.0, 0.0, 0.0, 1.0]] * 3)  # pi about x, then none
-    rec = e[:, None, :]  # (R, 1, 4)
-    bag = SimpleNamespace(ref_rows=np.arange(4), ref_q=q_ref)
-    got = tune.score_estimates(rec.transpose(0, 2, 1), bag, '6d')
-    np.testing.assert_allclose(got, [np.degrees(np.pi / 2)])  # sqrt(pi^2 / 4)
+    """Errors of 180 deg about a horizontal axis (e0 = e3 = 0) count as heading 0 (atan2)."""
+    psi = 0.6
+    heading = [0.0, 0.0, np.sin(psi / 2), np.cos(psi / 2)]
+    e = np.array([[1.0, 0.0, 0.0, 0.0]] + [heading] * 3)  # pi about x, then a heading error
+    bag = SimpleNamespace(ref_rows=np.arange(4), ref_q=np.array([[0.0, 0.0, 0.0, 1.0]] * 4))
+    got = tune.score_estimates(e[:, None, :].transpose(0, 2, 1), bag, '6d')
+    # BROAD's rule as metrics writes it: headings 0, psi, psi, psi; their circular mean removed
+    h = np.array([0.0, psi, psi, psi])
+    off = np.arctan2(np.mean(np.sin(h)), np.mean(np.cos(h)))
+    c, s = np.cos(-off / 2), np.sin(-off / 2)
+    e1, e2, e3, e0 = e.T
+    e1, e2, e3, e0 = c * e1 - s * e2, c * e2 + s * e1, c * e3 + s * e0, c * e0 - s * e3
+    total = 2 * np.arctan2(np.sqrt(e1 ** 2 + e2 ** 2 + e3 ** 2), np.abs(e0))
+    np.testing.assert_allclose(got, [np.degrees(np.sqrt(np.mean(total ** 2)))], rtol=1e-12)
 
 
 def test_tune_improves_a_bad_start(tmp_path, capsys):
