@@ -29,7 +29,7 @@ try:
 except ImportError:  # pragma: no cover - pinned (mcap's dependency): rosbags' path then
     zstandard = None
 
-from estimator.bag import _one_line, BagError, TYPESTORE
+from estimator.bag import _MCAP_MSG_DTYPE, _one_line, BagError, TYPESTORE
 
 MAGIC = b'\x89MCAP0\r\n'
 _U16 = struct.Struct('<H')
@@ -37,10 +37,6 @@ _U32 = struct.Struct('<I')
 _U64 = struct.Struct('<Q')
 _CHUNK_HEAD = struct.Struct('<QQQI')  # start, end, uncompressed size, crc
 _CHUNK_INDEX = struct.Struct('<QQQQ')  # start, end, chunk offset, chunk length
-# The 31 bytes before a message's data: opcode, record length, channel, sequence, log and
-# publish time.
-_MESSAGE_HEAD = np.dtype([('op', 'u1'), ('len', '<u8'), ('channel', '<u2'), ('seq', '<u4'),
-                          ('log', '<u8'), ('pub', '<u8')])
 
 # Message definitions already compared with the Jazzy typestore: (encoding, text) -> bool.
 _DEFINITIONS_OK = {}
@@ -304,7 +300,7 @@ class McapBag:
             if offs is None:
                 raise self._corrupt(f'Invalid records in the chunk at offset {offset}.')
             head = rows_at(data, offs, 31)
-        rec = head.view(_MESSAGE_HEAD).reshape(-1)  # the fields as views of the rows
+        rec = head.view(_MCAP_MSG_DTYPE).reshape(-1)  # the fields as views of the rows
         lens = rec['len'].astype(np.int64)
         chan = rec['channel'].astype(np.int64)
         log = rec['log'].astype(np.int64)
@@ -343,7 +339,7 @@ class McapBag:
             return None
         head = rows_at(np.frombuffer(raw, dtype=np.uint8), offs, 31)
         if len(offs):
-            lens = head.view(_MESSAGE_HEAD).reshape(-1)['len']
+            lens = head.view(_MCAP_MSG_DTYPE).reshape(-1)['len']
             ends = offs + 9 + lens.astype(np.int64)
             if np.any(head[:, 0] != 0x05) or np.any(lens < 22) or ends[-1] > n:
                 return None
