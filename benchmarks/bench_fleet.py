@@ -112,6 +112,12 @@ def _make_executor(kind, workers):
     return CpuCounting(executor.LocalExecutor(workers))
 
 
+def round_sets(start, names, sets):
+    """Return the tuning round's ``sets`` parameter sets (seeded: the same every call)."""
+    return tune.candidates(start, names, sets, 1.5, np.random.default_rng(0),
+                           include_center=True)
+
+
 def measure(bags, start, names, sets, ex, parameters, round_=True):
     """Return wall times (evaluate, cold round, warm round), CPU times and the round's scores.
 
@@ -136,8 +142,7 @@ def measure(bags, start, names, sets, ex, parameters, round_=True):
             raise SystemExit(f'{bad[0]["path"]}: {bad[0]["error"]}')
         if not round_:
             return (t_eval, math.nan, math.nan), (cpu_eval, math.nan, wait_eval), None
-        rng = np.random.default_rng(0)
-        cands = tune.candidates(start, names, sets, 1.5, rng, include_center=True)
+        cands = round_sets(start, names, sets)
         ev = tune.Evaluator(bags, '9d', executor=ex)
         t0 = time.perf_counter()
         ev.check()
@@ -170,13 +175,11 @@ def _solo(bags, parameters, start=None, names=None, sets=0):
         out.append([cpu, wait])
     warm = 0.0
     if sets:
-        cands = tune.candidates(start, names, sets, 1.5, np.random.default_rng(0),
-                                include_center=True)
-        for rep in range(2):
+        cands = round_sets(start, names, sets)
+        ev = tune.Evaluator(bags, '9d', workers=1)  # the round's tasks, in this process
+        for _ in range(2):
             c0 = time.process_time()
-            for b in bags:
-                for i in range(0, sets, tune.MAX_SETS_PER_RUN):
-                    tune.score_task(b, cands[i:i + tune.MAX_SETS_PER_RUN], '9d')
+            ev(cands)
             warm = time.process_time() - c0
     print(json.dumps({'eval': out, 'warm': warm}))
 
