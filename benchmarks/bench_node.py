@@ -45,6 +45,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from estimator.interrupt import stop_process  # noqa: E402
+from estimator.settings import QOS_RELIABILITIES  # noqa: E402
 
 WARMUP_S = 1.0  # published before the measured window (node start-up, discovery)
 TAIL_S = 1.0  # waited after the last message for the last poses
@@ -351,7 +352,7 @@ def parse_config(config):
     parts = config.split(':')
     if len(parts) == 2:
         parts.append('reliable')
-    if len(parts) != 3 or parts[2] not in ('reliable', 'best_effort'):
+    if len(parts) != 3 or parts[2] not in QOS_RELIABILITIES:
         raise ValueError(f'--configs entries are message_path:executor[:reliable|best_effort], '
                          f'got {config!r}')
     return tuple(parts)
